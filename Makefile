@@ -1,0 +1,58 @@
+# lit_safety: every target documents itself with a `## comment`; `make help` lists them.
+TORCH_VERSION ?= 2.13.0
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.DEFAULT_GOAL := help
+.PHONY: help setup demo test test-all lint format bench ui clean
+
+help: ## List the targets
+	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  \033[36m%-10s\033[0m %s\n", $$1, $$2}'
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet torch==$(TORCH_VERSION)
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+setup: $(STAMP) ## Make .venv: pinned torch first (TORCH_VERSION=2.13.0 by default), then the project
+
+DEMO_DATA ?= data/highway-demo
+DEMO_EPISODES ?= 12
+DEMO_BACKBONES ?= ae-conv random-vit
+DEMO_OOD ?= two-way exit
+CLI := $(BIN)/lit-safety
+
+demo: setup ## Collect highway-env data, pre-train ae-conv, embed with both offline backbones, summarise
+	$(CLI) collect --out $(DEMO_DATA) --episodes $(DEMO_EPISODES)
+	$(CLI) pretrain-backbone --data $(DEMO_DATA)
+	$(CLI) embed --data $(DEMO_DATA) --backbone $(DEMO_BACKBONES)
+	$(CLI) data --data $(DEMO_DATA) --backbones $(DEMO_BACKBONES) --ood-towns $(DEMO_OOD)
+
+test: setup ## Run the test suite (offline, CPU; slow tests excluded)
+	HF_HUB_OFFLINE=1 $(BIN)/pytest
+
+test-all: setup ## Run every test, slow ones included
+	HF_HUB_OFFLINE=1 $(BIN)/pytest -m ''
+
+lint: setup ## ruff: lint and format check
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: setup ## ruff: fix what can be fixed and format
+	$(BIN)/ruff check --fix .
+	$(BIN)/ruff format .
+
+bench: setup ## Benchmarks: embedding throughput, DataModule epoch time (figures printed)
+	HF_HUB_OFFLINE=1 $(BIN)/python -m benchmarks.run
+
+ui: setup ## MLflow UI on 127.0.0.1:5000 over mlruns/ (one worker, low memory)
+	MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false $(BIN)/mlflow ui --host 127.0.0.1 --port 5000 --workers 1 \
+		--backend-store-uri sqlite:///mlruns/mlflow.db --default-artifact-root mlruns/artifacts
+
+clean: ## Remove the venv, caches and demo data (mlruns/ is kept)
+	rm -rf $(VENV) data .pytest_cache .ruff_cache
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +

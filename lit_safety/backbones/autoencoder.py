@@ -1,0 +1,120 @@
+"""A small convolutional autoencoder, pre-trained by the platform on collected frames.
+
+It is the offline backbone that has really been trained: a few minutes of self-supervised
+reconstruction on CPU, with no download. ``pretrain`` writes safetensors weights plus a JSON
+config; ``ae-conv`` loads them and embeds with the encoder.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from lit_safety.backbones import BACKBONES, Backbone, MissingWeights, Preprocess, weights_dir
+
+AE_NAME = "ae-conv"
+
+
+def conv_encoder(latent: int, width: int = 32) -> nn.Sequential:
+    layers, c = [], 3
+    for w in (width, 2 * width, 4 * width, 4 * width):  # 64 -> 4 pixels
+        layers += [nn.Conv2d(c, w, 4, stride=2, padding=1), nn.GELU()]
+        c = w
+    return nn.Sequential(*layers, nn.Flatten(), nn.Linear(c * 16, latent))
+
+
+def conv_decoder(latent: int, width: int = 32) -> nn.Sequential:
+    c = 4 * width
+    layers: list[nn.Module] = [nn.Linear(latent, c * 16), nn.Unflatten(1, (c, 4, 4))]
+    for w in (4 * width, 2 * width, width):
+        layers += [nn.ConvTranspose2d(c, w, 4, stride=2, padding=1), nn.GELU()]
+        c = w
+    return nn.Sequential(*layers, nn.ConvTranspose2d(c, 3, 4, stride=2, padding=1))
+
+
+def default_path() -> Path:
+    return weights_dir() / f"{AE_NAME}.safetensors"
+
+
+@BACKBONES.register(AE_NAME)
+class ConvAutoencoder(Backbone):
+    name = AE_NAME
+
+    def __init__(self, weights: str | None = None):
+        super().__init__()
+        path = Path(weights) if weights else default_path()
+        config_path = path.with_suffix(".json")
+        if not (path.exists() and config_path.exists()):
+            raise MissingWeights(
+                f"{AE_NAME} has no weights at {path} (with {config_path.name}). Pre-train it on "
+                "collected frames with `lit-safety pretrain-backbone --data DATASET_DIR` "
+                "(a few minutes on CPU)."
+            )
+        cfg = json.loads(config_path.read_text())
+        self.encoder = conv_encoder(cfg["latent"])
+        self.encoder.load_state_dict(load_file(path, device="cpu"))
+        self.embed_dim = cfg["latent"]
+        self.preprocess = Preprocess(cfg["image_size"], (0.5,) * 3, (0.5,) * 3)
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        return self.encoder(pixels)
+
+
+def pretrain(
+    images: torch.Tensor,
+    out: Path | None = None,
+    latent: int = 256,
+    epochs: int = 6,
+    batch_size: int = 128,
+    lr: float = 2e-3,
+    seed: int = 0,
+    progress: bool = True,
+) -> Path:
+    """Train encoder and decoder on ``images`` [N, 3, 64, 64] (preprocessed) by reconstruction."""
+    from tqdm import tqdm
+
+    out = Path(out) if out else default_path()
+    torch.manual_seed(seed)
+    enc, dec = conv_encoder(latent), conv_decoder(latent)
+    params = [*enc.parameters(), *dec.parameters()]
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
+    steps = epochs * int(np.ceil(len(images) / batch_size))
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=steps)
+    gen = torch.Generator().manual_seed(seed)
+    bar = tqdm(total=steps, desc=f"pretrain {AE_NAME}", disable=not progress)
+    t0, loss = time.time(), torch.tensor(0.0)
+    for _ in range(epochs):
+        for idx in torch.randperm(len(images), generator=gen).split(batch_size):
+            x = images[idx]
+            loss = nn.functional.mse_loss(dec(enc(x)), x)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            bar.update()
+            bar.set_postfix(mse=f"{loss.item():.4f}")
+    bar.close()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".tmp")
+    save_file({k: v.contiguous() for k, v in enc.state_dict().items()}, str(tmp))
+    cfg = {
+        "latent": latent,
+        "image_size": 64,
+        "epochs": epochs,
+        "seed": seed,
+        "images": len(images),
+        "final_mse": float(loss),
+        "seconds": round(time.time() - t0, 1),
+    }
+    tmp_cfg = out.with_suffix(".json.tmp")
+    tmp_cfg.write_text(json.dumps(cfg, indent=2))
+    os.replace(tmp_cfg, out.with_suffix(".json"))
+    os.replace(tmp, out)
+    return out

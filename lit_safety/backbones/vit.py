@@ -1,0 +1,130 @@
+"""ViT backbones on transformers' ``ViTModel``: VC-1 (converted from its timm/MAE checkpoint)
+and a small seeded random ViT that needs no download.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from transformers import ViTConfig, ViTModel
+
+from lit_safety.backbones import (
+    BACKBONES,
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    Backbone,
+    MissingWeights,
+    Preprocess,
+    weights_dir,
+)
+
+VC1_URL = "https://dl.fbaipublicfiles.com/eai-vc/vc1_vitb.pth"
+
+
+def timm_vit_to_hf(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Map a timm/MAE ViT state dict onto ``ViTModel`` names; split fused qkv into q, k, v.
+
+    MAE decoder, head and mask-token keys are dropped: VC-1 is used as an encoder only.
+    """
+    out = {
+        "embeddings.cls_token": state["cls_token"],
+        "embeddings.position_embeddings": state["pos_embed"],
+        "embeddings.patch_embeddings.projection.weight": state["patch_embed.proj.weight"],
+        "embeddings.patch_embeddings.projection.bias": state["patch_embed.proj.bias"],
+        "layernorm.weight": state["norm.weight"],
+        "layernorm.bias": state["norm.bias"],
+    }
+    blocks = sorted({int(k.split(".")[1]) for k in state if k.startswith("blocks.")})
+    simple = {
+        "norm1": "layernorm_before",
+        "norm2": "layernorm_after",
+        "attn.proj": "attention.output.dense",
+        "mlp.fc1": "intermediate.dense",
+        "mlp.fc2": "output.dense",
+    }
+    for i in blocks:
+        src, dst = f"blocks.{i}.", f"encoder.layer.{i}."
+        for old, new in simple.items():
+            for p in ("weight", "bias"):
+                out[f"{dst}{new}.{p}"] = state[f"{src}{old}.{p}"]
+        for p in ("weight", "bias"):
+            q, k, v = state[f"{src}attn.qkv.{p}"].chunk(3, dim=0)
+            for name, t in zip(("query", "key", "value"), (q, k, v), strict=True):
+                out[f"{dst}attention.attention.{name}.{p}"] = t.contiguous()
+    return out
+
+
+class ViTBackbone(Backbone):
+    """Embedding = CLS token after the final LayerNorm, or the mean over tokens."""
+
+    def __init__(self, config: ViTConfig, pool: str, preprocess: Preprocess):
+        super().__init__()
+        self.model = ViTModel(config, add_pooling_layer=False)
+        self.pool = pool
+        self.embed_dim = config.hidden_size
+        self.preprocess = preprocess
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        tokens = self.model(pixel_values=pixels).last_hidden_state
+        return tokens[:, 0] if self.pool == "cls" else tokens.mean(dim=1)
+
+
+def vc1_config(**overrides) -> ViTConfig:
+    base = dict(
+        image_size=224,
+        patch_size=16,
+        hidden_size=768,
+        num_hidden_layers=12,
+        num_attention_heads=12,
+        intermediate_size=3072,
+        layer_norm_eps=1e-6,
+        qkv_bias=True,
+        hidden_act="gelu",
+    )
+    return ViTConfig(**{**base, **overrides})
+
+
+@BACKBONES.register("vc1-vitb")
+class VC1(ViTBackbone):
+    """VC-1 ViT-B/16 (Majumdar et al. 2023) from its MAE checkpoint file (key ``"model"``)."""
+
+    name = "vc1-vitb"
+
+    def __init__(self, weights: str | None = None, config: ViTConfig | None = None):
+        config = config or vc1_config()
+        super().__init__(config, "cls", Preprocess(config.image_size, IMAGENET_MEAN, IMAGENET_STD))
+        path = Path(weights) if weights else weights_dir() / "vc1_vitb.pth"
+        if not path.exists():
+            raise MissingWeights(
+                f"VC-1 weights not found at {path}. Download {VC1_URL} to {weights_dir()}/ "
+                "(or pass --weights FILE). lit_safety never downloads weights itself."
+            )
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        state = checkpoint.get("model", checkpoint)
+        missing, unexpected = self.model.load_state_dict(timm_vit_to_hf(state), strict=False)
+        if missing:
+            raise ValueError(f"{path}: converted VC-1 checkpoint lacks {missing[:5]}")
+
+
+@BACKBONES.register("random-vit")
+class RandomViT(ViTBackbone):
+    """A small ViT with seeded random weights: an offline default with no download."""
+
+    name = "random-vit"
+
+    def __init__(self, weights: str | None = None, image_size: int = 64, seed: int = 0):
+        config = ViTConfig(
+            image_size=image_size,
+            patch_size=8,
+            hidden_size=128,
+            num_hidden_layers=4,
+            num_attention_heads=4,
+            intermediate_size=256,
+            layer_norm_eps=1e-6,
+        )
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            super().__init__(config, "mean", Preprocess(image_size, (0.5,) * 3, (0.5,) * 3))
+        if weights:
+            raise ValueError("random-vit has seeded random weights; it takes no --weights")

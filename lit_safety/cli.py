@@ -1,0 +1,203 @@
+"""The ``lit-safety`` command line: one subcommand per stage of the data flow.
+
+lit-safety collect --out data/highway-demo          # highway-env scenarios, DeepAccident layout
+lit-safety pretrain-backbone --data data/highway-demo
+lit-safety embed --data data/highway-demo --backbone ae-conv
+lit-safety data --data data/highway-demo --backbones ae-conv random-vit --ood-towns two-way exit
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+
+
+def _add_data_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="dataset folder in DeepAccident layout")
+    p.add_argument(
+        "--cameras", nargs="+", help="camera folders to use (default: the dataset's own)"
+    )
+    p.add_argument(
+        "--labels",
+        default="auto",
+        choices=["auto", "revised", "rule"],
+        help="segment labels: the authors' *_revised.txt lists, the collision-flag rule, or auto",
+    )
+    p.add_argument("--window", type=int, default=5, help="frames per segment (T)")
+    p.add_argument("--store-root", help="where embedding stores live (default: DATA/embeddings)")
+
+
+def cmd_collect(a: argparse.Namespace) -> None:
+    from lit_safety.data.highway import CollectConfig, collect
+
+    cfg = CollectConfig(
+        out=a.out,
+        scenario_types=a.types,
+        episodes_per_type=a.episodes,
+        seconds=a.seconds,
+        view_size=a.view_size,
+        vehicles=a.vehicles,
+        aggressive_fraction=a.aggressive_fraction,
+        seed=a.seed,
+        workers=a.workers,
+    )
+    print(collect(cfg, progress=not a.quiet))
+
+
+def cmd_pretrain(a: argparse.Namespace) -> None:
+    import numpy as np
+    import torch
+
+    from lit_safety.backbones import Preprocess
+    from lit_safety.backbones.autoencoder import default_path, pretrain
+    from lit_safety.data.scenarios import read_scenarios
+
+    out = Path(a.out) if a.out else default_path()
+    if out.exists() and not a.force:
+        print(f"[pretrain-backbone] {out} exists; keeping it (--force to train again)")
+        return
+    s = read_scenarios(a.data, a.cameras, a.labels, a.window)
+    rng = np.random.default_rng(a.seed)
+    rows = rng.choice(len(s.frames), size=min(a.max_frames, len(s.frames)), replace=False)
+    prep = Preprocess(64, (0.5,) * 3, (0.5,) * 3)
+    images = torch.stack([prep(s.load_image(int(r), c)) for r in rows for c in s.cameras])
+    print(f"[pretrain-backbone] {len(images)} images from {len(rows)} frames of {s.root}")
+    path = pretrain(images, out, epochs=a.epochs, seed=a.seed, progress=not a.quiet)
+    print(f"[pretrain-backbone] wrote {path}")
+
+
+def cmd_embed(a: argparse.Namespace) -> None:
+    from lit_safety.backbones import create_backbone
+    from lit_safety.data.scenarios import read_scenarios
+    from lit_safety.data.store import embed
+
+    s = read_scenarios(a.data, a.cameras, a.labels, a.window)
+    for name in a.backbone:
+        store = embed(
+            s,
+            create_backbone(name, weights=a.weights),
+            a.store_root,
+            batch_frames=a.batch_frames,
+            workers=a.workers,
+            progress=not a.quiet,
+        )
+        m = store.manifest
+        print(
+            f"[embed] {store.path}: {m['frames']} frames x {len(m['cameras'])} cameras x "
+            f"{m['embed_dim']} ({m['backbone']}, weights {m['weights_hash']})"
+        )
+
+
+def cmd_data(a: argparse.Namespace) -> None:
+    import pandas as pd
+
+    from lit_safety.data.datamodule import SafetyDataModule
+
+    dm = SafetyDataModule(
+        a.data,
+        a.backbones,
+        a.store_root,
+        labels=a.labels,
+        window=a.window,
+        cameras=a.cameras,
+        ood_towns=a.ood_towns,
+        split_seed=a.split_seed,
+    )
+    dm.setup()
+    s = dm.scenarios
+    n_acc = s.segments.groupby("scenario").label.max().gt(0).sum()
+    print(
+        f"dataset {s.root}: {s.frames.scenario.nunique()} scenarios ({n_acc} with a collision), "
+        f"{len(s.frames)} frames, {len(s.cameras)} cameras, control dim {dm.control_dim}"
+    )
+    print(f"backbones: {dm.embed_dims}")
+    with pd.option_context("display.max_rows", 200):
+        print(dm.summary())
+
+
+def cmd_backbones(a: argparse.Namespace) -> None:
+    from lit_safety.backbones import backbone_names
+
+    print("\n".join(backbone_names()))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from lit_safety.data.highway import IND_TYPES
+
+    parser = argparse.ArgumentParser(
+        prog="lit-safety", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("collect", help="collect highway-env scenarios in DeepAccident layout")
+    p.add_argument("--out", required=True)
+    p.add_argument(
+        "--types",
+        nargs="+",
+        default=[*IND_TYPES, "two-way", "exit"],
+        help="scenario types (each plays a town)",
+    )
+    p.add_argument("--episodes", type=int, default=20, help="episodes per scenario type")
+    p.add_argument("--seconds", type=float, default=15.0, help="episode length before any crash")
+    p.add_argument("--view-size", type=int, default=64, help="camera view size in pixels")
+    p.add_argument("--vehicles", type=int, default=20, help="traffic on highway-like roads")
+    p.add_argument("--aggressive-fraction", type=float, default=0.65)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser(
+        "pretrain-backbone", help="self-supervised pre-training of the ae-conv backbone"
+    )
+    _add_data_args(p)
+    p.add_argument("--out", help="weights file (default: $LIT_SAFETY_WEIGHTS/ae-conv.safetensors)")
+    p.add_argument("--epochs", type=int, default=6)
+    p.add_argument("--max-frames", type=int, default=3000, help="frames sampled for training")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--force", action="store_true", help="train again even if weights exist")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_pretrain)
+
+    p = sub.add_parser("embed", help="embed every frame and camera once with frozen backbones")
+    _add_data_args(p)
+    p.add_argument("--backbone", nargs="+", required=True, help="registered backbone name(s)")
+    p.add_argument("--weights", help="local weights (file or folder) for the backbone")
+    p.add_argument("--batch-frames", type=int, default=32)
+    p.add_argument("--workers", type=int, default=2, help="image decoding processes")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_embed)
+
+    p = sub.add_parser(
+        "data", help="print the SafetyDataModule summary: segments per label, town, split"
+    )
+    _add_data_args(p)
+    p.add_argument("--backbones", nargs="+", required=True)
+    p.add_argument("--ood-towns", nargs="*", default=[], help="towns held out as ood_test")
+    p.add_argument("--split-seed", type=int, default=0)
+    p.set_defaults(func=cmd_data)
+
+    p = sub.add_parser("backbones", help="list the registered backbones")
+    p.set_defaults(func=cmd_backbones)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    from lit_safety.backbones import MissingWeights
+    from lit_safety.data.labels import DataError
+
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except (DataError, MissingWeights, KeyError) as e:
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"lit-safety {args.command}: error: {msg}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+if __name__ == "__main__":
+    main()
