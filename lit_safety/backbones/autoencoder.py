@@ -110,7 +110,7 @@ def pretrain(
         "epochs": epochs,
         "seed": seed,
         "images": len(images),
-        "final_mse": float(loss),
+        "final_mse": loss.item(),
         "seconds": round(time.time() - t0, 1),
     }
     tmp_cfg = out.with_suffix(".json.tmp")

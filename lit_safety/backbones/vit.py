@@ -4,6 +4,7 @@ and a small seeded random ViT that needs no download.
 
 from __future__ import annotations
 
+import pickle
 from pathlib import Path
 
 import torch
@@ -22,10 +23,31 @@ from lit_safety.backbones import (
 VC1_URL = "https://dl.fbaipublicfiles.com/eai-vc/vc1_vitb.pth"
 
 
-def timm_vit_to_hf(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+# timm block key -> transformers >= 5 ``ViTModel`` key (transformers 4 names in LEGACY_NAMES)
+BLOCK_NAMES = {
+    "norm1": "layernorm_before",
+    "norm2": "layernorm_after",
+    "attn.proj": "attention.o_proj",
+    "mlp.fc1": "mlp.fc1",
+    "mlp.fc2": "mlp.fc2",
+}
+QKV_NAMES = ("attention.q_proj", "attention.k_proj", "attention.v_proj")
+LEGACY_NAMES = {
+    "layers.": "encoder.layer.",
+    "attention.o_proj": "attention.output.dense",
+    "attention.q_proj": "attention.attention.query",
+    "attention.k_proj": "attention.attention.key",
+    "attention.v_proj": "attention.attention.value",
+    "mlp.fc1": "intermediate.dense",
+    "mlp.fc2": "output.dense",
+}
+
+
+def timm_vit_to_hf(state: dict[str, torch.Tensor], legacy: bool = False) -> dict[str, torch.Tensor]:
     """Map a timm/MAE ViT state dict onto ``ViTModel`` names; split fused qkv into q, k, v.
 
     MAE decoder, head and mask-token keys are dropped: VC-1 is used as an encoder only.
+    ``legacy`` gives transformers 4 names.
     """
     out = {
         "embeddings.cls_token": state["cls_token"],
@@ -36,22 +58,20 @@ def timm_vit_to_hf(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         "layernorm.bias": state["norm.bias"],
     }
     blocks = sorted({int(k.split(".")[1]) for k in state if k.startswith("blocks.")})
-    simple = {
-        "norm1": "layernorm_before",
-        "norm2": "layernorm_after",
-        "attn.proj": "attention.output.dense",
-        "mlp.fc1": "intermediate.dense",
-        "mlp.fc2": "output.dense",
-    }
     for i in blocks:
-        src, dst = f"blocks.{i}.", f"encoder.layer.{i}."
-        for old, new in simple.items():
-            for p in ("weight", "bias"):
-                out[f"{dst}{new}.{p}"] = state[f"{src}{old}.{p}"]
+        src, dst = f"blocks.{i}.", f"layers.{i}."
         for p in ("weight", "bias"):
-            q, k, v = state[f"{src}attn.qkv.{p}"].chunk(3, dim=0)
-            for name, t in zip(("query", "key", "value"), (q, k, v), strict=True):
-                out[f"{dst}attention.attention.{name}.{p}"] = t.contiguous()
+            for old, new in BLOCK_NAMES.items():
+                out[f"{dst}{new}.{p}"] = state[f"{src}{old}.{p}"]
+            for name, t in zip(QKV_NAMES, state[f"{src}attn.qkv.{p}"].chunk(3, dim=0), strict=True):
+                out[f"{dst}{name}.{p}"] = t.contiguous()
+    if legacy:
+        renamed = {}
+        for key, value in out.items():
+            for a, b in LEGACY_NAMES.items():
+                key = key.replace(a, b)
+            renamed[key] = value
+        out = renamed
     return out
 
 
@@ -100,9 +120,16 @@ class VC1(ViTBackbone):
                 f"VC-1 weights not found at {path}. Download {VC1_URL} to {weights_dir()}/ "
                 "(or pass --weights FILE). lit_safety never downloads weights itself."
             )
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        try:  # weights_only: loading a checkpoint never runs code from it
+            checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        except pickle.UnpicklingError as e:
+            raise ValueError(
+                f"{path}: holds more than tensors, so it is not loaded ({e}). Save only its "
+                "'model' state dict (torch.save({'model': sd}, path)) from a trusted session."
+            ) from None
         state = checkpoint.get("model", checkpoint)
-        missing, unexpected = self.model.load_state_dict(timm_vit_to_hf(state), strict=False)
+        legacy = "encoder.layer.0.layernorm_before.weight" in self.model.state_dict()
+        missing, _ = self.model.load_state_dict(timm_vit_to_hf(state, legacy), strict=False)
         if missing:
             raise ValueError(f"{path}: converted VC-1 checkpoint lacks {missing[:5]}")
 

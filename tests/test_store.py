@@ -1,0 +1,171 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from lit_safety.backbones import Backbone, Preprocess
+from lit_safety.data.datamodule import SafetyDataModule
+from lit_safety.data.labels import COLLISION, NORMAL, DataError
+from lit_safety.data.scenarios import read_scenarios
+from lit_safety.data.store import MANIFEST, PROGRESS, EmbeddingStore, embed
+
+
+class TinyBackbone(Backbone):
+    """Mean colour through a fixed linear map; counts its calls, fails or gives NaN on demand."""
+
+    def __init__(self, name="tiny", fail_after=None, nan=False):
+        super().__init__()
+        self.name, self.embed_dim = name, 4
+        self.preprocess = Preprocess(16, (0.5,) * 3, (0.5,) * 3)
+        self.proj = torch.nn.Linear(3, 4)
+        torch.nn.init.eye_(self.proj.weight)
+        torch.nn.init.zeros_(self.proj.bias)
+        self.calls, self.fail_after, self.nan = 0, fail_after, nan
+
+    def forward(self, pixels):
+        self.calls += 1
+        if self.fail_after is not None and self.calls > self.fail_after:
+            raise KeyboardInterrupt("killed")
+        out = self.proj(pixels.mean((2, 3)))
+        return out * float("nan") if self.nan else out
+
+
+def run(scenarios, backbone, root, **kw):
+    return embed(scenarios, backbone, root, batch_frames=16, workers=0, progress=False, **kw)
+
+
+def test_embed_writes_a_store_and_a_rerun_does_nothing(fake_root, tmp_path):
+    root, spec = fake_root
+    s = read_scenarios(root)
+    store = run(s, TinyBackbone(), tmp_path)
+    assert store.array.shape == (6 * spec.frames, 6, 4)
+    m = store.manifest
+    assert m["backbone"] == "tiny" and m["dataset_hash"] == s.content_hash()
+    assert m["preprocessing"]["size"] == 16 and len(m["weights_hash"]) == 16
+    again = TinyBackbone()
+    run(s, again, tmp_path)
+    assert again.calls == 0
+    # row 7, camera 2 holds the mean colour of that very image, preprocessed
+    expected = again.preprocess(s.load_image(7, s.cameras[2])).mean((1, 2)).numpy()
+    np.testing.assert_allclose(store.array[7, 2, :3], expected, atol=2e-3)
+
+
+def test_interrupted_embed_resumes_and_matches_a_clean_run(fake_root, tmp_path):
+    root, spec = fake_root
+    s = read_scenarios(root)
+    with pytest.raises(KeyboardInterrupt):
+        run(s, TinyBackbone(fail_after=3), tmp_path / "a")
+    partial = tmp_path / "a" / "tiny"
+    assert json.loads((partial / PROGRESS).read_text())["done"] == 48
+    assert not (partial / MANIFEST).exists()
+    with pytest.raises(DataError, match="unfinished"):
+        EmbeddingStore(partial)
+    resumed = TinyBackbone()
+    a = run(s, resumed, tmp_path / "a")
+    assert resumed.calls == int(np.ceil((6 * spec.frames - 48) / 16))
+    b = run(s, TinyBackbone(), tmp_path / "b")
+    np.testing.assert_array_equal(a.array, b.array)
+
+
+def test_changed_dataset_is_detected(fake_root, tmp_path):
+    root, _ = fake_root
+    s = read_scenarios(root)
+    store = run(s, TinyBackbone(), tmp_path)
+    img = s.image_path(5, s.cameras[1])
+    img.write_bytes(img.read_bytes() + b"\0")
+    changed = read_scenarios(root)
+    with pytest.raises(DataError, match="re-run `lit-safety embed`"):
+        store.check_matches(changed)
+    again = TinyBackbone()
+    run(changed, again, tmp_path)
+    assert again.calls > 0
+
+
+def test_nan_embeddings_are_refused(fake_root, tmp_path):
+    root, _ = fake_root
+    with pytest.raises(DataError, match="NaN/Inf embeddings"):
+        run(read_scenarios(root), TinyBackbone(nan=True), tmp_path)
+    assert not (tmp_path / "tiny" / MANIFEST).exists()
+
+
+def test_nan_in_a_store_on_disk_is_refused(fake_root, tmp_path):
+    root, _ = fake_root
+    store = run(read_scenarios(root), TinyBackbone(), tmp_path)
+    arr = np.load(store.path / "embeddings.npy", mmap_mode="r+")
+    arr[7, 2, 1] = np.inf
+    arr.flush()
+    with pytest.raises(DataError, match="frame row 7 holds NaN or Inf"):
+        EmbeddingStore(store.path).load()
+
+
+def test_corrupt_jpeg_during_embed_names_the_file(fake_root, tmp_path):
+    root, _ = fake_root
+    s = read_scenarios(root)
+    path = s.image_path(9, s.cameras[2])
+    path.write_bytes(path.read_bytes()[:60])
+    with pytest.raises(DataError, match=f"{path.name}: corrupt or truncated"):
+        run(s, TinyBackbone(), tmp_path)
+
+
+def make_dm(root, store_root, **kw):
+    dm = SafetyDataModule(str(root), ["tiny"], str(store_root), batch_size=4, **kw)
+    dm.setup()
+    return dm
+
+
+def test_datamodule_batches_follow_the_labels(fake_root, tmp_path):
+    root, spec = fake_root
+    s = read_scenarios(root)
+    store = run(s, TinyBackbone(), tmp_path)
+    dm = make_dm(root, tmp_path)
+    assert set(dm.splits) == {"train", "val", "test"}  # from the split files
+    assert dm.segments.groupby("scenario").split.nunique().max() == 1
+    batch = next(iter(dm.loader("val")))
+    assert batch["embeddings"]["tiny"].shape == (4, 5, 6, 4)
+    assert batch["controls"].shape == (4, 5, 2)
+    first = dm.splits["val"].segments["first"].to_numpy()[:4]
+    rows = first[:, None] + np.arange(5)
+    np.testing.assert_array_equal(
+        batch["embeddings"]["tiny"].numpy(), store.array[rows].astype(np.float32)
+    )
+    np.testing.assert_allclose(
+        batch["controls"][..., 0].numpy(), s.frames.frame.to_numpy()[rows] / 10, rtol=1e-6
+    )
+    assert (batch["state_safe"] == (batch["label"] != COLLISION)[:, None]).all()
+    assert (batch["action_safe"] == (batch["label"] == NORMAL)[:, None]).all()
+    assert all(t == "Town02" for t in batch["town"])
+    n = sum(len(b["label"]) for b in dm.train_dataloader())
+    assert n == len(dm.splits["train"])
+
+
+def test_seeded_splits_and_ood_towns(fake_root, tmp_path):
+    root, _ = fake_root
+    for split in ("train", "val", "test"):
+        (root / f"{split}.txt").unlink()
+        (root / f"{split}_revised.txt").unlink()
+    run(read_scenarios(root), TinyBackbone(), tmp_path)
+    dm = make_dm(
+        root, tmp_path, ood_towns=["Town03"], val_fraction=0.5, test_fraction=0.0, split_seed=3
+    )
+    seg = dm.segments
+    assert (seg[seg.town == "Town03"].split == "ood_test").all()
+    assert (seg[seg.town != "Town03"].split != "ood_test").all()
+    assert seg.groupby("scenario").split.nunique().max() == 1
+    again = make_dm(
+        root, tmp_path, ood_towns=["Town03"], val_fraction=0.5, test_fraction=0.0, split_seed=3
+    )
+    assert (again.segments.split == seg.split).all()
+    with pytest.raises(DataError, match="val split has no segments"):
+        make_dm(root, tmp_path, val_fraction=0.0)
+
+
+def test_stores_of_different_datasets_are_refused(fake_root, tmp_path):
+    root, _ = fake_root
+    run(read_scenarios(root), TinyBackbone("tiny"), tmp_path)
+    img = next(root.glob("*/ego_vehicle/Camera_Front/*/*_001.jpg"))
+    img.write_bytes(img.read_bytes() + b"\0")
+    run(read_scenarios(root), TinyBackbone("tiny2"), tmp_path)
+    dm = SafetyDataModule(str(root), ["tiny", "tiny2"], str(tmp_path))
+    with pytest.raises(DataError, match="different datasets: .*tiny has dataset hash"):
+        dm.setup()
