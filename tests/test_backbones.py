@@ -52,7 +52,7 @@ def plain_vit_cls(sd, x, eps=1e-6):
     )
     n, dh = t.shape[1], D // HEADS
     for i in range(DEPTH):
-        p = lambda k: sd[f"blocks.{i}.{k}"]  # noqa: E731
+        p = lambda k, i=i: sd[f"blocks.{i}.{k}"]  # noqa: E731
         h = F.layer_norm(t, (D,), p("norm1.weight"), p("norm1.bias"), eps)
         q, k, v = (
             F.linear(h, p("attn.qkv.weight"), p("attn.qkv.bias"))
