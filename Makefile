@@ -47,7 +47,7 @@ format: setup ## ruff: fix what can be fixed and format
 	$(BIN)/ruff format .
 
 bench: setup ## Benchmarks: embedding throughput, DataModule epoch time (figures printed)
-	HF_HUB_OFFLINE=1 $(BIN)/python -m benchmarks.run
+	HF_HUB_OFFLINE=1 $(BIN)/python -m tests.bench.run
 
 ui: setup ## MLflow UI on 127.0.0.1:5000 over mlruns/ (one worker, low memory)
 	MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false $(BIN)/mlflow ui --host 127.0.0.1 --port 5000 --workers 1 \

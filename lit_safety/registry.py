@@ -20,6 +20,8 @@ class Registry:
             if name in self._entries:
                 raise ValueError(f"{self.kind} {name!r} is registered twice")
             self._entries[name] = obj
+            if isinstance(obj, type):
+                obj.registered_name = name  # so an instance can say which entry built it
             return obj
 
         return add

@@ -1,0 +1,154 @@
+"""Members in the MLflow model registry: one registered model per (method, backbone).
+
+A member is stored as ``model.safetensors`` plus ``config.json`` (method name and
+hyper-parameters). Loading rebuilds the class from the method registry and loads the state
+dict: no pickle, no code from the artifact runs. The default tracking store is
+``sqlite:///mlruns/mlflow.db`` with artifacts under ``mlruns/artifacts``; ``MLFLOW_TRACKING_URI``
+points elsewhere (a tracking server, for several machines).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import pandas as pd
+from safetensors.torch import load_file, save_file
+
+from lit_safety.methods import create_method
+
+MEMBER_FORMAT = 1
+MODEL_FILE, CONFIG_FILE = "model.safetensors", "config.json"
+MLRUNS = Path("mlruns")
+
+
+class RegistryUnavailable(RuntimeError):
+    """The MLflow tracking store cannot be reached."""
+
+
+def tracking_uri() -> str:
+    return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{(MLRUNS / 'mlflow.db').resolve()}"
+
+
+def client():
+    import mlflow
+    from mlflow import MlflowClient
+
+    uri = tracking_uri()
+    if uri.startswith("sqlite:///"):
+        Path(uri.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+    mlflow.set_tracking_uri(uri)
+    return MlflowClient(uri)
+
+
+def check_reachable():
+    try:
+        c = client()
+        c.search_experiments(max_results=1)
+        return c
+    except Exception as e:  # any failure to talk to the store
+        raise RegistryUnavailable(f"MLflow tracking store {tracking_uri()} cannot be reached: {e}") from e
+
+
+def experiment_id(name: str) -> str:
+    c = client()
+    exp = c.get_experiment_by_name(name)
+    if exp is not None:
+        return exp.experiment_id
+    location = None
+    if tracking_uri().startswith("sqlite:///"):
+        location = (MLRUNS / "artifacts").resolve().as_uri()
+    return c.create_experiment(name, artifact_location=location)
+
+
+def registered_name(method: str, backbone: str) -> str:
+    return f"{method}-{backbone}"
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def save_member(model, folder: str | os.PathLike) -> Path:
+    """Write ``model.safetensors`` and ``config.json`` atomically into ``folder``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    config = {"format": MEMBER_FORMAT, "method": model.registered_name, "hparams": dict(model.hparams)}
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    save_file(state, str(folder / (MODEL_FILE + ".tmp")))
+    (folder / (CONFIG_FILE + ".tmp")).write_text(json.dumps(config, indent=2, sort_keys=True))
+    os.replace(folder / (MODEL_FILE + ".tmp"), folder / MODEL_FILE)
+    os.replace(folder / (CONFIG_FILE + ".tmp"), folder / CONFIG_FILE)
+    return folder
+
+
+def load_member_dir(folder: str | os.PathLike):
+    folder = Path(folder)
+    config_path = folder / CONFIG_FILE
+    if not config_path.exists():
+        raise FileNotFoundError(f"{config_path}: not a saved member (no {CONFIG_FILE})")
+    config = json.loads(config_path.read_text())
+    if config.get("format") != MEMBER_FORMAT:
+        raise ValueError(f"{config_path}: member format {config.get('format')}, expected {MEMBER_FORMAT}")
+    model = create_method(config["method"], **config["hparams"])
+    model.load_state_dict(load_file(str(folder / MODEL_FILE), device="cpu"))
+    return model.eval()
+
+
+def register_member(folder: Path, run_id: str, method: str, backbone: str, tags: dict) -> str:
+    """Upload the member files to the run and add a version to its registered model."""
+    import mlflow
+
+    c = client()
+    with mlflow.start_run(run_id=run_id):
+        mlflow.log_artifacts(str(folder), artifact_path="member")
+    name = registered_name(method, backbone)
+    try:
+        c.get_registered_model(name)
+    except Exception:
+        c.create_registered_model(name, tags={"method": method, "backbone": backbone})
+    source = f"{c.get_run(run_id).info.artifact_uri}/member"
+    version = c.create_model_version(name, source=source, run_id=run_id,
+                                     tags={k: str(v) for k, v in tags.items()})
+    return version.version
+
+
+def load_member(name: str, version: str | int | None = None, alias: str | None = None):
+    """A registered member by name and version, or by alias; returns (model, ModelVersion)."""
+    import mlflow
+
+    c = client()
+    if alias is not None:
+        mv = c.get_model_version_by_alias(name, alias)
+    elif version is not None:
+        mv = c.get_model_version(name, str(version))
+    else:
+        raise ValueError("give a version or an alias")
+    path = mlflow.artifacts.download_artifacts(artifact_uri=mv.source)
+    return load_member_dir(path), mv
+
+
+def list_members(name: str | None = None) -> pd.DataFrame:
+    c = client()
+    query = f"name = '{name}'" if name else ""
+    rows = []
+    for mv in c.search_model_versions(query):
+        rm = c.get_registered_model(mv.name)
+        aliases = [a for a, v in rm.aliases.items() if str(v) == str(mv.version)]
+        t = mv.tags
+        rows.append({
+            "name": mv.name, "version": int(mv.version), "aliases": ",".join(sorted(aliases)),
+            "method": t.get("method"), "backbone": t.get("backbone"), "seed": t.get("seed"),
+            "head": t.get("head"),
+            "val_action_bal_acc": float(t.get("val/action_bal_acc", "nan")),
+            "val_state_bal_acc": float(t.get("val/state_bal_acc", "nan")),
+            "run_id": mv.run_id,
+        })  # fmt: skip
+    df = pd.DataFrame(rows)
+    return df.sort_values(["name", "version"]).reset_index(drop=True) if len(df) else df

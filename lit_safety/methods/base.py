@@ -1,0 +1,170 @@
+"""``SafetyTask``: the base LightningModule every member method extends.
+
+A member answers, for a state x and control u, ``barrier(x)`` (B >= 0 is safe; CBF methods only)
+and ``constraint(x) -> (a, b)``: the action is safe iff a(x)·u + b(x) >= 0, with u in the data's
+own control units. Metrics follow the authors' segment rule: states are scored on all T frames
+of a segment, actions on the first T-1 (those with a next state).
+"""
+
+from __future__ import annotations
+
+import inspect
+
+import lightning as L
+import torch
+from torch import nn
+from torchmetrics.classification import MulticlassRecall
+
+from lit_safety.methods.encoder import StateEncoder
+
+HEADS = {"member": (64, 64), "deeper": (95,) * 5, "wider": (220, 220)}
+SPLITS = ("val", "test", "ood_test")
+
+
+def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    mask = mask.to(values.dtype)
+    return (values * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def hinge(values, safe, eps: float, w_safe: float = 1.0, w_unsafe: float = 1.0) -> torch.Tensor:
+    """w_safe·mean_safe ReLU(eps - v) + w_unsafe·mean_unsafe ReLU(eps + v).
+
+    Each class is averaged on its own, so the rarer unsafe samples (about 1 in 5) weigh as much
+    as the safe ones before ``w_unsafe`` adds more.
+    """
+    safe = safe.bool()
+    return w_safe * masked_mean(torch.relu(eps - values), safe) + w_unsafe * masked_mean(torch.relu(eps + values), ~safe)
+
+
+class SafetyTask(L.LightningModule):
+    has_barrier = True
+    monitor, mode = "val/action_bal_acc", "max"
+
+    def __init__(
+        self,
+        backbone: str,
+        embed_dim: int,
+        num_cameras: int,
+        control_dim: int = 2,
+        control_scale: list[float] | None = None,
+        latent: int = 16,
+        camera_hidden: int = 16,
+        state_hidden: int = 64,
+        head: str = "member",
+        hidden: list[int] | None = None,
+        lr: float = 1e-3,
+        weight_decay: float = 1e-3,
+        eps: float = 0.1,
+        unsafe_weight: float = 1.0,
+    ):
+        super().__init__()
+        self.save_hyperparameters()
+        if head not in HEADS:
+            raise ValueError(f"head must be one of {sorted(HEADS)}, got {head!r}")
+        self.encoder = StateEncoder(embed_dim, num_cameras, control_dim, latent, camera_hidden, state_hidden)
+        scale = torch.tensor(control_scale or [1.0] * control_dim, dtype=torch.float32)
+        self.register_buffer("control_scale", scale)
+        self.configure_models()
+        self.metrics = nn.ModuleDict(
+            {f"{s}_{k}": MulticlassRecall(num_classes=2, average=None) for s in SPLITS for k in self.scored()}
+        )
+
+    @classmethod
+    def hyperparameter_names(cls) -> set[str]:
+        names: set[str] = set()
+        for klass in cls.__mro__:
+            if "__init__" in vars(klass) and issubclass(klass, SafetyTask):
+                names |= set(inspect.signature(klass.__init__).parameters) - {"self", "args", "kwargs"}
+        return names
+
+    def scored(self) -> tuple[str, ...]:
+        return ("state", "action") if self.has_barrier else ("action",)
+
+    @property
+    def head_sizes(self) -> list[int]:
+        return list(self.hparams.hidden or HEADS[self.hparams.head])
+
+    # --- to be given by each method -------------------------------------------------------
+    def configure_models(self) -> None:
+        raise NotImplementedError
+
+    def barrier(self, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError(f"{type(self).__name__} learns no barrier: it classifies actions only")
+
+    def constraint(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        raise NotImplementedError
+
+    def losses(self, batch: dict, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    # --- shared ------------------------------------------------------------------------------
+    def normalised(self, controls: torch.Tensor) -> torch.Tensor:
+        return controls / self.control_scale
+
+    def encode(self, batch: dict) -> torch.Tensor:
+        name = self.hparams.backbone
+        if name not in batch["embeddings"]:
+            raise KeyError(f"batch has no embeddings of backbone {name!r}; has {sorted(batch['embeddings'])}")
+        emb = batch["embeddings"][name]
+        if emb.shape[-2:] != (self.hparams.num_cameras, self.hparams.embed_dim):
+            raise ValueError(
+                f"{name} embeddings have {tuple(emb.shape[-2:])} (cameras, width); this member was "
+                f"built for ({self.hparams.num_cameras}, {self.hparams.embed_dim})"
+            )
+        return self.encoder(emb, self.normalised(batch["controls"]))
+
+    def action_value(self, x: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+        a, b = self.constraint(x)
+        return (a * controls).sum(-1) + b
+
+    @torch.no_grad()
+    def predict_batch(self, batch: dict) -> dict[str, torch.Tensor]:
+        """Per-frame outputs for scoring: B [B, T] (CBF only), a [B, T, m], b [B, T], a·u+b."""
+        x = self.encode(batch)
+        a, b = self.constraint(x)
+        out = {"a": a, "b": b, "action_value": (a * batch["controls"]).sum(-1) + b}
+        if self.has_barrier:
+            out["state_value"] = self.barrier(x)
+        return out
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        terms = self.losses(batch, self.encode(batch))
+        n = len(batch["label"])
+        for k, v in terms.items():
+            self.log(f"train/{k}", v, on_step=False, on_epoch=True, batch_size=n)
+        return terms["loss"]
+
+    def _score(self, batch: dict, split: str) -> None:
+        out = self.predict_batch(batch)
+        if self.has_barrier:
+            self.metrics[f"{split}_state"].update((out["state_value"] >= 0).long().flatten(),
+                                                  batch["state_safe"].long().flatten())
+        self.metrics[f"{split}_action"].update((out["action_value"][:, :-1] >= 0).long().flatten(),
+                                               batch["action_safe"][:, :-1].long().flatten())
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self._score(batch, "val")
+
+    def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
+        names = getattr(self.trainer.datamodule, "test_split_names", ("test", "ood_test"))
+        self._score(batch, names[dataloader_idx])
+
+    def _log_split(self, split: str) -> None:
+        for kind in self.scored():
+            metric = self.metrics[f"{split}_{kind}"]
+            if not metric.update_called:
+                continue
+            unsafe, safe = metric.compute()
+            self.log_dict({f"{split}/{kind}_safe_acc": safe, f"{split}/{kind}_unsafe_acc": unsafe,
+                           f"{split}/{kind}_bal_acc": (safe + unsafe) / 2})
+            metric.reset()
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_split("val")
+
+    def on_test_epoch_end(self) -> None:
+        for split in ("test", "ood_test"):
+            self._log_split(split)
+
+    def configure_optimizers(self):
+        return torch.optim.Adam(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)

@@ -1,0 +1,73 @@
+"""``ControlAffineCBF``: what iDBF and SABLAS share.
+
+A barrier B(x) = tanh(MLP(x)) and learned control-affine dynamics x' ≈ x + dt (f(x) + g(x) u).
+With a linear class-K function γ(B) = αB the CBF condition is affine in u:
+``a(x) = ∇B(x) g(x)`` and ``b(x) = ∇B(x) f(x) + α B(x)`` (paper eq. 3, DESIGN.md). The two methods
+differ only in the derivative value their loss enforces.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from lit_safety.methods.base import SafetyTask, hinge
+from lit_safety.methods.encoder import mlp
+
+
+class ControlAffineCBF(SafetyTask):
+    def __init__(
+        self,
+        *args,
+        alpha: float = 0.5,
+        dt: float = 0.1,
+        dynamics_hidden: int = 256,
+        dynamics_weight: float = 1.0,
+        derivative_weight: float = 1.0,
+        eps_deriv: float = 0.1,
+        **kwargs,
+    ):
+        super().__init__(*args, **kwargs)
+
+    def configure_models(self) -> None:
+        n, m, h = self.hparams.latent, self.hparams.control_dim, self.hparams.dynamics_hidden
+        self.f = mlp([n, h, h, n])
+        self.g = mlp([n, h, h, n * m])
+        self.barrier_net = mlp([n, *self.head_sizes, 1])
+
+    def barrier(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.barrier_net(x)).squeeze(-1)
+
+    def dynamics(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """f(x) [..., n] and g(x) [..., n, m]."""
+        return self.f(x), self.g(x).unflatten(-1, (self.hparams.latent, self.hparams.control_dim))
+
+    def barrier_and_grad(self, x: torch.Tensor, create_graph: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.enable_grad():
+            if not x.requires_grad:
+                x = x.detach().requires_grad_(True)
+            b = self.barrier(x)
+            (grad,) = torch.autograd.grad(b.sum(), x, create_graph=create_graph, retain_graph=True)
+        return b, grad
+
+    def constraint(self, x: torch.Tensor, create_graph: bool = False):
+        """(a, b) in the data's control units: u is normalised inside, so a is divided by the scale."""
+        b_val, grad = self.barrier_and_grad(x, create_graph)
+        f, g = self.dynamics(x)
+        a = (grad.unsqueeze(-1) * g).sum(-2) / self.control_scale
+        b = (grad * f).sum(-1) + self.hparams.alpha * b_val
+        return a, b
+
+    def derivative(self, x: torch.Tensor, batch: dict) -> torch.Tensor:
+        """The value ``Ḃ + αB`` that the loss asks to be >= eps on safe actions, [B, T-1]."""
+        raise NotImplementedError
+
+    def losses(self, batch: dict, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        hp = self.hparams
+        u = self.normalised(batch["controls"][:, :-1])
+        f, g = self.dynamics(x[:, :-1])
+        predicted = x[:, :-1] + hp.dt * (f + (g @ u.unsqueeze(-1)).squeeze(-1))
+        dyn = torch.nn.functional.mse_loss(predicted, x[:, 1:])
+        state = hinge(self.barrier(x), batch["state_safe"], hp.eps, 1.0, hp.unsafe_weight)
+        deriv = hinge(self.derivative(x, batch), batch["action_safe"][:, :-1], hp.eps_deriv, 1.0, hp.unsafe_weight)
+        loss = hp.dynamics_weight * dyn + state + hp.derivative_weight * deriv
+        return {"loss": loss, "dynamics": dyn, "state": state, "derivative": deriv}

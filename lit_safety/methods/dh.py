@@ -1,0 +1,37 @@
+"""Discriminating hyperplanes (Lavanakul et al. 2024): a network outputs (a(x), b(x)) directly.
+
+Loss γ_pos·mean ReLU(eps - (a·u + b)) on safe actions + γ_neg·mean ReLU(eps + (a·u + b)) on
+unsafe ones. The margin eps keeps a = b = 0 from being a zero-loss solution. Sign convention
+is the paper's (safe iff a·u + b >= 0), the opposite of the authors' DH code.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from lit_safety.methods import METHODS
+from lit_safety.methods.base import SafetyTask, hinge
+from lit_safety.methods.encoder import mlp
+
+
+@METHODS.register("dh")
+class DH(SafetyTask):
+    has_barrier = False
+
+    def __init__(self, *args, gamma_pos: float = 1.0, gamma_neg: float = 5.0, **kwargs):
+        super().__init__(*args, **kwargs)
+
+    def configure_models(self) -> None:
+        n, m = self.hparams.latent, self.hparams.control_dim
+        self.hyperplane = mlp([n, *self.head_sizes, m + 1])
+
+    def constraint(self, x: torch.Tensor, create_graph: bool = False):
+        out = self.hyperplane(x)
+        m = self.hparams.control_dim
+        return out[..., :m] / self.control_scale, out[..., m]
+
+    def losses(self, batch: dict, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        hp = self.hparams
+        v = self.action_value(x[:, :-1], batch["controls"][:, :-1])
+        loss = hinge(v, batch["action_safe"][:, :-1], hp.eps, hp.gamma_pos, hp.gamma_neg * hp.unsafe_weight)
+        return {"loss": loss, "action": loss}

@@ -1,0 +1,22 @@
+"""iDBF (Castañeda et al. 2023), adapted: the derivative hinge on ∇B·(f + g u) + αB.
+
+∇B is taken with ``create_graph=True`` so that the derivative term trains B; the authors' code
+detached it (``create_graph=False`` reproduces that, for comparison only).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from lit_safety.methods import METHODS
+from lit_safety.methods.cbf import ControlAffineCBF
+
+
+@METHODS.register("idbf")
+class IDBF(ControlAffineCBF):
+    def __init__(self, *args, create_graph: bool = True, **kwargs):
+        super().__init__(*args, **kwargs)
+
+    def derivative(self, x: torch.Tensor, batch: dict) -> torch.Tensor:
+        a, b = self.constraint(x[:, :-1], create_graph=self.hparams.create_graph and torch.is_grad_enabled())
+        return (a * batch["controls"][:, :-1]).sum(-1) + b

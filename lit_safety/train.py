@@ -1,0 +1,188 @@
+"""Train one member on cached embeddings, log it to MLflow and register it.
+
+    lit-safety train --method idbf --backbone ae-conv --seed 42 --data data/highway-demo
+
+The run logs its whole configuration, per-epoch losses and validation metrics; the best epoch
+by ``val/action_bal_acc`` is kept, scored on the test splits, saved as safetensors + JSON and
+registered as a version of ``<method>-<backbone>``. If the tracking store cannot be reached,
+the member is still trained and saved on disk, and the command says where.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import uuid
+import warnings
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import lightning as L
+
+from lit_safety.data.datamodule import SafetyDataModule
+from lit_safety.members import (
+    RegistryUnavailable,
+    check_reachable,
+    experiment_id,
+    git_commit,
+    register_member,
+    registered_name,
+    save_member,
+    tracking_uri,
+)
+from lit_safety.methods import METHODS, create_method, method_names
+
+os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+DATA_KEYS = {"backbone", "embed_dim", "num_cameras", "control_dim", "control_scale"}
+
+
+@dataclass
+class TrainConfig:
+    method: str = "idbf"
+    backbone: str = "ae-conv"
+    seed: int = 42
+    data: str = "data/highway-demo"
+    store_root: str | None = None
+    ood_towns: list[str] = field(default_factory=list)
+    split_seed: int = 0
+    batch_size: int = 48
+    max_epochs: int = 15
+    hparams: dict = field(default_factory=dict)
+    experiment: str = "members"
+    register: bool = True
+    out: str = "mlruns/members"
+    progress: bool = True
+    tags: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, raw: dict, source: str = "config") -> TrainConfig:
+        """Top-level keys are config fields; any other key must be a method hyper-parameter."""
+        own = {f.name for f in fields(cls)}
+        method = raw.get("method", cls.method)
+        if method not in method_names():
+            raise KeyError(f"{source}: unknown method {method!r}; known: {method_names()}")
+        allowed = METHODS.get(method).hyperparameter_names() - DATA_KEYS
+        hparams = dict(raw.get("hparams", {}))
+        out = {}
+        for k, v in raw.items():
+            if k in own and k != "hparams":
+                out[k] = v
+            elif k in allowed:
+                hparams[k] = v
+            elif k != "hparams":
+                raise KeyError(f"{source}: unknown key {k!r}; config keys: {sorted(own)}, "
+                               f"{method} hyper-parameters: {sorted(allowed)}")
+        bad = sorted(set(hparams) - allowed)
+        if bad:
+            raise KeyError(f"{source}: unknown hyper-parameter(s) {bad} for {method}; known: {sorted(allowed)}")
+        return cls(**out, hparams=hparams)
+
+
+@dataclass
+class TrainResult:
+    model: L.LightningModule
+    folder: Path
+    metrics: dict
+    run_id: str | None
+    version: str | None
+
+
+class KeepBest(L.Callback):
+    """Keeps the best epoch's weights and validation metrics in memory: no checkpoint pickle."""
+
+    def __init__(self, monitor: str, mode: str):
+        self.monitor, self.sign = monitor, (1 if mode == "max" else -1)
+        self.best, self.state, self.metrics = -math.inf, None, {}
+
+    def on_validation_end(self, trainer, module) -> None:
+        if trainer.sanity_checking or self.monitor not in trainer.callback_metrics:
+            return
+        value = self.sign * float(trainer.callback_metrics[self.monitor])
+        if value > self.best:
+            self.best = value
+            self.state = {k: v.detach().clone() for k, v in module.state_dict().items()}
+            self.metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
+            self.metrics["best_epoch"] = trainer.current_epoch
+
+
+def build_model(cfg: TrainConfig, dm: SafetyDataModule):
+    if cfg.backbone not in dm.embed_dims:
+        raise KeyError(f"the datamodule has no embeddings of backbone {cfg.backbone!r}; has {sorted(dm.embed_dims)}")
+    return create_method(
+        cfg.method, backbone=cfg.backbone, embed_dim=dm.embed_dims[cfg.backbone], num_cameras=dm.num_cameras,
+        control_dim=dm.control_dim, control_scale=dm.control_scale.tolist(), **cfg.hparams,
+    )  # fmt: skip
+
+
+def train_member(cfg: TrainConfig, datamodule: SafetyDataModule | None = None, callbacks=()) -> TrainResult:
+    L.seed_everything(cfg.seed, workers=True, verbose=False)
+    dm = datamodule or SafetyDataModule(cfg.data, [cfg.backbone], cfg.store_root, batch_size=cfg.batch_size,
+                                        ood_towns=cfg.ood_towns, split_seed=cfg.split_seed)
+    dm.setup()
+    model = build_model(cfg, dm)
+    registry_error = None
+    logger = None
+    if cfg.register:
+        try:
+            check_reachable()
+            from lightning.pytorch.loggers import MLFlowLogger
+
+            experiment_id(cfg.experiment)
+            logger = MLFlowLogger(experiment_name=cfg.experiment, tracking_uri=tracking_uri(),
+                                  run_name=f"{registered_name(cfg.method, cfg.backbone)}-s{cfg.seed}")
+            logger.log_hyperparams({**{k: v for k, v in asdict(cfg).items() if k != "hparams"},
+                                    "dataset_hash": dm.dataset_hash, "git_commit": git_commit()})
+        except RegistryUnavailable as e:
+            registry_error = e
+    keep = KeepBest(model.monitor, model.mode)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", ".*does not have many workers.*")
+        warnings.filterwarnings("ignore", ".*isn't set as a rank zero only.*")
+        trainer = L.Trainer(
+            max_epochs=cfg.max_epochs, deterministic=True, inference_mode=False, logger=logger or False,
+            callbacks=[keep, *callbacks], enable_checkpointing=False, enable_progress_bar=cfg.progress,
+            enable_model_summary=False, log_every_n_steps=1, num_sanity_val_steps=0,
+        )  # fmt: skip
+        trainer.fit(model, datamodule=dm)
+        if keep.state is not None:
+            model.load_state_dict(keep.state)
+        test = {}
+        if dm.test_dataloader():
+            dm.test_split_names = [s for s in ("test", "ood_test") if s in dm.splits]
+            trainer.test(model, datamodule=dm, verbose=False)
+            test = {k: float(v) for k, v in trainer.callback_metrics.items() if k.split("/")[0] in ("test", "ood_test")}
+    metrics = {**keep.metrics, **test}
+    run_id = logger.run_id if logger else None
+    folder = Path(cfg.out) / registered_name(cfg.method, cfg.backbone) / (run_id or f"s{cfg.seed}-{uuid.uuid4().hex[:8]}")
+    save_member(model.cpu(), folder)
+    (folder / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    version = None
+    if logger is not None:
+        tags = {"method": cfg.method, "backbone": cfg.backbone, "seed": cfg.seed,
+                "head": model.hparams.head, "hparams": json.dumps(cfg.hparams, sort_keys=True),
+                "git_commit": git_commit(), "dataset_hash": dm.dataset_hash, **cfg.tags,
+                **{k: f"{v:.6g}" for k, v in metrics.items()}}  # fmt: skip
+        try:
+            version = register_member(folder, run_id, cfg.method, cfg.backbone, tags)
+        except Exception as e:  # the store went away during training
+            registry_error = RegistryUnavailable(f"{tracking_uri()}: {e}")
+    if registry_error is not None:
+        raise RegistryUnavailable(f"{registry_error}. The trained member is saved at {folder} "
+                                  f"({'model.safetensors'}, config.json); register it when the store is back.")
+    return TrainResult(model, folder, metrics, run_id, version)
+
+
+def hyperparameter_defaults() -> dict[str, object]:
+    """Every method hyper-parameter with its default, for the CLI's flags."""
+    import inspect
+
+    out: dict[str, object] = {}
+    for name in method_names():
+        for klass in METHODS.get(name).__mro__:
+            if "__init__" in vars(klass):
+                for p in inspect.signature(klass.__init__).parameters.values():
+                    if p.default is not inspect.Parameter.empty and p.name not in DATA_KEYS:
+                        out.setdefault(p.name, p.default)
+    return out
+
