@@ -44,12 +44,16 @@ def client():
 
 
 def check_reachable():
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
     try:
         c = client()
         c.search_experiments(max_results=1)
         return c
     except Exception as e:  # any failure to talk to the store
-        raise RegistryUnavailable(f"MLflow tracking store {tracking_uri()} cannot be reached: {e}") from e
+        raise RegistryUnavailable(
+            f"MLflow tracking store {tracking_uri()} cannot be reached: {e}"
+        ) from e
 
 
 def experiment_id(name: str) -> str:
@@ -58,8 +62,12 @@ def experiment_id(name: str) -> str:
     if exp is not None:
         return exp.experiment_id
     location = None
-    if tracking_uri().startswith("sqlite:///"):
-        location = (MLRUNS / "artifacts").resolve().as_uri()
+    if tracking_uri().startswith("sqlite:///"):  # artifacts beside the database file
+        location = (
+            (Path(tracking_uri().removeprefix("sqlite:///")).parent / "artifacts")
+            .resolve()
+            .as_uri()
+        )
     return c.create_experiment(name, artifact_location=location)
 
 
@@ -69,7 +77,9 @@ def registered_name(method: str, backbone: str) -> str:
 
 def git_commit() -> str:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5
+        )
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
@@ -79,7 +89,11 @@ def save_member(model, folder: str | os.PathLike) -> Path:
     """Write ``model.safetensors`` and ``config.json`` atomically into ``folder``."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    config = {"format": MEMBER_FORMAT, "method": model.registered_name, "hparams": dict(model.hparams)}
+    config = {
+        "format": MEMBER_FORMAT,
+        "method": model.registered_name,
+        "hparams": dict(model.hparams),
+    }
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     save_file(state, str(folder / (MODEL_FILE + ".tmp")))
     (folder / (CONFIG_FILE + ".tmp")).write_text(json.dumps(config, indent=2, sort_keys=True))
@@ -95,7 +109,9 @@ def load_member_dir(folder: str | os.PathLike):
         raise FileNotFoundError(f"{config_path}: not a saved member (no {CONFIG_FILE})")
     config = json.loads(config_path.read_text())
     if config.get("format") != MEMBER_FORMAT:
-        raise ValueError(f"{config_path}: member format {config.get('format')}, expected {MEMBER_FORMAT}")
+        raise ValueError(
+            f"{config_path}: member format {config.get('format')}, expected {MEMBER_FORMAT}"
+        )
     model = create_method(config["method"], **config["hparams"])
     model.load_state_dict(load_file(str(folder / MODEL_FILE), device="cpu"))
     return model.eval()
@@ -114,9 +130,10 @@ def register_member(folder: Path, run_id: str, method: str, backbone: str, tags:
     except Exception:
         c.create_registered_model(name, tags={"method": method, "backbone": backbone})
     source = f"{c.get_run(run_id).info.artifact_uri}/member"
-    version = c.create_model_version(name, source=source, run_id=run_id,
-                                     tags={k: str(v) for k, v in tags.items()})
-    return version.version
+    version = c.create_model_version(
+        name, source=source, run_id=run_id, tags={k: str(v) for k, v in tags.items()}
+    )
+    return str(version.version)
 
 
 def load_member(name: str, version: str | int | None = None, alias: str | None = None):

@@ -71,11 +71,15 @@ class TrainConfig:
             elif k in allowed:
                 hparams[k] = v
             elif k != "hparams":
-                raise KeyError(f"{source}: unknown key {k!r}; config keys: {sorted(own)}, "
-                               f"{method} hyper-parameters: {sorted(allowed)}")
+                raise KeyError(
+                    f"{source}: unknown key {k!r}; config keys: {sorted(own)}, "
+                    f"{method} hyper-parameters: {sorted(allowed)}"
+                )
         bad = sorted(set(hparams) - allowed)
         if bad:
-            raise KeyError(f"{source}: unknown hyper-parameter(s) {bad} for {method}; known: {sorted(allowed)}")
+            raise KeyError(
+                f"{source}: unknown hyper-parameter(s) {bad} for {method}; known: {sorted(allowed)}"
+            )
         return cls(**out, hparams=hparams)
 
 
@@ -102,23 +106,35 @@ class KeepBest(L.Callback):
         if value > self.best:
             self.best = value
             self.state = {k: v.detach().clone() for k, v in module.state_dict().items()}
-            self.metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
+            self.metrics = {
+                k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")
+            }
             self.metrics["best_epoch"] = trainer.current_epoch
 
 
 def build_model(cfg: TrainConfig, dm: SafetyDataModule):
     if cfg.backbone not in dm.embed_dims:
-        raise KeyError(f"the datamodule has no embeddings of backbone {cfg.backbone!r}; has {sorted(dm.embed_dims)}")
+        raise KeyError(
+            f"the datamodule has no embeddings of backbone {cfg.backbone!r}; has {sorted(dm.embed_dims)}"
+        )
     return create_method(
         cfg.method, backbone=cfg.backbone, embed_dim=dm.embed_dims[cfg.backbone], num_cameras=dm.num_cameras,
         control_dim=dm.control_dim, control_scale=dm.control_scale.tolist(), **cfg.hparams,
     )  # fmt: skip
 
 
-def train_member(cfg: TrainConfig, datamodule: SafetyDataModule | None = None, callbacks=()) -> TrainResult:
+def train_member(
+    cfg: TrainConfig, datamodule: SafetyDataModule | None = None, callbacks=()
+) -> TrainResult:
     L.seed_everything(cfg.seed, workers=True, verbose=False)
-    dm = datamodule or SafetyDataModule(cfg.data, [cfg.backbone], cfg.store_root, batch_size=cfg.batch_size,
-                                        ood_towns=cfg.ood_towns, split_seed=cfg.split_seed)
+    dm = datamodule or SafetyDataModule(
+        cfg.data,
+        [cfg.backbone],
+        cfg.store_root,
+        batch_size=cfg.batch_size,
+        ood_towns=cfg.ood_towns,
+        split_seed=cfg.split_seed,
+    )
     dm.setup()
     model = build_model(cfg, dm)
     registry_error = None
@@ -129,10 +145,20 @@ def train_member(cfg: TrainConfig, datamodule: SafetyDataModule | None = None, c
             from lightning.pytorch.loggers import MLFlowLogger
 
             experiment_id(cfg.experiment)
-            logger = MLFlowLogger(experiment_name=cfg.experiment, tracking_uri=tracking_uri(),
-                                  run_name=f"{registered_name(cfg.method, cfg.backbone)}-s{cfg.seed}")
-            logger.log_hyperparams({**{k: v for k, v in asdict(cfg).items() if k != "hparams"},
-                                    "dataset_hash": dm.dataset_hash, "git_commit": git_commit()})
+            logger = MLFlowLogger(
+                experiment_name=cfg.experiment,
+                tracking_uri=tracking_uri(),
+                run_name=f"{registered_name(cfg.method, cfg.backbone)}-s{cfg.seed}",
+            )
+            config = {f"config.{k}": v for k, v in asdict(cfg).items() if k != "hparams"}
+            logger.log_hyperparams(
+                {
+                    **config,
+                    "config.data": dm.hparams.data,
+                    "dataset_hash": dm.dataset_hash,
+                    "git_commit": git_commit(),
+                }
+            )
         except RegistryUnavailable as e:
             registry_error = e
     keep = KeepBest(model.monitor, model.mode)
@@ -149,12 +175,19 @@ def train_member(cfg: TrainConfig, datamodule: SafetyDataModule | None = None, c
             model.load_state_dict(keep.state)
         test = {}
         if dm.test_dataloader():
-            dm.test_split_names = [s for s in ("test", "ood_test") if s in dm.splits]
             trainer.test(model, datamodule=dm, verbose=False)
-            test = {k: float(v) for k, v in trainer.callback_metrics.items() if k.split("/")[0] in ("test", "ood_test")}
+            test = {
+                k: float(v)
+                for k, v in trainer.callback_metrics.items()
+                if k.split("/")[0] in ("test", "ood_test")
+            }
     metrics = {**keep.metrics, **test}
     run_id = logger.run_id if logger else None
-    folder = Path(cfg.out) / registered_name(cfg.method, cfg.backbone) / (run_id or f"s{cfg.seed}-{uuid.uuid4().hex[:8]}")
+    folder = (
+        Path(cfg.out)
+        / registered_name(cfg.method, cfg.backbone)
+        / (run_id or f"s{cfg.seed}-{uuid.uuid4().hex[:8]}")
+    )
     save_member(model.cpu(), folder)
     (folder / "metrics.json").write_text(json.dumps(metrics, indent=2))
     version = None
@@ -168,8 +201,10 @@ def train_member(cfg: TrainConfig, datamodule: SafetyDataModule | None = None, c
         except Exception as e:  # the store went away during training
             registry_error = RegistryUnavailable(f"{tracking_uri()}: {e}")
     if registry_error is not None:
-        raise RegistryUnavailable(f"{registry_error}. The trained member is saved at {folder} "
-                                  f"({'model.safetensors'}, config.json); register it when the store is back.")
+        raise RegistryUnavailable(
+            f"{registry_error}. The trained member is saved at {folder} "
+            f"({'model.safetensors'}, config.json); register it when the store is back."
+        )
     return TrainResult(model, folder, metrics, run_id, version)
 
 
@@ -185,4 +220,3 @@ def hyperparameter_defaults() -> dict[str, object]:
                     if p.default is not inspect.Parameter.empty and p.name not in DATA_KEYS:
                         out.setdefault(p.name, p.default)
     return out
-

@@ -20,3 +20,11 @@ def fake_root(tmp_path):
     spec = FakeSpec()
     root = make_fake_deepaccident(tmp_path / "deepaccident", spec)
     return root, spec
+
+
+@pytest.fixture
+def tracking(tmp_path, monkeypatch):
+    """A private MLflow store (SQLite + artifacts) for one test."""
+    uri = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    return uri

@@ -18,7 +18,9 @@ def create_method(name: str, **hparams):
     known = cls.hyperparameter_names()
     unknown = sorted(set(hparams) - set(known))
     if unknown:
-        raise KeyError(f"unknown hyper-parameter(s) {unknown} for method {name!r}; known: {sorted(known)}")
+        raise KeyError(
+            f"unknown hyper-parameter(s) {unknown} for method {name!r}; known: {sorted(known)}"
+        )
     return cls(**hparams)
 
 

@@ -33,7 +33,9 @@ def hinge(values, safe, eps: float, w_safe: float = 1.0, w_unsafe: float = 1.0) 
     as the safe ones before ``w_unsafe`` adds more.
     """
     safe = safe.bool()
-    return w_safe * masked_mean(torch.relu(eps - values), safe) + w_unsafe * masked_mean(torch.relu(eps + values), ~safe)
+    return w_safe * masked_mean(torch.relu(eps - values), safe) + w_unsafe * masked_mean(
+        torch.relu(eps + values), ~safe
+    )
 
 
 class SafetyTask(L.LightningModule):
@@ -61,12 +63,18 @@ class SafetyTask(L.LightningModule):
         self.save_hyperparameters()
         if head not in HEADS:
             raise ValueError(f"head must be one of {sorted(HEADS)}, got {head!r}")
-        self.encoder = StateEncoder(embed_dim, num_cameras, control_dim, latent, camera_hidden, state_hidden)
+        self.encoder = StateEncoder(
+            embed_dim, num_cameras, control_dim, latent, camera_hidden, state_hidden
+        )
         scale = torch.tensor(control_scale or [1.0] * control_dim, dtype=torch.float32)
         self.register_buffer("control_scale", scale)
         self.configure_models()
         self.metrics = nn.ModuleDict(
-            {f"{s}_{k}": MulticlassRecall(num_classes=2, average=None) for s in SPLITS for k in self.scored()}
+            {
+                f"{s}_{k}": MulticlassRecall(num_classes=2, average=None)
+                for s in SPLITS
+                for k in self.scored()
+            }
         )
 
     @classmethod
@@ -74,7 +82,11 @@ class SafetyTask(L.LightningModule):
         names: set[str] = set()
         for klass in cls.__mro__:
             if "__init__" in vars(klass) and issubclass(klass, SafetyTask):
-                names |= set(inspect.signature(klass.__init__).parameters) - {"self", "args", "kwargs"}
+                names |= set(inspect.signature(klass.__init__).parameters) - {
+                    "self",
+                    "args",
+                    "kwargs",
+                }
         return names
 
     def scored(self) -> tuple[str, ...]:
@@ -89,7 +101,9 @@ class SafetyTask(L.LightningModule):
         raise NotImplementedError
 
     def barrier(self, x: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError(f"{type(self).__name__} learns no barrier: it classifies actions only")
+        raise NotImplementedError(
+            f"{type(self).__name__} learns no barrier: it classifies actions only"
+        )
 
     def constraint(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         raise NotImplementedError
@@ -104,7 +118,9 @@ class SafetyTask(L.LightningModule):
     def encode(self, batch: dict) -> torch.Tensor:
         name = self.hparams.backbone
         if name not in batch["embeddings"]:
-            raise KeyError(f"batch has no embeddings of backbone {name!r}; has {sorted(batch['embeddings'])}")
+            raise KeyError(
+                f"batch has no embeddings of backbone {name!r}; has {sorted(batch['embeddings'])}"
+            )
         emb = batch["embeddings"][name]
         if emb.shape[-2:] != (self.hparams.num_cameras, self.hparams.embed_dim):
             raise ValueError(
@@ -137,10 +153,13 @@ class SafetyTask(L.LightningModule):
     def _score(self, batch: dict, split: str) -> None:
         out = self.predict_batch(batch)
         if self.has_barrier:
-            self.metrics[f"{split}_state"].update((out["state_value"] >= 0).long().flatten(),
-                                                  batch["state_safe"].long().flatten())
-        self.metrics[f"{split}_action"].update((out["action_value"][:, :-1] >= 0).long().flatten(),
-                                               batch["action_safe"][:, :-1].long().flatten())
+            self.metrics[f"{split}_state"].update(
+                (out["state_value"] >= 0).long().flatten(), batch["state_safe"].long().flatten()
+            )
+        self.metrics[f"{split}_action"].update(
+            (out["action_value"][:, :-1] >= 0).long().flatten(),
+            batch["action_safe"][:, :-1].long().flatten(),
+        )
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         self._score(batch, "val")
@@ -155,8 +174,13 @@ class SafetyTask(L.LightningModule):
             if not metric.update_called:
                 continue
             unsafe, safe = metric.compute()
-            self.log_dict({f"{split}/{kind}_safe_acc": safe, f"{split}/{kind}_unsafe_acc": unsafe,
-                           f"{split}/{kind}_bal_acc": (safe + unsafe) / 2})
+            self.log_dict(
+                {
+                    f"{split}/{kind}_safe_acc": safe,
+                    f"{split}/{kind}_unsafe_acc": unsafe,
+                    f"{split}/{kind}_bal_acc": (safe + unsafe) / 2,
+                }
+            )
             metric.reset()
 
     def on_validation_epoch_end(self) -> None:
@@ -167,4 +191,6 @@ class SafetyTask(L.LightningModule):
             self._log_split(split)
 
     def configure_optimizers(self):
-        return torch.optim.Adam(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+        return torch.optim.Adam(
+            self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay
+        )

@@ -41,7 +41,9 @@ class ControlAffineCBF(SafetyTask):
         """f(x) [..., n] and g(x) [..., n, m]."""
         return self.f(x), self.g(x).unflatten(-1, (self.hparams.latent, self.hparams.control_dim))
 
-    def barrier_and_grad(self, x: torch.Tensor, create_graph: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    def barrier_and_grad(
+        self, x: torch.Tensor, create_graph: bool
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         with torch.enable_grad():
             if not x.requires_grad:
                 x = x.detach().requires_grad_(True)
@@ -68,6 +70,12 @@ class ControlAffineCBF(SafetyTask):
         predicted = x[:, :-1] + hp.dt * (f + (g @ u.unsqueeze(-1)).squeeze(-1))
         dyn = torch.nn.functional.mse_loss(predicted, x[:, 1:])
         state = hinge(self.barrier(x), batch["state_safe"], hp.eps, 1.0, hp.unsafe_weight)
-        deriv = hinge(self.derivative(x, batch), batch["action_safe"][:, :-1], hp.eps_deriv, 1.0, hp.unsafe_weight)
+        deriv = hinge(
+            self.derivative(x, batch),
+            batch["action_safe"][:, :-1],
+            hp.eps_deriv,
+            1.0,
+            hp.unsafe_weight,
+        )
         loss = hp.dynamics_weight * dyn + state + hp.derivative_weight * deriv
         return {"loss": loss, "dynamics": dyn, "state": state, "derivative": deriv}

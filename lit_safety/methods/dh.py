@@ -33,5 +33,7 @@ class DH(SafetyTask):
     def losses(self, batch: dict, x: torch.Tensor) -> dict[str, torch.Tensor]:
         hp = self.hparams
         v = self.action_value(x[:, :-1], batch["controls"][:, :-1])
-        loss = hinge(v, batch["action_safe"][:, :-1], hp.eps, hp.gamma_pos, hp.gamma_neg * hp.unsafe_weight)
+        loss = hinge(
+            v, batch["action_safe"][:, :-1], hp.eps, hp.gamma_pos, hp.gamma_neg * hp.unsafe_weight
+        )
         return {"loss": loss, "action": loss}

@@ -34,7 +34,9 @@ class StateEncoder(nn.Module):
         self.num_cameras, self.latent = num_cameras, latent
         # LayerNorm first: backbones differ in embedding scale by orders of magnitude
         self.norm = nn.LayerNorm(embed_dim)
-        self.camera = nn.Sequential(mlp([embed_dim + num_cameras, camera_hidden, camera_hidden]), nn.ReLU())
+        self.camera = nn.Sequential(
+            mlp([embed_dim + num_cameras, camera_hidden, camera_hidden]), nn.ReLU()
+        )
         self.score = nn.Linear(camera_hidden, 1)
         self.state = mlp([camera_hidden + latent + control_dim, state_hidden, latent])
         self.register_buffer("position", torch.eye(num_cameras), persistent=False)
@@ -47,7 +49,7 @@ class StateEncoder(nn.Module):
         return (w.unsqueeze(-1) * r).sum(dim=-2), w
 
     def forward(self, embeddings: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
-        """embeddings [B, T, M, D], controls [B, T, m] (normalised) -> states [B, T, latent]."""
+        """Embeddings [B, T, M, D], controls [B, T, m] (normalised) -> states [B, T, latent]."""
         h, _ = self.fuse(embeddings)
         b, t = h.shape[:2]
         x = h.new_zeros(b, self.latent)

@@ -18,5 +18,7 @@ class IDBF(ControlAffineCBF):
         super().__init__(*args, **kwargs)
 
     def derivative(self, x: torch.Tensor, batch: dict) -> torch.Tensor:
-        a, b = self.constraint(x[:, :-1], create_graph=self.hparams.create_graph and torch.is_grad_enabled())
+        a, b = self.constraint(
+            x[:, :-1], create_graph=self.hparams.create_graph and torch.is_grad_enabled()
+        )
         return (a * batch["controls"][:, :-1]).sum(-1) + b

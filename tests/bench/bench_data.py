@@ -25,10 +25,10 @@ def timed(fn, repeat=3):
 def backbone_throughput(batch: int = 16) -> None:
     from transformers import CLIPVisionConfig
 
+    from lit_safety.backbones import IMAGENET_MEAN, IMAGENET_STD, create_backbone
     from lit_safety.backbones.autoencoder import conv_encoder
     from lit_safety.backbones.clip import CLIP
     from lit_safety.backbones.vit import ViTBackbone, vc1_config
-    from lit_safety.backbones import IMAGENET_MEAN, IMAGENET_STD, create_backbone
 
     ae = conv_encoder(256).eval()
     models = {
@@ -69,11 +69,15 @@ def decode_throughput(n: int = 24) -> None:
             prep(im)
 
     a, b = timed(with_draft, 1), timed(full_decode, 1)
-    print(f"1600x900 JPEG -> 224 px tensor, one process: {n / a:.0f} images/s with JPEG draft "
-          f"decoding, {n / b:.0f} images/s decoding in full ({b / a:.1f}x)")
+    print(
+        f"1600x900 JPEG -> 224 px tensor, one process: {n / a:.0f} images/s with JPEG draft "
+        f"decoding, {n / b:.0f} images/s decoding in full ({b / a:.1f}x)"
+    )
 
 
-def datamodule_epoch(frames: int = 57_000, cameras: int = 6, dim: int = 768, batch: int = 48) -> None:
+def datamodule_epoch(
+    frames: int = 57_000, cameras: int = 6, dim: int = 768, batch: int = 48
+) -> None:
     from torch.utils.data import BatchSampler, DataLoader, RandomSampler
 
     from lit_safety.data.datamodule import SegmentWindows
@@ -91,8 +95,10 @@ def datamodule_epoch(frames: int = 57_000, cameras: int = 6, dim: int = 768, bat
 
     t = timed(epoch, 2)
     gb = emb.numel() * 2 / 1e9
-    print(f"SafetyDataModule epoch at DeepAccident size ({frames} frames x {cameras} cameras x {dim}, "
-          f"{gb:.2f} GB float16, {len(ds)} segments, batch {batch}): {t:.2f} s")
+    print(
+        f"SafetyDataModule epoch at DeepAccident size ({frames} frames x {cameras} cameras x {dim}, "
+        f"{gb:.2f} GB float16, {len(ds)} segments, batch {batch}): {t:.2f} s"
+    )
 
 
 def main() -> None:

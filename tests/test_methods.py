@@ -1,0 +1,240 @@
+import pickle
+
+import pytest
+import torch
+
+from lit_safety.data.labels import COLLISION, NORMAL, PRE_COLLISION
+from lit_safety.data.synthetic import SyntheticDataModule
+from lit_safety.members import RegistryUnavailable, client, load_member, load_member_dir
+from lit_safety.methods import create_method
+from lit_safety.methods.base import hinge
+from lit_safety.methods.sablas import straight_through
+from lit_safety.train import TrainConfig, train_member
+
+DIMS = dict(backbone="syn", embed_dim=8, num_cameras=2, control_dim=2)
+
+
+class Lambda(torch.nn.Module):
+    def __init__(self, fn):
+        super().__init__()
+        self.fn = fn
+
+    def forward(self, x):
+        return self.fn(x)
+
+
+def batch_of(labels, controls):
+    label = torch.tensor(labels)
+    t = controls.shape[1]
+    return {"label": label, "controls": controls,
+            "state_safe": (label != COLLISION)[:, None].expand(-1, t),
+            "action_safe": (label == NORMAL)[:, None].expand(-1, t)}  # fmt: skip
+
+
+def with_toy_cbf(model):
+    """B(x) = x0, f = (1, 0), g = I: so a = (1, 0) and b = 1 + αx0, by hand."""
+    model.barrier = lambda x: x[..., 0]
+    model.dynamics = lambda x: (
+        torch.tensor([1.0, 0.0]).expand_as(x),
+        torch.eye(2).expand(*x.shape, 2),
+    )
+    return model
+
+
+def test_hinge_by_hand():
+    v = torch.tensor([0.5, -0.2, 0.05, -0.3])
+    safe = torch.tensor([True, True, False, False])
+    # safe: (0 + 0.3) / 2 = 0.15; unsafe: (0.15 + 0) / 2 = 0.075, weighted x2
+    assert hinge(v, safe, 0.1, 1.0, 2.0).item() == pytest.approx(0.3)
+
+
+def test_idbf_loss_by_hand():
+    model = with_toy_cbf(create_method("idbf", **DIMS, latent=2, alpha=0.5, dt=0.1))
+    x = torch.tensor([[[0.5, 0.0], [0.2, 0.0]]])
+    batch = batch_of([PRE_COLLISION], torch.tensor([[[2.0, 0.0], [0.0, 0.0]]]))
+    terms = model.losses(batch, x)
+    # x_pred = (0.5, 0) + 0.1·((1, 0) + (2, 0)) = (0.8, 0): mse = 0.6² / 2
+    assert terms["dynamics"].item() == pytest.approx(0.18)
+    assert terms["state"].item() == pytest.approx(0.0)  # B = 0.5, 0.2 >= eps on safe states
+    # unsafe action: a·u + b = 2 + 1 + 0.5·0.5 = 3.25 -> ReLU(0.1 + 3.25)
+    assert terms["derivative"].item() == pytest.approx(3.35)
+    assert terms["loss"].item() == pytest.approx(0.18 + 3.35)
+
+
+def test_sablas_loss_by_hand():
+    model = with_toy_cbf(create_method("sablas", **DIMS, latent=2, alpha=0.5, dt=0.1))
+    x = torch.tensor([[[0.5, 0.0], [0.2, 0.0]]])
+    batch = batch_of([NORMAL], torch.tensor([[[2.0, 0.0], [0.0, 0.0]]]))
+    terms = model.losses(batch, x)
+    # x̂' takes the true next state: (B(x1) - B(x0)) / dt + αB(x0) = -3 + 0.25; safe action
+    assert terms["derivative"].item() == pytest.approx(0.1 + 2.75)
+    assert terms["loss"].item() == pytest.approx(0.18 + 2.85)
+
+
+def test_dh_loss_by_hand():
+    model = create_method("dh", **DIMS, latent=2, gamma_pos=1.0, gamma_neg=5.0)
+    model.hyperplane = Lambda(lambda x: torch.cat([x, torch.full_like(x[..., :1], 0.5)], -1))
+    x = torch.tensor([[[1.0, -1.0], [0.0, 0.0]], [[1.0, -1.0], [0.0, 0.0]]])
+    u = torch.tensor([[[-1.0, 0.5], [0.0, 0.0]], [[1.0, 0.0], [0.0, 0.0]]])
+    terms = model.losses(batch_of([NORMAL, COLLISION], u), x)
+    # safe: a·u + b = -1 - 0.5 + 0.5 = -1 -> 1.1; unsafe: 1 + 0.5 = 1.5 -> 5·1.6
+    assert terms["loss"].item() == pytest.approx(1.1 + 8.0)
+
+
+def derivative_grads(create_graph):
+    torch.manual_seed(0)
+    model = create_method("idbf", **DIMS, alpha=0.0, create_graph=create_graph)
+    x = torch.randn(4, 3, 16)
+    batch = batch_of([NORMAL, PRE_COLLISION, NORMAL, COLLISION], torch.randn(4, 3, 2))
+    loss = hinge(model.derivative(x, batch), batch["action_safe"][:, :-1], 0.1)
+    loss.backward()
+    return torch.cat([p.grad.flatten() if p.grad is not None else torch.zeros(p.numel())
+                      for p in model.barrier_net.parameters()])  # fmt: skip
+
+
+def test_idbf_derivative_term_trains_the_barrier():
+    with_graph, detached = derivative_grads(True), derivative_grads(False)
+    assert with_graph.abs().sum() > 1e-4
+    assert detached.abs().sum() == 0  # the authors' detached ∇B leaves B untouched (α = 0)
+
+
+def test_straight_through_has_true_value_and_nominal_gradient():
+    w = torch.tensor(3.0, requires_grad=True)
+    out = straight_through(2 * w, torch.tensor(5.0))
+    assert out.item() == 5.0
+    out.backward()
+    assert w.grad.item() == 2.0
+
+
+@pytest.mark.parametrize("method", ["idbf", "sablas", "dh"])
+def test_constraint_matches_the_action_rule(method):
+    torch.manual_seed(1)
+    model = create_method(method, **DIMS, control_scale=[2.0, 0.5])
+    x, u = torch.randn(6, 16), torch.randn(6, 2)
+    a, b = model.constraint(x)
+    value = (a * u).sum(-1) + b
+    if method == "dh":
+        out = model.hyperplane(x)
+        direct = (out[:, :2] * (u / torch.tensor([2.0, 0.5]))).sum(-1) + out[:, 2]
+    else:  # ∇B·(f + g·u/scale) + αB, by autograd on the whole expression
+        xr = x.clone().requires_grad_(True)
+        (grad,) = torch.autograd.grad(model.barrier(xr).sum(), xr)
+        f, g = model.dynamics(x)
+        un = u / torch.tensor([2.0, 0.5])
+        direct = (grad * (f + (g @ un[..., None]).squeeze(-1))).sum(
+            -1
+        ) + model.hparams.alpha * model.barrier(x)
+    torch.testing.assert_close(value, direct.detach(), rtol=1e-4, atol=1e-5)
+
+
+def test_large_heads_by_config():
+    deeper = create_method("idbf", **DIMS, head="deeper")
+    wider = create_method("sablas", **DIMS, head="wider")
+    sizes = lambda net: [m.out_features for m in net if isinstance(m, torch.nn.Linear)]  # noqa: E731
+    assert sizes(deeper.barrier_net) == [95] * 5 + [1]
+    assert sizes(wider.barrier_net) == [220, 220, 1]
+    assert sizes(create_method("dh", **DIMS).hyperplane) == [64, 64, 3]
+
+
+@pytest.mark.parametrize("method", ["idbf", "sablas", "dh"])
+def test_each_method_learns_a_known_safe_set(method, tmp_path):
+    dm = SyntheticDataModule(600, seed=0)
+    r = train_member(
+        TrainConfig(
+            method=method,
+            backbone="synthetic",
+            max_epochs=15,
+            progress=False,
+            register=False,
+            out=str(tmp_path),
+        ),
+        datamodule=dm,
+    )
+    m = r.metrics
+    assert m["val/action_safe_acc"] > 0.8 and m["val/action_unsafe_acc"] > 0.8
+    if method != "dh":
+        assert m["val/state_safe_acc"] > 0.85 and m["val/state_unsafe_acc"] > 0.85
+    else:
+        assert not any("state" in k for k in m)  # not applicable, not zero
+
+
+def test_same_seed_same_metrics(tmp_path):
+    def run():
+        cfg = TrainConfig(
+            method="sablas",
+            backbone="synthetic",
+            max_epochs=3,
+            seed=7,
+            progress=False,
+            register=False,
+            out=str(tmp_path),
+        )
+        return train_member(cfg, datamodule=SyntheticDataModule(300, seed=1)).metrics
+
+    assert run() == run()
+
+
+def test_registry_round_trip_is_bit_identical_and_pickle_free(tracking, tmp_path, monkeypatch):
+    dm = SyntheticDataModule(300, seed=2)
+    cfg = TrainConfig(
+        method="idbf",
+        backbone="synthetic",
+        max_epochs=2,
+        seed=3,
+        progress=False,
+        out=str(tmp_path / "members"),
+    )
+    r = train_member(cfg, datamodule=dm)
+    assert r.version == "1"
+    mv = client().get_model_version("idbf-synthetic", "1")
+    assert mv.tags["method"] == "idbf" and mv.tags["seed"] == "3"
+    assert {"git_commit", "dataset_hash", "hparams", "val/action_bal_acc"} <= set(mv.tags)
+    client().set_registered_model_alias("idbf-synthetic", "pool-a", "1")
+
+    def no_pickle(*a, **k):
+        raise AssertionError("a member load unpickled something")
+
+    monkeypatch.setattr(pickle, "loads", no_pickle)
+    monkeypatch.setattr(pickle, "load", no_pickle)
+    monkeypatch.setattr(pickle, "Unpickler", no_pickle)
+    by_version, _ = load_member("idbf-synthetic", version=1)
+    by_alias, mv2 = load_member("idbf-synthetic", alias="pool-a")
+    assert type(by_version) is type(r.model) and str(mv2.version) == "1"
+    batch = next(iter(dm.loader("test")))
+    want = r.model.eval().predict_batch(batch)
+    for loaded in (by_version, by_alias):
+        got = loaded.predict_batch(batch)
+        for k in want:
+            assert torch.equal(got[k], want[k]), k
+
+
+def test_unreachable_registry_keeps_the_member_on_disk(tmp_path, monkeypatch):
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:9")
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_TIMEOUT", "2")
+    cfg = TrainConfig(
+        method="dh", backbone="synthetic", max_epochs=1, progress=False, out=str(tmp_path)
+    )
+    with pytest.raises(RegistryUnavailable, match="saved at") as err:
+        train_member(cfg, datamodule=SyntheticDataModule(200))
+    folder = str(err.value).split("saved at ")[1].split(" (")[0]
+    assert load_member_dir(folder).hparams.backbone == "synthetic"
+
+
+def test_bad_configuration_is_named():
+    with pytest.raises(KeyError, match="unknown method 'cbf'"):
+        TrainConfig.from_dict({"method": "cbf"})
+    with pytest.raises(KeyError, match="unknown key 'learning_rate'"):
+        TrainConfig.from_dict({"method": "idbf", "learning_rate": 1e-3})
+    with pytest.raises(KeyError, match=r"unknown hyper-parameter\(s\) \['gamma_neg'\]"):
+        TrainConfig.from_dict({"method": "idbf", "hparams": {"gamma_neg": 3}})
+    assert TrainConfig.from_dict({"method": "dh", "gamma_neg": 3, "seed": 4}).hparams == {
+        "gamma_neg": 3
+    }
+
+
+def test_embedding_width_mismatch_is_named():
+    model = create_method("dh", **DIMS)
+    batch = {"embeddings": {"syn": torch.zeros(2, 5, 2, 6)}, "controls": torch.zeros(2, 5, 2)}
+    with pytest.raises(ValueError, match=r"have \(2, 6\) .* built for \(2, 8\)"):
+        model.encode(batch)
