@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
 .DEFAULT_GOAL := help
-.PHONY: help setup demo test test-all lint format bench ui clean
+.PHONY: help setup demo test test-all lint format bench ui clean train members
 
 help: ## List the targets
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  \033[36m%-10s\033[0m %s\n", $$1, $$2}'
@@ -21,16 +21,19 @@ $(STAMP): pyproject.toml
 setup: $(STAMP) ## Make .venv: pinned torch first (TORCH_VERSION=2.13.0 by default), then the project
 
 DEMO_DATA ?= data/highway-demo
-DEMO_EPISODES ?= 12
+DEMO_EPISODES ?= 24
+DEMO_SECONDS ?= 10
 DEMO_BACKBONES ?= ae-conv random-vit
 DEMO_OOD ?= two-way exit
 CLI := $(BIN)/lit-safety
 
-demo: setup ## Collect highway-env data, pre-train ae-conv, embed with both offline backbones, summarise
-	$(CLI) collect --out $(DEMO_DATA) --episodes $(DEMO_EPISODES)
-	$(CLI) pretrain-backbone --data $(DEMO_DATA)
+demo: setup ## Collect highway-env data, pre-train ae-conv, embed with both offline backbones, train one member
+	$(CLI) collect --out $(DEMO_DATA) --episodes $(DEMO_EPISODES) --seconds $(DEMO_SECONDS)
+	$(CLI) pretrain-backbone --data $(DEMO_DATA) --max-frames 2000 --epochs 5
 	$(CLI) embed --data $(DEMO_DATA) --backbone $(DEMO_BACKBONES)
 	$(CLI) data --data $(DEMO_DATA) --backbones $(DEMO_BACKBONES) --ood-towns $(DEMO_OOD)
+	$(CLI) train --method idbf --backbone ae-conv --seed 42 --data $(DEMO_DATA) --max-epochs $(EPOCHS) \
+		--ood-towns $(DEMO_OOD) --quiet
 
 test: setup ## Run the test suite (offline, CPU; slow tests excluded)
 	HF_HUB_OFFLINE=1 $(BIN)/pytest
@@ -56,3 +59,15 @@ ui: setup ## MLflow UI on 127.0.0.1:5000 over mlruns/ (one worker, low memory)
 clean: ## Remove the venv, caches and demo data (mlruns/ is kept)
 	rm -rf $(VENV) data .pytest_cache .ruff_cache
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
+
+METHOD ?= idbf
+BACKBONE ?= ae-conv
+SEED ?= 42
+EPOCHS ?= 40
+
+train: setup ## Train and register one member: make train METHOD=idbf|sablas|dh BACKBONE=ae-conv SEED=42
+	$(CLI) train --method $(METHOD) --backbone $(BACKBONE) --seed $(SEED) --data $(DEMO_DATA) \
+		--max-epochs $(EPOCHS) --ood-towns $(DEMO_OOD)
+
+members: setup ## List the registered members
+	$(CLI) members list

@@ -119,14 +119,82 @@ def cmd_data(a: argparse.Namespace) -> None:
         print(dm.summary())
 
 
+def cmd_train(a: argparse.Namespace) -> None:
+    import yaml
+
+    from lit_safety.train import TrainConfig, hyperparameter_defaults, train_member
+
+    raw: dict = {}
+    if a.config:
+        raw = yaml.safe_load(Path(a.config).read_text()) or {}
+        if not isinstance(raw, dict):
+            raise KeyError(f"{a.config}: expected a mapping of config keys")
+    for key in (
+        "method",
+        "backbone",
+        "seed",
+        "data",
+        "store_root",
+        "ood_towns",
+        "split_seed",
+        "batch_size",
+        "max_epochs",
+        "experiment",
+        "out",
+    ):
+        value = getattr(a, key)
+        if value is not None:
+            raw[key] = value
+    for key in hyperparameter_defaults():
+        value = getattr(a, key, None)
+        if value is not None:
+            raw[key] = value
+    raw["progress"] = not a.quiet
+    raw["register"] = not a.no_register
+    cfg = TrainConfig.from_dict(raw, source=a.config or "command line")
+    r = train_member(cfg)
+    shown = {k: round(v, 4) for k, v in r.metrics.items() if k.endswith("acc") or k == "best_epoch"}
+    print(f"[train] {cfg.method}-{cfg.backbone} seed {cfg.seed}: {shown}")
+    where = (
+        f"registered as {cfg.method}-{cfg.backbone} version {r.version}"
+        if r.version
+        else "not registered"
+    )
+    print(f"[train] member saved at {r.folder}; {where}")
+
+
+def cmd_members(a: argparse.Namespace) -> None:
+    import pandas as pd
+
+    from lit_safety.members import list_members, tracking_uri
+
+    df = list_members(a.name)
+    if df.empty:
+        print(f"no registered members in {tracking_uri()}")
+        return
+    with pd.option_context(
+        "display.max_rows", 500, "display.width", 200, "display.max_columns", 20
+    ):
+        print(df.drop(columns=["run_id"]).to_string(index=False))
+
+
 def cmd_backbones(a: argparse.Namespace) -> None:
     from lit_safety.backbones import backbone_names
 
     print("\n".join(backbone_names()))
 
 
+def _parse_bool(text: str) -> bool:
+    if text.lower() in ("1", "true", "yes"):
+        return True
+    if text.lower() in ("0", "false", "no"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from lit_safety.data.highway import IND_TYPES
+    from lit_safety.train import hyperparameter_defaults
 
     parser = argparse.ArgumentParser(
         prog="lit-safety", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -181,6 +249,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split-seed", type=int, default=0)
     p.set_defaults(func=cmd_data)
 
+    p = sub.add_parser("train", help="train one member, log it to MLflow and register it")
+    p.add_argument("--config", help="YAML file of config keys and method hyper-parameters")
+    p.add_argument("--method", help="idbf, sablas or dh")
+    p.add_argument("--backbone", help="whose embedding store to train on")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--data", help="dataset folder (default data/highway-demo)")
+    p.add_argument("--store-root")
+    p.add_argument("--ood-towns", nargs="*")
+    p.add_argument("--split-seed", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--max-epochs", type=int)
+    p.add_argument("--experiment", help="MLflow experiment (default: members)")
+    p.add_argument("--out", help="where member files are kept (default mlruns/members)")
+    p.add_argument("--no-register", action="store_true", help="train and save, but skip MLflow")
+    p.add_argument("--quiet", action="store_true")
+    hp = p.add_argument_group("method hyper-parameters (defaults per method)")
+    for key, default in sorted(hyperparameter_defaults().items()):
+        kind = {bool: _parse_bool, int: int, float: float}.get(type(default), str)
+        if key == "hidden":
+            hp.add_argument(
+                "--hidden", type=int, nargs="+", help="head hidden sizes (overrides --head)"
+            )
+        else:
+            hp.add_argument(
+                f"--{key.replace('_', '-')}", dest=key, type=kind, help=f"default {default}"
+            )
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("members", help="registered members")
+    msub = p.add_subparsers(dest="members_command", required=True)
+    q = msub.add_parser("list", help="print the registered members as a table")
+    q.add_argument("--name", help="one registered model, e.g. idbf-ae-conv")
+    q.set_defaults(func=cmd_members)
+
     p = sub.add_parser("backbones", help="list the registered backbones")
     p.set_defaults(func=cmd_backbones)
     return parser
@@ -189,11 +291,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> None:
     from lit_safety.backbones import MissingWeights
     from lit_safety.data.labels import DataError
+    from lit_safety.members import RegistryUnavailable
 
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (DataError, MissingWeights, KeyError) as e:
+    except (DataError, MissingWeights, KeyError, RegistryUnavailable) as e:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"lit-safety {args.command}: error: {msg}", file=sys.stderr)
         raise SystemExit(2) from None

@@ -11,6 +11,7 @@ the member is still trained and saved on disk, and the command says where.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import uuid
@@ -31,9 +32,11 @@ from lit_safety.members import (
     save_member,
     tracking_uri,
 )
-from lit_safety.methods import METHODS, create_method, method_names
+from lit_safety.methods import create_method, method_class, method_names
 
 os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+for _name in ("lightning.pytorch.utilities.rank_zero", "lightning.pytorch.accelerators.cuda"):
+    logging.getLogger(_name).setLevel(logging.WARNING)  # "GPU available: False" on every run
 DATA_KEYS = {"backbone", "embed_dim", "num_cameras", "control_dim", "control_scale"}
 
 
@@ -62,7 +65,7 @@ class TrainConfig:
         method = raw.get("method", cls.method)
         if method not in method_names():
             raise KeyError(f"{source}: unknown method {method!r}; known: {method_names()}")
-        allowed = METHODS.get(method).hyperparameter_names() - DATA_KEYS
+        allowed = method_class(method).hyperparameter_names() - DATA_KEYS
         hparams = dict(raw.get("hparams", {}))
         out = {}
         for k, v in raw.items():
@@ -117,9 +120,12 @@ def build_model(cfg: TrainConfig, dm: SafetyDataModule):
         raise KeyError(
             f"the datamodule has no embeddings of backbone {cfg.backbone!r}; has {sorted(dm.embed_dims)}"
         )
+    hparams = dict(cfg.hparams)
+    if "dt" in method_class(cfg.method).hyperparameter_names():
+        hparams.setdefault("dt", dm.dt)  # the data's own frame period
     return create_method(
         cfg.method, backbone=cfg.backbone, embed_dim=dm.embed_dims[cfg.backbone], num_cameras=dm.num_cameras,
-        control_dim=dm.control_dim, control_scale=dm.control_scale.tolist(), **cfg.hparams,
+        control_dim=dm.control_dim, control_scale=dm.control_scale.tolist(), **hparams,
     )  # fmt: skip
 
 
@@ -214,7 +220,7 @@ def hyperparameter_defaults() -> dict[str, object]:
 
     out: dict[str, object] = {}
     for name in method_names():
-        for klass in METHODS.get(name).__mro__:
+        for klass in method_class(name).__mro__:
             if "__init__" in vars(klass):
                 for p in inspect.signature(klass.__init__).parameters.values():
                     if p.default is not inspect.Parameter.empty and p.name not in DATA_KEYS:

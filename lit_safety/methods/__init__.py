@@ -11,10 +11,14 @@ def _load_all() -> None:
     from lit_safety.methods import dh, idbf, sablas  # noqa: F401  (register)
 
 
+def method_class(name: str):
+    _load_all()
+    return METHODS.get(name)
+
+
 def create_method(name: str, **hparams):
     """Build a registered method; unknown hyper-parameters are an error that lists the known."""
-    _load_all()
-    cls = METHODS.get(name)
+    cls = method_class(name)
     known = cls.hyperparameter_names()
     unknown = sorted(set(hparams) - set(known))
     if unknown:

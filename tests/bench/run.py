@@ -1,15 +1,20 @@
 """``make bench``: every benchmark, figures printed (never asserted)."""
 
 import os
+import sys
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from tests.bench import bench_data  # noqa: E402
+from tests.bench import bench_data, bench_methods  # noqa: E402
+
+SUITES = {"data": bench_data.main, "methods": bench_methods.main}
 
 
 def main() -> None:
-    print("== data ==")
-    bench_data.main()
+    chosen = sys.argv[1:] or list(SUITES)
+    for name in chosen:
+        print(f"== {name} ==", flush=True)
+        SUITES[name]()
 
 
 if __name__ == "__main__":

@@ -1,0 +1,84 @@
+"""Member training cost at DeepAccident size: seconds per epoch, Lightning overhead, peak memory."""
+
+from __future__ import annotations
+
+import resource
+import time
+import warnings
+
+import lightning as L
+import torch
+
+from lit_safety.data.synthetic import SyntheticDataModule
+from lit_safety.train import TrainConfig, build_model
+
+
+class EpochTimer(L.Callback):
+    def __init__(self):
+        self.times = []
+
+    def on_train_epoch_start(self, trainer, module):
+        self.t = time.perf_counter()
+
+    def on_train_epoch_end(self, trainer, module):
+        self.times.append(time.perf_counter() - self.t)
+
+
+def raw_epoch(model, loader) -> float:
+    opt = model.configure_optimizers()
+    model.train()
+    t = time.perf_counter()
+    for batch in loader:
+        loss = model.losses(batch, model.encode(batch))["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return time.perf_counter() - t
+
+
+def main(segments: int = 11_400, cameras: int = 6, dim: int = 768) -> None:
+    t = time.perf_counter()
+    dm = SyntheticDataModule(segments, cameras, dim, batch_size=48)
+    dm.setup()
+    n_train = len(dm.splits["train"])
+    print(
+        f"synthetic DeepAccident-size data: {segments * 5} frames x {cameras} cameras x {dim} "
+        f"({time.perf_counter() - t:.1f} s to build); {n_train} train segments, batch 48"
+    )
+    for method, head in (
+        ("idbf", "member"),
+        ("sablas", "member"),
+        ("dh", "member"),
+        ("idbf", "deeper"),
+    ):
+        torch.manual_seed(0)
+        model = build_model(
+            TrainConfig(method=method, backbone="synthetic", hparams={"head": head}), dm
+        )
+        timer = EpochTimer()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            trainer = L.Trainer(
+                max_epochs=2,
+                logger=False,
+                enable_checkpointing=False,
+                enable_progress_bar=False,
+                enable_model_summary=False,
+                callbacks=[timer],
+                inference_mode=False,
+                num_sanity_val_steps=0,
+                limit_val_batches=0,
+            )
+            trainer.fit(model, datamodule=dm)
+        lightning_s = min(timer.times)
+        raw_s = raw_epoch(model, dm.train_dataloader())
+        print(
+            f"  {method:6s} {head:6s}: {lightning_s:5.2f} s/epoch with Lightning, {raw_s:5.2f} s as a plain "
+            f"loop (Lightning/plain = {lightning_s / raw_s:.2f})"
+        )
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"  peak resident memory of this process: {peak:.0f} MB")
+
+
+if __name__ == "__main__":
+    main()

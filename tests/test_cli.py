@@ -1,0 +1,67 @@
+import subprocess
+import sys
+
+import pytest
+
+from lit_safety.cli import main
+from lit_safety.data.scenarios import read_scenarios
+from lit_safety.data.store import embed
+from tests.test_store import TinyBackbone
+
+
+def test_every_subcommand_has_help():
+    for cmd in ("collect", "pretrain-backbone", "embed", "data", "train", "backbones"):
+        with pytest.raises(SystemExit) as e:
+            main([cmd, "--help"])
+        assert e.value.code == 0
+
+
+def test_console_script_runs():
+    out = subprocess.run(
+        [sys.executable, "-m", "lit_safety.cli", "backbones"], capture_output=True, text=True
+    )
+    assert out.returncode == 0 and "vc1-vitb" in out.stdout
+
+
+def test_train_then_list_members(fake_root, tracking, tmp_path, capsys):
+    root, _ = fake_root
+    embed(read_scenarios(root), TinyBackbone(), progress=False, workers=0)
+    main(["data", "--data", str(root), "--backbones", "tiny"])
+    assert "Town02" in capsys.readouterr().out
+    main(
+        [
+            "train",
+            "--method",
+            "dh",
+            "--backbone",
+            "tiny",
+            "--data",
+            str(root),
+            "--max-epochs",
+            "1",
+            "--gamma-neg",
+            "3",
+            "--quiet",
+            "--out",
+            str(tmp_path / "m"),
+        ]
+    )
+    assert "registered as dh-tiny version 1" in capsys.readouterr().out
+    main(["members", "list"])
+    out = capsys.readouterr().out
+    assert "dh-tiny" in out and "tiny" in out
+
+
+def test_yaml_config_with_an_unknown_key_fails_clearly(tmp_path, capsys):
+    cfg = tmp_path / "member.yaml"
+    cfg.write_text("method: sablas\nlr: 0.01\nlearning_rate: 0.1\n")
+    with pytest.raises(SystemExit) as e:
+        main(["train", "--config", str(cfg)])
+    assert e.value.code == 2
+    assert "unknown key 'learning_rate'" in capsys.readouterr().err
+
+
+def test_missing_dataset_fails_clearly(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["embed", "--data", str(tmp_path / "nope"), "--backbone", "random-vit"])
+    assert "dataset folder does not exist" in capsys.readouterr().err
