@@ -71,8 +71,9 @@ def experiment_id(name: str) -> str:
     return c.create_experiment(name, artifact_location=location)
 
 
-def registered_name(method: str, backbone: str) -> str:
-    return f"{method}-{backbone}"
+def registered_name(method: str, backbone: str, head: str = "member") -> str:
+    """One registered model per (method, backbone); large baselines get their own."""
+    return f"{method}-{backbone}" + ("" if head == "member" else f"-{head}")
 
 
 def git_commit() -> str:
@@ -117,18 +118,20 @@ def load_member_dir(folder: str | os.PathLike):
     return model.eval()
 
 
-def register_member(folder: Path, run_id: str, method: str, backbone: str, tags: dict) -> str:
-    """Upload the member files to the run and add a version to its registered model."""
+def log_member_artifacts(folder: Path, run_id: str) -> None:
     import mlflow
 
-    c = client()
+    client()
     with mlflow.start_run(run_id=run_id):
         mlflow.log_artifacts(str(folder), artifact_path="member")
-    name = registered_name(method, backbone)
-    try:
-        c.get_registered_model(name)
-    except Exception:
-        c.create_registered_model(name, tags={"method": method, "backbone": backbone})
+
+
+def create_version(run_id: str, name: str, tags: dict) -> str:
+    """A new version of ``name`` whose files are the run's ``member`` artifacts."""
+    c = client()
+    if c.search_registered_models(f"name = '{name}'", max_results=1) == []:
+        method, backbone = tags.get("method", ""), tags.get("backbone", "")
+        c.create_registered_model(name, tags={"method": str(method), "backbone": str(backbone)})
     source = f"{c.get_run(run_id).info.artifact_uri}/member"
     version = c.create_model_version(
         name, source=source, run_id=run_id, tags={k: str(v) for k, v in tags.items()}

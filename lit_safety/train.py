@@ -25,9 +25,10 @@ from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.members import (
     RegistryUnavailable,
     check_reachable,
+    create_version,
     experiment_id,
     git_commit,
-    register_member,
+    log_member_artifacts,
     registered_name,
     save_member,
     tracking_uri,
@@ -53,7 +54,10 @@ class TrainConfig:
     max_epochs: int = 15
     hparams: dict = field(default_factory=dict)
     experiment: str = "members"
-    register: bool = True
+    track: bool = True  # an MLflow run with metrics and the member's files
+    register: bool = True  # and a registered model version
+    parent_run_id: str | None = None
+    run_name: str | None = None
     out: str = "mlruns/members"
     progress: bool = True
     tags: dict = field(default_factory=dict)
@@ -129,6 +133,25 @@ def build_model(cfg: TrainConfig, dm: SafetyDataModule):
     )  # fmt: skip
 
 
+def mlflow_logger(cfg: TrainConfig, name: str, dm: SafetyDataModule):
+    """A run for this member (nested under ``parent_run_id`` if given), config logged."""
+    from lightning.pytorch.loggers import MLFlowLogger
+
+    check_reachable()
+    experiment_id(cfg.experiment)
+    parent = {"mlflow.parentRunId": cfg.parent_run_id} if cfg.parent_run_id else {}
+    logger = MLFlowLogger(
+        experiment_name=cfg.experiment,
+        tracking_uri=tracking_uri(),
+        run_name=cfg.run_name or f"{name}-s{cfg.seed}",
+        tags={**parent, **cfg.tags},
+    )
+    config = {f"config.{k}": v for k, v in asdict(cfg).items() if k not in ("hparams", "tags")}
+    logger.log_hyperparams({**config, "config.data": dm.hparams.data, "dataset_hash": dm.dataset_hash,
+                            "git_commit": git_commit()})  # fmt: skip
+    return logger
+
+
 def train_member(
     cfg: TrainConfig, datamodule: SafetyDataModule | None = None, callbacks=()
 ) -> TrainResult:
@@ -145,26 +168,10 @@ def train_member(
     model = build_model(cfg, dm)
     registry_error = None
     logger = None
-    if cfg.register:
+    name = registered_name(cfg.method, cfg.backbone, model.hparams.head)
+    if cfg.track or cfg.register:
         try:
-            check_reachable()
-            from lightning.pytorch.loggers import MLFlowLogger
-
-            experiment_id(cfg.experiment)
-            logger = MLFlowLogger(
-                experiment_name=cfg.experiment,
-                tracking_uri=tracking_uri(),
-                run_name=f"{registered_name(cfg.method, cfg.backbone)}-s{cfg.seed}",
-            )
-            config = {f"config.{k}": v for k, v in asdict(cfg).items() if k != "hparams"}
-            logger.log_hyperparams(
-                {
-                    **config,
-                    "config.data": dm.hparams.data,
-                    "dataset_hash": dm.dataset_hash,
-                    "git_commit": git_commit(),
-                }
-            )
+            logger = mlflow_logger(cfg, name, dm)
         except RegistryUnavailable as e:
             registry_error = e
     keep = KeepBest(model.monitor, model.mode)
@@ -189,21 +196,17 @@ def train_member(
             }
     metrics = {**keep.metrics, **test}
     run_id = logger.run_id if logger else None
-    folder = (
-        Path(cfg.out)
-        / registered_name(cfg.method, cfg.backbone)
-        / (run_id or f"s{cfg.seed}-{uuid.uuid4().hex[:8]}")
-    )
+    folder = Path(cfg.out) / name / (run_id or f"s{cfg.seed}-{uuid.uuid4().hex[:8]}")
     save_member(model.cpu(), folder)
     (folder / "metrics.json").write_text(json.dumps(metrics, indent=2))
     version = None
     if logger is not None:
-        tags = {"method": cfg.method, "backbone": cfg.backbone, "seed": cfg.seed,
-                "head": model.hparams.head, "hparams": json.dumps(cfg.hparams, sort_keys=True),
-                "git_commit": git_commit(), "dataset_hash": dm.dataset_hash, **cfg.tags,
-                **{k: f"{v:.6g}" for k, v in metrics.items()}}  # fmt: skip
         try:
-            version = register_member(folder, run_id, cfg.method, cfg.backbone, tags)
+            log_member_artifacts(folder, run_id)
+            if cfg.register:
+                version = create_version(
+                    run_id, name, member_tags(cfg, model, dm.dataset_hash, metrics)
+                )
         except Exception as e:  # the store went away during training
             registry_error = RegistryUnavailable(f"{tracking_uri()}: {e}")
     if registry_error is not None:
@@ -212,6 +215,14 @@ def train_member(
             f"({'model.safetensors'}, config.json); register it when the store is back."
         )
     return TrainResult(model, folder, metrics, run_id, version)
+
+
+def member_tags(cfg: TrainConfig, model, dataset_hash: str, metrics: dict) -> dict:
+    return {
+        "method": cfg.method, "backbone": cfg.backbone, "seed": cfg.seed, "head": model.hparams.head,
+        "hparams": json.dumps(cfg.hparams, sort_keys=True), "git_commit": git_commit(),
+        "dataset_hash": dataset_hash, **cfg.tags, **{k: f"{v:.6g}" for k, v in metrics.items()},
+    }  # fmt: skip
 
 
 def hyperparameter_defaults() -> dict[str, object]:
