@@ -21,8 +21,8 @@ $(STAMP): pyproject.toml
 setup: $(STAMP) ## Make .venv: pinned torch first (TORCH_VERSION=2.13.0 by default), then the project
 
 DEMO_DATA ?= data/highway-demo
-DEMO_EPISODES ?= 24
-DEMO_SECONDS ?= 10
+DEMO_EPISODES ?= 40
+DEMO_SECONDS ?= 8
 DEMO_BACKBONES ?= ae-conv random-vit
 DEMO_OOD ?= two-way exit
 CLI := $(BIN)/lit-safety

@@ -178,6 +178,29 @@ def cmd_members(a: argparse.Namespace) -> None:
         print(df.drop(columns=["run_id"]).to_string(index=False))
 
 
+def cmd_sweep(a: argparse.Namespace) -> None:
+    from lit_safety.sweep import load_spec, run_sweep, sweep_status
+
+    if a.args[0] == "status":
+        if len(a.args) != 2:
+            raise KeyError("usage: lit-safety sweep status SWEEP_FILE")
+        spec = load_spec(a.args[1])
+        print(
+            f"sweep {spec.name}: storage {spec.storage_url}, {spec.trials} trials and a pool of "
+            f"{spec.pool_size} per pair, objective {spec.objective}"
+        )
+        print(sweep_status(spec).to_string(index=False))
+        return
+    if len(a.args) != 1:
+        raise KeyError("usage: lit-safety sweep SWEEP_FILE  |  lit-safety sweep status SWEEP_FILE")
+    spec = load_spec(a.args[0])
+    if a.storage:
+        spec.storage = a.storage
+    if a.trials:
+        spec.trials = a.trials
+    run_sweep(spec, register=not a.no_register)
+
+
 def cmd_backbones(a: argparse.Namespace) -> None:
     from lit_safety.backbones import backbone_names
 
@@ -213,7 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, default=15.0, help="episode length before any crash")
     p.add_argument("--view-size", type=int, default=64, help="camera view size in pixels")
     p.add_argument("--vehicles", type=int, default=20, help="traffic on highway-like roads")
-    p.add_argument("--aggressive-fraction", type=float, default=0.65)
+    p.add_argument("--aggressive-fraction", type=float, default=0.8)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--quiet", action="store_true")
@@ -283,6 +306,17 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--name", help="one registered model, e.g. idbf-ae-conv")
     q.set_defaults(func=cmd_members)
 
+    p = sub.add_parser(
+        "sweep", help="run or resume an Optuna sweep file; 'sweep status FILE' summarises it"
+    )
+    p.add_argument("args", nargs="+", metavar="[status] SWEEP_FILE")
+    p.add_argument(
+        "--storage", help="Optuna storage URL (sqlite:///…, postgresql://…, journal:PATH)"
+    )
+    p.add_argument("--trials", type=int, help="override the file's trials per pair")
+    p.add_argument("--no-register", action="store_true", help="run trials only (extra workers)")
+    p.set_defaults(func=cmd_sweep)
+
     p = sub.add_parser("backbones", help="list the registered backbones")
     p.set_defaults(func=cmd_backbones)
     return parser
@@ -292,11 +326,12 @@ def main(argv: list[str] | None = None) -> None:
     from lit_safety.backbones import MissingWeights
     from lit_safety.data.labels import DataError
     from lit_safety.members import RegistryUnavailable
+    from lit_safety.sweep import SweepError
 
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (DataError, MissingWeights, KeyError, RegistryUnavailable) as e:
+    except (DataError, MissingWeights, KeyError, RegistryUnavailable, SweepError) as e:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"lit-safety {args.command}: error: {msg}", file=sys.stderr)
         raise SystemExit(2) from None

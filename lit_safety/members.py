@@ -9,9 +9,11 @@ points elsewhere (a tracking server, for several machines).
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import subprocess
+from contextlib import contextmanager
 from pathlib import Path
 
 import pandas as pd
@@ -32,15 +34,38 @@ def tracking_uri() -> str:
     return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{(MLRUNS / 'mlflow.db').resolve()}"
 
 
+@contextmanager
+def sqlite_init_lock(uri: str):
+    """Serialise first-time schema creation of a SQLite file between local processes."""
+    if not uri.startswith("sqlite:///"):
+        yield
+        return
+    db = Path(uri.removeprefix("sqlite:///"))
+    db.parent.mkdir(parents=True, exist_ok=True)
+    with open(db.with_name(db.name + ".lock"), "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+_READY: set[str] = set()
+
+
 def client():
     import mlflow
     from mlflow import MlflowClient
 
     uri = tracking_uri()
-    if uri.startswith("sqlite:///"):
-        Path(uri.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
     mlflow.set_tracking_uri(uri)
-    return MlflowClient(uri)
+    if uri in _READY:
+        return MlflowClient(uri)
+    with sqlite_init_lock(uri):
+        c = MlflowClient(uri)
+        c.search_experiments(max_results=1)  # creates or migrates the schema
+    _READY.add(uri)
+    return c
 
 
 def check_reachable():
@@ -166,6 +191,7 @@ def list_members(name: str | None = None) -> pd.DataFrame:
             "name": mv.name, "version": int(mv.version), "aliases": ",".join(sorted(aliases)),
             "method": t.get("method"), "backbone": t.get("backbone"), "seed": t.get("seed"),
             "head": t.get("head"),
+            "val_bal_acc": float(t.get("val/bal_acc", "nan")),
             "val_action_bal_acc": float(t.get("val/action_bal_acc", "nan")),
             "val_state_bal_acc": float(t.get("val/state_bal_acc", "nan")),
             "run_id": mv.run_id,

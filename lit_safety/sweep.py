@@ -55,7 +55,7 @@ class SweepSpec:
     ood_towns: list[str] = field(default_factory=list)
     storage: str | None = None
     experiment: str | None = None
-    objective: str = "val/action_bal_acc"
+    objective: str = "val/bal_acc"
     trials: int = 8
     pool_size: int = 5
     max_epochs: int = 15
@@ -201,7 +201,7 @@ def open_storage(url: str):
 
 
 def fail_dead_local_trials(study) -> None:
-    """Journal files have no heartbeat: fail RUNNING trials whose process on this host is gone."""
+    """Fail RUNNING trials whose process on this host is gone (journal files have no heartbeat)."""
     from optuna.trial import TrialState
 
     host = socket.gethostname()
@@ -248,3 +248,225 @@ def best_value(study) -> float | None:
         return study.best_value
     except ValueError:
         return None
+
+
+def check_objective(spec: SweepSpec) -> None:
+    for pair in spec.pairs:
+        kinds = ("state", "action") if method_class(pair.method).has_barrier else ("action",)
+        allowed = {"val/bal_acc"} | {
+            f"val/{k}_{m}" for k in kinds for m in ("safe_acc", "unsafe_acc", "bal_acc")
+        }
+        if spec.objective not in allowed:
+            raise SweepError(f"{spec.source}: objective {spec.objective!r} is not logged by {pair.method}; "
+                             f"choose one of {sorted(allowed)}")  # fmt: skip
+
+
+class OptunaPruning:
+    """A Lightning callback that reports the objective each epoch and prunes hopeless trials."""
+
+    def __new__(cls, trial, monitor: str):
+        import lightning as L
+        import optuna
+
+        class _Pruning(L.Callback):
+            def on_validation_end(self, trainer, module) -> None:
+                value = trainer.callback_metrics.get(monitor)
+                if trainer.sanity_checking or value is None:
+                    return
+                trial.report(float(value), trainer.current_epoch)
+                if trial.should_prune():
+                    self.run_id = getattr(trainer.logger, "run_id", None)
+                    raise optuna.TrialPruned(f"pruned at epoch {trainer.current_epoch}")
+
+        return _Pruning()
+
+
+def _parent_run(spec: SweepSpec, study) -> str | None:
+    from lit_safety.members import client, experiment_id
+
+    run_id = study.user_attrs.get("mlflow_parent_run")
+    if run_id:
+        return run_id
+    c = client()
+    run = c.create_run(experiment_id(spec.experiment_name), run_name=study.study_name,
+                       tags={"sweep": spec.name, "optuna.study": study.study_name})  # fmt: skip
+    c.log_param(run.info.run_id, "sweep_file", spec.source)
+    study.set_user_attr("mlflow_parent_run", run.info.run_id)
+    return run.info.run_id
+
+
+def run_pair(spec: SweepSpec, pair: Pair, datamodule, register: bool = True, log=print) -> None:
+    import optuna
+    from optuna.trial import TrialState
+
+    from lit_safety.members import client
+    from lit_safety.train import member_tags, train_member
+
+    study = create_study(spec, pair)
+    fail_dead_local_trials(study)  # now, not after the RDB heartbeat's grace period
+    parent = _parent_run(spec, study)
+    worker = f"{socket.gethostname()}:{os.getpid()}"
+    started, durations = time.time(), []
+
+    def objective(trial) -> float:
+        t0 = time.time()
+        seed = spec.seed * 1000 + trial.number
+        trial.set_user_attr("worker", worker)
+        trial.set_user_attr("seed", seed)
+        pruning = [OptunaPruning(trial, spec.objective)] if spec.pruning else []
+        cfg = TrainConfig(
+            method=pair.method, backbone=pair.backbone, seed=seed, data=spec.data, store_root=spec.store_root,
+            ood_towns=spec.ood_towns, batch_size=spec.batch_size, max_epochs=spec.max_epochs,
+            hparams=sample_hparams(trial, spec, pair), experiment=spec.experiment_name, register=False,
+            parent_run_id=parent, run_name=f"{pair.label}-t{trial.number}", progress=False,
+            tags={"sweep": spec.name, "optuna.study": study.study_name, "optuna.trial": str(trial.number)},
+        )  # fmt: skip
+        try:
+            r = train_member(cfg, datamodule=datamodule, callbacks=pruning)
+        except optuna.TrialPruned:
+            run_id = getattr(pruning[0], "run_id", None)
+            if run_id:
+                client().set_terminated(run_id, "KILLED")
+            raise
+        finally:
+            durations.append(time.time() - t0)
+        trial.set_user_attr("run_id", r.run_id)
+        trial.set_user_attr("folder", str(r.folder))
+        trial.set_user_attr(
+            "member_tags", member_tags(cfg, r.model, datamodule.dataset_hash, r.metrics)
+        )
+        return r.metrics[spec.objective]
+
+    def progress(study, trial) -> None:
+        done = counted(study)
+        left = max(spec.trials - done, 0)
+        eta = left * (sum(durations) / max(len(durations), 1))
+        best = best_value(study)
+        log(f"[sweep {spec.name}] {pair.label}: {done}/{spec.trials} trials "
+            f"(#{trial.number} {trial.state.name.lower()}), best {spec.objective} "
+            f"{'n/a' if best is None else f'{best:.4f}'}, ETA {eta:.0f} s", flush=True)  # fmt: skip
+
+    left = spec.trials - counted(study)
+    if left > 0:
+        stop = optuna.study.MaxTrialsCallback(
+            spec.trials, states=(TrialState.COMPLETE, TrialState.PRUNED)
+        )
+        study.optimize(objective, n_trials=left, callbacks=[stop, progress], gc_after_trial=False)
+    else:
+        log(
+            f"[sweep {spec.name}] {pair.label}: {counted(study)}/{spec.trials} trials already done",
+            flush=True,
+        )
+    if register and counted(study) >= spec.trials:
+        pool = register_pool(spec, pair, study)
+        log(f"[sweep {spec.name}] {pair.label}: pool {spec.name} = versions {[v for v, _ in pool]}"
+            f" ({time.time() - started:.0f} s)", flush=True)  # fmt: skip
+
+
+def register_pool(spec: SweepSpec, pair: Pair, study) -> list[tuple[str, int]]:
+    """Register the best ``pool_size`` trials (once each) and point the pool's aliases at them."""
+    from optuna.trial import TrialState
+
+    from lit_safety.members import client, create_version, registered_name
+
+    c = client()
+    name = registered_name(pair.method, pair.backbone, pair.head)
+    complete = [
+        t
+        for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+        if "run_id" in t.user_attrs
+    ]
+    best = sorted(complete, key=lambda t: (-t.value, t.number))[: spec.pool_size]
+    pool_tag = f"pool.{spec.name}"
+
+    def versions():
+        if not c.search_registered_models(f"name = '{name}'", max_results=1):
+            return []
+        return c.search_model_versions(f"name = '{name}'")
+
+    chosen = []
+    for rank, t in enumerate(best, start=1):
+        key = f"{study.study_name}#{t.number}"
+        same = sorted(
+            (mv for mv in versions() if mv.tags.get("trial_key") == key),
+            key=lambda mv: int(mv.version),
+        )
+        if not same:
+            tags = {**t.user_attrs["member_tags"], "trial_key": key, "sweep": spec.name}
+            create_version(t.user_attrs["run_id"], name, tags)
+            same = sorted(
+                (mv for mv in versions() if mv.tags.get("trial_key") == key),
+                key=lambda mv: int(mv.version),
+            )
+        for extra in same[1:]:  # another worker registered it at the same moment: keep the first
+            c.delete_model_version(name, extra.version)
+        version = str(same[0].version)
+        c.set_model_version_tag(name, version, pool_tag, str(rank))
+        c.set_registered_model_alias(name, f"{spec.name}-{rank}", version)
+        chosen.append((version, t.number))
+    keep = {v for v, _ in chosen}
+    for mv in versions():
+        if pool_tag in mv.tags and str(mv.version) not in keep:
+            c.delete_model_version_tag(name, mv.version, pool_tag)
+    return chosen
+
+
+def run_sweep(spec: SweepSpec, register: bool = True, log=print) -> None:
+    from lit_safety.data.datamodule import SafetyDataModule
+
+    check_objective(spec)
+    modules: dict[str, SafetyDataModule] = {}
+    for pair in spec.pairs:
+        if pair.backbone not in modules:  # one in-memory copy of each store, shared by its trials
+            modules[pair.backbone] = SafetyDataModule(
+                spec.data,
+                [pair.backbone],
+                spec.store_root,
+                batch_size=spec.batch_size,
+                ood_towns=spec.ood_towns,
+            )
+            modules[pair.backbone].setup()
+        run_pair(spec, pair, modules[pair.backbone], register=register, log=log)
+
+
+def sweep_status(spec: SweepSpec):
+    import optuna
+    import pandas as pd
+
+    from lit_safety.members import client, registered_name
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    storage = open_storage(spec.storage_url)
+    names = {s.study_name for s in optuna.get_all_study_summaries(storage)}
+    c = client()
+    rows = []
+    for pair in spec.pairs:
+        row = {
+            "pair": pair.label,
+            "complete": 0,
+            "pruned": 0,
+            "failed": 0,
+            "running": 0,
+            "best": None,
+            "pool": "",
+        }
+        if spec.study_name(pair) in names:
+            study = optuna.load_study(study_name=spec.study_name(pair), storage=storage)
+            for t in study.get_trials(deepcopy=False):
+                key = {
+                    "COMPLETE": "complete",
+                    "PRUNED": "pruned",
+                    "FAIL": "failed",
+                    "RUNNING": "running",
+                }.get(t.state.name)
+                if key:
+                    row[key] += 1
+            row["best"] = best_value(study)
+        name = registered_name(pair.method, pair.backbone, pair.head)
+        if c.search_registered_models(f"name = '{name}'", max_results=1):
+            aliases = c.get_registered_model(name).aliases
+            pool = sorted((int(a.rsplit("-", 1)[1]), v) for a, v in aliases.items()
+                          if a.startswith(f"{spec.name}-") and a.rsplit("-", 1)[1].isdigit())  # fmt: skip
+            row["pool"] = " ".join(f"v{v}" for _, v in pool)
+        rows.append(row)
+    return pd.DataFrame(rows)

@@ -3,7 +3,7 @@
     lit-safety train --method idbf --backbone ae-conv --seed 42 --data data/highway-demo
 
 The run logs its whole configuration, per-epoch losses and validation metrics; the best epoch
-by ``val/action_bal_acc`` is kept, scored on the test splits, saved as safetensors + JSON and
+by ``val/bal_acc`` is kept, scored on the test splits, saved as safetensors + JSON and
 registered as a version of ``<method>-<backbone>``. If the tracking store cannot be reached,
 the member is still trained and saved on disk, and the command says where.
 """

@@ -40,7 +40,9 @@ def hinge(values, safe, eps: float, w_safe: float = 1.0, w_unsafe: float = 1.0) 
 
 class SafetyTask(L.LightningModule):
     has_barrier = True
-    monitor, mode = "val/action_bal_acc", "max"
+    # the mean of state and action balanced accuracy (action only for DH): a CBF member that
+    # calls every state safe must not win on actions alone
+    monitor, mode = "val/bal_acc", "max"
 
     def __init__(
         self,
@@ -169,19 +171,18 @@ class SafetyTask(L.LightningModule):
         self._score(batch, names[dataloader_idx])
 
     def _log_split(self, split: str) -> None:
+        balanced = []
         for kind in self.scored():
             metric = self.metrics[f"{split}_{kind}"]
             if not metric.update_called:
                 continue
             unsafe, safe = metric.compute()
-            self.log_dict(
-                {
-                    f"{split}/{kind}_safe_acc": safe,
-                    f"{split}/{kind}_unsafe_acc": unsafe,
-                    f"{split}/{kind}_bal_acc": (safe + unsafe) / 2,
-                }
-            )
+            balanced.append((safe + unsafe) / 2)
+            self.log_dict({f"{split}/{kind}_safe_acc": safe, f"{split}/{kind}_unsafe_acc": unsafe,
+                           f"{split}/{kind}_bal_acc": balanced[-1]})  # fmt: skip
             metric.reset()
+        if balanced:
+            self.log(f"{split}/bal_acc", torch.stack(balanced).mean())
 
     def on_validation_epoch_end(self) -> None:
         self._log_split("val")

@@ -1,0 +1,30 @@
+# The demo sweep: iDBF, SABLAS and DH x the two offline backbones, five members each, plus the
+# large-model baselines (paper Table 1), on the embedded highway-env data. Minutes on 2 CPU cores.
+name: demo
+data: data/highway-demo
+ood_towns: [two-way, exit]
+objective: val/bal_acc       # mean of state and action balanced accuracy (action only for DH)
+trials: 5
+pool_size: 5
+max_epochs: 40
+batch_size: 48
+seed: 0
+pruning: false          # five trials is too few for the median to mean much
+pairs:
+  - {method: idbf, backbone: ae-conv}
+  - {method: sablas, backbone: ae-conv}
+  - {method: dh, backbone: ae-conv}
+  - {method: idbf, backbone: random-vit}
+  - {method: sablas, backbone: random-vit}
+  - {method: dh, backbone: random-vit}
+  - {method: idbf, backbone: ae-conv, head: deeper}
+  - {method: sablas, backbone: ae-conv, head: deeper}
+  - {method: idbf, backbone: ae-conv, head: wider}
+  - {method: sablas, backbone: ae-conv, head: wider}
+search:
+  lr: {low: 1.0e-3, high: 5.0e-3, log: true}
+  weight_decay: {low: 1.0e-5, high: 1.0e-3, log: true}
+  eps: {low: 0.05, high: 0.2}
+  unsafe_weight: {low: 1.0, high: 3.0}
+  latent: {choices: [16, 32]}
+  gamma_neg: {low: 2.0, high: 8.0}

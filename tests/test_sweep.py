@@ -1,0 +1,173 @@
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import optuna
+import pytest
+import yaml
+from optuna.trial import TrialState
+
+from lit_safety.data.scenarios import read_scenarios
+from lit_safety.data.store import embed
+from lit_safety.members import client
+from lit_safety.sweep import SweepError, load_spec, run_sweep, sweep_status
+from tests.test_store import TinyBackbone
+
+
+@pytest.fixture
+def sweep_data(fake_root):
+    root, _ = fake_root
+    s = read_scenarios(root)
+    for name in ("tiny", "tiny2"):
+        embed(s, TinyBackbone(name), progress=False, workers=0)
+    return root
+
+
+def write_spec(tmp_path, root, **over):
+    spec = {
+        "name": "t", "data": str(root), "storage": f"sqlite:///{tmp_path / 'sweeps' / 't.db'}",
+        "trials": 3, "pool_size": 2, "max_epochs": 1, "batch_size": 8, "pruning": False,
+        "pairs": [{"method": "dh", "backbone": "tiny"}, {"method": "idbf", "backbone": "tiny2"}],
+        "search": {"lr": {"low": 1e-4, "high": 1e-2, "log": True}, "gamma_neg": {"low": 2.0, "high": 6.0}},
+    }  # fmt: skip
+    spec.update(over)
+    path = tmp_path / "sweep.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+def versions(name):
+    return client().search_model_versions(f"name = '{name}'")
+
+
+def test_tiny_sweep_registers_exactly_the_pools(sweep_data, tracking, tmp_path):
+    spec = load_spec(write_spec(tmp_path, sweep_data))
+    run_sweep(spec, log=lambda *a, **k: None)
+    for name in ("dh-tiny", "idbf-tiny2"):
+        vs = versions(name)
+        assert len(vs) == 2
+        aliases = client().get_registered_model(name).aliases
+        assert set(aliases) == {"t-1", "t-2"}
+        assert {v.tags["pool.t"] for v in vs} == {"1", "2"}
+        assert len({v.tags["trial_key"] for v in vs}) == 2
+    status = sweep_status(spec)
+    assert status.complete.tolist() == [3, 3] and all(p.count("v") == 2 for p in status.pool)
+    run_sweep(spec, log=lambda *a, **k: None)  # a re-run trains nothing and registers nothing new
+    assert len(versions("dh-tiny")) == 2
+    assert sweep_status(spec).complete.tolist() == [3, 3]
+    # the sampled hyper-parameters differ per trial, and only those the method takes are sampled
+    study = optuna.load_study(study_name="t:dh-tiny", storage=spec.storage_url)
+    assert len({t.params["lr"] for t in study.trials}) == 3
+    assert (
+        "gamma_neg"
+        not in optuna.load_study(study_name="t:idbf-tiny2", storage=spec.storage_url)
+        .trials[0]
+        .params
+    )
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"learning_rate": 1}, "unknown key"),
+        ({"search": {"lr": {"low": 1e-2, "high": 1e-3}}}, "low < high"),
+        ({"search": {"lr": {"low": 0, "high": 1e-3, "log": True}}}, "log-scaled"),
+        ({"pairs": [{"method": "cbf", "backbone": "tiny"}]}, "unknown method"),
+        ({"search": {"momentum": {"low": 0.1, "high": 0.9}}}, "unknown hyper-parameter"),
+        ({"trials": 1}, "at least pool_size"),
+    ],
+)
+def test_bad_sweep_files_fail_before_training(sweep_data, tmp_path, change, message):
+    with pytest.raises(SweepError, match=message):
+        load_spec(write_spec(tmp_path, sweep_data, **change))
+
+
+def test_objective_a_method_does_not_log_fails_before_training(sweep_data, tracking, tmp_path):
+    spec = load_spec(write_spec(tmp_path, sweep_data, objective="val/state_bal_acc"))
+    with pytest.raises(SweepError, match="not logged by dh"):
+        run_sweep(spec)
+    assert not (tmp_path / "sweeps" / "t.db").exists()
+
+
+def sweep_process(path, tracking_uri, *extra):
+    env = {**os.environ, "MLFLOW_TRACKING_URI": tracking_uri, "HF_HUB_OFFLINE": "1"}
+    return subprocess.Popen([sys.executable, "-m", "lit_safety.cli", "sweep", str(path), *extra], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+
+
+def trial_states(storage, study):
+    if storage.startswith("sqlite:///") and not os.path.exists(storage.removeprefix("sqlite:///")):
+        return []
+    try:
+        trials = optuna.load_study(study_name=study, storage=storage).get_trials(deepcopy=False)
+    except (KeyError, Exception):  # not created yet, or tables still being made
+        return []
+    return [t.state for t in trials]
+
+
+def test_killed_sweep_resumes_without_double_counting(sweep_data, tracking, tmp_path):
+    path = write_spec(tmp_path, sweep_data, trials=5, max_epochs=6,
+                      pairs=[{"method": "sablas", "backbone": "tiny"}])  # fmt: skip
+    spec = load_spec(path)
+    proc = sweep_process(path, tracking)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        states = trial_states(spec.storage_url, "t:sablas-tiny")
+        if states.count(TrialState.COMPLETE) >= 2 and TrialState.RUNNING in states:
+            break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert trial_states(spec.storage_url, "t:sablas-tiny").count(TrialState.COMPLETE) < 5
+    again = sweep_process(path, tracking)
+    out, _ = again.communicate(timeout=300)
+    assert again.returncode == 0, out
+    states = trial_states(spec.storage_url, "t:sablas-tiny")
+    assert states.count(TrialState.COMPLETE) == 5
+    assert TrialState.RUNNING not in states and states.count(TrialState.FAIL) <= 1
+    vs = versions("sablas-tiny")
+    assert len(vs) == 2 and len({v.tags["trial_key"] for v in vs}) == 2
+
+
+def two_workers(path, tracking_uri, study, storage):
+    procs = [sweep_process(path, tracking_uri) for _ in range(2)]
+    outs = [p.communicate(timeout=600)[0] for p in procs]
+    for o in outs:
+        print(o[-4000:])
+    assert all(p.returncode == 0 for p in procs)
+    states = trial_states(storage, study)
+    assert 6 <= states.count(TrialState.COMPLETE) <= 7  # each worker may start one last trial
+    assert TrialState.FAIL not in states
+    vs = versions("dh-tiny")
+    assert len(vs) == 2 and len({v.tags["trial_key"] for v in vs}) == 2
+    assert set(client().get_registered_model("dh-tiny").aliases) == {"t-1", "t-2"}
+
+
+def test_two_workers_share_one_sqlite_study(sweep_data, tracking, tmp_path):
+    path = write_spec(tmp_path, sweep_data, trials=6, pairs=[{"method": "dh", "backbone": "tiny"}])
+    two_workers(path, tracking, "t:dh-tiny", load_spec(path).storage_url)
+
+
+POSTGRES = os.environ.get("LIT_SAFETY_TEST_POSTGRES")
+
+
+@pytest.mark.skipif(
+    not POSTGRES,
+    reason="no PostgreSQL server: .ci/run starts one and sets LIT_SAFETY_TEST_POSTGRES",
+)
+def test_two_workers_share_one_postgres_study(sweep_data, tracking, tmp_path):
+    import sqlalchemy
+
+    engine = sqlalchemy.create_engine(POSTGRES)
+    with engine.begin() as conn:  # a clean database for this test
+        conn.execute(sqlalchemy.text("DROP SCHEMA public CASCADE; CREATE SCHEMA public;"))
+    path = write_spec(
+        tmp_path,
+        sweep_data,
+        trials=6,
+        storage=POSTGRES,
+        pairs=[{"method": "dh", "backbone": "tiny"}],
+    )
+    two_workers(path, tracking, "t:dh-tiny", POSTGRES)
