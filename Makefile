@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
 .DEFAULT_GOAL := help
-.PHONY: help setup demo test test-all lint format bench ui clean train members
+.PHONY: help setup demo test test-all lint format bench ui clean train members sweep
 
 help: ## List the targets
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  \033[36m%-10s\033[0m %s\n", $$1, $$2}'
@@ -71,3 +71,9 @@ train: setup ## Train and register one member: make train METHOD=idbf|sablas|dh 
 
 members: setup ## List the registered members
 	$(CLI) members list
+
+SWEEP ?= sweeps/demo.yaml
+
+sweep: setup ## Run or resume an Optuna sweep: make sweep SWEEP=sweeps/demo.yaml (pools land in the registry)
+	$(CLI) sweep $(SWEEP)
+	$(CLI) sweep status $(SWEEP)

@@ -171,3 +171,16 @@ def test_two_workers_share_one_postgres_study(sweep_data, tracking, tmp_path):
         pairs=[{"method": "dh", "backbone": "tiny"}],
     )
     two_workers(path, tracking, "t:dh-tiny", POSTGRES)
+
+
+@pytest.mark.parametrize("name", ["demo", "paper", "paper-large", "paper-ood"])
+def test_shipped_sweep_files_are_valid(name):
+    from pathlib import Path
+
+    spec = load_spec(Path(__file__).parent.parent / "sweeps" / f"{name}.yaml")
+    assert spec.pool_size == 5 and spec.trials >= 5
+    if name == "paper":
+        assert {p.label for p in spec.pairs} == {f"{m}-{b}" for m in ("idbf", "sablas", "dh")
+                                                 for b in ("clip-vit-b32", "vc1-vitb")}  # fmt: skip
+    if name == "paper-large":
+        assert {p.head for p in spec.pairs} == {"deeper", "wider"}

@@ -1,0 +1,20 @@
+# The paper's large single-model baselines (Table 1): iDBF and SABLAS on VC-1, with deeper
+# (5 x 95) and wider (2 x 220) heads, five models each. Registered as <method>-vc1-vitb-<head>.
+name: paper
+data: /path/to/DeepAccident
+objective: val/bal_acc
+trials: 10
+pool_size: 5
+max_epochs: 15
+batch_size: 48
+seed: 1
+pruning: true
+grid:
+  methods: [idbf, sablas]
+  backbones: [vc1-vitb]
+  heads: [deeper, wider]
+search:
+  lr: {low: 3.0e-4, high: 3.0e-3, log: true}
+  weight_decay: {low: 1.0e-4, high: 1.0e-2, log: true}
+  eps: {low: 0.05, high: 0.2}
+  unsafe_weight: {low: 1.0, high: 3.0}

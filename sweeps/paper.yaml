@@ -1,0 +1,23 @@
+# The paper's grid (Table 1): iDBF, SABLAS and DH x CLIP and VC-1, five members per pair, each
+# with its own seed and hyper-parameters. Point `data` at DeepAccident and embed it first:
+#   lit-safety embed --data $DATA --backbone clip-vit-b32 vc1-vitb
+name: paper
+data: /path/to/DeepAccident
+objective: val/bal_acc
+trials: 10
+pool_size: 5
+max_epochs: 15          # the authors' setting
+batch_size: 48
+seed: 0
+pruning: true
+grid:
+  methods: [idbf, sablas, dh]
+  backbones: [clip-vit-b32, vc1-vitb]
+search:
+  lr: {low: 3.0e-4, high: 3.0e-3, log: true}
+  weight_decay: {low: 1.0e-4, high: 1.0e-2, log: true}
+  eps: {low: 0.05, high: 0.2}
+  unsafe_weight: {low: 1.0, high: 3.0}
+  latent: {choices: [16, 32]}
+  alpha: {choices: [0.5, 1.0]}
+  gamma_neg: {low: 3.0, high: 10.0}
