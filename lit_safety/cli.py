@@ -201,6 +201,12 @@ def cmd_sweep(a: argparse.Namespace) -> None:
     run_sweep(spec, register=not a.no_register)
 
 
+def cmd_ensembles(a: argparse.Namespace) -> None:
+    from lit_safety.ensembles.run import build_ensembles
+
+    build_ensembles(a.spec, dry_run=a.dry_run)
+
+
 def cmd_backbones(a: argparse.Namespace) -> None:
     from lit_safety.backbones import backbone_names
 
@@ -317,6 +323,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-register", action="store_true", help="run trials only (extra workers)")
     p.set_defaults(func=cmd_sweep)
 
+    p = sub.add_parser(
+        "ensembles", help="build and score every ensemble a spec names (paper Tables 1, 2)"
+    )
+    p.add_argument(
+        "--spec", required=True, help="ensemble spec YAML, e.g. sweeps/ensembles-demo.yaml"
+    )
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="list the members the spec resolves to, score nothing",
+    )
+    p.set_defaults(func=cmd_ensembles)
+
     p = sub.add_parser("backbones", help="list the registered backbones")
     p.set_defaults(func=cmd_backbones)
     return parser
@@ -325,13 +344,14 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> None:
     from lit_safety.backbones import MissingWeights
     from lit_safety.data.labels import DataError
+    from lit_safety.ensembles.spec import SpecError
     from lit_safety.members import RegistryUnavailable
     from lit_safety.sweep import SweepError
 
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (DataError, MissingWeights, KeyError, RegistryUnavailable, SweepError) as e:
+    except (DataError, MissingWeights, KeyError, RegistryUnavailable, SweepError, SpecError) as e:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"lit-safety {args.command}: error: {msg}", file=sys.stderr)
         raise SystemExit(2) from None

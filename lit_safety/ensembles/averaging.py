@@ -1,0 +1,73 @@
+"""Averaging ensembles (paper Section 4.2): B_ens = Σ w_i B_i, and the action constraint
+Σ w_i (a_i·u + b_i), again affine in u because γ is linear. Weights are >= 0 and sum to 1.
+States are averaged over the CBF members only (DH has no barrier).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from lit_safety.ensembles import AGGREGATORS
+from lit_safety.ensembles.base import Aggregator, Decision
+from lit_safety.ensembles.metrics import frames
+from lit_safety.ensembles.outputs import Outputs
+
+
+def weighted(values: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    return torch.einsum("n,n...->...", w, values)
+
+
+@AGGREGATORS.register("uniform")
+class UniformAverage(Aggregator):
+    kind = "average"
+
+    def weights(self, out: Outputs) -> torch.Tensor:
+        return torch.full((out.n,), 1.0 / out.n)
+
+    def decide(self, out: Outputs) -> Decision:
+        w = self.weights(out)
+        action_value = weighted(out.action, w)
+        state_value = None
+        if out.is_cbf.any():
+            wc = w[out.is_cbf] / w[out.is_cbf].sum()
+            state_value = weighted(out.state[out.is_cbf], wc)
+        return Decision(
+            action=action_value >= 0, state=None if state_value is None else state_value >= 0,
+            action_value=action_value, state_value=state_value, a=weighted(out.a, w), b=weighted(out.b, w),
+            extra={"weights": w.tolist()},
+        )  # fmt: skip
+
+
+@AGGREGATORS.register("weighted")
+class WeightedAverage(UniformAverage):
+    """Weights w = softmax(logits), trained on validation with L = L_safe + λ L_unsafe (ReLU
+    losses, members frozen). λ defaults to the validation split's safe/unsafe ratio (> 1).
+    """
+
+    def __init__(self, lam: float | None = None, steps: int = 300, lr: float = 0.05):
+        self.lam, self.steps, self.lr = lam, steps, lr
+        self.learned: torch.Tensor | None = None
+
+    def fit(self, val: Outputs) -> None:
+        t = val.action.shape[-1]
+        values = val.action[..., frames("action", t)].flatten(1)
+        safe = val.action_safe[:, frames("action", t)].flatten().float()
+        lam = self.lam or max(1.0, float(safe.sum() / (1 - safe).sum().clamp_min(1)))
+        scale = values.abs().mean().clamp_min(1e-6)  # so that lr means the same for every pool
+        logits = torch.zeros(val.n, requires_grad=True)
+        opt = torch.optim.Adam([logits], lr=self.lr)
+        for _ in range(self.steps):
+            v = weighted(values, logits.softmax(0)) / scale
+            loss = (torch.relu(-v) * safe + lam * torch.relu(v) * (1 - safe)).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        self.learned = logits.detach().softmax(0)
+        self.lam_used = lam
+
+    def weights(self, out: Outputs) -> torch.Tensor:
+        if self.learned is None:
+            raise RuntimeError("weighted averaging needs fit() on the validation split first")
+        if len(self.learned) != out.n:
+            raise ValueError(f"weights were learned for {len(self.learned)} members, got {out.n}")
+        return self.learned

@@ -1,0 +1,92 @@
+"""Member outputs, computed once per (member, split) and then shared by every aggregation.
+
+For each segment and frame a member gives B(x) (NaN for DH), the affine action constraint
+(a, b) and its value a·u + b at the logged control. Scoring follows the authors' rule: states on
+all T frames, actions on the first T-1.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+
+@dataclass
+class Outputs:
+    """N members on one split: values [N, S, T] (a: [N, S, T, m]) and labels [S, T]."""
+
+    members: list[str]
+    is_cbf: torch.Tensor
+    state: torch.Tensor
+    a: torch.Tensor
+    b: torch.Tensor
+    action: torch.Tensor
+    state_safe: torch.Tensor
+    action_safe: torch.Tensor
+    segment: torch.Tensor
+    info: dict = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return len(self.members)
+
+    def select(self, idx: list[int]) -> Outputs:
+        i = torch.as_tensor(idx, dtype=torch.long)
+        return Outputs([self.members[j] for j in idx], self.is_cbf[i], self.state[i], self.a[i], self.b[i],
+                       self.action[i], self.state_safe, self.action_safe, self.segment, self.info)  # fmt: skip
+
+    @staticmethod
+    def stack(parts: list[Outputs]) -> Outputs:
+        first = parts[0]
+        for p in parts[1:]:
+            if not torch.equal(p.segment, first.segment):
+                raise ValueError(
+                    "members were scored on different segments; use one dataset and split seed"
+                )
+        cat = lambda k: torch.cat([getattr(p, k) for p in parts])  # noqa: E731
+        return Outputs(sum((p.members for p in parts), []), cat("is_cbf"), cat("state"), cat("a"), cat("b"),
+                       cat("action"), first.state_safe, first.action_safe, first.segment, first.info)  # fmt: skip
+
+
+@torch.no_grad()
+def member_outputs(model, loader, key: str) -> Outputs:
+    """One pass of one member over a split."""
+    model.eval()
+    parts: dict[str, list[torch.Tensor]] = {
+        k: [] for k in ("state", "a", "b", "action", "ss", "as", "seg")
+    }
+    for batch in loader:
+        out = model.predict_batch(batch)
+        state = out.get("state_value", torch.full_like(out["b"], float("nan")))
+        for k, v in (("state", state), ("a", out["a"]), ("b", out["b"]), ("action", out["action_value"]),
+                     ("ss", batch["state_safe"]), ("as", batch["action_safe"]), ("seg", batch["segment"])):  # fmt: skip
+            parts[k].append(v)
+    cat = {k: torch.cat(v) for k, v in parts.items()}
+    return Outputs([key], torch.tensor([model.has_barrier]), cat["state"][None], cat["a"][None], cat["b"][None],
+                   cat["action"][None], cat["ss"].bool(), cat["as"].bool(), cat["seg"])  # fmt: skip
+
+
+def cached_outputs(model, loader, key: str, context: str, cache_dir: Path | None) -> Outputs:
+    """``member_outputs`` through an on-disk cache keyed by member, dataset and split."""
+    if cache_dir is None:
+        return member_outputs(model, loader, key)
+    digest = hashlib.sha256(f"{key}|{context}".encode()).hexdigest()[:20]
+    path = Path(cache_dir) / f"{digest}.safetensors"
+    if path.exists():
+        t = load_file(str(path))
+        return Outputs([key], t["is_cbf"].bool(), t["state"], t["a"], t["b"], t["action"],
+                       t["state_safe"].bool(), t["action_safe"].bool(), t["segment"])  # fmt: skip
+    out = member_outputs(model, loader, key)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {"is_cbf": out.is_cbf.to(torch.uint8), "state": out.state, "a": out.a, "b": out.b,
+               "action": out.action, "state_safe": out.state_safe.to(torch.uint8),
+               "action_safe": out.action_safe.to(torch.uint8), "segment": out.segment}  # fmt: skip
+    tmp = path.with_suffix(".tmp")
+    save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp))
+    os.replace(tmp, path)
+    return out

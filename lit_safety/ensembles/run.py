@@ -1,0 +1,69 @@
+"""``lit-safety ensembles --spec FILE``: resolve, score, tabulate, and log one MLflow run."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from lit_safety.ensembles.build import claims, consensus, score_members, table1, table2
+from lit_safety.ensembles.report import write_report
+from lit_safety.ensembles.spec import load_spec, resolve_all
+
+
+def build_ensembles(path: str, dry_run: bool = False, log=print) -> Path | None:
+    from lit_safety.members import client, experiment_id
+
+    spec = load_spec(path)
+    c = client()
+    pools, picks = resolve_all(spec, c)
+    refs = list(
+        dict.fromkeys(
+            r
+            for rs in [*pools.values(), *[x for p in picks.values() for x in p.values()]]
+            for r in rs
+        )
+    )
+    for label, rs in pools.items():
+        log(f"[ensembles] pool {label}: " + ", ".join(f"v{r.version}" for r in rs))
+    for setting, roles in picks.items():
+        log(
+            f"[ensembles] consensus {setting}: M1 {[r.key for r in roles['m1']]}, M2 {[r.key for r in roles['m2']]}"
+        )
+    if dry_run:
+        log(f"[ensembles] {len(refs)} members resolve; dry run, nothing scored")
+        return None
+    folder = Path(spec.reports) / spec.name
+    t0 = time.perf_counter()
+    bank = score_members(spec, refs, folder / "cache", log=log)
+    t1_start = time.perf_counter()
+    t1 = table1(spec, pools, bank)
+    t2 = table2(spec, pools, bank) if "ood_test" in bank.splits else []
+    cons = consensus(spec, pools, picks, bank) if picks else []
+    found = claims(t1, t2, cons)
+    aggregation_s = time.perf_counter() - t1_start
+    files = write_report(
+        folder, t1, t2, cons, found, {label: [r.key for r in rs] for label, rs in pools.items()}
+    )
+    log(
+        f"[ensembles] member passes {t1_start - t0:.1f} s, {len(t1)} Table 1 rows and the rest {aggregation_s:.2f} s"
+    )
+    import mlflow
+
+    with mlflow.start_run(experiment_id=experiment_id("ensembles"), run_name=spec.name):
+        mlflow.log_params({"spec": spec.source, "pool": spec.pool, "members": len(refs)})
+        mlflow.log_params(
+            {
+                f"members.{label}"[:250]: ",".join(f"v{r.version}" for r in rs)
+                for label, rs in pools.items()
+            }
+        )
+        for f in files:
+            if f.is_file():
+                mlflow.log_artifact(str(f))
+        for i, c_ in enumerate(found, start=1):
+            mlflow.set_tag(
+                f"claim.{i}",
+                f"{'holds' if c_['holds'] else 'does not hold'}: {c_['claim']} ({c_['evidence']})",
+            )
+    log(f"[ensembles] report in {folder}/ (table1.md, table2.md, consensus.md, claims.md, plots)")
+    return folder

@@ -1,0 +1,129 @@
+"""Ensemble specs (YAML) and how they pick members through the MLflow registry.
+
+A selector is ``{model: NAME, pool: P}`` (every version with an alias ``P-k``),
+``{model: NAME, version: N}``, ``{model: NAME, alias: A}`` or ``{model: NAME, tag: KEY=VALUE}``.
+Pools for the Table 1 grid are ``{method}-{backbone}`` under the spec's ``pool``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+SPEC_KEYS = {"name", "data", "store_root", "ood_towns", "pool", "methods", "backbones", "large",
+             "consensus", "table2", "bootstrap", "weights", "reports", "split_seed"}  # fmt: skip
+
+
+class SpecError(ValueError):
+    """A spec that cannot be built; raised before any scoring."""
+
+
+@dataclass(frozen=True)
+class MemberRef:
+    name: str
+    version: str
+    method: str
+    backbone: str
+    head: str
+    source: str
+    run_id: str
+
+    @property
+    def key(self) -> str:
+        return f"{self.name}:{self.version}"
+
+
+@dataclass
+class EnsembleSpec:
+    name: str
+    data: str
+    pool: str
+    methods: list[str]
+    backbones: list[str]
+    store_root: str | None = None
+    ood_towns: list[str] = field(default_factory=list)
+    split_seed: int = 0
+    large: dict = field(default_factory=dict)  # {methods: [...], backbone: B, heads: [...]}
+    consensus: dict = field(default_factory=dict)
+    table2: dict = field(default_factory=dict)  # {backbone: B, methods: [...]}
+    bootstrap: int = 200
+    weights: dict = field(default_factory=dict)
+    reports: str = "reports"
+    source: str = "spec"
+
+    def pools(self) -> dict[str, dict]:
+        """Every pool the spec needs, as selectors, keyed by row label."""
+        out = {
+            f"{m}-{b}": {"model": f"{m}-{b}", "pool": self.pool}
+            for m in self.methods
+            for b in self.backbones
+        }
+        for m in self.large.get("methods", []):
+            for h in self.large.get("heads", []):
+                b = self.large["backbone"]
+                out[f"{m}-{b}-{h}"] = {"model": f"{m}-{b}-{h}", "pool": self.pool}
+        return out
+
+
+def load_spec(path: str | Path) -> EnsembleSpec:
+    raw = yaml.safe_load(Path(path).read_text())
+    if not isinstance(raw, dict):
+        raise SpecError(f"{path}: expected a mapping")
+    unknown = set(raw) - SPEC_KEYS
+    if unknown:
+        raise SpecError(f"{path}: unknown key(s) {sorted(unknown)}; allowed: {sorted(SPEC_KEYS)}")
+    missing = {"name", "data", "pool", "methods", "backbones"} - set(raw)
+    if missing:
+        raise SpecError(f"{path}: missing key(s) {sorted(missing)}")
+    return EnsembleSpec(**raw, source=str(path))
+
+
+def resolve(selector: dict, client) -> list[MemberRef]:
+    """Registered versions a selector names (an empty list if it names none)."""
+    name = selector.get("model")
+    if not name:
+        raise SpecError(f"selector {selector} needs 'model'")
+    if not client.search_registered_models(f"name = '{name}'", max_results=1):
+        return []
+    rm = client.get_registered_model(name)
+    if "version" in selector:
+        versions = [client.get_model_version(name, str(selector["version"]))]
+    elif "alias" in selector:
+        v = rm.aliases.get(selector["alias"])
+        versions = [client.get_model_version(name, v)] if v else []
+    elif "pool" in selector:
+        prefix = f"{selector['pool']}-"
+        ranked = sorted((int(a[len(prefix):]), v) for a, v in rm.aliases.items()
+                        if a.startswith(prefix) and a[len(prefix):].isdigit())  # fmt: skip
+        versions = [client.get_model_version(name, v) for _, v in ranked]
+    elif "tag" in selector:
+        key, _, value = str(selector["tag"]).partition("=")
+        versions = [
+            mv
+            for mv in client.search_model_versions(f"name = '{name}'")
+            if mv.tags.get(key) == value
+        ]
+    else:
+        raise SpecError(f"selector {selector} needs one of version, alias, pool or tag")
+    return [MemberRef(name, str(mv.version), mv.tags.get("method", ""), mv.tags.get("backbone", ""),
+                      mv.tags.get("head", "member"), mv.source, mv.run_id) for mv in versions]  # fmt: skip
+
+
+def resolve_all(spec: EnsembleSpec, client) -> tuple[dict[str, list[MemberRef]], dict[str, dict]]:
+    """Pools and consensus picks; fails listing everything missing before any scoring."""
+    pools = {label: resolve(sel, client) for label, sel in spec.pools().items()}
+    picks: dict[str, dict] = {}
+    for setting, sel in spec.consensus.items():
+        if setting == "m3":
+            continue
+        picks[setting] = {role: resolve(sel[role], client) for role in ("m1", "m2")}
+    missing = [
+        f"{label} (selector {spec.pools()[label]})" for label, refs in pools.items() if not refs
+    ]
+    missing += [f"consensus {s}.{r} (selector {spec.consensus[s][r]})" for s, roles in picks.items()
+                for r, refs in roles.items() if not refs]  # fmt: skip
+    if missing:
+        raise SpecError(f"{spec.source}: the registry has no members for: " + "; ".join(missing))
+    return pools, picks

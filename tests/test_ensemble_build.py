@@ -1,0 +1,101 @@
+import json
+
+import pandas as pd
+import pytest
+import yaml
+
+from lit_safety.data.scenarios import read_scenarios
+from lit_safety.data.store import embed
+from lit_safety.ensembles.run import build_ensembles
+from lit_safety.ensembles.spec import SpecError
+from lit_safety.members import client
+from lit_safety.sweep import load_spec, run_sweep
+from tests.fake_deepaccident import FakeSpec, make_fake_deepaccident
+from tests.test_store import TinyBackbone
+
+QUIET = dict(log=lambda *a, **k: None)
+
+
+@pytest.fixture(scope="module")
+def registry(tmp_path_factory):
+    """Pools of two members for every (method, backbone) and two large ones, in a private store."""
+    tmp = tmp_path_factory.mktemp("ens")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp / 'mlruns' / 'mlflow.db'}")
+    spec = FakeSpec(towns=("Town01", "Town02", "Town03", "Town04"),
+                    split_of_town={"Town01": "train", "Town02": "val", "Town03": "test", "Town04": "test"})  # fmt: skip
+    root = make_fake_deepaccident(tmp / "da", spec)
+    s = read_scenarios(root)
+    for name in ("tiny", "tiny2"):
+        embed(s, TinyBackbone(name), progress=False, workers=0)
+    sweep = {
+        "name": "p", "data": str(root), "storage": f"sqlite:///{tmp / 'sweep.db'}", "ood_towns": ["Town04"],
+        "trials": 2, "pool_size": 2, "max_epochs": 1, "batch_size": 8, "pruning": False,
+        "grid": {"methods": ["idbf", "sablas", "dh"], "backbones": ["tiny", "tiny2"]},
+        "search": {"lr": {"low": 1e-4, "high": 1e-2, "log": True}},
+    }  # fmt: skip
+    (tmp / "sweep.yaml").write_text(yaml.safe_dump(sweep))
+    run_sweep(load_spec(tmp / "sweep.yaml"), **QUIET)
+    sweep |= {"grid": {"methods": ["idbf", "sablas"], "backbones": ["tiny"], "heads": ["deeper"]}}
+    (tmp / "large.yaml").write_text(yaml.safe_dump(sweep))
+    run_sweep(load_spec(tmp / "large.yaml"), **QUIET)
+    yield tmp, root
+    mp.undo()
+
+
+def ensemble_spec(tmp, root, **over):
+    spec = {
+        "name": "e", "data": str(root), "ood_towns": ["Town04"], "pool": "p", "methods": ["idbf", "sablas", "dh"],
+        "backbones": ["tiny", "tiny2"], "large": {"methods": ["idbf", "sablas"], "backbone": "tiny", "heads": ["deeper"]},
+        "table2": {"backbone": "tiny"}, "bootstrap": 20, "reports": str(tmp / "reports"),
+        "consensus": {"specialized": {"m1": {"model": "sablas-tiny2", "pool": "p"}, "m2": {"model": "dh-tiny2", "pool": "p"}},
+                      "non_specialized": {"m1": {"model": "idbf-tiny", "version": 1}, "m2": {"model": "sablas-tiny", "alias": "p-1"}}},
+    }  # fmt: skip
+    spec |= over
+    path = tmp / "ensembles.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+def test_build_writes_every_table_from_the_registry(registry, monkeypatch):
+    tmp, root = registry
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp / 'mlruns' / 'mlflow.db'}")
+    lines = []
+    assert (
+        build_ensembles(
+            str(ensemble_spec(tmp, root)), dry_run=True, log=lambda *a, **k: lines.append(a[0])
+        )
+        is None
+    )
+    assert any("pool idbf-tiny: v1, v2" in line for line in lines)
+    folder = build_ensembles(str(ensemble_spec(tmp, root)), **QUIET)
+    for stem in ("table1", "table2", "consensus"):
+        for ext in ("csv", "md", "tex"):
+            assert (folder / f"{stem}.{ext}").stat().st_size > 0
+    t1 = pd.read_csv(folder / "table1.csv")
+    assert (
+        len(t1) == 3 * 5 * 3 + 6 + 2
+    )  # aggregations x method sets x backbone sets, members, large
+    assert set(t1["Aggr. method"]) >= {"Majority voting", "Averaging (w=1/N)", "Weighted averaging", "Member models",
+                                       "Large single models (deeper)"}  # fmt: skip
+    assert t1["Safe actions"].str.match(r"^\d").all()
+    dh_rows = t1[t1["Training method"] == "DH"]
+    assert (dh_rows["Safe states"] == "-").all()  # DH has no state decisions
+    results = json.loads((folder / "results.json").read_text())
+    cons = {r["setting"]: r for r in results["consensus"]}
+    assert cons["specialized"]["combinations"] == 4 and cons["non_specialized"]["combinations"] == 1
+    assert 0.0 <= cons["specialized"]["m3_calls"] <= 1.0
+    assert {r["test_set"] for r in results["table2"]} == {"IND", "OOD"}
+    assert len(json.loads((folder / "claims.json").read_text())) == 4
+    assert (folder / "ensemble_vs_members.png").exists() and (folder / "eir.png").exists()
+    runs = client().search_runs([client().get_experiment_by_name("ensembles").experiment_id])
+    assert runs and runs[0].data.params["members.idbf-tiny"] == "v1,v2"
+
+
+def test_missing_pools_fail_before_scoring_and_are_listed(registry, monkeypatch):
+    tmp, root = registry
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp / 'mlruns' / 'mlflow.db'}")
+    path = ensemble_spec(tmp, root, backbones=["tiny", "tiny3"], name="missing")
+    with pytest.raises(SpecError, match="no members for: idbf-tiny3 .*sablas-tiny3 .*dh-tiny3"):
+        build_ensembles(str(path), **QUIET)
+    assert not (tmp / "reports" / "missing").exists()

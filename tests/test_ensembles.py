@@ -1,0 +1,113 @@
+import pytest
+import torch
+
+from lit_safety.ensembles import create_aggregator
+from lit_safety.ensembles.metrics import accuracies, eir, relu_loss, zero_one_loss
+from lit_safety.ensembles.outputs import Outputs
+
+
+def outputs(action, state=None, is_cbf=None, safe=None):
+    """Hand-made member outputs: action [N, S, T] values, one frame per segment unless given."""
+    action = torch.as_tensor(action, dtype=torch.float32)
+    n, s, t = action.shape
+    state = (
+        torch.as_tensor(state, dtype=torch.float32)
+        if state is not None
+        else torch.full_like(action, float("nan"))
+    )
+    is_cbf = torch.as_tensor(is_cbf if is_cbf is not None else [True] * n)
+    safe = torch.as_tensor(safe if safe is not None else [[True] * t] * s)
+    a = torch.stack([action, torch.zeros_like(action)], -1)  # u = (1, 0): a·u + b = a0 + b
+    return Outputs([f"m:{i}" for i in range(n)], is_cbf, state, a, torch.zeros_like(action), action,
+                   safe, safe, torch.arange(s))  # fmt: skip
+
+
+def test_majority_tie_is_unsafe():
+    out = outputs([[[1.0], [1.0], [-1.0]], [[-1.0], [1.0], [-1.0]]])  # 2 members, 3 segments
+    d = create_aggregator("majority").decide(out)
+    assert d.action.flatten().tolist() == [False, True, False]  # 1-1 tie -> unsafe; 2-0 -> safe
+
+
+def test_dh_members_vote_on_actions_only():
+    out = outputs(action=[[[1.0]], [[1.0]], [[-1.0]]], state=[[[-1.0]], [[float("nan")]], [[float("nan")]]],
+                  is_cbf=[True, False, False])  # fmt: skip
+    d = create_aggregator("majority").decide(out)
+    assert d.action.item() is True  # 2 of 3 safe
+    assert d.state.item() is False  # the one CBF member calls the state unsafe
+
+
+def test_uniform_average_of_affine_constraints_is_the_averaged_constraint():
+    torch.manual_seed(0)
+    n, s, t = 4, 6, 3
+    a, b, u = torch.randn(n, s, t, 2), torch.randn(n, s, t), torch.randn(s, t, 2)
+    action = (a * u).sum(-1) + b
+    out = Outputs([f"m:{i}" for i in range(n)], torch.ones(n, dtype=torch.bool), torch.randn(n, s, t), a, b,
+                  action, torch.ones(s, t, dtype=torch.bool), torch.ones(s, t, dtype=torch.bool), torch.arange(s))  # fmt: skip
+    d = create_aggregator("uniform").decide(out)
+    torch.testing.assert_close(d.action_value, (d.a * u).sum(-1) + d.b)
+    torch.testing.assert_close(d.a, a.mean(0))
+    torch.testing.assert_close(d.state_value, out.state.mean(0))
+
+
+def test_learned_weights_stay_on_the_simplex_and_favour_the_right_member():
+    # member 0 is right on every sample, member 1 is always wrong, member 2 is noise
+    safe = torch.tensor([[True, True], [False, False]] * 20)
+    sign = torch.where(safe, 1.0, -1.0)
+    good, bad = sign, -sign
+    noise = torch.randn_like(sign, generator=torch.Generator().manual_seed(0))
+    out = outputs(torch.stack([good, bad, noise]), safe=safe)
+    agg = create_aggregator("weighted", steps=200)
+    agg.fit(out)
+    w = agg.learned
+    assert torch.all(w >= 0) and w.sum().item() == pytest.approx(1.0, abs=1e-6)
+    assert w.argmax() == 0 and w[0] > 0.5 and w[1] < 0.15
+
+
+def test_weighted_needs_the_validation_split_first():
+    with pytest.raises(RuntimeError, match="fit"):
+        create_aggregator("weighted").decide(outputs([[[1.0]]]))
+
+
+def test_consensus_calls_m3_exactly_on_disagreement():
+    # segments: agree safe, agree unsafe, disagree (M3 says safe), disagree (M3 says unsafe)
+    m1 = [[1.0], [-1.0], [1.0], [-1.0]]
+    m2 = [[1.0], [-1.0], [-1.0], [1.0]]
+    m3 = [[-1.0], [1.0], [1.0], [-1.0]]
+    out = outputs([m1, m2, m3, m3, m3])
+    d = create_aggregator("consensus", m1="m:0", m2="m:1", m3=["m:2", "m:3", "m:4"]).decide(out)
+    assert d.extra["m3_called"].flatten().tolist() == [False, False, True, True]
+    assert d.action.flatten().tolist() == [True, False, True, False]
+
+
+def test_eir_of_identical_members_is_zero():
+    v = torch.tensor([[0.5, -0.2, 1.0, -1.0]])
+    safe = torch.tensor([True, True, False, False])
+    members = torch.cat([v, v, v])
+    ens = create_aggregator("uniform").decide(outputs(members[:, :, None], safe=safe[:, None]))
+    losses = relu_loss(members, safe)
+    assert eir(losses, relu_loss(ens.action_value.flatten(), safe)) == pytest.approx(0.0)
+    votes = members >= 0
+    assert eir(zero_one_loss(votes, safe), zero_one_loss(votes[0], safe)) == pytest.approx(0.0)
+
+
+def test_relu_loss_and_accuracies_by_hand():
+    v = torch.tensor([0.5, -0.2, 0.1, -1.0])
+    safe = torch.tensor([True, True, False, False])
+    # (0 + 0.2 + 18·0.1 + 0) / 4
+    assert relu_loss(v, safe).item() == pytest.approx(2.0 / 4)
+    assert accuracies(v >= 0, safe) == (0.5, 0.5)
+
+
+def test_averaging_beats_its_members_when_errors_are_independent():
+    # three members each wrong on a different third of the samples: the vote is always right
+    safe = torch.tensor([True, False] * 30)
+    sign = torch.where(safe, 1.0, -1.0)
+    members = sign.repeat(3, 1)
+    for i in range(3):
+        members[i, i * 20 : (i + 1) * 20] *= -1
+    out = outputs(members[:, :, None], safe=safe[:, None])
+    d = create_aggregator("majority").decide(out)
+    assert accuracies(d.action.flatten(), safe) == (1.0, 1.0)
+    assert eir(
+        zero_one_loss(members >= 0, safe), zero_one_loss(d.action.flatten(), safe)
+    ) == pytest.approx(1.0)
