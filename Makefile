@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
 .DEFAULT_GOAL := help
-.PHONY: help setup demo test test-all lint format bench ui clean train members sweep
+.PHONY: help setup demo test test-all lint format bench ui clean train members sweep ensembles
 
 help: ## List the targets
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  \033[36m%-10s\033[0m %s\n", $$1, $$2}'
@@ -49,7 +49,7 @@ format: setup ## ruff: fix what can be fixed and format
 	$(BIN)/ruff check --fix .
 	$(BIN)/ruff format .
 
-bench: setup ## Benchmarks: embedding throughput, DataModule epoch time (figures printed)
+bench: setup ## Benchmarks, figures printed: backbones, DataModule, member epochs, sweep grid, ensembles
 	HF_HUB_OFFLINE=1 $(BIN)/python -m tests.bench.run
 
 ui: setup ## MLflow UI on 127.0.0.1:5000 over mlruns/ (one worker, low memory)
@@ -77,3 +77,8 @@ SWEEP ?= sweeps/demo.yaml
 sweep: setup ## Run or resume an Optuna sweep: make sweep SWEEP=sweeps/demo.yaml (pools land in the registry)
 	$(CLI) sweep $(SWEEP)
 	$(CLI) sweep status $(SWEEP)
+
+ENSEMBLES ?= sweeps/ensembles-demo.yaml
+
+ensembles: setup ## Build and score every ensemble of a spec from the registry: make ensembles ENSEMBLES=...
+	$(CLI) ensembles --spec $(ENSEMBLES)

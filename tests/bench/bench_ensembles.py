@@ -1,0 +1,70 @@
+"""Ensemble cost at DeepAccident test size: filling the member-output cache, then the Table 1 grid."""
+
+from __future__ import annotations
+
+import time
+
+import torch
+
+from lit_safety.data.synthetic import SyntheticDataModule
+from lit_safety.ensembles.build import Bank, table1
+from lit_safety.ensembles.outputs import Outputs, member_outputs
+from lit_safety.ensembles.spec import EnsembleSpec, MemberRef
+from lit_safety.train import TrainConfig, build_model
+
+METHODS, BACKBONES, POOL = ("idbf", "sablas", "dh"), ("vc1-vitb", "clip-vit-b32"), 5
+
+
+def fake_bank(segments: int, t: int = 5, seed: int = 0):
+    """Outputs of 30 members whose errors are partly shared, as a real pool's are."""
+    g = torch.Generator().manual_seed(seed)
+    refs, parts = [], []
+    safe = torch.rand(segments, generator=g) > 0.2
+    truth = torch.where(safe, 1.0, -1.0)[:, None].expand(segments, t)
+    for m in METHODS:
+        for b in BACKBONES:
+            for k in range(POOL):
+                ref = MemberRef(f"{m}-{b}", str(k + 1), m, b, "member", "", f"run{m}{b}{k}")
+                refs.append(ref)
+                action = truth + 1.2 * torch.randn(segments, t, generator=g)
+                state = torch.full_like(action, float("nan")) if m == "dh" else truth + torch.randn(segments, t, generator=g)
+                a = torch.randn(segments, t, 2, generator=g)
+                parts.append(Outputs([ref.key], torch.tensor([m != "dh"]), state[None], a[None], action[None],
+                                     action[None], safe[:, None].expand(segments, t), safe[:, None].expand(segments, t),
+                                     torch.arange(segments)))  # fmt: skip
+    stacked = Outputs.stack(parts)
+    pools = {f"{m}-{b}": [r for r in refs if r.method == m and r.backbone == b] for m in METHODS for b in BACKBONES}
+    return Bank({"val": stacked, "test": stacked}, {r.key: i for i, r in enumerate(refs)}), pools
+
+
+def main(segments: int = 8000) -> None:
+    dm = SyntheticDataModule(segments * 5, 6, 768, batch_size=512)  # test split ~ segments
+    dm.setup()
+    model = build_model(TrainConfig(method="idbf", backbone="synthetic"), dm)
+    loader = dm.loader("test")
+    t = time.perf_counter()
+    member_outputs(model, loader, "m:1")
+    one = time.perf_counter() - t
+    n_test = len(dm.splits["test"])
+    print(f"member-output cache: {one:.2f} s per member per split ({n_test} segments, 6 x 768, iDBF incl. ∇B); "
+          f"30 members x 3 splits ~ {one * 90:.0f} s, once")
+    bank, pools = fake_bank(segments)
+    spec = EnsembleSpec(name="bench", data="", pool="p", methods=list(METHODS), backbones=list(BACKBONES), bootstrap=200)
+    for label, weights in (("without weighted rows", None), ("all rows", {"steps": 300, "lr": 0.05})):
+        import lit_safety.ensembles.build as build
+
+        saved = dict(build.AGGREGATIONS)
+        if weights is None:
+            build.AGGREGATIONS.pop("weighted")
+        spec.weights = weights or {}
+        t = time.perf_counter()
+        rows = table1(spec, pools, bank)
+        elapsed = time.perf_counter() - t
+        build.AGGREGATIONS.clear()
+        build.AGGREGATIONS.update(saved)
+        print(f"Table 1 from cached outputs, {segments} segments x 30 members, {len(rows)} rows ({label}, "
+              f"200 bootstrap resamples each): {elapsed:.2f} s")
+
+
+if __name__ == "__main__":
+    main()
