@@ -57,7 +57,11 @@ def test_output_satisfies_every_constraint_it_used():
     for u_ref, A, b in random_instances(200, 3, 7):
         r = solve(u_ref, A, b, LO, HI)
         if r.status != "infeasible":
-            assert np.all(A @ r.u + b >= -1e-6) and np.all(r.u >= LO - 1e-9) and np.all(r.u <= HI + 1e-9)
+            assert (
+                np.all(A @ r.u + b >= -1e-6)
+                and np.all(r.u >= LO - 1e-9)
+                and np.all(r.u <= HI + 1e-9)
+            )
 
 
 def test_infeasible_problem_returns_the_documented_fallback():

@@ -42,7 +42,11 @@ def closed_form(u_ref, a, b, lo, hi, tol: float = 1e-9):
     halfspace is active, and the answer is the point of the segment (line ∩ box) nearest to the
     projection of u_ref onto the line. Returns u [B, 2] and status [B] (0 optimal, 1 infeasible).
     """
-    u_ref, a, b = np.atleast_2d(u_ref).astype(float), np.atleast_2d(a).astype(float), np.atleast_1d(b).astype(float)
+    u_ref, a, b = (
+        np.atleast_2d(u_ref).astype(float),
+        np.atleast_2d(a).astype(float),
+        np.atleast_1d(b).astype(float),
+    )
     lo, hi = np.broadcast_to(lo, u_ref.shape), np.broadcast_to(hi, u_ref.shape)
     clipped = np.clip(u_ref, lo, hi)
     ok = (a * clipped).sum(1) + b >= -tol
@@ -53,8 +57,16 @@ def closed_form(u_ref, a, b, lo, hi, tol: float = 1e-9):
     # t range keeping p0 + t d inside the box, per axis
     with np.errstate(divide="ignore", invalid="ignore"):
         t1, t2 = (lo - p0) / d, (hi - p0) / d
-    tmin = np.where(np.abs(d) > 1e-12, np.minimum(t1, t2), np.where((p0 >= lo - tol) & (p0 <= hi + tol), -np.inf, np.inf))
-    tmax = np.where(np.abs(d) > 1e-12, np.maximum(t1, t2), np.where((p0 >= lo - tol) & (p0 <= hi + tol), np.inf, -np.inf))
+    tmin = np.where(
+        np.abs(d) > 1e-12,
+        np.minimum(t1, t2),
+        np.where((p0 >= lo - tol) & (p0 <= hi + tol), -np.inf, np.inf),
+    )
+    tmax = np.where(
+        np.abs(d) > 1e-12,
+        np.maximum(t1, t2),
+        np.where((p0 >= lo - tol) & (p0 <= hi + tol), np.inf, -np.inf),
+    )
     lo_t, hi_t = tmin.max(1), tmax.min(1)
     feasible = (lo_t <= hi_t + tol) & (norm2 > 0)
     t = np.clip(0.0, lo_t, hi_t)
@@ -110,13 +122,21 @@ def polish(u, u_ref, A, b, lo, hi, tol: float = 1e-5) -> np.ndarray | None:
 def solve(u_ref, A, b, lo, hi, solver: str = "daqp") -> QPResult:
     """One QP with k >= 0 constraints (rows of A, b)."""
     t0 = time.perf_counter()
-    u_ref, A, b = np.asarray(u_ref, float), np.atleast_2d(np.asarray(A, float)), np.atleast_1d(np.asarray(b, float))
+    u_ref, A, b = (
+        np.asarray(u_ref, float),
+        np.atleast_2d(np.asarray(A, float)),
+        np.atleast_1d(np.asarray(b, float)),
+    )
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    if len(b) == 0 or (np.all(A @ np.clip(u_ref, lo, hi) + b >= 0) and np.all((u_ref >= lo) & (u_ref <= hi))):
+    if len(b) == 0 or (
+        np.all(A @ np.clip(u_ref, lo, hi) + b >= 0) and np.all((u_ref >= lo) & (u_ref <= hi))
+    ):
         u, status = np.clip(u_ref, lo, hi), "unconstrained"
     elif solver == "closed-form":
         if A.shape != (1, 2):
-            raise ValueError(f"the closed form takes one constraint in 2-D, got A of shape {A.shape}")
+            raise ValueError(
+                f"the closed form takes one constraint in 2-D, got A of shape {A.shape}"
+            )
         u, st = closed_form(u_ref, A, b, lo, hi)
         u, status = u[0], "optimal" if st[0] == 0 else "infeasible"
     elif solver == "brute-force":
@@ -132,7 +152,9 @@ def solve(u_ref, A, b, lo, hi, solver: str = "daqp") -> QPResult:
         u = sol.x if sol.found and sol.x is not None else None
         if u is not None:  # a solver may say SOLVED at a point that is not the optimum: check it
             u = polish(u, u_ref, A, b, lo, hi)
-        if u is None and solver != "daqp":  # or wrongly say infeasible: daqp, checked exact, decides
+        if (
+            u is None and solver != "daqp"
+        ):  # or wrongly say infeasible: daqp, checked exact, decides
             return solve(u_ref, A, b, lo, hi, solver="daqp")
         status = "optimal" if u is not None else "infeasible"
     if u is None:

@@ -27,13 +27,21 @@ def fake_bank(segments: int, t: int = 5, seed: int = 0):
                 ref = MemberRef(f"{m}-{b}", str(k + 1), m, b, "member", "", f"run{m}{b}{k}")
                 refs.append(ref)
                 action = truth + 1.2 * torch.randn(segments, t, generator=g)
-                state = torch.full_like(action, float("nan")) if m == "dh" else truth + torch.randn(segments, t, generator=g)
+                state = (
+                    torch.full_like(action, float("nan"))
+                    if m == "dh"
+                    else truth + torch.randn(segments, t, generator=g)
+                )
                 a = torch.randn(segments, t, 2, generator=g)
                 parts.append(Outputs([ref.key], torch.tensor([m != "dh"]), state[None], a[None], action[None],
                                      action[None], safe[:, None].expand(segments, t), safe[:, None].expand(segments, t),
                                      torch.arange(segments)))  # fmt: skip
     stacked = Outputs.stack(parts)
-    pools = {f"{m}-{b}": [r for r in refs if r.method == m and r.backbone == b] for m in METHODS for b in BACKBONES}
+    pools = {
+        f"{m}-{b}": [r for r in refs if r.method == m and r.backbone == b]
+        for m in METHODS
+        for b in BACKBONES
+    }
     return Bank({"val": stacked, "test": stacked}, {r.key: i for i, r in enumerate(refs)}), pools
 
 
@@ -46,11 +54,23 @@ def main(segments: int = 8000) -> None:
     member_outputs(model, loader, "m:1")
     one = time.perf_counter() - t
     n_test = len(dm.splits["test"])
-    print(f"member-output cache: {one:.2f} s per member per split ({n_test} segments, 6 x 768, iDBF incl. ∇B); "
-          f"30 members x 3 splits ~ {one * 90:.0f} s, once")
+    print(
+        f"member-output cache: {one:.2f} s per member per split ({n_test} segments, 6 x 768, iDBF incl. ∇B); "
+        f"30 members x 3 splits ~ {one * 90:.0f} s, once"
+    )
     bank, pools = fake_bank(segments)
-    spec = EnsembleSpec(name="bench", data="", pool="p", methods=list(METHODS), backbones=list(BACKBONES), bootstrap=200)
-    for label, weights in (("without weighted rows", None), ("all rows", {"steps": 300, "lr": 0.05})):
+    spec = EnsembleSpec(
+        name="bench",
+        data="",
+        pool="p",
+        methods=list(METHODS),
+        backbones=list(BACKBONES),
+        bootstrap=200,
+    )
+    for label, weights in (
+        ("without weighted rows", None),
+        ("all rows", {"steps": 300, "lr": 0.05}),
+    ):
         import lit_safety.ensembles.build as build
 
         saved = dict(build.AGGREGATIONS)
@@ -62,8 +82,10 @@ def main(segments: int = 8000) -> None:
         elapsed = time.perf_counter() - t
         build.AGGREGATIONS.clear()
         build.AGGREGATIONS.update(saved)
-        print(f"Table 1 from cached outputs, {segments} segments x 30 members, {len(rows)} rows ({label}, "
-              f"200 bootstrap resamples each): {elapsed:.2f} s")
+        print(
+            f"Table 1 from cached outputs, {segments} segments x 30 members, {len(rows)} rows ({label}, "
+            f"200 bootstrap resamples each): {elapsed:.2f} s"
+        )
 
 
 if __name__ == "__main__":

@@ -1,0 +1,98 @@
+import numpy as np
+import pytest
+
+from lit_safety.filter.qp import solve
+from lit_safety.filter.safety_filter import SafetyFilter, majority_rows
+
+BOUNDS = (np.array([-5.0, -0.8]), np.array([5.0, 0.8]))
+
+
+def constraints(values_at_zero, n_batch=1):
+    """Members with a = (1, 0) and b = value: at u_ref = 0 each member's value is b."""
+    b = np.asarray(values_at_zero, float)[:, None].repeat(n_batch, 1)
+    a = np.zeros((len(values_at_zero), n_batch, 2))
+    a[..., 0] = 1.0
+    return a, b
+
+
+def test_majority_rows_by_hand():
+    assert majority_rows(np.array([1.0, -1.0, -2.0])).tolist() == [1, 2]
+    assert majority_rows(np.array([1.0, 1.0, -2.0])) is None
+    assert majority_rows(np.array([1.0, -1.0])).tolist() == [1]  # a tie is unsafe
+
+
+def test_average_leaves_a_safe_reference_unchanged_and_corrects_an_unsafe_one():
+    f = SafetyFilter([None, None], BOUNDS, "average")
+    a, b = constraints([1.0, 0.5], 1)
+    r = f.filter(a, b, np.zeros((1, 2)))
+    assert not r.intervened[0] and np.array_equal(r.u, np.zeros((1, 2)))
+    a, b = constraints([-1.0, -3.0], 1)  # average u0 - 2 >= 0
+    r = f.filter(a, b, np.zeros((1, 2)))
+    assert r.intervened[0] and r.status == ["optimal"]
+    np.testing.assert_allclose(r.u, [[2.0, 0.0]])
+
+
+def test_majority_uses_the_constraints_of_the_members_that_voted_unsafe():
+    f = SafetyFilter([None] * 3, BOUNDS, "majority")
+    a, b = constraints([1.0, -1.0, -2.5])
+    r = f.filter(a, b, np.zeros((1, 2)))
+    assert r.constraints[0].tolist() == [1, 2]
+    np.testing.assert_allclose(
+        r.u, [[2.5, 0.0]]
+    )  # both used constraints hold: u0 >= 1 and u0 >= 2.5
+    a, b = constraints([1.0, 2.0, -2.5])
+    r = f.filter(a, b, np.zeros((1, 2)))
+    assert not r.intervened[0] and r.constraints[0].tolist() == []
+
+
+def test_consensus_selection_on_hand_made_votes():
+    cons = {"m1": 0, "m2": 1, "m3": [2, 3, 4], "unsafe_acc": [0.6, 0.9, 0.5, 0.5, 0.5]}
+    f = SafetyFilter([None] * 5, BOUNDS, "consensus", consensus=cons)
+    # disagree: M3 (members 2-4) decides; two of them vote unsafe -> their constraints
+    a, b = constraints([1.0, -1.0, -2.0, -3.0, 1.0])
+    r = f.filter(a, b, np.zeros((1, 2)))
+    assert r.constraints[0].tolist() == [2, 3]
+    # both unsafe: the one more accurate on unsafe actions (member 1)
+    a, b = constraints([-1.0, -4.0, 1.0, 1.0, 1.0])
+    r = f.filter(a, b, np.zeros((1, 2)))
+    assert r.constraints[0].tolist() == [1]
+    np.testing.assert_allclose(r.u, [[4.0, 0.0]])
+    # both safe: u_ref kept
+    a, b = constraints([1.0, 2.0, -1.0, -1.0, -1.0])
+    assert not f.filter(a, b, np.zeros((1, 2))).intervened[0]
+
+
+def test_batched_filter_matches_one_at_a_time():
+    rng = np.random.default_rng(0)
+    n, batch = 3, 500
+    a, b = rng.normal(size=(n, batch, 2)), rng.normal(size=(n, batch)) * 2
+    u_ref = rng.uniform(-6, 6, (batch, 2)) * [1, 0.15]
+    r = SafetyFilter([None] * n, BOUNDS, "average").filter(a, b, u_ref)
+    A, B = a.mean(0), b.mean(0)
+    for i in range(0, batch, 25):
+        one = solve(u_ref[i], A[i : i + 1], B[i : i + 1], *BOUNDS, solver="brute-force")
+        np.testing.assert_allclose(r.u[i], one.u, atol=1e-6)
+        if one.status != "infeasible":
+            assert (A[i] * r.u[i]).sum() + B[i] >= -1e-6
+
+
+def test_filter_runs_on_a_member_and_a_window(tmp_path):
+    import torch
+
+    from lit_safety.methods import create_method
+
+    torch.manual_seed(0)
+    model = create_method("idbf", backbone="syn", embed_dim=8, num_cameras=2)
+    batch = {"embeddings": {"syn": torch.randn(4, 5, 2, 8)}, "controls": torch.randn(4, 5, 2)}
+    f = SafetyFilter([model], BOUNDS, "member")
+    u_ref = np.zeros((4, 2))
+    r = f(batch, u_ref)
+    a, b = model.constraint(model.encode(batch)[:, -1])
+    value = (a.detach().numpy() * r.u).sum(1) + b.detach().numpy()
+    ok = np.array([s != "infeasible" for s in r.status])
+    assert np.all(value[ok] >= -1e-5)
+
+
+def test_consensus_needs_its_members():
+    with pytest.raises(ValueError, match="m1, m2 and m3"):
+        SafetyFilter([None, None], BOUNDS, "consensus")
