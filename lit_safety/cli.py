@@ -207,6 +207,12 @@ def cmd_ensembles(a: argparse.Namespace) -> None:
     build_ensembles(a.spec, dry_run=a.dry_run)
 
 
+def cmd_closed_loop(a: argparse.Namespace) -> None:
+    from lit_safety.filter.closed_loop import evaluate
+
+    evaluate(a.filter)
+
+
 def cmd_backbones(a: argparse.Namespace) -> None:
     from lit_safety.backbones import backbone_names
 
@@ -335,6 +341,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="list the members the spec resolves to, score nothing",
     )
     p.set_defaults(func=cmd_ensembles)
+
+    p = sub.add_parser("closed-loop", help="highway-env episodes with and without safety filters")
+    p.add_argument(
+        "--filter", required=True, help="closed-loop spec YAML, e.g. sweeps/closed-loop-demo.yaml"
+    )
+    p.set_defaults(func=cmd_closed_loop)
 
     p = sub.add_parser("backbones", help="list the registered backbones")
     p.set_defaults(func=cmd_backbones)
