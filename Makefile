@@ -21,19 +21,11 @@ $(STAMP): pyproject.toml
 setup: $(STAMP) ## Make .venv: pinned torch first (TORCH_VERSION=2.13.0 by default), then the project
 
 DEMO_DATA ?= data/highway-demo
-DEMO_EPISODES ?= 40
-DEMO_SECONDS ?= 8
-DEMO_BACKBONES ?= ae-conv random-vit
 DEMO_OOD ?= two-way exit
 CLI := $(BIN)/lit-safety
 
-demo: setup ## Collect highway-env data, pre-train ae-conv, embed with both offline backbones, train one member
-	$(CLI) collect --out $(DEMO_DATA) --episodes $(DEMO_EPISODES) --seconds $(DEMO_SECONDS)
-	$(CLI) pretrain-backbone --data $(DEMO_DATA) --max-frames 2000 --epochs 5
-	$(CLI) embed --data $(DEMO_DATA) --backbone $(DEMO_BACKBONES)
-	$(CLI) data --data $(DEMO_DATA) --backbones $(DEMO_BACKBONES) --ood-towns $(DEMO_OOD)
-	$(CLI) train --method idbf --backbone ae-conv --seed 42 --data $(DEMO_DATA) --max-epochs $(EPOCHS) \
-		--ood-towns $(DEMO_OOD) --quiet
+demo: setup ## The paper's whole study on highway-env: collect, embed, sweep, ensembles, closed loop, report
+	$(CLI) demo
 
 test: setup ## Run the test suite (offline, CPU; slow tests excluded)
 	HF_HUB_OFFLINE=1 $(BIN)/pytest

@@ -49,11 +49,7 @@ def cmd_collect(a: argparse.Namespace) -> None:
 
 
 def cmd_pretrain(a: argparse.Namespace) -> None:
-    import numpy as np
-    import torch
-
-    from lit_safety.backbones import Preprocess
-    from lit_safety.backbones.autoencoder import default_path, pretrain
+    from lit_safety.backbones.autoencoder import default_path, pretrain_on
     from lit_safety.data.scenarios import read_scenarios
 
     out = Path(a.out) if a.out else default_path()
@@ -61,12 +57,7 @@ def cmd_pretrain(a: argparse.Namespace) -> None:
         print(f"[pretrain-backbone] {out} exists; keeping it (--force to train again)")
         return
     s = read_scenarios(a.data, a.cameras, a.labels, a.window)
-    rng = np.random.default_rng(a.seed)
-    rows = rng.choice(len(s.frames), size=min(a.max_frames, len(s.frames)), replace=False)
-    prep = Preprocess(64, (0.5,) * 3, (0.5,) * 3)
-    images = torch.stack([prep(s.load_image(int(r), c)) for r in rows for c in s.cameras])
-    print(f"[pretrain-backbone] {len(images)} images from {len(rows)} frames of {s.root}")
-    path = pretrain(images, out, epochs=a.epochs, seed=a.seed, progress=not a.quiet)
+    path = pretrain_on(s, out, a.max_frames, a.epochs, a.seed, progress=not a.quiet)
     print(f"[pretrain-backbone] wrote {path}")
 
 
@@ -213,6 +204,24 @@ def cmd_closed_loop(a: argparse.Namespace) -> None:
     evaluate(a.filter)
 
 
+def cmd_demo(a: argparse.Namespace) -> None:
+    import yaml
+
+    from lit_safety.demo import DemoConfig, run_demo
+
+    raw = yaml.safe_load(Path(a.config).read_text()) if a.config else {}
+    unknown = set(raw) - set(DemoConfig.__dataclass_fields__)
+    if unknown:
+        raise KeyError(
+            f"{a.config}: unknown key(s) {sorted(unknown)}; known: {sorted(DemoConfig.__dataclass_fields__)}"
+        )
+    cfg = DemoConfig(**raw)
+    if a.episodes:
+        cfg.episodes = a.episodes
+    seconds = run_demo(cfg)
+    print("[demo] stage seconds: " + ", ".join(f"{k} {v:.0f}" for k, v in seconds.items()))
+
+
 def cmd_backbones(a: argparse.Namespace) -> None:
     from lit_safety.backbones import backbone_names
 
@@ -347,6 +356,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--filter", required=True, help="closed-loop spec YAML, e.g. sweeps/closed-loop-demo.yaml"
     )
     p.set_defaults(func=cmd_closed_loop)
+
+    p = sub.add_parser(
+        "demo", help="the paper's whole study on highway-env, incremental (make demo)"
+    )
+    p.add_argument("--episodes", type=int, help="episodes per scenario type (default 40)")
+    p.add_argument(
+        "--config", help="YAML of DemoConfig fields (data, episodes, sweep, ensembles, ...)"
+    )
+    p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("backbones", help="list the registered backbones")
     p.set_defaults(func=cmd_backbones)

@@ -118,3 +118,18 @@ def pretrain(
     os.replace(tmp_cfg, out.with_suffix(".json"))
     os.replace(tmp, out)
     return out
+
+
+def pretrain_on(scenarios, out: Path | None = None, max_frames: int = 3000, epochs: int = 6, seed: int = 0,
+                progress: bool = True, log=print) -> Path:  # fmt: skip
+    """Pre-train on ``max_frames`` randomly chosen frames (every camera) of a dataset."""
+    rng = np.random.default_rng(seed)
+    rows = rng.choice(
+        len(scenarios.frames), size=min(max_frames, len(scenarios.frames)), replace=False
+    )
+    prep = Preprocess(64, (0.5,) * 3, (0.5,) * 3)
+    images = torch.stack(
+        [prep(scenarios.load_image(int(r), c)) for r in rows for c in scenarios.cameras]
+    )
+    log(f"[pretrain-backbone] {len(images)} images from {len(rows)} frames of {scenarios.root}")
+    return pretrain(images, out, epochs=epochs, seed=seed, progress=progress)

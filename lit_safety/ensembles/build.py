@@ -144,7 +144,7 @@ def table1(
                 agg = aggregator(agg_name, spec, bank, refs)
                 scores = ensemble_scores(agg, bank.pick(split, refs), spec.bootstrap)
                 rows.append({"group": label, "aggregation": agg_name, "methods": "-".join(m.upper() for m in methods),
-                             "backbones": "-".join(backbones), "members": len(refs), **scores,
+                             "backbones": "+".join(backbones), "backbone_set": list(backbones), "members": len(refs), **scores,
                              **({"weights": agg.learned.tolist()} if agg_name == "weighted" else {})})  # fmt: skip
     rows += [member_row(refs, bank, split) for refs in pools.values()]
     return rows
@@ -214,11 +214,11 @@ def claims(t1: list[dict], t2: list[dict], cons: list[dict]) -> list[dict]:
           and r["action_unsafe"] >= members[(r["methods"], r["backbones"])]["action_unsafe"]]  # fmt: skip
     out.append({"claim": "an ensemble is at least as good as its mean member on safe and unsafe action accuracy",
                 "holds": bool(single) and len(ok) >= len(single) / 2, "evidence": f"{len(ok)} of {len(single)} single-pair ensembles"})  # fmt: skip
-    multi = [r for r in t1 if r["aggregation"] != "member" and "-" in r["backbones"]]
+    multi = [r for r in t1 if r["aggregation"] != "member" and len(r.get("backbone_set", [])) > 1]
     wins = 0
     for r in multi:
         parts = [x for x in t1 if x["aggregation"] == r["aggregation"] and x["methods"] == r["methods"]
-                 and x["backbones"] in r["backbones"].split("-")]  # fmt: skip
+                 and len(x.get("backbone_set", [])) == 1 and x["backbone_set"][0] in r["backbone_set"]]  # fmt: skip
         bal = lambda x: (x["action_safe"] + x["action_unsafe"]) / 2  # noqa: E731
         wins += bal(r) >= statistics.fmean(bal(p) for p in parts)
     out.append({"claim": "a multi-backbone ensemble is at least as good as the single-backbone ones (balanced action accuracy vs their mean)",

@@ -60,7 +60,9 @@ class SafetyTask(L.LightningModule):
         weight_decay: float = 1e-3,
         eps: float = 0.1,
         unsafe_weight: float = 1.0,
+        blind: bool = False,
     ):
+        """``blind`` zeroes the embeddings: the control-only reference that shows what vision adds."""
         super().__init__()
         self.save_hyperparameters()
         if head not in HEADS:
@@ -129,6 +131,8 @@ class SafetyTask(L.LightningModule):
                 f"{name} embeddings have {tuple(emb.shape[-2:])} (cameras, width); this member was "
                 f"built for ({self.hparams.num_cameras}, {self.hparams.embed_dim})"
             )
+        if self.hparams.blind:
+            emb = torch.zeros_like(emb)
         return self.encoder(emb, self.normalised(batch["controls"]))
 
     def action_value(self, x: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:

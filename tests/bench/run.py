@@ -5,13 +5,14 @@ import sys
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from tests.bench import bench_data, bench_ensembles, bench_methods, bench_sweep  # noqa: E402
+from tests.bench import bench_data, bench_ensembles, bench_filter, bench_methods, bench_sweep  # noqa: E402
 
 SUITES = {
     "data": bench_data.main,
     "methods": bench_methods.main,
     "sweep": bench_sweep.main,
     "ensembles": bench_ensembles.main,
+    "filter": bench_filter.main,
 }
 
 

@@ -1,0 +1,193 @@
+"""``make demo``: the paper's whole study on the embedded highway-env default, stage by stage.
+
+    collect -> pretrain -> embed -> sweep -> reference -> ensembles -> closed-loop -> report
+
+Each stage has a fingerprint: its own settings, the files it reads and the fingerprints of the
+stages before it. A stage whose fingerprint is unchanged and whose outputs exist is skipped, so
+a second run redoes nothing; changing one stage's settings reruns it and what follows. The
+long stages resume on their own (collection, embedding and the sweep keep finished work), and a
+fingerprint is recorded only once its stage has finished, so a killed demo resumes where it
+stopped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+STAGES = (
+    "collect",
+    "pretrain",
+    "embed",
+    "sweep",
+    "reference",
+    "ensembles",
+    "closed-loop",
+    "report",
+)
+
+
+@dataclass
+class DemoConfig:
+    data: str = "data/highway-demo"
+    episodes: int = 40
+    seconds: float = 8.0
+    view_size: int = 64
+    scenario_types: list[str] = field(default_factory=lambda: ["highway", "merge", "roundabout", "intersection",
+                                                                "two-way", "exit"])  # fmt: skip
+    ood_towns: list[str] = field(default_factory=lambda: ["two-way", "exit"])
+    pretrain_frames: int = 2000
+    pretrain_epochs: int = 5
+    backbones: list[str] = field(default_factory=lambda: ["ae-conv", "random-vit"])
+    sweep: str = "sweeps/demo.yaml"
+    ensembles: str = "sweeps/ensembles-demo.yaml"
+    closed_loop: str = "sweeps/closed-loop-demo.yaml"
+    reference_epochs: int = 40
+    reports: str = "reports"
+    workers: int = 2
+
+
+def file_digest(*paths) -> str:
+    h = hashlib.sha256()
+    for p in paths:
+        p = Path(p)
+        h.update(p.read_bytes() if p.is_file() else b"-")
+    return h.hexdigest()[:16]
+
+
+def fingerprint(*parts) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class Stamps:
+    """Fingerprints of finished stages, rewritten atomically after each one."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.done = json.loads(path.read_text()) if path.exists() else {}
+
+    def current(self, stage: str, fp: str) -> bool:
+        return self.done.get(stage) == fp
+
+    def record(self, stage: str, fp: str) -> None:
+        self.done[stage] = fp
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.done, indent=2))
+        os.replace(tmp, self.path)
+
+
+def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
+    """Run every stage that is not current; returns the seconds each stage took (0 if skipped)."""
+    from lit_safety.backbones.autoencoder import default_path
+
+    data = Path(cfg.data)
+    stamps = Stamps(data.parent / f"{data.name}.stages.json")
+    seconds: dict[str, float] = {}
+    previous = ""
+
+    def stage(name: str, settings, fn, outputs_exist=lambda: True) -> None:
+        nonlocal previous
+        fp = fingerprint(name, settings, previous)
+        if stamps.current(name, fp) and outputs_exist():
+            log(f"[demo] {name}: current, skipped", flush=True)
+            seconds[name] = 0.0
+        else:
+            log(f"[demo] {name} ...", flush=True)
+            t = time.perf_counter()
+            fn()
+            seconds[name] = time.perf_counter() - t
+            stamps.record(name, fp)
+            log(f"[demo] {name}: done in {seconds[name]:.0f} s", flush=True)
+        previous = fp
+
+    collect_cfg = dict(out=cfg.data, scenario_types=cfg.scenario_types, episodes_per_type=cfg.episodes,
+                       seconds=cfg.seconds, view_size=cfg.view_size, workers=cfg.workers)  # fmt: skip
+    stage(
+        "collect",
+        collect_cfg,
+        lambda: _collect(collect_cfg),
+        lambda: (data / "dataset.json").exists(),
+    )
+    weights = default_path()
+    stage("pretrain", [cfg.pretrain_frames, cfg.pretrain_epochs, str(weights)],
+          lambda: _pretrain(cfg, weights), weights.exists)  # fmt: skip
+    stage("embed", [cfg.backbones, file_digest(weights)], lambda: _embed(cfg),
+          lambda: all((data / "embeddings" / b / "manifest.json").exists() for b in cfg.backbones))  # fmt: skip
+    stage("sweep", file_digest(cfg.sweep), lambda: _sweep(cfg))
+    reference = Path(cfg.reports) / "demo" / "reference.json"
+    stage("reference", cfg.reference_epochs, lambda: _reference(cfg, reference), reference.exists)
+    stage("ensembles", file_digest(cfg.ensembles), lambda: _ensembles(cfg),
+          lambda: (Path(cfg.reports) / "demo" / "table1.md").exists())  # fmt: skip
+    stage("closed-loop", file_digest(cfg.closed_loop), lambda: _closed_loop(cfg),
+          lambda: (Path(cfg.reports) / "demo" / "closed_loop.md").exists())  # fmt: skip
+    report = Path(cfg.reports) / "demo" / "index.md"
+    stage("report", asdict(cfg), lambda: _report(cfg, seconds, report), report.exists)
+    log(f"[demo] report: {report.resolve()}")
+    log("[demo] compare the runs in the MLflow UI: `make ui`, then open http://127.0.0.1:5000")
+    return seconds
+
+
+def _collect(kw: dict) -> None:
+    from lit_safety.data.highway import CollectConfig, collect
+
+    collect(CollectConfig(**kw))
+
+
+def _pretrain(cfg: DemoConfig, weights: Path) -> None:
+    from lit_safety.backbones.autoencoder import pretrain_on
+    from lit_safety.data.scenarios import read_scenarios
+
+    pretrain_on(read_scenarios(cfg.data), weights, cfg.pretrain_frames, cfg.pretrain_epochs)
+
+
+def _embed(cfg: DemoConfig) -> None:
+    from lit_safety.backbones import create_backbone
+    from lit_safety.data.scenarios import read_scenarios
+    from lit_safety.data.store import embed
+
+    s = read_scenarios(cfg.data)
+    for name in cfg.backbones:
+        embed(s, create_backbone(name), workers=cfg.workers)
+
+
+def _sweep(cfg: DemoConfig) -> None:
+    from lit_safety.sweep import load_spec, run_sweep
+
+    run_sweep(load_spec(cfg.sweep))
+
+
+def _reference(cfg: DemoConfig, out: Path) -> None:
+    """What vision adds: the same methods trained with the embeddings zeroed (control only)."""
+    from lit_safety.train import TrainConfig, train_member
+
+    rows = {}
+    for method in ("idbf", "dh"):
+        tc = TrainConfig(method=method, backbone=cfg.backbones[0], data=cfg.data, ood_towns=cfg.ood_towns,
+                         max_epochs=cfg.reference_epochs, register=False, progress=False, experiment="reference",
+                         hparams={"blind": True, "lr": 3e-3}, run_name=f"{method}-control-only")  # fmt: skip
+        rows[f"{method} control-only"] = train_member(tc).metrics
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(rows, indent=2))
+
+
+def _ensembles(cfg: DemoConfig) -> None:
+    from lit_safety.ensembles.run import build_ensembles
+
+    build_ensembles(cfg.ensembles)
+
+
+def _closed_loop(cfg: DemoConfig) -> None:
+    from lit_safety.filter.closed_loop import evaluate
+
+    evaluate(cfg.closed_loop)
+
+
+def _report(cfg: DemoConfig, seconds: dict, out: Path) -> None:
+    from lit_safety.report import write_demo_report
+
+    write_demo_report(cfg, seconds, out)

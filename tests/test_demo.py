@@ -1,0 +1,84 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import yaml
+
+from lit_safety.demo import DemoConfig, run_demo
+
+QUIET = dict(log=lambda *a, **k: None)
+
+
+def tiny_demo(tmp_path):
+    """The demo pipeline at toy size: 2 IND + 1 OOD scenario types, 2 methods x 2 backbones."""
+    reports = str(tmp_path / "reports")
+    sweep = {"name": "demo", "data": str(tmp_path / "hw"), "ood_towns": ["two-way"], "trials": 2, "pool_size": 2,
+             "max_epochs": 2, "batch_size": 16, "pruning": False, "storage": f"sqlite:///{tmp_path / 'sweep.db'}",
+             "grid": {"methods": ["idbf", "dh"], "backbones": ["ae-conv", "random-vit"]},
+             "search": {"lr": {"low": 1e-3, "high": 5e-3, "log": True}}}  # fmt: skip
+    ens = {"name": "demo", "data": str(tmp_path / "hw"), "ood_towns": ["two-way"], "pool": "demo",
+           "methods": ["idbf", "dh"], "backbones": ["ae-conv", "random-vit"], "bootstrap": 20, "reports": reports,
+           "table2": {"backbone": "ae-conv", "methods": ["idbf"]},
+           "consensus": {"specialized": {"m1": {"model": "idbf-random-vit", "pool": "demo"},
+                                         "m2": {"model": "dh-random-vit", "pool": "demo"}},
+                         "non_specialized": {"m1": {"model": "idbf-ae-conv", "pool": "demo"},
+                                             "m2": {"model": "dh-ae-conv", "pool": "demo"}}}}  # fmt: skip
+    loop = {"name": "demo", "data": str(tmp_path / "hw"), "reports": reports, "episodes": 1, "seconds": 1.0,
+            "scenario_types": {"ind": ["merge"], "ood": ["two-way"]},
+            "filters": [{"name": "none", "aggregation": "none"},
+                        {"name": "idbf-average", "aggregation": "average",
+                         "members": [{"model": "idbf-ae-conv", "pool": "demo"}]}]}  # fmt: skip
+    for name, spec in (("sweep", sweep), ("ens", ens), ("loop", loop)):
+        (tmp_path / f"{name}.yaml").write_text(yaml.safe_dump(spec))
+    return DemoConfig(data=str(tmp_path / "hw"), episodes=4, seconds=2.0, view_size=32,
+                      scenario_types=["highway", "merge", "two-way"], ood_towns=["two-way"], pretrain_frames=40,
+                      pretrain_epochs=1, sweep=str(tmp_path / "sweep.yaml"), ensembles=str(tmp_path / "ens.yaml"),
+                      closed_loop=str(tmp_path / "loop.yaml"), reference_epochs=2, reports=reports, workers=1)  # fmt: skip
+
+
+def test_tiny_demo_covers_every_stage_and_a_rerun_does_nothing(tmp_path, tracking):
+    cfg = tiny_demo(tmp_path)
+    first = run_demo(cfg, **QUIET)
+    assert all(first[s] > 0 for s in first)
+    report = (tmp_path / "reports" / "demo" / "index.md").read_text()
+    for section in ("## Data", "## Table 1", "## Table 2", "## Consensus", "## The paper's claims",
+                    "## What vision adds", "## Closed loop"):  # fmt: skip
+        assert section in report
+    assert "_not produced_" not in report
+    assert "control-only (embeddings zeroed)" in report
+    second = run_demo(cfg, **QUIET)
+    assert all(v == 0 for v in second.values())
+    # changing the closed-loop settings reruns that stage and the report only
+    loop = yaml.safe_load((tmp_path / "loop.yaml").read_text())
+    loop["episodes"] = 2
+    (tmp_path / "loop.yaml").write_text(yaml.safe_dump(loop))
+    third = run_demo(cfg, **QUIET)
+    assert [s for s, v in third.items() if v > 0] == ["closed-loop", "report"]
+
+
+def test_killed_demo_resumes_where_it_stopped(tmp_path, tracking):
+    cfg = tiny_demo(tmp_path)
+    path = tmp_path / "demo.yaml"
+    path.write_text(yaml.safe_dump(cfg.__dict__))
+    env = {**os.environ, "MLFLOW_TRACKING_URI": tracking}
+    cmd = [sys.executable, "-m", "lit_safety.cli", "demo", "--config", str(path)]
+    proc = subprocess.Popen(
+        cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    stamps = tmp_path / "hw.stages.json"
+    deadline = time.time() + 300
+    while time.time() < deadline and not (
+        stamps.exists() and "embed" in json.loads(stamps.read_text())
+    ):
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGKILL)  # during the sweep
+    proc.wait()
+    done = json.loads(stamps.read_text())
+    assert "collect" in done and "report" not in done
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert "[demo] collect: current, skipped" in out.stdout
+    assert (tmp_path / "reports" / "demo" / "index.md").exists()
