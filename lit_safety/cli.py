@@ -372,12 +372,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> None:
+    import warnings
+
     from lit_safety.backbones import MissingWeights
     from lit_safety.data.labels import DataError
     from lit_safety.ensembles.spec import SpecError
     from lit_safety.members import RegistryUnavailable
     from lit_safety.sweep import SweepError
 
+    warnings.filterwarnings("ignore", message=".*treespec.*")  # Lightning's own deprecation notice
+    warnings.filterwarnings("ignore", message=".*heartbeat_interval.*")  # Optuna: experimental flag
     args = build_parser().parse_args(argv)
     try:
         args.func(args)

@@ -12,6 +12,26 @@ from lit_safety.demo import DemoConfig, run_demo
 QUIET = dict(log=lambda *a, **k: None)
 
 
+def run_notebook(report, tracking_uri):
+    """The analysis notebook runs top to bottom on this study."""
+    from pathlib import Path
+
+    import nbformat
+    from nbclient import NotebookClient
+
+    nb = nbformat.read(Path(__file__).parent.parent / "notebooks" / "analysis.ipynb", as_version=4)
+    os.environ["LIT_SAFETY_REPORT"] = str(report)
+    try:
+        NotebookClient(
+            nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": os.getcwd()}}
+        ).execute()
+    finally:
+        os.environ.pop("LIT_SAFETY_REPORT")
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    assert any("Weighted averaging" in str(o.get("data", {})) for o in outputs)
+
+
 def tiny_demo(tmp_path):
     """The demo pipeline at toy size: 2 IND + 1 OOD scenario types, 2 methods x 2 backbones."""
     reports = str(tmp_path / "reports")
@@ -51,6 +71,7 @@ def test_tiny_demo_covers_every_stage_and_a_rerun_does_nothing(tmp_path, trackin
     assert "control-only (embeddings zeroed)" in report
     second = run_demo(cfg, **QUIET)
     assert all(v == 0 for v in second.values())
+    run_notebook(tmp_path / "reports" / "demo", tracking)
     # changing the closed-loop settings reruns that stage and the report only
     loop = yaml.safe_load((tmp_path / "loop.yaml").read_text())
     loop["episodes"] = 2
