@@ -41,8 +41,10 @@ format: setup ## ruff: fix what can be fixed and format
 	$(BIN)/ruff check --fix .
 	$(BIN)/ruff format .
 
-bench: setup ## Benchmarks, figures printed: backbones, DataModule, member epochs, sweep grid, ensembles
-	HF_HUB_OFFLINE=1 $(BIN)/python -m tests.bench.run
+bench: setup ## Benchmarks, figures printed: backbones, DataModule, member epochs, sweep grid, ensembles, filter
+	@$(BIN)/python -c "import cvxpy" 2>/dev/null || $(BIN)/pip install --quiet cvxpy \
+		|| echo "cvxpy did not install: the filter benchmark runs without its baseline"
+	HF_HUB_OFFLINE=1 $(BIN)/python -m tests.bench.run $(SUITES)
 
 ui: setup ## MLflow UI on 127.0.0.1:5000 over mlruns/ (one worker, low memory)
 	MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false $(BIN)/mlflow ui --host 127.0.0.1 --port 5000 --workers 1 \

@@ -5,7 +5,7 @@ import sys
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from tests.bench import bench_data, bench_ensembles, bench_filter, bench_methods, bench_sweep  # noqa: E402
+from tests.bench import bench_data, bench_demo, bench_ensembles, bench_filter, bench_methods, bench_sweep  # noqa: E402
 
 SUITES = {
     "data": bench_data.main,
@@ -13,6 +13,7 @@ SUITES = {
     "sweep": bench_sweep.main,
     "ensembles": bench_ensembles.main,
     "filter": bench_filter.main,
+    "demo": bench_demo.main,
 }
 
 
