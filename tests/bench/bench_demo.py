@@ -21,10 +21,18 @@ def main() -> None:
         cfg = tiny_demo(Path(tmp))
         first = run_demo(cfg, log=lambda *a, **k: None)
         second = run_demo(cfg, log=lambda *a, **k: None)
-    print("toy demo (3 scenario types x 4 episodes, 2 methods x 2 backbones, 2 trials each), seconds per stage:")
-    print("  " + ", ".join(f"{k} {v:.1f}" for k, v in first.items()) + f"; total {sum(first.values()):.0f} s")
+    print(
+        "toy demo (3 scenario types x 4 episodes, 2 methods x 2 backbones, 2 trials each), seconds per stage:"
+    )
+    print(
+        "  "
+        + ", ".join(f"{k} {v:.1f}" for k, v in first.items())
+        + f"; total {sum(first.values()):.0f} s"
+    )
     print(f"  second run (everything current): {sum(second.values()):.1f} s of stage work")
-    print(f"  peak resident memory: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+    print(
+        f"  peak resident memory: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB"
+    )
 
 
 if __name__ == "__main__":

@@ -5,7 +5,14 @@ import sys
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from tests.bench import bench_data, bench_demo, bench_ensembles, bench_filter, bench_methods, bench_sweep  # noqa: E402
+from tests.bench import (  # noqa: E402
+    bench_data,
+    bench_demo,
+    bench_ensembles,
+    bench_filter,
+    bench_methods,
+    bench_sweep,
+)
 
 SUITES = {
     "data": bench_data.main,
