@@ -120,13 +120,25 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
           lambda: all((data / "embeddings" / b / "manifest.json").exists() for b in cfg.backbones))  # fmt: skip
     stage("sweep", file_digest(cfg.sweep), lambda: _sweep(cfg))
     reference = Path(cfg.reports) / "demo" / "reference.json"
-    stage("reference", cfg.reference_epochs, lambda: _reference(cfg, reference), reference.exists)
+    # "v2": the reference rows include the ground-truth (object lines) models
+    stage(
+        "reference",
+        ["v2", cfg.reference_epochs],
+        lambda: _reference(cfg, reference),
+        reference.exists,
+    )
     stage("ensembles", file_digest(cfg.ensembles), lambda: _ensembles(cfg),
           lambda: (Path(cfg.reports) / "demo" / "table1.md").exists())  # fmt: skip
     stage("closed-loop", file_digest(cfg.closed_loop), lambda: _closed_loop(cfg),
           lambda: (Path(cfg.reports) / "demo" / "closed_loop.md").exists())  # fmt: skip
     report = Path(cfg.reports) / "demo" / "index.md"
-    stage("report", asdict(cfg), lambda: _report(cfg, seconds, report), report.exists)
+    inputs = [report.parent / f for f in ("reference.json", "results.json", "closed_loop.csv")]
+    stage(
+        "report",
+        [asdict(cfg), file_digest(*inputs)],
+        lambda: _report(cfg, seconds, report),
+        report.exists,
+    )
     log(f"[demo] report: {report.resolve()}")
     log("[demo] compare the runs in the MLflow UI: `make ui`, then open http://127.0.0.1:5000")
     return seconds
@@ -162,15 +174,22 @@ def _sweep(cfg: DemoConfig) -> None:
 
 
 def _reference(cfg: DemoConfig, out: Path) -> None:
-    """What vision adds: the same methods trained with the embeddings zeroed (control only)."""
+    """What vision adds: the same methods with the embeddings zeroed (control only), and on the
+    label files' object lines instead of images (ground truth).
+    """
+    from lit_safety.data.objects import OBJECTS, build_object_store
+    from lit_safety.data.scenarios import read_scenarios
     from lit_safety.train import TrainConfig, train_member
 
+    build_object_store(read_scenarios(cfg.data))
     rows = {}
-    for method in ("idbf", "dh"):
-        tc = TrainConfig(method=method, backbone=cfg.backbones[0], data=cfg.data, ood_towns=cfg.ood_towns,
-                         max_epochs=cfg.reference_epochs, register=False, progress=False, experiment="reference",
-                         hparams={"blind": True, "lr": 3e-3}, run_name=f"{method}-control-only")  # fmt: skip
-        rows[f"{method} control-only"] = train_member(tc).metrics
+    for label, backbone, extra in (("control only (embeddings zeroed)", cfg.backbones[0], {"blind": True}),
+                                   ("ground truth (label object lines, no images)", OBJECTS, {})):  # fmt: skip
+        for method in ("idbf", "dh"):
+            tc = TrainConfig(method=method, backbone=backbone, data=cfg.data, ood_towns=cfg.ood_towns,
+                             max_epochs=cfg.reference_epochs, register=False, progress=False, experiment="reference",
+                             hparams={**extra, "lr": 3e-3}, run_name=f"{method}-{label.split(' (')[0]}")  # fmt: skip
+            rows[f"{method.upper()}, {label}"] = train_member(tc).metrics
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rows, indent=2))
 

@@ -87,7 +87,9 @@ def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
                 f"| {r['methods']} {r['backbones']} members (mean) | {'-' if state is None else f'{state:.1f}'} | {action:.1f} | |"
             )
         lines += ["", "The control-only rows are the same methods trained on the same labels with every embedding "
-                  "set to zero: the gap to the member rows is what the cameras add.", ""]  # fmt: skip
+                  "set to zero: the gap to the member rows is what the cameras add. The ground-truth rows read the "
+                  "label files' object lines (positions and velocities of the nearest vehicles) instead of images: "
+                  "what a perfect perception of the scene would allow.", ""]  # fmt: skip
     lines += ["## Closed loop: the reference driver with and without the filter", "",
               _section(folder, "closed_loop.md"), "![collision rate](closed_loop.png)", "",
               "## Stage times (this run; 0 = already current)", "",

@@ -128,7 +128,7 @@ def build_model(cfg: TrainConfig, dm: SafetyDataModule):
     if "dt" in method_class(cfg.method).hyperparameter_names():
         hparams.setdefault("dt", dm.dt)  # the data's own frame period
     return create_method(
-        cfg.method, backbone=cfg.backbone, embed_dim=dm.embed_dims[cfg.backbone], num_cameras=dm.num_cameras,
+        cfg.method, backbone=cfg.backbone, embed_dim=dm.embed_dims[cfg.backbone], num_cameras=dm.camera_counts[cfg.backbone],
         control_dim=dm.control_dim, control_scale=dm.control_scale.tolist(), **hparams,
     )  # fmt: skip
 

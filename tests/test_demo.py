@@ -68,7 +68,10 @@ def test_tiny_demo_covers_every_stage_and_a_rerun_does_nothing(tmp_path, trackin
                     "## What vision adds", "## Closed loop"):  # fmt: skip
         assert section in report
     assert "_not produced_" not in report
-    assert "control-only (embeddings zeroed)" in report
+    assert (
+        "control only (embeddings zeroed)" in report
+        and "ground truth (label object lines" in report
+    )
     second = run_demo(cfg, **QUIET)
     assert all(v == 0 for v in second.values())
     run_notebook(tmp_path / "reports" / "demo", tracking)

@@ -122,3 +122,22 @@ def test_content_hash_tracks_frames(fake_root):
     img = next(root.glob("*/ego_vehicle/Camera_Front/*/*_002.jpg"))
     img.write_bytes(img.read_bytes() + b"\0" * 10)
     assert read_scenarios(root).content_hash() != h
+
+
+def test_object_lines_make_a_ground_truth_store(fake_root, tmp_path):
+    from lit_safety.data.datamodule import SafetyDataModule
+    from lit_safety.data.objects import build_object_store
+
+    root, _ = fake_root
+    s = read_scenarios(root)
+    store = build_object_store(s, tmp_path)
+    arr = store.load().float()
+    assert arr.shape == (len(s.frames), 1, 41)
+    # frame 10: ego speed 1.0 / 20; the one object at (4.0, 0.5) moving at (1, 0)
+    row = int(s.frames.index[s.frames.frame == 10][0])
+    expected = [1.0 / 20, 4.0 / 50, 0.5 / 50, 1.0 / 20, 0.0, 1.0]
+    np.testing.assert_allclose(arr[row, 0, :6].numpy(), expected, atol=1e-3)
+    assert (arr[:, 0, 6:] == 0).all()  # no further objects
+    dm = SafetyDataModule(str(root), ["objects"], str(tmp_path))
+    dm.setup()
+    assert dm.camera_counts == {"objects": 1} and dm.embed_dims == {"objects": 41}
