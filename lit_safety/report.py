@@ -74,7 +74,7 @@ def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
                 _balanced(m, "ood_test", "action"),
             ]
             lines.append(
-                f"| {name} (embeddings zeroed) | "
+                f"| {name} | "
                 + " | ".join("-" if c is None else f"{c:.1f}" for c in cells)
                 + " |"
             )
@@ -84,7 +84,7 @@ def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
             )
             action = 50 * (r["action_safe"] + r["action_unsafe"])
             lines.append(
-                f"| {r['methods']} {r['backbones']} members (mean) | {'-' if state is None else f'{state:.1f}'} | {action:.1f} | |"
+                f"| {r['methods']} {r['backbones']} members (mean) | {'-' if state is None else f'{state:.1f}'} | {action:.1f} | - |"
             )
         lines += ["", "The control-only rows are the same methods trained on the same labels with every embedding "
                   "set to zero: the gap to the member rows is what the cameras add. The ground-truth rows read the "
