@@ -71,10 +71,15 @@ class Stamps:
         self.done = json.loads(path.read_text()) if path.exists() else {}
 
     def current(self, stage: str, fp: str) -> bool:
-        return self.done.get(stage) == fp
+        entry = self.done.get(stage)
+        return isinstance(entry, dict) and entry.get("fingerprint") == fp
 
-    def record(self, stage: str, fp: str) -> None:
-        self.done[stage] = fp
+    def last_seconds(self) -> dict[str, float]:
+        """How long each stage took when it last ran."""
+        return {k: v["seconds"] for k, v in self.done.items() if isinstance(v, dict)}
+
+    def record(self, stage: str, fp: str, seconds: float) -> None:
+        self.done[stage] = {"fingerprint": fp, "seconds": round(seconds, 1)}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_suffix(".tmp")
         tmp.write_text(json.dumps(self.done, indent=2))
@@ -90,18 +95,20 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
     seconds: dict[str, float] = {}
     previous = ""
 
-    def stage(name: str, settings, fn, outputs_exist=lambda: True) -> None:
+    def stage(name: str, settings, fn, outputs_exist=lambda: True, restart=None) -> None:
         nonlocal previous
         fp = fingerprint(name, settings, previous)
         if stamps.current(name, fp) and outputs_exist():
             log(f"[demo] {name}: current, skipped", flush=True)
             seconds[name] = 0.0
         else:
+            if restart is not None and name in stamps.done:  # finished before, on other inputs
+                restart()
             log(f"[demo] {name} ...", flush=True)
             t = time.perf_counter()
             fn()
             seconds[name] = time.perf_counter() - t
-            stamps.record(name, fp)
+            stamps.record(name, fp, seconds[name])
             log(f"[demo] {name}: done in {seconds[name]:.0f} s", flush=True)
         previous = fp
 
@@ -118,7 +125,13 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
           lambda: _pretrain(cfg, weights), weights.exists)  # fmt: skip
     stage("embed", [cfg.backbones, file_digest(weights)], lambda: _embed(cfg),
           lambda: all((data / "embeddings" / b / "manifest.json").exists() for b in cfg.backbones))  # fmt: skip
-    stage("sweep", file_digest(cfg.sweep), lambda: _sweep(cfg))
+    # a sweep that finished on other inputs starts its studies afresh; an unfinished one resumes
+    stage(
+        "sweep",
+        file_digest(cfg.sweep),
+        lambda: _sweep(cfg),
+        restart=lambda: _forget_studies(cfg, log),
+    )
     reference = Path(cfg.reports) / "demo" / "reference.json"
     # "v2": the reference rows include the ground-truth (object lines) models
     stage(
@@ -171,6 +184,20 @@ def _sweep(cfg: DemoConfig) -> None:
     from lit_safety.sweep import load_spec, run_sweep
 
     run_sweep(load_spec(cfg.sweep))
+
+
+def _forget_studies(cfg: DemoConfig, log) -> None:
+    import optuna
+
+    from lit_safety.sweep import load_spec, open_storage
+
+    spec = load_spec(cfg.sweep)
+    storage = open_storage(spec.storage_url)
+    names = {s.study_name for s in optuna.get_all_study_summaries(storage)}
+    for pair in spec.pairs:
+        if spec.study_name(pair) in names:
+            optuna.delete_study(study_name=spec.study_name(pair), storage=storage)
+    log(f"[demo] sweep inputs changed: its studies in {spec.storage_url} start afresh", flush=True)
 
 
 def _reference(cfg: DemoConfig, out: Path) -> None:

@@ -74,9 +74,7 @@ def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
                 _balanced(m, "ood_test", "action"),
             ]
             lines.append(
-                f"| {name} | "
-                + " | ".join("-" if c is None else f"{c:.1f}" for c in cells)
-                + " |"
+                f"| {name} | " + " | ".join("-" if c is None else f"{c:.1f}" for c in cells) + " |"
             )
         for r in members:
             state = (
@@ -92,7 +90,7 @@ def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
                   "what a perfect perception of the scene would allow.", ""]  # fmt: skip
     lines += ["## Closed loop: the reference driver with and without the filter", "",
               _section(folder, "closed_loop.md"), "![collision rate](closed_loop.png)", "",
-              "## Stage times (this run; 0 = already current)", "",
+              "## Stage times (seconds, when each stage last ran)", "",
               "| stage | seconds |", "| --- | --- |", *[f"| {k} | {v:.0f} |" for k, v in seconds.items()], "",
               "Open the MLflow UI with `make ui` (http://127.0.0.1:5000) to compare the runs."]  # fmt: skip
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -12,6 +12,13 @@ from lit_safety.demo import DemoConfig, run_demo
 QUIET = dict(log=lambda *a, **k: None)
 
 
+def _read(path):
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError:  # caught between write and rename of a temporary
+        return {}
+
+
 def run_notebook(report, tracking_uri):
     """The analysis notebook runs top to bottom on this study."""
     from pathlib import Path
@@ -81,6 +88,22 @@ def test_tiny_demo_covers_every_stage_and_a_rerun_does_nothing(tmp_path, trackin
     (tmp_path / "loop.yaml").write_text(yaml.safe_dump(loop))
     third = run_demo(cfg, **QUIET)
     assert [s for s, v in third.items() if v > 0] == ["closed-loop", "report"]
+    # a changed sweep file retrains from fresh studies, and everything after it reruns
+    sweep = yaml.safe_load((tmp_path / "sweep.yaml").read_text())
+    sweep["max_epochs"] = 1
+    (tmp_path / "sweep.yaml").write_text(yaml.safe_dump(sweep))
+    fourth = run_demo(cfg, **QUIET)
+    assert [s for s, v in fourth.items() if v > 0] == [
+        "sweep",
+        "reference",
+        "ensembles",
+        "closed-loop",
+        "report",
+    ]
+    import optuna
+
+    study = optuna.load_study(study_name="demo:dh-ae-conv", storage=sweep["storage"])
+    assert len(study.trials) == 2
 
 
 def test_killed_demo_resumes_where_it_stopped(tmp_path, tracking):
