@@ -149,7 +149,7 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
     stage(
         "report",
         [asdict(cfg), file_digest(*inputs)],
-        lambda: _report(cfg, seconds, report),
+        lambda: _report(cfg, stamps.last_seconds(), report),
         report.exists,
     )
     log(f"[demo] report: {report.resolve()}")
