@@ -66,8 +66,8 @@ def plots(t1: list[dict], folder: Path) -> list[Path]:
     made = []
     ens = [r for r in t1 if r["aggregation"] != "member"]
     members = {(r["methods"], r["backbones"]): r for r in t1 if r["aggregation"] == "member"}
-    fig, ax = plt.subplots(figsize=(12, 4.5))
-    labels = [f"{r['aggregation']}\n{r['methods']}\n{r['backbones']}" for r in ens]
+    fig, ax = plt.subplots(figsize=(14, 6))
+    labels = [f"{r['methods']} {r['backbones']}" for r in ens]
     bal = [50 * (r["action_safe"] + r["action_unsafe"]) for r in ens]
     ax.bar(
         range(len(ens)),
@@ -87,7 +87,7 @@ def plots(t1: list[dict], folder: Path) -> list[Path]:
             ax.plot(
                 [i - 0.4, i + 0.4], [50 * (m["action_safe"] + m["action_unsafe"])] * 2, "k-", lw=2
             )
-    ax.set_xticks(range(len(ens)), labels, fontsize=6)
+    ax.set_xticks(range(len(ens)), labels, fontsize=7, rotation=90)
     ax.set_ylabel("balanced action accuracy (%)")
     ax.set_title(
         "Ensembles (bars) against their mean member (black lines); blue majority, orange uniform, green weighted"
@@ -96,12 +96,18 @@ def plots(t1: list[dict], folder: Path) -> list[Path]:
     made.append(folder / "ensemble_vs_members.png")
     fig.savefig(made[-1], dpi=120)
     plt.close(fig)
-    fig, ax = plt.subplots(figsize=(12, 4))
-    ax.bar(range(len(ens)), [100 * (r.get("action_eir") or 0) for r in ens], color="C3")
+    fig, ax = plt.subplots(figsize=(14, 5.5))
+    colours = [
+        "C0" if r["aggregation"] == "majority" else "C1" if r["aggregation"] == "uniform" else "C2"
+        for r in ens
+    ]
+    ax.bar(range(len(ens)), [100 * (r.get("action_eir") or 0) for r in ens], color=colours)
     ax.axhline(0, color="k", lw=0.8)
-    ax.set_xticks(range(len(ens)), labels, fontsize=6)
+    ax.set_xticks(range(len(ens)), labels, fontsize=7, rotation=90)
     ax.set_ylabel("action EIR (%)")
-    ax.set_title("Ensemble improvement rate per ensemble")
+    ax.set_title(
+        "Action EIR per ensemble; blue majority (0-1 loss), orange uniform and green weighted (ReLU loss)"
+    )
     fig.tight_layout()
     made.append(folder / "eir.png")
     fig.savefig(made[-1], dpi=120)
