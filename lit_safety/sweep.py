@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 import socket
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -189,15 +190,20 @@ def open_storage(url: str):
         path = Path(url.removeprefix("journal:"))
         path.parent.mkdir(parents=True, exist_ok=True)
         return optuna.storages.JournalStorage(JournalFileBackend(str(path)))
-    if url.startswith("sqlite:///"):
-        Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+    from lit_safety.members import sqlite_init_lock
+
     engine = (
         {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {"pool_pre_ping": True}
     )
-    # heartbeats: a trial whose process died is failed by the next worker, never counted twice
-    return optuna.storages.RDBStorage(
-        url, engine_kwargs=engine, heartbeat_interval=10, grace_period=30
-    )
+    with (
+        sqlite_init_lock(url),
+        warnings.catch_warnings(),
+    ):  # first-time schema creation, one process at a time
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        # heartbeats: a trial whose process died is failed by the next worker, never counted twice
+        return optuna.storages.RDBStorage(
+            url, engine_kwargs=engine, heartbeat_interval=10, grace_period=30
+        )
 
 
 def fail_dead_local_trials(study) -> None:
@@ -363,6 +369,17 @@ def run_pair(spec: SweepSpec, pair: Pair, datamodule, register: bool = True, log
             f" ({time.time() - started:.0f} s)", flush=True)  # fmt: skip
 
 
+def _retry(fn, *args, attempts: int = 8):
+    """Registry writes from several workers can collide (a tag written twice at once): retry."""
+    for i in range(attempts):
+        try:
+            return fn(*args)
+        except Exception:
+            if i == attempts - 1:
+                raise
+            time.sleep(0.2 * (i + 1))
+
+
 def register_pool(spec: SweepSpec, pair: Pair, study) -> list[tuple[str, int]]:
     """Register the best ``pool_size`` trials (once each) and point the pool's aliases at them."""
     from optuna.trial import TrialState
@@ -393,21 +410,21 @@ def register_pool(spec: SweepSpec, pair: Pair, study) -> list[tuple[str, int]]:
         )
         if not same:
             tags = {**t.user_attrs["member_tags"], "trial_key": key, "sweep": spec.name}
-            create_version(t.user_attrs["run_id"], name, tags)
+            _retry(create_version, t.user_attrs["run_id"], name, tags)
             same = sorted(
                 (mv for mv in versions() if mv.tags.get("trial_key") == key),
                 key=lambda mv: int(mv.version),
             )
         for extra in same[1:]:  # another worker registered it at the same moment: keep the first
-            c.delete_model_version(name, extra.version)
+            _retry(c.delete_model_version, name, extra.version)
         version = str(same[0].version)
-        c.set_model_version_tag(name, version, pool_tag, str(rank))
-        c.set_registered_model_alias(name, f"{spec.name}-{rank}", version)
+        _retry(c.set_model_version_tag, name, version, pool_tag, str(rank))
+        _retry(c.set_registered_model_alias, name, f"{spec.name}-{rank}", version)
         chosen.append((version, t.number))
     keep = {v for v, _ in chosen}
     for mv in versions():
         if pool_tag in mv.tags and str(mv.version) not in keep:
-            c.delete_model_version_tag(name, mv.version, pool_tag)
+            _retry(c.delete_model_version_tag, name, mv.version, pool_tag)
     return chosen
 
 
