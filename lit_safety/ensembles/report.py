@@ -57,62 +57,62 @@ def write_table(df: pd.DataFrame, folder: Path, stem: str) -> None:
         os.replace(tmp, folder / f"{stem}.{ext}")
 
 
-def plots(t1: list[dict], folder: Path) -> list[Path]:
+AGGREGATION_COLOURS = {"majority": "C0", "uniform": "C1", "weighted": "C2"}
+
+
+def _bars(
+    ens: list[dict], values: list[float], ylabel: str, title: str, path: Path, overlay=None
+) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    made = []
-    ens = [r for r in t1 if r["aggregation"] != "member"]
-    members = {(r["methods"], r["backbones"]): r for r in t1 if r["aggregation"] == "member"}
     fig, ax = plt.subplots(figsize=(14, 6))
-    labels = [f"{r['methods']} {r['backbones']}" for r in ens]
-    bal = [50 * (r["action_safe"] + r["action_unsafe"]) for r in ens]
     ax.bar(
         range(len(ens)),
-        bal,
-        color=[
-            "C0"
-            if r["aggregation"] == "majority"
-            else "C1"
-            if r["aggregation"] == "uniform"
-            else "C2"
-            for r in ens
-        ],
+        values,
+        color=[AGGREGATION_COLOURS.get(r["aggregation"], "C3") for r in ens],
     )
-    for i, r in enumerate(ens):
-        m = members.get((r["methods"], r["backbones"]))
-        if m:
-            ax.plot(
-                [i - 0.4, i + 0.4], [50 * (m["action_safe"] + m["action_unsafe"])] * 2, "k-", lw=2
-            )
-    ax.set_xticks(range(len(ens)), labels, fontsize=7, rotation=90)
-    ax.set_ylabel("balanced action accuracy (%)")
-    ax.set_title(
-        "Ensembles (bars) against their mean member (black lines); blue majority, orange uniform, green weighted"
-    )
-    fig.tight_layout()
-    made.append(folder / "ensemble_vs_members.png")
-    fig.savefig(made[-1], dpi=120)
-    plt.close(fig)
-    fig, ax = plt.subplots(figsize=(14, 5.5))
-    colours = [
-        "C0" if r["aggregation"] == "majority" else "C1" if r["aggregation"] == "uniform" else "C2"
-        for r in ens
-    ]
-    ax.bar(range(len(ens)), [100 * (r.get("action_eir") or 0) for r in ens], color=colours)
     ax.axhline(0, color="k", lw=0.8)
-    ax.set_xticks(range(len(ens)), labels, fontsize=7, rotation=90)
-    ax.set_ylabel("action EIR (%)")
-    ax.set_title(
-        "Action EIR per ensemble; blue majority (0-1 loss), orange uniform and green weighted (ReLU loss)"
+    if overlay:
+        overlay(ax)
+    ax.set_xticks(
+        range(len(ens)), [f"{r['methods']} {r['backbones']}" for r in ens], fontsize=7, rotation=90
     )
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     fig.tight_layout()
-    made.append(folder / "eir.png")
-    fig.savefig(made[-1], dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
-    return made
+    return path
+
+
+def plots(t1: list[dict], folder: Path) -> list[Path]:
+    ens = [r for r in t1 if r["aggregation"] != "member"]
+    members = {(r["methods"], r["backbones"]): r for r in t1 if r["aggregation"] == "member"}
+
+    def member_lines(ax) -> None:
+        for i, r in enumerate(ens):
+            m = members.get((r["methods"], r["backbones"]))
+            if m:
+                ax.plot(
+                    [i - 0.4, i + 0.4],
+                    [50 * (m["action_safe"] + m["action_unsafe"])] * 2,
+                    "k-",
+                    lw=2,
+                )
+
+    balanced = [50 * (r["action_safe"] + r["action_unsafe"]) for r in ens]
+    eir = [100 * (r.get("action_eir") or 0) for r in ens]
+    return [
+        _bars(ens, balanced, "balanced action accuracy (%)",
+              "Ensembles (bars) against their mean member (black lines); blue majority, orange uniform, green weighted",
+              folder / "ensemble_vs_members.png", member_lines),
+        _bars(ens, eir, "action EIR (%)",
+              "Action EIR per ensemble; blue majority (0-1 loss), orange uniform and green weighted (ReLU loss)",
+              folder / "eir.png"),
+    ]  # fmt: skip
 
 
 def write_report(folder: Path, t1, t2, cons, claims, members: dict) -> list[Path]:
