@@ -1,0 +1,1 @@
+"""Data sources, labels, the embedding store and the DataModule."""

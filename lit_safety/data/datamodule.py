@@ -1,0 +1,174 @@
+"""``SafetyDataModule``: windows of cached embeddings, controls and labels, in memory.
+
+Each batch is a dict: ``embeddings`` {backbone: [B, T, M, D]}, ``controls`` [B, T, m], ``label``
+[B] (0 normal, 1 collision, 2 pre-collision), ``state_safe`` and ``action_safe`` [B, T],
+``segment`` [B] (row in ``segments``), and ``town`` / ``scenario`` lists. Splits are by scenario
+(seeded, stratified by accident, no scenario in two splits); towns in ``ood_towns`` are held out
+as ``ood_test``. Batches are gathered with one index per tensor, so an epoch costs about as much
+as copying its embeddings once.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import pandas as pd
+import torch
+from torch.utils.data import BatchSampler, DataLoader, RandomSampler, SequentialSampler
+
+from lit_safety.data.labels import COLLISION, NORMAL, DataError
+from lit_safety.data.scenarios import ScenarioSet, read_scenarios
+from lit_safety.data.store import EmbeddingStore, store_path
+
+EVAL_SPLITS = ("val", "test", "ood_test")
+
+
+def assign_splits(
+    segments: pd.DataFrame, val: float, test: float, seed: int, ood_towns: tuple[str, ...]
+) -> pd.Series:
+    """Split by scenario: OOD towns go to ``ood_test``; the rest is stratified by accident."""
+    per_scenario = segments.groupby("scenario").agg(town=("town", "first"), accident=("label", "max"))
+    rng = np.random.default_rng(seed)
+    split: dict[str, str] = {}
+    for (is_ood, _), group in per_scenario.groupby([per_scenario.town.isin(ood_towns), per_scenario.accident > 0]):
+        names = group.index.to_numpy().copy()
+        if is_ood:
+            split.update(dict.fromkeys(names, "ood_test"))
+            continue
+        rng.shuffle(names)
+        n_val, n_test = int(round(val * len(names))), int(round(test * len(names)))
+        for i, name in enumerate(names):
+            split[name] = "val" if i < n_val else "test" if i < n_val + n_test else "train"
+    return segments.scenario.map(split)
+
+
+class SegmentWindows(torch.utils.data.Dataset):
+    """Indexed by a list of segment positions; returns the whole batch at once."""
+
+    def __init__(self, embeddings: dict[str, torch.Tensor], controls: torch.Tensor, segments: pd.DataFrame, window: int):
+        self.embeddings, self.controls, self.segments = embeddings, controls, segments
+        first = torch.tensor(np.array(segments["first"]), dtype=torch.long)
+        self.rows = first[:, None] + torch.arange(window)
+        self.label = torch.tensor(np.array(segments.label), dtype=torch.long)
+        self.ids = torch.tensor(np.array(segments.index), dtype=torch.long)
+
+    def __len__(self) -> int:
+        return len(self.segments)
+
+    def __getitem__(self, idx) -> dict:
+        idx = torch.as_tensor(idx, dtype=torch.long)
+        rows, label = self.rows[idx], self.label[idx]
+        t = rows.shape[1]
+        return {
+            "embeddings": {k: v[rows].float() for k, v in self.embeddings.items()},
+            "controls": self.controls[rows],
+            "label": label,
+            "state_safe": (label != COLLISION)[:, None].expand(-1, t),
+            "action_safe": (label == NORMAL)[:, None].expand(-1, t),
+            "segment": self.ids[idx],
+            "town": self.segments.town.to_numpy()[idx.numpy()].tolist(),
+            "scenario": self.segments.scenario.to_numpy()[idx.numpy()].tolist(),
+        }
+
+
+class SafetyDataModule(L.LightningDataModule):
+    def __init__(
+        self,
+        data: str,
+        backbones: list[str] | str = ("random-vit",),
+        store_root: str | None = None,
+        batch_size: int = 48,
+        val_fraction: float = 0.2,
+        test_fraction: float = 0.2,
+        split_seed: int = 0,
+        ood_towns: list[str] | tuple[str, ...] = (),
+        split: str = "auto",
+        labels: str = "auto",
+        window: int = 5,
+        cameras: list[str] | None = None,
+    ):
+        """``split``: ``files`` (the dataset's own train/val/test lists), ``seeded``, or ``auto``."""
+        super().__init__()
+        self.save_hyperparameters()
+        self.backbones = [backbones] if isinstance(backbones, str) else list(backbones)
+        self.scenarios: ScenarioSet | None = None
+        self.dt = 0.1  # DeepAccident's 10 Hz, unless the dataset says otherwise
+        self.splits: dict[str, SegmentWindows] = {}
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.splits:
+            return
+        hp = self.hparams
+        scenarios = read_scenarios(hp.data, hp.cameras, hp.labels, hp.window)
+        stores = {b: EmbeddingStore(store_path(scenarios, b, hp.store_root)) for b in self.backbones}
+        if len({s.dataset_hash for s in stores.values()}) > 1:
+            found = "; ".join(f"{s.path} has dataset hash {s.dataset_hash}" for s in stores.values())
+            raise DataError(f"embedding stores come from different datasets: {found}")
+        for s in stores.values():
+            s.check_matches(scenarios)
+        segments = scenarios.segments.copy()
+        use_files = hp.split == "files" or (hp.split == "auto" and segments.split.notna().all())
+        if use_files and segments.split.isna().any():
+            raise DataError(f"{scenarios.root}: split='files' but some scenarios are in no split list")
+        if not use_files:
+            segments["split"] = assign_splits(segments, hp.val_fraction, hp.test_fraction, hp.split_seed, tuple(hp.ood_towns))
+        elif hp.ood_towns:
+            segments.loc[segments.town.isin(hp.ood_towns), "split"] = "ood_test"
+        self.scenarios = scenarios
+        self.dt = float(scenarios.info.get("dt", 0.1))
+        self.build({b: s.load() for b, s in stores.items()}, torch.from_numpy(scenarios.controls()), segments)
+
+    def build(self, embeddings: dict[str, torch.Tensor], controls: torch.Tensor, segments: pd.DataFrame) -> None:
+        """Split the segments over in-memory embeddings; ``setup`` calls this after reading disk."""
+        hp = self.hparams
+        self.segments = segments
+        self.embed_dims = {b: int(e.shape[-1]) for b, e in embeddings.items()}
+        self.camera_counts = {b: int(e.shape[1]) for b, e in embeddings.items()}
+        self.num_cameras = next(iter(self.camera_counts.values()))
+        self.control_dim = controls.shape[1]
+        train_rows = segments.loc[segments.split == "train", "first"].to_numpy()
+        if len(train_rows) == 0:
+            raise DataError(f"{hp.data}: the train split has no segments")
+        window_rows = (train_rows[:, None] + np.arange(hp.window)).ravel()
+        self.control_scale = controls[window_rows].std(0).clamp_min(1e-3)
+        for name in ("train", *EVAL_SPLITS):
+            part = segments[segments.split == name]
+            if len(part):
+                self.splits[name] = SegmentWindows(embeddings, controls, part, hp.window)
+        if "val" not in self.splits:
+            raise DataError(f"{hp.data}: the val split has no segments (val_fraction={hp.val_fraction})")
+        self.test_split_names = [s for s in ("test", "ood_test") if s in self.splits]
+
+    def summary(self) -> pd.DataFrame:
+        table = self.segments.assign(n=1).pivot_table(
+            index=["split", "town"], columns="label", values="n", aggfunc="sum", fill_value=0
+        )
+        return table.rename(columns={0: "normal", 1: "collision", 2: "pre-collision"})
+
+    def loader(self, split: str, shuffle: bool = False) -> DataLoader:
+        if split not in self.splits:
+            raise DataError(f"{self.hparams.data}: split {split!r} has no segments; have {sorted(self.splits)}")
+        ds = self.splits[split]
+        base = RandomSampler(ds, generator=torch.Generator().manual_seed(self.hparams.split_seed)) if shuffle else SequentialSampler(ds)
+        return DataLoader(ds, sampler=BatchSampler(base, self.hparams.batch_size, drop_last=False), batch_size=None)
+
+    def train_dataloader(self) -> DataLoader:
+        return self.loader("train", shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self.loader("val")
+
+    def test_dataloader(self) -> list[DataLoader]:
+        return [self.loader(s) for s in self.test_split_names]
+
+    @property
+    def dataset_hash(self) -> str:
+        if self.scenarios is None:
+            return getattr(self, "_dataset_hash", "")
+        return self.scenarios.content_hash()
+
+    @property
+    def root(self) -> Path:
+        return Path(self.hparams.data)

@@ -1,0 +1,327 @@
+"""highway-env as the embedded data source, written in DeepAccident's layout.
+
+Each scenario type (highway, merge, ...) plays a town. Five heading-aligned crops of one
+ego-centred offscreen render play the cameras. ``collect`` is seeded, runs episodes in worker
+processes, and resumes: a scenario counts as written once its meta file exists, and the meta file
+is moved into place last.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from lit_safety.data.labels import DataError
+from lit_safety.data.scenarios import DATASET_INFO, EGO
+
+# "offscreen" keeps pygame rendering; "dummy" would blank every frame.
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+
+IND_TYPES = ("highway", "merge", "roundabout", "intersection")
+OOD_TYPES = ("two-way", "exit", "u-turn", "racetrack")
+CAMERAS = ("Camera_Front", "Camera_Back", "Camera_Left", "Camera_Right", "Camera_Wide")
+# (angle from heading, near, far, half width) in metres, per camera
+VIEWS = {
+    "Camera_Front": (0.0, -3.0, 27.0, 15.0),
+    "Camera_Back": (np.pi, -3.0, 27.0, 15.0),
+    "Camera_Left": (-np.pi / 2, -3.0, 17.0, 10.0),
+    "Camera_Right": (np.pi / 2, -3.0, 17.0, 10.0),
+    "Camera_Wide": (0.0, -30.0, 30.0, 30.0),
+}
+RENDER_PX, PX_PER_M = 256, 3.0
+
+
+@dataclass
+class CollectConfig:
+    out: str
+    scenario_types: list[str] = field(default_factory=lambda: [*IND_TYPES, "two-way", "exit"])
+    episodes_per_type: int = 20
+    seconds: float = 15.0
+    after_crash_frames: int = 8  # frames kept after a crash, so collision segments exist
+    policy_hz: int = 5
+    sim_hz: int = 15
+    view_size: int = 64
+    vehicles: int = 20
+    aggressive_fraction: float = 0.8
+    seed: int = 0
+    workers: int = 2
+
+    def settings(self) -> dict:
+        """What the data depends on (not where it goes or how many workers write it)."""
+        d = asdict(self)
+        for k in ("out", "workers", "episodes_per_type", "scenario_types"):
+            d.pop(k)
+        return d
+
+
+def make_env(scenario_type: str, cfg: CollectConfig):
+    """A highway-env environment with continuous control, offscreen rendering and no early end.
+
+    Several highway-env reward functions assume discrete actions, so the reward is replaced by
+    normalised speed, and episodes end when the collector says so, not at the first crash.
+    """
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers the environments)
+
+    spec = gym.spec(f"{scenario_type}-v0")
+    base = gym.envs.registration.load_env_creator(spec.entry_point)
+
+    class Env(base):
+        def _rewards(self, action):
+            return {}
+
+        def _reward(self, action):
+            return float(np.clip(self.vehicle.speed / 30.0, 0, 1)) - 5.0 * self.vehicle.crashed
+
+        def _is_terminated(self):
+            return False
+
+        def _is_truncated(self):
+            return False
+
+    config = {
+        "action": {"type": "ContinuousAction"},
+        "observation": {"type": "Kinematics"},
+        "offscreen_rendering": True,
+        "screen_width": RENDER_PX,
+        "screen_height": RENDER_PX,
+        "scaling": PX_PER_M,
+        "centering_position": [0.5, 0.5],
+        "policy_frequency": cfg.policy_hz,
+        "simulation_frequency": cfg.sim_hz,
+        "duration": cfg.seconds + 10,
+        "show_trajectories": False,
+        "render_agent": True,
+    }
+    if scenario_type in ("highway", "two-way", "exit"):
+        config["vehicles_count"] = cfg.vehicles
+    return Env(config=config, render_mode="rgb_array")
+
+
+def view_grid(size: int) -> np.ndarray:
+    """[cameras, size, size, 2] offsets (forward, lateral) in metres in the ego frame."""
+    r = np.linspace(0.0, 1.0, size)
+    grids = []
+    for angle, near, far, half in VIEWS.values():
+        depth = far - (far - near) * r[:, None]  # top row is far
+        side = -half + 2 * half * r[None, :]
+        d, s = np.broadcast_arrays(depth, side)
+        c, n = np.cos(angle), np.sin(angle)
+        grids.append(np.stack([d * c - s * n, d * n + s * c], axis=-1))
+    return np.stack(grids)
+
+
+def render_views(frame: np.ndarray, ego_px: np.ndarray, heading: float, grid: np.ndarray):
+    """Crop heading-aligned camera views out of one top-down render with ``grid_sample``."""
+    import torch
+    import torch.nn.functional as F
+
+    c, s = np.cos(heading), np.sin(heading)
+    fwd, lat = grid[..., 0], grid[..., 1]
+    px = ego_px[0] + PX_PER_M * (fwd * c - lat * s)
+    py = ego_px[1] + PX_PER_M * (fwd * s + lat * c)
+    h, w = frame.shape[:2]
+    norm = np.stack([px / (w - 1) * 2 - 1, py / (h - 1) * 2 - 1], axis=-1).astype(np.float32)
+    img = torch.from_numpy(frame).permute(2, 0, 1)[None].float()
+    img = img.expand(len(grid), -1, -1, -1)
+    out = F.grid_sample(img, torch.from_numpy(norm), mode="bilinear", align_corners=True)
+    return out.round().clamp(0, 255).byte().permute(0, 2, 3, 1).numpy()
+
+
+def observe(env, grid: np.ndarray) -> np.ndarray:
+    """The camera views [cameras, size, size, 3] of the current frame."""
+    ego = env.vehicle
+    for v in env.road.vehicles:  # a crashed car would otherwise turn red: a colour leak
+        v.color = (50, 200, 0) if v is ego else (100, 200, 255)
+    image = env.render()
+    ego_px = np.array(env.viewer.sim_surface.pos2pix(*ego.position), dtype=float)
+    return render_views(image, ego_px, ego.heading, grid)
+
+
+def env_action(u: np.ndarray) -> np.ndarray:
+    """(acceleration [m/s²], steering [rad]) to highway-env's normalised continuous action."""
+    return np.clip(np.array([u[0] / 5.0, u[1] / (np.pi / 4)], dtype=np.float32), -1, 1)
+
+
+def object_lines(ego, road, radius: float = 60.0) -> list[str]:
+    """DeepAccident label lines ``cls x y z l w h yaw vx vy id n_lidar_pts visible``, ego frame."""
+    c, s = np.cos(ego.heading), np.sin(ego.heading)
+    to_ego = np.array([[c, s], [-s, c]])
+    lines = [f"car 0 0 0 {ego.LENGTH} {ego.WIDTH} 1.5 0 {ego.speed:.3f} 0 -100 0 1"]
+    for i, v in enumerate(road.vehicles):
+        if v is ego or np.linalg.norm(v.position - ego.position) > radius:
+            continue
+        x, y = to_ego @ (v.position - ego.position)
+        vx, vy = to_ego @ (v.velocity - ego.velocity)
+        yaw = (v.heading - ego.heading + np.pi) % (2 * np.pi) - np.pi
+        lines.append(f"car {x:.3f} {y:.3f} 0 {v.LENGTH} {v.WIDTH} 1.5 {yaw:.4f} {vx:.3f} {vy:.3f} {i} 0 1")
+    return lines
+
+
+def episode_seed(cfg: CollectConfig, scenario_type: str, episode: int) -> int:
+    return cfg.seed * 1_000_003 + sum(map(ord, scenario_type)) * 10_007 + episode
+
+
+def scenario_name(scenario_type: str, episode: int) -> str:
+    return f"{scenario_type}_ep{episode:05d}"
+
+
+def run_episode(cfg: CollectConfig, scenario_type: str, episode: int, staging: Path) -> dict:
+    """Simulate one episode and write it under ``staging`` in the dataset layout."""
+    from PIL import Image
+
+    from lit_safety.data.driver import DriverStyle, ReferenceDriver
+
+    import torch
+
+    torch.set_num_threads(1)
+    seed = episode_seed(cfg, scenario_type, episode)
+    rng = np.random.default_rng(seed)
+    env = make_env(scenario_type, cfg)
+    env.reset(seed=seed)
+    driver = ReferenceDriver(DriverStyle.sample(rng, cfg.aggressive_fraction), rng, 1 / cfg.policy_hz)
+    grid = view_grid(cfg.view_size)
+    name = scenario_name(scenario_type, episode)
+    frames, crash_frame, collided_with = [], None, -1
+    steps = int(cfg.seconds * cfg.policy_hz)
+    t = 0
+    while t < steps or (crash_frame is not None and t < crash_frame + cfg.after_crash_frames):
+        ego, road = env.vehicle, env.road
+        views = observe(env, grid)
+        u = driver.act(ego, road)
+        crashed = bool(ego.crashed)
+        if crashed and crash_frame is None:
+            crash_frame = t
+        frames.append((views, u, crashed, object_lines(ego, road)))
+        if crash_frame is not None and t >= crash_frame + cfg.after_crash_frames:
+            break
+        env.step(env_action(u))
+        if crash_frame is None and ego.crashed:
+            collided_with = 0
+        t += 1
+    env.close()
+
+    kind = f"{scenario_type}_{'accident' if crash_frame is not None else 'normal'}"
+    ego_dir = staging / kind / EGO
+    for i, (views, u, crashed, lines) in enumerate(frames):
+        for cam, img in zip(CAMERAS, views, strict=True):
+            d = ego_dir / cam / name
+            d.mkdir(parents=True, exist_ok=True)
+            Image.fromarray(img).save(d / f"{name}_{i:03d}.jpg", quality=92)
+        d = ego_dir / "label" / name
+        d.mkdir(parents=True, exist_ok=True)
+        (d / f"{name}_{i:03d}.txt").write_text(f"{u[0]:.5f} {u[1]:.5f}\n" + "\n".join(lines) + "\n")
+    (ego_dir / "collision").mkdir(parents=True, exist_ok=True)
+    flags = "".join(f"{i} {int(f[2])}\n" for i, f in enumerate(frames))
+    (ego_dir / "collision" / f"{name}.txt").write_text(flags)
+    (staging / kind / "meta").mkdir(parents=True, exist_ok=True)
+    meta = f"clear noon {collided_with} {'car' if crash_frame is not None else -1} {len(frames)}\n"
+    (staging / kind / "meta" / f"{name}.txt").write_text(meta)
+    return {"scenario": name, "type": kind, "frames": len(frames), "crash_frame": crash_frame}
+
+
+def _publish(staging: Path, out: Path) -> None:
+    """Move a staged scenario into ``out``; its meta file goes last, marking it complete."""
+    for kind in staging.iterdir():
+        for sensor in (kind / EGO).iterdir():  # per-sensor folders, and the collision file
+            for item in sensor.iterdir():
+                dst = out / item.relative_to(staging)
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                if dst.is_dir():
+                    shutil.rmtree(dst)
+                os.replace(item, dst)
+    for meta in staging.glob("*/meta/*.txt"):
+        dst = out / meta.relative_to(staging)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(meta, dst)
+    shutil.rmtree(staging, ignore_errors=True)
+
+
+def _is_done(out: Path, scenario_type: str, name: str) -> bool:
+    return any((out / f"{scenario_type}_{k}" / "meta" / f"{name}.txt").exists() for k in ("accident", "normal"))
+
+
+def _clear_partial(out: Path, scenario_type: str, name: str) -> None:
+    for kind in (f"{scenario_type}_accident", f"{scenario_type}_normal"):
+        ego = out / kind / EGO
+        if not ego.is_dir():
+            continue
+        for sensor in ego.iterdir():
+            target = sensor / name
+            if target.is_dir():
+                shutil.rmtree(target)
+            elif (sensor / f"{name}.txt").exists():
+                (sensor / f"{name}.txt").unlink()
+
+
+def _job(args) -> dict:
+    cfg, scenario_type, episode = args
+    out = Path(cfg.out)
+    staging = out / ".staging" / scenario_name(scenario_type, episode)
+    shutil.rmtree(staging, ignore_errors=True)
+    _clear_partial(out, scenario_type, scenario_name(scenario_type, episode))
+    result = run_episode(cfg, scenario_type, episode, staging)
+    _publish(staging, out)
+    return result
+
+
+def collect(cfg: CollectConfig, progress: bool = True) -> dict:
+    """Collect ``episodes_per_type`` episodes of each scenario type; finished ones are kept."""
+    from tqdm import tqdm
+
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    unknown = [t for t in cfg.scenario_types if t not in (*IND_TYPES, *OOD_TYPES)]
+    if unknown:
+        raise ValueError(f"unknown scenario types {unknown}; known: {IND_TYPES + OOD_TYPES}")
+    info_path = out / DATASET_INFO
+    info = {
+        "name": out.name,
+        "source": "highway-env",
+        "cameras": list(CAMERAS),
+        "image_ext": "jpg",
+        "control": ["acceleration [m/s^2]", "steering [rad]"],
+        "dt": 1 / cfg.policy_hz,
+        "settings": cfg.settings(),
+    }
+    if info_path.exists():
+        old = json.loads(info_path.read_text())
+        if old.get("settings") != info["settings"]:
+            raise DataError(
+                f"{info_path}: this folder holds a collection made with other settings "
+                f"({old.get('settings')}); choose another output folder or delete it"
+            )
+    else:
+        tmp = info_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(info, indent=2))
+        os.replace(tmp, info_path)
+    todo = [
+        (cfg, t, e)
+        for t in cfg.scenario_types
+        for e in range(cfg.episodes_per_type)
+        if not _is_done(out, t, scenario_name(t, e))
+    ]
+    total = len(cfg.scenario_types) * cfg.episodes_per_type
+    bar = tqdm(total=total, initial=total - len(todo), desc="collect", unit="ep", disable=not progress)
+    results = []
+    if cfg.workers > 1 and len(todo) > 1:
+        with ProcessPoolExecutor(cfg.workers, mp_context=get_context("spawn")) as pool:
+            for r in pool.map(_job, todo):
+                results.append(r)
+                bar.update()
+    else:
+        for job in todo:
+            results.append(_job(job))
+            bar.update()
+    bar.close()
+    shutil.rmtree(out / ".staging", ignore_errors=True)
+    crashes = sum(r["crash_frame"] is not None for r in results)
+    return {"new_episodes": len(results), "new_crashes": crashes, "total_episodes": total}

@@ -1,0 +1,67 @@
+"""A ground-truth reference "backbone": the label files' object lines instead of images.
+
+The authors' earlier code had such a baseline; beside the vision members it shows how much of
+the label the scene itself explains. Per frame: the ego speed and, for the k nearest objects,
+(x, y, vx, vy) in the ego frame (scaled) and a presence flag, stored as an embedding store with
+one pseudo-camera so that the DataModule and every method read it like any other.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from lit_safety.data.labels import DataError
+from lit_safety.data.scenarios import EGO, ScenarioSet
+from lit_safety.data.store import ARRAY, FORMAT_VERSION, INDEX, MANIFEST, EmbeddingStore, store_path, write_json
+
+OBJECTS = "objects"
+
+
+def frame_objects(path, k: int) -> np.ndarray:
+    lines = path.read_text().splitlines()[1:]
+    ego_speed, others = 0.0, []
+    for i, line in enumerate(lines, start=2):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) < 13:
+            raise DataError(f"{path}:{i}: expected 'cls x y z l w h yaw vx vy id n_lidar_pts visible', got {line!r}")
+        x, y, vx, vy, oid = float(parts[1]), float(parts[2]), float(parts[8]), float(parts[9]), int(float(parts[10]))
+        if oid == -100:
+            ego_speed = float(np.hypot(vx, vy))
+        else:
+            others.append((np.hypot(x, y), x / 50, y / 50, vx / 20, vy / 20, 1.0))
+    others.sort()
+    feats = np.zeros((k, 5), np.float32)
+    for j, o in enumerate(others[:k]):
+        feats[j] = o[1:]
+    return np.concatenate([[ego_speed / 20], feats.ravel()]).astype(np.float32)
+
+
+def build_object_store(scenarios: ScenarioSet, root=None, k: int = 8) -> EmbeddingStore:
+    out = store_path(scenarios, OBJECTS, root)
+    want = {"dataset_hash": scenarios.content_hash(), "k": k}
+    if (out / MANIFEST).exists():
+        have = json.loads((out / MANIFEST).read_text())
+        if have.get("dataset_hash") == want["dataset_hash"] and have.get("preprocessing", {}).get("k") == k:
+            return EmbeddingStore(out)
+    out.mkdir(parents=True, exist_ok=True)
+    f = scenarios.frames
+    feats = np.stack([
+        frame_objects(scenarios.root / r.scenario_type / EGO / "label" / r.scenario / f"{r.scenario}_{r.frame:03d}.txt", k)
+        for r in f.itertuples()
+    ])[:, None].astype(np.float16)  # fmt: skip
+    np.save(out / (ARRAY + ".tmp.npy"), feats)
+    os.replace(out / (ARRAY + ".tmp.npy"), out / ARRAY)
+    f.drop(columns=["split"]).to_parquet(out / (INDEX + ".tmp"), index=False)
+    os.replace(out / (INDEX + ".tmp"), out / INDEX)
+    write_json(out / MANIFEST, {
+        "format": FORMAT_VERSION, "dataset": scenarios.name, "dataset_root": str(scenarios.root),
+        "dataset_hash": want["dataset_hash"], "cameras": [OBJECTS], "frames": len(f), "backbone": OBJECTS,
+        "embed_dim": int(feats.shape[-1]), "weights_hash": "label-object-lines", "source": OBJECTS,
+        "preprocessing": {"k": k, "features": "ego speed; k nearest (x, y, vx, vy, present)"},
+    })  # fmt: skip
+    return EmbeddingStore(out)
