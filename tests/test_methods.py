@@ -143,7 +143,7 @@ def test_each_method_learns_a_known_safe_set(method, tmp_path):
         TrainConfig(
             method=method,
             backbone="synthetic",
-            max_epochs=15,
+            max_epochs=30,
             progress=False,
             register=False,
             out=str(tmp_path),

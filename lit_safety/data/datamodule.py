@@ -29,10 +29,14 @@ def assign_splits(
     segments: pd.DataFrame, val: float, test: float, seed: int, ood_towns: tuple[str, ...]
 ) -> pd.Series:
     """Split by scenario: OOD towns go to ``ood_test``; the rest is stratified by accident."""
-    per_scenario = segments.groupby("scenario").agg(town=("town", "first"), accident=("label", "max"))
+    per_scenario = segments.groupby("scenario").agg(
+        town=("town", "first"), accident=("label", "max")
+    )
     rng = np.random.default_rng(seed)
     split: dict[str, str] = {}
-    for (is_ood, _), group in per_scenario.groupby([per_scenario.town.isin(ood_towns), per_scenario.accident > 0]):
+    for (is_ood, _), group in per_scenario.groupby(
+        [per_scenario.town.isin(ood_towns), per_scenario.accident > 0]
+    ):
         names = group.index.to_numpy().copy()
         if is_ood:
             split.update(dict.fromkeys(names, "ood_test"))
@@ -47,7 +51,13 @@ def assign_splits(
 class SegmentWindows(torch.utils.data.Dataset):
     """Indexed by a list of segment positions; returns the whole batch at once."""
 
-    def __init__(self, embeddings: dict[str, torch.Tensor], controls: torch.Tensor, segments: pd.DataFrame, window: int):
+    def __init__(
+        self,
+        embeddings: dict[str, torch.Tensor],
+        controls: torch.Tensor,
+        segments: pd.DataFrame,
+        window: int,
+    ):
         self.embeddings, self.controls, self.segments = embeddings, controls, segments
         first = torch.tensor(np.array(segments["first"]), dtype=torch.long)
         self.rows = first[:, None] + torch.arange(window)
@@ -102,25 +112,39 @@ class SafetyDataModule(L.LightningDataModule):
             return
         hp = self.hparams
         scenarios = read_scenarios(hp.data, hp.cameras, hp.labels, hp.window)
-        stores = {b: EmbeddingStore(store_path(scenarios, b, hp.store_root)) for b in self.backbones}
+        stores = {
+            b: EmbeddingStore(store_path(scenarios, b, hp.store_root)) for b in self.backbones
+        }
         if len({s.dataset_hash for s in stores.values()}) > 1:
-            found = "; ".join(f"{s.path} has dataset hash {s.dataset_hash}" for s in stores.values())
+            found = "; ".join(
+                f"{s.path} has dataset hash {s.dataset_hash}" for s in stores.values()
+            )
             raise DataError(f"embedding stores come from different datasets: {found}")
         for s in stores.values():
             s.check_matches(scenarios)
         segments = scenarios.segments.copy()
         use_files = hp.split == "files" or (hp.split == "auto" and segments.split.notna().all())
         if use_files and segments.split.isna().any():
-            raise DataError(f"{scenarios.root}: split='files' but some scenarios are in no split list")
+            raise DataError(
+                f"{scenarios.root}: split='files' but some scenarios are in no split list"
+            )
         if not use_files:
-            segments["split"] = assign_splits(segments, hp.val_fraction, hp.test_fraction, hp.split_seed, tuple(hp.ood_towns))
+            segments["split"] = assign_splits(
+                segments, hp.val_fraction, hp.test_fraction, hp.split_seed, tuple(hp.ood_towns)
+            )
         elif hp.ood_towns:
             segments.loc[segments.town.isin(hp.ood_towns), "split"] = "ood_test"
         self.scenarios = scenarios
         self.dt = float(scenarios.info.get("dt", 0.1))
-        self.build({b: s.load() for b, s in stores.items()}, torch.from_numpy(scenarios.controls()), segments)
+        self.build(
+            {b: s.load() for b, s in stores.items()},
+            torch.from_numpy(scenarios.controls()),
+            segments,
+        )
 
-    def build(self, embeddings: dict[str, torch.Tensor], controls: torch.Tensor, segments: pd.DataFrame) -> None:
+    def build(
+        self, embeddings: dict[str, torch.Tensor], controls: torch.Tensor, segments: pd.DataFrame
+    ) -> None:
         """Split the segments over in-memory embeddings; ``setup`` calls this after reading disk."""
         hp = self.hparams
         self.segments = segments
@@ -138,7 +162,9 @@ class SafetyDataModule(L.LightningDataModule):
             if len(part):
                 self.splits[name] = SegmentWindows(embeddings, controls, part, hp.window)
         if "val" not in self.splits:
-            raise DataError(f"{hp.data}: the val split has no segments (val_fraction={hp.val_fraction})")
+            raise DataError(
+                f"{hp.data}: the val split has no segments (val_fraction={hp.val_fraction})"
+            )
         self.test_split_names = [s for s in ("test", "ood_test") if s in self.splits]
 
     def summary(self) -> pd.DataFrame:
@@ -149,10 +175,23 @@ class SafetyDataModule(L.LightningDataModule):
 
     def loader(self, split: str, shuffle: bool = False) -> DataLoader:
         if split not in self.splits:
-            raise DataError(f"{self.hparams.data}: split {split!r} has no segments; have {sorted(self.splits)}")
+            raise DataError(
+                f"{self.hparams.data}: split {split!r} has no segments; have {sorted(self.splits)}"
+            )
         ds = self.splits[split]
-        base = RandomSampler(ds, generator=torch.Generator().manual_seed(self.hparams.split_seed)) if shuffle else SequentialSampler(ds)
-        return DataLoader(ds, sampler=BatchSampler(base, self.hparams.batch_size, drop_last=False), batch_size=None)
+        if (
+            shuffle
+        ):  # the order follows the global seed, so members with other seeds see other orders
+            base = RandomSampler(
+                ds, generator=torch.Generator().manual_seed(int(torch.randint(2**31, (1,))))
+            )
+        else:
+            base = SequentialSampler(ds)
+        return DataLoader(
+            ds,
+            sampler=BatchSampler(base, self.hparams.batch_size, drop_last=False),
+            batch_size=None,
+        )
 
     def train_dataloader(self) -> DataLoader:
         return self.loader("train", shuffle=True)

@@ -176,11 +176,10 @@ def scenario_name(scenario_type: str, episode: int) -> str:
 
 def run_episode(cfg: CollectConfig, scenario_type: str, episode: int, staging: Path) -> dict:
     """Simulate one episode and write it under ``staging`` in the dataset layout."""
+    import torch
     from PIL import Image
 
     from lit_safety.data.driver import DriverStyle, ReferenceDriver
-
-    import torch
 
     torch.set_num_threads(1)
     seed = episode_seed(cfg, scenario_type, episode)
@@ -211,7 +210,7 @@ def run_episode(cfg: CollectConfig, scenario_type: str, episode: int, staging: P
 
     kind = f"{scenario_type}_{'accident' if crash_frame is not None else 'normal'}"
     ego_dir = staging / kind / EGO
-    for i, (views, u, crashed, lines) in enumerate(frames):
+    for i, (views, u, _, lines) in enumerate(frames):
         for cam, img in zip(CAMERAS, views, strict=True):
             d = ego_dir / cam / name
             d.mkdir(parents=True, exist_ok=True)

@@ -15,7 +15,15 @@ import numpy as np
 
 from lit_safety.data.labels import DataError
 from lit_safety.data.scenarios import EGO, ScenarioSet
-from lit_safety.data.store import ARRAY, FORMAT_VERSION, INDEX, MANIFEST, EmbeddingStore, store_path, write_json
+from lit_safety.data.store import (
+    ARRAY,
+    FORMAT_VERSION,
+    INDEX,
+    MANIFEST,
+    EmbeddingStore,
+    store_path,
+    write_json,
+)
 
 OBJECTS = "objects"
 
