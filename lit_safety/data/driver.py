@@ -41,8 +41,15 @@ class DriverStyle:
                 lane_change_rate=float(rng.uniform(0.05, 0.15)),
                 distraction_rate=float(rng.uniform(0.05, 0.12)),
             )
-        return cls(False, float(rng.uniform(0.8, 1.05)), float(rng.uniform(1.2, 2.0)), 5.0, 0,
-                   float(rng.uniform(0.0, 0.03)), 0.0)
+        return cls(
+            False,
+            float(rng.uniform(0.8, 1.05)),
+            float(rng.uniform(1.2, 2.0)),
+            5.0,
+            0,
+            float(rng.uniform(0.0, 0.03)),
+            0.0,
+        )
 
 
 class ReferenceDriver:

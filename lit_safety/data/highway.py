@@ -162,7 +162,9 @@ def object_lines(ego, road, radius: float = 60.0) -> list[str]:
         x, y = to_ego @ (v.position - ego.position)
         vx, vy = to_ego @ (v.velocity - ego.velocity)
         yaw = (v.heading - ego.heading + np.pi) % (2 * np.pi) - np.pi
-        lines.append(f"car {x:.3f} {y:.3f} 0 {v.LENGTH} {v.WIDTH} 1.5 {yaw:.4f} {vx:.3f} {vy:.3f} {i} 0 1")
+        lines.append(
+            f"car {x:.3f} {y:.3f} 0 {v.LENGTH} {v.WIDTH} 1.5 {yaw:.4f} {vx:.3f} {vy:.3f} {i} 0 1"
+        )
     return lines
 
 
@@ -186,7 +188,9 @@ def run_episode(cfg: CollectConfig, scenario_type: str, episode: int, staging: P
     rng = np.random.default_rng(seed)
     env = make_env(scenario_type, cfg)
     env.reset(seed=seed)
-    driver = ReferenceDriver(DriverStyle.sample(rng, cfg.aggressive_fraction), rng, 1 / cfg.policy_hz)
+    driver = ReferenceDriver(
+        DriverStyle.sample(rng, cfg.aggressive_fraction), rng, 1 / cfg.policy_hz
+    )
     grid = view_grid(cfg.view_size)
     name = scenario_name(scenario_type, episode)
     frames, crash_frame, collided_with = [], None, -1
@@ -245,7 +249,10 @@ def _publish(staging: Path, out: Path) -> None:
 
 
 def _is_done(out: Path, scenario_type: str, name: str) -> bool:
-    return any((out / f"{scenario_type}_{k}" / "meta" / f"{name}.txt").exists() for k in ("accident", "normal"))
+    return any(
+        (out / f"{scenario_type}_{k}" / "meta" / f"{name}.txt").exists()
+        for k in ("accident", "normal")
+    )
 
 
 def _clear_partial(out: Path, scenario_type: str, name: str) -> None:
@@ -309,7 +316,9 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
         if not _is_done(out, t, scenario_name(t, e))
     ]
     total = len(cfg.scenario_types) * cfg.episodes_per_type
-    bar = tqdm(total=total, initial=total - len(todo), desc="collect", unit="ep", disable=not progress)
+    bar = tqdm(
+        total=total, initial=total - len(todo), desc="collect", unit="ep", disable=not progress
+    )
     results = []
     if cfg.workers > 1 and len(todo) > 1:
         with ProcessPoolExecutor(cfg.workers, mp_context=get_context("spawn")) as pool:

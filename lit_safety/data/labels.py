@@ -90,7 +90,9 @@ def read_revised(path: Path) -> list[RevisedRow]:
         try:
             start, end, label = int(parts[3]), int(parts[4]), int(parts[5])
         except ValueError:
-            raise DataError(f"{where}: start, end and collision must be integers: {line!r}") from None
+            raise DataError(
+                f"{where}: start, end and collision must be integers: {line!r}"
+            ) from None
         if label not in LABEL_NAMES:
             raise DataError(f"{where}: collision must be 0, 1 or 2, got {label}")
         if end < start:

@@ -36,8 +36,16 @@ def frame_objects(path, k: int) -> np.ndarray:
         if not parts:
             continue
         if len(parts) < 13:
-            raise DataError(f"{path}:{i}: expected 'cls x y z l w h yaw vx vy id n_lidar_pts visible', got {line!r}")
-        x, y, vx, vy, oid = float(parts[1]), float(parts[2]), float(parts[8]), float(parts[9]), int(float(parts[10]))
+            raise DataError(
+                f"{path}:{i}: expected 'cls x y z l w h yaw vx vy id n_lidar_pts visible', got {line!r}"
+            )
+        x, y, vx, vy, oid = (
+            float(parts[1]),
+            float(parts[2]),
+            float(parts[8]),
+            float(parts[9]),
+            int(float(parts[10])),
+        )
         if oid == -100:
             ego_speed = float(np.hypot(vx, vy))
         else:
@@ -54,7 +62,10 @@ def build_object_store(scenarios: ScenarioSet, root=None, k: int = 8) -> Embeddi
     want = {"dataset_hash": scenarios.content_hash(), "k": k}
     if (out / MANIFEST).exists():
         have = json.loads((out / MANIFEST).read_text())
-        if have.get("dataset_hash") == want["dataset_hash"] and have.get("preprocessing", {}).get("k") == k:
+        if (
+            have.get("dataset_hash") == want["dataset_hash"]
+            and have.get("preprocessing", {}).get("k") == k
+        ):
             return EmbeddingStore(out)
     out.mkdir(parents=True, exist_ok=True)
     f = scenarios.frames

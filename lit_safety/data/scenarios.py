@@ -121,7 +121,9 @@ def read_scenarios(
     image_ext = info.get("image_ext", "jpg")
     types = sorted(p.name for p in root.iterdir() if (p / EGO / "label").is_dir())
     if not types:
-        raise DataError(f"{root}: no <scenario_type>/{EGO}/label folders: not a DeepAccident layout")
+        raise DataError(
+            f"{root}: no <scenario_type>/{EGO}/label folders: not a DeepAccident layout"
+        )
 
     split_of = _read_split_files(root)
     frames = pd.concat([_read_type(root, t, cameras, image_ext) for t in types], ignore_index=True)
@@ -152,7 +154,9 @@ def _read_split_files(root: Path) -> dict[str, str]:
             if not parts:
                 continue
             if len(parts) != 2:
-                raise DataError(f"{path}:{i}: expected '<scenario_type> <scenario_name>', got {line!r}")
+                raise DataError(
+                    f"{path}:{i}: expected '<scenario_type> <scenario_name>', got {line!r}"
+                )
             out[parts[1]] = split
     return out
 
@@ -184,7 +188,14 @@ def _read_type(root: Path, scenario_type: str, cameras: tuple[str, ...], ext: st
                 total += size
             rows.append((scenario_type, scenario, town_of(scenario), frame, *u, total))
     m = len(rows[0]) - 5 if rows else 2
-    cols = ["scenario_type", "scenario", "town", "frame", *[f"u{i}" for i in range(m)], "image_bytes"]
+    cols = [
+        "scenario_type",
+        "scenario",
+        "town",
+        "frame",
+        *[f"u{i}" for i in range(m)],
+        "image_bytes",
+    ]
     return pd.DataFrame(rows, columns=cols)
 
 
@@ -207,7 +218,9 @@ def _read_control(path: Path) -> tuple[float, ...]:
     except ValueError:
         values = ()
     if len(values) != 2 or not np.all(np.isfinite(values)):
-        raise DataError(f"{path}: line 1 must be the ego control 'vx vy' (two numbers), got {first!r}")
+        raise DataError(
+            f"{path}: line 1 must be the ego control 'vx vy' (two numbers), got {first!r}"
+        )
     return values
 
 
@@ -217,13 +230,19 @@ def _segments_from_revised(files: list[Path], frames: pd.DataFrame, window: int)
     for path in files:
         for r in read_revised(path):
             if r.end - r.start + 1 != window:
-                raise DataError(f"{r.source}: segment spans {r.end - r.start + 1} frames, expected {window}")
+                raise DataError(
+                    f"{r.source}: segment spans {r.end - r.start + 1} frames, expected {window}"
+                )
             rows = [row_of.get((r.scenario, f)) for f in range(r.start, r.end + 1)]
             if None in rows:
                 missing = r.start + rows.index(None)
-                raise DataError(f"{r.source}: frame {missing} of {r.scenario} does not exist in the dataset")
+                raise DataError(
+                    f"{r.source}: frame {missing} of {r.scenario} does not exist in the dataset"
+                )
             if rows != list(range(rows[0], rows[0] + window)):
-                raise DataError(f"{r.source}: frames {r.start}..{r.end} of {r.scenario} are not consecutive")
+                raise DataError(
+                    f"{r.source}: frames {r.start}..{r.end} of {r.scenario} are not consecutive"
+                )
             out.append((r.scenario, town_of(r.scenario), r.split, rows[0], r.label))
     return pd.DataFrame(out, columns=["scenario", "town", "split", "first", "label"])
 
@@ -251,7 +270,9 @@ def _segments_from_rule(root: Path, frames: pd.DataFrame, window: int) -> pd.Dat
         path = root / stype / EGO / "collision" / f"{scenario}.txt"
         fr = g.frame.to_list()
         if fr != list(range(fr[0], fr[0] + len(fr))):
-            raise DataError(f"{root / stype / EGO / 'label' / scenario}: frame numbers are not consecutive")
+            raise DataError(
+                f"{root / stype / EGO / 'label' / scenario}: frame numbers are not consecutive"
+            )
         flags = read_collision_flags(path, fr)
         split = g.split.iloc[0]
         for start, label in segments_from_flags(flags, window):

@@ -21,7 +21,12 @@ from torch.utils.data import DataLoader, Dataset
 from lit_safety.data.labels import DataError
 from lit_safety.data.scenarios import ScenarioSet
 
-MANIFEST, PROGRESS, ARRAY, INDEX = "manifest.json", "progress.json", "embeddings.npy", "frames.parquet"
+MANIFEST, PROGRESS, ARRAY, INDEX = (
+    "manifest.json",
+    "progress.json",
+    "embeddings.npy",
+    "frames.parquet",
+)
 FORMAT_VERSION = 1
 
 
@@ -31,7 +36,9 @@ def write_json(path: Path, obj: dict) -> None:
     os.replace(tmp, path)
 
 
-def store_path(scenarios: ScenarioSet, backbone: str, root: str | os.PathLike | None = None) -> Path:
+def store_path(
+    scenarios: ScenarioSet, backbone: str, root: str | os.PathLike | None = None
+) -> Path:
     return Path(root or scenarios.root / "embeddings") / backbone
 
 
@@ -42,11 +49,17 @@ class EmbeddingStore:
         self.path = Path(path)
         manifest = self.path / MANIFEST
         if not manifest.exists():
-            hint = " (unfinished: run `lit-safety embed` again to resume)" if self.path.exists() else ""
+            hint = (
+                " (unfinished: run `lit-safety embed` again to resume)"
+                if self.path.exists()
+                else ""
+            )
             raise DataError(f"{manifest}: no embedding store manifest{hint}")
         self.manifest = json.loads(manifest.read_text())
         if self.manifest.get("format") != FORMAT_VERSION:
-            raise DataError(f"{manifest}: format {self.manifest.get('format')}, expected {FORMAT_VERSION}")
+            raise DataError(
+                f"{manifest}: format {self.manifest.get('format')}, expected {FORMAT_VERSION}"
+            )
         self.array = np.load(self.path / ARRAY, mmap_mode="r")
         want = (self.manifest["frames"], len(self.manifest["cameras"]), self.manifest["embed_dim"])
         if self.array.shape != want or self.array.dtype != np.float16:
@@ -69,7 +82,9 @@ class EmbeddingStore:
                 f"{self.path / MANIFEST}: made from dataset hash {self.dataset_hash}, but "
                 f"{scenarios.root} now hashes to {scenarios.content_hash()}; re-run `lit-safety embed`"
             )
-        if self.manifest.get("source") != "objects" and list(self.manifest["cameras"]) != list(scenarios.cameras):
+        if self.manifest.get("source") != "objects" and list(self.manifest["cameras"]) != list(
+            scenarios.cameras
+        ):
             raise DataError(
                 f"{self.path / MANIFEST}: cameras {self.manifest['cameras']}, dataset uses {list(scenarios.cameras)}"
             )
@@ -96,7 +111,9 @@ class _FrameImages(Dataset):
 
     def __getitem__(self, i: int) -> torch.Tensor:
         row = self.start + i
-        return torch.stack([self.preprocess(self.scenarios.load_image(row, c)) for c in self.scenarios.cameras])
+        return torch.stack(
+            [self.preprocess(self.scenarios.load_image(row, c)) for c in self.scenarios.cameras]
+        )
 
 
 def embed(
@@ -121,7 +138,9 @@ def embed(
         **backbone.describe(),
     }
     want = json.loads(json.dumps(want))  # tuples become lists, as they read back from disk
-    key = {k: want[k] for k in ("dataset_hash", "cameras", "frames", "weights_hash", "preprocessing")}
+    key = {
+        k: want[k] for k in ("dataset_hash", "cameras", "frames", "weights_hash", "preprocessing")
+    }
     if (out / MANIFEST).exists():
         have = json.loads((out / MANIFEST).read_text())
         if all(have.get(k) == v for k, v in key.items()):
@@ -148,7 +167,13 @@ def embed(
         num_workers=workers,
         persistent_workers=False,
     )
-    bar = tqdm(total=n_frames, initial=done, desc=f"embed {backbone.name}", unit="frame", disable=not progress)
+    bar = tqdm(
+        total=n_frames,
+        initial=done,
+        desc=f"embed {backbone.name}",
+        unit="frame",
+        disable=not progress,
+    )
     t0, images = time.time(), 0
     with torch.inference_mode():
         for pixels in loader:

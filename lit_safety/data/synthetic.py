@@ -19,8 +19,15 @@ from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.data.labels import COLLISION, NORMAL, PRE_COLLISION
 
 
-def synthetic_windows(segments: int, cameras: int = 3, dim: int = 16, window: int = 5, seed: int = 0,
-                      towns: int = 4, noise: float = 0.3):
+def synthetic_windows(
+    segments: int,
+    cameras: int = 3,
+    dim: int = 16,
+    window: int = 5,
+    seed: int = 0,
+    towns: int = 4,
+    noise: float = 0.3,
+):
     rng = np.random.default_rng(seed)
     d = rng.uniform(-1.0, 2.0, segments)
     push = rng.random(segments) < 0.5
@@ -32,23 +39,44 @@ def synthetic_windows(segments: int, cameras: int = 3, dim: int = 16, window: in
     emb = rng.standard_normal((frames, cameras, dim), dtype=np.float32)
     emb *= noise
     emb += (2.0 * np.repeat(d, window)[:, None, None] * direction[None]).astype(np.float32)
-    controls = np.stack([np.repeat(u0, window), np.zeros(frames)], 1) + 0.1 * rng.normal(size=(frames, 2))
+    controls = np.stack([np.repeat(u0, window), np.zeros(frames)], 1) + 0.1 * rng.normal(
+        size=(frames, 2)
+    )
     seg = pd.DataFrame({
         "scenario": [f"syn{i:06d}" for i in range(segments)],
         "town": [f"town{i % towns}" for i in range(segments)],
         "first": np.arange(segments) * window,
         "label": label,
     })  # fmt: skip
-    return torch.from_numpy(emb.astype(np.float16)), torch.from_numpy(controls.astype(np.float32)), seg
+    return (
+        torch.from_numpy(emb.astype(np.float16)),
+        torch.from_numpy(controls.astype(np.float32)),
+        seg,
+    )
 
 
 class SyntheticDataModule(SafetyDataModule):
     """A ``SafetyDataModule`` over ``synthetic_windows``; split by scenario as the real one."""
 
-    def __init__(self, segments: int = 600, cameras: int = 3, dim: int = 16, seed: int = 0,
-                 backbone: str = "synthetic", batch_size: int = 48, ood_towns=(), **kw):
-        super().__init__(data=f"synthetic:{segments}x{cameras}x{dim}:{seed}", backbones=[backbone],
-                         batch_size=batch_size, ood_towns=ood_towns, split_seed=seed, **kw)
+    def __init__(
+        self,
+        segments: int = 600,
+        cameras: int = 3,
+        dim: int = 16,
+        seed: int = 0,
+        backbone: str = "synthetic",
+        batch_size: int = 48,
+        ood_towns=(),
+        **kw,
+    ):
+        super().__init__(
+            data=f"synthetic:{segments}x{cameras}x{dim}:{seed}",
+            backbones=[backbone],
+            batch_size=batch_size,
+            ood_towns=ood_towns,
+            split_seed=seed,
+            **kw,
+        )
         self.size = (segments, cameras, dim, seed)
 
     def setup(self, stage: str | None = None) -> None:
@@ -59,6 +87,8 @@ class SyntheticDataModule(SafetyDataModule):
         segments, cameras, dim, seed = self.size
         emb, controls, seg = synthetic_windows(segments, cameras, dim, self.hparams.window, seed)
         hp = self.hparams
-        seg["split"] = assign_splits(seg, hp.val_fraction, hp.test_fraction, hp.split_seed, tuple(hp.ood_towns))
+        seg["split"] = assign_splits(
+            seg, hp.val_fraction, hp.test_fraction, hp.split_seed, tuple(hp.ood_towns)
+        )
         self._dataset_hash = hashlib.sha256(repr(self.size).encode()).hexdigest()[:16]
         self.build({self.backbones[0]: emb}, controls, seg)
