@@ -21,6 +21,7 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import lightning as L
 import yaml
 
 from lit_safety.methods import method_class, method_names
@@ -267,24 +268,22 @@ def check_objective(spec: SweepSpec) -> None:
                              f"choose one of {sorted(allowed)}")  # fmt: skip
 
 
-class OptunaPruning:
-    """A Lightning callback that reports the objective each epoch and prunes hopeless trials."""
+class OptunaPruning(L.Callback):
+    """Reports the objective each epoch and prunes hopeless trials (Optuna's median rule)."""
 
-    def __new__(cls, trial, monitor: str):
-        import lightning as L
+    def __init__(self, trial, monitor: str):
+        self.trial, self.monitor, self.run_id = trial, monitor, None
+
+    def on_validation_end(self, trainer, module) -> None:
         import optuna
 
-        class _Pruning(L.Callback):
-            def on_validation_end(self, trainer, module) -> None:
-                value = trainer.callback_metrics.get(monitor)
-                if trainer.sanity_checking or value is None:
-                    return
-                trial.report(float(value), trainer.current_epoch)
-                if trial.should_prune():
-                    self.run_id = getattr(trainer.logger, "run_id", None)
-                    raise optuna.TrialPruned(f"pruned at epoch {trainer.current_epoch}")
-
-        return _Pruning()
+        value = trainer.callback_metrics.get(self.monitor)
+        if trainer.sanity_checking or value is None:
+            return
+        self.trial.report(float(value), trainer.current_epoch)
+        if self.trial.should_prune():
+            self.run_id = getattr(trainer.logger, "run_id", None)
+            raise optuna.TrialPruned(f"pruned at epoch {trainer.current_epoch}")
 
 
 def _parent_run(spec: SweepSpec, study) -> str | None:
@@ -330,9 +329,8 @@ def run_pair(spec: SweepSpec, pair: Pair, datamodule, register: bool = True, log
         try:
             r = train_member(cfg, datamodule=datamodule, callbacks=pruning)
         except optuna.TrialPruned:
-            run_id = getattr(pruning[0], "run_id", None)
-            if run_id:
-                client().set_terminated(run_id, "KILLED")
+            if pruning[0].run_id:
+                client().set_terminated(pruning[0].run_id, "KILLED")
             raise
         finally:
             durations.append(time.time() - t0)

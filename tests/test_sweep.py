@@ -184,3 +184,26 @@ def test_shipped_sweep_files_are_valid(name):
                                                  for b in ("clip-vit-b32", "vc1-vitb")}  # fmt: skip
     if name == "paper-large":
         assert {p.head for p in spec.pairs} == {"deeper", "wider"}
+
+
+def test_pruning_callback_reports_and_prunes():
+    from types import SimpleNamespace
+
+    import torch
+
+    from lit_safety.sweep import OptunaPruning
+
+    study = optuna.create_study(
+        direction="maximize", pruner=optuna.pruners.ThresholdPruner(lower=0.6)
+    )
+    trial = study.ask()
+    cb = OptunaPruning(trial, "val/bal_acc")
+    good = SimpleNamespace(callback_metrics={"val/bal_acc": torch.tensor(0.7)}, sanity_checking=False,
+                           current_epoch=0, logger=None)  # fmt: skip
+    cb.on_validation_end(good, None)  # above the threshold: goes on
+    bad = SimpleNamespace(callback_metrics={"val/bal_acc": torch.tensor(0.5)}, sanity_checking=False,
+                          current_epoch=1, logger=SimpleNamespace(run_id="r1"))  # fmt: skip
+    with pytest.raises(optuna.TrialPruned):
+        cb.on_validation_end(bad, None)
+    assert cb.run_id == "r1"
+    assert study.trials[0].intermediate_values == {0: pytest.approx(0.7), 1: pytest.approx(0.5)}
