@@ -96,3 +96,10 @@ def test_filter_runs_on_a_member_and_a_window(tmp_path):
 def test_consensus_needs_its_members():
     with pytest.raises(ValueError, match="m1, m2 and m3"):
         SafetyFilter([None, None], BOUNDS, "consensus")
+
+
+def test_unknown_solver_or_aggregation_is_named():
+    with pytest.raises(ValueError, match="unknown solver 'gurobi'"):
+        SafetyFilter([None], BOUNDS, "member", solver="gurobi")
+    with pytest.raises(ValueError, match="aggregation must be one of"):
+        SafetyFilter([None], BOUNDS, "median")

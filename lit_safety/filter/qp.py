@@ -20,7 +20,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SOLVERS = ("closed-form", "daqp", "proxqp", "osqp", "clarabel", "brute-force")
+EXACT = ("closed-form", "brute-force")
+AGGREGATIONS = ("member", "average", "majority", "consensus")
+
+
+def available_solvers() -> list[str]:
+    """The exact paths and every qpsolvers back-end installed here."""
+    import qpsolvers
+
+    return ["auto", *EXACT, *sorted(qpsolvers.available_solvers)]
 
 
 @dataclass

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from lit_safety.filter.qp import closed_form, solve
+from lit_safety.filter.qp import AGGREGATIONS, available_solvers, closed_form, solve
 
 
 @dataclass
@@ -39,6 +39,10 @@ class SafetyFilter:
     def __init__(self, members, bounds, aggregation: str = "average", solver: str = "auto",
                  weights=None, consensus: dict | None = None):  # fmt: skip
         """``consensus``: {"m1": i, "m2": j, "m3": [k, ...], "unsafe_acc": [acc per member]}."""
+        if solver not in available_solvers():
+            raise ValueError(f"unknown solver {solver!r}; available here: {available_solvers()}")
+        if aggregation not in AGGREGATIONS:
+            raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
         self.members = list(members)
         self.lo, self.hi = (np.asarray(v, float) for v in bounds)
         self.aggregation, self.solver = aggregation, solver
