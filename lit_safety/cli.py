@@ -100,7 +100,7 @@ def cmd_data(a: argparse.Namespace) -> None:
     )
     dm.setup()
     s = dm.scenarios
-    n_acc = s.segments.groupby("scenario").label.max().gt(0).sum()
+    n_acc = s.accident_scenarios
     print(
         f"dataset {s.root}: {s.frames.scenario.nunique()} scenarios ({n_acc} with a collision), "
         f"{len(s.frames)} frames, {len(s.cameras)} cameras, control dim {dm.control_dim}"

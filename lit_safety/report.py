@@ -26,7 +26,7 @@ def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
     dm = SafetyDataModule(cfg.data, cfg.backbones[:1], ood_towns=cfg.ood_towns)
     dm.setup()
     s = dm.scenarios
-    accidents = int(s.segments.groupby("scenario").label.max().gt(0).sum())
+    accidents = s.accident_scenarios
     lines = [
         "# lit_safety demo: ensembles of vision-based safety filters on highway-env",
         "",

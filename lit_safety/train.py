@@ -227,13 +227,9 @@ def member_tags(cfg: TrainConfig, model, dataset_hash: str, metrics: dict) -> di
 
 def hyperparameter_defaults() -> dict[str, object]:
     """Every method hyper-parameter with its default, for the CLI's flags."""
-    import inspect
-
     out: dict[str, object] = {}
     for name in method_names():
-        for klass in method_class(name).__mro__:
-            if "__init__" in vars(klass):
-                for p in inspect.signature(klass.__init__).parameters.values():
-                    if p.default is not inspect.Parameter.empty and p.name not in DATA_KEYS:
-                        out.setdefault(p.name, p.default)
+        for p in method_class(name).init_parameters():
+            if p.default is not p.empty and p.name not in DATA_KEYS:
+                out.setdefault(p.name, p.default)
     return out

@@ -18,7 +18,7 @@ import pandas as pd
 import torch
 from torch.utils.data import BatchSampler, DataLoader, RandomSampler, SequentialSampler
 
-from lit_safety.data.labels import COLLISION, NORMAL, DataError
+from lit_safety.data.labels import COLLISION, NORMAL, DataError, segment_counts
 from lit_safety.data.scenarios import ScenarioSet, read_scenarios
 from lit_safety.data.store import EmbeddingStore, store_path
 
@@ -168,10 +168,7 @@ class SafetyDataModule(L.LightningDataModule):
         self.test_split_names = [s for s in ("test", "ood_test") if s in self.splits]
 
     def summary(self) -> pd.DataFrame:
-        table = self.segments.assign(n=1).pivot_table(
-            index=["split", "town"], columns="label", values="n", aggfunc="sum", fill_value=0
-        )
-        return table.rename(columns={0: "normal", 1: "collision", 2: "pre-collision"})
+        return segment_counts(self.segments)
 
     def loader(self, split: str, shuffle: bool = False) -> DataLoader:
         if split not in self.splits:

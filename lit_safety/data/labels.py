@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
 NORMAL, COLLISION, PRE_COLLISION = 0, 1, 2
 LABEL_NAMES = {NORMAL: "normal", COLLISION: "collision", PRE_COLLISION: "pre-collision"}
@@ -32,6 +33,14 @@ def state_is_safe(label: np.ndarray) -> np.ndarray:
 
 def action_is_safe(label: np.ndarray) -> np.ndarray:
     return np.asarray(label) == NORMAL
+
+
+def segment_counts(segments) -> pd.DataFrame:
+    """Segments per label (columns), split and town (rows)."""
+    table = segments.assign(n=1).pivot_table(
+        index=["split", "town"], columns="label", values="n", aggfunc="sum", fill_value=0
+    )
+    return table.rename(columns=LABEL_NAMES)
 
 
 def segments_from_flags(flags: np.ndarray, window: int = 5) -> list[tuple[int, int]]:

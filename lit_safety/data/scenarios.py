@@ -66,6 +66,10 @@ class ScenarioSet:
     def control_dim(self) -> int:
         return sum(c.startswith("u") and c[1:].isdigit() for c in self.frames.columns)
 
+    @property
+    def accident_scenarios(self) -> int:
+        return int(self.segments.groupby("scenario").label.max().gt(0).sum())
+
     def controls(self) -> np.ndarray:
         return np.array(self.frames[[f"u{i}" for i in range(self.control_dim)]], dtype=np.float32)
 
@@ -92,13 +96,6 @@ class ScenarioSet:
         cols = ["scenario_type", "scenario", "frame", "image_bytes"]
         h.update(pd.util.hash_pandas_object(self.frames[cols], index=False).to_numpy().tobytes())
         return h.hexdigest()[:16]
-
-    def summary(self) -> pd.DataFrame:
-        """Segments per label, town and split."""
-        s = self.segments.assign(n=1).pivot_table(
-            index=["split", "town"], columns="label", values="n", aggfunc="sum", fill_value=0
-        )
-        return s.rename(columns={0: "normal", 1: "collision", 2: "pre-collision"})
 
 
 def read_scenarios(

@@ -128,7 +128,7 @@ def polish(u, u_ref, A, b, lo, hi, tol: float = 1e-5) -> np.ndarray | None:
 
 
 def solve(u_ref, A, b, lo, hi, solver: str = "daqp") -> QPResult:
-    """One QP with k >= 0 constraints (rows of A, b)."""
+    """One QP with k >= 0 constraints (rows of A, b). ``auto``: the closed form where it fits, else daqp."""
     t0 = time.perf_counter()
     u_ref, A, b = (
         np.asarray(u_ref, float),
@@ -136,6 +136,8 @@ def solve(u_ref, A, b, lo, hi, solver: str = "daqp") -> QPResult:
         np.atleast_1d(np.asarray(b, float)),
     )
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    if solver == "auto":
+        solver = "closed-form" if A.shape == (1, 2) else "daqp"
     if len(b) == 0 or (
         np.all(A @ np.clip(u_ref, lo, hi) + b >= 0) and np.all((u_ref >= lo) & (u_ref <= hi))
     ):

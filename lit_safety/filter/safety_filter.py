@@ -113,20 +113,11 @@ class SafetyFilter:
         else:
             rows_of = [self._rows(a, b, u_ref, i) for i in range(n_batch)]
             systems = [(a[r, i], b[r, i]) for i, r in enumerate(rows_of)]
-        solver = "daqp" if self.solver == "auto" else self.solver
-        results = []
-        for i, (Ai, bi) in enumerate(systems):
-            exact_fits = len(bi) == 1 and m == 2
-            results.append(
-                solve(
-                    u_ref[i],
-                    Ai,
-                    bi,
-                    self.lo,
-                    self.hi,
-                    solver if exact_fits or solver != "closed-form" else "daqp",
-                )
-            )
+        # "closed-form" applies where it fits (one halfspace in 2-D); qp.solve's "auto" does that
+        solver = "auto" if self.solver == "closed-form" else self.solver
+        results = [
+            solve(u_ref[i], Ai, bi, self.lo, self.hi, solver) for i, (Ai, bi) in enumerate(systems)
+        ]
         u = np.stack([r.u for r in results])
         intervened = np.array([r.status != "unconstrained" for r in results])
         return FilterResult(u, intervened, [r.status for r in results], [r.active for r in results], rows_of,

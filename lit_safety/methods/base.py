@@ -82,16 +82,19 @@ class SafetyTask(L.LightningModule):
         )
 
     @classmethod
-    def hyperparameter_names(cls) -> set[str]:
-        names: set[str] = set()
+    def init_parameters(cls) -> list[inspect.Parameter]:
+        """The keyword parameters of every ``__init__`` from this method up to ``SafetyTask``."""
+        out: dict[str, inspect.Parameter] = {}
         for klass in cls.__mro__:
             if "__init__" in vars(klass) and issubclass(klass, SafetyTask):
-                names |= set(inspect.signature(klass.__init__).parameters) - {
-                    "self",
-                    "args",
-                    "kwargs",
-                }
-        return names
+                for p in inspect.signature(klass.__init__).parameters.values():
+                    if p.name not in ("self", "args", "kwargs"):
+                        out.setdefault(p.name, p)
+        return list(out.values())
+
+    @classmethod
+    def hyperparameter_names(cls) -> set[str]:
+        return {p.name for p in cls.init_parameters()}
 
     def scored(self) -> tuple[str, ...]:
         return ("state", "action") if self.has_barrier else ("action",)
