@@ -24,8 +24,9 @@ def _add_data_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--labels",
         default="auto",
-        choices=["auto", "revised", "rule"],
-        help="segment labels: the authors' *_revised.txt lists, the collision-flag rule, or auto",
+        choices=["auto", "revised", "counterfactual", "rule"],
+        help="labels: the authors' *_revised.txt lists, the simulator's counterfactual labels, "
+        "the collision-flag rule, or auto (in that order, what the dataset has)",
     )
     p.add_argument("--window", type=int, default=5, help="frames per segment (T)")
     p.add_argument("--store-root", help="where embedding stores live (default: DATA/embeddings)")
@@ -42,6 +43,8 @@ def cmd_collect(a: argparse.Namespace) -> None:
         view_size=a.view_size,
         vehicles=a.vehicles,
         aggressive_fraction=a.aggressive_fraction,
+        explore_rate=a.explore_rate,
+        labels=a.labels,
         seed=a.seed,
         workers=a.workers,
     )
@@ -237,7 +240,7 @@ def _parse_bool(text: str) -> bool:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from lit_safety.data.highway import IND_TYPES
+    from lit_safety.data.simulator import IND_TYPES
     from lit_safety.train import hyperparameter_defaults
 
     parser = argparse.ArgumentParser(
@@ -258,6 +261,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--view-size", type=int, default=64, help="camera view size in pixels")
     p.add_argument("--vehicles", type=int, default=20, help="traffic on highway-like roads")
     p.add_argument("--aggressive-fraction", type=float, default=0.8)
+    p.add_argument(
+        "--explore-rate",
+        type=float,
+        default=0.2,
+        help="per step: the driver holds a random control for a few steps, in any scene",
+    )
+    p.add_argument(
+        "--labels",
+        choices=["counterfactual", "rule"],
+        default="counterfactual",
+        help="counterfactual: the simulator checks each frame's control and state (default); "
+        "rule: collision flags only, for the paper's pre-collision rule",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--quiet", action="store_true")

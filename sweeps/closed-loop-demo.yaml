@@ -1,17 +1,24 @@
 # Closed-loop evaluation of filters built from the demo pools (sweeps/demo.yaml), in highway-env.
+# Every filter drives the same seeded episodes; the baselines are what a learned filter must beat.
 name: demo
 data: data/highway-demo
 reports: reports
-episodes: 6
+episodes: 12            # per scenario type: 36 paired episodes per filter
 seconds: 8
 seed: 10000
+workers: 2
+stall_fraction: 0.5     # an episode stalls if it travels less than half the unfiltered car's distance
+fallback: brake         # an infeasible QP brakes with the reference steering (qp.FALLBACKS)
 scenario_types:
   ind: [highway, merge]
   ood: [two-way]
 filters:
   - {name: none, aggregation: none}
+  - {name: no-accel, aggregation: no-accel}
+  - {name: oracle, aggregation: oracle}
   - {name: idbf-member, aggregation: member, members: [{model: idbf-ae-conv, pool: demo}]}
   - {name: idbf-average, aggregation: average, members: [{model: idbf-ae-conv, pool: demo}]}
   - name: cbf-majority
     aggregation: majority
     members: [{model: idbf-ae-conv, pool: demo}, {model: sablas-ae-conv, pool: demo}]
+  - {name: random-brake, aggregation: random-brake, rate: "match:idbf-average"}

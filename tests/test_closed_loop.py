@@ -23,9 +23,11 @@ def test_short_closed_loop_run_writes_its_table(tmp_path, tracking):
         client().set_registered_model_alias(f"{method}-random-vit", "cl-1", r.version)
     spec = {
         "name": "cl", "data": str(data), "reports": str(tmp_path / "reports"), "episodes": 1, "seconds": 1.5,
-        "scenario_types": {"ind": ["merge"], "ood": ["two-way"]},
+        "scenario_types": {"ind": ["merge"], "ood": ["two-way"]}, "workers": 1,
         "filters": [
             {"name": "none", "aggregation": "none"},
+            {"name": "oracle", "aggregation": "oracle"},
+            {"name": "brake", "aggregation": "random-brake", "rate": "match:dh"},
             {"name": "dh", "aggregation": "member", "members": [{"model": "dh-random-vit", "pool": "cl"}]},
             {"name": "vote", "aggregation": "majority", "members": [{"model": "dh-random-vit", "pool": "cl"},
                                                                      {"model": "idbf-random-vit", "pool": "cl"}]},
@@ -35,9 +37,18 @@ def test_short_closed_loop_run_writes_its_table(tmp_path, tracking):
     path.write_text(yaml.safe_dump(spec))
     folder = evaluate(str(path), log=lambda *a, **k: None)
     table = pd.read_csv(folder / "closed_loop.csv")
-    assert len(table) == 6 and set(table["filter"]) == {"none", "dh", "vote"}
+    assert len(table) == 10 and set(table["filter"]) == {"none", "oracle", "brake", "dh", "vote"}
     assert set(table["split"]) == {"ind", "ood"}
     none = table[table["filter"] == "none"]
-    assert (none.interventions_per_episode == 0).all() and (none.mean_correction == 0).all()
-    assert (table[table["filter"] != "none"].backbone_ms > 0).all()
+    assert (none.interventions_per_step == 0).all() and (none.mean_correction == 0).all()
+    assert (none.stall == 0).all()  # the unfiltered car is the yardstick of progress
+    assert (table[table["filter"].isin(["dh", "vote"])].backbone_ms > 0).all()
+    for col in ("collision", "off_road", "stall", "corner_steps", "fallback_steps", "false_intervention_rate"):
+        assert table[col].between(0, 1).all()
+    tests = pd.read_csv(folder / "closed_loop_tests.csv")
+    # each learned filter against no filter and the matched random braking, not the oracle
+    assert set(zip(tests["filter"], tests["against"], strict=True)) == {
+        (a, b) for a in ("dh", "vote") for b in ("none", "brake")
+    }
+    assert set(tests.fewer_failures) <= {"holds", "fails", "not significant"}
     assert (folder / "closed_loop.png").exists()

@@ -48,9 +48,11 @@ def test_forced_collision_is_labelled_by_the_rule(tmp_path, monkeypatch):
         vehicles=40,
         workers=1,
         after_crash_frames=6,
+        labels="rule",
     )
     collect(cfg, progress=False)
     s = read_scenarios(cfg.out)
+    assert s.info["labels"] == "rule"
     (stype,) = set(s.frames.scenario_type)
     assert stype == "highway_accident"
     name = s.frames.scenario.iloc[0]

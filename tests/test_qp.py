@@ -65,12 +65,23 @@ def test_output_satisfies_every_constraint_it_used():
 
 
 def test_infeasible_problem_returns_the_documented_fallback():
-    # a·u + b >= 0 needs u0 >= 10, outside the box
-    A, b = np.array([[1.0, 0.0]]), np.array([-10.0])
-    for solver in ("closed-form", "daqp", "brute-force"):
-        r = solve(np.array([0.0, 0.0]), A, b, LO, HI, solver=solver)
-        assert r.status == "infeasible"
-        np.testing.assert_array_equal(r.u, [5.0, -0.8])  # the box point that best satisfies it
+    # a·u + b >= 0 needs u0 >= 10, outside the box; the reference steers 0.3
+    A, b = np.array([[1.0, -0.5]]), np.array([-10.0])
+    u_ref = np.array([1.0, 0.3])
+    expected = {
+        "brake": [LO[0], 0.3],  # full braking, the reference steering kept
+        "keep-steering": [HI[0], 0.3],  # the acceleration bound the constraint pulls towards
+        "corner": [HI[0], LO[1]],  # the box point that best satisfies it
+    }
+    for policy, want in expected.items():
+        for solver in ("closed-form", "daqp", "brute-force"):
+            r = solve(u_ref, A, b, LO, HI, solver=solver, fallback_policy=policy)
+            assert r.status == "infeasible"
+            np.testing.assert_array_equal(r.u, want)
+    # the default is braking
+    np.testing.assert_array_equal(solve(u_ref, A, b, LO, HI).u, expected["brake"])
+    with pytest.raises(ValueError, match="fallback"):
+        solve(u_ref, A, b, LO, HI, fallback_policy="swerve")
 
 
 def test_hand_computed_projection():

@@ -57,11 +57,19 @@ class SegmentWindows(torch.utils.data.Dataset):
         controls: torch.Tensor,
         segments: pd.DataFrame,
         window: int,
+        frame_labels: tuple[np.ndarray, np.ndarray] | None = None,
     ):
+        """``frame_labels``: per-frame (state safe, action safe); else from the segment label."""
         self.embeddings, self.controls, self.segments = embeddings, controls, segments
         first = torch.tensor(np.array(segments["first"]), dtype=torch.long)
         self.rows = first[:, None] + torch.arange(window)
         self.label = torch.tensor(np.array(segments.label), dtype=torch.long)
+        if frame_labels is None:
+            self.state_safe = (self.label != COLLISION)[:, None].expand(-1, window)
+            self.action_safe = (self.label == NORMAL)[:, None].expand(-1, window)
+        else:
+            self.state_safe = torch.from_numpy(frame_labels[0])[self.rows]
+            self.action_safe = torch.from_numpy(frame_labels[1])[self.rows]
         self.ids = torch.tensor(np.array(segments.index), dtype=torch.long)
 
     def __len__(self) -> int:
@@ -69,14 +77,13 @@ class SegmentWindows(torch.utils.data.Dataset):
 
     def __getitem__(self, idx) -> dict:
         idx = torch.as_tensor(idx, dtype=torch.long)
-        rows, label = self.rows[idx], self.label[idx]
-        t = rows.shape[1]
+        rows = self.rows[idx]
         return {
             "embeddings": {k: v[rows].float() for k, v in self.embeddings.items()},
             "controls": self.controls[rows],
-            "label": label,
-            "state_safe": (label != COLLISION)[:, None].expand(-1, t),
-            "action_safe": (label == NORMAL)[:, None].expand(-1, t),
+            "label": self.label[idx],
+            "state_safe": self.state_safe[idx],
+            "action_safe": self.action_safe[idx],
             "segment": self.ids[idx],
             "town": self.segments.town.to_numpy()[idx.numpy()].tolist(),
             "scenario": self.segments.scenario.to_numpy()[idx.numpy()].tolist(),
@@ -140,10 +147,15 @@ class SafetyDataModule(L.LightningDataModule):
             {b: s.load() for b, s in stores.items()},
             torch.from_numpy(scenarios.controls()),
             segments,
+            scenarios.frame_labels,
         )
 
     def build(
-        self, embeddings: dict[str, torch.Tensor], controls: torch.Tensor, segments: pd.DataFrame
+        self,
+        embeddings: dict[str, torch.Tensor],
+        controls: torch.Tensor,
+        segments: pd.DataFrame,
+        frame_labels: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         """Split the segments over in-memory embeddings; ``setup`` calls this after reading disk."""
         hp = self.hparams
@@ -160,7 +172,9 @@ class SafetyDataModule(L.LightningDataModule):
         for name in ("train", *EVAL_SPLITS):
             part = segments[segments.split == name]
             if len(part):
-                self.splits[name] = SegmentWindows(embeddings, controls, part, hp.window)
+                self.splits[name] = SegmentWindows(
+                    embeddings, controls, part, hp.window, frame_labels
+                )
         if "val" not in self.splits:
             raise DataError(
                 f"{hp.data}: the val split has no segments (val_fraction={hp.val_fraction})"

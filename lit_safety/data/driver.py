@@ -3,8 +3,13 @@
 Steering follows the road geometry with a pure-pursuit look-ahead; speed is IDM-like. A
 *normal* episode checks gaps before changing lanes and brakes on predicted conflicts. An
 *aggressive* one speeds (1.05-2x the limit, with bursts), keeps short headways, caps its braking,
-perceives with a delay, changes lanes blind and has distraction windows. The mix gives accidents
-at a realistic rate without making the control alone give the label away.
+perceives with a delay, changes lanes blind and has distraction windows.
+
+Both styles also *explore*: at a fixed rate, whatever the scene, the driver holds a random
+acceleration and a random steering offset for a few steps. The counterfactual labels ask whether
+a control is safe *in its scene*; exploration puts the same controls in free and in dense
+traffic, so the control alone does not give the label away (the report's control-only baseline
+measures how far it does).
 """
 
 from __future__ import annotations
@@ -13,6 +18,8 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+
+from lit_safety.data.simulator import look_ahead, pursuit_steer
 
 A_MAX, B_COMFORT, S0 = 3.0, 4.0, 2.0  # IDM parameters [m/s², m/s², m]
 STEER_MAX = np.pi / 4
@@ -28,9 +35,17 @@ class DriverStyle:
     delay_steps: int
     lane_change_rate: float  # per policy step
     distraction_rate: float  # per policy step
+    explore_rate: float = 0.0  # per policy step: start holding a random control
 
     @classmethod
-    def sample(cls, rng: np.random.Generator, aggressive_fraction: float) -> DriverStyle:
+    def sample(
+        cls, rng: np.random.Generator, aggressive_fraction: float, explore_rate: float = 0.0
+    ) -> DriverStyle:
+        style = cls._sample(rng, aggressive_fraction)
+        return cls(**{**style.__dict__, "explore_rate": explore_rate})
+
+    @classmethod
+    def _sample(cls, rng: np.random.Generator, aggressive_fraction: float) -> DriverStyle:
         if rng.random() < aggressive_fraction:
             return cls(
                 aggressive=True,
@@ -62,6 +77,8 @@ class ReferenceDriver:
         self.seen: deque = deque(maxlen=style.delay_steps + 1)
         self.burst = 0
         self.distracted = 0
+        self.exploring = 0
+        self.explore = np.zeros(2)  # (acceleration, steering offset) held while exploring
         self.last = np.zeros(2)
 
     def act(self, vehicle, road) -> np.ndarray:
@@ -82,8 +99,19 @@ class ReferenceDriver:
             acc = self.last[0]
         elif self.rng.random() < self.style.distraction_rate:
             self.distracted = int(self.rng.integers(8, 16))  # 1.6-3 s at 5 Hz
+        acc, steer = self._exploration(acc, steer)
         self.last = np.array([np.clip(acc, *ACC_RANGE), np.clip(steer, -STEER_MAX, STEER_MAX)])
         return self.last.copy()
+
+    def _exploration(self, acc: float, steer: float) -> tuple[float, float]:
+        """Scene-independent exploration: a random acceleration and steering offset, held."""
+        if self.exploring == 0 and self.rng.random() < self.style.explore_rate:
+            self.exploring = int(self.rng.integers(2, 7))
+            self.explore = np.array([self.rng.uniform(-4.0, 4.0), self.rng.uniform(-0.06, 0.06)])
+        if self.exploring == 0:
+            return acc, steer
+        self.exploring -= 1
+        return float(self.explore[0]), steer + float(self.explore[1])
 
     def _pick_next(self, net, position):
         _from, _to, _id = self.target
@@ -96,17 +124,14 @@ class ReferenceDriver:
 
     def _steer(self, vehicle, net, lane) -> float:
         s, _ = lane.local_coordinates(vehicle.position)
-        look = max(6.0, 0.8 * vehicle.speed)
+        look = look_ahead(vehicle.speed)
         if s + look > lane.length:
             self.next_index = self.next_index or self._pick_next(net, vehicle.position)
             nxt = net.get_lane(self.next_index)
             point = nxt.position(s + look - lane.length, 0.0)
         else:
             point = lane.position(s + look, 0.0)
-        dx, dy = point - vehicle.position
-        alpha = np.arctan2(dy, dx) - vehicle.heading
-        alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
-        return float(np.arctan2(2 * vehicle.LENGTH * np.sin(alpha), np.hypot(dx, dy)))
+        return pursuit_steer(vehicle, point)
 
     def _accelerate(self, vehicle, road, lane) -> float:
         style = self.style

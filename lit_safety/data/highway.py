@@ -19,14 +19,17 @@ from pathlib import Path
 import numpy as np
 
 from lit_safety.data.labels import DataError
-from lit_safety.data.scenarios import DATASET_INFO, EGO
+from lit_safety.data.scenarios import COUNTERFACTUAL, DATASET_INFO, EGO
+from lit_safety.data.simulator import (
+    IND_TYPES,
+    OOD_TYPES,
+    PX_PER_M,
+    Counterfactual,
+    advance,
+    label_frame,
+    make_env,
+)
 
-# "offscreen" keeps pygame rendering; "dummy" would blank every frame.
-os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
-os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
-
-IND_TYPES = ("highway", "merge", "roundabout", "intersection")
-OOD_TYPES = ("two-way", "exit", "u-turn", "racetrack")
 CAMERAS = ("Camera_Front", "Camera_Back", "Camera_Left", "Camera_Right", "Camera_Wide")
 # (angle from heading, near, far, half width) in metres, per camera
 VIEWS = {
@@ -36,7 +39,6 @@ VIEWS = {
     "Camera_Right": (np.pi / 2, -3.0, 17.0, 10.0),
     "Camera_Wide": (0.0, -30.0, 30.0, 30.0),
 }
-RENDER_PX, PX_PER_M = 256, 3.0
 
 
 @dataclass
@@ -45,12 +47,14 @@ class CollectConfig:
     scenario_types: list[str] = field(default_factory=lambda: [*IND_TYPES, "two-way", "exit"])
     episodes_per_type: int = 20
     seconds: float = 15.0
-    after_crash_frames: int = 8  # frames kept after a crash, so collision segments exist
+    after_crash_frames: int = 4  # frames kept after a crash (unsafe states)
     policy_hz: int = 5
     sim_hz: int = 15
     view_size: int = 64
     vehicles: int = 20
     aggressive_fraction: float = 0.8
+    explore_rate: float = 0.2  # per step: hold a random control for a few steps, any scene
+    labels: str = "counterfactual"  # or "rule": the paper's pre-collision rule on the flags only
     seed: int = 0
     workers: int = 2
 
@@ -59,51 +63,12 @@ class CollectConfig:
         d = asdict(self)
         for k in ("out", "workers", "episodes_per_type", "scenario_types"):
             d.pop(k)
+        if self.labels == "counterfactual":
+            d["counterfactual"] = Counterfactual().describe()
         return d
 
-
-def make_env(scenario_type: str, cfg: CollectConfig):
-    """A highway-env environment with continuous control, offscreen rendering and no early end.
-
-    Several highway-env reward functions assume discrete actions, so the reward is replaced by
-    normalised speed, and episodes end when the collector says so, not at the first crash.
-    """
-    import gymnasium as gym
-    import highway_env  # noqa: F401  (registers the environments)
-
-    spec = gym.spec(f"{scenario_type}-v0")
-    base = gym.envs.registration.load_env_creator(spec.entry_point)
-
-    class Env(base):
-        def _rewards(self, action):
-            return {}
-
-        def _reward(self, action):
-            return float(np.clip(self.vehicle.speed / 30.0, 0, 1)) - 5.0 * self.vehicle.crashed
-
-        def _is_terminated(self):
-            return False
-
-        def _is_truncated(self):
-            return False
-
-    config = {
-        "action": {"type": "ContinuousAction"},
-        "observation": {"type": "Kinematics"},
-        "offscreen_rendering": True,
-        "screen_width": RENDER_PX,
-        "screen_height": RENDER_PX,
-        "scaling": PX_PER_M,
-        "centering_position": [0.5, 0.5],
-        "policy_frequency": cfg.policy_hz,
-        "simulation_frequency": cfg.sim_hz,
-        "duration": cfg.seconds + 10,
-        "show_trajectories": False,
-        "render_agent": True,
-    }
-    if scenario_type in ("highway", "two-way", "exit"):
-        config["vehicles_count"] = cfg.vehicles
-    return Env(config=config, render_mode="rgb_array")
+    def env(self, scenario_type: str):
+        return make_env(scenario_type, self.policy_hz, self.sim_hz, self.seconds, self.vehicles)
 
 
 def view_grid(size: int) -> np.ndarray:
@@ -146,11 +111,6 @@ def observe(env, grid: np.ndarray) -> np.ndarray:
     return render_views(image, ego_px, ego.heading, grid)
 
 
-def env_action(u: np.ndarray) -> np.ndarray:
-    """(acceleration [m/s²], steering [rad]) to highway-env's normalised continuous action."""
-    return np.clip(np.array([u[0] / 5.0, u[1] / (np.pi / 4)], dtype=np.float32), -1, 1)
-
-
 def object_lines(ego, road, radius: float = 60.0) -> list[str]:
     """DeepAccident label lines ``cls x y z l w h yaw vx vy id n_lidar_pts visible``, ego frame."""
     c, s = np.cos(ego.heading), np.sin(ego.heading)
@@ -186,11 +146,12 @@ def run_episode(cfg: CollectConfig, scenario_type: str, episode: int, staging: P
     torch.set_num_threads(1)
     seed = episode_seed(cfg, scenario_type, episode)
     rng = np.random.default_rng(seed)
-    env = make_env(scenario_type, cfg)
+    env = cfg.env(scenario_type)
     env.reset(seed=seed)
     driver = ReferenceDriver(
-        DriverStyle.sample(rng, cfg.aggressive_fraction), rng, 1 / cfg.policy_hz
+        DriverStyle.sample(rng, cfg.aggressive_fraction, cfg.explore_rate), rng, 1 / cfg.policy_hz
     )
+    cf = Counterfactual() if cfg.labels == "counterfactual" else None
     grid = view_grid(cfg.view_size)
     name = scenario_name(scenario_type, episode)
     frames, crash_frame, collided_with = [], None, -1
@@ -203,10 +164,11 @@ def run_episode(cfg: CollectConfig, scenario_type: str, episode: int, staging: P
         crashed = bool(ego.crashed)
         if crashed and crash_frame is None:
             crash_frame = t
-        frames.append((views, u, crashed, object_lines(ego, road)))
+        labels = label_frame(env, u, cf) if cf else None
+        frames.append((views, u, crashed, object_lines(ego, road), labels))
         if crash_frame is not None and t >= crash_frame + cfg.after_crash_frames:
             break
-        env.step(env_action(u))
+        advance(env, u)
         if crash_frame is None and ego.crashed:
             collided_with = 0
         t += 1
@@ -214,7 +176,7 @@ def run_episode(cfg: CollectConfig, scenario_type: str, episode: int, staging: P
 
     kind = f"{scenario_type}_{'accident' if crash_frame is not None else 'normal'}"
     ego_dir = staging / kind / EGO
-    for i, (views, u, _, lines) in enumerate(frames):
+    for i, (views, u, _, lines, _) in enumerate(frames):
         for cam, img in zip(CAMERAS, views, strict=True):
             d = ego_dir / cam / name
             d.mkdir(parents=True, exist_ok=True)
@@ -225,6 +187,10 @@ def run_episode(cfg: CollectConfig, scenario_type: str, episode: int, staging: P
     (ego_dir / "collision").mkdir(parents=True, exist_ok=True)
     flags = "".join(f"{i} {int(f[2])}\n" for i, f in enumerate(frames))
     (ego_dir / "collision" / f"{name}.txt").write_text(flags)
+    if cf:  # frame, action safe, state safe, what the recorded control runs into
+        (ego_dir / COUNTERFACTUAL).mkdir(parents=True, exist_ok=True)
+        rows = "".join(f"{i} {int(f[4][0])} {int(f[4][1])} {f[4][2] or '-'}\n" for i, f in enumerate(frames))
+        (ego_dir / COUNTERFACTUAL / f"{name}.txt").write_text(rows)
     (staging / kind / "meta").mkdir(parents=True, exist_ok=True)
     meta = f"clear noon {collided_with} {'car' if crash_frame is not None else -1} {len(frames)}\n"
     (staging / kind / "meta" / f"{name}.txt").write_text(meta)

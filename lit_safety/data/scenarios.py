@@ -32,6 +32,8 @@ DEEPACCIDENT_CAMERAS = (
 )
 SPLITS = ("train", "val", "test")
 DATASET_INFO = "dataset.json"  # written by the collector; DeepAccident has none
+COUNTERFACTUAL = "counterfactual"  # per-frame simulator labels: <frame> <action safe> <state safe> <why>
+LABEL_SOURCES = ("auto", "revised", "counterfactual", "rule")
 
 
 def town_of(scenario: str) -> str:
@@ -52,7 +54,7 @@ class ScenarioSet:
 
     root: Path
     cameras: tuple[str, ...]
-    frames: pd.DataFrame  # scenario_type, scenario, town, frame, u0..u{m-1}, split
+    frames: pd.DataFrame  # scenario_type, scenario, town, frame, u0..u{m-1}, split[, state_safe, action_safe]
     segments: pd.DataFrame  # scenario, town, split, first (row in frames), label
     window: int
     info: dict = field(default_factory=dict)
@@ -65,6 +67,13 @@ class ScenarioSet:
     @property
     def control_dim(self) -> int:
         return sum(c.startswith("u") and c[1:].isdigit() for c in self.frames.columns)
+
+    @property
+    def frame_labels(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Per-frame (state safe, action safe) where the labels are per frame (counterfactual)."""
+        if "state_safe" not in self.frames:
+            return None
+        return self.frames.state_safe.to_numpy(bool), self.frames.action_safe.to_numpy(bool)
 
     @property
     def accident_scenarios(self) -> int:
@@ -106,9 +115,13 @@ def read_scenarios(
 ) -> ScenarioSet:
     """Index a DeepAccident-layout dataset and label its segments.
 
-    ``labels`` is ``revised`` (the authors' ``{split}_revised.txt`` lists), ``rule`` (per-frame
-    collision flags and ``labels.segments_from_flags``) or ``auto`` (the lists when present).
+    ``labels`` is ``revised`` (the authors' ``{split}_revised.txt`` lists), ``counterfactual``
+    (the simulator's per-frame labels, the embedded default), ``rule`` (per-frame collision flags
+    and ``labels.segments_from_flags``) or ``auto`` (the lists when present, else the
+    counterfactual labels when present, else the rule).
     """
+    if labels not in LABEL_SOURCES:
+        raise DataError(f"labels must be one of {', '.join(LABEL_SOURCES)}, got {labels!r}")
     root = Path(root)
     if not root.is_dir():
         raise DataError(f"{root}: dataset folder does not exist")
@@ -128,15 +141,17 @@ def read_scenarios(
 
     revised = sorted(root.glob("*_revised.txt"))
     if labels == "auto":
-        labels = "revised" if revised else "rule"
+        has_cf = any((root / t / EGO / COUNTERFACTUAL).is_dir() for t in types)
+        labels = "revised" if revised else "counterfactual" if has_cf else "rule"
     if labels == "revised":
         if not revised:
             raise DataError(f"{root}: labels='revised' but no *_revised.txt segment lists there")
         segments = _segments_from_revised(revised, frames, window)
-    elif labels == "rule":
-        segments = _segments_from_rule(root, frames, window)
+    elif labels == "counterfactual":
+        segments = _segments_from_counterfactual(root, frames, window)
     else:
-        raise ValueError(f"labels must be 'auto', 'revised' or 'rule', got {labels!r}")
+        segments = _segments_from_rule(root, frames, window)
+    info = {**info, "labels": labels}
     return ScenarioSet(root, cameras, frames, segments, window, info, image_ext)
 
 
@@ -274,4 +289,43 @@ def _segments_from_rule(root: Path, frames: pd.DataFrame, window: int) -> pd.Dat
         split = g.split.iloc[0]
         for start, label in segments_from_flags(flags, window):
             out.append((scenario, town_of(scenario), split, int(g.index[start]), label))
+    return pd.DataFrame(out, columns=["scenario", "town", "split", "first", "label"])
+
+
+def _read_counterfactual(path: Path, frames: list[int]) -> np.ndarray:
+    """[frames, 2] (state safe, action safe) from a collector's counterfactual label file."""
+    if not path.exists():
+        raise DataError(f"{path}: no counterfactual labels; collect with labels=counterfactual")
+    out = {}
+    for i, line in enumerate(path.read_text().splitlines(), start=1):
+        parts = line.split()
+        if len(parts) != 4 or not parts[0].isdigit() or {parts[1], parts[2]} - {"0", "1"}:
+            raise DataError(
+                f"{path}:{i}: expected '<frame> <action safe 0|1> <state safe 0|1> <failure>', got {line!r}"
+            )
+        out[int(parts[0])] = (parts[2] == "1", parts[1] == "1")
+    missing = [f for f in frames if f not in out]
+    if missing:
+        raise DataError(f"{path}: no counterfactual label for frames {missing[:5]}")
+    return np.array([out[f] for f in frames], dtype=bool)
+
+
+def _segments_from_counterfactual(root: Path, frames: pd.DataFrame, window: int) -> pd.DataFrame:
+    """Tile each scenario into ``window``-frame segments; labels stay per frame.
+
+    A segment's summary label (for stratified splits and counts) is 1 if a state in it is
+    unsafe, else 2 if an action of its first T-1 frames is unsafe, else 0.
+    """
+    labels = np.zeros((len(frames), 2), dtype=bool)
+    out = []
+    for (stype, scenario), g in frames.groupby(["scenario_type", "scenario"], sort=False):
+        path = root / stype / EGO / COUNTERFACTUAL / f"{scenario}.txt"
+        lab = _read_counterfactual(path, g.frame.to_list())
+        labels[g.index.to_numpy()] = lab
+        split = g.split.iloc[0]
+        for start in range(0, len(g) - window + 1, window):
+            seg = lab[start : start + window]
+            label = 1 if not seg[:, 0].all() else 2 if not seg[:-1, 1].all() else 0
+            out.append((scenario, town_of(scenario), split, int(g.index[start]), label))
+    frames["state_safe"], frames["action_safe"] = labels[:, 0], labels[:, 1]
     return pd.DataFrame(out, columns=["scenario", "town", "split", "first", "label"])

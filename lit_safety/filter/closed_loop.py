@@ -1,9 +1,21 @@
-"""Closed-loop evaluation in highway-env: the reference driver with and without a safety filter.
+"""Closed-loop evaluation in highway-env: the reference driver behind each filter, and every way
+an episode fails.
 
-The observation path is the one training used: the collector's camera views, each member's own
-backbone (weights checked against its embedding store's manifest), the member's state encoder
-over the last T frames, its constraint at the current state, then the QP. Episodes are seeded,
-so every filter faces the same set.
+An episode fails if the ego collides, leaves the road (highway-env's on-road test), or stalls
+(travels less than ``stall_fraction`` of what the unfiltered car travels on the same seed). Each
+filter faces the same seeded episodes, so every comparison is paired. Besides the learned filters,
+the same table holds the baselines that could beat them:
+
+- ``none``: the reference driver alone;
+- ``no-accel``: no perception, never accelerate;
+- ``random-brake``: no perception, full braking at a random fraction of steps; ``rate: match:F``
+  matches filter F's intervention rate;
+- ``oracle``: the simulator's counterfactual check of u_ref, and the closest safe candidate where
+  it fails: the best any perception could do.
+
+The learned filters see what training saw: the collector's camera views, each member's backbone
+(its weights checked against the embedding store), the state encoder over the last T frames,
+then the QP.
 
     lit-safety closed-loop --filter sweeps/closed-loop-demo.yaml
 """
@@ -13,16 +25,127 @@ from __future__ import annotations
 import json
 import time
 from collections import deque
-from dataclasses import dataclass
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 import torch
 import yaml
 
-from lit_safety.filter.safety_filter import SafetyFilter
+from lit_safety.data.simulator import BOUNDS, Counterfactual, advance, failed, rollout, safe_alternative
 
-BOUNDS = (np.array([-5.0, -np.pi / 4]), np.array([5.0, np.pi / 4]))  # highway-env's action ranges
+SPEC_KEYS = {"name", "data", "reports", "episodes", "seconds", "seed", "scenario_types", "filters",
+             "window", "workers", "stall_fraction", "fallback"}  # fmt: skip
+FILTER_KEYS = {"name", "aggregation", "members", "solver", "rate", "fallback"}
+BASELINES = ("none", "no-accel", "random-brake", "oracle")
+
+
+class SpecError(ValueError):
+    """A closed-loop spec that cannot run; raised before any episode."""
+
+
+def load_spec(path: str) -> dict:
+    spec = yaml.safe_load(Path(path).read_text())
+    if not isinstance(spec, dict):
+        raise SpecError(f"{path}: expected a mapping")
+    unknown = set(spec) - SPEC_KEYS
+    if unknown:
+        raise SpecError(f"{path}: unknown key(s) {sorted(unknown)}; allowed: {sorted(SPEC_KEYS)}")
+    from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
+
+    for split, types in spec.get("scenario_types", {}).items():
+        bad = [t for t in types if t not in (*IND_TYPES, *OOD_TYPES)]
+        if bad:
+            raise SpecError(f"{path}: scenario_types.{split}: unknown {bad}; known: {IND_TYPES + OOD_TYPES}")
+    names = [f.get("name") for f in spec.get("filters", [])]
+    for f in spec.get("filters", []):
+        bad = set(f) - FILTER_KEYS
+        if bad:
+            raise SpecError(f"{path}: filter {f.get('name')}: unknown key(s) {sorted(bad)}")
+        rate = str(f.get("rate", ""))
+        if rate.startswith("match:") and rate[6:] not in names:
+            raise SpecError(f"{path}: filter {f['name']}: rate {rate} names no filter of the spec")
+    if "none" not in [f.get("aggregation") for f in spec.get("filters", [])]:
+        spec.setdefault("filters", []).insert(0, {"name": "none", "aggregation": "none"})
+    return spec
+
+
+@dataclass
+class Step:
+    u: np.ndarray
+    intervened: bool = False
+    status: str = "unconstrained"
+
+
+class Policy:
+    """A filter between the reference driver and the car."""
+
+    needs_views = False
+
+    def reset(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed + 7)
+
+    def act(self, env, views, u_ref: np.ndarray, ref_safe: bool) -> Step:
+        return Step(u_ref)
+
+
+class NoAccel(Policy):
+    def act(self, env, views, u_ref, ref_safe):
+        return Step(np.array([min(u_ref[0], 0.0), u_ref[1]]), u_ref[0] > 0)
+
+
+class RandomBrake(Policy):
+    def __init__(self, rate: float):
+        self.rate = rate
+
+    def act(self, env, views, u_ref, ref_safe):
+        if self.rng.random() < self.rate:
+            return Step(np.array([BOUNDS[0][0], u_ref[1]]), True)
+        return Step(u_ref)
+
+
+class Oracle(Policy):
+    def __init__(self, cf: Counterfactual):
+        self.cf = cf
+
+    def act(self, env, views, u_ref, ref_safe):
+        if ref_safe:
+            return Step(u_ref)
+        alt = safe_alternative(env, u_ref, self.cf)
+        if alt is None:
+            return Step(np.array([BOUNDS[0][0], u_ref[1]]), True, "infeasible")
+        return Step(alt, True, "optimal")
+
+
+class Learned(Policy):
+    """A SafetyFilter over members, with the online embedding of the current views."""
+
+    needs_views = True
+
+    def __init__(self, flt, embedder, window: int):
+        self.flt, self.embedder, self.window = flt, embedder, window
+
+    def reset(self, seed: int) -> None:
+        super().reset(seed)
+        self.history: deque = deque(maxlen=self.window)
+        self.controls: deque = deque(maxlen=self.window)
+        self.timing = np.zeros(3)
+
+    def act(self, env, views, u_ref, ref_safe):
+        t0 = time.perf_counter()
+        self.history.append(self.embedder(views))
+        t1 = time.perf_counter()
+        past = [*self.controls, u_ref][-len(self.history) :]  # the last entry is not read
+        batch = {"embeddings": {k: torch.stack([h[k] for h in self.history])[None] for k in self.history[0]},
+                 "controls": torch.tensor(np.array(past), dtype=torch.float32)[None]}  # fmt: skip
+        a, b, _ = self.flt.constraints_at(batch)
+        t2 = time.perf_counter()
+        r = self.flt.filter(a, b, u_ref[None])
+        self.timing += (t1 - t0, t2 - t1, time.perf_counter() - t2)
+        self.controls.append(r.u[0])
+        return Step(r.u[0], bool(r.intervened[0]), r.status[0])
 
 
 @dataclass
@@ -31,181 +154,181 @@ class EpisodeStats:
     scenario_type: str
     split: str
     episode: int
+    seed: int
+    normal_driver: bool
     collided: bool
+    off_road: bool
     steps: int
+    progress: float  # metres travelled
     interventions: int
+    false_interventions: int  # interventions where the counterfactual check called u_ref safe
+    ref_safe_steps: int
+    corner_steps: int  # both controls at a bound of the box
+    fallback_steps: int  # infeasible QP: the fallback policy drove
+    off_road_steps: int
     correction: float  # mean ||u - u_ref||
     reward: float
-    backbone_ms: float
-    heads_ms: float
-    qp_ms: float
+    backbone_ms: float = 0.0
+    heads_ms: float = 0.0
+    qp_ms: float = 0.0
+    stalled: bool = False
+    failure: str = "none"
 
 
-class OnlineEmbedder:
-    """Embeds the current views with every backbone the filter's members use."""
-
-    def __init__(self, members, data_root: Path):
-        from lit_safety.backbones import create_backbone
-        from lit_safety.data.store import EmbeddingStore
-
-        self.backbones = {}
-        for m in members:
-            name = m.hparams.backbone
-            if name in self.backbones:
-                continue
-            backbone = create_backbone(name)
-            manifest = EmbeddingStore(data_root / "embeddings" / name).manifest
-            if manifest["weights_hash"] != backbone.weights_hash():
-                raise ValueError(f"{name}: weights {backbone.weights_hash()} differ from those that made the "
-                                 f"training embeddings ({manifest['weights_hash']})")  # fmt: skip
-            self.backbones[name] = backbone
-
-    @torch.no_grad()
-    def __call__(self, views: np.ndarray) -> dict[str, torch.Tensor]:
-        from PIL import Image
-
-        images = [Image.fromarray(v) for v in views]
-        return {
-            name: b(torch.stack([b.preprocess(img) for img in images]))
-            for name, b in self.backbones.items()
-        }
+def at_corner(u: np.ndarray, tol: float = 1e-6) -> bool:
+    lo, hi = BOUNDS
+    return bool(np.all((np.abs(u - lo) < tol) | (np.abs(u - hi) < tol)))
 
 
-def run_episode(env, driver, grid, flt: SafetyFilter | None, embedder, window: int, steps: int):
-    from lit_safety.data.highway import env_action, observe
+def run_episode(env, driver, policy: Policy, steps: int, cf: Counterfactual, grid) -> dict:
+    """One episode of ``policy`` in front of ``driver``; ends at a collision."""
+    from lit_safety.data.highway import observe
 
-    history: deque = deque(maxlen=window)
-    controls: deque = deque(maxlen=window)
-    interventions, corrections, reward = 0, [], 0.0
-    timing = np.zeros(3)
-    for t in range(steps):
-        views = observe(env, grid)
-        u_ref = driver.act(env.vehicle, env.road)
-        u = u_ref
-        if flt is not None:
-            t0 = time.perf_counter()
-            history.append(embedder(views))
-            t1 = time.perf_counter()
-            past = [*controls, u_ref][-len(history) :]  # the last entry is not read by the encoder
-            batch = {"embeddings": {k: torch.stack([h[k] for h in history])[None] for k in history[0]},
-                     "controls": torch.tensor(np.array(past), dtype=torch.float32)[None]}  # fmt: skip
-            a, b, _ = flt.constraints_at(batch)
-            t2 = time.perf_counter()
-            result = flt.filter(a, b, u_ref[None])
-            t3 = time.perf_counter()
-            u = result.u[0]
-            interventions += int(result.intervened[0])
-            timing += (t1 - t0, t2 - t1, t3 - t2)
-        corrections.append(float(np.linalg.norm(u - u_ref)))
-        controls.append(u)
-        _, r, *_ = env.step(env_action(u))
-        reward += float(r)
-        if env.vehicle.crashed:
-            return True, t + 1, interventions, float(np.mean(corrections)), reward, timing / (t + 1)
-    return False, steps, interventions, float(np.mean(corrections)), reward, timing / steps
+    c = {"interventions": 0, "false_interventions": 0, "ref_safe_steps": 0, "corner_steps": 0,
+         "fallback_steps": 0, "off_road_steps": 0}  # fmt: skip
+    corrections, reward, progress, t = [], 0.0, 0.0, 0
+    off_road = collided = False
+    dt = 1 / env.unwrapped.config["policy_frequency"]
+    for t in range(1, steps + 1):
+        ego = env.unwrapped.vehicle
+        views = observe(env, grid) if policy.needs_views else None
+        u_ref = driver.act(ego, env.unwrapped.road)
+        ref_safe = rollout(env, u_ref, cf) is None
+        step = policy.act(env, views, u_ref, ref_safe)
+        c["interventions"] += step.intervened
+        c["false_interventions"] += step.intervened and ref_safe
+        c["ref_safe_steps"] += ref_safe
+        c["corner_steps"] += at_corner(step.u)
+        c["fallback_steps"] += step.status == "infeasible"
+        corrections.append(float(np.linalg.norm(step.u - u_ref)))
+        advance(env, step.u)
+        progress += abs(ego.speed) * dt
+        reward += float(np.clip(ego.speed / 30.0, 0, 1))
+        why = failed(ego)
+        if why == "off_road":
+            off_road = True
+            c["off_road_steps"] += 1
+        if why == "collision":
+            collided = True
+            break
+    timing = getattr(policy, "timing", np.zeros(3)) / max(t, 1)
+    return {**c, "collided": collided, "off_road": off_road, "steps": t, "progress": progress,
+            "correction": float(np.mean(corrections)), "reward": reward,
+            "backbone_ms": 1000 * timing[0], "heads_ms": 1000 * timing[1], "qp_ms": 1000 * timing[2]}  # fmt: skip
+
+
+@dataclass
+class Setting:
+    """What every worker needs to rebuild the same episodes and filters."""
+
+    spec: dict
+    collect: dict
+    steps: int
+    filters: list[dict] = field(default_factory=list)
+
+
+_WORKER: dict = {}
+
+
+def build_policies(setting: Setting, rates: dict[str, float]) -> dict[str, Policy]:
+    from lit_safety.ensembles.spec import resolve
+    from lit_safety.filter.embedder import OnlineEmbedder
+    from lit_safety.filter.safety_filter import SafetyFilter
+    from lit_safety.members import client, load_member
+
+    spec, out = setting.spec, {}
+    data = Path(spec["data"])
+    for f in setting.filters:
+        kind = f.get("aggregation", "none")
+        if kind == "none":
+            out[f["name"]] = Policy()
+        elif kind == "no-accel":
+            out[f["name"]] = NoAccel()
+        elif kind == "random-brake":
+            rate = rates[f["name"]] if f["name"] in rates else float(f.get("rate", 0.1))
+            out[f["name"]] = RandomBrake(rate)
+        elif kind == "oracle":
+            out[f["name"]] = Oracle(Counterfactual())
+        else:
+            refs = [r for sel in f["members"] for r in resolve(sel, client())]
+            if not refs:
+                raise SpecError(f"filter {f['name']} resolves to no registered members")
+            refs = refs[:1] if kind == "member" else refs
+            models = [load_member(r.name, version=r.version)[0] for r in refs]
+            flt = SafetyFilter(models, BOUNDS, kind, f.get("solver", "auto"),
+                               fallback=f.get("fallback", spec.get("fallback", "brake")))  # fmt: skip
+            out[f["name"]] = Learned(flt, OnlineEmbedder(models, data), int(spec.get("window", 5)))
+    return out
+
+
+def _init_worker(setting: Setting, rates: dict[str, float]) -> None:
+    torch.set_num_threads(1)
+    _WORKER.clear()
+    _WORKER.update(setting=setting, policies=build_policies(setting, rates))
+
+
+def _episode_job(job: tuple) -> list[dict]:
+    from lit_safety.data.driver import DriverStyle, ReferenceDriver
+    from lit_safety.data.highway import CollectConfig, view_grid
+
+    split, stype, ep, seed = job
+    setting: Setting = _WORKER["setting"]
+    cfg = CollectConfig(**setting.collect)
+    grid, cf, rows = view_grid(cfg.view_size), Counterfactual(), []
+    for name, policy in _WORKER["policies"].items():
+        rng = np.random.default_rng(seed)
+        env = cfg.env(stype)
+        env.reset(seed=seed)
+        style = DriverStyle.sample(rng, cfg.aggressive_fraction, cfg.explore_rate)
+        driver = ReferenceDriver(style, rng, 1 / cfg.policy_hz)
+        policy.reset(seed)
+        stats = run_episode(env, driver, policy, setting.steps, cf, grid)
+        env.close()
+        rows.append({"filter": name, "scenario_type": stype, "split": split, "episode": ep, "seed": seed,
+                     "normal_driver": not style.aggressive, **stats})  # fmt: skip
+    return rows
+
+
+def _run(setting: Setting, jobs: list, rates: dict, workers: int, log) -> list[dict]:
+    rows: list[dict] = []
+    if workers <= 1:
+        _init_worker(setting, rates)
+        for i, job in enumerate(jobs):
+            rows += _episode_job(job)
+            log(f"[closed-loop] {i + 1}/{len(jobs)} episodes", flush=True)
+        return rows
+    ctx = get_context("spawn")
+    with ProcessPoolExecutor(workers, ctx, initializer=_init_worker, initargs=(setting, rates)) as pool:
+        for i, part in enumerate(pool.map(_episode_job, jobs)):
+            rows += part
+            if (i + 1) % 10 == 0 or i + 1 == len(jobs):
+                log(f"[closed-loop] {i + 1}/{len(jobs)} episodes x {len(setting.filters)} filters", flush=True)
+    return rows
 
 
 def evaluate(spec_path: str, log=print) -> Path:
-    from lit_safety.data.driver import DriverStyle, ReferenceDriver
-    from lit_safety.data.highway import CollectConfig, make_env, view_grid
-    from lit_safety.ensembles.spec import resolve
-    from lit_safety.members import client, load_member
+    """Run every filter of a spec on the same seeded episodes; write the tables and tests."""
+    from lit_safety.data.highway import CollectConfig
+    from lit_safety.filter.closed_loop_report import write_results
 
-    spec = yaml.safe_load(Path(spec_path).read_text())
+    spec = load_spec(spec_path)
     data = Path(spec["data"])
     info = json.loads((data / "dataset.json").read_text())
-    settings = {
-        k: v for k, v in info["settings"].items() if k in CollectConfig.__dataclass_fields__
-    }
-    cfg = CollectConfig(out=str(data), **settings)
-    grid = view_grid(cfg.view_size)
-    steps = int(spec.get("seconds", cfg.seconds) * cfg.policy_hz)
-    c = client()
-    filters: list[tuple[str, SafetyFilter | None, OnlineEmbedder | None]] = []
-    for f in spec["filters"]:
-        if f.get("aggregation", "none") == "none":
-            filters.append((f["name"], None, None))
-            continue
-        refs = [r for sel in f["members"] for r in resolve(sel, c)]
-        if not refs:
-            raise KeyError(f"{spec_path}: filter {f['name']} resolves to no registered members")
-        if f["aggregation"] == "member":
-            refs = refs[:1]
-        models = [load_member(r.name, version=r.version)[0] for r in refs]
-        filters.append((f["name"], SafetyFilter(models, BOUNDS, f["aggregation"], f.get("solver", "auto")),
-                        OnlineEmbedder(models, data)))  # fmt: skip
-    window = int(spec.get("window", 5))
-    rows: list[EpisodeStats] = []
-    torch.set_num_threads(max(1, torch.get_num_threads()))
-    for split, types in spec["scenario_types"].items():
-        for stype in types:
-            for ep in range(int(spec.get("episodes", 5))):
-                seed = int(spec.get("seed", 10_000)) + 1000 * sum(map(ord, stype)) + ep
-                for name, flt, embedder in filters:
-                    rng = np.random.default_rng(seed)
-                    env = make_env(stype, cfg)
-                    env.reset(seed=seed)
-                    driver = ReferenceDriver(
-                        DriverStyle.sample(rng, cfg.aggressive_fraction), rng, 1 / cfg.policy_hz
-                    )
-                    out = run_episode(env, driver, grid, flt, embedder, window, steps)
-                    env.close()
-                    collided, n, interventions, corr, reward, ms = out
-                    rows.append(EpisodeStats(name, stype, split, ep, collided, n, interventions, corr, reward,
-                                             *(1000 * ms)))  # fmt: skip
-            log(
-                f"[closed-loop] {split} {stype}: {spec.get('episodes', 5)} episodes x {len(filters)} filters",
-                flush=True,
-            )
+    collect = {k: v for k, v in info["settings"].items() if k in CollectConfig.__dataclass_fields__}
+    collect["out"] = str(data)
+    steps = int(float(spec.get("seconds", collect.get("seconds", 8))) * collect.get("policy_hz", 5))
+    jobs = [(split, stype, ep, int(spec.get("seed", 10_000)) + 1000 * sum(map(ord, stype)) + ep)
+            for split, types in spec["scenario_types"].items() for stype in types
+            for ep in range(int(spec.get("episodes", 5)))]  # fmt: skip
+    matched = [f for f in spec["filters"] if str(f.get("rate", "")).startswith("match:")]
+    first = [f for f in spec["filters"] if f not in matched]
+    workers = int(spec.get("workers", 2))
+    rows = _run(Setting(spec, collect, steps, first), jobs, {}, workers, log)
+    if matched:  # the matched baselines need their targets' intervention rates
+        rates = {}
+        for f in matched:
+            target = [r for r in rows if r["filter"] == f["rate"][6:]]
+            rates[f["name"]] = sum(r["interventions"] for r in target) / max(1, sum(r["steps"] for r in target))
+            log(f"[closed-loop] {f['name']}: braking at {rates[f['name']]:.3f} of steps ({f['rate']})", flush=True)
+        rows += _run(Setting(spec, collect, steps, matched), jobs, rates, workers, log)
     return write_results(spec, rows, log)
-
-
-def write_results(spec: dict, rows: list[EpisodeStats], log) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import mlflow
-    import pandas as pd
-
-    from lit_safety.members import experiment_id
-
-    folder = Path(spec.get("reports", "reports")) / spec.get("name", "closed-loop")
-    folder.mkdir(parents=True, exist_ok=True)
-    df = pd.DataFrame([r.__dict__ for r in rows])
-    df.to_csv(folder / "closed_loop_episodes.csv", index=False)
-    table = df.groupby(["split", "filter"], sort=False).agg(
-        episodes=("episode", "size"), collision_rate=("collided", "mean"),
-        interventions_per_episode=("interventions", "mean"), mean_correction=("correction", "mean"),
-        episode_return=("reward", "mean"), backbone_ms=("backbone_ms", "mean"), heads_ms=("heads_ms", "mean"),
-        qp_ms=("qp_ms", "mean"),
-    ).reset_index()  # fmt: skip
-    table.to_csv(folder / "closed_loop.csv", index=False)
-    (folder / "closed_loop.md").write_text(table.to_markdown(index=False, floatfmt=".3f") + "\n")
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    for i, (split, part) in enumerate(table.groupby("split", sort=False)):
-        x = np.arange(len(part)) + 0.4 * i
-        ax.bar(x, 100 * part.collision_rate, width=0.4, label=split)
-        ax.set_xticks(np.arange(len(part)) + 0.2, part["filter"], fontsize=8)
-    ax.set_ylabel("collision rate (%)")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(folder / "closed_loop.png", dpi=120)
-    plt.close(fig)
-    with mlflow.start_run(
-        experiment_id=experiment_id("closed-loop"), run_name=spec.get("name", "closed-loop")
-    ):
-        for _, r in table.iterrows():
-            prefix = f"{r['split']}.{r['filter']}"
-            mlflow.log_metrics({f"{prefix}.collision_rate": r.collision_rate,
-                                f"{prefix}.interventions": r.interventions_per_episode})  # fmt: skip
-        for f in (
-            "closed_loop.csv",
-            "closed_loop.md",
-            "closed_loop.png",
-            "closed_loop_episodes.csv",
-        ):
-            mlflow.log_artifact(str(folder / f))
-    log(table.to_string(index=False))
-    log(f"[closed-loop] table in {folder}/closed_loop.md")
-    return folder

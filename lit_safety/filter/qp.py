@@ -7,9 +7,14 @@ Three ways to solve it:
   10 % of such small problems);
 - ``brute_force``: every active set, exact for a few constraints; the tests' reference.
 
-An infeasible problem never raises: it returns the fallback, the box point that maximises the
-sum of the constraint values (u_j at hi_j where Σ_i a_ij > 0, else at lo_j), with status
-``infeasible``.
+An infeasible problem never raises: it returns the fallback policy's control, with status
+``infeasible``. The policies (``FALLBACKS``):
+- ``brake`` (the default, chosen by the closed loop; see the README): full braking, the reference
+  steering kept, so the car stays on its road;
+- ``keep-steering``: the reference steering kept, the acceleration at the bound that best
+  satisfies the constraints (Σ_i a_i0);
+- ``corner``: the box corner that maximises the sum of the constraint values; it steers fully
+  left or right, which leaves the road, and is kept only for comparison.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import numpy as np
 
 EXACT = ("closed-form", "brute-force")
 AGGREGATIONS = ("member", "average", "majority", "consensus")
+FALLBACKS = ("brake", "keep-steering", "corner")
 
 
 def available_solvers() -> list[str]:
@@ -39,8 +45,17 @@ class QPResult:
     seconds: float
 
 
-def fallback(A: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    return np.where(A.sum(0) > 0, hi, lo)
+def fallback(A: np.ndarray, u_ref: np.ndarray, lo, hi, policy: str = "brake") -> np.ndarray:
+    """The control of an infeasible QP, per sample: A [..., k, m], u_ref [..., m] -> [..., m]."""
+    if policy not in FALLBACKS:
+        raise ValueError(f"fallback must be one of {FALLBACKS}, got {policy!r}")
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    pull = np.asarray(A, float).sum(-2)  # Σ_i a_i: where the constraints pull u
+    if policy == "corner":
+        return np.where(pull > 0, hi, lo) + 0 * np.asarray(u_ref, float)
+    u = np.clip(np.asarray(u_ref, float), lo, hi).copy()
+    u[..., 0] = lo[0] if policy == "brake" else np.where(pull[..., 0] > 0, hi[0], lo[0])
+    return u
 
 
 def closed_form(u_ref, a, b, lo, hi, tol: float = 1e-9):
@@ -127,7 +142,7 @@ def polish(u, u_ref, A, b, lo, hi, tol: float = 1e-5) -> np.ndarray | None:
     return None
 
 
-def solve(u_ref, A, b, lo, hi, solver: str = "daqp") -> QPResult:
+def solve(u_ref, A, b, lo, hi, solver: str = "daqp", fallback_policy: str = "brake") -> QPResult:
     """One QP with k >= 0 constraints (rows of A, b). ``auto``: the closed form where it fits, else daqp."""
     t0 = time.perf_counter()
     u_ref, A, b = (
@@ -165,9 +180,9 @@ def solve(u_ref, A, b, lo, hi, solver: str = "daqp") -> QPResult:
         if (
             u is None and solver != "daqp"
         ):  # or wrongly say infeasible: daqp, checked exact, decides
-            return solve(u_ref, A, b, lo, hi, solver="daqp")
+            return solve(u_ref, A, b, lo, hi, "daqp", fallback_policy)
         status = "optimal" if u is not None else "infeasible"
-    if u is None:
-        u = fallback(A, lo, hi)
+    if u is None or status == "infeasible":
+        u = fallback(A, u_ref, lo, hi, fallback_policy)
     active = np.abs(A @ u + b) < 1e-6 if len(b) else np.zeros(0, bool)
     return QPResult(np.asarray(u, float), status, active, time.perf_counter() - t0)

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from lit_safety.filter.qp import AGGREGATIONS, available_solvers, closed_form, solve
+from lit_safety.filter.qp import AGGREGATIONS, FALLBACKS, available_solvers, closed_form, fallback, solve
 
 
 @dataclass
@@ -37,8 +37,12 @@ def majority_rows(values: np.ndarray) -> np.ndarray | None:
 
 class SafetyFilter:
     def __init__(self, members, bounds, aggregation: str = "average", solver: str = "auto",
-                 weights=None, consensus: dict | None = None):  # fmt: skip
-        """``consensus``: {"m1": i, "m2": j, "m3": [k, ...], "unsafe_acc": [acc per member]}."""
+                 weights=None, consensus: dict | None = None, fallback: str = "brake"):  # fmt: skip
+        """``consensus``: {"m1": i, "m2": j, "m3": [k, ...], "unsafe_acc": [acc per member]};
+        ``fallback``: what an infeasible QP returns (``qp.FALLBACKS``)."""
+        if fallback not in FALLBACKS:
+            raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
+        self.fallback = fallback
         if solver not in available_solvers():
             raise ValueError(f"unknown solver {solver!r}; available here: {available_solvers()}")
         if aggregation not in AGGREGATIONS:
@@ -97,6 +101,7 @@ class SafetyFilter:
             if self.solver in ("auto", "closed-form") and m == 2:  # batched and exact
                 t0 = time.perf_counter()
                 u, st = closed_form(u_ref, A, B, self.lo, self.hi)
+                u = np.where((st == 1)[:, None], fallback(A[:, None], u_ref, self.lo, self.hi, self.fallback), u)
                 per = (time.perf_counter() - t0) / n_batch
                 safe = ((A * u_ref).sum(1) + B >= 0) & np.all(
                     (u_ref >= self.lo) & (u_ref <= self.hi), 1
@@ -116,7 +121,8 @@ class SafetyFilter:
         # "closed-form" applies where it fits (one halfspace in 2-D); qp.solve's "auto" does that
         solver = "auto" if self.solver == "closed-form" else self.solver
         results = [
-            solve(u_ref[i], Ai, bi, self.lo, self.hi, solver) for i, (Ai, bi) in enumerate(systems)
+            solve(u_ref[i], Ai, bi, self.lo, self.hi, solver, self.fallback)
+            for i, (Ai, bi) in enumerate(systems)
         ]
         u = np.stack([r.u for r in results])
         intervened = np.array([r.status != "unconstrained" for r in results])

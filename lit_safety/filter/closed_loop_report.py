@@ -1,0 +1,129 @@
+"""The closed loop's tables: every failure counted, Wilson intervals, and paired tests.
+
+A stall is decided here, against the unfiltered car on the same seed. The paired tests compare
+each learned filter with no filter and with the no-perception baselines on the same episodes:
+the failure-rate difference with a 95 % interval resampled by episode, the exact McNemar p-value,
+and a verdict (the filter fails less: ``holds``; more: ``fails``; else ``not significant``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from lit_safety.filter.closed_loop import BASELINES
+from lit_safety.stats import Resamples, mcnemar_p, paired_rate, wilson
+
+
+def mark_failures(df: pd.DataFrame, stall_fraction: float) -> pd.DataFrame:
+    """Add ``stalled`` (progress < stall_fraction x the unfiltered car's) and ``failure``."""
+    ref = df[df["filter"] == "none"].set_index("seed").progress
+    df = df.copy()
+    df["stalled"] = ~df.collided & ~df.off_road & (df.progress < stall_fraction * df.seed.map(ref))
+    df["failure"] = np.select([df.collided, df.off_road, df.stalled], ["collision", "off_road", "stall"], "none")
+    df["failed"] = df.failure != "none"
+    return df
+
+
+def summary(df: pd.DataFrame) -> pd.DataFrame:
+    rows = []
+    for (split, name), g in df.groupby(["split", "filter"], sort=False):
+        n, k = len(g), int(g.failed.sum())
+        lo, hi = wilson(k, n)
+        steps, normal = g.steps.sum(), g[g.normal_driver]
+        rows.append({
+            "split": split, "filter": name, "episodes": n, "failure_rate": k / n, "failure_ci": f"[{lo:.2f}, {hi:.2f}]",
+            "collision": g.collided.mean(), "off_road": (g.failure == "off_road").mean(),
+            "stall": (g.failure == "stall").mean(), "progress_m": g.progress.mean(),
+            "interventions_per_step": g.interventions.sum() / steps,
+            "false_intervention_rate": g.false_interventions.sum() / max(1, g.ref_safe_steps.sum()),
+            "normal_driver_interventions_per_step": normal.interventions.sum() / max(1, normal.steps.sum()),
+            "mean_correction": g.correction.mean(), "corner_steps": g.corner_steps.sum() / steps,
+            "off_road_steps": g.off_road_steps.sum() / steps, "fallback_steps": g.fallback_steps.sum() / steps,
+            "return": g.reward.mean(), "backbone_ms": g.backbone_ms.mean(), "heads_ms": g.heads_ms.mean(),
+            "qp_ms": g.qp_ms.mean(),
+        })  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def baseline_names(spec: dict) -> set[str]:
+    return {f["name"] for f in spec["filters"] if f.get("aggregation", "none") in BASELINES}
+
+
+def paired_tests(df: pd.DataFrame, spec: dict, n_boot: int = 2000) -> pd.DataFrame:
+    """Each learned filter against each baseline, on all episodes (IND and OOD together)."""
+    base = baseline_names(spec)
+    learned = [f["name"] for f in spec["filters"] if f["name"] not in base]
+    against = [f["name"] for f in spec["filters"] if f["name"] in base and f.get("aggregation") != "oracle"]
+    wide = df.pivot_table(index="seed", columns="filter", values="failed", aggfunc="first").astype(bool)
+    r = Resamples.draw(wide.index.to_numpy(), n_boot, seed=0)
+    rows = []
+    for a in learned:
+        for b in against:
+            c = paired_rate(r, wide[a].to_numpy(), wide[b].to_numpy())
+            worse, better = int((wide[a] & ~wide[b]).sum()), int((~wide[a] & wide[b]).sum())
+            # fewer failures is better, so the claim "a beats b" holds when a - b is below 0
+            verdict = "holds" if c.ci[1] < 0 else "fails" if c.ci[0] > 0 else "not significant"
+            rows.append({"filter": a, "against": b, "episodes": c.n_samples, "failure_diff": c.delta,
+                         "ci": f"[{c.ci[0]:+.3f}, {c.ci[1]:+.3f}]", "filter_only_fails": worse,
+                         "baseline_only_fails": better, "mcnemar_p": mcnemar_p(worse, better),
+                         "fewer_failures": verdict})  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def plot(table: pd.DataFrame, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(10, 4))
+    splits = list(dict.fromkeys(table.split))
+    for i, split in enumerate(splits):
+        part = table[table.split == split]
+        x = np.arange(len(part)) + 0.8 / len(splits) * i
+        bottom = np.zeros(len(part))
+        for kind, colour in (("collision", "C3"), ("off_road", "C1"), ("stall", "C7")):
+            ax.bar(x, 100 * part[kind], 0.8 / len(splits), bottom=bottom, color=colour,
+                   label=f"{kind}" if i == 0 else None, edgecolor="k" if split != "ind" else None)  # fmt: skip
+            bottom += 100 * part[kind].to_numpy()
+        ax.set_xticks(np.arange(len(part)) + 0.2, part["filter"], fontsize=8, rotation=20)
+    ax.set_ylabel("episodes failed (%): IND left, OOD right")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_results(spec: dict, rows: list[dict], log) -> Path:
+    import mlflow
+
+    from lit_safety.members import experiment_id
+
+    folder = Path(spec.get("reports", "reports")) / spec.get("name", "closed-loop")
+    folder.mkdir(parents=True, exist_ok=True)
+    df = mark_failures(pd.DataFrame(rows), float(spec.get("stall_fraction", 0.5)))
+    df.to_csv(folder / "closed_loop_episodes.csv", index=False)
+    table = summary(df)
+    tests = paired_tests(df, spec)
+    table.to_csv(folder / "closed_loop.csv", index=False)
+    tests.to_csv(folder / "closed_loop_tests.csv", index=False)
+    md = (table.to_markdown(index=False, floatfmt=".3f") + "\n\nPaired tests (all episodes; failure = collision, off-road or stall):\n\n"
+          + (tests.to_markdown(index=False, floatfmt=".3f") if len(tests) else "_no learned filter_") + "\n")  # fmt: skip
+    (folder / "closed_loop.md").write_text(md)
+    plot(table, folder / "closed_loop.png")
+    with mlflow.start_run(experiment_id=experiment_id("closed-loop"), run_name=spec.get("name", "closed-loop")):
+        for _, r in table.iterrows():
+            p = f"{r['split']}.{r['filter']}"
+            mlflow.log_metrics({f"{p}.failure_rate": r.failure_rate, f"{p}.collision_rate": r.collision,
+                                f"{p}.off_road_rate": r.off_road, f"{p}.interventions_per_step": r.interventions_per_step})  # fmt: skip
+        for f in ("closed_loop.csv", "closed_loop.md", "closed_loop.png", "closed_loop_episodes.csv", "closed_loop_tests.csv"):
+            mlflow.log_artifact(str(folder / f))
+    log(table[["split", "filter", "episodes", "failure_rate", "failure_ci", "collision", "off_road", "stall",
+               "interventions_per_step", "corner_steps"]].to_string(index=False))  # fmt: skip
+    if len(tests):
+        log(tests.to_string(index=False))
+    log(f"[closed-loop] table in {folder}/closed_loop.md")
+    return folder

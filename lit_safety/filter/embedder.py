@@ -1,0 +1,41 @@
+"""Online embedding of the current camera views, with the backbones that made the training stores."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from lit_safety.backbones import create_backbone
+from lit_safety.data.store import EmbeddingStore
+
+
+class OnlineEmbedder:
+    """Embeds the current views with every backbone the filter's members use.
+
+    Each backbone's weights must be those that made the member's training embeddings: a member
+    trained on one ae-conv and run on another would see features it never learned.
+    """
+
+    def __init__(self, members, data_root: Path):
+        self.backbones = {}
+        for m in members:
+            name = m.hparams.backbone
+            if name in self.backbones:
+                continue
+            backbone = create_backbone(name)
+            manifest = EmbeddingStore(Path(data_root) / "embeddings" / name).manifest
+            if manifest["weights_hash"] != backbone.weights_hash():
+                raise ValueError(f"{name}: weights {backbone.weights_hash()} differ from those that made the "
+                                 f"training embeddings ({manifest['weights_hash']})")  # fmt: skip
+            self.backbones[name] = backbone
+
+    @torch.no_grad()
+    def __call__(self, views: np.ndarray) -> dict[str, torch.Tensor]:
+        images = [Image.fromarray(v) for v in views]
+        return {
+            name: b(torch.stack([b.preprocess(img) for img in images]))
+            for name, b in self.backbones.items()
+        }

@@ -1,0 +1,148 @@
+"""Paired, clustered statistics: every claim the platform prints is decided here.
+
+Segments of one scenario are not independent, so intervals resample whole scenarios (clusters).
+The resamples are drawn once, as a counts matrix [resamples, clusters] shared by every row of a
+table, so a 2000-resample interval of any row costs one matrix product. A comparison is paired:
+both sides are scored on the same segments and the same resamples, and its verdict is
+``holds`` (the interval lies above 0), ``fails`` (below 0) or ``not significant`` (covers 0).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+Z95, Z_POWER80 = 1.959964, 0.841621
+HOLDS, FAILS, NOT_SIGNIFICANT = "holds", "fails", "not significant"
+
+
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a proportion k / n."""
+    if n == 0:
+        return (float("nan"), float("nan"))
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def mcnemar_p(b: int, c: int) -> float:
+    """Exact two-sided McNemar p-value from the discordant pair counts b and c."""
+    n = b + c
+    if n == 0:
+        return 1.0
+    k = min(b, c)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
+    return min(1.0, 2 * tail)
+
+
+def verdict(ci: tuple[float, float]) -> str:
+    lo, hi = ci
+    return HOLDS if lo > 0 else FAILS if hi < 0 else NOT_SIGNIFICANT
+
+
+@dataclass
+class Resamples:
+    """Scenario-level bootstrap: ``counts`` [n, clusters] says how often each cluster is drawn."""
+
+    clusters: np.ndarray  # cluster id per sample (segment, episode, ...)
+    counts: np.ndarray  # [n, n_clusters]
+    names: np.ndarray  # cluster names, in the columns' order
+
+    @classmethod
+    def draw(cls, clusters, n: int = 2000, seed: int = 0) -> Resamples:
+        names, ids = np.unique(np.asarray(clusters), return_inverse=True)
+        rng = np.random.default_rng(seed)
+        counts = rng.multinomial(len(names), np.full(len(names), 1 / len(names)), size=n)
+        return cls(ids, counts.astype(np.float64), names)
+
+    def per_cluster(self, values: np.ndarray) -> np.ndarray:
+        """Sum sample values [samples, k] within each cluster -> [clusters, k]."""
+        values = np.asarray(values, np.float64)
+        out = np.zeros((len(self.names), values.shape[1]))
+        np.add.at(out, self.ids, values)
+        return out
+
+    @property
+    def ids(self) -> np.ndarray:
+        return self.clusters
+
+    def totals(self, values: np.ndarray) -> np.ndarray:
+        """Resampled totals [n, k] of per-sample values [samples, k]."""
+        return self.counts @ self.per_cluster(values)
+
+
+def _confusion(decision: np.ndarray, safe: np.ndarray) -> np.ndarray:
+    """Per sample [S, 4]: correct safe, safe, correct unsafe, unsafe counts over its frames."""
+    d, s = np.asarray(decision, bool), np.asarray(safe, bool)
+    d, s = d.reshape(len(d), -1), s.reshape(len(s), -1)
+    return np.stack([(d & s).sum(1), s.sum(1), (~d & ~s).sum(1), (~s).sum(1)], 1).astype(float)
+
+
+def _balanced(tot: np.ndarray) -> np.ndarray:
+    safe = tot[..., 0] / np.maximum(tot[..., 1], 1)
+    unsafe = tot[..., 2] / np.maximum(tot[..., 3], 1)
+    return (safe + unsafe) / 2
+
+
+def balanced_accuracy(decision, safe) -> float:
+    return float(_balanced(_confusion(decision, safe).sum(0)))
+
+
+def interval(draws: np.ndarray, level: float = 0.95) -> tuple[float, float]:
+    q = (1 - level) / 2
+    lo, hi = np.quantile(draws, [q, 1 - q])
+    return float(lo), float(hi)
+
+
+def accuracy_intervals(r: Resamples, decision, safe) -> dict[str, tuple[float, float]]:
+    """Clustered 95 % intervals of safe, unsafe and balanced accuracy."""
+    tot = r.totals(_confusion(decision, safe))
+    return {
+        "safe": interval(tot[:, 0] / np.maximum(tot[:, 1], 1)),
+        "unsafe": interval(tot[:, 2] / np.maximum(tot[:, 3], 1)),
+        "balanced": interval(_balanced(tot)),
+    }
+
+
+@dataclass
+class Comparison:
+    """A paired difference A − B of balanced accuracy, with its clustered interval."""
+
+    delta: float
+    ci: tuple[float, float]
+    se: float
+    n_samples: int
+    n_clusters: int
+
+    @property
+    def verdict(self) -> str:
+        return verdict(self.ci)
+
+    @property
+    def mdd(self) -> float:
+        """Minimum detectable difference at α = 0.05 (two-sided) and power 0.8."""
+        return (Z95 + Z_POWER80) * self.se
+
+    def as_dict(self) -> dict:
+        return {"delta": self.delta, "ci": list(self.ci), "se": self.se, "verdict": self.verdict,
+                "n_segments": self.n_samples, "n_scenarios": self.n_clusters, "mdd": self.mdd}  # fmt: skip
+
+
+def paired_balanced(r: Resamples, decision_a, decision_b, safe) -> Comparison:
+    """Balanced accuracy of A minus that of B on the same samples, resampled by cluster."""
+    ca, cb = _confusion(decision_a, safe), _confusion(decision_b, safe)
+    draws = _balanced(r.totals(ca)) - _balanced(r.totals(cb))
+    delta = float(_balanced(ca.sum(0)) - _balanced(cb.sum(0)))
+    return Comparison(delta, interval(draws), float(draws.std()), len(ca), len(r.names))
+
+
+def paired_rate(r: Resamples, fail_a, fail_b) -> Comparison:
+    """Failure rate of A minus that of B over the same paired episodes, resampled by cluster."""
+    v = np.stack([np.asarray(fail_a, float), np.asarray(fail_b, float), np.ones(len(fail_a))], 1)
+    tot = r.totals(v)
+    draws = (tot[:, 0] - tot[:, 1]) / np.maximum(tot[:, 2], 1)
+    delta = float(v[:, 0].mean() - v[:, 1].mean())
+    return Comparison(delta, interval(draws), float(draws.std()), len(v), len(r.names))
