@@ -219,8 +219,8 @@ def cmd_demo(a: argparse.Namespace) -> None:
             f"{a.config}: unknown key(s) {sorted(unknown)}; known: {sorted(DemoConfig.__dataclass_fields__)}"
         )
     cfg = DemoConfig(**raw)
-    if a.episodes:
-        cfg.episodes = a.episodes
+    if a.test_episodes:
+        cfg.test_episodes = a.test_episodes
     seconds = run_demo(cfg)
     print("[demo] stage seconds: " + ", ".join(f"{k} {v:.0f}" for k, v in seconds.items()))
 
@@ -376,9 +376,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "demo", help="the paper's whole study on highway-env, incremental (make demo)"
     )
-    p.add_argument("--episodes", type=int, help="episodes per scenario type (default 40)")
     p.add_argument(
-        "--config", help="YAML of DemoConfig fields (data, episodes, sweep, ensembles, ...)"
+        "--test-episodes", type=int, help="IND test episodes per scenario type (default 32)"
+    )
+    p.add_argument(
+        "--config", help="YAML of DemoConfig fields (data, train_episodes, sweep, ensembles, ...)"
     )
     p.set_defaults(func=cmd_demo)
 

@@ -34,7 +34,12 @@ STAGES = (
 @dataclass
 class DemoConfig:
     data: str = "data/highway-demo"
-    episodes: int = 40
+    # per IND scenario type; test and OOD episodes cost collection and embedding, not training,
+    # so they are many: enough for a 2-point minimum detectable difference (see the report)
+    train_episodes: int = 24
+    val_episodes: int = 8
+    test_episodes: int = 32
+    ood_episodes: int = 30  # per OOD scenario type
     seconds: float = 8.0
     view_size: int = 64
     scenario_types: list[str] = field(default_factory=lambda: ["highway", "merge", "roundabout", "intersection",
@@ -112,14 +117,13 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
             log(f"[demo] {name}: done in {seconds[name]:.0f} s", flush=True)
         previous = fp
 
-    collect_cfg = dict(out=cfg.data, scenario_types=cfg.scenario_types, episodes_per_type=cfg.episodes,
-                       seconds=cfg.seconds, view_size=cfg.view_size, workers=cfg.workers)  # fmt: skip
-    stage(
-        "collect",
-        collect_cfg,
-        lambda: _collect(collect_cfg),
-        lambda: (data / "dataset.json").exists(),
-    )
+    collect_cfg = dict(out=cfg.data, seconds=cfg.seconds, view_size=cfg.view_size, workers=cfg.workers,
+                       train_episodes=cfg.train_episodes, val_episodes=cfg.val_episodes)  # fmt: skip
+    ind = [t for t in cfg.scenario_types if t not in cfg.ood_towns]
+    ood = [t for t in cfg.scenario_types if t in cfg.ood_towns]
+    plan = [(ind, cfg.train_episodes + cfg.val_episodes + cfg.test_episodes), (ood, cfg.ood_episodes)]
+    stage("collect", [collect_cfg, plan], lambda: _collect(collect_cfg, plan),
+          lambda: (data / "dataset.json").exists())  # fmt: skip
     weights = default_path()
     stage("pretrain", [cfg.pretrain_frames, cfg.pretrain_epochs, str(weights)],
           lambda: _pretrain(cfg, weights), weights.exists)  # fmt: skip
@@ -133,10 +137,10 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
         restart=lambda: _forget_studies(cfg, log),
     )
     reference = Path(cfg.reports) / "demo" / "reference.json"
-    # "v2": the reference rows include the ground-truth (object lines) models
+    # "v3": registered ground-truth members; the control-only baseline moved to the ensembles
     stage(
         "reference",
-        ["v2", cfg.reference_epochs],
+        ["v3", cfg.reference_epochs],
         lambda: _reference(cfg, reference),
         reference.exists,
     )
@@ -157,17 +161,22 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
     return seconds
 
 
-def _collect(kw: dict) -> None:
+def _collect(kw: dict, plan: list) -> None:
     from lit_safety.data.highway import CollectConfig, collect
 
-    collect(CollectConfig(**kw))
+    for types, episodes in plan:
+        if types and episodes:
+            collect(CollectConfig(**kw, scenario_types=types, episodes_per_type=episodes))
 
 
 def _pretrain(cfg: DemoConfig, weights: Path) -> None:
+    """ae-conv learns from training scenarios only: no val, test or OOD image shapes it."""
     from lit_safety.backbones.autoencoder import pretrain_on
     from lit_safety.data.scenarios import read_scenarios
 
-    pretrain_on(read_scenarios(cfg.data), weights, cfg.pretrain_frames, cfg.pretrain_epochs)
+    s = read_scenarios(cfg.data)
+    train = s.frames.scenario[(s.frames.split == "train") & ~s.frames.town.isin(cfg.ood_towns)].unique()
+    pretrain_on(s, weights, cfg.pretrain_frames, cfg.pretrain_epochs, scenario_names=train)
 
 
 def _embed(cfg: DemoConfig) -> None:
@@ -201,22 +210,25 @@ def _forget_studies(cfg: DemoConfig, log) -> None:
 
 
 def _reference(cfg: DemoConfig, out: Path) -> None:
-    """What vision adds: the same methods with the embeddings zeroed (control only), and on the
-    label files' object lines instead of images (ground truth).
+    """Perfect perception: the same methods on the label files' object lines instead of images,
+    registered (alias ``reference``) so that the ensembles spec scores them beside the members.
+    The control-only baseline is fitted by the ensembles stage itself, on the same splits.
     """
     from lit_safety.data.objects import OBJECTS, build_object_store
     from lit_safety.data.scenarios import read_scenarios
+    from lit_safety.members import client
     from lit_safety.train import TrainConfig, train_member
 
     build_object_store(read_scenarios(cfg.data))
     rows = {}
-    for label, backbone, extra in (("control only (embeddings zeroed)", cfg.backbones[0], {"blind": True}),
-                                   ("ground truth (label object lines, no images)", OBJECTS, {})):  # fmt: skip
-        for method in ("idbf", "dh"):
-            tc = TrainConfig(method=method, backbone=backbone, data=cfg.data, ood_towns=cfg.ood_towns,
-                             max_epochs=cfg.reference_epochs, register=False, progress=False, experiment="reference",
-                             hparams={**extra, "lr": 3e-3}, run_name=f"{method}-{label.split(' (')[0]}")  # fmt: skip
-            rows[f"{method.upper()}, {label}"] = train_member(tc).metrics
+    for method in ("idbf", "dh"):
+        tc = TrainConfig(method=method, backbone=OBJECTS, data=cfg.data, ood_towns=cfg.ood_towns,
+                         max_epochs=cfg.reference_epochs, progress=False, experiment="reference",
+                         hparams={"lr": 3e-3}, run_name=f"{method}-ground-truth")  # fmt: skip
+        result = train_member(tc)
+        if result.version is not None:
+            client().set_registered_model_alias(f"{method}-{OBJECTS}", "reference", result.version)
+        rows[f"{method.upper()}, ground truth (label object lines, no images)"] = result.metrics
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rows, indent=2))
 

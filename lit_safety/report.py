@@ -26,19 +26,28 @@ def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
     dm = SafetyDataModule(cfg.data, cfg.backbones[:1], ood_towns=cfg.ood_towns)
     dm.setup()
     s = dm.scenarios
-    accidents = s.accident_scenarios
+    accidents = int(s.frames.drop_duplicates("scenario").scenario_type.str.endswith("_accident").sum())
+    rates = ""
+    if s.frame_labels is not None:
+        state_safe, action_safe = s.frame_labels
+        rates = f" Unsafe frames: {1 - action_safe.mean():.1%} of actions, {1 - state_safe.mean():.1%} of states."
     lines = [
         "# lit_safety demo: ensembles of vision-based safety filters on highway-env",
         "",
         f"Data: `{cfg.data}`, {s.frames.scenario.nunique()} scenarios ({accidents} with a collision), "
         f"{len(s.frames)} frames, {len(s.cameras)} cameras, backbones {', '.join(cfg.backbones)}; "
-        f"OOD towns {', '.join(cfg.ood_towns)}.",
+        f"OOD towns {', '.join(cfg.ood_towns)}.{rates}",
         "",
         "## Data: segments per label, town and split",
         "",
         dm.summary().reset_index().to_markdown(index=False),
         "",
-        "## Table 1: ensembles, members and large models (test split, %; 95 % bootstrap intervals)",
+        f"Labels: {s.info.get('labels', 'rule')}"
+        + (" (the simulator's counterfactual check of each frame's control and state; see dataset.json)"
+           if s.info.get("labels") == "counterfactual" else "") + ".",
+        "",
+        "## Table 1: ensembles, members and large models (IND test split, %; 95 % intervals resampled by scenario; "
+        "Δ in points, paired, * where the interval excludes 0)",
         "",
         _section(folder, "table1.md"),
         "![ensembles against members](ensemble_vs_members.png)",
@@ -57,39 +66,17 @@ def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
         "## What vision adds",
         "",
     ]
-    ref_path = folder / "reference.json"
-    results_path = folder / "results.json"
-    if ref_path.exists() and results_path.exists():
-        ref = json.loads(ref_path.read_text())
-        members = [r for r in json.loads(results_path.read_text())["table1"] if r["aggregation"] == "member"
-                   and r["group"] == "Member models"]  # fmt: skip
-        lines += [
-            "| model | test state bal. acc. | test action bal. acc. | OOD action bal. acc. |",
-            "| --- | --- | --- | --- |",
-        ]
-        for name, m in ref.items():
-            cells = [
-                _balanced(m, "test", "state"),
-                _balanced(m, "test", "action"),
-                _balanced(m, "ood_test", "action"),
-            ]
-            lines.append(
-                f"| {name} | " + " | ".join("-" if c is None else f"{c:.1f}" for c in cells) + " |"
-            )
-        for r in members:
-            state = (
-                None if r.get("state_safe") is None else 50 * (r["state_safe"] + r["state_unsafe"])
-            )
-            action = 50 * (r["action_safe"] + r["action_unsafe"])
-            lines.append(
-                f"| {r['methods']} {r['backbones']} members (mean) | {'-' if state is None else f'{state:.1f}'} | {action:.1f} | - |"
-            )
-        lines += ["", "The control-only rows are the same methods trained on the same labels with every embedding "
-                  "set to zero: the gap to the member rows is what the cameras add. The ground-truth rows read the "
-                  "label files' object lines (positions and velocities of the nearest vehicles) instead of images: "
-                  "what a perfect perception of the scene would allow.", ""]  # fmt: skip
-    lines += ["## Closed loop: the reference driver with and without the filter", "",
-              _section(folder, "closed_loop.md"), "![collision rate](closed_loop.png)", "",
+    lines += [_section(folder, "vision.md"), "",
+              "The control-only row is gradient boosting on the last five controls u_{t-4..t}, trained on the same "
+              "split: a strong learner on what the driver did, with no image. The ground-truth rows are the same "
+              "methods on the label files' object lines (positions and velocities of the nearby vehicles): what a "
+              "perfect perception of the traffic allows. The paired differences, with 95 % intervals resampled by "
+              "scenario, are the `vision` claims above.", ""]  # fmt: skip
+    lines += ["## Closed loop: the reference driver behind each filter", "",
+              "An episode fails by a collision, by leaving the road, or by a stall (less than half the unfiltered "
+              "car's distance on the same seed). Failure intervals are Wilson's; the paired tests resample episodes "
+              "and give McNemar's exact p.", "",
+              _section(folder, "closed_loop.md"), "![failures](closed_loop.png)", "",
               "## Stage times (seconds, when each stage last ran)", "",
               "| stage | seconds |", "| --- | --- |", *[f"| {k} | {v:.0f} |" for k, v in seconds.items()], "",
               "Open the MLflow UI with `make ui` (http://127.0.0.1:5000) to compare the runs."]  # fmt: skip

@@ -146,3 +146,40 @@ def paired_rate(r: Resamples, fail_a, fail_b) -> Comparison:
     draws = (tot[:, 0] - tot[:, 1]) / np.maximum(tot[:, 2], 1)
     delta = float(v[:, 0].mean() - v[:, 1].mean())
     return Comparison(delta, interval(draws), float(draws.std()), len(v), len(r.names))
+
+
+def auc(score, safe) -> float:
+    """ROC AUC of a score for the safe class (Mann-Whitney, ties count half)."""
+    s, y = np.asarray(score, float).ravel(), np.asarray(safe, bool).ravel()
+    n_pos, n_neg = int(y.sum()), int((~y).sum())
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    order = np.argsort(s, kind="mergesort")
+    ranks = np.empty(len(s))
+    sorted_s = s[order]
+    # average ranks over ties
+    _, start, counts = np.unique(sorted_s, return_index=True, return_counts=True)
+    avg = start + (counts + 1) / 2
+    ranks[order] = np.repeat(avg, counts)
+    return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def paired_against_mean(r: Resamples, decision, member_decisions, safe) -> Comparison:
+    """Balanced accuracy of an ensemble minus the mean of its members', resampled by cluster."""
+    ce = _confusion(decision, safe)
+    cms = [_confusion(m, safe) for m in member_decisions]
+    draws = _balanced(r.totals(ce)) - np.mean([_balanced(r.totals(c)) for c in cms], 0)
+    delta = float(_balanced(ce.sum(0)) - np.mean([_balanced(c.sum(0)) for c in cms]))
+    return Comparison(delta, interval(draws), float(draws.std()), len(ce), len(r.names))
+
+
+def paired_eir(r: Resamples, decision, member_decisions, safe) -> Comparison:
+    """The 0-1 loss EIR, (mean member error - ensemble error) / mean member error, resampled."""
+    s = np.asarray(safe, bool).reshape(len(safe), -1)
+    err = lambda d: (np.asarray(d, bool).reshape(len(s), -1) != s).sum(1)  # noqa: E731
+    v = np.stack([err(decision), np.mean([err(m) for m in member_decisions], 0)], 1)
+    tot = r.totals(v)
+    draws = (tot[:, 1] - tot[:, 0]) / np.maximum(tot[:, 1], 1e-12)
+    total = v.sum(0)
+    delta = float((total[1] - total[0]) / total[1]) if total[1] > 0 else 0.0
+    return Comparison(delta, interval(draws), float(draws.std()), len(v), len(r.names))

@@ -6,7 +6,7 @@ ood_towns: [two-way, exit]
 objective: val/bal_acc       # mean of state and action balanced accuracy (action only for DH)
 trials: 5
 pool_size: 5
-max_epochs: 40
+max_epochs: 30
 batch_size: 48
 seed: 0
 pruning: false          # five trials is too few for the median to mean much
@@ -27,4 +27,3 @@ search:
   eps: {low: 0.05, high: 0.2}
   unsafe_weight: {low: 1.0, high: 3.0}
   latent: {choices: [16, 32]}
-  gamma_neg: {low: 2.0, high: 8.0}

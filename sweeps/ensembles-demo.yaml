@@ -15,6 +15,10 @@ consensus:
   non_specialized:
     m1: {model: idbf-ae-conv, pool: demo}
     m2: {model: sablas-ae-conv, pool: demo}
-bootstrap: 200
+bootstrap: 2000          # scenario-level resamples per interval
 weights: {steps: 300, lr: 0.05}
 reports: reports
+# perfect perception: members on the label files' object lines (the demo's reference stage)
+references:
+  IDBF ground truth: {model: idbf-objects, alias: reference}
+  DH ground truth: {model: dh-objects, alias: reference}

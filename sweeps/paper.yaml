@@ -20,4 +20,3 @@ search:
   unsafe_weight: {low: 1.0, high: 3.0}
   latent: {choices: [16, 32]}
   alpha: {choices: [0.5, 1.0]}
-  gamma_neg: {low: 3.0, high: 10.0}

@@ -49,18 +49,20 @@ def tiny_demo(tmp_path):
     ens = {"name": "demo", "data": str(tmp_path / "hw"), "ood_towns": ["two-way"], "pool": "demo",
            "methods": ["idbf", "dh"], "backbones": ["ae-conv", "random-vit"], "bootstrap": 20, "reports": reports,
            "table2": {"backbone": "ae-conv", "methods": ["idbf"]},
+           "references": {"IDBF ground truth": {"model": "idbf-objects", "alias": "reference"}},
            "consensus": {"specialized": {"m1": {"model": "idbf-random-vit", "pool": "demo"},
                                          "m2": {"model": "dh-random-vit", "pool": "demo"}},
                          "non_specialized": {"m1": {"model": "idbf-ae-conv", "pool": "demo"},
                                              "m2": {"model": "dh-ae-conv", "pool": "demo"}}}}  # fmt: skip
-    loop = {"name": "demo", "data": str(tmp_path / "hw"), "reports": reports, "episodes": 1, "seconds": 1.0,
+    loop = {"name": "demo", "data": str(tmp_path / "hw"), "reports": reports, "episodes": 1, "seconds": 1.0, "workers": 1,
             "scenario_types": {"ind": ["merge"], "ood": ["two-way"]},
             "filters": [{"name": "none", "aggregation": "none"},
                         {"name": "idbf-average", "aggregation": "average",
                          "members": [{"model": "idbf-ae-conv", "pool": "demo"}]}]}  # fmt: skip
     for name, spec in (("sweep", sweep), ("ens", ens), ("loop", loop)):
         (tmp_path / f"{name}.yaml").write_text(yaml.safe_dump(spec))
-    return DemoConfig(data=str(tmp_path / "hw"), episodes=4, seconds=2.0, view_size=32,
+    return DemoConfig(data=str(tmp_path / "hw"), train_episodes=2, val_episodes=1, test_episodes=1, ood_episodes=1,
+                      seconds=2.0, view_size=32,
                       scenario_types=["highway", "merge", "two-way"], ood_towns=["two-way"], pretrain_frames=40,
                       pretrain_epochs=1, sweep=str(tmp_path / "sweep.yaml"), ensembles=str(tmp_path / "ens.yaml"),
                       closed_loop=str(tmp_path / "loop.yaml"), reference_epochs=2, reports=reports, workers=1)  # fmt: skip
@@ -76,8 +78,9 @@ def test_tiny_demo_covers_every_stage_and_a_rerun_does_nothing(tmp_path, trackin
         assert section in report
     assert "_not produced_" not in report
     assert (
-        "control only (embeddings zeroed)" in report
-        and "ground truth (label object lines" in report
+        "control only (gradient boosting)" in report
+        and "IDBF ground truth (best on val)" in report
+        and "Minimum detectable difference" in report
     )
     second = run_demo(cfg, **QUIET)
     assert all(v == 0 for v in second.values())

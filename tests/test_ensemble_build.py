@@ -86,7 +86,18 @@ def test_build_writes_every_table_from_the_registry(registry, monkeypatch):
     assert cons["specialized"]["combinations"] == 4 and cons["non_specialized"]["combinations"] == 1
     assert 0.0 <= cons["specialized"]["m3_calls"] <= 1.0
     assert {r["test_set"] for r in results["table2"]} == {"IND", "OOD"}
-    assert len(json.loads((folder / "claims.json").read_text())) == 4
+    claims = json.loads((folder / "claims.json").read_text())
+    families = {c["family"] for c in claims}
+    assert families == {"vision", "vs_mean", "vs_best", "multi_backbone", "eir", "consensus"}
+    for c in claims:  # each claim: sizes, the paired difference, its interval, one verdict
+        assert c["verdict"] in ("holds", "fails", "not significant", "holds (guaranteed)")
+        if c["family"] in ("vision", "vs_mean", "vs_best", "multi_backbone"):
+            lo, hi = c["ci"]
+            assert lo <= c["delta"] + 1e-9 and c["delta"] - 1e-9 <= hi and c["n_scenarios"] >= 1
+            assert c["verdict"] == ("holds" if lo > 0 else "fails" if hi < 0 else "not significant")
+    assert sum(c["family"] == "vs_best" for c in claims) == 3 * 5 * 3
+    assert "Minimum detectable difference" in (folder / "claims.md").read_text()
+    assert (folder / "vision.md").exists()
     assert (folder / "ensemble_vs_members.png").exists() and (folder / "eir.png").exists()
     runs = client().search_runs([client().get_experiment_by_name("ensembles").experiment_id])
     assert runs and runs[0].data.params["members.idbf-tiny"] == "v1,v2"

@@ -121,15 +121,31 @@ def pretrain(
 
 
 def pretrain_on(scenarios, out: Path | None = None, max_frames: int = 3000, epochs: int = 6, seed: int = 0,
-                progress: bool = True, log=print) -> Path:  # fmt: skip
-    """Pre-train on ``max_frames`` randomly chosen frames (every camera) of a dataset."""
+                progress: bool = True, log=print, scenario_names=None) -> Path:  # fmt: skip
+    """Pre-train on ``max_frames`` randomly chosen frames (every camera) of a dataset.
+
+    ``scenario_names`` limits the frames to those scenarios: the training split, so that no
+    val, test or OOD image shapes the features that the members are scored on. The names are
+    recorded in the weights' JSON.
+    """
     rng = np.random.default_rng(seed)
-    rows = rng.choice(
-        len(scenarios.frames), size=min(max_frames, len(scenarios.frames)), replace=False
-    )
+    frames = scenarios.frames
+    pool = np.flatnonzero(frames.scenario.isin(scenario_names)) if scenario_names is not None else np.arange(len(frames))
+    if len(pool) == 0:
+        raise ValueError(f"{scenarios.root}: no frames in the scenarios to pre-train on")
+    rows = rng.choice(pool, size=min(max_frames, len(pool)), replace=False)
+    used = sorted(set(frames.scenario.iloc[rows]))
     prep = Preprocess(64, (0.5,) * 3, (0.5,) * 3)
     images = torch.stack(
         [prep(scenarios.load_image(int(r), c)) for r in rows for c in scenarios.cameras]
     )
-    log(f"[pretrain-backbone] {len(images)} images from {len(rows)} frames of {scenarios.root}")
-    return pretrain(images, out, epochs=epochs, seed=seed, progress=progress)
+    log(f"[pretrain-backbone] {len(images)} images from {len(rows)} frames of {len(used)} scenarios of {scenarios.root}")
+    path = pretrain(images, out, epochs=epochs, seed=seed, progress=progress)
+    meta_path = path.with_suffix(".json")
+    meta = json.loads(meta_path.read_text())
+    meta["dataset"] = str(scenarios.root)
+    meta["scenarios"] = used
+    tmp = meta_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(meta, indent=2))
+    os.replace(tmp, meta_path)
+    return path

@@ -57,11 +57,15 @@ class CollectConfig:
     labels: str = "counterfactual"  # or "rule": the paper's pre-collision rule on the flags only
     seed: int = 0
     workers: int = 2
+    # each type's first train_episodes episodes are train, the next val_episodes val, the rest
+    # test; written as train.txt / val.txt / test.txt (OOD types are held out by the reader)
+    train_episodes: int = 24
+    val_episodes: int = 8
 
     def settings(self) -> dict:
         """What the data depends on (not where it goes or how many workers write it)."""
         d = asdict(self)
-        for k in ("out", "workers", "episodes_per_type", "scenario_types"):
+        for k in ("out", "workers", "episodes_per_type", "scenario_types", "train_episodes", "val_episodes"):
             d.pop(k)
         if self.labels == "counterfactual":
             d["counterfactual"] = Counterfactual().describe()
@@ -214,6 +218,20 @@ def _publish(staging: Path, out: Path) -> None:
     shutil.rmtree(staging, ignore_errors=True)
 
 
+def write_split_files(out: Path, train: int, val: int) -> dict[str, int]:
+    """List every finished scenario in train.txt, val.txt or test.txt by its episode number."""
+    lists: dict[str, list[str]] = {"train": [], "val": [], "test": []}
+    for meta in sorted(out.glob("*/meta/*.txt")):
+        episode = int(meta.stem.rsplit("_ep", 1)[1])
+        split = "train" if episode < train else "val" if episode < train + val else "test"
+        lists[split].append(f"{meta.parent.parent.name} {meta.stem}\n")
+    for split, lines in lists.items():
+        tmp = out / f"{split}.txt.tmp"
+        tmp.write_text("".join(lines))
+        os.replace(tmp, out / f"{split}.txt")
+    return {k: len(v) for k, v in lists.items()}
+
+
 def _is_done(out: Path, scenario_type: str, name: str) -> bool:
     return any(
         (out / f"{scenario_type}_{k}" / "meta" / f"{name}.txt").exists()
@@ -297,5 +315,6 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
             bar.update()
     bar.close()
     shutil.rmtree(out / ".staging", ignore_errors=True)
+    write_split_files(out, cfg.train_episodes, cfg.val_episodes)
     crashes = sum(r["crash_frame"] is not None for r in results)
     return {"new_episodes": len(results), "new_crashes": crashes, "total_episodes": total}

@@ -7,21 +7,13 @@ tensor arithmetic over the stacked outputs, so the whole Table 1 grid costs one 
 from __future__ import annotations
 
 import itertools
-import statistics
-from dataclasses import dataclass
+import numpy as np
 
 from lit_safety.ensembles import create_aggregator
-from lit_safety.ensembles.metrics import (
-    EIR_LAMBDA,
-    accuracies,
-    bootstrap_accuracy,
-    eir,
-    frames,
-    relu_loss,
-    zero_one_loss,
-)
 from lit_safety.ensembles.outputs import Outputs, cached_outputs
+from lit_safety.ensembles.scoring import Bank, ensemble_scores, member_scores
 from lit_safety.ensembles.spec import EnsembleSpec, MemberRef
+from lit_safety.stats import balanced_accuracy, paired_balanced
 
 AGGREGATIONS = {
     "majority": "Majority voting",
@@ -31,20 +23,14 @@ AGGREGATIONS = {
 METHOD_COMBOS = (("idbf",), ("sablas",), ("dh",), ("sablas", "idbf", "dh"), ("sablas", "idbf"))
 
 
-@dataclass
-class Bank:
-    """Stacked outputs of every member, per split, and where each member sits."""
-
-    splits: dict[str, Outputs]
-    index: dict[str, int]
-
-    def pick(self, split: str, refs: list[MemberRef]) -> Outputs:
-        return self.splits[split].select([self.index[r.key] for r in refs])
-
-
 def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=print) -> Bank:
-    """Load each member once, run it once per split, and stack the results."""
+    """Load each member once, run it once per split, and stack the results.
+
+    The control-only baseline is fitted on the same training split and joins the bank as the
+    member ``control-only``; every segment's scenario is kept for the clustered resamples.
+    """
     from lit_safety.data.datamodule import SafetyDataModule
+    from lit_safety.ensembles.baselines import NAME, control_only_outputs
     from lit_safety.members import load_member
 
     modules: dict[str, SafetyDataModule] = {}
@@ -65,61 +51,21 @@ def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=prin
                 cached_outputs(model, dm.loader(split), ref.key, context, cache_dir)
             )
         log(f"[ensembles] scored {ref.key} ({backbone})", flush=True)
-    splits = {s: Outputs.stack(parts) for s, parts in per_split.items() if len(parts) == len(refs)}
-    return Bank(splits, {r.key: i for i, r in enumerate(refs)})
+    dm = next(iter(modules.values()))
+    for split, out in control_only_outputs(dm, list(per_split)).items():
+        per_split[split].append(out)
+    log("[ensembles] scored the control-only baseline (gradient boosting on u_{t-4..t})", flush=True)
+    splits = {s: Outputs.stack(parts) for s, parts in per_split.items() if len(parts) == len(refs) + 1}
+    keys = [r.key for r in refs] + [NAME]
+    scenarios = {s: dm.segments.scenario.to_numpy()[out.segment.numpy()] for s, out in splits.items()}
+    bank = Bank(splits, {k: i for i, k in enumerate(keys)}, scenarios)
+    bank.draw(spec.bootstrap, seed=0)
+    return bank
 
 
 def mean_std(values: list[float]) -> tuple[float, float]:
-    return statistics.fmean(values), statistics.pstdev(values) if len(values) > 1 else 0.0
-
-
-def member_scores(out: Outputs) -> dict[str, list[float]]:
-    t = out.action.shape[-1]
-    fa, fs = frames("action", t), frames("state", t)
-    rows: dict[str, list[float]] = {k: [] for k in ("ss", "su", "as", "au")}
-    for i in range(out.n):
-        a_safe, a_unsafe = accuracies(out.action[i][:, fa] >= 0, out.action_safe[:, fa])
-        rows["as"].append(a_safe)
-        rows["au"].append(a_unsafe)
-        if out.is_cbf[i]:
-            s_safe, s_unsafe = accuracies(out.state[i][:, fs] >= 0, out.state_safe[:, fs])
-            rows["ss"].append(s_safe)
-            rows["su"].append(s_unsafe)
-    return rows
-
-
-def ensemble_scores(agg, out: Outputs, n_boot: int) -> dict:
-    """Accuracies, EIR and intervals of one ensemble on one split."""
-    d = agg.decide(out)
-    t = out.action.shape[-1]
-    fa, fs = frames("action", t), frames("state", t)
-    row: dict = {}
-    row["action_safe"], row["action_unsafe"] = accuracies(d.action[:, fa], out.action_safe[:, fa])
-    row["action_ci"] = bootstrap_accuracy(d.action[:, fa], out.action_safe[:, fa], n_boot)
-    if agg.kind == "average":
-        members = relu_loss(out.action[..., fa], out.action_safe[:, fa], EIR_LAMBDA)
-        row["action_eir"] = eir(
-            members, relu_loss(d.action_value[:, fa], out.action_safe[:, fa], EIR_LAMBDA)
-        )
-    else:
-        members = zero_one_loss(out.action[..., fa] >= 0, out.action_safe[:, fa])
-        row["action_eir"] = eir(members, zero_one_loss(d.action[:, fa], out.action_safe[:, fa]))
-    if d.state is not None:
-        cbf = out.state[out.is_cbf][..., fs]
-        safe = out.state_safe[:, fs]
-        row["state_safe"], row["state_unsafe"] = accuracies(d.state[:, fs], safe)
-        row["state_ci"] = bootstrap_accuracy(d.state[:, fs], safe, n_boot)
-        if agg.kind == "average":
-            row["state_eir"] = eir(
-                relu_loss(cbf, safe, EIR_LAMBDA), relu_loss(d.state_value[:, fs], safe, EIR_LAMBDA)
-            )
-        else:
-            row["state_eir"] = eir(
-                zero_one_loss(cbf >= 0, safe), zero_one_loss(d.state[:, fs], safe)
-            )
-    if "m3_called" in d.extra:
-        row["m3_calls"] = float(d.extra["m3_called"][:, fa].float().mean())
-    return row
+    v = np.asarray(values, float)
+    return float(v.mean()), float(v.std()) if len(v) > 1 else 0.0
 
 
 def aggregator(name: str, spec: EnsembleSpec, bank: Bank, refs: list[MemberRef]):
@@ -131,10 +77,13 @@ def aggregator(name: str, spec: EnsembleSpec, bank: Bank, refs: list[MemberRef])
 def table1(
     spec: EnsembleSpec, pools: dict[str, list[MemberRef]], bank: Bank, split: str = "test"
 ) -> list[dict]:
+    """Every ensemble row with its clustered intervals and paired Δs, then the member rows."""
     rows = []
     backbone_combos = [(b,) for b in spec.backbones] + (
         [tuple(spec.backbones)] if len(spec.backbones) > 1 else []
     )
+    rs = bank.resamples.get(split)
+    decisions = {}  # (aggregation, methods, backbones) -> test action decisions, for paired claims
     for agg_name, label in AGGREGATIONS.items():
         for methods in METHOD_COMBOS:
             if not set(methods) <= set(spec.methods):
@@ -142,11 +91,24 @@ def table1(
             for backbones in backbone_combos:
                 refs = [r for m in methods for b in backbones for r in pools[f"{m}-{b}"]]
                 agg = aggregator(agg_name, spec, bank, refs)
-                scores = ensemble_scores(agg, bank.pick(split, refs), spec.bootstrap)
+                scores = ensemble_scores(agg, bank.pick(split, refs), rs, bank.pick("val", refs))
+                key = (agg_name, "-".join(m.upper() for m in methods), "+".join(backbones))
+                decisions[key] = agg.decide(bank.pick(split, refs)).action[:, :-1].numpy()
+                val_out = bank.pick("val", refs)
+                scores["val_action_bal"] = balanced_accuracy(agg.decide(val_out).action[:, :-1].numpy(),
+                                                             val_out.action_safe[:, :-1].numpy())  # fmt: skip
                 rows.append({"group": label, "aggregation": agg_name, "methods": "-".join(m.upper() for m in methods),
                              "backbones": "+".join(backbones), "backbone_set": list(backbones), "members": len(refs), **scores,
                              **({"weights": agg.learned.tolist()} if agg_name == "weighted" else {})})  # fmt: skip
-    rows += [member_row(refs, bank, split) for refs in pools.values()]
+    if rs is not None:  # multi-backbone rows, paired with every single-backbone row of their kind
+        safe = bank.splits[split].action_safe[:, :-1].numpy()
+        for row in rows:
+            if len(row["backbone_set"]) > 1:
+                row["paired"] = {k[2]: paired_balanced(rs, decisions[(row["aggregation"], row["methods"], row["backbones"])],
+                                                       d, safe).as_dict()
+                                 for k, d in decisions.items() if k[:2] == (row["aggregation"], row["methods"])
+                                 and "+" not in k[2]}  # fmt: skip
+    rows += [member_row(refs, bank, split) for label, refs in pools.items() if not label.startswith("reference:")]
     return rows
 
 
@@ -157,8 +119,8 @@ def member_row(refs: list[MemberRef], bank: Bank, split: str) -> dict:
     group = "Member models" if head == "member" else f"Large single models ({head})"
     row = {"group": group, "aggregation": "member", "methods": refs[0].method.upper(), "backbones": refs[0].backbone,
            "members": len(refs)}  # fmt: skip
-    for key, values in (("action_safe", s["as"]), ("action_unsafe", s["au"]), ("state_safe", s["ss"]),
-                        ("state_unsafe", s["su"])):  # fmt: skip
+    for key, values in s.items():
+        values = [v for v in values if v == v]
         if values:
             row[key], row[f"{key}_std"] = mean_std(values)
     return row
@@ -175,8 +137,9 @@ def table2(spec: EnsembleSpec, pools, bank: Bank) -> list[dict]:
             row = {"method": method.upper(), "test_set": name, "backbone": backbone}
             for agg_name in ("majority", "uniform"):
                 s = ensemble_scores(
-                    aggregator(agg_name, spec, bank, refs), bank.pick(split, refs), 0
+                    aggregator(agg_name, spec, bank, refs), bank.pick(split, refs), bank.resamples[split]
                 )
+                row[f"{agg_name}_action_eir_test"] = s.get("action_eir_test")
                 row[f"{agg_name}_state_eir"] = s.get("state_eir")
                 row[f"{agg_name}_action_eir"] = s["action_eir"]
             rows.append(row)
@@ -184,57 +147,18 @@ def table2(spec: EnsembleSpec, pools, bank: Bank) -> list[dict]:
 
 
 def consensus(spec: EnsembleSpec, pools, picks, bank: Bank, split: str = "test") -> list[dict]:
-    m3 = [r for refs in pools.values() for r in refs if r.head == "member"]
+    m3 = [r for label, refs in pools.items() if not label.startswith("reference:") for r in refs
+          if r.head == "member"]  # fmt: skip
     rows = []
     for setting, roles in picks.items():
         results = []
         for m1, m2 in itertools.product(roles["m1"], roles["m2"]):
             agg = create_aggregator("consensus", m1=m1.key, m2=m2.key, m3=[r.key for r in m3])
             keys = list(dict.fromkeys([m1, m2, *m3]))
-            results.append(ensemble_scores(agg, bank.pick(split, keys), 0))
+            results.append(ensemble_scores(agg, bank.pick(split, keys), bank.resamples[split]))
         row = {"setting": setting, "combinations": len(results)}
         for key in ("action_safe", "action_unsafe", "m3_calls"):
             row[key], row[f"{key}_std"] = mean_std([r[key] for r in results])
+        row["m3_calls_ci"] = [float(np.mean([r["m3_calls_ci"][i] for r in results])) for i in (0, 1)]
         rows.append(row)
     return rows
-
-
-def claims(t1: list[dict], t2: list[dict], cons: list[dict]) -> list[dict]:
-    """The paper's claims, checked on this data, with the numbers behind each verdict."""
-    out = []
-    members = {
-        (r["methods"], r["backbones"]): r
-        for r in t1
-        if r["aggregation"] == "member" and r["group"] == "Member models"
-    }
-    single = [
-        r for r in t1 if r["aggregation"] != "member" and (r["methods"], r["backbones"]) in members
-    ]
-    ok = [r for r in single if r["action_safe"] >= members[(r["methods"], r["backbones"])]["action_safe"]
-          and r["action_unsafe"] >= members[(r["methods"], r["backbones"])]["action_unsafe"]]  # fmt: skip
-    out.append({"claim": "an ensemble is at least as good as its mean member on safe and unsafe action accuracy",
-                "holds": bool(single) and len(ok) >= len(single) / 2, "evidence": f"{len(ok)} of {len(single)} single-pair ensembles"})  # fmt: skip
-    multi = [r for r in t1 if r["aggregation"] != "member" and len(r.get("backbone_set", [])) > 1]
-    wins = 0
-    for r in multi:
-        parts = [x for x in t1 if x["aggregation"] == r["aggregation"] and x["methods"] == r["methods"]
-                 and len(x.get("backbone_set", [])) == 1 and x["backbone_set"][0] in r["backbone_set"]]  # fmt: skip
-        bal = lambda x: (x["action_safe"] + x["action_unsafe"]) / 2  # noqa: E731
-        wins += bal(r) >= statistics.fmean(bal(p) for p in parts)
-    out.append({"claim": "a multi-backbone ensemble is at least as good as the single-backbone ones (balanced action accuracy vs their mean)",
-                "holds": bool(multi) and wins >= len(multi) / 2, "evidence": f"{wins} of {len(multi)} multi-backbone ensembles"})  # fmt: skip
-    eirs = [
-        (r["test_set"], k, v)
-        for r in t2
-        for k, v in r.items()
-        if k.endswith("_eir") and v is not None
-    ]
-    positive = [e for e in eirs if e[2] > 0]
-    out.append({"claim": "EIR > 0 on IND and on OOD test data", "holds": bool(eirs) and len(positive) == len(eirs),
-                "evidence": f"{len(positive)} of {len(eirs)} EIR values in Table 2 are positive"})  # fmt: skip
-    calls = {r["setting"]: r["m3_calls"] for r in cons}
-    if {"specialized", "non_specialized"} <= set(calls):
-        out.append({"claim": "consensus calls M3 less often with non-specialized members",
-                    "holds": calls["non_specialized"] < calls["specialized"],
-                    "evidence": f"M3 calls: specialized {calls['specialized']:.1%}, non-specialized {calls['non_specialized']:.1%}"})  # fmt: skip
-    return out

@@ -6,6 +6,7 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 
@@ -18,11 +19,20 @@ def cell(row: dict, key: str) -> str:
         return "-"
     if f"{key}_std" in row:
         return f"{pct(row[key])} ± {pct(row[f'{key}_std'])}"
-    ci = row.get(f"{key.split('_')[0]}_ci")
+    ci = row.get(f"{key.split('_')[0]}_ci") if key.endswith(("_safe", "_unsafe")) else None
     if ci:
         lo, hi = ci[0] if key.endswith("_safe") else ci[1]
         return f"{pct(row[key])} [{pct(lo)}, {pct(hi)}]"
     return pct(row[key])
+
+
+def delta(c: dict | None) -> str:
+    """A paired difference in points with its clustered interval, starred where it excludes 0."""
+    if not c:
+        return "-"
+    lo, hi = c["ci"]
+    star = "" if c["verdict"] == "not significant" else "*"
+    return f"{100 * c['delta']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]{star}"
 
 
 def table1_frame(rows: list[dict]) -> pd.DataFrame:
@@ -31,7 +41,41 @@ def table1_frame(rows: list[dict]) -> pd.DataFrame:
         "Safe states": cell(r, "state_safe"), "Unsafe states": cell(r, "state_unsafe"),
         "EIR states": pct(r.get("state_eir")), "Safe actions": cell(r, "action_safe"),
         "Unsafe actions": cell(r, "action_unsafe"), "EIR actions": pct(r.get("action_eir")),
+        "AUC actions": cell(r, "action_auc"), "Δ vs mean member": delta(r.get("action_vs_mean")),
+        "Δ vs best member (val)": delta(r.get("action_vs_best")),
     } for r in rows])  # fmt: skip
+
+
+def claims_frame(claims: list[dict]) -> pd.DataFrame:
+    return pd.DataFrame([{
+        "claim": c["claim"], "verdict": c["verdict"],
+        "Δ (points)": "-" if c.get("delta") is None else f"{100 * c['delta']:+.2f}",
+        "95 % CI": "-" if not c.get("ci") else f"[{100 * c['ci'][0]:+.2f}, {100 * c['ci'][1]:+.2f}]",
+        "segments / scenarios": "-" if not c.get("n_segments") else f"{c['n_segments']} / {c['n_scenarios']}",
+        "note": c.get("evidence") or c.get("kind", ""),
+    } for c in claims])  # fmt: skip
+
+
+def claims_summary(claims: list[dict]) -> list[str]:
+    """One line per family: how many of its comparisons hold, fail or are not significant."""
+    lines = []
+    for family in dict.fromkeys(c["family"] for c in claims):
+        part = [c for c in claims if c["family"] == family]
+        counts = {v: sum(c["verdict"] == v for c in part) for v in ("holds", "fails", "not significant")}
+        lines.append(f"- **{family}**: {counts['holds']} hold, {counts['fails']} fail, "
+                     f"{counts['not significant']} not significant, of {len(part)}")  # fmt: skip
+    return lines
+
+
+def mdd_line(t1: list[dict], sizes: dict) -> str:
+    """The minimum detectable difference that the test split allows, from the paired Δs' spread."""
+    mdds = [r["action_vs_best"]["mdd"] for r in t1 if r.get("action_vs_best")]
+    if not mdds:
+        return ""
+    s = sizes.get("test", {})
+    return (f"Minimum detectable difference (paired, α = 0.05, power 0.8) of ensemble − member balanced action "
+            f"accuracy on the IND test split ({s.get('scenarios')} scenarios, {s.get('segments')} segments): "
+            f"median {100 * float(np.median(mdds)):.2f} points, largest {100 * max(mdds):.2f} points.")  # fmt: skip
 
 
 def table2_frame(rows: list[dict]) -> pd.DataFrame:
@@ -88,47 +132,62 @@ def _bars(
     return path
 
 
+def forest(ens: list[dict], path: Path) -> Path:
+    """Per ensemble row, the paired Δ (points) against its mean member and its val-best member."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 0.28 * len(ens) + 1.5))
+    y = np.arange(len(ens))[::-1]
+    for offset, key, marker in ((0.15, "action_vs_mean", "o"), (-0.15, "action_vs_best", "s")):
+        for yi, r in zip(y, ens, strict=True):
+            c = r.get(key)
+            if not c:
+                continue
+            colour = AGGREGATION_COLOURS.get(r["aggregation"], "C3")
+            ax.errorbar(100 * c["delta"], yi + offset, xerr=[[100 * (c["delta"] - c["ci"][0])], [100 * (c["ci"][1] - c["delta"])]],
+                        fmt=marker, color=colour, ms=4, capsize=2)  # fmt: skip
+    ax.axvline(0, color="k", lw=0.8)
+    ax.set_yticks(y, [f"{r['aggregation']} {r['methods']} {r['backbones']}" for r in ens], fontsize=7)
+    ax.set_xlabel("Δ balanced action accuracy (points), 95 % CI by scenario: ○ vs mean member, □ vs best member (val)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def plots(t1: list[dict], folder: Path) -> list[Path]:
     ens = [r for r in t1 if r["aggregation"] != "member"]
-    members = {(r["methods"], r["backbones"]): r for r in t1 if r["aggregation"] == "member"}
-
-    def member_lines(ax) -> None:
-        for i, r in enumerate(ens):
-            m = members.get((r["methods"], r["backbones"]))
-            if m:
-                ax.plot(
-                    [i - 0.4, i + 0.4],
-                    [50 * (m["action_safe"] + m["action_unsafe"])] * 2,
-                    "k-",
-                    lw=2,
-                )
-
-    balanced = [50 * (r["action_safe"] + r["action_unsafe"]) for r in ens]
     eir = [100 * (r.get("action_eir") or 0) for r in ens]
     return [
-        _bars(ens, balanced, "balanced action accuracy (%)",
-              "Ensembles (bars) against their mean member (black lines); blue majority, orange uniform, green weighted",
-              folder / "ensemble_vs_members.png", member_lines),
+        forest(ens, folder / "ensemble_vs_members.png"),
         _bars(ens, eir, "action EIR (%)",
-              "Action EIR per ensemble; blue majority (0-1 loss), orange uniform and green weighted (ReLU loss)",
-              folder / "eir.png"),
+              "Action EIR per ensemble; blue majority (0-1 loss, empirical), orange uniform and green weighted "
+              "(ReLU loss, >= 0 by convexity)", folder / "eir.png"),
     ]  # fmt: skip
 
 
-def write_report(folder: Path, t1, t2, cons, claims, members: dict) -> list[Path]:
+def vision_frame(rows: list[dict]) -> pd.DataFrame:
+    return pd.DataFrame([{"model": r["model"], "member": r["member"], "test action bal. acc.": pct(r["action_bal"]),
+                          "test state bal. acc.": pct(r.get("state_bal"))} for r in rows])  # fmt: skip
+
+
+def write_report(folder: Path, t1, t2, cons, claims, members: dict, vision=(), sizes=None) -> list[Path]:
     folder.mkdir(parents=True, exist_ok=True)
+    sizes = sizes or {}
     write_table(table1_frame(t1), folder, "table1")
     if t2:
         write_table(table2_frame(t2), folder, "table2")
     if cons:
         write_table(consensus_frame(cons), folder, "consensus")
-    (folder / "claims.json").write_text(json.dumps(claims, indent=2))
-    (folder / "results.json").write_text(json.dumps({"table1": t1, "table2": t2, "consensus": cons,
-                                                     "members": members}, indent=2, default=str))  # fmt: skip
-    lines = ["| claim | holds | evidence |", "| --- | --- | --- |"]
-    lines += [
-        f"| {c['claim']} | {'yes' if c['holds'] else 'no'} | {c['evidence']} |" for c in claims
-    ]
-    (folder / "claims.md").write_text("\n".join(lines) + "\n")
+    if vision:
+        write_table(vision_frame(list(vision)), folder, "vision")
+    (folder / "claims.json").write_text(json.dumps(claims, indent=2, default=float))
+    (folder / "results.json").write_text(json.dumps({"table1": t1, "table2": t2, "consensus": cons, "vision": list(vision),
+                                                     "sizes": sizes, "members": members}, indent=2, default=str))  # fmt: skip
+    text = [mdd_line(t1, sizes), "", *claims_summary(claims), "", claims_frame(claims).to_markdown(index=False)]
+    (folder / "claims.md").write_text("\n".join(text) + "\n")
     plots(t1, folder)
     return sorted(folder.iterdir())

@@ -5,7 +5,14 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from lit_safety.ensembles.build import claims, consensus, score_members, table1, table2
+from lit_safety.ensembles.build import consensus, score_members, table1, table2
+from lit_safety.ensembles.claims import (
+    consensus_claims,
+    eir_claims,
+    ensemble_claims,
+    multi_backbone_claims,
+    vision_rows,
+)
 from lit_safety.ensembles.report import write_report
 from lit_safety.ensembles.spec import load_spec, resolve_all
 
@@ -39,11 +46,14 @@ def build_ensembles(path: str, dry_run: bool = False, log=print) -> Path | None:
     t1 = table1(spec, pools, bank)
     t2 = table2(spec, pools, bank) if "ood_test" in bank.splits else []
     cons = consensus(spec, pools, picks, bank) if picks else []
-    found = claims(t1, t2, cons)
+    vision, vision_claims = vision_rows(bank, pools)
+    found = [*vision_claims, *ensemble_claims(t1), *multi_backbone_claims(t1), *eir_claims(t2),
+             *consensus_claims(cons)]  # fmt: skip
     aggregation_s = time.perf_counter() - t1_start
-    files = write_report(
-        folder, t1, t2, cons, found, {label: [r.key for r in rs] for label, rs in pools.items()}
-    )
+    sizes = {s: {"segments": int(out.action.shape[1]), "scenarios": len(bank.resamples[s].names)}
+             for s, out in bank.splits.items()}  # fmt: skip
+    files = write_report(folder, t1, t2, cons, found, {label: [r.key for r in rs] for label, rs in pools.items()},
+                         vision=vision, sizes=sizes)  # fmt: skip
     log(
         f"[ensembles] member passes {t1_start - t0:.1f} s, {len(t1)} Table 1 rows and the rest {aggregation_s:.2f} s"
     )
@@ -61,9 +71,6 @@ def build_ensembles(path: str, dry_run: bool = False, log=print) -> Path | None:
             if f.is_file():
                 mlflow.log_artifact(str(f))
         for i, c_ in enumerate(found, start=1):
-            mlflow.set_tag(
-                f"claim.{i}",
-                f"{'holds' if c_['holds'] else 'does not hold'}: {c_['claim']} ({c_['evidence']})",
-            )
+            mlflow.set_tag(f"claim.{i}", f"{c_['verdict']}: {c_['claim']}"[:5000])
     log(f"[ensembles] report in {folder}/ (table1.md, table2.md, consensus.md, claims.md, plots)")
     return folder

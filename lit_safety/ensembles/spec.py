@@ -13,7 +13,7 @@ from pathlib import Path
 import yaml
 
 SPEC_KEYS = {"name", "data", "store_root", "ood_towns", "pool", "methods", "backbones", "large",
-             "consensus", "table2", "bootstrap", "weights", "reports", "split_seed"}  # fmt: skip
+             "consensus", "table2", "bootstrap", "weights", "reports", "split_seed", "references"}  # fmt: skip
 
 
 class SpecError(ValueError):
@@ -48,8 +48,10 @@ class EnsembleSpec:
     large: dict = field(default_factory=dict)  # {methods: [...], backbone: B, heads: [...]}
     consensus: dict = field(default_factory=dict)
     table2: dict = field(default_factory=dict)  # {backbone: B, methods: [...]}
-    bootstrap: int = 200
+    bootstrap: int = 2000  # scenario-level resamples for every interval
     weights: dict = field(default_factory=dict)
+    # rows beside the members: {label: selector}, e.g. members trained on ground-truth objects
+    references: dict = field(default_factory=dict)
     reports: str = "reports"
     source: str = "spec"
 
@@ -112,16 +114,20 @@ def resolve(selector: dict, client) -> list[MemberRef]:
 
 
 def resolve_all(spec: EnsembleSpec, client) -> tuple[dict[str, list[MemberRef]], dict[str, dict]]:
-    """Pools and consensus picks; fails listing everything missing before any scoring."""
+    """Pools, consensus picks and references; fails listing everything missing before any scoring.
+
+    References are returned as pools whose label starts with ``reference:``.
+    """
     pools = {label: resolve(sel, client) for label, sel in spec.pools().items()}
+    for label, sel in spec.references.items():
+        pools[f"reference:{label}"] = resolve(sel, client)
     picks: dict[str, dict] = {}
     for setting, sel in spec.consensus.items():
         if setting == "m3":
             continue
         picks[setting] = {role: resolve(sel[role], client) for role in ("m1", "m2")}
-    missing = [
-        f"{label} (selector {spec.pools()[label]})" for label, refs in pools.items() if not refs
-    ]
+    selectors = {**spec.pools(), **{f"reference:{k}": v for k, v in spec.references.items()}}
+    missing = [f"{label} (selector {selectors[label]})" for label, refs in pools.items() if not refs]
     missing += [f"consensus {s}.{r} (selector {spec.consensus[s][r]})" for s, roles in picks.items()
                 for r, refs in roles.items() if not refs]  # fmt: skip
     if missing:

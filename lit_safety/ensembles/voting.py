@@ -20,7 +20,9 @@ def majority(votes: torch.Tensor) -> torch.Tensor:
 class MajorityVote(Aggregator):
     def decide(self, out: Outputs) -> Decision:
         action_votes = out.action >= 0
-        state = majority(out.state[out.is_cbf] >= 0) if out.is_cbf.any() else None
-        return Decision(
-            action=majority(action_votes), state=state, extra={"action_votes": action_votes}
-        )
+        extra = {"action_votes": action_votes}
+        state = None
+        if out.is_cbf.any():
+            extra["state_votes"] = out.state[out.is_cbf] >= 0
+            state = majority(extra["state_votes"])
+        return Decision(action=majority(action_votes), state=state, extra=extra)

@@ -1,7 +1,12 @@
 """Discriminating hyperplanes (Lavanakul et al. 2024): a network outputs (a(x), b(x)) directly.
 
 Loss γ_pos·mean ReLU(eps - (a·u + b)) on safe actions + γ_neg·mean ReLU(eps + (a·u + b)) on
-unsafe ones. The margin eps keeps a = b = 0 from being a zero-loss solution. Sign convention
+unsafe ones. The margin eps keeps a = b = 0 from being a zero-loss solution.
+
+Each class is averaged on its own (``hinge``), so the class balance is already in the loss: the
+authors' γ_neg = 5 on top of it weighed unsafe actions 5-17x and left DH calling almost every
+action unsafe. γ_neg defaults to 1, so DH's effective unsafe weight, γ_neg·``unsafe_weight``,
+lies in the same range as the CBF methods' ``unsafe_weight``. Sign convention
 is the paper's (safe iff a·u + b >= 0), the opposite of the authors' DH code.
 """
 
@@ -18,7 +23,7 @@ from lit_safety.methods.encoder import mlp
 class DH(SafetyTask):
     has_barrier = False
 
-    def __init__(self, *args, gamma_pos: float = 1.0, gamma_neg: float = 5.0, **kwargs):
+    def __init__(self, *args, gamma_pos: float = 1.0, gamma_neg: float = 1.0, **kwargs):
         super().__init__(*args, **kwargs)
 
     def configure_models(self) -> None:

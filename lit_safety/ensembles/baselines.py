@@ -1,0 +1,70 @@
+"""The control-only baseline: what the controls alone say about safety, with no image.
+
+Gradient boosting on the last ``history`` controls u_{t-k+1..t} of the same scenario, trained on
+the training split's frames with balanced class weights and scored on the same segments and
+frames as the members. It is a strong learner on purpose: the gap between it and the vision
+members is what the cameras add, and a weak baseline (a member with zeroed embeddings) would
+overstate that gap.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from lit_safety.ensembles.outputs import Outputs
+
+NAME = "control-only"
+
+
+def control_history(controls: np.ndarray, scenario: np.ndarray, k: int) -> np.ndarray:
+    """[frames, k·m + k] past controls of the same scenario, newest first, with presence flags."""
+    n, m = controls.shape
+    position = np.zeros(n, int)
+    starts = np.r_[True, scenario[1:] != scenario[:-1]]
+    run = np.cumsum(starts) - 1
+    position = np.arange(n) - np.flatnonzero(starts)[run]
+    cols, flags = [], []
+    for lag in range(k):
+        rows = np.clip(np.arange(n) - lag, 0, None)
+        present = position >= lag
+        cols.append(np.where(present[:, None], controls[rows], 0.0))
+        flags.append(present[:, None].astype(float))
+    return np.concatenate([*cols, *flags], 1)
+
+
+def control_only_outputs(dm, splits, history: int = 5, seed: int = 0) -> dict[str, Outputs]:
+    """Fit on ``dm``'s training split; outputs shaped like a member's on each split asked for."""
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    frames = dm.scenarios.frames
+    X = control_history(dm.scenarios.controls().astype(np.float64), frames.scenario.to_numpy(), history)
+    train = dm.splits["train"]
+    rows = train.rows.numpy()
+    models = {}
+    for kind, safe in (("action", train.action_safe), ("state", train.state_safe)):
+        r, y = (rows[:, :-1], safe[:, :-1]) if kind == "action" else (rows, safe)
+        y = y.numpy().ravel()
+        if len(np.unique(y)) < 2:
+            models[kind] = None  # one class only: predict it
+            continue
+        models[kind] = HistGradientBoostingClassifier(
+            max_iter=300, learning_rate=0.1, class_weight="balanced", random_state=seed
+        ).fit(X[r.ravel()], y)
+    out = {}
+    for split in splits:
+        ds = dm.splits[split]
+        r = ds.rows.numpy()
+        values = {}
+        for kind, model in models.items():
+            if model is None:
+                p = np.full(r.size, float(train.action_safe.float().mean() >= 0.5 if kind == "action"
+                                             else train.state_safe.float().mean() >= 0.5))  # fmt: skip
+            else:
+                p = model.predict_proba(X[r.ravel()])[:, list(model.classes_).index(True)]
+            values[kind] = torch.tensor(p.reshape(r.shape) - 0.5, dtype=torch.float32)
+        s = values["action"].shape
+        out[split] = Outputs([NAME], torch.tensor([True]), values["state"][None], torch.zeros(1, *s, dm.control_dim),
+                             torch.zeros(1, *s), values["action"][None], ds.state_safe.bool(),
+                             ds.action_safe.bool(), ds.ids)  # fmt: skip
+    return out

@@ -1,0 +1,126 @@
+"""The paper's claims, each decided by a paired, scenario-clustered interval.
+
+Every claim carries its sample sizes, the paired difference, its 95 % interval and one verdict:
+``holds`` (the interval lies above 0), ``fails`` (below 0) or ``not significant``. Selections
+(the best member, the best single-backbone ensemble) are made on the validation split only.
+The averaging EIR is >= 0 by construction for a convex loss (Jensen), so it is reported as
+guaranteed, never as evidence; the majority-vote EIR (0-1 loss) is the empirical test.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lit_safety.ensembles.baselines import NAME as CONTROL_ONLY
+from lit_safety.ensembles.scoring import Bank, best_member, labels, member_decisions
+from lit_safety.stats import NOT_SIGNIFICANT, paired_balanced
+
+FAMILIES = {
+    "vs_mean": "an ensemble beats the mean of its members (balanced action accuracy)",
+    "vs_best": "an ensemble beats its best member, chosen on val (balanced action accuracy)",
+}
+
+
+def _claim(family: str, claim: str, c: dict, **extra) -> dict:
+    return {"family": family, "claim": claim, "n_segments": c["n_segments"], "n_scenarios": c["n_scenarios"],
+            "delta": c["delta"], "ci": c["ci"], "verdict": c["verdict"], **extra}  # fmt: skip
+
+
+def ensemble_claims(t1: list[dict]) -> list[dict]:
+    out = []
+    for row in t1:
+        if row["aggregation"] == "member":
+            continue
+        name = f"{row['group']} {row['methods']} {row['backbones']}"
+        for key, text in FAMILIES.items():
+            c = row.get(f"action_{key}")
+            if c:
+                out.append(_claim(key, f"{name}: {text}", c, mdd=c["mdd"]))
+    return out
+
+
+def multi_backbone_claims(t1: list[dict]) -> list[dict]:
+    """Each multi-backbone ensemble against the single-backbone one that val ranks first."""
+    out = []
+    for r in t1:
+        if r["aggregation"] == "member" or len(r.get("backbone_set", [])) < 2:
+            continue
+        singles = [x for x in t1 if x["aggregation"] == r["aggregation"] and x["methods"] == r["methods"]
+                   and len(x.get("backbone_set", [])) == 1]  # fmt: skip
+        if not singles or "paired" not in r:
+            continue
+        best = max(singles, key=lambda x: x["val_action_bal"])
+        c = r["paired"].get(best["backbones"])
+        if c:
+            out.append(_claim("multi_backbone", f"{r['group']} {r['methods']}: {r['backbones']} beats the best "
+                              f"single backbone ({best['backbones']}, chosen on val)", c))  # fmt: skip
+    return out
+
+
+def eir_claims(t2: list[dict]) -> list[dict]:
+    out = []
+    for r in t2:
+        c = r.get("majority_action_eir_test")
+        if c:
+            out.append(_claim("eir", f"majority-vote EIR > 0 (0-1 loss, empirical): {r['method']} {r['test_set']}",
+                              c, kind="empirical"))  # fmt: skip
+        out.append({"family": "eir", "claim": f"averaging EIR >= 0: {r['method']} {r['test_set']}",
+                    "delta": r.get("uniform_action_eir"), "ci": None, "verdict": "holds (guaranteed)",
+                    "kind": "guaranteed: the ReLU loss is convex, so Jensen's inequality bounds it",
+                    "n_segments": None, "n_scenarios": None})  # fmt: skip
+    return out
+
+
+def consensus_claims(cons: list[dict]) -> list[dict]:
+    calls = {r["setting"]: r for r in cons}
+    if not {"specialized", "non_specialized"} <= set(calls):
+        return []
+    s, n = calls["specialized"], calls["non_specialized"]
+    # the two call rates' intervals must not overlap for a verdict (conservative)
+    verdict = ("holds" if n["m3_calls_ci"][1] < s["m3_calls_ci"][0] else
+               "fails" if n["m3_calls_ci"][0] > s["m3_calls_ci"][1] else NOT_SIGNIFICANT)  # fmt: skip
+    return [{"family": "consensus", "claim": "consensus calls M3 less often with non-specialized members",
+             "delta": s["m3_calls"] - n["m3_calls"], "ci": None, "verdict": verdict,
+             "evidence": f"M3 calls: specialized {s['m3_calls']:.1%} {np.round(s['m3_calls_ci'], 3).tolist()}, "
+                         f"non-specialized {n['m3_calls']:.1%} {np.round(n['m3_calls_ci'], 3).tolist()}",
+             "n_segments": None, "n_scenarios": None}]  # fmt: skip
+
+
+def vision_rows(bank: Bank, pools: dict, split: str = "test") -> tuple[list[dict], list[dict]]:
+    """What vision adds: the val-selected best vision member against the control-only baseline
+    and against the ground-truth references, paired on the same segments."""
+    r = bank.resamples[split]
+    vision_keys = [ref.key for label, refs in pools.items() if not label.startswith("reference:") for ref in refs
+                   if ref.head == "member"]  # fmt: skip
+    val, test = bank.splits["val"], bank.splits[split]
+    pick = lambda keys: val.select([bank.index[k] for k in keys])  # noqa: E731
+    vision_best = vision_keys[best_member(pick(vision_keys), "action")]
+    candidates = {"best vision member (chosen on val)": vision_best, "control only (gradient boosting)": CONTROL_ONLY}
+    for label, refs in pools.items():
+        if label.startswith("reference:"):
+            keys = [x.key for x in refs]
+            candidates[f"{label[10:]} (best on val)"] = keys[best_member(pick(keys), "action")]
+    safe = labels(test, "action").numpy()
+    decision = {k: member_decisions(test.select([bank.index[v]]), "action")[0][0].numpy() for k, v in candidates.items()}
+    rows = []
+    for label, key in candidates.items():
+        one = test.select([bank.index[key]])
+        dec = decision[label]
+        row = {"model": label, "member": key, "action_bal": float((dec[safe].mean() + (~dec[~safe]).mean()) / 2)}
+        if one.is_cbf[0]:
+            s_dec, _ = member_decisions(one, "state")
+            s_safe = labels(one, "state").numpy()
+            row["state_bal"] = float((s_dec[0].numpy()[s_safe].mean() + (~s_dec[0].numpy()[~s_safe]).mean()) / 2)
+        rows.append(row)
+    vision = "best vision member (chosen on val)"
+    claims = []
+    for label in candidates:
+        if label == vision:
+            continue
+        c = paired_balanced(r, decision[vision], decision[label], safe).as_dict()
+        text = (f"vision adds over the controls alone: best vision member − {label}" if label.startswith("control")
+                else f"perfect perception beats vision: {label} − best vision member")  # fmt: skip
+        if not label.startswith("control"):
+            c = paired_balanced(r, decision[label], decision[vision], safe).as_dict()
+        claims.append(_claim("vision", text, c))
+    return rows, claims

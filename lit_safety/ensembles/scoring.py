@@ -1,0 +1,139 @@
+"""Scoring a row of the tables: accuracies, clustered intervals, AUC, EIR, paired differences.
+
+Every split draws its scenario-level resamples once (``Bank.resamples``); every row and every
+paired comparison on that split reuses them, so a row's 2000-resample interval costs one matrix
+product. States are scored on all T frames of a segment, actions on the first T-1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from lit_safety.ensembles.base import Decision
+from lit_safety.ensembles.metrics import EIR_LAMBDA, eir, frames, relu_loss, zero_one_loss
+from lit_safety.ensembles.outputs import Outputs
+from lit_safety.stats import (
+    Resamples,
+    accuracy_intervals,
+    auc,
+    balanced_accuracy,
+    paired_against_mean,
+    paired_balanced,
+    paired_eir,
+)
+
+KINDS = ("action", "state")
+
+
+@dataclass
+class Bank:
+    """Stacked outputs of every member, per split, where each member sits, and the resamples."""
+
+    splits: dict[str, Outputs]
+    index: dict[str, int]
+    scenarios: dict[str, np.ndarray] = field(default_factory=dict)  # scenario of each segment
+    resamples: dict[str, Resamples] = field(default_factory=dict)
+
+    def pick(self, split: str, refs) -> Outputs:
+        return self.splits[split].select([self.index[r.key] for r in refs])
+
+    def draw(self, n: int, seed: int = 0) -> None:
+        self.resamples = {s: Resamples.draw(self.scenarios[s], n, seed) for s in self.splits}
+
+
+def labels(out: Outputs, kind: str) -> torch.Tensor:
+    t = out.action.shape[-1]
+    safe = out.action_safe if kind == "action" else out.state_safe
+    return safe[:, frames(kind, t)]
+
+
+def member_decisions(out: Outputs, kind: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Decisions [N, S, T'] and the members they belong to (CBF members only for states)."""
+    t = out.action.shape[-1]
+    idx = torch.arange(out.n) if kind == "action" else torch.nonzero(out.is_cbf).flatten()
+    values = out.action if kind == "action" else out.state
+    return values[idx][..., frames(kind, t)] >= 0, idx
+
+
+def member_scores(out: Outputs) -> dict[str, list[float]]:
+    """Per member: safe and unsafe accuracy, balanced accuracy and AUC, for actions and states."""
+    rows: dict[str, list[float]] = {}
+    for kind in KINDS:
+        dec, idx = member_decisions(out, kind)
+        safe = labels(out, kind).numpy()
+        values = (out.action if kind == "action" else out.state)[idx][..., frames(kind, out.action.shape[-1])]
+        for d, v in zip(dec.numpy(), values.numpy(), strict=True):
+            s, u = d[safe].mean() if safe.any() else np.nan, (~d[~safe]).mean() if (~safe).any() else np.nan
+            for key, val in (("safe", s), ("unsafe", u), ("bal", (s + u) / 2), ("auc", auc(v, safe))):
+                rows.setdefault(f"{kind}_{key}", []).append(float(val))
+    return rows
+
+
+def best_member(val: Outputs, kind: str) -> int:
+    """The member with the best validation balanced accuracy (never chosen on test)."""
+    dec, idx = member_decisions(val, kind)
+    safe = labels(val, kind)
+    scores = [balanced_accuracy(d.numpy(), safe.numpy()) for d in dec]
+    return int(idx[int(np.argmax(scores))])
+
+
+def _score(kind: str, dec: Decision, f: slice) -> np.ndarray:
+    """A continuous score for AUC: the ensemble's value, or its fraction of safe votes."""
+    value = dec.action_value if kind == "action" else dec.state_value
+    if value is not None:
+        return value[:, f].numpy()
+    votes = dec.extra.get(f"{kind}_votes")
+    decision = dec.action if kind == "action" else dec.state
+    return (votes.float().mean(0) if votes is not None else decision.float())[:, f].numpy()
+
+
+def ensemble_scores(agg, out: Outputs, r: Resamples | None, val: Outputs | None = None) -> dict:
+    """Accuracies, clustered intervals, AUC, EIR and paired Δs of one ensemble on one split.
+
+    ``val``: the same members on the validation split, to pick the best member against which
+    the ensemble is compared (Δ vs best); Δ vs mean compares with the members' mean.
+    """
+    d = agg.decide(out)
+    t = out.action.shape[-1]
+    row: dict = {}
+    for kind in KINDS:
+        decision = d.action if kind == "action" else d.state
+        if decision is None:
+            continue
+        f = frames(kind, t)
+        dec, safe = decision[:, f].numpy(), labels(out, kind).numpy()
+        s_acc = float(dec[safe].mean()) if safe.any() else float("nan")
+        u_acc = float((~dec[~safe]).mean()) if (~safe).any() else float("nan")
+        row[f"{kind}_safe"], row[f"{kind}_unsafe"], row[f"{kind}_bal"] = s_acc, u_acc, (s_acc + u_acc) / 2
+        row[f"{kind}_auc"] = auc(_score(kind, d, f), safe)
+        members, idx = member_decisions(out, kind)
+        if agg.kind == "average":  # a convex loss: Jensen makes this EIR >= 0 by construction
+            values = (out.action if kind == "action" else out.state)[idx][..., f]
+            ens_value = (d.action_value if kind == "action" else d.state_value)[:, f]
+            row[f"{kind}_eir"] = eir(relu_loss(values, labels(out, kind), EIR_LAMBDA),
+                                     relu_loss(ens_value, labels(out, kind), EIR_LAMBDA))  # fmt: skip
+        else:
+            row[f"{kind}_eir"] = eir(zero_one_loss(members, labels(out, kind)), zero_one_loss(decision[:, f], labels(out, kind)))
+        if r is None:
+            continue
+        ci = accuracy_intervals(r, dec, safe)
+        row[f"{kind}_ci"] = [list(ci["safe"]), list(ci["unsafe"])]
+        row[f"{kind}_bal_ci"] = list(ci["balanced"])
+        row[f"{kind}_vs_mean"] = paired_against_mean(r, dec, members.numpy(), safe).as_dict()
+        if agg.kind != "average":
+            row[f"{kind}_eir_test"] = paired_eir(r, dec, members.numpy(), safe).as_dict()
+        if val is not None and len(idx):
+            best = best_member(val, kind)
+            best_dec = ((out.action if kind == "action" else out.state)[best][:, f] >= 0).numpy()
+            row[f"{kind}_vs_best"] = {**paired_balanced(r, dec, best_dec, safe).as_dict(),
+                                      "best": out.members[best]}  # fmt: skip
+    if "m3_called" in d.extra:
+        called = d.extra["m3_called"][:, frames("action", t)].numpy()
+        row["m3_calls"] = float(called.mean())
+        if r is not None:
+            tot = r.totals(np.stack([called.sum(1), np.full(len(called), called.shape[1])], 1))
+            row["m3_calls_ci"] = list(np.quantile(tot[:, 0] / tot[:, 1], [0.025, 0.975]))
+    return row

@@ -1,0 +1,132 @@
+from types import SimpleNamespace
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from lit_safety.ensembles.baselines import control_history, control_only_outputs
+from lit_safety.stats import (
+    Resamples,
+    accuracy_intervals,
+    auc,
+    mcnemar_p,
+    paired_against_mean,
+    paired_balanced,
+    paired_eir,
+    paired_rate,
+    wilson,
+)
+
+
+def test_wilson_interval_matches_hand_computed_values():
+    assert wilson(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
+    assert wilson(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+
+
+def test_mcnemar_exact():
+    assert mcnemar_p(0, 6) == pytest.approx(2 * 0.5**6)
+    assert mcnemar_p(3, 3) == 1.0
+    assert mcnemar_p(0, 0) == 1.0
+
+
+def test_auc_by_hand():
+    # pairs (safe, unsafe): (0.35 > 0.1), (0.35 < 0.4), (0.8 > 0.1), (0.8 > 0.4): 3 of 4
+    assert auc([0.1, 0.4, 0.35, 0.8], [False, False, True, True]) == pytest.approx(0.75)
+    assert auc([1, 1, 1, 1], [False, True, False, True]) == pytest.approx(0.5)  # ties count half
+
+
+def test_resamples_draw_whole_clusters():
+    r = Resamples.draw(np.repeat(["a", "b", "c"], [2, 3, 5]), n=100, seed=1)
+    assert r.counts.shape == (100, 3) and (r.counts.sum(1) == 3).all()
+    totals = r.totals(np.ones((10, 1)))  # segments per resample: whole scenarios come together
+    assert set(np.unique(totals)) <= {2 * i + 3 * j + 5 * k for i in range(4) for j in range(4) for k in range(4)}
+
+
+def segments(n_scenarios=50, per=4, frames=2):
+    """Labels [S, T]: the first frame of every segment safe, the second unsafe."""
+    scen = np.repeat(np.arange(n_scenarios), per)
+    safe = np.tile([True, False], (len(scen), frames // 2))
+    return scen, safe
+
+
+def test_paired_difference_with_a_known_answer():
+    scen, safe = segments()
+    a = safe.copy()  # always right
+    b = safe.copy()
+    b[scen < 25, 1] = True  # wrong on the unsafe frames of half the scenarios
+    r = Resamples.draw(scen, 2000, seed=0)
+    c = paired_balanced(r, a, b, safe)
+    assert c.delta == pytest.approx(0.25)  # 1.0 - (1.0 + 0.5) / 2
+    assert c.ci[0] > 0.15 and c.ci[1] < 0.35 and c.verdict == "holds"
+    assert paired_balanced(r, b, a, safe).verdict == "fails"
+    same = paired_balanced(r, a, a, safe)
+    assert same.delta == 0 and same.ci == (0.0, 0.0) and same.verdict == "not significant"
+    assert c.mdd == pytest.approx((1.959964 + 0.841621) * c.se)
+
+
+def test_clustered_intervals_are_wider_than_iid_when_errors_cluster():
+    scen, safe = segments(n_scenarios=40, per=10)
+    rng = np.random.default_rng(0)
+    bad = rng.random(40) < 0.5  # a scenario is all wrong or all right on its unsafe frames
+    d = safe.copy()
+    d[bad[scen], 1] = True
+    by_scenario = accuracy_intervals(Resamples.draw(scen, 2000, 0), d, safe)["unsafe"]
+    by_segment = accuracy_intervals(Resamples.draw(np.arange(len(scen)), 2000, 0), d, safe)["unsafe"]
+    assert by_scenario[1] - by_scenario[0] > 2 * (by_segment[1] - by_segment[0])
+
+
+def test_against_mean_member_and_eir():
+    scen, safe = segments()
+    good, bad = safe.copy(), safe.copy()
+    bad[:, 1] = True  # calls every unsafe frame safe: balanced accuracy 0.5
+    r = Resamples.draw(scen, 500, seed=0)
+    c = paired_against_mean(r, good, np.stack([good, bad]), safe)
+    assert c.delta == pytest.approx(1.0 - 0.75)
+    # 0-1 EIR: members err on 0 and 1/2 of frames (mean 1/4); the ensemble on none -> EIR 1
+    e = paired_eir(r, good, np.stack([good, bad]), safe)
+    assert e.delta == pytest.approx(1.0) and e.verdict == "holds"
+
+
+def test_paired_failure_rates_over_episodes():
+    r = Resamples.draw(np.arange(40), 2000, seed=0)
+    a = np.zeros(40, bool)
+    b = np.arange(40) < 20
+    c = paired_rate(r, a, b)
+    assert c.delta == pytest.approx(-0.5) and c.ci[1] < 0
+
+
+def fake_datamodule(label_of):
+    """Three splits of 30 scenarios x 20 frames; labels from a function of (u_t, u_{t-1})."""
+    rng = np.random.default_rng(0)
+    frames = pd.DataFrame({"scenario": np.repeat([f"s{i}" for i in range(90)], 20)})
+    u = rng.normal(size=(len(frames), 2)).astype(np.float32)
+    prev = np.vstack([[0, 0], u[:-1]])
+    prev[np.arange(len(frames)) % 20 == 0] = 0
+    safe = label_of(u, prev, rng)
+    splits = {}
+    for k, name in enumerate(("train", "val", "test")):
+        firsts = np.arange(k * 600, (k + 1) * 600, 5)
+        rows = torch.tensor(firsts[:, None] + np.arange(5))
+        splits[name] = SimpleNamespace(rows=rows, action_safe=torch.tensor(safe)[rows], state_safe=torch.tensor(safe)[rows],
+                                       ids=torch.arange(len(firsts)))  # fmt: skip
+    scenarios = SimpleNamespace(frames=frames, controls=lambda: u)
+    return SimpleNamespace(scenarios=scenarios, splits=splits, control_dim=2)
+
+
+def test_control_only_baseline_learns_what_the_controls_say_and_no_more():
+    def balanced(out):
+        d, s = (out.action[0][:, :-1] >= 0).numpy(), out.action_safe[:, :-1].numpy()
+        return (d[s].mean() + (~d[~s]).mean()) / 2
+
+    told = fake_datamodule(lambda u, prev, rng: (u[:, 0] + prev[:, 1]) < 0.5)  # a function of the controls
+    assert balanced(control_only_outputs(told, ["test"])["test"]) > 0.9
+    blind = fake_datamodule(lambda u, prev, rng: rng.random(len(u)) < 0.7)  # independent of them
+    assert abs(balanced(control_only_outputs(blind, ["test"])["test"]) - 0.5) < 0.06
+
+
+def test_control_history_stays_within_a_scenario():
+    u = np.arange(8, dtype=float).reshape(4, 2)
+    x = control_history(u, np.array(["a", "a", "b", "b"]), 2)
+    np.testing.assert_array_equal(x[1], [2, 3, 0, 1, 1, 1])  # u_t, u_{t-1}, present flags
+    np.testing.assert_array_equal(x[2], [4, 5, 0, 0, 1, 0])  # first frame of "b": no history
