@@ -198,7 +198,7 @@ def cmd_sweep(a: argparse.Namespace) -> None:
 def cmd_ensembles(a: argparse.Namespace) -> None:
     from lit_safety.ensembles.run import build_ensembles
 
-    build_ensembles(a.spec, dry_run=a.dry_run)
+    build_ensembles(a.spec, dry_run=a.dry_run, eval_data=a.eval_data or [])
 
 
 def cmd_closed_loop(a: argparse.Namespace) -> None:
@@ -364,6 +364,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--dry-run",
         action="store_true",
         help="list the members the spec resolves to, score nothing",
+    )
+    p.add_argument(
+        "--eval-data",
+        nargs="+",
+        metavar="DIR",
+        help="score-only datasets (stores from the same backbone weights): one report section each; "
+        "weights, roles and selections stay fitted on the pools' own validation split",
     )
     p.set_defaults(func=cmd_ensembles)
 

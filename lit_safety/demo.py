@@ -121,7 +121,10 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
                        train_episodes=cfg.train_episodes, val_episodes=cfg.val_episodes)  # fmt: skip
     ind = [t for t in cfg.scenario_types if t not in cfg.ood_towns]
     ood = [t for t in cfg.scenario_types if t in cfg.ood_towns]
-    plan = [(ind, cfg.train_episodes + cfg.val_episodes + cfg.test_episodes), (ood, cfg.ood_episodes)]
+    plan = [
+        (ind, cfg.train_episodes + cfg.val_episodes + cfg.test_episodes),
+        (ood, cfg.ood_episodes),
+    ]
     stage("collect", [collect_cfg, plan], lambda: _collect(collect_cfg, plan),
           lambda: (data / "dataset.json").exists())  # fmt: skip
     weights = default_path()
@@ -175,7 +178,9 @@ def _pretrain(cfg: DemoConfig, weights: Path) -> None:
     from lit_safety.data.scenarios import read_scenarios
 
     s = read_scenarios(cfg.data)
-    train = s.frames.scenario[(s.frames.split == "train") & ~s.frames.town.isin(cfg.ood_towns)].unique()
+    train = s.frames.scenario[
+        (s.frames.split == "train") & ~s.frames.town.isin(cfg.ood_towns)
+    ].unique()
     pretrain_on(s, weights, cfg.pretrain_frames, cfg.pretrain_epochs, scenario_names=train)
 
 

@@ -4,7 +4,6 @@ results, the paper's claims checked on this data, and what vision adds over the 
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -26,7 +25,9 @@ def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
     dm = SafetyDataModule(cfg.data, cfg.backbones[:1], ood_towns=cfg.ood_towns)
     dm.setup()
     s = dm.scenarios
-    accidents = int(s.frames.drop_duplicates("scenario").scenario_type.str.endswith("_accident").sum())
+    accidents = int(
+        s.frames.drop_duplicates("scenario").scenario_type.str.endswith("_accident").sum()
+    )
     rates = ""
     if s.frame_labels is not None:
         state_safe, action_safe = s.frame_labels
@@ -43,8 +44,12 @@ def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
         dm.summary().reset_index().to_markdown(index=False),
         "",
         f"Labels: {s.info.get('labels', 'rule')}"
-        + (" (the simulator's counterfactual check of each frame's control and state; see dataset.json)"
-           if s.info.get("labels") == "counterfactual" else "") + ".",
+        + (
+            " (the simulator's counterfactual check of each frame's control and state; see dataset.json)"
+            if s.info.get("labels") == "counterfactual"
+            else ""
+        )
+        + ".",
         "",
         "## Table 1: ensembles, members and large models (IND test split, %; 95 % intervals resampled by scenario; "
         "Δ in points, paired, * where the interval excludes 0)",

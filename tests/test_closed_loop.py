@@ -43,7 +43,14 @@ def test_short_closed_loop_run_writes_its_table(tmp_path, tracking):
     assert (none.interventions_per_step == 0).all() and (none.mean_correction == 0).all()
     assert (none.stall == 0).all()  # the unfiltered car is the yardstick of progress
     assert (table[table["filter"].isin(["dh", "vote"])].backbone_ms > 0).all()
-    for col in ("collision", "off_road", "stall", "corner_steps", "fallback_steps", "false_intervention_rate"):
+    for col in (
+        "collision",
+        "off_road",
+        "stall",
+        "corner_steps",
+        "fallback_steps",
+        "false_intervention_rate",
+    ):
         assert table[col].between(0, 1).all()
     tests = pd.read_csv(folder / "closed_loop_tests.csv")
     # each learned filter against no filter and the matched random braking, not the oracle

@@ -5,9 +5,17 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from lit_safety.data.highway import CollectConfig, collect, view_grid
 from lit_safety.data.scenarios import read_scenarios
-from lit_safety.data.simulator import Counterfactual, advance, failed, label_frame, make_env, rollout
-from lit_safety.filter.closed_loop import Policy, Step, run_episode
+from lit_safety.data.simulator import (
+    Counterfactual,
+    advance,
+    failed,
+    label_frame,
+    make_env,
+    rollout,
+)
+from lit_safety.filter.closed_loop import run_episode
 from lit_safety.filter.closed_loop_report import mark_failures
+from lit_safety.filter.policies import Policy, Step
 
 CF = Counterfactual()
 
@@ -105,5 +113,7 @@ def test_collected_counterfactual_labels_reach_the_segments(tmp_path):
     assert s.info["labels"] == "counterfactual"
     assert s.info["settings"]["counterfactual"]["horizon_s"] == CF.horizon_s
     state_safe, action_safe = s.frame_labels
-    assert len(state_safe) == len(s.frames) and (state_safe | ~action_safe).all()  # unsafe state: unsafe action
+    assert (
+        len(state_safe) == len(s.frames) and (state_safe | ~action_safe).all()
+    )  # unsafe state: unsafe action
     assert (s.segments["first"].diff().dropna() == 5).all()  # tiled windows

@@ -40,7 +40,9 @@ def test_resamples_draw_whole_clusters():
     r = Resamples.draw(np.repeat(["a", "b", "c"], [2, 3, 5]), n=100, seed=1)
     assert r.counts.shape == (100, 3) and (r.counts.sum(1) == 3).all()
     totals = r.totals(np.ones((10, 1)))  # segments per resample: whole scenarios come together
-    assert set(np.unique(totals)) <= {2 * i + 3 * j + 5 * k for i in range(4) for j in range(4) for k in range(4)}
+    assert set(np.unique(totals)) <= {
+        2 * i + 3 * j + 5 * k for i in range(4) for j in range(4) for k in range(4)
+    }
 
 
 def segments(n_scenarios=50, per=4, frames=2):
@@ -72,7 +74,9 @@ def test_clustered_intervals_are_wider_than_iid_when_errors_cluster():
     d = safe.copy()
     d[bad[scen], 1] = True
     by_scenario = accuracy_intervals(Resamples.draw(scen, 2000, 0), d, safe)["unsafe"]
-    by_segment = accuracy_intervals(Resamples.draw(np.arange(len(scen)), 2000, 0), d, safe)["unsafe"]
+    by_segment = accuracy_intervals(Resamples.draw(np.arange(len(scen)), 2000, 0), d, safe)[
+        "unsafe"
+    ]
     assert by_scenario[1] - by_scenario[0] > 2 * (by_segment[1] - by_segment[0])
 
 
@@ -119,7 +123,9 @@ def test_control_only_baseline_learns_what_the_controls_say_and_no_more():
         d, s = (out.action[0][:, :-1] >= 0).numpy(), out.action_safe[:, :-1].numpy()
         return (d[s].mean() + (~d[~s]).mean()) / 2
 
-    told = fake_datamodule(lambda u, prev, rng: (u[:, 0] + prev[:, 1]) < 0.5)  # a function of the controls
+    told = fake_datamodule(
+        lambda u, prev, rng: (u[:, 0] + prev[:, 1]) < 0.5
+    )  # a function of the controls
     assert balanced(control_only_outputs(told, ["test"])["test"]) > 0.9
     blind = fake_datamodule(lambda u, prev, rng: rng.random(len(u)) < 0.7)  # independent of them
     assert abs(balanced(control_only_outputs(blind, ["test"])["test"]) - 0.5) < 0.06

@@ -130,7 +130,11 @@ def pretrain_on(scenarios, out: Path | None = None, max_frames: int = 3000, epoc
     """
     rng = np.random.default_rng(seed)
     frames = scenarios.frames
-    pool = np.flatnonzero(frames.scenario.isin(scenario_names)) if scenario_names is not None else np.arange(len(frames))
+    pool = (
+        np.flatnonzero(frames.scenario.isin(scenario_names))
+        if scenario_names is not None
+        else np.arange(len(frames))
+    )
     if len(pool) == 0:
         raise ValueError(f"{scenarios.root}: no frames in the scenarios to pre-train on")
     rows = rng.choice(pool, size=min(max_frames, len(pool)), replace=False)
@@ -139,7 +143,9 @@ def pretrain_on(scenarios, out: Path | None = None, max_frames: int = 3000, epoc
     images = torch.stack(
         [prep(scenarios.load_image(int(r), c)) for r in rows for c in scenarios.cameras]
     )
-    log(f"[pretrain-backbone] {len(images)} images from {len(rows)} frames of {len(used)} scenarios of {scenarios.root}")
+    log(
+        f"[pretrain-backbone] {len(images)} images from {len(rows)} frames of {len(used)} scenarios of {scenarios.root}"
+    )
     path = pretrain(images, out, epochs=epochs, seed=seed, progress=progress)
     meta_path = path.with_suffix(".json")
     meta = json.loads(meta_path.read_text())

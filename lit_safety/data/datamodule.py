@@ -105,8 +105,13 @@ class SafetyDataModule(L.LightningDataModule):
         labels: str = "auto",
         window: int = 5,
         cameras: list[str] | None = None,
+        score_only: bool = False,
     ):
-        """``split``: ``files`` (the dataset's own train/val/test lists), ``seeded``, or ``auto``."""
+        """``split``: ``files`` (the dataset's own train/val/test lists), ``seeded``, or ``auto``.
+
+        ``score_only``: every segment is in ``test``; no train or val split is needed, for scoring
+        registered members on a separately collected set (their fitting stays on their own val).
+        """
         super().__init__()
         self.save_hyperparameters()
         self.backbones = [backbones] if isinstance(backbones, str) else list(backbones)
@@ -131,6 +136,8 @@ class SafetyDataModule(L.LightningDataModule):
             s.check_matches(scenarios)
         segments = scenarios.segments.copy()
         use_files = hp.split == "files" or (hp.split == "auto" and segments.split.notna().all())
+        if hp.score_only:
+            segments["split"], use_files = "test", True
         if use_files and segments.split.isna().any():
             raise DataError(
                 f"{scenarios.root}: split='files' but some scenarios are in no split list"
@@ -165,17 +172,20 @@ class SafetyDataModule(L.LightningDataModule):
         self.num_cameras = next(iter(self.camera_counts.values()))
         self.control_dim = controls.shape[1]
         train_rows = segments.loc[segments.split == "train", "first"].to_numpy()
-        if len(train_rows) == 0:
-            raise DataError(f"{hp.data}: the train split has no segments")
-        window_rows = (train_rows[:, None] + np.arange(hp.window)).ravel()
-        self.control_scale = controls[window_rows].std(0).clamp_min(1e-3)
+        if len(train_rows) == 0 and not hp.score_only:
+            raise DataError(
+                f"{hp.data}: the train split has no segments (to score members on it, use score_only)"
+            )
+        if len(train_rows):
+            window_rows = (train_rows[:, None] + np.arange(hp.window)).ravel()
+            self.control_scale = controls[window_rows].std(0).clamp_min(1e-3)
         for name in ("train", *EVAL_SPLITS):
             part = segments[segments.split == name]
             if len(part):
                 self.splits[name] = SegmentWindows(
                     embeddings, controls, part, hp.window, frame_labels
                 )
-        if "val" not in self.splits:
+        if "val" not in self.splits and not hp.score_only:
             raise DataError(
                 f"{hp.data}: the val split has no segments (val_fraction={hp.val_fraction})"
             )

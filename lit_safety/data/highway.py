@@ -65,7 +65,14 @@ class CollectConfig:
     def settings(self) -> dict:
         """What the data depends on (not where it goes or how many workers write it)."""
         d = asdict(self)
-        for k in ("out", "workers", "episodes_per_type", "scenario_types", "train_episodes", "val_episodes"):
+        for k in (
+            "out",
+            "workers",
+            "episodes_per_type",
+            "scenario_types",
+            "train_episodes",
+            "val_episodes",
+        ):
             d.pop(k)
         if self.labels == "counterfactual":
             d["counterfactual"] = Counterfactual().describe()
@@ -193,7 +200,9 @@ def run_episode(cfg: CollectConfig, scenario_type: str, episode: int, staging: P
     (ego_dir / "collision" / f"{name}.txt").write_text(flags)
     if cf:  # frame, action safe, state safe, what the recorded control runs into
         (ego_dir / COUNTERFACTUAL).mkdir(parents=True, exist_ok=True)
-        rows = "".join(f"{i} {int(f[4][0])} {int(f[4][1])} {f[4][2] or '-'}\n" for i, f in enumerate(frames))
+        rows = "".join(
+            f"{i} {int(f[4][0])} {int(f[4][1])} {f[4][2] or '-'}\n" for i, f in enumerate(frames)
+        )
         (ego_dir / COUNTERFACTUAL / f"{name}.txt").write_text(rows)
     (staging / kind / "meta").mkdir(parents=True, exist_ok=True)
     meta = f"clear noon {collided_with} {'car' if crash_frame is not None else -1} {len(frames)}\n"

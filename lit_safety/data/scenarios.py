@@ -32,7 +32,9 @@ DEEPACCIDENT_CAMERAS = (
 )
 SPLITS = ("train", "val", "test")
 DATASET_INFO = "dataset.json"  # written by the collector; DeepAccident has none
-COUNTERFACTUAL = "counterfactual"  # per-frame simulator labels: <frame> <action safe> <state safe> <why>
+COUNTERFACTUAL = (
+    "counterfactual"  # per-frame simulator labels: <frame> <action safe> <state safe> <why>
+)
 LABEL_SOURCES = ("auto", "revised", "counterfactual", "rule")
 
 
@@ -54,7 +56,9 @@ class ScenarioSet:
 
     root: Path
     cameras: tuple[str, ...]
-    frames: pd.DataFrame  # scenario_type, scenario, town, frame, u0..u{m-1}, split[, state_safe, action_safe]
+    frames: (
+        pd.DataFrame
+    )  # scenario_type, scenario, town, frame, u0..u{m-1}, split[, state_safe, action_safe]
     segments: pd.DataFrame  # scenario, town, split, first (row in frames), label
     window: int
     info: dict = field(default_factory=dict)

@@ -174,7 +174,8 @@ def _nearby_lanes(network, lane_index, cache: dict) -> list:
 
 def _local_lane_update(vehicle, cache: dict) -> None:
     """``on_state_update`` for the other vehicles of a rollout: the closest lane among the nearby
-    ones, not among every lane of the network (highway-env's cost per vehicle and step)."""
+    ones, not among every lane of the network (highway-env's cost per vehicle and step).
+    """
     net = vehicle.road.network
     lanes = _nearby_lanes(net, vehicle.lane_index, cache)
     d = [net.get_lane(i).distance_with_heading(vehicle.position, vehicle.heading) for i in lanes]

@@ -33,12 +33,20 @@ def control_history(controls: np.ndarray, scenario: np.ndarray, k: int) -> np.nd
     return np.concatenate([*cols, *flags], 1)
 
 
-def control_only_outputs(dm, splits, history: int = 5, seed: int = 0) -> dict[str, Outputs]:
-    """Fit on ``dm``'s training split; outputs shaped like a member's on each split asked for."""
+def _features(dm, history: int) -> np.ndarray:
+    frames = dm.scenarios.frames
+    controls = dm.scenarios.controls().astype(np.float64)
+    return control_history(controls, frames.scenario.to_numpy(), history)
+
+
+def control_only_outputs(
+    dm, splits, history: int = 5, seed: int = 0, score_on=None
+) -> dict[str, Outputs]:
+    """Fit on ``dm``'s training split; outputs shaped like a member's on each split asked for,
+    of ``score_on`` (another datamodule, a score-only set) or of ``dm`` itself."""
     from sklearn.ensemble import HistGradientBoostingClassifier
 
-    frames = dm.scenarios.frames
-    X = control_history(dm.scenarios.controls().astype(np.float64), frames.scenario.to_numpy(), history)
+    X = _features(dm, history)
     train = dm.splits["train"]
     rows = train.rows.numpy()
     models = {}
@@ -52,8 +60,11 @@ def control_only_outputs(dm, splits, history: int = 5, seed: int = 0) -> dict[st
             max_iter=300, learning_rate=0.1, class_weight="balanced", random_state=seed
         ).fit(X[r.ravel()], y)
     out = {}
+    target = score_on or dm
+    if score_on is not None:
+        X = _features(score_on, history)
     for split in splits:
-        ds = dm.splits[split]
+        ds = target.splits[split]
         r = ds.rows.numpy()
         values = {}
         for kind, model in models.items():

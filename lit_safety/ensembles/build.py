@@ -7,6 +7,7 @@ tensor arithmetic over the stacked outputs, so the whole Table 1 grid costs one 
 from __future__ import annotations
 
 import itertools
+
 import numpy as np
 
 from lit_safety.ensembles import create_aggregator
@@ -54,13 +55,69 @@ def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=prin
     dm = next(iter(modules.values()))
     for split, out in control_only_outputs(dm, list(per_split)).items():
         per_split[split].append(out)
-    log("[ensembles] scored the control-only baseline (gradient boosting on u_{t-4..t})", flush=True)
-    splits = {s: Outputs.stack(parts) for s, parts in per_split.items() if len(parts) == len(refs) + 1}
+    log(
+        "[ensembles] scored the control-only baseline (gradient boosting on u_{t-4..t})", flush=True
+    )
+    splits = {
+        s: Outputs.stack(parts) for s, parts in per_split.items() if len(parts) == len(refs) + 1
+    }
     keys = [r.key for r in refs] + [NAME]
-    scenarios = {s: dm.segments.scenario.to_numpy()[out.segment.numpy()] for s, out in splits.items()}
-    bank = Bank(splits, {k: i for i, k in enumerate(keys)}, scenarios)
+    scenarios = {
+        s: dm.segments.scenario.to_numpy()[out.segment.numpy()] for s, out in splits.items()
+    }
+    bank = Bank(splits, {k: i for i, k in enumerate(keys)}, scenarios, datamodule=dm)
     bank.draw(spec.bootstrap, seed=0)
     return bank
+
+
+def check_eval_set(spec: EnsembleSpec, refs: list[MemberRef], data: str) -> None:
+    """Before any scoring: each backbone's store in ``data`` comes from the members' weights."""
+    from lit_safety.data.labels import DataError
+    from lit_safety.data.scenarios import read_scenarios
+    from lit_safety.data.store import EmbeddingStore, store_path
+
+    own, other = read_scenarios(spec.data), read_scenarios(data)
+    for backbone in sorted({r.backbone for r in refs}):
+        theirs = EmbeddingStore(store_path(other, backbone, spec.store_root)).manifest
+        ours = EmbeddingStore(store_path(own, backbone, spec.store_root)).manifest
+        if theirs["weights_hash"] != ours["weights_hash"]:
+            raise DataError(f"{data}: the {backbone} store was embedded with weights {theirs['weights_hash']}, the "
+                            f"members were trained on {ours['weights_hash']}; re-embed it with the same weights")  # fmt: skip
+
+
+def score_eval_set(spec: EnsembleSpec, refs: list[MemberRef], bank: Bank, data: str, cache_dir, log=print) -> Bank:
+    """The members on a score-only dataset: its every segment becomes ``test``; ``val`` stays the
+    pools' own, so learned weights, roles and selections are fitted where they always were.
+
+    Each backbone's store there must come from the same weights as the one the members trained on.
+    """
+    from lit_safety.data.datamodule import SafetyDataModule
+    from lit_safety.ensembles.baselines import NAME, control_only_outputs
+    from lit_safety.members import load_member
+
+    own = bank.datamodule
+    modules: dict[str, SafetyDataModule] = {}
+    parts = []
+    for ref in refs:
+        model, _ = load_member(ref.name, version=ref.version)
+        backbone = model.hparams.backbone
+        if backbone not in modules:
+            dm = SafetyDataModule(data, [backbone], spec.store_root, batch_size=512, score_only=True)
+            dm.setup()
+            modules[backbone] = dm
+        dm = modules[backbone]
+        context = f"{dm.dataset_hash}|score-only|{ref.run_id}"
+        parts.append(cached_outputs(model, dm.loader("test"), ref.key, context, cache_dir))
+    dm = next(iter(modules.values()))
+    parts.append(control_only_outputs(own, ["test"], score_on=dm)["test"])
+    test = Outputs.stack(parts)
+    log(f"[ensembles] scored {len(refs)} members and the control-only baseline on {data}", flush=True)
+    keys = [r.key for r in refs] + [NAME]
+    scenarios = {"val": bank.scenarios["val"], "test": dm.segments.scenario.to_numpy()[test.segment.numpy()]}
+    out = Bank({"val": bank.splits["val"], "test": test}, {k: i for i, k in enumerate(keys)}, scenarios,
+               datamodule=own)  # fmt: skip
+    out.draw(spec.bootstrap, seed=0)
+    return out
 
 
 def mean_std(values: list[float]) -> tuple[float, float]:
@@ -108,7 +165,11 @@ def table1(
                                                        d, safe).as_dict()
                                  for k, d in decisions.items() if k[:2] == (row["aggregation"], row["methods"])
                                  and "+" not in k[2]}  # fmt: skip
-    rows += [member_row(refs, bank, split) for label, refs in pools.items() if not label.startswith("reference:")]
+    rows += [
+        member_row(refs, bank, split)
+        for label, refs in pools.items()
+        if not label.startswith("reference:")
+    ]
     return rows
 
 
@@ -137,7 +198,9 @@ def table2(spec: EnsembleSpec, pools, bank: Bank) -> list[dict]:
             row = {"method": method.upper(), "test_set": name, "backbone": backbone}
             for agg_name in ("majority", "uniform"):
                 s = ensemble_scores(
-                    aggregator(agg_name, spec, bank, refs), bank.pick(split, refs), bank.resamples[split]
+                    aggregator(agg_name, spec, bank, refs),
+                    bank.pick(split, refs),
+                    bank.resamples[split],
                 )
                 row[f"{agg_name}_action_eir_test"] = s.get("action_eir_test")
                 row[f"{agg_name}_state_eir"] = s.get("state_eir")
@@ -159,6 +222,8 @@ def consensus(spec: EnsembleSpec, pools, picks, bank: Bank, split: str = "test")
         row = {"setting": setting, "combinations": len(results)}
         for key in ("action_safe", "action_unsafe", "m3_calls"):
             row[key], row[f"{key}_std"] = mean_std([r[key] for r in results])
-        row["m3_calls_ci"] = [float(np.mean([r["m3_calls_ci"][i] for r in results])) for i in (0, 1)]
+        row["m3_calls_ci"] = [
+            float(np.mean([r["m3_calls_ci"][i] for r in results])) for i in (0, 1)
+        ]
         rows.append(row)
     return rows

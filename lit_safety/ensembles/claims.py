@@ -88,29 +88,42 @@ def consensus_claims(cons: list[dict]) -> list[dict]:
 
 def vision_rows(bank: Bank, pools: dict, split: str = "test") -> tuple[list[dict], list[dict]]:
     """What vision adds: the val-selected best vision member against the control-only baseline
-    and against the ground-truth references, paired on the same segments."""
+    and against the ground-truth references, paired on the same segments.
+    """
     r = bank.resamples[split]
     vision_keys = [ref.key for label, refs in pools.items() if not label.startswith("reference:") for ref in refs
                    if ref.head == "member"]  # fmt: skip
     val, test = bank.splits["val"], bank.splits[split]
     pick = lambda keys: val.select([bank.index[k] for k in keys])  # noqa: E731
     vision_best = vision_keys[best_member(pick(vision_keys), "action")]
-    candidates = {"best vision member (chosen on val)": vision_best, "control only (gradient boosting)": CONTROL_ONLY}
+    candidates = {
+        "best vision member (chosen on val)": vision_best,
+        "control only (gradient boosting)": CONTROL_ONLY,
+    }
     for label, refs in pools.items():
         if label.startswith("reference:"):
             keys = [x.key for x in refs]
             candidates[f"{label[10:]} (best on val)"] = keys[best_member(pick(keys), "action")]
     safe = labels(test, "action").numpy()
-    decision = {k: member_decisions(test.select([bank.index[v]]), "action")[0][0].numpy() for k, v in candidates.items()}
+    decision = {
+        k: member_decisions(test.select([bank.index[v]]), "action")[0][0].numpy()
+        for k, v in candidates.items()
+    }
     rows = []
     for label, key in candidates.items():
         one = test.select([bank.index[key]])
         dec = decision[label]
-        row = {"model": label, "member": key, "action_bal": float((dec[safe].mean() + (~dec[~safe]).mean()) / 2)}
+        row = {
+            "model": label,
+            "member": key,
+            "action_bal": float((dec[safe].mean() + (~dec[~safe]).mean()) / 2),
+        }
         if one.is_cbf[0]:
             s_dec, _ = member_decisions(one, "state")
             s_safe = labels(one, "state").numpy()
-            row["state_bal"] = float((s_dec[0].numpy()[s_safe].mean() + (~s_dec[0].numpy()[~s_safe]).mean()) / 2)
+            row["state_bal"] = float(
+                (s_dec[0].numpy()[s_safe].mean() + (~s_dec[0].numpy()[~s_safe]).mean()) / 2
+            )
         rows.append(row)
     vision = "best vision member (chosen on val)"
     claims = []

@@ -61,7 +61,9 @@ def claims_summary(claims: list[dict]) -> list[str]:
     lines = []
     for family in dict.fromkeys(c["family"] for c in claims):
         part = [c for c in claims if c["family"] == family]
-        counts = {v: sum(c["verdict"] == v for c in part) for v in ("holds", "fails", "not significant")}
+        counts = {
+            v: sum(c["verdict"] == v for c in part) for v in ("holds", "fails", "not significant")
+        }
         lines.append(f"- **{family}**: {counts['holds']} hold, {counts['fails']} fail, "
                      f"{counts['not significant']} not significant, of {len(part)}")  # fmt: skip
     return lines
@@ -150,8 +152,12 @@ def forest(ens: list[dict], path: Path) -> Path:
             ax.errorbar(100 * c["delta"], yi + offset, xerr=[[100 * (c["delta"] - c["ci"][0])], [100 * (c["ci"][1] - c["delta"])]],
                         fmt=marker, color=colour, ms=4, capsize=2)  # fmt: skip
     ax.axvline(0, color="k", lw=0.8)
-    ax.set_yticks(y, [f"{r['aggregation']} {r['methods']} {r['backbones']}" for r in ens], fontsize=7)
-    ax.set_xlabel("Δ balanced action accuracy (points), 95 % CI by scenario: ○ vs mean member, □ vs best member (val)")
+    ax.set_yticks(
+        y, [f"{r['aggregation']} {r['methods']} {r['backbones']}" for r in ens], fontsize=7
+    )
+    ax.set_xlabel(
+        "Δ balanced action accuracy (points), 95 % CI by scenario: ○ vs mean member, □ vs best member (val)"
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -174,7 +180,9 @@ def vision_frame(rows: list[dict]) -> pd.DataFrame:
                           "test state bal. acc.": pct(r.get("state_bal"))} for r in rows])  # fmt: skip
 
 
-def write_report(folder: Path, t1, t2, cons, claims, members: dict, vision=(), sizes=None) -> list[Path]:
+def write_report(
+    folder: Path, t1, t2, cons, claims, members: dict, vision=(), sizes=None
+) -> list[Path]:
     folder.mkdir(parents=True, exist_ok=True)
     sizes = sizes or {}
     write_table(table1_frame(t1), folder, "table1")
@@ -187,7 +195,13 @@ def write_report(folder: Path, t1, t2, cons, claims, members: dict, vision=(), s
     (folder / "claims.json").write_text(json.dumps(claims, indent=2, default=float))
     (folder / "results.json").write_text(json.dumps({"table1": t1, "table2": t2, "consensus": cons, "vision": list(vision),
                                                      "sizes": sizes, "members": members}, indent=2, default=str))  # fmt: skip
-    text = [mdd_line(t1, sizes), "", *claims_summary(claims), "", claims_frame(claims).to_markdown(index=False)]
+    text = [
+        mdd_line(t1, sizes),
+        "",
+        *claims_summary(claims),
+        "",
+        claims_frame(claims).to_markdown(index=False),
+    ]
     (folder / "claims.md").write_text("\n".join(text) + "\n")
     plots(t1, folder)
     return sorted(folder.iterdir())

@@ -5,7 +5,14 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from lit_safety.ensembles.build import consensus, score_members, table1, table2
+from lit_safety.ensembles.build import (
+    check_eval_set,
+    consensus,
+    score_eval_set,
+    score_members,
+    table1,
+    table2,
+)
 from lit_safety.ensembles.claims import (
     consensus_claims,
     eir_claims,
@@ -17,7 +24,21 @@ from lit_safety.ensembles.report import write_report
 from lit_safety.ensembles.spec import load_spec, resolve_all
 
 
-def build_ensembles(path: str, dry_run: bool = False, log=print) -> Path | None:
+def all_claims(t1, t2, cons, bank, pools) -> tuple[list[dict], list[dict]]:
+    vision, vision_claims = vision_rows(bank, pools)
+    found = [*vision_claims, *ensemble_claims(t1), *multi_backbone_claims(t1), *eir_claims(t2),
+             *consensus_claims(cons)]  # fmt: skip
+    return vision, found
+
+
+def sizes_of(bank) -> dict:
+    return {s: {"segments": int(out.action.shape[1]), "scenarios": len(bank.resamples[s].names)}
+            for s, out in bank.splits.items()}  # fmt: skip
+
+
+def build_ensembles(path: str, dry_run: bool = False, log=print, eval_data: list[str] = ()) -> Path | None:
+    """Build and score every ensemble of a spec; ``eval_data``: score-only datasets, one report
+    section (folder ``eval-<name>``) each, with fitting kept on the pools' own validation split."""
     from lit_safety.members import client, experiment_id
 
     spec = load_spec(path)
@@ -39,6 +60,8 @@ def build_ensembles(path: str, dry_run: bool = False, log=print) -> Path | None:
     if dry_run:
         log(f"[ensembles] {len(refs)} members resolve; dry run, nothing scored")
         return None
+    for data in eval_data:
+        check_eval_set(spec, refs, data)
     folder = Path(spec.reports) / spec.name
     t0 = time.perf_counter()
     bank = score_members(spec, refs, folder / "cache", log=log)
@@ -46,14 +69,18 @@ def build_ensembles(path: str, dry_run: bool = False, log=print) -> Path | None:
     t1 = table1(spec, pools, bank)
     t2 = table2(spec, pools, bank) if "ood_test" in bank.splits else []
     cons = consensus(spec, pools, picks, bank) if picks else []
-    vision, vision_claims = vision_rows(bank, pools)
-    found = [*vision_claims, *ensemble_claims(t1), *multi_backbone_claims(t1), *eir_claims(t2),
-             *consensus_claims(cons)]  # fmt: skip
+    vision, found = all_claims(t1, t2, cons, bank, pools)
     aggregation_s = time.perf_counter() - t1_start
-    sizes = {s: {"segments": int(out.action.shape[1]), "scenarios": len(bank.resamples[s].names)}
-             for s, out in bank.splits.items()}  # fmt: skip
-    files = write_report(folder, t1, t2, cons, found, {label: [r.key for r in rs] for label, rs in pools.items()},
-                         vision=vision, sizes=sizes)  # fmt: skip
+    members = {label: [r.key for r in rs] for label, rs in pools.items()}
+    files = write_report(folder, t1, t2, cons, found, members, vision=vision, sizes=sizes_of(bank))
+    for data in eval_data:
+        extra = score_eval_set(spec, refs, bank, data, folder / "cache", log=log)
+        e1 = table1(spec, pools, extra)
+        e_cons = consensus(spec, pools, picks, extra) if picks else []
+        e_vision, e_found = all_claims(e1, [], e_cons, extra, pools)
+        sub = folder / f"eval-{Path(data).name}"
+        files += write_report(sub, e1, [], e_cons, e_found, members, vision=e_vision, sizes=sizes_of(extra))
+        log(f"[ensembles] score-only set {data}: report in {sub}/", flush=True)
     log(
         f"[ensembles] member passes {t1_start - t0:.1f} s, {len(t1)} Table 1 rows and the rest {aggregation_s:.2f} s"
     )

@@ -36,6 +36,7 @@ class Bank:
     index: dict[str, int]
     scenarios: dict[str, np.ndarray] = field(default_factory=dict)  # scenario of each segment
     resamples: dict[str, Resamples] = field(default_factory=dict)
+    datamodule: object = None  # the pools' own data (their train split fits the baselines)
 
     def pick(self, split: str, refs) -> Outputs:
         return self.splits[split].select([self.index[r.key] for r in refs])
@@ -64,10 +65,20 @@ def member_scores(out: Outputs) -> dict[str, list[float]]:
     for kind in KINDS:
         dec, idx = member_decisions(out, kind)
         safe = labels(out, kind).numpy()
-        values = (out.action if kind == "action" else out.state)[idx][..., frames(kind, out.action.shape[-1])]
+        values = (out.action if kind == "action" else out.state)[idx][
+            ..., frames(kind, out.action.shape[-1])
+        ]
         for d, v in zip(dec.numpy(), values.numpy(), strict=True):
-            s, u = d[safe].mean() if safe.any() else np.nan, (~d[~safe]).mean() if (~safe).any() else np.nan
-            for key, val in (("safe", s), ("unsafe", u), ("bal", (s + u) / 2), ("auc", auc(v, safe))):
+            s, u = (
+                d[safe].mean() if safe.any() else np.nan,
+                (~d[~safe]).mean() if (~safe).any() else np.nan,
+            )
+            for key, val in (
+                ("safe", s),
+                ("unsafe", u),
+                ("bal", (s + u) / 2),
+                ("auc", auc(v, safe)),
+            ):
                 rows.setdefault(f"{kind}_{key}", []).append(float(val))
     return rows
 
@@ -107,7 +118,11 @@ def ensemble_scores(agg, out: Outputs, r: Resamples | None, val: Outputs | None 
         dec, safe = decision[:, f].numpy(), labels(out, kind).numpy()
         s_acc = float(dec[safe].mean()) if safe.any() else float("nan")
         u_acc = float((~dec[~safe]).mean()) if (~safe).any() else float("nan")
-        row[f"{kind}_safe"], row[f"{kind}_unsafe"], row[f"{kind}_bal"] = s_acc, u_acc, (s_acc + u_acc) / 2
+        row[f"{kind}_safe"], row[f"{kind}_unsafe"], row[f"{kind}_bal"] = (
+            s_acc,
+            u_acc,
+            (s_acc + u_acc) / 2,
+        )
         row[f"{kind}_auc"] = auc(_score(kind, d, f), safe)
         members, idx = member_decisions(out, kind)
         if agg.kind == "average":  # a convex loss: Jensen makes this EIR >= 0 by construction
@@ -116,7 +131,10 @@ def ensemble_scores(agg, out: Outputs, r: Resamples | None, val: Outputs | None 
             row[f"{kind}_eir"] = eir(relu_loss(values, labels(out, kind), EIR_LAMBDA),
                                      relu_loss(ens_value, labels(out, kind), EIR_LAMBDA))  # fmt: skip
         else:
-            row[f"{kind}_eir"] = eir(zero_one_loss(members, labels(out, kind)), zero_one_loss(decision[:, f], labels(out, kind)))
+            row[f"{kind}_eir"] = eir(
+                zero_one_loss(members, labels(out, kind)),
+                zero_one_loss(decision[:, f], labels(out, kind)),
+            )
         if r is None:
             continue
         ci = accuracy_intervals(r, dec, safe)

@@ -127,7 +127,9 @@ def resolve_all(spec: EnsembleSpec, client) -> tuple[dict[str, list[MemberRef]],
             continue
         picks[setting] = {role: resolve(sel[role], client) for role in ("m1", "m2")}
     selectors = {**spec.pools(), **{f"reference:{k}": v for k, v in spec.references.items()}}
-    missing = [f"{label} (selector {selectors[label]})" for label, refs in pools.items() if not refs]
+    missing = [
+        f"{label} (selector {selectors[label]})" for label, refs in pools.items() if not refs
+    ]
     missing += [f"consensus {s}.{r} (selector {spec.consensus[s][r]})" for s, roles in picks.items()
                 for r, refs in roles.items() if not refs]  # fmt: skip
     if missing:

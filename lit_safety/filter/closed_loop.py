@@ -23,8 +23,6 @@ then the QP.
 from __future__ import annotations
 
 import json
-import time
-from collections import deque
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from multiprocessing import get_context
@@ -34,16 +32,18 @@ import numpy as np
 import torch
 import yaml
 
-from lit_safety.data.simulator import BOUNDS, Counterfactual, advance, failed, rollout, safe_alternative
+from lit_safety.data.simulator import (
+    BOUNDS,
+    Counterfactual,
+    advance,
+    failed,
+    rollout,
+)
+from lit_safety.filter.policies import Policy, SpecError, build_policies
 
 SPEC_KEYS = {"name", "data", "reports", "episodes", "seconds", "seed", "scenario_types", "filters",
              "window", "workers", "stall_fraction", "fallback"}  # fmt: skip
 FILTER_KEYS = {"name", "aggregation", "members", "solver", "rate", "fallback"}
-BASELINES = ("none", "no-accel", "random-brake", "oracle")
-
-
-class SpecError(ValueError):
-    """A closed-loop spec that cannot run; raised before any episode."""
 
 
 def load_spec(path: str) -> dict:
@@ -58,7 +58,9 @@ def load_spec(path: str) -> dict:
     for split, types in spec.get("scenario_types", {}).items():
         bad = [t for t in types if t not in (*IND_TYPES, *OOD_TYPES)]
         if bad:
-            raise SpecError(f"{path}: scenario_types.{split}: unknown {bad}; known: {IND_TYPES + OOD_TYPES}")
+            raise SpecError(
+                f"{path}: scenario_types.{split}: unknown {bad}; known: {IND_TYPES + OOD_TYPES}"
+            )
     names = [f.get("name") for f in spec.get("filters", [])]
     for f in spec.get("filters", []):
         bad = set(f) - FILTER_KEYS
@@ -70,109 +72,6 @@ def load_spec(path: str) -> dict:
     if "none" not in [f.get("aggregation") for f in spec.get("filters", [])]:
         spec.setdefault("filters", []).insert(0, {"name": "none", "aggregation": "none"})
     return spec
-
-
-@dataclass
-class Step:
-    u: np.ndarray
-    intervened: bool = False
-    status: str = "unconstrained"
-
-
-class Policy:
-    """A filter between the reference driver and the car."""
-
-    needs_views = False
-
-    def reset(self, seed: int) -> None:
-        self.rng = np.random.default_rng(seed + 7)
-
-    def act(self, env, views, u_ref: np.ndarray, ref_safe: bool) -> Step:
-        return Step(u_ref)
-
-
-class NoAccel(Policy):
-    def act(self, env, views, u_ref, ref_safe):
-        return Step(np.array([min(u_ref[0], 0.0), u_ref[1]]), u_ref[0] > 0)
-
-
-class RandomBrake(Policy):
-    def __init__(self, rate: float):
-        self.rate = rate
-
-    def act(self, env, views, u_ref, ref_safe):
-        if self.rng.random() < self.rate:
-            return Step(np.array([BOUNDS[0][0], u_ref[1]]), True)
-        return Step(u_ref)
-
-
-class Oracle(Policy):
-    def __init__(self, cf: Counterfactual):
-        self.cf = cf
-
-    def act(self, env, views, u_ref, ref_safe):
-        if ref_safe:
-            return Step(u_ref)
-        alt = safe_alternative(env, u_ref, self.cf)
-        if alt is None:
-            return Step(np.array([BOUNDS[0][0], u_ref[1]]), True, "infeasible")
-        return Step(alt, True, "optimal")
-
-
-class Learned(Policy):
-    """A SafetyFilter over members, with the online embedding of the current views."""
-
-    needs_views = True
-
-    def __init__(self, flt, embedder, window: int):
-        self.flt, self.embedder, self.window = flt, embedder, window
-
-    def reset(self, seed: int) -> None:
-        super().reset(seed)
-        self.history: deque = deque(maxlen=self.window)
-        self.controls: deque = deque(maxlen=self.window)
-        self.timing = np.zeros(3)
-
-    def act(self, env, views, u_ref, ref_safe):
-        t0 = time.perf_counter()
-        self.history.append(self.embedder(views))
-        t1 = time.perf_counter()
-        past = [*self.controls, u_ref][-len(self.history) :]  # the last entry is not read
-        batch = {"embeddings": {k: torch.stack([h[k] for h in self.history])[None] for k in self.history[0]},
-                 "controls": torch.tensor(np.array(past), dtype=torch.float32)[None]}  # fmt: skip
-        a, b, _ = self.flt.constraints_at(batch)
-        t2 = time.perf_counter()
-        r = self.flt.filter(a, b, u_ref[None])
-        self.timing += (t1 - t0, t2 - t1, time.perf_counter() - t2)
-        self.controls.append(r.u[0])
-        return Step(r.u[0], bool(r.intervened[0]), r.status[0])
-
-
-@dataclass
-class EpisodeStats:
-    filter: str
-    scenario_type: str
-    split: str
-    episode: int
-    seed: int
-    normal_driver: bool
-    collided: bool
-    off_road: bool
-    steps: int
-    progress: float  # metres travelled
-    interventions: int
-    false_interventions: int  # interventions where the counterfactual check called u_ref safe
-    ref_safe_steps: int
-    corner_steps: int  # both controls at a bound of the box
-    fallback_steps: int  # infeasible QP: the fallback policy drove
-    off_road_steps: int
-    correction: float  # mean ||u - u_ref||
-    reward: float
-    backbone_ms: float = 0.0
-    heads_ms: float = 0.0
-    qp_ms: float = 0.0
-    stalled: bool = False
-    failure: str = "none"
 
 
 def at_corner(u: np.ndarray, tol: float = 1e-6) -> bool:
@@ -189,7 +88,8 @@ def run_episode(env, driver, policy: Policy, steps: int, cf: Counterfactual, gri
     corrections, reward, progress, t = [], 0.0, 0.0, 0
     off_road = collided = False
     dt = 1 / env.unwrapped.config["policy_frequency"]
-    for t in range(1, steps + 1):
+    while t < steps:
+        t += 1
         ego = env.unwrapped.vehicle
         views = observe(env, grid) if policy.needs_views else None
         u_ref = driver.act(ego, env.unwrapped.road)
@@ -230,41 +130,10 @@ class Setting:
 _WORKER: dict = {}
 
 
-def build_policies(setting: Setting, rates: dict[str, float]) -> dict[str, Policy]:
-    from lit_safety.ensembles.spec import resolve
-    from lit_safety.filter.embedder import OnlineEmbedder
-    from lit_safety.filter.safety_filter import SafetyFilter
-    from lit_safety.members import client, load_member
-
-    spec, out = setting.spec, {}
-    data = Path(spec["data"])
-    for f in setting.filters:
-        kind = f.get("aggregation", "none")
-        if kind == "none":
-            out[f["name"]] = Policy()
-        elif kind == "no-accel":
-            out[f["name"]] = NoAccel()
-        elif kind == "random-brake":
-            rate = rates[f["name"]] if f["name"] in rates else float(f.get("rate", 0.1))
-            out[f["name"]] = RandomBrake(rate)
-        elif kind == "oracle":
-            out[f["name"]] = Oracle(Counterfactual())
-        else:
-            refs = [r for sel in f["members"] for r in resolve(sel, client())]
-            if not refs:
-                raise SpecError(f"filter {f['name']} resolves to no registered members")
-            refs = refs[:1] if kind == "member" else refs
-            models = [load_member(r.name, version=r.version)[0] for r in refs]
-            flt = SafetyFilter(models, BOUNDS, kind, f.get("solver", "auto"),
-                               fallback=f.get("fallback", spec.get("fallback", "brake")))  # fmt: skip
-            out[f["name"]] = Learned(flt, OnlineEmbedder(models, data), int(spec.get("window", 5)))
-    return out
-
-
 def _init_worker(setting: Setting, rates: dict[str, float]) -> None:
     torch.set_num_threads(1)
     _WORKER.clear()
-    _WORKER.update(setting=setting, policies=build_policies(setting, rates))
+    _WORKER.update(setting=setting, policies=build_policies(setting.spec, setting.filters, rates))
 
 
 def _episode_job(job: tuple) -> list[dict]:
@@ -298,11 +167,16 @@ def _run(setting: Setting, jobs: list, rates: dict, workers: int, log) -> list[d
             log(f"[closed-loop] {i + 1}/{len(jobs)} episodes", flush=True)
         return rows
     ctx = get_context("spawn")
-    with ProcessPoolExecutor(workers, ctx, initializer=_init_worker, initargs=(setting, rates)) as pool:
+    with ProcessPoolExecutor(
+        workers, ctx, initializer=_init_worker, initargs=(setting, rates)
+    ) as pool:
         for i, part in enumerate(pool.map(_episode_job, jobs)):
             rows += part
             if (i + 1) % 10 == 0 or i + 1 == len(jobs):
-                log(f"[closed-loop] {i + 1}/{len(jobs)} episodes x {len(setting.filters)} filters", flush=True)
+                log(
+                    f"[closed-loop] {i + 1}/{len(jobs)} episodes x {len(setting.filters)} filters",
+                    flush=True,
+                )
     return rows
 
 
@@ -328,7 +202,12 @@ def evaluate(spec_path: str, log=print) -> Path:
         rates = {}
         for f in matched:
             target = [r for r in rows if r["filter"] == f["rate"][6:]]
-            rates[f["name"]] = sum(r["interventions"] for r in target) / max(1, sum(r["steps"] for r in target))
-            log(f"[closed-loop] {f['name']}: braking at {rates[f['name']]:.3f} of steps ({f['rate']})", flush=True)
+            rates[f["name"]] = sum(r["interventions"] for r in target) / max(
+                1, sum(r["steps"] for r in target)
+            )
+            log(
+                f"[closed-loop] {f['name']}: braking at {rates[f['name']]:.3f} of steps ({f['rate']})",
+                flush=True,
+            )
         rows += _run(Setting(spec, collect, steps, matched), jobs, rates, workers, log)
     return write_results(spec, rows, log)

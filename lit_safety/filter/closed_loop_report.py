@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from lit_safety.filter.closed_loop import BASELINES
+from lit_safety.filter.policies import BASELINES
 from lit_safety.stats import Resamples, mcnemar_p, paired_rate, wilson
 
 
@@ -22,7 +22,9 @@ def mark_failures(df: pd.DataFrame, stall_fraction: float) -> pd.DataFrame:
     ref = df[df["filter"] == "none"].set_index("seed").progress
     df = df.copy()
     df["stalled"] = ~df.collided & ~df.off_road & (df.progress < stall_fraction * df.seed.map(ref))
-    df["failure"] = np.select([df.collided, df.off_road, df.stalled], ["collision", "off_road", "stall"], "none")
+    df["failure"] = np.select(
+        [df.collided, df.off_road, df.stalled], ["collision", "off_road", "stall"], "none"
+    )
     df["failed"] = df.failure != "none"
     return df
 
@@ -56,8 +58,12 @@ def paired_tests(df: pd.DataFrame, spec: dict, n_boot: int = 2000) -> pd.DataFra
     """Each learned filter against each baseline, on all episodes (IND and OOD together)."""
     base = baseline_names(spec)
     learned = [f["name"] for f in spec["filters"] if f["name"] not in base]
-    against = [f["name"] for f in spec["filters"] if f["name"] in base and f.get("aggregation") != "oracle"]
-    wide = df.pivot_table(index="seed", columns="filter", values="failed", aggfunc="first").astype(bool)
+    against = [
+        f["name"] for f in spec["filters"] if f["name"] in base and f.get("aggregation") != "oracle"
+    ]
+    wide = df.pivot_table(index="seed", columns="filter", values="failed", aggfunc="first").astype(
+        bool
+    )
     r = Resamples.draw(wide.index.to_numpy(), n_boot, seed=0)
     rows = []
     for a in learned:
@@ -114,12 +120,20 @@ def write_results(spec: dict, rows: list[dict], log) -> Path:
           + (tests.to_markdown(index=False, floatfmt=".3f") if len(tests) else "_no learned filter_") + "\n")  # fmt: skip
     (folder / "closed_loop.md").write_text(md)
     plot(table, folder / "closed_loop.png")
-    with mlflow.start_run(experiment_id=experiment_id("closed-loop"), run_name=spec.get("name", "closed-loop")):
+    with mlflow.start_run(
+        experiment_id=experiment_id("closed-loop"), run_name=spec.get("name", "closed-loop")
+    ):
         for _, r in table.iterrows():
             p = f"{r['split']}.{r['filter']}"
             mlflow.log_metrics({f"{p}.failure_rate": r.failure_rate, f"{p}.collision_rate": r.collision,
                                 f"{p}.off_road_rate": r.off_road, f"{p}.interventions_per_step": r.interventions_per_step})  # fmt: skip
-        for f in ("closed_loop.csv", "closed_loop.md", "closed_loop.png", "closed_loop_episodes.csv", "closed_loop_tests.csv"):
+        for f in (
+            "closed_loop.csv",
+            "closed_loop.md",
+            "closed_loop.png",
+            "closed_loop_episodes.csv",
+            "closed_loop_tests.csv",
+        ):
             mlflow.log_artifact(str(folder / f))
     log(table[["split", "filter", "episodes", "failure_rate", "failure_ci", "collision", "off_road", "stall",
                "interventions_per_step", "corner_steps"]].to_string(index=False))  # fmt: skip

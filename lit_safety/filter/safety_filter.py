@@ -16,7 +16,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from lit_safety.filter.qp import AGGREGATIONS, FALLBACKS, available_solvers, closed_form, fallback, solve
+from lit_safety.filter.qp import (
+    AGGREGATIONS,
+    FALLBACKS,
+    available_solvers,
+    closed_form,
+    fallback,
+    solve,
+)
 
 
 @dataclass
@@ -39,7 +46,8 @@ class SafetyFilter:
     def __init__(self, members, bounds, aggregation: str = "average", solver: str = "auto",
                  weights=None, consensus: dict | None = None, fallback: str = "brake"):  # fmt: skip
         """``consensus``: {"m1": i, "m2": j, "m3": [k, ...], "unsafe_acc": [acc per member]};
-        ``fallback``: what an infeasible QP returns (``qp.FALLBACKS``)."""
+        ``fallback``: what an infeasible QP returns (``qp.FALLBACKS``).
+        """
         if fallback not in FALLBACKS:
             raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
         self.fallback = fallback
@@ -101,7 +109,11 @@ class SafetyFilter:
             if self.solver in ("auto", "closed-form") and m == 2:  # batched and exact
                 t0 = time.perf_counter()
                 u, st = closed_form(u_ref, A, B, self.lo, self.hi)
-                u = np.where((st == 1)[:, None], fallback(A[:, None], u_ref, self.lo, self.hi, self.fallback), u)
+                u = np.where(
+                    (st == 1)[:, None],
+                    fallback(A[:, None], u_ref, self.lo, self.hi, self.fallback),
+                    u,
+                )
                 per = (time.perf_counter() - t0) / n_batch
                 safe = ((A * u_ref).sum(1) + B >= 0) & np.all(
                     (u_ref >= self.lo) & (u_ref <= self.hi), 1
