@@ -384,7 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
         "demo", help="the paper's whole study on highway-env, incremental (make demo)"
     )
     p.add_argument(
-        "--test-episodes", type=int, help="IND test episodes per scenario type (default 32)"
+        "--test-episodes", type=int, help="IND test episodes per scenario type (default 80)"
     )
     p.add_argument(
         "--config", help="YAML of DemoConfig fields (data, train_episodes, sweep, ensembles, ...)"

@@ -38,14 +38,14 @@ class DemoConfig:
     # so they are many: enough for a 2-point minimum detectable difference (see the report)
     train_episodes: int = 24
     val_episodes: int = 8
-    test_episodes: int = 32
-    ood_episodes: int = 30  # per OOD scenario type
+    test_episodes: int = 80
+    ood_episodes: int = 24  # per OOD scenario type
     seconds: float = 8.0
     view_size: int = 64
     scenario_types: list[str] = field(default_factory=lambda: ["highway", "merge", "roundabout", "intersection",
                                                                 "two-way", "exit"])  # fmt: skip
     ood_towns: list[str] = field(default_factory=lambda: ["two-way", "exit"])
-    pretrain_frames: int = 2000
+    pretrain_frames: int = 1200
     pretrain_epochs: int = 5
     backbones: list[str] = field(default_factory=lambda: ["ae-conv", "random-vit"])
     sweep: str = "sweeps/demo.yaml"

@@ -6,7 +6,7 @@ ood_towns: [two-way, exit]
 objective: val/bal_acc       # mean of state and action balanced accuracy (action only for DH)
 trials: 5
 pool_size: 5
-max_epochs: 30
+max_epochs: 20
 batch_size: 48
 seed: 0
 pruning: false          # five trials is too few for the median to mean much
@@ -22,7 +22,7 @@ pairs:
   - {method: idbf, backbone: ae-conv, head: wider}
   - {method: sablas, backbone: ae-conv, head: wider}
 search:
-  lr: {low: 1.0e-3, high: 5.0e-3, log: true}
+  lr: {low: 2.0e-3, high: 1.0e-2, log: true}
   weight_decay: {low: 1.0e-5, high: 1.0e-3, log: true}
   eps: {low: 0.05, high: 0.2}
   unsafe_weight: {low: 1.0, high: 3.0}

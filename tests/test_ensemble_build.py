@@ -117,19 +117,26 @@ def test_pools_score_on_a_separately_collected_score_only_set(registry, monkeypa
     tmp, root = registry
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp / 'mlruns' / 'mlflow.db'}")
     # every scenario of this set is held out: it has no train or val split of its own
-    spec = FakeSpec(towns=("Town05", "Town06"), frames=25, split_of_town={"Town05": "test", "Town06": "test"})
+    spec = FakeSpec(
+        towns=("Town05", "Town06"), frames=25, split_of_town={"Town05": "test", "Town06": "test"}
+    )
     other = make_fake_deepaccident(tmp / "other", spec)
     for name in ("tiny", "tiny2"):
         embed(read_scenarios(other), TinyBackbone(name), progress=False, workers=0)
-    folder = build_ensembles(str(ensemble_spec(tmp, root, name="scored")), eval_data=[str(other)], **QUIET)
+    folder = build_ensembles(
+        str(ensemble_spec(tmp, root, name="scored")), eval_data=[str(other)], **QUIET
+    )
     sub = folder / "eval-other"
     t1 = pd.read_csv(sub / "table1.csv")
     assert len(t1) == 3 * 5 * 3 + 6 + 2
     results = json.loads((sub / "results.json").read_text())
     assert results["sizes"]["test"]["scenarios"] == 4  # the other set's scenarios, all of them
     weighted = [r for r in results["table1"] if r["aggregation"] == "weighted"]
-    main = {(r["methods"], r["backbones"]): r["weights"]
-            for r in json.loads((folder / "results.json").read_text())["table1"] if r["aggregation"] == "weighted"}
+    main = {
+        (r["methods"], r["backbones"]): r["weights"]
+        for r in json.loads((folder / "results.json").read_text())["table1"]
+        if r["aggregation"] == "weighted"
+    }
     for r in weighted:  # the weights were learned on the pools' own validation split, not re-fitted
         assert r["weights"] == pytest.approx(main[(r["methods"], r["backbones"])])
     assert json.loads((sub / "claims.json").read_text())
@@ -138,11 +145,15 @@ def test_pools_score_on_a_separately_collected_score_only_set(registry, monkeypa
 def test_a_score_only_set_from_other_backbone_weights_is_refused(registry, monkeypatch, tmp_path):
     tmp, root = registry
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp / 'mlruns' / 'mlflow.db'}")
-    other = make_fake_deepaccident(tmp_path / "other2", FakeSpec(towns=("Town07",), split_of_town={"Town07": "test"}))
+    other = make_fake_deepaccident(
+        tmp_path / "other2", FakeSpec(towns=("Town07",), split_of_town={"Town07": "test"})
+    )
     for name in ("tiny", "tiny2"):
         b = TinyBackbone(name)
         torch.nn.init.constant_(b.proj.bias, 0.5)  # other weights
         embed(read_scenarios(other), b, progress=False, workers=0)
     with pytest.raises(ValueError, match="re-embed it with the same weights"):
-        build_ensembles(str(ensemble_spec(tmp, root, name="refused")), eval_data=[str(other)], **QUIET)
+        build_ensembles(
+            str(ensemble_spec(tmp, root, name="refused")), eval_data=[str(other)], **QUIET
+        )
     assert not (tmp / "reports" / "refused").exists()  # refused before any scoring

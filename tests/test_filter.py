@@ -67,7 +67,7 @@ def test_batched_filter_matches_one_at_a_time():
     n, batch = 3, 500
     a, b = rng.normal(size=(n, batch, 2)), rng.normal(size=(n, batch)) * 2
     u_ref = rng.uniform(-6, 6, (batch, 2)) * [1, 0.15]
-    r = SafetyFilter([None] * n, BOUNDS, "average").filter(a, b, u_ref)
+    r = SafetyFilter([None] * n, BOUNDS, "average", metric="euclidean").filter(a, b, u_ref)
     A, B = a.mean(0), b.mean(0)
     for i in range(0, batch, 25):
         one = solve(u_ref[i], A[i : i + 1], B[i : i + 1], *BOUNDS, solver="brute-force")
@@ -103,3 +103,19 @@ def test_unknown_solver_or_aggregation_is_named():
         SafetyFilter([None], BOUNDS, "member", solver="gurobi")
     with pytest.raises(ValueError, match="aggregation must be one of"):
         SafetyFilter([None], BOUNDS, "median")
+
+
+def test_box_metric_corrects_with_the_cheaper_control_in_range_terms():
+    # a·u + b >= 0 with a = (1, 5), b = -1, u_ref = 0, box ±5 m/s², ±0.785 rad
+    a, b = np.array([[[1.0, 5.0]]]), np.array([[-1.0]])
+    bounds = (np.array([-5.0, -0.785]), np.array([5.0, 0.785]))
+    raw = SafetyFilter([object()], bounds, "member", metric="euclidean").filter(a, b, np.zeros((1, 2)))
+    np.testing.assert_allclose(raw.u[0], np.array([1.0, 5.0]) / 26, atol=1e-9)  # mostly steering
+    # in units of the half-ranges: a_s = (5, 3.925), u_s = a_s / |a_s|², u = u_s * (5, 0.785)
+    box = SafetyFilter([object()], bounds, "member").filter(a, b, np.zeros((1, 2)))
+    a_s = np.array([5.0, 5 * 0.785])
+    np.testing.assert_allclose(box.u[0], a_s / (a_s @ a_s) * [5.0, 0.785], atol=1e-9)
+    assert box.u[0, 1] < raw.u[0, 1] and box.u[0, 0] > raw.u[0, 0]
+    assert (a[0, 0] * box.u[0]).sum() + b[0, 0] == pytest.approx(0, abs=1e-9)
+    with pytest.raises(ValueError, match="metric"):
+        SafetyFilter([object()], bounds, "member", metric="manhattan")

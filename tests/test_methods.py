@@ -238,3 +238,20 @@ def test_embedding_width_mismatch_is_named():
     batch = {"embeddings": {"syn": torch.zeros(2, 5, 2, 6)}, "controls": torch.zeros(2, 5, 2)}
     with pytest.raises(ValueError, match=r"have \(2, 6\) .* built for \(2, 8\)"):
         model.encode(batch)
+
+
+def test_feasibility_penalty_by_hand():
+    # a·u + b >= 0 with a = (1, 0), b = -10 over the box u0 in [-5, 5]: the best control gives -5,
+    # so the penalty on a safe state is ReLU(eps - (-5)) = 5.1, weighted by 2
+    model = create_method(
+        "dh", **DIMS, eps=0.1, feasibility_weight=2.0, control_bounds=[[-5.0, -1.0], [5.0, 1.0]]
+    )
+    a, b = torch.tensor([[1.0, 0.0], [1.0, 0.0]]), torch.tensor([-10.0, 0.0])
+    # the second state is feasible (best value 5 >= eps): only the first one counts, mean over safe states
+    got = model.feasibility_penalty(a, b, torch.tensor([True, True]))
+    assert float(got) == pytest.approx(2.0 * 5.1 / 2)
+    assert (
+        float(model.feasibility_penalty(a, b, torch.tensor([False, True]))) == 0.0
+    )  # unsafe states are free
+    off = create_method("dh", **DIMS, control_bounds=[[-5.0, -1.0], [5.0, 1.0]])
+    assert float(off.feasibility_penalty(a, b, torch.tensor([True, True]))) == 0.0  # off by default

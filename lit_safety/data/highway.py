@@ -21,6 +21,7 @@ import numpy as np
 from lit_safety.data.labels import DataError
 from lit_safety.data.scenarios import COUNTERFACTUAL, DATASET_INFO, EGO
 from lit_safety.data.simulator import (
+    BOUNDS,
     IND_TYPES,
     OOD_TYPES,
     PX_PER_M,
@@ -288,6 +289,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
         "cameras": list(CAMERAS),
         "image_ext": "jpg",
         "control": ["acceleration [m/s^2]", "steering [rad]"],
+        "control_bounds": [BOUNDS[0].tolist(), BOUNDS[1].tolist()],
         "dt": 1 / cfg.policy_hz,
         "settings": cfg.settings(),
     }

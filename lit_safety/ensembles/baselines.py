@@ -43,7 +43,8 @@ def control_only_outputs(
     dm, splits, history: int = 5, seed: int = 0, score_on=None
 ) -> dict[str, Outputs]:
     """Fit on ``dm``'s training split; outputs shaped like a member's on each split asked for,
-    of ``score_on`` (another datamodule, a score-only set) or of ``dm`` itself."""
+    of ``score_on`` (another datamodule, a score-only set) or of ``dm`` itself.
+    """
     from sklearn.ensemble import HistGradientBoostingClassifier
 
     X = _features(dm, history)

@@ -65,7 +65,8 @@ def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=prin
     scenarios = {
         s: dm.segments.scenario.to_numpy()[out.segment.numpy()] for s, out in splits.items()
     }
-    bank = Bank(splits, {k: i for i, k in enumerate(keys)}, scenarios, datamodule=dm)
+    bounds = dm.scenarios.info.get("control_bounds")
+    bank = Bank(splits, {k: i for i, k in enumerate(keys)}, scenarios, datamodule=dm, bounds=bounds)
     bank.draw(spec.bootstrap, seed=0)
     return bank
 
@@ -85,7 +86,9 @@ def check_eval_set(spec: EnsembleSpec, refs: list[MemberRef], data: str) -> None
                             f"members were trained on {ours['weights_hash']}; re-embed it with the same weights")  # fmt: skip
 
 
-def score_eval_set(spec: EnsembleSpec, refs: list[MemberRef], bank: Bank, data: str, cache_dir, log=print) -> Bank:
+def score_eval_set(
+    spec: EnsembleSpec, refs: list[MemberRef], bank: Bank, data: str, cache_dir, log=print
+) -> Bank:
     """The members on a score-only dataset: its every segment becomes ``test``; ``val`` stays the
     pools' own, so learned weights, roles and selections are fitted where they always were.
 
@@ -102,7 +105,9 @@ def score_eval_set(spec: EnsembleSpec, refs: list[MemberRef], bank: Bank, data: 
         model, _ = load_member(ref.name, version=ref.version)
         backbone = model.hparams.backbone
         if backbone not in modules:
-            dm = SafetyDataModule(data, [backbone], spec.store_root, batch_size=512, score_only=True)
+            dm = SafetyDataModule(
+                data, [backbone], spec.store_root, batch_size=512, score_only=True
+            )
             dm.setup()
             modules[backbone] = dm
         dm = modules[backbone]
@@ -111,11 +116,17 @@ def score_eval_set(spec: EnsembleSpec, refs: list[MemberRef], bank: Bank, data: 
     dm = next(iter(modules.values()))
     parts.append(control_only_outputs(own, ["test"], score_on=dm)["test"])
     test = Outputs.stack(parts)
-    log(f"[ensembles] scored {len(refs)} members and the control-only baseline on {data}", flush=True)
+    log(
+        f"[ensembles] scored {len(refs)} members and the control-only baseline on {data}",
+        flush=True,
+    )
     keys = [r.key for r in refs] + [NAME]
-    scenarios = {"val": bank.scenarios["val"], "test": dm.segments.scenario.to_numpy()[test.segment.numpy()]}
+    scenarios = {
+        "val": bank.scenarios["val"],
+        "test": dm.segments.scenario.to_numpy()[test.segment.numpy()],
+    }
     out = Bank({"val": bank.splits["val"], "test": test}, {k: i for i, k in enumerate(keys)}, scenarios,
-               datamodule=own)  # fmt: skip
+               datamodule=own, bounds=bank.bounds)  # fmt: skip
     out.draw(spec.bootstrap, seed=0)
     return out
 
@@ -148,7 +159,9 @@ def table1(
             for backbones in backbone_combos:
                 refs = [r for m in methods for b in backbones for r in pools[f"{m}-{b}"]]
                 agg = aggregator(agg_name, spec, bank, refs)
-                scores = ensemble_scores(agg, bank.pick(split, refs), rs, bank.pick("val", refs))
+                scores = ensemble_scores(
+                    agg, bank.pick(split, refs), rs, bank.pick("val", refs), bank.bounds
+                )
                 key = (agg_name, "-".join(m.upper() for m in methods), "+".join(backbones))
                 decisions[key] = agg.decide(bank.pick(split, refs)).action[:, :-1].numpy()
                 val_out = bank.pick("val", refs)
@@ -175,7 +188,7 @@ def table1(
 
 def member_row(refs: list[MemberRef], bank: Bank, split: str) -> dict:
     """Mean ± std over a pool's members, as the paper's member and large-model rows."""
-    s = member_scores(bank.pick(split, refs))
+    s = member_scores(bank.pick(split, refs), bank.bounds)
     head = refs[0].head
     group = "Member models" if head == "member" else f"Large single models ({head})"
     row = {"group": group, "aggregation": "member", "methods": refs[0].method.upper(), "backbones": refs[0].backbone,

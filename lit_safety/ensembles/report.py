@@ -41,6 +41,7 @@ def table1_frame(rows: list[dict]) -> pd.DataFrame:
         "Safe states": cell(r, "state_safe"), "Unsafe states": cell(r, "state_unsafe"),
         "EIR states": pct(r.get("state_eir")), "Safe actions": cell(r, "action_safe"),
         "Unsafe actions": cell(r, "action_unsafe"), "EIR actions": pct(r.get("action_eir")),
+        "Infeasible (safe states)": cell(r, "infeasible"), "AUC states": cell(r, "state_auc"),
         "AUC actions": cell(r, "action_auc"), "Δ vs mean member": delta(r.get("action_vs_mean")),
         "Δ vs best member (val)": delta(r.get("action_vs_best")),
     } for r in rows])  # fmt: skip

@@ -36,9 +36,12 @@ def sizes_of(bank) -> dict:
             for s, out in bank.splits.items()}  # fmt: skip
 
 
-def build_ensembles(path: str, dry_run: bool = False, log=print, eval_data: list[str] = ()) -> Path | None:
+def build_ensembles(
+    path: str, dry_run: bool = False, log=print, eval_data: list[str] = ()
+) -> Path | None:
     """Build and score every ensemble of a spec; ``eval_data``: score-only datasets, one report
-    section (folder ``eval-<name>``) each, with fitting kept on the pools' own validation split."""
+    section (folder ``eval-<name>``) each, with fitting kept on the pools' own validation split.
+    """
     from lit_safety.members import client, experiment_id
 
     spec = load_spec(path)
@@ -79,7 +82,9 @@ def build_ensembles(path: str, dry_run: bool = False, log=print, eval_data: list
         e_cons = consensus(spec, pools, picks, extra) if picks else []
         e_vision, e_found = all_claims(e1, [], e_cons, extra, pools)
         sub = folder / f"eval-{Path(data).name}"
-        files += write_report(sub, e1, [], e_cons, e_found, members, vision=e_vision, sizes=sizes_of(extra))
+        files += write_report(
+            sub, e1, [], e_cons, e_found, members, vision=e_vision, sizes=sizes_of(extra)
+        )
         log(f"[ensembles] score-only set {data}: report in {sub}/", flush=True)
     log(
         f"[ensembles] member passes {t1_start - t0:.1f} s, {len(t1)} Table 1 rows and the rest {aggregation_s:.2f} s"

@@ -37,6 +37,7 @@ class Bank:
     scenarios: dict[str, np.ndarray] = field(default_factory=dict)  # scenario of each segment
     resamples: dict[str, Resamples] = field(default_factory=dict)
     datamodule: object = None  # the pools' own data (their train split fits the baselines)
+    bounds: tuple | None = None  # the control box [lo, hi] of the data, if it records one
 
     def pick(self, split: str, refs) -> Outputs:
         return self.splits[split].select([self.index[r.key] for r in refs])
@@ -59,9 +60,15 @@ def member_decisions(out: Outputs, kind: str) -> tuple[torch.Tensor, torch.Tenso
     return values[idx][..., frames(kind, t)] >= 0, idx
 
 
-def member_scores(out: Outputs) -> dict[str, list[float]]:
-    """Per member: safe and unsafe accuracy, balanced accuracy and AUC, for actions and states."""
+def member_scores(out: Outputs, bounds=None) -> dict[str, list[float]]:
+    """Per member: safe and unsafe accuracy, balanced accuracy and AUC, for actions and states,
+    and the fraction of safe states with an infeasible constraint (where ``bounds`` are known).
+    """
     rows: dict[str, list[float]] = {}
+    if bounds is not None:
+        rows["infeasible"] = [
+            infeasible(out.a[i], out.b[i], out.state_safe, bounds) for i in range(out.n)
+        ]
     for kind in KINDS:
         dec, idx = member_decisions(out, kind)
         safe = labels(out, kind).numpy()
@@ -101,7 +108,16 @@ def _score(kind: str, dec: Decision, f: slice) -> np.ndarray:
     return (votes.float().mean(0) if votes is not None else decision.float())[:, f].numpy()
 
 
-def ensemble_scores(agg, out: Outputs, r: Resamples | None, val: Outputs | None = None) -> dict:
+def infeasible(a: torch.Tensor, b: torch.Tensor, state_safe: torch.Tensor, bounds) -> float:
+    """Fraction of safe states whose constraint no control of the box satisfies (the QP falls back)."""
+    lo, hi = (torch.as_tensor(v, dtype=a.dtype) for v in bounds)
+    best = b + torch.maximum(a * lo, a * hi).sum(-1)
+    return float((best[state_safe] < 0).float().mean()) if state_safe.any() else float("nan")
+
+
+def ensemble_scores(
+    agg, out: Outputs, r: Resamples | None, val: Outputs | None = None, bounds=None
+) -> dict:
     """Accuracies, clustered intervals, AUC, EIR and paired Δs of one ensemble on one split.
 
     ``val``: the same members on the validation split, to pick the best member against which
@@ -148,6 +164,8 @@ def ensemble_scores(agg, out: Outputs, r: Resamples | None, val: Outputs | None 
             best_dec = ((out.action if kind == "action" else out.state)[best][:, f] >= 0).numpy()
             row[f"{kind}_vs_best"] = {**paired_balanced(r, dec, best_dec, safe).as_dict(),
                                       "best": out.members[best]}  # fmt: skip
+    if bounds is not None and d.a is not None:
+        row["infeasible"] = infeasible(d.a, d.b, out.state_safe, bounds)
     if "m3_called" in d.extra:
         called = d.extra["m3_called"][:, frames("action", t)].numpy()
         row["m3_calls"] = float(called.mean())

@@ -42,8 +42,8 @@ from lit_safety.data.simulator import (
 from lit_safety.filter.policies import Policy, SpecError, build_policies
 
 SPEC_KEYS = {"name", "data", "reports", "episodes", "seconds", "seed", "scenario_types", "filters",
-             "window", "workers", "stall_fraction", "fallback"}  # fmt: skip
-FILTER_KEYS = {"name", "aggregation", "members", "solver", "rate", "fallback"}
+             "window", "workers", "stall_fraction", "fallback", "metric"}  # fmt: skip
+FILTER_KEYS = {"name", "aggregation", "members", "solver", "rate", "fallback", "metric"}
 
 
 def load_spec(path: str) -> dict:

@@ -126,6 +126,7 @@ def build_policies(spec: dict, filters: list[dict], rates: dict[str, float]) -> 
             refs = refs[:1] if kind == "member" else refs
             models = [load_member(r.name, version=r.version)[0] for r in refs]
             flt = SafetyFilter(models, BOUNDS, kind, f.get("solver", "auto"),
-                               fallback=f.get("fallback", spec.get("fallback", "brake")))  # fmt: skip
+                               fallback=f.get("fallback", spec.get("fallback", "brake")),
+                               metric=f.get("metric", spec.get("metric", "box")))  # fmt: skip
             out[f["name"]] = Learned(flt, OnlineEmbedder(models, data), int(spec.get("window", 5)))
     return out

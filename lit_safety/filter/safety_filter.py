@@ -25,6 +25,8 @@ from lit_safety.filter.qp import (
     solve,
 )
 
+METRICS = ("box", "euclidean")  # the QP's distance: controls scaled by the box's half-ranges, or raw
+
 
 @dataclass
 class FilterResult:
@@ -44,7 +46,8 @@ def majority_rows(values: np.ndarray) -> np.ndarray | None:
 
 class SafetyFilter:
     def __init__(self, members, bounds, aggregation: str = "average", solver: str = "auto",
-                 weights=None, consensus: dict | None = None, fallback: str = "brake"):  # fmt: skip
+                 weights=None, consensus: dict | None = None, fallback: str = "brake",
+                 metric: str = "box"):  # fmt: skip
         """``consensus``: {"m1": i, "m2": j, "m3": [k, ...], "unsafe_acc": [acc per member]};
         ``fallback``: what an infeasible QP returns (``qp.FALLBACKS``).
         """
@@ -57,6 +60,10 @@ class SafetyFilter:
             raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
         self.members = list(members)
         self.lo, self.hi = (np.asarray(v, float) for v in bounds)
+        if metric not in METRICS:
+            raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")
+        self.metric = metric
+        self.scale = (self.hi - self.lo) / 2 if metric == "box" else np.ones_like(self.lo)
         self.aggregation, self.solver = aggregation, solver
         n = len(self.members)
         self.weights = np.full(n, 1.0 / n) if weights is None else np.asarray(weights, float)
@@ -100,23 +107,35 @@ class SafetyFilter:
         return np.array([c["m1"] if acc[c["m1"]] >= acc[c["m2"]] else c["m2"]])
 
     def filter(self, a: np.ndarray, b: np.ndarray, u_ref: np.ndarray) -> FilterResult:
-        """Filter B reference controls given every member's constraint at each state."""
+        """Filter B reference controls given every member's constraint at each state.
+
+        The QP runs in controls divided by ``self.scale``: with ``metric="box"`` a change of
+        steering costs as much as the same fraction of its range in acceleration. In raw units
+        (``metric="euclidean"``, the paper's ‖u − u_ref‖²) 0.1 rad of steering costs as little as
+        0.1 m/s², so the QP corrects by steering, and the car drifts off the road.
+        """
+        s = self.scale
         u_ref = np.atleast_2d(u_ref)
+        out = self._filter(a * s, b, u_ref / s, self.lo / s, self.hi / s)
+        out.u = out.u * s
+        return out
+
+    def _filter(self, a, b, u_ref, lo, hi) -> FilterResult:
         n_batch, m = u_ref.shape
         if self.aggregation in ("member", "average"):
             A = np.einsum("n,nbm->bm", self.weights, a)
             B = np.einsum("n,nb->b", self.weights, b)
             if self.solver in ("auto", "closed-form") and m == 2:  # batched and exact
                 t0 = time.perf_counter()
-                u, st = closed_form(u_ref, A, B, self.lo, self.hi)
+                u, st = closed_form(u_ref, A, B, lo, hi)
                 u = np.where(
                     (st == 1)[:, None],
-                    fallback(A[:, None], u_ref, self.lo, self.hi, self.fallback),
+                    fallback(A[:, None], u_ref, lo, hi, self.fallback),
                     u,
                 )
                 per = (time.perf_counter() - t0) / n_batch
                 safe = ((A * u_ref).sum(1) + B >= 0) & np.all(
-                    (u_ref >= self.lo) & (u_ref <= self.hi), 1
+                    (u_ref >= lo) & (u_ref <= hi), 1
                 )
                 status = np.where(safe, "unconstrained", np.where(st == 0, "optimal", "infeasible"))
                 u = np.where(safe[:, None], u_ref, u)
@@ -133,7 +152,7 @@ class SafetyFilter:
         # "closed-form" applies where it fits (one halfspace in 2-D); qp.solve's "auto" does that
         solver = "auto" if self.solver == "closed-form" else self.solver
         results = [
-            solve(u_ref[i], Ai, bi, self.lo, self.hi, solver, self.fallback)
+            solve(u_ref[i], Ai, bi, lo, hi, solver, self.fallback)
             for i, (Ai, bi) in enumerate(systems)
         ]
         u = np.stack([r.u for r in results])

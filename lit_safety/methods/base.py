@@ -61,8 +61,15 @@ class SafetyTask(L.LightningModule):
         eps: float = 0.1,
         unsafe_weight: float = 1.0,
         blind: bool = False,
+        feasibility_weight: float = 0.0,
+        control_bounds: list[list[float]] | None = None,
     ):
-        """``blind`` zeroes the embeddings: the control-only reference that shows what vision adds."""
+        """``blind`` zeroes the embeddings (a weak control-only reference, kept for comparison).
+
+        ``feasibility_weight`` > 0 penalises safe states whose constraint no control of the box
+        ``control_bounds`` ([lo, hi], data units; the dataset's own by default) satisfies: the
+        QP would then have no answer and fall back (``feasibility_penalty``).
+        """
         super().__init__()
         self.save_hyperparameters()
         if head not in HEADS:
@@ -119,6 +126,19 @@ class SafetyTask(L.LightningModule):
         raise NotImplementedError
 
     # --- shared ------------------------------------------------------------------------------
+    def feasibility_penalty(self, a: torch.Tensor, b: torch.Tensor, state_safe) -> torch.Tensor:
+        """Mean over safe states of ReLU(eps - max_{lo<=u<=hi} a·u + b).
+
+        The maximum over a box has a closed form, b + Σ_j max(a_j lo_j, a_j hi_j), so a safe
+        state whose best control still violates the constraint is pushed back to feasibility.
+        """
+        hp = self.hparams
+        if not hp.feasibility_weight or hp.control_bounds is None:
+            return a.new_zeros(())
+        lo, hi = (torch.tensor(v, dtype=a.dtype) for v in hp.control_bounds)
+        best = b + torch.maximum(a * lo, a * hi).sum(-1)
+        return hp.feasibility_weight * masked_mean(torch.relu(hp.eps - best), state_safe)
+
     def normalised(self, controls: torch.Tensor) -> torch.Tensor:
         return controls / self.control_scale
 

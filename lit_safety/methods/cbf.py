@@ -78,4 +78,9 @@ class ControlAffineCBF(SafetyTask):
             hp.unsafe_weight,
         )
         loss = hp.dynamics_weight * dyn + state + hp.derivative_weight * deriv
-        return {"loss": loss, "dynamics": dyn, "state": state, "derivative": deriv}
+        terms = {"dynamics": dyn, "state": state, "derivative": deriv}
+        if hp.feasibility_weight:
+            a, b = self.constraint(x[:, :-1], create_graph=torch.is_grad_enabled())
+            terms["feasibility"] = self.feasibility_penalty(a, b, batch["state_safe"][:, :-1])
+            loss = loss + terms["feasibility"]
+        return {"loss": loss, **terms}

@@ -37,8 +37,10 @@ class DH(SafetyTask):
 
     def losses(self, batch: dict, x: torch.Tensor) -> dict[str, torch.Tensor]:
         hp = self.hparams
-        v = self.action_value(x[:, :-1], batch["controls"][:, :-1])
+        a, b = self.constraint(x[:, :-1])
+        v = (a * batch["controls"][:, :-1]).sum(-1) + b
         loss = hinge(
             v, batch["action_safe"][:, :-1], hp.eps, hp.gamma_pos, hp.gamma_neg * hp.unsafe_weight
         )
-        return {"loss": loss, "action": loss}
+        feasibility = self.feasibility_penalty(a, b, batch["state_safe"][:, :-1])
+        return {"loss": loss + feasibility, "action": loss, "feasibility": feasibility}

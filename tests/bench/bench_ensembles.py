@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
 import torch
 
 from lit_safety.data.synthetic import SyntheticDataModule
 from lit_safety.ensembles.build import Bank, table1
 from lit_safety.ensembles.outputs import Outputs, member_outputs
 from lit_safety.ensembles.spec import EnsembleSpec, MemberRef
+from lit_safety.stats import Resamples, accuracy_intervals
 from lit_safety.train import TrainConfig, build_model
+
+RESAMPLES = 2000
 
 METHODS, BACKBONES, POOL = ("idbf", "sablas", "dh"), ("vc1-vitb", "clip-vit-b32"), 5
 
@@ -42,7 +46,10 @@ def fake_bank(segments: int, t: int = 5, seed: int = 0):
         for m in METHODS
         for b in BACKBONES
     }
-    return Bank({"val": stacked, "test": stacked}, {r.key: i for i, r in enumerate(refs)}), pools
+    scenarios = np.arange(segments) // 8  # 8 segments per scenario, as DeepAccident's
+    bank = Bank({"val": stacked, "test": stacked}, {r.key: i for i, r in enumerate(refs)},
+                {"val": scenarios, "test": scenarios})  # fmt: skip
+    return bank, pools
 
 
 def main(segments: int = 8000) -> None:
@@ -59,14 +66,11 @@ def main(segments: int = 8000) -> None:
         f"30 members x 3 splits ~ {one * 90:.0f} s, once"
     )
     bank, pools = fake_bank(segments)
-    spec = EnsembleSpec(
-        name="bench",
-        data="",
-        pool="p",
-        methods=list(METHODS),
-        backbones=list(BACKBONES),
-        bootstrap=200,
-    )
+    t = time.perf_counter()
+    bank.draw(RESAMPLES)
+    draw = time.perf_counter() - t
+    spec = EnsembleSpec(name="bench", data="", pool="p", methods=list(METHODS), backbones=list(BACKBONES),
+                        bootstrap=RESAMPLES)  # fmt: skip
     for label, weights in (
         ("without weighted rows", None),
         ("all rows", {"steps": 300, "lr": 0.05}),
@@ -83,9 +87,27 @@ def main(segments: int = 8000) -> None:
         build.AGGREGATIONS.clear()
         build.AGGREGATIONS.update(saved)
         print(
-            f"Table 1 from cached outputs, {segments} segments x 30 members, {len(rows)} rows ({label}, "
-            f"200 bootstrap resamples each): {elapsed:.2f} s"
+            f"Table 1 from cached outputs, {segments} segments ({len(bank.resamples['test'].names)} scenarios) x 30 "
+            f"members, {len(rows)} rows ({label}), {RESAMPLES} scenario-level resamples, each ensemble row with "
+            f"its intervals, Δ vs mean and Δ vs best member: {elapsed:.2f} s (+ {draw:.2f} s to draw the counts once)"
         )
+    # the lever: one counts matrix shared by every row, against a draw per interval (same figures)
+    out = bank.splits["test"]
+    decision, safe = (out.action[0][:, :-1] >= 0).numpy(), out.action_safe[:, :-1].numpy()
+    shared = bank.resamples["test"]
+    t = time.perf_counter()
+    for _ in range(20):
+        a = accuracy_intervals(shared, decision, safe)
+    t_shared = (time.perf_counter() - t) / 20
+    t = time.perf_counter()
+    for _ in range(5):
+        b = accuracy_intervals(Resamples.draw(bank.scenarios["test"], RESAMPLES, 0), decision, safe)
+    t_fresh = (time.perf_counter() - t) / 5
+    assert a == b
+    print(
+        f"one interval, {RESAMPLES} resamples: shared counts {1000 * t_shared:.1f} ms, a fresh draw each "
+        f"{1000 * t_fresh:.1f} ms ({t_fresh / t_shared:.1f}x)"
+    )
 
 
 if __name__ == "__main__":
