@@ -109,7 +109,9 @@ def test_box_metric_corrects_with_the_cheaper_control_in_range_terms():
     # a·u + b >= 0 with a = (1, 5), b = -1, u_ref = 0, box ±5 m/s², ±0.785 rad
     a, b = np.array([[[1.0, 5.0]]]), np.array([[-1.0]])
     bounds = (np.array([-5.0, -0.785]), np.array([5.0, 0.785]))
-    raw = SafetyFilter([object()], bounds, "member", metric="euclidean").filter(a, b, np.zeros((1, 2)))
+    raw = SafetyFilter([object()], bounds, "member", metric="euclidean").filter(
+        a, b, np.zeros((1, 2))
+    )
     np.testing.assert_allclose(raw.u[0], np.array([1.0, 5.0]) / 26, atol=1e-9)  # mostly steering
     # in units of the half-ranges: a_s = (5, 3.925), u_s = a_s / |a_s|², u = u_s * (5, 0.785)
     box = SafetyFilter([object()], bounds, "member").filter(a, b, np.zeros((1, 2)))

@@ -25,7 +25,10 @@ from lit_safety.filter.qp import (
     solve,
 )
 
-METRICS = ("box", "euclidean")  # the QP's distance: controls scaled by the box's half-ranges, or raw
+METRICS = (
+    "box",
+    "euclidean",
+)  # the QP's distance: controls scaled by the box's half-ranges, or raw
 
 
 @dataclass
@@ -134,9 +137,7 @@ class SafetyFilter:
                     u,
                 )
                 per = (time.perf_counter() - t0) / n_batch
-                safe = ((A * u_ref).sum(1) + B >= 0) & np.all(
-                    (u_ref >= lo) & (u_ref <= hi), 1
-                )
+                safe = ((A * u_ref).sum(1) + B >= 0) & np.all((u_ref >= lo) & (u_ref <= hi), 1)
                 status = np.where(safe, "unconstrained", np.where(st == 0, "optimal", "infeasible"))
                 u = np.where(safe[:, None], u_ref, u)
                 active = [
