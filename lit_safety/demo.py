@@ -39,7 +39,7 @@ class DemoConfig:
     train_episodes: int = 24
     val_episodes: int = 8
     test_episodes: int = 80
-    ood_episodes: int = 24  # per OOD scenario type
+    ood_episodes: int = 20  # per OOD scenario type
     seconds: float = 8.0
     view_size: int = 64
     scenario_types: list[str] = field(default_factory=lambda: ["highway", "merge", "roundabout", "intersection",

@@ -21,4 +21,7 @@ filters:
   - name: cbf-majority
     aggregation: majority
     members: [{model: idbf-ae-conv, pool: demo}, {model: sablas-ae-conv, pool: demo}]
-  - {name: random-brake, aggregation: random-brake, rate: "match:idbf-average"}
+  # no perception, braking as often as each learned filter intervenes
+  - {name: random-brake:idbf-member, aggregation: random-brake, rate: "match:idbf-member"}
+  - {name: random-brake:idbf-average, aggregation: random-brake, rate: "match:idbf-average"}
+  - {name: random-brake:cbf-majority, aggregation: random-brake, rate: "match:cbf-majority"}

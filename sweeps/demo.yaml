@@ -6,7 +6,7 @@ ood_towns: [two-way, exit]
 objective: val/bal_acc       # mean of state and action balanced accuracy (action only for DH)
 trials: 5
 pool_size: 5
-max_epochs: 20
+max_epochs: 15          # the authors' setting
 batch_size: 48
 seed: 0
 pruning: false          # five trials is too few for the median to mean much

@@ -27,7 +27,7 @@ def test_short_closed_loop_run_writes_its_table(tmp_path, tracking):
         "filters": [
             {"name": "none", "aggregation": "none"},
             {"name": "oracle", "aggregation": "oracle"},
-            {"name": "brake", "aggregation": "random-brake", "rate": "match:dh"},
+            {"name": "brake@dh", "aggregation": "random-brake", "rate": "match:dh"},
             {"name": "dh", "aggregation": "member", "members": [{"model": "dh-random-vit", "pool": "cl"}]},
             {"name": "vote", "aggregation": "majority", "members": [{"model": "dh-random-vit", "pool": "cl"},
                                                                      {"model": "idbf-random-vit", "pool": "cl"}]},
@@ -37,7 +37,7 @@ def test_short_closed_loop_run_writes_its_table(tmp_path, tracking):
     path.write_text(yaml.safe_dump(spec))
     folder = evaluate(str(path), log=lambda *a, **k: None)
     table = pd.read_csv(folder / "closed_loop.csv")
-    assert len(table) == 10 and set(table["filter"]) == {"none", "oracle", "brake", "dh", "vote"}
+    assert len(table) == 10 and set(table["filter"]) == {"none", "oracle", "brake@dh", "dh", "vote"}
     assert set(table["split"]) == {"ind", "ood"}
     none = table[table["filter"] == "none"]
     assert (none.interventions_per_step == 0).all() and (none.mean_correction == 0).all()
@@ -53,9 +53,11 @@ def test_short_closed_loop_run_writes_its_table(tmp_path, tracking):
     ):
         assert table[col].between(0, 1).all()
     tests = pd.read_csv(folder / "closed_loop_tests.csv")
-    # each learned filter against no filter and the matched random braking, not the oracle
+    # each learned filter against no filter, and the random braking matched to it; not the oracle
     assert set(zip(tests["filter"], tests["against"], strict=True)) == {
-        (a, b) for a in ("dh", "vote") for b in ("none", "brake")
+        ("dh", "none"),
+        ("vote", "none"),
+        ("dh", "brake@dh"),
     }
     assert set(tests.fewer_failures) <= {"holds", "fails", "not significant"}
     assert (folder / "closed_loop.png").exists()

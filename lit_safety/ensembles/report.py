@@ -71,14 +71,22 @@ def claims_summary(claims: list[dict]) -> list[str]:
 
 
 def mdd_line(t1: list[dict], sizes: dict) -> str:
-    """The minimum detectable difference that the test split allows, from the paired Δs' spread."""
-    mdds = [r["action_vs_best"]["mdd"] for r in t1 if r.get("action_vs_best")]
-    if not mdds:
+    """The minimum detectable differences that the test split allows, from the paired Δs' spread."""
+    parts = []
+    for key, what in (
+        ("action_vs_mean", "the mean member"),
+        ("action_vs_best", "the best member (val)"),
+    ):
+        mdds = [r[key]["mdd"] for r in t1 if r.get(key)]
+        if mdds:
+            parts.append(f"against {what}: median {100 * float(np.median(mdds)):.2f}, largest "
+                         f"{100 * max(mdds):.2f} points")  # fmt: skip
+    if not parts:
         return ""
     s = sizes.get("test", {})
     return (f"Minimum detectable difference (paired, α = 0.05, power 0.8) of ensemble − member balanced action "
-            f"accuracy on the IND test split ({s.get('scenarios')} scenarios, {s.get('segments')} segments): "
-            f"median {100 * float(np.median(mdds)):.2f} points, largest {100 * max(mdds):.2f} points.")  # fmt: skip
+            f"accuracy on the IND test split ({s.get('scenarios')} scenarios, {s.get('segments')} segments), "
+            + "; ".join(parts) + ".")  # fmt: skip
 
 
 def table2_frame(rows: list[dict]) -> pd.DataFrame:

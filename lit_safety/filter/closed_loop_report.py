@@ -8,6 +8,7 @@ and a verdict (the filter fails less: ``holds``; more: ``fails``; else ``not sig
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -64,10 +65,15 @@ def paired_tests(df: pd.DataFrame, spec: dict, n_boot: int = 2000) -> pd.DataFra
     wide = df.pivot_table(index="seed", columns="filter", values="failed", aggfunc="first").astype(
         bool
     )
+    # a random-braking baseline matched to filter F is compared with F only
+    matched = {f["name"]: str(f["rate"])[6:] for f in spec["filters"]
+               if str(f.get("rate", "")).startswith("match:")}  # fmt: skip
     r = Resamples.draw(wide.index.to_numpy(), n_boot, seed=0)
     rows = []
     for a in learned:
         for b in against:
+            if matched.get(b, a) != a:
+                continue
             c = paired_rate(r, wide[a].to_numpy(), wide[b].to_numpy())
             worse, better = int((wide[a] & ~wide[b]).sum()), int((~wide[a] & wide[b]).sum())
             # fewer failures is better, so the claim "a beats b" holds when a - b is below 0
@@ -124,7 +130,9 @@ def write_results(spec: dict, rows: list[dict], log) -> Path:
         experiment_id=experiment_id("closed-loop"), run_name=spec.get("name", "closed-loop")
     ):
         for _, r in table.iterrows():
-            p = f"{r['split']}.{r['filter']}"
+            p = re.sub(
+                r"[^\w\-. :/]", "_", f"{r['split']}.{r['filter']}"
+            )  # MLflow's allowed characters
             mlflow.log_metrics({f"{p}.failure_rate": r.failure_rate, f"{p}.collision_rate": r.collision,
                                 f"{p}.off_road_rate": r.off_road, f"{p}.interventions_per_step": r.interventions_per_step})  # fmt: skip
         for f in (
