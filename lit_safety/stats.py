@@ -10,7 +10,7 @@ both sides are scored on the same segments and the same resamples, and its verdi
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -50,6 +50,8 @@ class Resamples:
     clusters: np.ndarray  # cluster id per sample (segment, episode, ...)
     counts: np.ndarray  # [n, n_clusters]
     names: np.ndarray  # cluster names, in the columns' order
+    # resampled balanced accuracies of named deciders (members), computed once per split
+    cache: dict = field(default_factory=dict)
 
     @classmethod
     def draw(cls, clusters, n: int = 2000, seed: int = 0) -> Resamples:
@@ -61,9 +63,8 @@ class Resamples:
     def per_cluster(self, values: np.ndarray) -> np.ndarray:
         """Sum sample values [samples, k] within each cluster -> [clusters, k]."""
         values = np.asarray(values, np.float64)
-        out = np.zeros((len(self.names), values.shape[1]))
-        np.add.at(out, self.ids, values)
-        return out
+        n = len(self.names)
+        return np.stack([np.bincount(self.ids, v, n) for v in values.T], 1)
 
     @property
     def ids(self) -> np.ndarray:
@@ -131,12 +132,24 @@ class Comparison:
                 "n_segments": self.n_samples, "n_scenarios": self.n_clusters, "mdd": self.mdd}  # fmt: skip
 
 
-def paired_balanced(r: Resamples, decision_a, decision_b, safe) -> Comparison:
+def balanced_draws(r: Resamples, decision, safe, key=None) -> tuple[float, np.ndarray]:
+    """Balanced accuracy and its resampled values; cached under ``key`` (a member's name)."""
+    if key is not None and key in r.cache:
+        return r.cache[key]
+    c = _confusion(decision, safe)
+    out = float(_balanced(c.sum(0))), _balanced(r.totals(c))
+    if key is not None:
+        r.cache[key] = out
+    return out
+
+
+def paired_balanced(r: Resamples, decision_a, decision_b, safe, keys=(None, None)) -> Comparison:
     """Balanced accuracy of A minus that of B on the same samples, resampled by cluster."""
-    ca, cb = _confusion(decision_a, safe), _confusion(decision_b, safe)
-    draws = _balanced(r.totals(ca)) - _balanced(r.totals(cb))
-    delta = float(_balanced(ca.sum(0)) - _balanced(cb.sum(0)))
-    return Comparison(delta, interval(draws), float(draws.std()), len(ca), len(r.names))
+    (pa, da), (pb, db) = (
+        balanced_draws(r, d, safe, k) for d, k in zip((decision_a, decision_b), keys, strict=True)
+    )
+    draws = da - db
+    return Comparison(pa - pb, interval(draws), float(draws.std()), len(safe), len(r.names))
 
 
 def paired_rate(r: Resamples, fail_a, fail_b) -> Comparison:
@@ -164,13 +177,16 @@ def auc(score, safe) -> float:
     return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
-def paired_against_mean(r: Resamples, decision, member_decisions, safe) -> Comparison:
+def paired_against_mean(
+    r: Resamples, decision, member_decisions, safe, member_keys=None
+) -> Comparison:
     """Balanced accuracy of an ensemble minus the mean of its members', resampled by cluster."""
-    ce = _confusion(decision, safe)
-    cms = [_confusion(m, safe) for m in member_decisions]
-    draws = _balanced(r.totals(ce)) - np.mean([_balanced(r.totals(c)) for c in cms], 0)
-    delta = float(_balanced(ce.sum(0)) - np.mean([_balanced(c.sum(0)) for c in cms]))
-    return Comparison(delta, interval(draws), float(draws.std()), len(ce), len(r.names))
+    pe, de = balanced_draws(r, decision, safe)
+    keys = member_keys if member_keys is not None else [None] * len(member_decisions)
+    members = [balanced_draws(r, m, safe, k) for m, k in zip(member_decisions, keys, strict=True)]
+    draws = de - np.mean([d for _, d in members], 0)
+    delta = pe - float(np.mean([p for p, _ in members]))
+    return Comparison(delta, interval(draws), float(draws.std()), len(safe), len(r.names))
 
 
 def paired_eir(r: Resamples, decision, member_decisions, safe) -> Comparison:

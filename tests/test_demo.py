@@ -5,6 +5,7 @@ import subprocess
 import sys
 import time
 
+import pytest
 import yaml
 
 from lit_safety.demo import DemoConfig, run_demo
@@ -109,6 +110,7 @@ def test_tiny_demo_covers_every_stage_and_a_rerun_does_nothing(tmp_path, trackin
     assert len(study.trials) == 2
 
 
+@pytest.mark.slow  # 40 s: two subprocess demos; `make test-all` runs it
 def test_killed_demo_resumes_where_it_stopped(tmp_path, tracking):
     cfg = tiny_demo(tmp_path)
     path = tmp_path / "demo.yaml"

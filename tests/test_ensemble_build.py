@@ -123,12 +123,19 @@ def test_pools_score_on_a_separately_collected_score_only_set(registry, monkeypa
     other = make_fake_deepaccident(tmp / "other", spec)
     for name in ("tiny", "tiny2"):
         embed(read_scenarios(other), TinyBackbone(name), progress=False, workers=0)
+    small = dict(
+        methods=["idbf", "dh"],
+        backbones=["tiny"],
+        large={},
+        consensus={},
+        table2={"backbone": "tiny"},
+    )
     folder = build_ensembles(
-        str(ensemble_spec(tmp, root, name="scored")), eval_data=[str(other)], **QUIET
+        str(ensemble_spec(tmp, root, name="scored", **small)), eval_data=[str(other)], **QUIET
     )
     sub = folder / "eval-other"
     t1 = pd.read_csv(sub / "table1.csv")
-    assert len(t1) == 3 * 5 * 3 + 6 + 2
+    assert len(t1) == 3 * 2 + 2  # aggregations x method sets (IDBF, DH), then the member rows
     results = json.loads((sub / "results.json").read_text())
     assert results["sizes"]["test"]["scenarios"] == 4  # the other set's scenarios, all of them
     weighted = [r for r in results["table1"] if r["aggregation"] == "weighted"]

@@ -103,7 +103,7 @@ def test_paired_failure_rates_over_episodes():
 def fake_datamodule(label_of):
     """Three splits of 30 scenarios x 20 frames; labels from a function of (u_t, u_{t-1})."""
     rng = np.random.default_rng(0)
-    frames = pd.DataFrame({"scenario": np.repeat([f"s{i}" for i in range(90)], 20)})
+    frames = pd.DataFrame({"scenario": np.repeat([f"s{i}" for i in range(90)], 20)})  # 1800 frames
     u = rng.normal(size=(len(frames), 2)).astype(np.float32)
     prev = np.vstack([[0, 0], u[:-1]])
     prev[np.arange(len(frames)) % 20 == 0] = 0

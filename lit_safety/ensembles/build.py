@@ -136,9 +136,9 @@ def mean_std(values: list[float]) -> tuple[float, float]:
     return float(v.mean()), float(v.std()) if len(v) > 1 else 0.0
 
 
-def aggregator(name: str, spec: EnsembleSpec, bank: Bank, refs: list[MemberRef]):
+def aggregator(name: str, spec: EnsembleSpec, bank: Bank, refs: list[MemberRef], val=None):
     agg = create_aggregator(name, **(spec.weights if name == "weighted" else {}))
-    agg.fit(bank.pick("val", refs))  # learned weights see validation only
+    agg.fit(bank.pick("val", refs) if val is None else val)  # learned weights see validation only
     return agg
 
 
@@ -158,13 +158,11 @@ def table1(
                 continue
             for backbones in backbone_combos:
                 refs = [r for m in methods for b in backbones for r in pools[f"{m}-{b}"]]
-                agg = aggregator(agg_name, spec, bank, refs)
-                scores = ensemble_scores(
-                    agg, bank.pick(split, refs), rs, bank.pick("val", refs), bank.bounds
-                )
+                test_out, val_out = bank.pick(split, refs), bank.pick("val", refs)
+                agg = aggregator(agg_name, spec, bank, refs, val_out)
+                scores = ensemble_scores(agg, test_out, rs, val_out, bank.bounds)
                 key = (agg_name, "-".join(m.upper() for m in methods), "+".join(backbones))
-                decisions[key] = agg.decide(bank.pick(split, refs)).action[:, :-1].numpy()
-                val_out = bank.pick("val", refs)
+                decisions[key] = agg.decide(test_out).action[:, :-1].numpy()
                 scores["val_action_bal"] = balanced_accuracy(agg.decide(val_out).action[:, :-1].numpy(),
                                                              val_out.action_safe[:, :-1].numpy())  # fmt: skip
                 rows.append({"group": label, "aggregation": agg_name, "methods": "-".join(m.upper() for m in methods),

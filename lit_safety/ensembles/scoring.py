@@ -90,11 +90,19 @@ def member_scores(out: Outputs, bounds=None) -> dict[str, list[float]]:
     return rows
 
 
+_VAL_SCORES: dict = {}  # (id of the split's labels, member, kind) -> validation balanced accuracy
+
+
 def best_member(val: Outputs, kind: str) -> int:
     """The member with the best validation balanced accuracy (never chosen on test)."""
     dec, idx = member_decisions(val, kind)
-    safe = labels(val, kind)
-    scores = [balanced_accuracy(d.numpy(), safe.numpy()) for d in dec]
+    safe = labels(val, kind).numpy()
+    scores = []
+    for d, i in zip(dec, idx.tolist(), strict=True):
+        key = (id(val.action_safe), val.members[i], kind)
+        if key not in _VAL_SCORES:
+            _VAL_SCORES[key] = balanced_accuracy(d.numpy(), safe)
+        scores.append(_VAL_SCORES[key])
     return int(idx[int(np.argmax(scores))])
 
 
@@ -156,14 +164,15 @@ def ensemble_scores(
         ci = accuracy_intervals(r, dec, safe)
         row[f"{kind}_ci"] = [list(ci["safe"]), list(ci["unsafe"])]
         row[f"{kind}_bal_ci"] = list(ci["balanced"])
-        row[f"{kind}_vs_mean"] = paired_against_mean(r, dec, members.numpy(), safe).as_dict()
+        keys = [(out.members[i], kind) for i in idx.tolist()]
+        row[f"{kind}_vs_mean"] = paired_against_mean(r, dec, members.numpy(), safe, keys).as_dict()
         if agg.kind != "average":
             row[f"{kind}_eir_test"] = paired_eir(r, dec, members.numpy(), safe).as_dict()
         if val is not None and len(idx):
             best = best_member(val, kind)
             best_dec = ((out.action if kind == "action" else out.state)[best][:, f] >= 0).numpy()
-            row[f"{kind}_vs_best"] = {**paired_balanced(r, dec, best_dec, safe).as_dict(),
-                                      "best": out.members[best]}  # fmt: skip
+            c = paired_balanced(r, dec, best_dec, safe, (None, (out.members[best], kind)))
+            row[f"{kind}_vs_best"] = {**c.as_dict(), "best": out.members[best]}
     if bounds is not None and d.a is not None:
         row["infeasible"] = infeasible(d.a, d.b, out.state_safe, bounds)
     if "m3_called" in d.extra:
