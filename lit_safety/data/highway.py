@@ -24,22 +24,12 @@ from lit_safety.data.simulator import (
     BOUNDS,
     IND_TYPES,
     OOD_TYPES,
-    PX_PER_M,
     Counterfactual,
     advance,
     label_frame,
     make_env,
 )
-
-CAMERAS = ("Camera_Front", "Camera_Back", "Camera_Left", "Camera_Right", "Camera_Wide")
-# (angle from heading, near, far, half width) in metres, per camera
-VIEWS = {
-    "Camera_Front": (0.0, -3.0, 27.0, 15.0),
-    "Camera_Back": (np.pi, -3.0, 27.0, 15.0),
-    "Camera_Left": (-np.pi / 2, -3.0, 17.0, 10.0),
-    "Camera_Right": (np.pi / 2, -3.0, 17.0, 10.0),
-    "Camera_Wide": (0.0, -30.0, 30.0, 30.0),
-}
+from lit_safety.data.views import CAMERAS, object_lines, observe, view_grid
 
 
 @dataclass
@@ -81,63 +71,6 @@ class CollectConfig:
 
     def env(self, scenario_type: str):
         return make_env(scenario_type, self.policy_hz, self.sim_hz, self.seconds, self.vehicles)
-
-
-def view_grid(size: int) -> np.ndarray:
-    """[cameras, size, size, 2] offsets (forward, lateral) in metres in the ego frame."""
-    r = np.linspace(0.0, 1.0, size)
-    grids = []
-    for angle, near, far, half in VIEWS.values():
-        depth = far - (far - near) * r[:, None]  # top row is far
-        side = -half + 2 * half * r[None, :]
-        d, s = np.broadcast_arrays(depth, side)
-        c, n = np.cos(angle), np.sin(angle)
-        grids.append(np.stack([d * c - s * n, d * n + s * c], axis=-1))
-    return np.stack(grids)
-
-
-def render_views(frame: np.ndarray, ego_px: np.ndarray, heading: float, grid: np.ndarray):
-    """Crop heading-aligned camera views out of one top-down render with ``grid_sample``."""
-    import torch
-    import torch.nn.functional as F
-
-    c, s = np.cos(heading), np.sin(heading)
-    fwd, lat = grid[..., 0], grid[..., 1]
-    px = ego_px[0] + PX_PER_M * (fwd * c - lat * s)
-    py = ego_px[1] + PX_PER_M * (fwd * s + lat * c)
-    h, w = frame.shape[:2]
-    norm = np.stack([px / (w - 1) * 2 - 1, py / (h - 1) * 2 - 1], axis=-1).astype(np.float32)
-    img = torch.from_numpy(frame).permute(2, 0, 1)[None].float()
-    img = img.expand(len(grid), -1, -1, -1)
-    out = F.grid_sample(img, torch.from_numpy(norm), mode="bilinear", align_corners=True)
-    return out.round().clamp(0, 255).byte().permute(0, 2, 3, 1).numpy()
-
-
-def observe(env, grid: np.ndarray) -> np.ndarray:
-    """The camera views [cameras, size, size, 3] of the current frame."""
-    ego = env.vehicle
-    for v in env.road.vehicles:  # a crashed car would otherwise turn red: a colour leak
-        v.color = (50, 200, 0) if v is ego else (100, 200, 255)
-    image = env.render()
-    ego_px = np.array(env.viewer.sim_surface.pos2pix(*ego.position), dtype=float)
-    return render_views(image, ego_px, ego.heading, grid)
-
-
-def object_lines(ego, road, radius: float = 60.0) -> list[str]:
-    """DeepAccident label lines ``cls x y z l w h yaw vx vy id n_lidar_pts visible``, ego frame."""
-    c, s = np.cos(ego.heading), np.sin(ego.heading)
-    to_ego = np.array([[c, s], [-s, c]])
-    lines = [f"car 0 0 0 {ego.LENGTH} {ego.WIDTH} 1.5 0 {ego.speed:.3f} 0 -100 0 1"]
-    for i, v in enumerate(road.vehicles):
-        if v is ego or np.linalg.norm(v.position - ego.position) > radius:
-            continue
-        x, y = to_ego @ (v.position - ego.position)
-        vx, vy = to_ego @ (v.velocity - ego.velocity)
-        yaw = (v.heading - ego.heading + np.pi) % (2 * np.pi) - np.pi
-        lines.append(
-            f"car {x:.3f} {y:.3f} 0 {v.LENGTH} {v.WIDTH} 1.5 {yaw:.4f} {vx:.3f} {vy:.3f} {i} 0 1"
-        )
-    return lines
 
 
 def episode_seed(cfg: CollectConfig, scenario_type: str, episode: int) -> int:

@@ -23,6 +23,17 @@ LABEL_NAMES = {NORMAL: "normal", COLLISION: "collision", PRE_COLLISION: "pre-col
 REVISED_COLUMNS = ("type", "agent", "trajectory", "start", "end", "collision")
 
 
+EGO = "ego_vehicle"
+COUNTERFACTUAL = (
+    "counterfactual"  # per-frame simulator labels: <frame> <action safe> <state safe> <why>
+)
+
+
+def town_of(scenario: str) -> str:
+    """DeepAccident names scenarios ``Town04_type001_…``; the town is the prefix."""
+    return scenario.split("_", 1)[0]
+
+
 class DataError(ValueError):
     """Bad input on disk; the message names the file, the field and what was expected."""
 

@@ -81,7 +81,7 @@ def at_corner(u: np.ndarray, tol: float = 1e-6) -> bool:
 
 def run_episode(env, driver, policy: Policy, steps: int, cf: Counterfactual, grid) -> dict:
     """One episode of ``policy`` in front of ``driver``; ends at a collision."""
-    from lit_safety.data.highway import observe
+    from lit_safety.data.views import observe
 
     c = {"interventions": 0, "false_interventions": 0, "ref_safe_steps": 0, "corner_steps": 0,
          "fallback_steps": 0, "off_road_steps": 0}  # fmt: skip
@@ -138,7 +138,8 @@ def _init_worker(setting: Setting, rates: dict[str, float]) -> None:
 
 def _episode_job(job: tuple) -> list[dict]:
     from lit_safety.data.driver import DriverStyle, ReferenceDriver
-    from lit_safety.data.highway import CollectConfig, view_grid
+    from lit_safety.data.highway import CollectConfig
+    from lit_safety.data.views import view_grid
 
     split, stype, ep, seed = job
     setting: Setting = _WORKER["setting"]
