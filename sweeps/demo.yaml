@@ -22,8 +22,10 @@ pairs:
   - {method: idbf, backbone: ae-conv, head: wider}
   - {method: sablas, backbone: ae-conv, head: wider}
 search:
-  lr: {low: 2.0e-3, high: 1.0e-2, log: true}
+  lr: {low: 1.0e-3, high: 5.0e-3, log: true}
   weight_decay: {low: 1.0e-5, high: 1.0e-3, log: true}
   eps: {low: 0.05, high: 0.2}
-  unsafe_weight: {low: 1.0, high: 3.0}
+  # the hinges are already averaged per class; a larger unsafe weight made members collapse to
+  # "everything unsafe" (4 of 5 iDBF members in one measured run)
+  unsafe_weight: {low: 0.5, high: 1.5}
   latent: {choices: [16, 32]}
