@@ -17,4 +17,4 @@ search:
   lr: {low: 3.0e-4, high: 3.0e-3, log: true}
   weight_decay: {low: 1.0e-4, high: 1.0e-2, log: true}
   eps: {low: 0.05, high: 0.2}
-  unsafe_weight: {low: 1.0, high: 3.0}
+  unsafe_weight: {low: 0.5, high: 1.5}  # the hinges are already class-balanced
