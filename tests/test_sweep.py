@@ -107,6 +107,7 @@ def trial_states(storage, study):
     return [t.state for t in trials]
 
 
+@pytest.mark.slow  # 25 s: a subprocess sweep killed and resumed; `make test-all` runs it
 def test_killed_sweep_resumes_without_double_counting(sweep_data, tracking, tmp_path):
     path = write_spec(tmp_path, sweep_data, trials=5, max_epochs=6,
                       pairs=[{"method": "sablas", "backbone": "tiny"}])  # fmt: skip
