@@ -47,7 +47,7 @@ def verdict(ci: tuple[float, float]) -> str:
 class Resamples:
     """Scenario-level bootstrap: ``counts`` [n, clusters] says how often each cluster is drawn."""
 
-    clusters: np.ndarray  # cluster id per sample (segment, episode, ...)
+    ids: np.ndarray  # cluster index per sample (segment, episode, ...)
     counts: np.ndarray  # [n, n_clusters]
     names: np.ndarray  # cluster names, in the columns' order
     # resampled balanced accuracies of named deciders (members), computed once per split
@@ -65,10 +65,6 @@ class Resamples:
         values = np.asarray(values, np.float64)
         n = len(self.names)
         return np.stack([np.bincount(self.ids, v, n) for v in values.T], 1)
-
-    @property
-    def ids(self) -> np.ndarray:
-        return self.clusters
 
     def totals(self, values: np.ndarray) -> np.ndarray:
         """Resampled totals [n, k] of per-sample values [samples, k]."""

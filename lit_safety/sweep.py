@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import lightning as L
-import yaml
 
+from lit_safety.config import read_mapping
 from lit_safety.methods import method_class, method_names
 from lit_safety.train import DATA_KEYS, TrainConfig, hyperparameter_defaults
 
@@ -105,12 +105,7 @@ def _check_range(src: str, key: str, rule) -> None:
 def load_spec(path: str | os.PathLike) -> SweepSpec:
     """Read and check a sweep file: every error is raised here, before any training."""
     src = str(path)
-    raw = yaml.safe_load(Path(path).read_text())
-    if not isinstance(raw, dict):
-        raise SweepError(f"{src}: expected a mapping")
-    unknown = set(raw) - SPEC_KEYS
-    if unknown:
-        raise SweepError(f"{src}: unknown key(s) {sorted(unknown)}; allowed: {sorted(SPEC_KEYS)}")
+    raw = read_mapping(path, SPEC_KEYS, SweepError)
     if "name" not in raw:
         raise SweepError(f"{src}: 'name' is required (it names the studies and the pool)")
     pairs = [Pair(**p) for p in raw.get("pairs", [])]

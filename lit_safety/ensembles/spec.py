@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
+from lit_safety.config import read_mapping
 
 SPEC_KEYS = {"name", "data", "store_root", "ood_towns", "pool", "methods", "backbones", "large",
              "consensus", "table2", "bootstrap", "weights", "reports", "split_seed", "references"}  # fmt: skip
@@ -70,12 +70,7 @@ class EnsembleSpec:
 
 
 def load_spec(path: str | Path) -> EnsembleSpec:
-    raw = yaml.safe_load(Path(path).read_text())
-    if not isinstance(raw, dict):
-        raise SpecError(f"{path}: expected a mapping")
-    unknown = set(raw) - SPEC_KEYS
-    if unknown:
-        raise SpecError(f"{path}: unknown key(s) {sorted(unknown)}; allowed: {sorted(SPEC_KEYS)}")
+    raw = read_mapping(path, SPEC_KEYS, SpecError)
     missing = {"name", "data", "pool", "methods", "backbones"} - set(raw)
     if missing:
         raise SpecError(f"{path}: missing key(s) {sorted(missing)}")

@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 
+from lit_safety.config import read_mapping
 from lit_safety.data.simulator import (
     BOUNDS,
     Counterfactual,
@@ -47,12 +47,7 @@ FILTER_KEYS = {"name", "aggregation", "members", "solver", "rate", "fallback", "
 
 
 def load_spec(path: str) -> dict:
-    spec = yaml.safe_load(Path(path).read_text())
-    if not isinstance(spec, dict):
-        raise SpecError(f"{path}: expected a mapping")
-    unknown = set(spec) - SPEC_KEYS
-    if unknown:
-        raise SpecError(f"{path}: unknown key(s) {sorted(unknown)}; allowed: {sorted(SPEC_KEYS)}")
+    spec = read_mapping(path, SPEC_KEYS, SpecError)
     from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
 
     for split, types in spec.get("scenario_types", {}).items():
