@@ -93,3 +93,78 @@ def test_hand_computed_projection():
     r = solve(np.zeros(2), np.array([[1.0, 1.0]]), np.array([-1.0]), np.array([-5, -5.0]), np.array([5, 0.2]),
               solver="closed-form")  # fmt: skip
     np.testing.assert_allclose(r.u, [0.8, 0.2])
+
+
+# --- exactness against tests/qp_reference.py (issue: wrong answers at degenerate vertices) ---
+
+from tests.qp_reference import KINDS, disagreements, instances, reference  # noqa: E402
+
+
+def solved(path, u, A, b, s):
+    out = []
+    for i in range(len(u)):
+        r = solve(u[i], A[i], b[i], LO * s[i], HI * s[i], solver=path)
+        out.append(np.full(2, np.nan) if r.status == "infeasible" else r.u)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("path", ["auto", "daqp", "proxqp", "closed-form"])
+def test_every_path_is_exact_over_scales_and_degenerate_cases(kind, path):
+    rng = np.random.default_rng(KINDS.index(kind))
+    for k in (1,) if path == "closed-form" else (1, 2, 4):
+        u, A, b, s = instances(150, k, kind, rng)
+        ref = np.concatenate([reference(u[i : i + 1], A[i : i + 1], b[i : i + 1], LO * s[i], HI * s[i])
+                              for i in range(len(u))])  # fmt: skip
+        wrong, verdict = disagreements(solved(path, u, A, b, s), ref, s)
+        assert (wrong.sum(), verdict.sum()) == (0, 0), (kind, k)
+
+
+def test_reference_agrees_with_hand_computed_cases():
+    # u0 >= 0.5 from u_ref = 0: (0.5, 0); u0 + u1 >= 1 from 0 on a box of ±1: (0.5, 0.5)
+    for A, b, want in (([[1.0, 0.0]], [-0.5], [0.5, 0.0]), ([[1.0, 1.0]], [-1.0], [0.5, 0.5])):
+        got = reference(np.zeros((1, 2)), np.array([A]), np.array([b]), -np.ones(2), np.ones(2))
+        np.testing.assert_allclose(got[0], want, atol=1e-12)
+
+
+def test_degenerate_vertex_is_not_called_infeasible():
+    # the issue's minimal case: the second row is weak and inactive; the answer is (0.5, 0)
+    A, b = np.array([[1.0, 0.0], [1e-5, 1e-5]]), np.array([-0.5, 5e-5])
+    for path in ("auto", "daqp", "proxqp", "brute-force"):
+        r = solve(np.zeros(2), A, b, -np.ones(2), np.ones(2), solver=path)
+        assert r.status == "optimal", path
+        np.testing.assert_allclose(r.u, [0.5, 0.0], atol=1e-9)
+
+
+def test_three_rows_through_the_answer_pass_the_kkt_check():
+    # u0 >= 0.5, u1 >= 0 and u0 + u1 >= 0.5 all hold with equality at (0.5, 0)
+    A, b = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]), np.array([-0.5, 0.0, -0.5])
+    for path in ("auto", "daqp", "proxqp"):
+        r = solve(np.array([0.0, -0.5]), A, b, -np.ones(2), np.ones(2), solver=path)
+        assert r.status == "optimal" and r.active.all(), path
+        np.testing.assert_allclose(r.u, [0.5, 0.0], atol=1e-9)
+
+
+def test_near_cancelling_average_still_constrains_u():
+    # two near-opposite members average to a = (1e-9, 0), b = -7e-10: u0 >= 0.7, not u = u_ref
+    A, b = np.array([[1e-9, 0.0]]), np.array([-7e-10])
+    for path in ("auto", "closed-form", "daqp"):
+        r = solve(np.zeros(2), A, b, -np.ones(2), np.ones(2), solver=path)
+        assert r.status == "optimal", path
+        np.testing.assert_allclose(r.u, [0.7, 0.0], atol=1e-9)
+    u, st = closed_form(np.zeros((1, 2)), A, b, -np.ones(2), np.ones(2))
+    assert st[0] == 0 and np.allclose(u[0], [0.7, 0.0])
+
+
+def test_answer_does_not_depend_on_the_problem_scale():
+    A, b, u_ref = np.array([[1.0, -2.0], [0.5, 1.0]]), np.array([-1.0, 0.2]), np.array([-3.0, 0.5])
+    base = solve(u_ref, A, b, LO, HI).u
+    for s in (1e-6, 1e-3, 1e3, 1e6):
+        for row_scale in (1e-6, 1e6):
+            r = solve(u_ref * s, A * row_scale, b * s * row_scale, LO * s, HI * s)
+            np.testing.assert_allclose(r.u / s, base, rtol=1e-7, atol=1e-9)
+
+
+def test_a_zero_row_is_feasible_iff_its_offset_is_non_negative():
+    for b0, status in ((0.0, "unconstrained"), (-1e-12, "infeasible")):
+        assert solve(np.zeros(2), np.zeros((1, 2)), np.array([b0]), LO, HI).status == status

@@ -1,11 +1,19 @@
 """The safety QP: argmin ||u - u_ref||² s.t. a_i·u + b_i >= 0 for every constraint i, lo <= u <= hi.
 
-Three ways to solve it:
-- ``closed-form``: exact, batched, for one halfspace and a box in 2-D (the averaging case);
-- ``daqp`` (default for several constraints) and the other qpsolvers back-ends, which must be
-  checked against an exact reference (proxqp's default settings return wrong answers on about
-  10 % of such small problems);
-- ``brute_force``: every active set, exact for a few constraints; the tests' reference.
+Every path first puts the problem in a scale-free form (``Scaled``): u is centred on the box and
+divided by its largest half-range, and each row is divided by its norm. Tolerances are then
+relative to the problem's scale, so an answer is the same for rows of norm 1e-6 or 1e6, and two
+near-opposite members whose average is a = (1e-9, 0) still constrain u.
+
+The paths:
+- ``exact`` (``auto``'s choice in 2-D): the projection onto the polygon by enumeration. The
+  answer lies on a line that u_ref violates, alone or where it meets another line, so the
+  candidates are those projections and intersections; the closest feasible one is the answer;
+- ``closed-form``: batched, for one halfspace and a box in 2-D (the averaging case);
+- ``brute-force``: every active set, any dimension: the reference for a few constraints;
+- ``daqp`` and the other qpsolvers back-ends: their answer is kept only if it passes a KKT check
+  (non-negative multipliers by NNLS on the active rows, which accepts degenerate vertices);
+  otherwise the exact path decides.
 
 An infeasible problem never raises: it returns the fallback policy's control, with status
 ``infeasible``. The policies (``FALLBACKS``):
@@ -25,9 +33,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-EXACT = ("closed-form", "brute-force")
+EXACT = ("exact", "closed-form", "brute-force")
 AGGREGATIONS = ("member", "average", "majority", "consensus")
 FALLBACKS = ("brake", "keep-steering", "corner")
+TOL = 1e-9  # on a unit-norm row, in box-scaled controls
 
 
 def available_solvers() -> list[str]:
@@ -45,12 +54,46 @@ class QPResult:
     seconds: float
 
 
+@dataclass
+class Scaled:
+    """The QP in v = (u - centre) / scale, box rows included, every row of unit norm:
+    G v + h >= 0. ``void``: a zero row with b < 0, which no control satisfies.
+    """
+
+    v_ref: np.ndarray  # [m]
+    G: np.ndarray  # [n, m], n = k' + 2m (the k' non-zero constraint rows, then the box)
+    h: np.ndarray  # [n]
+    centre: np.ndarray
+    scale: float
+    void: bool
+
+    @classmethod
+    def of(cls, u_ref, A, b, lo, hi) -> Scaled:
+        centre, scale = (lo + hi) / 2, max(float(np.max(hi - lo)) / 2, np.finfo(float).tiny)
+        norms = np.linalg.norm(A, axis=1)
+        h0 = (A @ centre + b) / scale  # a·u + b = scale a·v + a·centre + b
+        keep = norms > 0
+        void = bool(np.any(~keep & (b < 0)))
+        m = len(u_ref)
+        eye = np.eye(m)
+        G = np.vstack([A[keep] / norms[keep, None], eye, -eye])
+        h = np.concatenate([h0[keep] / norms[keep], (centre - lo) / scale, (hi - centre) / scale])
+        return cls((u_ref - centre) / scale, G, h, centre, scale, void)
+
+    def u(self, v: np.ndarray) -> np.ndarray:
+        return self.centre + self.scale * v
+
+    def feasible(self, v: np.ndarray, tol: float = TOL) -> bool:
+        return bool(np.all(self.G @ v + self.h >= -tol))
+
+
 def fallback(A: np.ndarray, u_ref: np.ndarray, lo, hi, policy: str = "brake") -> np.ndarray:
     """The control of an infeasible QP, per sample: A [..., k, m], u_ref [..., m] -> [..., m]."""
     if policy not in FALLBACKS:
         raise ValueError(f"fallback must be one of {FALLBACKS}, got {policy!r}")
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    pull = np.asarray(A, float).sum(-2)  # Σ_i a_i: where the constraints pull u
+    norms = np.linalg.norm(A, axis=-1, keepdims=True)
+    pull = (np.asarray(A, float) / np.where(norms > 0, norms, 1.0)).sum(-2)  # where rows pull u
     if policy == "corner":
         return np.where(pull > 0, hi, lo) + 0 * np.asarray(u_ref, float)
     u = np.clip(np.asarray(u_ref, float), lo, hi).copy()
@@ -58,131 +101,192 @@ def fallback(A: np.ndarray, u_ref: np.ndarray, lo, hi, policy: str = "brake") ->
     return u
 
 
-def closed_form(u_ref, a, b, lo, hi, tol: float = 1e-9):
-    """Batched exact solution for one halfspace a·u + b >= 0 and a box, in 2-D.
+def project_2d(v_ref: np.ndarray, G: np.ndarray, h: np.ndarray, tol: float = TOL):
+    """Exact projection of v_ref onto {v : G v + h >= 0} in 2-D (unit rows, bounded); None if empty.
 
-    If the box projection of u_ref satisfies the halfspace it is the answer. Otherwise the
-    halfspace is active, and the answer is the point of the segment (line ∩ box) nearest to the
-    projection of u_ref onto the line. Returns u [B, 2] and status [B] (0 optimal, 1 infeasible).
+    KKT: v* - v_ref = Σ μ_i g_i over active rows, μ >= 0; summing μ_i (g_i·v + h_i) at v* and
+    at v_ref shows that some active row with μ_i > 0 is violated at v_ref. So v* is the projection
+    onto a violated line, or the intersection of a violated line with another.
     """
-    u_ref, a, b = (
-        np.atleast_2d(u_ref).astype(float),
-        np.atleast_2d(a).astype(float),
-        np.atleast_1d(b).astype(float),
-    )
-    lo, hi = np.broadcast_to(lo, u_ref.shape), np.broadcast_to(hi, u_ref.shape)
-    clipped = np.clip(u_ref, lo, hi)
-    ok = (a * clipped).sum(1) + b >= -tol
-    norm2 = (a * a).sum(1)
-    safe_norm = np.where(norm2 > 0, norm2, 1.0)
-    p0 = u_ref - (((a * u_ref).sum(1) + b) / safe_norm)[:, None] * a  # projection onto a·u + b = 0
-    d = np.stack([-a[:, 1], a[:, 0]], 1) / np.sqrt(safe_norm)[:, None]
-    # t range keeping p0 + t d inside the box, per axis
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t1, t2 = (lo - p0) / d, (hi - p0) / d
-    tmin = np.where(
-        np.abs(d) > 1e-12,
-        np.minimum(t1, t2),
-        np.where((p0 >= lo - tol) & (p0 <= hi + tol), -np.inf, np.inf),
-    )
-    tmax = np.where(
-        np.abs(d) > 1e-12,
-        np.maximum(t1, t2),
-        np.where((p0 >= lo - tol) & (p0 <= hi + tol), np.inf, -np.inf),
-    )
-    lo_t, hi_t = tmin.max(1), tmax.min(1)
-    feasible = (lo_t <= hi_t + tol) & (norm2 > 0)
-    t = np.clip(0.0, lo_t, hi_t)
-    on_line = np.clip(p0 + t[:, None] * d, lo, hi)
-    fb = np.where(a > 0, hi, lo)
-    u = np.where(ok[:, None], clipped, np.where(feasible[:, None], on_line, fb))
-    status = np.where(ok | feasible, 0, 1)
-    return u, status
+    r = G @ v_ref + h
+    bad = np.flatnonzero(r < -tol)
+    if len(bad) == 0:
+        return v_ref.copy()
+    Gv, hv = G[bad], h[bad]
+    proj = v_ref - r[bad, None] * Gv
+    det = Gv[:, None, 0] * G[None, :, 1] - Gv[:, None, 1] * G[None, :, 0]  # [V, n]
+    ok = np.abs(det) > 1e-12
+    det = np.where(ok, det, 1.0)
+    # [g_i; g_j] v = [-h_i; -h_j] by Cramer's rule
+    x = (-hv[:, None] * G[None, :, 1] + Gv[:, None, 1] * h[None, :]) / det
+    y = (-Gv[:, None, 0] * h[None, :] + hv[:, None] * G[None, :, 0]) / det
+    cand = np.concatenate([proj, np.stack([x[ok], y[ok]], 1)])
+    feasible = np.all(cand @ G.T + h >= -tol, axis=1)
+    if not feasible.any():
+        return None
+    cand = cand[feasible]
+    return cand[np.argmin(((cand - v_ref) ** 2).sum(1))]
 
 
-def brute_force(u_ref, A, b, lo, hi, tol: float = 1e-9) -> np.ndarray | None:
-    """Exact by enumeration: every set of at most m active rows of [A; I; -I]."""
-    m = len(u_ref)
-    G = np.vstack([A, np.eye(m), -np.eye(m)])  # G u + h >= 0
-    h = np.concatenate([b, -lo, hi])
+def brute_force(u_ref, A, b, lo, hi, tol: float = TOL) -> np.ndarray | None:
+    """Exact by enumeration in any dimension: every set of at most m active rows (scaled form)."""
+    p = Scaled.of(np.asarray(u_ref, float), np.atleast_2d(A), np.atleast_1d(b), lo, hi)
+    if p.void:
+        return None
+    m = len(p.v_ref)
     best, best_cost = None, np.inf
     for k in range(m + 1):
-        for rows in itertools.combinations(range(len(G)), k):
-            Ga, ha = G[list(rows)], h[list(rows)]
+        for rows in itertools.combinations(range(len(p.G)), k):
+            Ga, ha = p.G[list(rows)], p.h[list(rows)]
+            v = p.v_ref.copy()
             if k:
-                # min ||u - u_ref||² s.t. Ga u + ha = 0: u = u_ref - Gaᵀ (Ga Gaᵀ)⁻¹ (Ga u_ref + ha)
+                # min ||v - v_ref||² s.t. Ga v + ha = 0: v = v_ref - Gaᵀ (Ga Gaᵀ)⁻¹ (Ga v_ref + ha)
                 M = Ga @ Ga.T
                 if abs(np.linalg.det(M)) < 1e-12:
                     continue
-                u = u_ref - Ga.T @ np.linalg.solve(M, Ga @ u_ref + ha)
-            else:
-                u = u_ref.copy()
-            if np.all(G @ u + h >= -tol):
-                cost = float(((u - u_ref) ** 2).sum())
-                if cost < best_cost - 1e-12:
-                    best, best_cost = u, cost
-    return best
+                v = p.v_ref - Ga.T @ np.linalg.solve(M, Ga @ p.v_ref + ha)
+            if p.feasible(v, tol):
+                cost = float(((v - p.v_ref) ** 2).sum())
+                if cost < best_cost - 1e-15:
+                    best, best_cost = v, cost
+    return None if best is None else p.u(best)
 
 
-def polish(u, u_ref, A, b, lo, hi, tol: float = 1e-5) -> np.ndarray | None:
-    """Re-solve exactly on the active set a solver found; None if that set is not optimal (KKT)."""
-    m = len(u_ref)
-    G = np.vstack([A, np.eye(m), -np.eye(m)])
-    h = np.concatenate([b, -lo, hi])
-    rows = np.flatnonzero(np.abs(G @ u + h) < 1e-4)
+def kkt_ok(p: Scaled, v: np.ndarray, tol: float = 1e-7) -> bool:
+    """Is v the minimiser? Feasible, and v - v_ref = Σ μ_i g_i over its active rows with μ >= 0
+    (NNLS: a degenerate vertex, with more active rows than dimensions, passes).
+    """
+    from scipy.optimize import nnls
+
+    r = p.G @ v + p.h
+    if np.any(r < -tol):
+        return False
+    d = v - p.v_ref
+    rows = np.flatnonzero(r <= tol)
     if len(rows) == 0:
-        exact = u_ref.copy()
-        mu = np.zeros(0)
-    else:
-        Ga, ha = G[rows], h[rows]
-        exact = u_ref - Ga.T @ np.linalg.lstsq(Ga @ Ga.T, Ga @ u_ref + ha, rcond=None)[0]
-        mu = np.linalg.lstsq(Ga.T, 2 * (exact - u_ref), rcond=None)[0]
-    if np.all(G @ exact + h >= -tol) and np.all(mu >= -tol):
-        return exact
-    return None
+        return bool(np.linalg.norm(d) <= tol)
+    _, residual = nnls(p.G[rows].T, d)
+    return bool(residual <= tol * (1 + np.linalg.norm(d)))
 
 
-def solve(u_ref, A, b, lo, hi, solver: str = "daqp", fallback_policy: str = "brake") -> QPResult:
-    """One QP with k >= 0 constraints (rows of A, b). ``auto``: the closed form where it fits, else daqp."""
+def polish(p: Scaled, v: np.ndarray, near: float = 1e-6) -> np.ndarray:
+    """The exact minimiser on the rows that hold (nearly) with equality at a solver's answer."""
+    rows = np.flatnonzero(np.abs(p.G @ v + p.h) <= near)
+    if len(rows) == 0:
+        return p.v_ref.copy()
+    Ga, ha = p.G[rows], p.h[rows]
+    return p.v_ref - Ga.T @ np.linalg.lstsq(Ga @ Ga.T, Ga @ p.v_ref + ha, rcond=None)[0]
+
+
+def _solve_scaled(p: Scaled, solver: str) -> np.ndarray | None:
+    """v* or None (infeasible) on the scaled problem."""
+    m = len(p.v_ref)
+    if solver == "exact":
+        return project_2d(p.v_ref, p.G, p.h) if m == 2 else _backend(p, "daqp")
+    v = _backend(p, solver)
+    if v is not None:  # re-solved on the rows it found active, then checked
+        v = polish(p, v)
+        if kkt_ok(p, v):
+            return v
+    return _solve_scaled(p, "exact") if solver != "daqp" or m == 2 else _brute(p)
+
+
+def _backend(p: Scaled, solver: str) -> np.ndarray | None:
+    import qpsolvers
+
+    m = len(p.v_ref)
+    kwargs = {"check_duality_gap": True} if solver == "proxqp" else {}
+    problem = qpsolvers.Problem(2 * np.eye(m), -2 * p.v_ref, -p.G, p.h)
+    sol = qpsolvers.solve_problem(problem, solver=solver, **kwargs)
+    return sol.x if sol.found and sol.x is not None else None
+
+
+def _brute(p: Scaled) -> np.ndarray | None:
+    m = len(p.v_ref)
+    k = len(p.G) - 2 * m
+    u = brute_force(p.u(p.v_ref), p.G[:k] * p.scale, p.h[:k] * p.scale - p.G[:k] @ p.centre,
+                    p.centre - p.scale, p.centre + p.scale)  # fmt: skip
+    return None if u is None else (u - p.centre) / p.scale
+
+
+def closed_form(u_ref, a, b, lo, hi, tol: float = TOL):
+    """Batched exact solution for one halfspace a·u + b >= 0 and a box, in 2-D.
+
+    In the scaled form, if the box projection of v_ref satisfies the halfspace it is the answer.
+    Otherwise the halfspace is active, and the answer is the point of the segment (line ∩ box)
+    nearest to the projection of v_ref onto the line. Returns u [B, 2] and status [B]
+    (0 optimal, 1 infeasible). A zero row is feasible iff b >= 0.
+    """
+    u_ref, a, b = (np.atleast_2d(u_ref).astype(float), np.atleast_2d(a).astype(float),
+                   np.atleast_1d(b).astype(float))  # fmt: skip
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    centre, scale = (lo + hi) / 2, max(float(np.max(hi - lo)) / 2, np.finfo(float).tiny)
+    vlo, vhi = (lo - centre) / scale, (hi - centre) / scale
+    norm = np.linalg.norm(a, axis=1)
+    zero = norm == 0
+    safe_norm = np.where(zero, 1.0, norm)
+    g = a / safe_norm[:, None]
+    c = ((a @ centre) + b) / scale / safe_norm
+    v_ref = (u_ref - centre) / scale
+    clipped = np.clip(v_ref, vlo, vhi)
+    ok = np.where(zero, b >= 0, (g * clipped).sum(1) + c >= -tol)
+    p0 = v_ref - ((g * v_ref).sum(1) + c)[:, None] * g  # projection onto g·v + c = 0
+    d = np.stack([-g[:, 1], g[:, 0]], 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (vlo - p0) / d, (vhi - p0) / d
+    inside = (p0 >= vlo - tol) & (p0 <= vhi + tol)
+    flat = np.abs(d) <= 1e-12
+    tmin = np.where(flat, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2))
+    tmax = np.where(flat, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2))
+    lo_t, hi_t = tmin.max(1), tmax.min(1)
+    feasible = (lo_t <= hi_t + tol) & ~zero
+    t = np.clip(0.0, lo_t, np.maximum(lo_t, hi_t))
+    on_line = np.clip(p0 + t[:, None] * d, vlo, vhi)
+    v = np.where(ok[:, None], clipped, on_line)
+    status = np.where(ok | feasible, 0, 1)
+    u = centre + scale * v
+    return np.where((status == 1)[:, None], np.where(a > 0, hi, lo), u), status
+
+
+def solve(u_ref, A, b, lo, hi, solver: str = "auto", fallback_policy: str = "brake") -> QPResult:
+    """One QP with k >= 0 constraints (rows of A, b). ``auto``: the exact projection in 2-D, daqp
+    (KKT-checked) in higher dimensions.
+    """
     t0 = time.perf_counter()
-    u_ref, A, b = (
-        np.asarray(u_ref, float),
-        np.atleast_2d(np.asarray(A, float)),
-        np.atleast_1d(np.asarray(b, float)),
-    )
+    u_ref, A, b = (np.asarray(u_ref, float), np.atleast_2d(np.asarray(A, float)),
+                   np.atleast_1d(np.asarray(b, float)))  # fmt: skip
+    A = A.reshape(len(b), len(u_ref))
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     if solver == "auto":
-        solver = "closed-form" if A.shape == (1, 2) else "daqp"
-    if len(b) == 0 or (
-        np.all(A @ np.clip(u_ref, lo, hi) + b >= 0) and np.all((u_ref >= lo) & (u_ref <= hi))
-    ):
-        u, status = np.clip(u_ref, lo, hi), "unconstrained"
-    elif solver == "closed-form":
-        if A.shape != (1, 2):
-            raise ValueError(
-                f"the closed form takes one constraint in 2-D, got A of shape {A.shape}"
-            )
-        u, st = closed_form(u_ref, A, b, lo, hi)
-        u, status = u[0], "optimal" if st[0] == 0 else "infeasible"
-    elif solver == "brute-force":
-        u = brute_force(u_ref, A, b, lo, hi)
-        status = "optimal" if u is not None else "infeasible"
+        solver = "exact" if len(u_ref) == 2 else "daqp"
+    if solver == "closed-form" and A.shape != (1, 2):
+        raise ValueError(f"the closed form takes one constraint in 2-D, got A of shape {A.shape}")
+    p = Scaled.of(u_ref, A, b, lo, hi)
+    if not p.void and p.feasible(p.v_ref):
+        u, status = u_ref.copy(), "unconstrained"
     else:
-        import qpsolvers
-
-        m = len(u_ref)
-        kwargs = {"check_duality_gap": True} if solver == "proxqp" else {}
-        problem = qpsolvers.Problem(2 * np.eye(m), -2 * u_ref, -A, b, lb=lo, ub=hi)
-        sol = qpsolvers.solve_problem(problem, solver=solver, **kwargs)
-        u = sol.x if sol.found and sol.x is not None else None
-        if u is not None:  # a solver may say SOLVED at a point that is not the optimum: check it
-            u = polish(u, u_ref, A, b, lo, hi)
-        if (
-            u is None and solver != "daqp"
-        ):  # or wrongly say infeasible: daqp, checked exact, decides
-            return solve(u_ref, A, b, lo, hi, "daqp", fallback_policy)
+        if p.void:
+            u = None
+        elif solver == "closed-form":
+            uc, st = closed_form(u_ref, A, b, lo, hi)
+            u = uc[0] if st[0] == 0 else None
+        elif solver == "brute-force":
+            u = brute_force(u_ref, A, b, lo, hi)
+        else:
+            v = _solve_scaled(p, solver)
+            u = None if v is None else p.u(v)
         status = "optimal" if u is not None else "infeasible"
-    if u is None or status == "infeasible":
-        u = fallback(A, u_ref, lo, hi, fallback_policy)
-    active = np.abs(A @ u + b) < 1e-6 if len(b) else np.zeros(0, bool)
+        if u is None:
+            u = fallback(A, u_ref, lo, hi, fallback_policy)
+    active = active_rows(A, b, u)
     return QPResult(np.asarray(u, float), status, active, time.perf_counter() - t0)
+
+
+def active_rows(A, b, u, tol: float = 1e-6) -> np.ndarray:
+    """Rows that hold with equality at u, relative to each row's norm."""
+    if len(b) == 0:
+        return np.zeros(0, bool)
+    norms = np.linalg.norm(A, axis=-1)
+    return np.abs(A @ u + b) <= tol * np.maximum(norms, np.finfo(float).tiny) * (
+        1 + np.abs(u).max()
+    )

@@ -11,6 +11,7 @@ from tests.bench import (  # noqa: E402
     bench_ensembles,
     bench_filter,
     bench_methods,
+    bench_qp,
     bench_sweep,
 )
 
@@ -20,6 +21,7 @@ SUITES = {
     "sweep": bench_sweep.main,
     "ensembles": bench_ensembles.main,
     "filter": bench_filter.main,
+    "qp": bench_qp.main,
     "demo": bench_demo.main,
 }
 
