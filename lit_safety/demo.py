@@ -133,9 +133,10 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
     stage("embed", [cfg.backbones, file_digest(weights)], lambda: _embed(cfg),
           lambda: all((data / "embeddings" / b / "manifest.json").exists() for b in cfg.backbones))  # fmt: skip
     # a sweep that finished on other inputs starts its studies afresh; an unfinished one resumes
+    # "control-matched": the action labels are trained and scored on control-matched frames
     stage(
         "sweep",
-        file_digest(cfg.sweep),
+        [file_digest(cfg.sweep), "control-matched"],
         lambda: _sweep(cfg),
         restart=lambda: _forget_studies(cfg, log),
     )

@@ -71,11 +71,31 @@ class Resamples:
         return self.counts @ self.per_cluster(values)
 
 
+def label_masks(safe) -> tuple[np.ndarray, np.ndarray]:
+    """(safe, scored) of labels that are bool (all scored) or int8 with -1 for unscored frames."""
+    s = np.asarray(safe)
+    if s.dtype == bool:
+        return s, np.ones_like(s)
+    return s == 1, s >= 0
+
+
+def class_accuracies(decision, safe) -> tuple[float, float]:
+    """(safe accuracy, unsafe accuracy) over the scored frames; NaN for an empty class."""
+    tot = _confusion(decision, safe).sum(0)
+    return (
+        tot[0] / tot[1] if tot[1] else float("nan"),
+        tot[2] / tot[3] if tot[3] else float("nan"),
+    )
+
+
 def _confusion(decision: np.ndarray, safe: np.ndarray) -> np.ndarray:
-    """Per sample [S, 4]: correct safe, safe, correct unsafe, unsafe counts over its frames."""
-    d, s = np.asarray(decision, bool), np.asarray(safe, bool)
-    d, s = d.reshape(len(d), -1), s.reshape(len(s), -1)
-    return np.stack([(d & s).sum(1), s.sum(1), (~d & ~s).sum(1), (~s).sum(1)], 1).astype(float)
+    """Per sample [S, 4]: correct safe, safe, correct unsafe, unsafe counts over its scored frames."""
+    d = np.asarray(decision, bool)
+    s, m = label_masks(safe)
+    d, s, m = d.reshape(len(d), -1), s.reshape(len(s), -1), m.reshape(len(m), -1)
+    u = ~s & m
+    s = s & m
+    return np.stack([(d & s).sum(1), s.sum(1), (~d & u).sum(1), u.sum(1)], 1).astype(float)
 
 
 def _balanced(tot: np.ndarray) -> np.ndarray:
@@ -159,7 +179,8 @@ def paired_rate(r: Resamples, fail_a, fail_b) -> Comparison:
 
 def auc(score, safe) -> float:
     """ROC AUC of a score for the safe class (Mann-Whitney, ties count half)."""
-    s, y = np.asarray(score, float).ravel(), np.asarray(safe, bool).ravel()
+    y, m = (x.ravel() for x in label_masks(safe))
+    s, y = np.asarray(score, float).ravel()[m], y[m]
     n_pos, n_neg = int(y.sum()), int((~y).sum())
     if n_pos == 0 or n_neg == 0:
         return float("nan")
@@ -187,8 +208,8 @@ def paired_against_mean(
 
 def paired_eir(r: Resamples, decision, member_decisions, safe) -> Comparison:
     """The 0-1 loss EIR, (mean member error - ensemble error) / mean member error, resampled."""
-    s = np.asarray(safe, bool).reshape(len(safe), -1)
-    err = lambda d: (np.asarray(d, bool).reshape(len(s), -1) != s).sum(1)  # noqa: E731
+    s, m = (x.reshape(len(safe), -1) for x in label_masks(safe))
+    err = lambda d: ((np.asarray(d, bool).reshape(len(s), -1) != s) & m).sum(1)  # noqa: E731
     v = np.stack([err(decision), np.mean([err(m) for m in member_decisions], 0)], 1)
     tot = r.totals(v)
     draws = (tot[:, 1] - tot[:, 0]) / np.maximum(tot[:, 1], 1e-12)

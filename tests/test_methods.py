@@ -46,6 +46,11 @@ def test_hinge_by_hand():
     safe = torch.tensor([True, True, False, False])
     # safe: (0 + 0.3) / 2 = 0.15; unsafe: (0.15 + 0) / 2 = 0.075, weighted x2
     assert hinge(v, safe, 0.1, 1.0, 2.0).item() == pytest.approx(0.3)
+    # the unscored (not control-matched) samples 1 and 3 drop out: safe 0 / 1, unsafe 0.15 / 1
+    scored = torch.tensor([True, False, True, False])
+    assert hinge(v, safe, 0.1, 1.0, 2.0, scored).item() == pytest.approx(0.3)
+    scored = torch.tensor([False, True, True, False])
+    assert hinge(v, safe, 0.1, 1.0, 2.0, scored).item() == pytest.approx(0.3 + 0.3)
 
 
 def test_idbf_loss_by_hand():

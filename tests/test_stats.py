@@ -10,6 +10,7 @@ from lit_safety.stats import (
     Resamples,
     accuracy_intervals,
     auc,
+    balanced_accuracy,
     mcnemar_p,
     paired_against_mean,
     paired_balanced,
@@ -113,7 +114,7 @@ def fake_datamodule(label_of):
         firsts = np.arange(k * 600, (k + 1) * 600, 5)
         rows = torch.tensor(firsts[:, None] + np.arange(5))
         splits[name] = SimpleNamespace(rows=rows, action_safe=torch.tensor(safe)[rows], state_safe=torch.tensor(safe)[rows],
-                                       ids=torch.arange(len(firsts)))  # fmt: skip
+                                       action_scored=torch.ones(rows.shape, dtype=torch.bool), ids=torch.arange(len(firsts)))  # fmt: skip
     scenarios = SimpleNamespace(frames=frames, controls=lambda: u)
     return SimpleNamespace(scenarios=scenarios, splits=splits, control_dim=2)
 
@@ -136,3 +137,12 @@ def test_control_history_stays_within_a_scenario():
     x = control_history(u, np.array(["a", "a", "b", "b"]), 2)
     np.testing.assert_array_equal(x[1], [2, 3, 0, 1, 1, 1])  # u_t, u_{t-1}, present flags
     np.testing.assert_array_equal(x[2], [4, 5, 0, 0, 1, 0])  # first frame of "b": no history
+
+
+def test_unscored_frames_count_in_no_accuracy():
+    # int8 labels: 1 safe, 0 unsafe, -1 not scored (not control-matched)
+    decision = np.array([[True, False, True, False]])
+    labels = np.array([[1, 0, -1, -1]], dtype=np.int8)
+    assert balanced_accuracy(decision, labels) == 1.0
+    assert balanced_accuracy(decision, np.array([[1, 0, 0, 1]], dtype=bool)) == 0.5
+    assert auc(np.array([[0.9, 0.1, 0.0, 1.0]]), labels) == 1.0

@@ -19,6 +19,7 @@ import torch
 from torch.utils.data import BatchSampler, DataLoader, RandomSampler, SequentialSampler
 
 from lit_safety.data.labels import COLLISION, NORMAL, DataError, segment_counts
+from lit_safety.data.matching import cached_matched_frames
 from lit_safety.data.scenarios import ScenarioSet, read_scenarios
 from lit_safety.data.store import EmbeddingStore, store_path
 
@@ -57,9 +58,11 @@ class SegmentWindows(torch.utils.data.Dataset):
         controls: torch.Tensor,
         segments: pd.DataFrame,
         window: int,
-        frame_labels: tuple[np.ndarray, np.ndarray] | None = None,
+        frame_labels: tuple[np.ndarray, ...] | None = None,
     ):
-        """``frame_labels``: per-frame (state safe, action safe); else from the segment label."""
+        """``frame_labels``: per-frame (state safe, action safe[, action scored]); else from the
+        segment label. Unscored actions (not control-matched) count in no loss and no score.
+        """
         self.embeddings, self.controls, self.segments = embeddings, controls, segments
         first = torch.tensor(np.array(segments["first"]), dtype=torch.long)
         self.rows = first[:, None] + torch.arange(window)
@@ -70,6 +73,12 @@ class SegmentWindows(torch.utils.data.Dataset):
         else:
             self.state_safe = torch.from_numpy(frame_labels[0])[self.rows]
             self.action_safe = torch.from_numpy(frame_labels[1])[self.rows]
+        scored = frame_labels[2] if frame_labels is not None and len(frame_labels) > 2 else None
+        self.action_scored = (
+            torch.ones_like(self.action_safe, dtype=torch.bool)
+            if scored is None
+            else torch.from_numpy(np.asarray(scored, bool))[self.rows]
+        )
         self.ids = torch.tensor(np.array(segments.index), dtype=torch.long)
 
     def __len__(self) -> int:
@@ -84,6 +93,7 @@ class SegmentWindows(torch.utils.data.Dataset):
             "label": self.label[idx],
             "state_safe": self.state_safe[idx],
             "action_safe": self.action_safe[idx],
+            "action_scored": self.action_scored[idx],
             "segment": self.ids[idx],
             "town": self.segments.town.to_numpy()[idx.numpy()].tolist(),
             "scenario": self.segments.scenario.to_numpy()[idx.numpy()].tolist(),
@@ -106,11 +116,16 @@ class SafetyDataModule(L.LightningDataModule):
         window: int = 5,
         cameras: list[str] | None = None,
         score_only: bool = False,
+        match_controls: bool = True,
     ):
         """``split``: ``files`` (the dataset's own train/val/test lists), ``seeded``, or ``auto``.
 
         ``score_only``: every segment is in ``test``; no train or val split is needed, for scoring
         registered members on a separately collected set (their fitting stays on their own val).
+
+        ``match_controls``: with per-frame (counterfactual) labels, score and train the action
+        labels only on control-matched frames (``data/matching.py``), where the controls alone
+        do not predict the label.
         """
         super().__init__()
         self.save_hyperparameters()
@@ -150,19 +165,33 @@ class SafetyDataModule(L.LightningDataModule):
             segments.loc[segments.town.isin(hp.ood_towns), "split"] = "ood_test"
         self.scenarios = scenarios
         self.dt = float(scenarios.info.get("dt", 0.1))
+        frame_labels = scenarios.frame_labels
+        if frame_labels is not None and hp.match_controls:
+            frame_labels = (*frame_labels, self._matched(scenarios, segments, frame_labels[1]))
         self.build(
             {b: s.load() for b, s in stores.items()},
             torch.from_numpy(scenarios.controls()),
             segments,
-            scenarios.frame_labels,
+            frame_labels,
         )
+
+    def _matched(self, scenarios: ScenarioSet, segments: pd.DataFrame, action_safe) -> np.ndarray:
+        """Control-matched frames of the final splits (a score-only set is its own fit)."""
+        split = np.full(len(scenarios.frames), None, dtype=object)
+        for name, g in segments.groupby("split"):
+            split[(g["first"].to_numpy()[:, None] + np.arange(self.hparams.window)).ravel()] = name
+        if not (split == "train").any():
+            split = np.where(split == None, None, np.where(split == "test", "train", split))  # noqa: E711
+        keep = cached_matched_frames(scenarios.root / ".matched", scenarios.controls(),
+                                     scenarios.frames.scenario.to_numpy(), split, ~action_safe)  # fmt: skip
+        return keep
 
     def build(
         self,
         embeddings: dict[str, torch.Tensor],
         controls: torch.Tensor,
         segments: pd.DataFrame,
-        frame_labels: tuple[np.ndarray, np.ndarray] | None = None,
+        frame_labels: tuple[np.ndarray, ...] | None = None,
     ) -> None:
         """Split the segments over in-memory embeddings; ``setup`` calls this after reading disk."""
         hp = self.hparams

@@ -9,8 +9,9 @@ import torch
 
 from lit_safety.ensembles import AGGREGATORS
 from lit_safety.ensembles.base import Aggregator, Decision
-from lit_safety.ensembles.metrics import frames
+from lit_safety.ensembles.metrics import frames, scored_labels
 from lit_safety.ensembles.outputs import Outputs
+from lit_safety.ensembles.scoring import labels
 
 
 def weighted(values: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -51,14 +52,14 @@ class WeightedAverage(UniformAverage):
     def fit(self, val: Outputs) -> None:
         t = val.action.shape[-1]
         values = val.action[..., frames("action", t)].flatten(1)
-        safe = val.action_safe[:, frames("action", t)].flatten().float()
-        lam = self.lam or max(1.0, float(safe.sum() / (1 - safe).sum().clamp_min(1)))
+        safe, scored = scored_labels(labels(val, "action"), torch.float32)
+        lam = self.lam or max(1.0, float(safe.sum() / (scored - safe).sum().clamp_min(1)))
         scale = values.abs().mean().clamp_min(1e-6)  # so that lr means the same for every pool
         logits = torch.zeros(val.n, requires_grad=True)
         opt = torch.optim.Adam([logits], lr=self.lr)
         for _ in range(self.steps):
             v = weighted(values, logits.softmax(0)) / scale
-            loss = (torch.relu(-v) * safe + lam * torch.relu(v) * (1 - safe)).mean()
+            loss = ((torch.relu(-v) * safe + lam * torch.relu(v) * (1 - safe)) * scored).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()

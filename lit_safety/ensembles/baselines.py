@@ -12,25 +12,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from lit_safety.data.matching import control_history
 from lit_safety.ensembles.outputs import Outputs
 
 NAME = "control-only"
-
-
-def control_history(controls: np.ndarray, scenario: np.ndarray, k: int) -> np.ndarray:
-    """[frames, k·m + k] past controls of the same scenario, newest first, with presence flags."""
-    n, m = controls.shape
-    position = np.zeros(n, int)
-    starts = np.r_[True, scenario[1:] != scenario[:-1]]
-    run = np.cumsum(starts) - 1
-    position = np.arange(n) - np.flatnonzero(starts)[run]
-    cols, flags = [], []
-    for lag in range(k):
-        rows = np.clip(np.arange(n) - lag, 0, None)
-        present = position >= lag
-        cols.append(np.where(present[:, None], controls[rows], 0.0))
-        flags.append(present[:, None].astype(float))
-    return np.concatenate([*cols, *flags], 1)
 
 
 def _features(dm, history: int) -> np.ndarray:
@@ -53,13 +38,17 @@ def control_only_outputs(
     models = {}
     for kind, safe in (("action", train.action_safe), ("state", train.state_safe)):
         r, y = (rows[:, :-1], safe[:, :-1]) if kind == "action" else (rows, safe)
-        y = y.numpy().ravel()
+        if kind == "action":  # only where the members' action loss looks: the scored frames
+            keep = train.action_scored[:, :-1].numpy().ravel()
+            r, y = r.ravel()[keep], y.numpy().ravel()[keep]
+        else:
+            r, y = r.ravel(), y.numpy().ravel()
         if len(np.unique(y)) < 2:
             models[kind] = None  # one class only: predict it
             continue
         models[kind] = HistGradientBoostingClassifier(
             max_iter=300, learning_rate=0.1, class_weight="balanced", random_state=seed
-        ).fit(X[r.ravel()], y)
+        ).fit(X[r], y)
     out = {}
     target = score_on or dm
     if score_on is not None:
@@ -78,5 +67,5 @@ def control_only_outputs(
         s = values["action"].shape
         out[split] = Outputs([NAME], torch.tensor([True]), values["state"][None], torch.zeros(1, *s, dm.control_dim),
                              torch.zeros(1, *s), values["action"][None], ds.state_safe.bool(),
-                             ds.action_safe.bool(), ds.ids)  # fmt: skip
+                             ds.action_safe.bool(), ds.ids, action_scored=ds.action_scored)  # fmt: skip
     return out

@@ -12,7 +12,7 @@ import numpy as np
 
 from lit_safety.ensembles import create_aggregator
 from lit_safety.ensembles.outputs import Outputs, cached_outputs
-from lit_safety.ensembles.scoring import Bank, ensemble_scores, member_scores
+from lit_safety.ensembles.scoring import Bank, ensemble_scores, labels, member_scores
 from lit_safety.ensembles.spec import EnsembleSpec, MemberRef
 from lit_safety.stats import balanced_accuracy, paired_balanced
 
@@ -164,12 +164,12 @@ def table1(
                 key = (agg_name, "-".join(m.upper() for m in methods), "+".join(backbones))
                 decisions[key] = agg.decide(test_out).action[:, :-1].numpy()
                 scores["val_action_bal"] = balanced_accuracy(agg.decide(val_out).action[:, :-1].numpy(),
-                                                             val_out.action_safe[:, :-1].numpy())  # fmt: skip
+                                                             labels(val_out, "action").numpy())  # fmt: skip
                 rows.append({"group": label, "aggregation": agg_name, "methods": "-".join(m.upper() for m in methods),
                              "backbones": "+".join(backbones), "backbone_set": list(backbones), "members": len(refs), **scores,
                              **({"weights": agg.learned.tolist()} if agg_name == "weighted" else {})})  # fmt: skip
     if rs is not None:  # multi-backbone rows, paired with every single-backbone row of their kind
-        safe = bank.splits[split].action_safe[:, :-1].numpy()
+        safe = labels(bank.splits[split], "action").numpy()
         for row in rows:
             if len(row["backbone_set"]) > 1:
                 row["paired"] = {k[2]: paired_balanced(rs, decisions[(row["aggregation"], row["methods"], row["backbones"])],

@@ -13,7 +13,7 @@ import numpy as np
 
 from lit_safety.ensembles.baselines import NAME as CONTROL_ONLY
 from lit_safety.ensembles.scoring import Bank, best_member, labels, member_decisions
-from lit_safety.stats import NOT_SIGNIFICANT, paired_balanced
+from lit_safety.stats import NOT_SIGNIFICANT, balanced_accuracy, paired_balanced
 
 FAMILIES = {
     "vs_mean": "an ensemble beats the mean of its members (balanced action accuracy)",
@@ -116,14 +116,12 @@ def vision_rows(bank: Bank, pools: dict, split: str = "test") -> tuple[list[dict
         row = {
             "model": label,
             "member": key,
-            "action_bal": float((dec[safe].mean() + (~dec[~safe]).mean()) / 2),
+            "action_bal": balanced_accuracy(dec, safe),
         }
         if one.is_cbf[0]:
             s_dec, _ = member_decisions(one, "state")
             s_safe = labels(one, "state").numpy()
-            row["state_bal"] = float(
-                (s_dec[0].numpy()[s_safe].mean() + (~s_dec[0].numpy()[~s_safe]).mean()) / 2
-            )
+            row["state_bal"] = balanced_accuracy(s_dec[0].numpy(), s_safe)
         rows.append(row)
     vision = "best vision member (chosen on val)"
     claims = []

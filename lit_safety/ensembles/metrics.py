@@ -25,16 +25,25 @@ def accuracies(decision: torch.Tensor, safe: torch.Tensor) -> tuple[float, float
     return float(safe_acc), float(unsafe_acc)
 
 
+def scored_labels(safe: torch.Tensor, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flat (safe, scored) as ``dtype`` from bool labels or int8 labels with -1 for unscored."""
+    s = safe.flatten()
+    if s.dtype == torch.bool:
+        return s.to(dtype), torch.ones_like(s, dtype=dtype)
+    return (s == 1).to(dtype), (s >= 0).to(dtype)
+
+
 def relu_loss(values: torch.Tensor, safe: torch.Tensor, lam: float = EIR_LAMBDA) -> torch.Tensor:
     """Mean over all samples of ReLU(-f)·1[safe] + λ·ReLU(f)·1[unsafe], per leading index."""
     v = values.flatten(start_dim=values.dim() - safe.dim())
-    s = safe.flatten().to(v.dtype)
-    return (torch.relu(-v) * s + lam * torch.relu(v) * (1 - s)).mean(-1)
+    s, m = scored_labels(safe, v.dtype)
+    return ((torch.relu(-v) * s + lam * torch.relu(v) * (1 - s)) * m).sum(-1) / m.sum().clamp_min(1)
 
 
 def zero_one_loss(decisions: torch.Tensor, safe: torch.Tensor) -> torch.Tensor:
     d = decisions.flatten(start_dim=decisions.dim() - safe.dim())
-    return (d != safe.flatten()).float().mean(-1)
+    s, m = scored_labels(safe, torch.float32)
+    return ((d.float() != s).float() * m).sum(-1) / m.sum().clamp_min(1)
 
 
 def eir(member_losses: torch.Tensor, ensemble_loss: torch.Tensor) -> float:

@@ -30,6 +30,7 @@ class Outputs:
     action_safe: torch.Tensor
     segment: torch.Tensor
     info: dict = field(default_factory=dict)
+    action_scored: torch.Tensor | None = None  # [S, T] bool: control-matched frames (None: all)
 
     @property
     def n(self) -> int:
@@ -38,7 +39,8 @@ class Outputs:
     def select(self, idx: list[int]) -> Outputs:
         i = torch.as_tensor(idx, dtype=torch.long)
         return Outputs([self.members[j] for j in idx], self.is_cbf[i], self.state[i], self.a[i], self.b[i],
-                       self.action[i], self.state_safe, self.action_safe, self.segment, self.info)  # fmt: skip
+                       self.action[i], self.state_safe, self.action_safe, self.segment, self.info,
+                       self.action_scored)  # fmt: skip
 
     @staticmethod
     def stack(parts: list[Outputs]) -> Outputs:
@@ -50,7 +52,8 @@ class Outputs:
                 )
         cat = lambda k: torch.cat([getattr(p, k) for p in parts])  # noqa: E731
         return Outputs(sum((p.members for p in parts), []), cat("is_cbf"), cat("state"), cat("a"), cat("b"),
-                       cat("action"), first.state_safe, first.action_safe, first.segment, first.info)  # fmt: skip
+                       cat("action"), first.state_safe, first.action_safe, first.segment, first.info,
+                       first.action_scored)  # fmt: skip
 
 
 @torch.no_grad()
@@ -58,17 +61,19 @@ def member_outputs(model, loader, key: str) -> Outputs:
     """One pass of one member over a split."""
     model.eval()
     parts: dict[str, list[torch.Tensor]] = {
-        k: [] for k in ("state", "a", "b", "action", "ss", "as", "seg")
+        k: [] for k in ("state", "a", "b", "action", "ss", "as", "seg", "sc")
     }
     for batch in loader:
         out = model.predict_batch(batch)
         state = out.get("state_value", torch.full_like(out["b"], float("nan")))
         for k, v in (("state", state), ("a", out["a"]), ("b", out["b"]), ("action", out["action_value"]),
-                     ("ss", batch["state_safe"]), ("as", batch["action_safe"]), ("seg", batch["segment"])):  # fmt: skip
+                     ("ss", batch["state_safe"]), ("as", batch["action_safe"]), ("seg", batch["segment"]),
+                     ("sc", batch.get("action_scored", torch.ones_like(batch["action_safe"])))):  # fmt: skip
             parts[k].append(v)
     cat = {k: torch.cat(v) for k, v in parts.items()}
     return Outputs([key], torch.tensor([model.has_barrier]), cat["state"][None], cat["a"][None], cat["b"][None],
-                   cat["action"][None], cat["ss"].bool(), cat["as"].bool(), cat["seg"])  # fmt: skip
+                   cat["action"][None], cat["ss"].bool(), cat["as"].bool(), cat["seg"],
+                   action_scored=cat["sc"].bool())  # fmt: skip
 
 
 def cached_outputs(model, loader, key: str, context: str, cache_dir: Path | None) -> Outputs:
@@ -79,13 +84,16 @@ def cached_outputs(model, loader, key: str, context: str, cache_dir: Path | None
     path = Path(cache_dir) / f"{digest}.safetensors"
     if path.exists():
         t = load_file(str(path))
-        return Outputs([key], t["is_cbf"].bool(), t["state"], t["a"], t["b"], t["action"],
-                       t["state_safe"].bool(), t["action_safe"].bool(), t["segment"])  # fmt: skip
+        if "action_scored" in t:  # older caches lack the scored frames: computed again
+            return Outputs([key], t["is_cbf"].bool(), t["state"], t["a"], t["b"], t["action"],
+                           t["state_safe"].bool(), t["action_safe"].bool(), t["segment"],
+                           action_scored=t["action_scored"].bool())  # fmt: skip
     out = member_outputs(model, loader, key)
     path.parent.mkdir(parents=True, exist_ok=True)
     tensors = {"is_cbf": out.is_cbf.to(torch.uint8), "state": out.state, "a": out.a, "b": out.b,
                "action": out.action, "state_safe": out.state_safe.to(torch.uint8),
-               "action_safe": out.action_safe.to(torch.uint8), "segment": out.segment}  # fmt: skip
+               "action_safe": out.action_safe.to(torch.uint8), "segment": out.segment,
+               "action_scored": out.action_scored.to(torch.uint8)}  # fmt: skip
     tmp = path.with_suffix(".tmp")
     save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp))
     os.replace(tmp, path)

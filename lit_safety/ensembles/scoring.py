@@ -20,6 +20,7 @@ from lit_safety.stats import (
     accuracy_intervals,
     auc,
     balanced_accuracy,
+    class_accuracies,
     paired_against_mean,
     paired_balanced,
     paired_eir,
@@ -47,9 +48,18 @@ class Bank:
 
 
 def labels(out: Outputs, kind: str) -> torch.Tensor:
-    t = out.action.shape[-1]
-    safe = out.action_safe if kind == "action" else out.state_safe
-    return safe[:, frames(kind, t)]
+    """[S, T'] labels of the scored frames: bool, or int8 with -1 where an action is unscored
+    (not control-matched; ``stats.label_masks`` reads both).
+    """
+    f = frames(kind, out.action.shape[-1])
+    if kind == "state":
+        return out.state_safe[:, f]
+    if out.action_scored is None or bool(out.action_scored.all()):
+        return out.action_safe[:, f]
+    scored = out.action_scored[:, f]
+    return torch.where(
+        scored, out.action_safe[:, f].to(torch.int8), torch.tensor(-1, dtype=torch.int8)
+    )
 
 
 def member_decisions(out: Outputs, kind: str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -76,10 +86,7 @@ def member_scores(out: Outputs, bounds=None) -> dict[str, list[float]]:
             ..., frames(kind, out.action.shape[-1])
         ]
         for d, v in zip(dec.numpy(), values.numpy(), strict=True):
-            s, u = (
-                d[safe].mean() if safe.any() else np.nan,
-                (~d[~safe]).mean() if (~safe).any() else np.nan,
-            )
+            s, u = class_accuracies(d, safe)
             for key, val in (
                 ("safe", s),
                 ("unsafe", u),
@@ -140,8 +147,7 @@ def ensemble_scores(
             continue
         f = frames(kind, t)
         dec, safe = decision[:, f].numpy(), labels(out, kind).numpy()
-        s_acc = float(dec[safe].mean()) if safe.any() else float("nan")
-        u_acc = float((~dec[~safe]).mean()) if (~safe).any() else float("nan")
+        s_acc, u_acc = class_accuracies(dec, safe)
         row[f"{kind}_safe"], row[f"{kind}_unsafe"], row[f"{kind}_bal"] = (
             s_acc,
             u_acc,

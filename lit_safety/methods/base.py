@@ -26,16 +26,24 @@ def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (values * mask).sum() / mask.sum().clamp_min(1.0)
 
 
-def hinge(values, safe, eps: float, w_safe: float = 1.0, w_unsafe: float = 1.0) -> torch.Tensor:
-    """w_safe·mean_safe ReLU(eps - v) + w_unsafe·mean_unsafe ReLU(eps + v).
+def hinge(values, safe, eps: float, w_safe: float = 1.0, w_unsafe: float = 1.0,
+          scored=None) -> torch.Tensor:  # fmt: skip
+    """w_safe·mean_safe ReLU(eps - v) + w_unsafe·mean_unsafe ReLU(eps + v), over ``scored``.
 
     Each class is averaged on its own, so the rarer unsafe samples (about 1 in 5) weigh as much
     as the safe ones before ``w_unsafe`` adds more.
     """
     safe = safe.bool()
-    return w_safe * masked_mean(torch.relu(eps - values), safe) + w_unsafe * masked_mean(
-        torch.relu(eps + values), ~safe
+    scored = torch.ones_like(safe) if scored is None else scored.bool()
+    return w_safe * masked_mean(torch.relu(eps - values), safe & scored) + w_unsafe * masked_mean(
+        torch.relu(eps + values), ~safe & scored
     )
+
+
+def action_scored(batch: dict) -> torch.Tensor | None:
+    """[B, T-1] the scored actions of a batch (control-matched frames), or None for all."""
+    scored = batch.get("action_scored")
+    return None if scored is None else scored[:, :-1]
 
 
 class SafetyTask(L.LightningModule):
@@ -185,9 +193,13 @@ class SafetyTask(L.LightningModule):
             self.metrics[f"{split}_state"].update(
                 (out["state_value"] >= 0).long().flatten(), batch["state_safe"].long().flatten()
             )
+        scored = action_scored(batch)
+        scored = slice(None) if scored is None else scored.flatten()
+        if isinstance(scored, torch.Tensor) and not scored.any():
+            return
         self.metrics[f"{split}_action"].update(
-            (out["action_value"][:, :-1] >= 0).long().flatten(),
-            batch["action_safe"][:, :-1].long().flatten(),
+            (out["action_value"][:, :-1] >= 0).long().flatten()[scored],
+            batch["action_safe"][:, :-1].long().flatten()[scored],
         )
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from lit_safety.methods.base import SafetyTask, hinge
+from lit_safety.methods.base import SafetyTask, action_scored, hinge
 from lit_safety.methods.encoder import mlp
 
 
@@ -76,6 +76,7 @@ class ControlAffineCBF(SafetyTask):
             hp.eps_deriv,
             1.0,
             hp.unsafe_weight,
+            action_scored(batch),
         )
         loss = hp.dynamics_weight * dyn + state + hp.derivative_weight * deriv
         terms = {"dynamics": dyn, "state": state, "derivative": deriv}

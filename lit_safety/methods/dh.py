@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 
 from lit_safety.methods import METHODS
-from lit_safety.methods.base import SafetyTask, hinge
+from lit_safety.methods.base import SafetyTask, action_scored, hinge
 from lit_safety.methods.encoder import mlp
 
 
@@ -40,7 +40,12 @@ class DH(SafetyTask):
         a, b = self.constraint(x[:, :-1])
         v = (a * batch["controls"][:, :-1]).sum(-1) + b
         loss = hinge(
-            v, batch["action_safe"][:, :-1], hp.eps, hp.gamma_pos, hp.gamma_neg * hp.unsafe_weight
+            v,
+            batch["action_safe"][:, :-1],
+            hp.eps,
+            hp.gamma_pos,
+            hp.gamma_neg * hp.unsafe_weight,
+            action_scored(batch),
         )
         feasibility = self.feasibility_penalty(a, b, batch["state_safe"][:, :-1])
         return {"loss": loss + feasibility, "action": loss, "feasibility": feasibility}
