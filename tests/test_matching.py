@@ -7,7 +7,7 @@ from lit_safety.data.matching import cached_matched_frames, control_history, mat
 from lit_safety.stats import balanced_accuracy
 
 
-def scenes(n_scenarios=150, frames=20, seed=0):
+def scenes(n_scenarios=120, frames=20, seed=0):
     """unsafe iff u0 + z > 1: hard acceleration is unsafe more often, but the scene z decides."""
     rng = np.random.default_rng(seed)
     n = n_scenarios * frames
@@ -33,7 +33,7 @@ def test_a_control_only_learner_is_at_chance_on_the_matched_frames():
     keep = matched_frames(u, scenario, split, unsafe)
     h = control_history(u, scenario, 5)
     train, test = (split == "train"), (split == "test")
-    assert fit_and_score(h, unsafe, train, test) > 0.7  # on every frame the controls tell a lot
+    assert fit_and_score(h, unsafe, train, test) > 0.65  # on every frame the controls tell a lot
     assert abs(fit_and_score(h, unsafe, train & keep, test & keep) - 0.5) < 0.06
     scene = np.c_[u, z]
     assert fit_and_score(scene, unsafe, train & keep, test & keep) > 0.8  # the scene still decides

@@ -109,10 +109,11 @@ def solved(path, u, A, b, s):
 
 
 @pytest.mark.parametrize("kind", KINDS)
-@pytest.mark.parametrize("path", ["auto", "daqp", "proxqp", "closed-form"])
+@pytest.mark.parametrize("path", ["auto", "exact", "daqp", "proxqp", "closed-form"])
 def test_every_path_is_exact_over_scales_and_degenerate_cases(kind, path):
+    # "auto" runs in pure Python up to qp.SMALL rows, "exact" is the vectorised projection
     rng = np.random.default_rng(KINDS.index(kind))
-    for k in (1,) if path == "closed-form" else (1, 2, 4):
+    for k in (1,) if path == "closed-form" else (1, 2, 4, 12):
         u, A, b, s = instances(150, k, kind, rng)
         ref = np.concatenate([reference(u[i : i + 1], A[i : i + 1], b[i : i + 1], LO * s[i], HI * s[i])
                               for i in range(len(u))])  # fmt: skip

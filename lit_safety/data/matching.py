@@ -23,6 +23,7 @@ import numpy as np
 
 HISTORY = 5  # controls u_{t-4..t}
 STRATA = 10
+MODEL_ITERATIONS = 200  # boosting rounds of the propensity model
 
 
 def control_history(controls: np.ndarray, scenario: np.ndarray, k: int = HISTORY) -> np.ndarray:
@@ -44,7 +45,7 @@ def propensity(x: np.ndarray, unsafe: np.ndarray, fit: np.ndarray, seed: int = 0
     from sklearn.ensemble import HistGradientBoostingClassifier
     from sklearn.model_selection import StratifiedKFold
 
-    model = lambda: HistGradientBoostingClassifier(max_iter=200, random_state=seed)  # noqa: E731
+    model = lambda: HistGradientBoostingClassifier(max_iter=MODEL_ITERATIONS, random_state=seed)  # noqa: E731
     p = np.zeros(len(x))
     rows = np.flatnonzero(fit)
     if len(np.unique(unsafe[rows])) < 2:
@@ -89,7 +90,7 @@ def cached_matched_frames(cache_dir: Path, controls, scenario, split, unsafe, se
     for part in (controls, unsafe.astype(np.uint8), np.asarray([str(s) for s in split]).astype("U"),
                  np.asarray(scenario).astype("U")):  # fmt: skip
         h.update(np.ascontiguousarray(part).tobytes())
-    h.update(f"{seed}|{HISTORY}|{STRATA}".encode())
+    h.update(f"{seed}|{HISTORY}|{STRATA}|{MODEL_ITERATIONS}".encode())
     path = Path(cache_dir) / f"matched-{h.hexdigest()[:16]}.npy"
     if path.exists():
         return np.load(path, allow_pickle=False)

@@ -28,6 +28,7 @@ An infeasible problem never raises: it returns the fallback policy's control, wi
 from __future__ import annotations
 
 import itertools
+import math
 import time
 from dataclasses import dataclass
 
@@ -248,6 +249,80 @@ def closed_form(u_ref, a, b, lo, hi, tol: float = TOL):
     return np.where((status == 1)[:, None], np.where(a > 0, hi, lo), u), status
 
 
+def _scaled_rows(u_ref, A, b, lo, hi):
+    """``Scaled`` in pure Python for 2-D: (vx, vy, rows, cx, cy, scale), or None for a void zero row."""
+    cx, cy = (lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2
+    s = max((hi[0] - lo[0]) / 2, (hi[1] - lo[1]) / 2, 2.2250738585072014e-308)
+    rows = []
+    for (ax, ay), bi in zip(A, b, strict=True):
+        n = math.hypot(ax, ay)
+        if n == 0.0:
+            if bi < 0:
+                return None
+            continue
+        rows.append((ax / n, ay / n, (ax * cx + ay * cy + bi) / s / n))
+    rows += [
+        (1.0, 0.0, (cx - lo[0]) / s),
+        (0.0, 1.0, (cy - lo[1]) / s),
+        (-1.0, 0.0, (hi[0] - cx) / s),
+        (0.0, -1.0, (hi[1] - cy) / s),
+    ]
+    return (u_ref[0] - cx) / s, (u_ref[1] - cy) / s, rows, cx, cy, s
+
+
+def _project_rows(vx, vy, rows, tol=TOL):
+    """``project_2d`` in pure Python: (x, y), "unconstrained" (v_ref is feasible) or None."""
+    r = [gx * vx + gy * vy + h for gx, gy, h in rows]
+    bad = [i for i, ri in enumerate(r) if ri < -tol]
+    if not bad:
+        return "unconstrained"
+    best, best_c = None, math.inf
+
+    def feasible(x, y):
+        for gx, gy, h in rows:
+            if gx * x + gy * y + h < -tol:
+                return False
+        return True
+
+    for i in bad:
+        gx, gy, h = rows[i]
+        ri = r[i]
+        px, py = vx - ri * gx, vy - ri * gy
+        c = ri * ri
+        if c < best_c and feasible(px, py):
+            best, best_c = (px, py), c
+        for gxj, gyj, hj in rows:
+            det = gx * gyj - gy * gxj
+            if -1e-12 <= det <= 1e-12:
+                continue
+            x = (-h * gyj + gy * hj) / det
+            y = (-gx * hj + h * gxj) / det
+            c = (x - vx) ** 2 + (y - vy) ** 2
+            if c < best_c and feasible(x, y):
+                best, best_c = (x, y), c
+    return best
+
+
+SMALL = 8  # up to this many rows, ``auto`` in 2-D runs in pure Python (numpy's per-call cost is
+# larger than the work); beyond, the vectorised ``project_2d``
+
+
+def _solve_small(u_ref, A, b, lo, hi, fallback_policy: str, t0: float) -> QPResult:
+    ul, Al, bl = u_ref.tolist(), A.tolist(), b.tolist()
+    p = _scaled_rows(ul, Al, bl, lo.tolist(), hi.tolist())
+    v = None if p is None else _project_rows(*p[:3])
+    if v == "unconstrained":
+        u, status = ul, "unconstrained"
+    elif v is None:
+        u, status = fallback(A, u_ref, lo, hi, fallback_policy).tolist(), "infeasible"
+    else:
+        u, status = [p[3] + p[5] * v[0], p[4] + p[5] * v[1]], "optimal"
+    big = 1.0 + max(abs(u[0]), abs(u[1]))
+    active = [abs(ax * u[0] + ay * u[1] + bi) <= 1e-6 * math.hypot(ax, ay) * big
+              for (ax, ay), bi in zip(Al, bl, strict=True)]  # fmt: skip
+    return QPResult(np.array(u), status, np.array(active, bool), time.perf_counter() - t0)
+
+
 def solve(u_ref, A, b, lo, hi, solver: str = "auto", fallback_policy: str = "brake") -> QPResult:
     """One QP with k >= 0 constraints (rows of A, b). ``auto``: the exact projection in 2-D, daqp
     (KKT-checked) in higher dimensions.
@@ -257,6 +332,8 @@ def solve(u_ref, A, b, lo, hi, solver: str = "auto", fallback_policy: str = "bra
                    np.atleast_1d(np.asarray(b, float)))  # fmt: skip
     A = A.reshape(len(b), len(u_ref))
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    if solver == "auto" and len(u_ref) == 2 and len(b) <= SMALL:
+        return _solve_small(u_ref, A, b, lo, hi, fallback_policy, t0)
     if solver == "auto":
         solver = "exact" if len(u_ref) == 2 else "daqp"
     if solver == "closed-form" and A.shape != (1, 2):

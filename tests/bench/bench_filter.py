@@ -14,61 +14,61 @@ LO, HI = np.array([-5.0, -0.8]), np.array([5.0, 0.8])
 
 
 def instances(n: int, k: int, seed: int = 0):
+    """Random feasible QPs (every row holds at a point p of the box), so no path times its
+    fallback; u_ref may lie outside the box."""
     rng = np.random.default_rng(seed)
-    return [
-        (rng.uniform(-7, 7, 2) * [1, 0.2], rng.normal(size=(k, 2)), rng.normal(size=k) * 2)
-        for _ in range(n)
-    ]
+    out = []
+    for _ in range(n):
+        A = rng.normal(size=(k, 2))
+        p = rng.uniform(LO, HI)
+        out.append((rng.uniform(-7, 7, 2) * [1, 0.2], A, -(A @ p) + np.abs(rng.normal(size=k))))
+    return out
 
 
-def per_call(fn, cases) -> float:
-    t = time.perf_counter()
-    for case in cases:
-        fn(*case)
-    return (time.perf_counter() - t) / len(cases)
+def per_call(fn, cases, repeat: int = 3) -> float:
+    """Median over ``repeat`` passes of the mean seconds per call."""
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        for case in cases:
+            fn(*case)
+        times.append((time.perf_counter() - t) / len(cases))
+    return float(np.median(times))
 
 
-def cvxpy_solver():
+def cvxpy_solver(k: int):
+    """The baseline a user would write: one parametrised cvxpy problem, re-solved per call."""
     try:
         import cvxpy as cp
     except ImportError:
         return None
+    u, u_ref, A, b = cp.Variable(2), cp.Parameter(2), cp.Parameter((k, 2)), cp.Parameter(k)
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(u - u_ref)), [A @ u + b >= 0, u >= LO, u <= HI])
 
-    def run(u_ref, A, b):
-        u = cp.Variable(2)
-        cp.Problem(
-            cp.Minimize(cp.sum_squares(u - u_ref)), [A @ u + b >= 0, u >= LO, u <= HI]
-        ).solve()
+    def run(ur, Ai, bi):
+        u_ref.value, A.value, b.value = ur, Ai, bi
+        problem.solve()
         return u.value
 
     return run
 
 
 def main() -> None:
-    print("per-call filter latency (one QP; u in 2-D with a box):")
-    base = cvxpy_solver()
+    print("per-call QP latency on feasible instances (u in 2-D with a box), median of 3 passes:")
     for k in (1, 5, 30):
         cases = instances(300 if k > 1 else 1000, k, k)
+        paths = ["auto", "exact", "daqp", *(["closed-form"] if k == 1 else [])]
         times = {
-            s: per_call(lambda u, A, b, s=s: solve(u, A, b, LO, HI, solver=s), cases)
-            for s in ("daqp", "proxqp")
+            p: per_call(lambda u, A, b, p=p: solve(u, A, b, LO, HI, solver=p), cases) for p in paths
         }
-        if k == 1:
-            times["closed-form"] = per_call(
-                lambda u, A, b: solve(u, A, b, LO, HI, solver="closed-form"), cases
-            )
-        if base is not None:
-            ref = per_call(base, cases[:50])
-            extra = ", ".join(
-                f"{s} {t * 1e6:.0f} µs (cvxpy/{s} = {ref / t:.0f}x)" for s, t in times.items()
-            )
-            print(f"  {k:2d} constraints: cvxpy {ref * 1e6:.0f} µs; {extra}")
-        else:
-            print(
-                f"  {k:2d} constraints: "
-                + ", ".join(f"{s} {t * 1e6:.0f} µs" for s, t in times.items())
-                + " (cvxpy not installed: `pip install cvxpy` for the baseline)"
-            )
+        base = cvxpy_solver(k)
+        line = ", ".join(f"{p} {t * 1e6:.1f} µs" for p, t in times.items())
+        if base is None:
+            print(f"  {k:2d} constraints: {line} (cvxpy not installed: the baseline is skipped)")
+            continue
+        ref = per_call(base, cases[:50], repeat=1)
+        print(f"  {k:2d} constraints: cvxpy (parametrised) {ref * 1e6:.0f} µs; {line}; "
+              f"cvxpy/auto = {ref / times['auto']:.0f}x")  # fmt: skip
     rng = np.random.default_rng(0)
     n = 10_000
     a, b = rng.normal(size=(5, n, 2)), rng.normal(size=(5, n)) * 2

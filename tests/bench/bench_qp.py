@@ -12,8 +12,8 @@ from lit_safety.filter.qp import solve
 from tests.qp_reference import HI, KINDS, LO, disagreements, instances, reference
 
 N = 100_000
-PATHS = {"auto (exact)": "auto", "closed-form": "closed-form", "daqp": "daqp", "proxqp": "proxqp",
-         "brute-force": "brute-force"}  # fmt: skip
+PATHS = {"auto (Python)": "auto", "exact (numpy)": "exact", "closed-form": "closed-form",
+         "daqp": "daqp", "proxqp": "proxqp", "brute-force": "brute-force"}  # fmt: skip
 
 
 def check(path: str, n: int, seed: int = 0) -> tuple[int, int, int, float]:
