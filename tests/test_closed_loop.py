@@ -1,4 +1,5 @@
 import pandas as pd
+import pytest
 import yaml
 
 from lit_safety.backbones import create_backbone
@@ -61,3 +62,62 @@ def test_short_closed_loop_run_writes_its_table(tmp_path, tracking):
     }
     assert set(tests.fewer_failures) <= {"holds", "fails", "not significant"}
     assert (folder / "closed_loop.png").exists()
+
+
+def spec_file(tmp_path, filters) -> str:
+    import yaml
+
+    path = tmp_path / "cl.yaml"
+    path.write_text(yaml.safe_dump({"name": "t", "data": "d", "filters": filters}))
+    return str(path)
+
+
+def test_every_registry_aggregation_is_a_closed_loop_filter_and_others_are_named(tmp_path):
+    from lit_safety.filter.closed_loop import load_spec
+    from lit_safety.filter.policies import SpecError, filter_kinds
+
+    assert {"uniform", "weighted", "majority", "consensus", "member", "average"} <= set(
+        filter_kinds()
+    )
+    with pytest.raises(SpecError, match="aggregation 'median' is not one of"):
+        load_spec(spec_file(tmp_path, [{"name": "m", "aggregation": "median"}]))
+
+
+def test_weighted_and_consensus_filters_check_their_members():
+    from lit_safety.filter.policies import SpecError, learned_aggregator
+
+    keys = ["idbf:1", "idbf:2"]
+    agg = learned_aggregator({"name": "w", "aggregation": "weighted", "weights": [0.3, 0.7]}, keys)
+    assert agg.filter_weights(2).tolist() == pytest.approx([0.3, 0.7])
+    with pytest.raises(SpecError, match="weighted needs 2 weights"):
+        learned_aggregator({"name": "w", "aggregation": "weighted", "weights": [1.0]}, keys)
+    with pytest.raises(SpecError, match=r"not found: \['sablas:9'\]"):
+        learned_aggregator({"name": "c", "aggregation": "consensus",
+                            "consensus": {"m1": "idbf:1", "m2": "sablas:9"}}, keys)  # fmt: skip
+    c = learned_aggregator({"name": "c", "aggregation": "consensus",
+                            "consensus": {"m1": "idbf:1", "m2": "idbf:2"}}, keys)  # fmt: skip
+    assert (c.m1, c.m2, c.m3) == ("idbf:1", "idbf:2", keys)
+
+
+def test_a_paired_verdict_needs_the_exact_test_too():
+    from lit_safety.filter.closed_loop_report import paired_tests
+
+    spec = {
+        "filters": [
+            {"name": "none", "aggregation": "none"},
+            {"name": "f", "aggregation": "majority"},
+        ]
+    }
+
+    def episodes(n_fail_none, n):
+        rows = [{"seed": s, "filter": "none", "failed": s < n_fail_none} for s in range(n)]
+        return pd.DataFrame(rows + [{"seed": s, "filter": "f", "failed": False} for s in range(n)])
+
+    # two episodes, both failing without the filter: the bootstrap says [-1, -1], McNemar p = 0.5
+    two = paired_tests(episodes(2, 2), spec, n_boot=200).iloc[0]
+    assert two.ci == "[-1.000, -1.000]" and two.mcnemar_p == 0.5
+    assert two.fewer_failures == "not significant"
+    many = paired_tests(episodes(12, 30), spec, n_boot=500).iloc[
+        0
+    ]  # 12 discordant pairs: p < 0.001
+    assert many.mcnemar_p < 0.001 and many.fewer_failures == "holds"

@@ -1,8 +1,10 @@
 import numpy as np
 import pytest
 
+from lit_safety.ensembles import create_aggregator
+from lit_safety.ensembles.base import unsafe_votes
 from lit_safety.filter.qp import solve
-from lit_safety.filter.safety_filter import SafetyFilter, majority_rows
+from lit_safety.filter.safety_filter import SafetyFilter
 
 BOUNDS = (np.array([-5.0, -0.8]), np.array([5.0, 0.8]))
 
@@ -15,10 +17,10 @@ def constraints(values_at_zero, n_batch=1):
     return a, b
 
 
-def test_majority_rows_by_hand():
-    assert majority_rows(np.array([1.0, -1.0, -2.0])).tolist() == [1, 2]
-    assert majority_rows(np.array([1.0, 1.0, -2.0])) is None
-    assert majority_rows(np.array([1.0, -1.0])).tolist() == [1]  # a tie is unsafe
+def test_unsafe_votes_by_hand():
+    assert unsafe_votes(np.array([1.0, -1.0, -2.0])).tolist() == [1, 2]
+    assert unsafe_votes(np.array([1.0, 1.0, -2.0])) is None
+    assert unsafe_votes(np.array([1.0, -1.0])).tolist() == [1]  # a tie is unsafe
 
 
 def test_average_leaves_a_safe_reference_unchanged_and_corrects_an_unsafe_one():
@@ -46,8 +48,9 @@ def test_majority_uses_the_constraints_of_the_members_that_voted_unsafe():
 
 
 def test_consensus_selection_on_hand_made_votes():
-    cons = {"m1": 0, "m2": 1, "m3": [2, 3, 4], "unsafe_acc": [0.6, 0.9, 0.5, 0.5, 0.5]}
-    f = SafetyFilter([None] * 5, BOUNDS, "consensus", consensus=cons)
+    cons = create_aggregator("consensus", m1="0", m2="1", m3=["2", "3", "4"],
+                             unsafe_acc={"0": 0.6, "1": 0.9})  # fmt: skip
+    f = SafetyFilter([None] * 5, BOUNDS, cons)
     # disagree: M3 (members 2-4) decides; two of them vote unsafe -> their constraints
     a, b = constraints([1.0, -1.0, -2.0, -3.0, 1.0])
     r = f.filter(a, b, np.zeros((1, 2)))
@@ -93,16 +96,49 @@ def test_filter_runs_on_a_member_and_a_window(tmp_path):
     assert np.all(value[ok] >= -1e-5)
 
 
-def test_consensus_needs_its_members():
-    with pytest.raises(ValueError, match="m1, m2 and m3"):
-        SafetyFilter([None, None], BOUNDS, "consensus")
+def test_consensus_names_members_the_filter_lacks():
+    cons = create_aggregator("consensus", m1="a", m2="z", m3=["a"])
+    a, b = constraints([1.0, -1.0])
+    with pytest.raises(KeyError, match=r"\['z'\] are not among the members"):
+        SafetyFilter([None, None], BOUNDS, cons, keys=["a", "b"]).filter(a, b, np.zeros((1, 2)))
 
 
 def test_unknown_solver_or_aggregation_is_named():
     with pytest.raises(ValueError, match="unknown solver 'gurobi'"):
         SafetyFilter([None], BOUNDS, "member", solver="gurobi")
-    with pytest.raises(ValueError, match="aggregation must be one of"):
+    with pytest.raises(KeyError, match="unknown aggregator 'median'; known: consensus"):
         SafetyFilter([None], BOUNDS, "median")
+
+
+def test_learned_weights_filter_with_their_own_weights():
+    # weights (0.75, 0.25) on u0 - 1 >= 0 and u0 - 5 >= 0: 0.75 (u0 - 1) + 0.25 (u0 - 5) >= 0 -> u0 >= 2
+    f = SafetyFilter([None, None], BOUNDS, create_aggregator("weighted", weights=[0.75, 0.25]))
+    a, b = constraints([-1.0, -5.0])
+    np.testing.assert_allclose(f.filter(a, b, np.zeros((1, 2))).u, [[2.0, 0.0]])
+
+
+@pytest.mark.parametrize("name", ["uniform", "majority", "consensus"])
+def test_the_filter_intervenes_exactly_where_the_scoring_calls_u_ref_unsafe(name):
+    import torch
+
+    from lit_safety.ensembles.outputs import Outputs
+
+    rng = np.random.default_rng(1)
+    n, batch = 5, 400
+    a, b = rng.normal(size=(n, batch, 2)), rng.normal(size=(n, batch))
+    u_ref = rng.uniform(-1, 1, (batch, 2)) * [4.0, 0.6]
+    keys = [f"m{i}" for i in range(n)]
+    kw = {"m1": "m0", "m2": "m1", "m3": keys} if name == "consensus" else {}
+    agg = create_aggregator(name, **kw)
+    # the scoring view: one segment per state, of one frame, valued at u_ref
+    value = torch.tensor((a * u_ref).sum(-1) + b, dtype=torch.float32)[..., None]
+    out = Outputs(keys, torch.ones(n, dtype=torch.bool), value, torch.tensor(a, dtype=torch.float32)[:, :, None],
+                  torch.tensor(b, dtype=torch.float32)[..., None], value, torch.ones(batch, 1, dtype=torch.bool),
+                  torch.ones(batch, 1, dtype=torch.bool), torch.arange(batch))  # fmt: skip
+    unsafe = ~agg.decide(out).action[:, 0].numpy()
+    r = SafetyFilter([None] * n, BOUNDS, agg, keys=keys, metric="euclidean").filter(a, b, u_ref)
+    assert unsafe.any() and (~unsafe).any()
+    np.testing.assert_array_equal(r.intervened, unsafe)
 
 
 def test_box_metric_corrects_with_the_cheaper_control_in_range_terms():

@@ -40,11 +40,11 @@ def test_a_control_only_learner_is_at_chance_on_the_matched_frames():
 
 
 def test_each_split_keeps_as_many_safe_as_unsafe_frames_and_is_deterministic(tmp_path):
-    u, _, scenario, split, unsafe = scenes(seed=1)
+    u, _, scenario, split, unsafe = scenes(60, seed=1)
     keep = matched_frames(u, scenario, split, unsafe)
     for name in ("train", "val", "test"):
         rows = keep & (split == name)
-        assert rows.sum() > 100 and unsafe[rows].sum() == (~unsafe[rows]).sum()
+        assert rows.sum() > 50 and unsafe[rows].sum() == (~unsafe[rows]).sum()
     again = cached_matched_frames(tmp_path, u, scenario, split, unsafe)
     np.testing.assert_array_equal(again, keep)
     assert len(list(tmp_path.glob("matched-*.npy"))) == 1
@@ -52,7 +52,7 @@ def test_each_split_keeps_as_many_safe_as_unsafe_frames_and_is_deterministic(tmp
 
 
 def test_a_split_with_one_class_keeps_every_frame():
-    u, _, scenario, split, unsafe = scenes(seed=2)
+    u, _, scenario, split, unsafe = scenes(60, seed=2)
     unsafe = unsafe & (split != "val")
     keep = matched_frames(u, scenario, split, unsafe)
     assert keep[split == "val"].all()

@@ -5,10 +5,11 @@ States are averaged over the CBF members only (DH has no barrier).
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from lit_safety.ensembles import AGGREGATORS
-from lit_safety.ensembles.base import Aggregator, Decision
+from lit_safety.ensembles.base import Aggregator, Decision, Selection
 from lit_safety.ensembles.metrics import frames, scored_labels
 from lit_safety.ensembles.outputs import Outputs
 from lit_safety.ensembles.scoring import labels
@@ -24,6 +25,16 @@ class UniformAverage(Aggregator):
 
     def weights(self, out: Outputs) -> torch.Tensor:
         return torch.full((out.n,), 1.0 / out.n)
+
+    def filter_weights(self, n: int) -> np.ndarray:
+        return np.full(n, 1.0 / n)
+
+    def select(self, a, b, u_ref, members) -> Selection:
+        """One constraint: Σ w_i a_i·u + Σ w_i b_i >= 0."""
+        w = self.filter_weights(len(a))
+        if len(w) != len(a):
+            raise ValueError(f"{len(w)} weights for {len(a)} members")
+        return Selection(A=np.einsum("n,nbm->bm", w, a), b=np.einsum("n,nb->b", w, b))
 
     def decide(self, out: Outputs) -> Decision:
         w = self.weights(out)
@@ -45,9 +56,10 @@ class WeightedAverage(UniformAverage):
     losses, members frozen). λ defaults to the validation split's safe/unsafe ratio (> 1).
     """
 
-    def __init__(self, lam: float | None = None, steps: int = 300, lr: float = 0.05):
+    def __init__(self, lam: float | None = None, steps: int = 300, lr: float = 0.05, weights=None):
+        """``weights``: given ones (for example a fitted ensemble's), instead of ``fit``."""
         self.lam, self.steps, self.lr = lam, steps, lr
-        self.learned: torch.Tensor | None = None
+        self.learned = None if weights is None else torch.as_tensor(weights, dtype=torch.float32)
 
     def fit(self, val: Outputs) -> None:
         t = val.action.shape[-1]
@@ -66,9 +78,12 @@ class WeightedAverage(UniformAverage):
         self.learned = logits.detach().softmax(0)
         self.lam_used = lam
 
-    def weights(self, out: Outputs) -> torch.Tensor:
+    def filter_weights(self, n: int) -> np.ndarray:
+        return self.weights(None).numpy().astype(float)
+
+    def weights(self, out: Outputs | None) -> torch.Tensor:
         if self.learned is None:
             raise RuntimeError("weighted averaging needs fit() on the validation split first")
-        if len(self.learned) != out.n:
+        if out is not None and len(self.learned) != out.n:
             raise ValueError(f"weights were learned for {len(self.learned)} members, got {out.n}")
         return self.learned

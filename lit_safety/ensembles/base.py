@@ -1,9 +1,15 @@
-"""What every aggregator returns, and the base it extends."""
+"""What every aggregator returns, and the base it extends.
+
+One aggregator serves both ends: ``decide`` scores stacked member outputs (the tables), and
+``select`` gives the safety filter's QP its constraints at one u_ref (the closed loop), so an
+aggregator is one file.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from lit_safety.ensembles.outputs import Outputs
@@ -22,6 +28,25 @@ class Decision:
     extra: dict = field(default_factory=dict)
 
 
+@dataclass
+class Selection:
+    """What each sample's QP uses: one affine row per sample (``A`` [B, m], ``b`` [B], solved
+    batched), or per sample the indices of the members whose rows it takes (``rows``).
+    """
+
+    A: np.ndarray | None = None
+    b: np.ndarray | None = None
+    rows: list[np.ndarray] | None = None
+
+
+def unsafe_votes(values: np.ndarray) -> np.ndarray | None:
+    """Indices of members that call u_ref unsafe, or None when the majority calls it safe
+    (strictly more safe votes than unsafe ones; a tie is unsafe).
+    """
+    safe = values >= 0
+    return None if 2 * safe.sum() > len(values) else np.flatnonzero(~safe)
+
+
 class Aggregator:
     #: "average" ensembles are scored with the ReLU-loss EIR, "vote" ones with the 0-1 EIR
     kind = "vote"
@@ -31,3 +56,14 @@ class Aggregator:
 
     def decide(self, out: Outputs) -> Decision:
         raise NotImplementedError
+
+    def select(
+        self, a: np.ndarray, b: np.ndarray, u_ref: np.ndarray, members: list[str]
+    ) -> Selection:
+        """The QP constraints at u_ref [B, m], from every member's (a [N, B, m], b [N, B])."""
+        raise NotImplementedError(f"{type(self).__name__} does not filter")
+
+    @staticmethod
+    def values(a: np.ndarray, b: np.ndarray, u_ref: np.ndarray) -> np.ndarray:
+        """[N, B]: each member's a·u_ref + b."""
+        return (a * u_ref[None]).sum(-1) + b

@@ -4,10 +4,11 @@ so a tie is unsafe. DH members vote on actions only; states are voted by the CBF
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from lit_safety.ensembles import AGGREGATORS
-from lit_safety.ensembles.base import Aggregator, Decision
+from lit_safety.ensembles.base import Aggregator, Decision, Selection, unsafe_votes
 from lit_safety.ensembles.outputs import Outputs
 
 
@@ -26,3 +27,9 @@ class MajorityVote(Aggregator):
             extra["state_votes"] = out.state[out.is_cbf] >= 0
             state = majority(extra["state_votes"])
         return Decision(action=majority(action_votes), state=state, extra=extra)
+
+    def select(self, a, b, u_ref, members) -> Selection:
+        """u_ref kept where the majority calls it safe, else the rows of the members that vote unsafe."""
+        values = self.values(a, b, u_ref)
+        rows = [unsafe_votes(values[:, i]) for i in range(values.shape[1])]
+        return Selection(rows=[np.zeros(0, int) if r is None else r for r in rows])

@@ -39,11 +39,12 @@ from lit_safety.data.simulator import (
     failed,
     rollout,
 )
-from lit_safety.filter.policies import Policy, SpecError, build_policies
+from lit_safety.filter.policies import Policy, SpecError, build_policies, filter_kinds
 
 SPEC_KEYS = {"name", "data", "reports", "episodes", "seconds", "seed", "scenario_types", "filters",
              "window", "workers", "stall_fraction", "fallback", "metric"}  # fmt: skip
-FILTER_KEYS = {"name", "aggregation", "members", "solver", "rate", "fallback", "metric"}
+FILTER_KEYS = {"name", "aggregation", "members", "solver", "rate", "fallback", "metric", "weights",
+               "consensus"}  # fmt: skip
 
 
 def load_spec(path: str) -> dict:
@@ -61,6 +62,9 @@ def load_spec(path: str) -> dict:
         bad = set(f) - FILTER_KEYS
         if bad:
             raise SpecError(f"{path}: filter {f.get('name')}: unknown key(s) {sorted(bad)}")
+        if f.get("aggregation", "none") not in filter_kinds():
+            raise SpecError(f"{path}: filter {f.get('name')}: aggregation {f.get('aggregation')!r} "
+                            f"is not one of {filter_kinds()}")  # fmt: skip
         rate = str(f.get("rate", ""))
         if rate.startswith("match:") and rate[6:] not in names:
             raise SpecError(f"{path}: filter {f['name']}: rate {rate} names no filter of the spec")

@@ -3,7 +3,9 @@
 A stall is decided here, against the unfiltered car on the same seed. The paired tests compare
 each learned filter with no filter and with the no-perception baselines on the same episodes:
 the failure-rate difference with a 95 % interval resampled by episode, the exact McNemar p-value,
-and a verdict (the filter fails less: ``holds``; more: ``fails``; else ``not significant``).
+and a verdict (the filter fails less: ``holds``; more: ``fails``; else ``not significant``). A
+verdict needs both the interval to exclude 0 and McNemar's p < 0.05: on a handful of episodes
+the bootstrap interval collapses (two episodes give [-1, -1]) while the exact test does not.
 """
 
 from __future__ import annotations
@@ -77,10 +79,12 @@ def paired_tests(df: pd.DataFrame, spec: dict, n_boot: int = 2000) -> pd.DataFra
             c = paired_rate(r, wide[a].to_numpy(), wide[b].to_numpy())
             worse, better = int((wide[a] & ~wide[b]).sum()), int((~wide[a] & wide[b]).sum())
             # fewer failures is better, so the claim "a beats b" holds when a - b is below 0
-            verdict = "holds" if c.ci[1] < 0 else "fails" if c.ci[0] > 0 else "not significant"
+            p = mcnemar_p(worse, better)
+            verdict = ("not significant" if p >= 0.05 else "holds" if c.ci[1] < 0
+                       else "fails" if c.ci[0] > 0 else "not significant")  # fmt: skip
             rows.append({"filter": a, "against": b, "episodes": c.n_samples, "failure_diff": c.delta,
                          "ci": f"[{c.ci[0]:+.3f}, {c.ci[1]:+.3f}]", "filter_only_fails": worse,
-                         "baseline_only_fails": better, "mcnemar_p": mcnemar_p(worse, better),
+                         "baseline_only_fails": better, "mcnemar_p": p,
                          "fewer_failures": verdict})  # fmt: skip
     return pd.DataFrame(rows)
 

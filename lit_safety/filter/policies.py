@@ -16,9 +16,10 @@ import numpy as np
 import torch
 
 from lit_safety.data.simulator import BOUNDS, Counterfactual, safe_alternative
+from lit_safety.ensembles import aggregator_names, create_aggregator
 from lit_safety.ensembles.spec import resolve
 from lit_safety.filter.embedder import OnlineEmbedder
-from lit_safety.filter.safety_filter import SafetyFilter
+from lit_safety.filter.safety_filter import ALIASES, SafetyFilter
 from lit_safety.members import client, load_member
 
 BASELINES = ("none", "no-accel", "random-brake", "oracle")
@@ -104,6 +105,38 @@ class Learned(Policy):
         return Step(r.u[0], bool(r.intervened[0]), r.status[0])
 
 
+BASELINE_KINDS = ("none", "no-accel", "random-brake", "oracle")
+
+
+def filter_kinds() -> list[str]:
+    """Every ``aggregation`` a closed-loop filter may name: the baselines, then the registry's."""
+    return [*BASELINE_KINDS, *ALIASES, *aggregator_names()]
+
+
+def learned_aggregator(f: dict, keys: list[str]):
+    """The registry's aggregator for a learned filter of the spec.
+
+    ``weighted`` takes ``weights`` (one per member, for example a fitted ensemble's);
+    ``consensus`` takes ``consensus: {m1: key, m2: key[, unsafe_acc: {key: accuracy}]}`` with
+    member keys ``name:version``, and M3 is the majority of every member of the filter.
+    """
+    kind = ALIASES.get(f["aggregation"], f["aggregation"])
+    if kind == "weighted":
+        if len(f.get("weights") or []) != len(keys):
+            raise SpecError(f"filter {f['name']}: weighted needs {len(keys)} weights (one per member "
+                            f"{keys}), got {f.get('weights')}")  # fmt: skip
+        return create_aggregator("weighted", weights=f["weights"])
+    if kind == "consensus":
+        c = f.get("consensus") or {}
+        missing = [k for k in (c.get("m1"), c.get("m2")) if k not in keys]
+        if missing:
+            raise SpecError(f"filter {f['name']}: consensus m1 and m2 must be member keys of the "
+                            f"filter ({keys}); not found: {missing}")  # fmt: skip
+        return create_aggregator("consensus", m1=c["m1"], m2=c["m2"], m3=keys,
+                                 unsafe_acc=c.get("unsafe_acc"))  # fmt: skip
+    return create_aggregator(kind)
+
+
 def build_policies(spec: dict, filters: list[dict], rates: dict[str, float]) -> dict[str, Policy]:
     """Every filter of ``filters`` by name; ``rates`` gives matched random-braking rates."""
     out: dict[str, Policy] = {}
@@ -125,7 +158,8 @@ def build_policies(spec: dict, filters: list[dict], rates: dict[str, float]) -> 
                 raise SpecError(f"filter {f['name']} resolves to no registered members")
             refs = refs[:1] if kind == "member" else refs
             models = [load_member(r.name, version=r.version)[0] for r in refs]
-            flt = SafetyFilter(models, BOUNDS, kind, f.get("solver", "auto"),
+            flt = SafetyFilter(models, BOUNDS, learned_aggregator(f, [r.key for r in refs]),
+                               f.get("solver", "auto"), keys=[r.key for r in refs],
                                fallback=f.get("fallback", spec.get("fallback", "brake")),
                                metric=f.get("metric", spec.get("metric", "box")))  # fmt: skip
             out[f["name"]] = Learned(flt, OnlineEmbedder(models, data), int(spec.get("window", 5)))

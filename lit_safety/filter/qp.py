@@ -35,7 +35,6 @@ from dataclasses import dataclass
 import numpy as np
 
 EXACT = ("exact", "closed-form", "brute-force")
-AGGREGATIONS = ("member", "average", "majority", "consensus")
 FALLBACKS = ("brake", "keep-steering", "corner")
 TOL = 1e-9  # on a unit-norm row, in box-scaled controls
 

@@ -1,11 +1,8 @@
 """``SafetyFilter``: the closest control to u_ref that a member or an ensemble calls safe.
 
-Constraint selection per aggregation (DESIGN.md, "The safety filter"):
-- ``member`` / ``average``: one affine constraint, Σ w_i a_i·u + Σ w_i b_i >= 0;
-- ``majority``: u_ref is kept if the majority calls it safe, else the QP takes the constraints
-  of the members that voted unsafe;
-- ``consensus``: if M1 and M2 disagree on u_ref, M3's (majority) constraints; if both call it
-  unsafe, the constraint of the one more accurate on unsafe actions; if both call it safe, none.
+The ensemble is an aggregator of ``lit_safety.ensembles`` (the same object that scores it in the
+tables): its ``select`` picks the constraints of each QP (DESIGN.md, "The safety filter"), so
+every aggregation of the registry filters, learned weights and consensus included.
 """
 
 from __future__ import annotations
@@ -16,14 +13,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from lit_safety.filter.qp import (
-    AGGREGATIONS,
-    FALLBACKS,
-    available_solvers,
-    closed_form,
-    fallback,
-    solve,
-)
+from lit_safety.ensembles import create_aggregator
+from lit_safety.ensembles.base import Aggregator
+from lit_safety.filter.qp import FALLBACKS, available_solvers, closed_form, fallback, solve
+
+ALIASES = {
+    "member": "uniform",
+    "average": "uniform",
+}  # the closed loop's names for one or N members
 
 METRICS = (
     "box",
@@ -41,40 +38,35 @@ class FilterResult:
     seconds: np.ndarray | None = None  # [B] solve time
 
 
-def majority_rows(values: np.ndarray) -> np.ndarray | None:
-    """Indices of members that voted unsafe, or None when the majority calls u_ref safe."""
-    safe = values >= 0
-    return None if 2 * safe.sum() > len(values) else np.flatnonzero(~safe)
-
-
 class SafetyFilter:
-    def __init__(self, members, bounds, aggregation: str = "average", solver: str = "auto",
-                 weights=None, consensus: dict | None = None, fallback: str = "brake",
+    def __init__(self, members, bounds, aggregation: str | Aggregator = "average",
+                 solver: str = "auto", keys: list[str] | None = None, fallback: str = "brake",
                  metric: str = "box"):  # fmt: skip
-        """``consensus``: {"m1": i, "m2": j, "m3": [k, ...], "unsafe_acc": [acc per member]};
-        ``fallback``: what an infeasible QP returns (``qp.FALLBACKS``).
+        """``aggregation``: an aggregator (fitted where it learns), or a registry name
+        (``member`` and ``average`` are ``uniform``); ``keys``: the members' names, which
+        consensus refers to (default "0", "1", ...); ``fallback``: what an infeasible QP returns
+        (``qp.FALLBACKS``).
         """
         if fallback not in FALLBACKS:
             raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
         self.fallback = fallback
         if solver not in available_solvers():
             raise ValueError(f"unknown solver {solver!r}; available here: {available_solvers()}")
-        if aggregation not in AGGREGATIONS:
-            raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
         self.members = list(members)
+        if aggregation == "member" and len(self.members) != 1:
+            raise ValueError("aggregation 'member' takes exactly one model")
+        if isinstance(aggregation, str):
+            aggregation = create_aggregator(ALIASES.get(aggregation, aggregation))
+        self.aggregator = aggregation
+        self.keys = [str(i) for i in range(len(self.members))] if keys is None else list(keys)
+        if len(self.keys) != len(self.members):
+            raise ValueError(f"{len(self.keys)} keys for {len(self.members)} members")
         self.lo, self.hi = (np.asarray(v, float) for v in bounds)
         if metric not in METRICS:
             raise ValueError(f"metric must be one of {METRICS}, got {metric!r}")
         self.metric = metric
         self.scale = (self.hi - self.lo) / 2 if metric == "box" else np.ones_like(self.lo)
-        self.aggregation, self.solver = aggregation, solver
-        n = len(self.members)
-        self.weights = np.full(n, 1.0 / n) if weights is None else np.asarray(weights, float)
-        self.consensus = consensus or {}
-        if aggregation == "member" and n != 1:
-            raise ValueError("aggregation 'member' takes exactly one model")
-        if aggregation == "consensus" and not {"m1", "m2", "m3"} <= set(self.consensus):
-            raise ValueError("consensus needs m1, m2 and m3 member indices")
+        self.solver = solver
 
     @torch.no_grad()
     def constraints_at(self, batch: dict) -> tuple[np.ndarray, np.ndarray, float]:
@@ -92,23 +84,6 @@ class SafetyFilter:
         a, b, _ = self.constraints_at(batch)
         return self.filter(a, b, np.asarray(u_ref, float))
 
-    def _rows(self, a, b, u_ref, i) -> np.ndarray:
-        """Member indices whose constraints the QP of sample i uses (empty: keep u_ref)."""
-        values = (a[:, i] * u_ref[i]).sum(-1) + b[:, i]
-        if self.aggregation == "majority":
-            rows = majority_rows(values)
-            return np.zeros(0, int) if rows is None else rows
-        c = self.consensus
-        d1, d2 = values[c["m1"]] >= 0, values[c["m2"]] >= 0
-        if d1 != d2:
-            m3 = np.asarray(c["m3"])
-            rows = majority_rows(values[m3])
-            return np.zeros(0, int) if rows is None else m3[rows]
-        if d1:
-            return np.zeros(0, int)
-        acc = c.get("unsafe_acc") or [0.0] * len(values)
-        return np.array([c["m1"] if acc[c["m1"]] >= acc[c["m2"]] else c["m2"]])
-
     def filter(self, a: np.ndarray, b: np.ndarray, u_ref: np.ndarray) -> FilterResult:
         """Filter B reference controls given every member's constraint at each state.
 
@@ -124,31 +99,15 @@ class SafetyFilter:
         return out
 
     def _filter(self, a, b, u_ref, lo, hi) -> FilterResult:
-        n_batch, m = u_ref.shape
-        if self.aggregation in ("member", "average"):
-            A = np.einsum("n,nbm->bm", self.weights, a)
-            B = np.einsum("n,nb->b", self.weights, b)
-            if self.solver in ("auto", "closed-form") and m == 2:  # batched and exact
-                t0 = time.perf_counter()
-                u, st = closed_form(u_ref, A, B, lo, hi)
-                u = np.where(
-                    (st == 1)[:, None],
-                    fallback(A[:, None], u_ref, lo, hi, self.fallback),
-                    u,
-                )
-                per = (time.perf_counter() - t0) / n_batch
-                safe = ((A * u_ref).sum(1) + B >= 0) & np.all((u_ref >= lo) & (u_ref <= hi), 1)
-                status = np.where(safe, "unconstrained", np.where(st == 0, "optimal", "infeasible"))
-                u = np.where(safe[:, None], u_ref, u)
-                active = [
-                    np.array([abs((A[i] * u[i]).sum() + B[i]) < 1e-6]) for i in range(n_batch)
-                ]
-                return FilterResult(u, ~safe, list(status), active, [np.arange(len(a))] * n_batch,
-                                    np.full(n_batch, per))  # fmt: skip
-            rows_of = [np.arange(len(a))] * n_batch
-            systems = [(A[i : i + 1], B[i : i + 1]) for i in range(n_batch)]
+        n_batch = len(u_ref)
+        sel = self.aggregator.select(a, b, u_ref, self.keys)
+        every = [np.arange(len(a))] * n_batch
+        if sel.A is not None and self.solver in ("auto", "closed-form") and u_ref.shape[1] == 2:
+            return self._batched(sel.A, sel.b, u_ref, lo, hi, every)  # one row per sample, exact
+        if sel.A is not None:
+            rows_of, systems = every, [(sel.A[i : i + 1], sel.b[i : i + 1]) for i in range(n_batch)]
         else:
-            rows_of = [self._rows(a, b, u_ref, i) for i in range(n_batch)]
+            rows_of = sel.rows
             systems = [(a[r, i], b[r, i]) for i, r in enumerate(rows_of)]
         # "closed-form" applies where it fits (one halfspace in 2-D); qp.solve's "auto" does that
         solver = "auto" if self.solver == "closed-form" else self.solver
@@ -160,3 +119,15 @@ class SafetyFilter:
         intervened = np.array([r.status != "unconstrained" for r in results])
         return FilterResult(u, intervened, [r.status for r in results], [r.active for r in results], rows_of,
                             np.array([r.seconds for r in results]))  # fmt: skip
+
+    def _batched(self, A, B, u_ref, lo, hi, rows_of) -> FilterResult:
+        n_batch = len(u_ref)
+        t0 = time.perf_counter()
+        u, st = closed_form(u_ref, A, B, lo, hi)
+        u = np.where((st == 1)[:, None], fallback(A[:, None], u_ref, lo, hi, self.fallback), u)
+        per = (time.perf_counter() - t0) / n_batch
+        safe = ((A * u_ref).sum(1) + B >= 0) & np.all((u_ref >= lo) & (u_ref <= hi), 1)
+        status = np.where(safe, "unconstrained", np.where(st == 0, "optimal", "infeasible"))
+        u = np.where(safe[:, None], u_ref, u)
+        active = [np.array([abs((A[i] * u[i]).sum() + B[i]) < 1e-6]) for i in range(n_batch)]
+        return FilterResult(u, ~safe, list(status), active, rows_of, np.full(n_batch, per))
