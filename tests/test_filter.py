@@ -157,3 +157,15 @@ def test_box_metric_corrects_with_the_cheaper_control_in_range_terms():
     assert (a[0, 0] * box.u[0]).sum() + b[0, 0] == pytest.approx(0, abs=1e-9)
     with pytest.raises(ValueError, match="metric"):
         SafetyFilter([object()], bounds, "member", metric="manhattan")
+
+
+def test_longitudinal_metric_keeps_the_steering_and_corrects_the_acceleration():
+    # a·u + b >= 0 with a = (1, 5), b = -1 at u_ref = (0, 0.1): u0 + 0.5 - 1 >= 0 -> u0 = 0.5
+    f = SafetyFilter([object()], BOUNDS, "member", metric="longitudinal")
+    r = f.filter(np.array([[[1.0, 5.0]]]), np.array([[-1.0]]), np.array([[0.0, 0.1]]))
+    assert r.status == ["optimal"] and r.intervened[0]
+    np.testing.assert_allclose(r.u, [[0.5, 0.1]], atol=1e-9)
+    # no acceleration in the box satisfies u0 + 0.5 - 10 >= 0: the fallback brakes, steering kept
+    r = f.filter(np.array([[[1.0, 5.0]]]), np.array([[-10.0]]), np.array([[0.0, 0.1]]))
+    assert r.status == ["infeasible"]
+    np.testing.assert_allclose(r.u, [[BOUNDS[0][0], 0.1]])

@@ -169,3 +169,20 @@ def test_answer_does_not_depend_on_the_problem_scale():
 def test_a_zero_row_is_feasible_iff_its_offset_is_non_negative():
     for b0, status in ((0.0, "unconstrained"), (-1e-12, "infeasible")):
         assert solve(np.zeros(2), np.zeros((1, 2)), np.array([b0]), LO, HI).status == status
+
+
+def test_one_dimensional_problems_match_the_interval_answer():
+    # rows a u + b >= 0 bound u from one side each; the answer is u_ref clipped to the interval
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        k = int(rng.integers(1, 4))
+        a, b, u_ref = rng.normal(size=k), rng.normal(size=k) * 3, rng.normal(size=1) * 4
+        lo_, hi_ = -5.0, 5.0
+        for ai, bi in zip(a, b, strict=True):
+            lo_, hi_ = (max(lo_, -bi / ai), hi_) if ai > 0 else (lo_, min(hi_, -bi / ai))
+        for path in ("auto", "daqp"):
+            r = solve(u_ref, a[:, None], b, np.array([-5.0]), np.array([5.0]), solver=path)
+            if lo_ > hi_:
+                assert r.status == "infeasible", path
+            else:
+                np.testing.assert_allclose(r.u, np.clip(u_ref, lo_, hi_), atol=1e-7)

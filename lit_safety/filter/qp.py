@@ -204,7 +204,8 @@ def _backend(p: Scaled, solver: str) -> np.ndarray | None:
 def _brute(p: Scaled) -> np.ndarray | None:
     m = len(p.v_ref)
     k = len(p.G) - 2 * m
-    u = brute_force(p.u(p.v_ref), p.G[:k] * p.scale, p.h[:k] * p.scale - p.G[:k] @ p.centre,
+    # g·v + h >= 0 with v = (u - centre) / scale is g·u + (scale h - g·centre) >= 0
+    u = brute_force(p.u(p.v_ref), p.G[:k], p.h[:k] * p.scale - p.G[:k] @ p.centre,
                     p.centre - p.scale, p.centre + p.scale)  # fmt: skip
     return None if u is None else (u - p.centre) / p.scale
 

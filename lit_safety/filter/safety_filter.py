@@ -22,10 +22,9 @@ ALIASES = {
     "average": "uniform",
 }  # the closed loop's names for one or N members
 
-METRICS = (
-    "box",
-    "euclidean",
-)  # the QP's distance: controls scaled by the box's half-ranges, or raw
+# the QP's distance: controls scaled by the box's half-ranges, raw, or acceleration only (the
+# steering stays the driver's, and the QP is 1-D)
+METRICS = ("box", "euclidean", "longitudinal")
 
 
 @dataclass
@@ -90,10 +89,18 @@ class SafetyFilter:
         The QP runs in controls divided by ``self.scale``: with ``metric="box"`` a change of
         steering costs as much as the same fraction of its range in acceleration. In raw units
         (``metric="euclidean"``, the paper's ‖u − u_ref‖²) 0.1 rad of steering costs as little as
-        0.1 m/s², so the QP corrects by steering, and the car drifts off the road.
+        0.1 m/s², so the QP corrects by steering, and the car drifts off the road. With
+        ``metric="longitudinal"`` the steering is the driver's (clipped to the box) and each row
+        a·u + b >= 0 becomes a_0 u_0 + (a_1 u_ref,1 + b) >= 0 in the acceleration alone.
         """
         s = self.scale
         u_ref = np.atleast_2d(u_ref)
+        if self.metric == "longitudinal":
+            steer = np.clip(u_ref[:, 1:], self.lo[1:], self.hi[1:])
+            b1 = b + (a[..., 1:] * steer[None]).sum(-1)
+            out = self._filter(a[..., :1], b1, u_ref[:, :1], self.lo[:1], self.hi[:1])
+            out.u = np.concatenate([out.u, steer], 1)
+            return out
         out = self._filter(a * s, b, u_ref / s, self.lo / s, self.hi / s)
         out.u = out.u * s
         return out
