@@ -400,6 +400,7 @@ def main(argv: list[str] | None = None) -> None:
     import warnings
 
     from lit_safety.backbones import MissingWeights
+    from lit_safety.config import ConfigError
     from lit_safety.data.labels import DataError
     from lit_safety.ensembles.spec import SpecError
     from lit_safety.members import RegistryUnavailable
@@ -410,9 +411,13 @@ def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (DataError, MissingWeights, KeyError, RegistryUnavailable, SweepError, SpecError) as e:
+    except (DataError, MissingWeights, KeyError, RegistryUnavailable, SweepError, SpecError,
+            ConfigError) as e:  # fmt: skip
+        if os.environ.get("LIT_SAFETY_DEBUG"):  # the traceback, for a bug report
+            raise
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"lit-safety {args.command}: error: {msg}", file=sys.stderr)
+        print("  (LIT_SAFETY_DEBUG=1 shows the traceback)", file=sys.stderr)
         raise SystemExit(2) from None
 
 

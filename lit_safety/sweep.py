@@ -23,7 +23,7 @@ from pathlib import Path
 
 import lightning as L
 
-from lit_safety.config import read_mapping
+from lit_safety.config import ConfigError, read_mapping, require_name, require_positive
 from lit_safety.methods import method_class, method_names
 from lit_safety.train import DATA_KEYS, TrainConfig, hyperparameter_defaults
 
@@ -33,7 +33,7 @@ SPEC_KEYS = {
 }  # fmt: skip
 
 
-class SweepError(ValueError):
+class SweepError(ConfigError):
     """A sweep file that cannot run; raised before any training."""
 
 
@@ -147,6 +147,10 @@ def load_spec(path: str | os.PathLike) -> SweepSpec:
         source=src,
         **{k: v for k, v in raw.items() if k not in ("pairs", "grid") and v is not None},
     )
+    require_positive(src, {"trials": spec.trials, "pool_size": spec.pool_size,
+                           "max_epochs": spec.max_epochs, "batch_size": spec.batch_size})  # fmt: skip
+    for pair in spec.pairs:
+        require_name(src, "pairs.backbone", pair.backbone)
     if spec.trials < spec.pool_size:
         raise SweepError(
             f"{src}: trials ({spec.trials}) must be at least pool_size ({spec.pool_size})"

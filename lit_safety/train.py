@@ -21,6 +21,7 @@ from pathlib import Path
 
 import lightning as L
 
+from lit_safety.config import require_name, require_positive
 from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.members import (
     RegistryUnavailable,
@@ -87,7 +88,23 @@ class TrainConfig:
             raise KeyError(
                 f"{source}: unknown hyper-parameter(s) {bad} for {method}; known: {sorted(allowed)}"
             )
-        return cls(**out, hparams=hparams)
+        cfg = cls(**out, hparams=hparams)
+        cfg.check(source)
+        return cfg
+
+    def check(self, source: str = "config") -> None:
+        """Ranges and names, before any data is read: an untrained member is never registered."""
+        require_positive(source, {"max_epochs": self.max_epochs, "batch_size": self.batch_size})
+        require_name(source, "backbone", self.backbone)
+        widths = {
+            k: self.hparams[k]
+            for k in ("latent", "camera_hidden", "state_hidden")
+            if k in self.hparams
+        }
+        widths.update({f"hidden[{i}]": w for i, w in enumerate(self.hparams.get("hidden") or [])})
+        require_positive(source, widths)
+        if "lr" in self.hparams:
+            require_positive(source, {"lr": self.hparams["lr"]}, 1e-12)
 
 
 @dataclass

@@ -150,6 +150,10 @@ class SafetyDataModule(L.LightningDataModule):
         for s in stores.values():
             s.check_matches(scenarios)
         segments = scenarios.segments.copy()
+        unknown = sorted(set(hp.ood_towns) - set(segments.town))
+        if unknown:  # a typo would silently drop the OOD split
+            raise DataError(f"{hp.data}: ood_towns {unknown} are not towns of this dataset; "
+                            f"its towns: {sorted(set(segments.town))}")  # fmt: skip
         use_files = hp.split == "files" or (hp.split == "auto" and segments.split.notna().all())
         if hp.score_only:
             segments["split"], use_files = "test", True

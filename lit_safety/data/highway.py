@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lit_safety.config import require, require_positive
 from lit_safety.data.labels import DataError
 from lit_safety.data.scenarios import COUNTERFACTUAL, DATASET_INFO, EGO
 from lit_safety.data.simulator import (
@@ -52,6 +53,40 @@ class CollectConfig:
     # test; written as train.txt / val.txt / test.txt (OOD types are held out by the reader)
     train_episodes: int = 24
     val_episodes: int = 8
+
+    def check(self) -> None:
+        """Every value in range and every scenario type known, before anything is written."""
+        src = "collect"
+        require_positive(src, {"episodes_per_type": self.episodes_per_type, "policy_hz": self.policy_hz,
+                               "workers": self.workers, "view_size": self.view_size}, 1)  # fmt: skip
+        require_positive(src, {"seconds": self.seconds}, 0.2)
+        require_positive(src, {"vehicles": self.vehicles, "after_crash_frames": self.after_crash_frames,
+                               "train_episodes": self.train_episodes, "val_episodes": self.val_episodes}, 0)  # fmt: skip
+        require(self.view_size >= 16, src, "view_size", "at least 16 pixels", self.view_size)
+        require(
+            self.sim_hz >= self.policy_hz,
+            src,
+            "sim_hz",
+            f">= policy_hz ({self.policy_hz})",
+            self.sim_hz,
+        )
+        for field_, v in (
+            ("aggressive_fraction", self.aggressive_fraction),
+            ("explore_rate", self.explore_rate),
+        ):
+            require(
+                isinstance(v, int | float) and 0 <= v <= 1, src, field_, "a fraction in [0, 1]", v
+            )
+        require(
+            self.labels in ("counterfactual", "rule"),
+            src,
+            "labels",
+            "counterfactual or rule",
+            self.labels,
+        )
+        unknown = [t for t in self.scenario_types if t not in (*IND_TYPES, *OOD_TYPES)]
+        require(not unknown and bool(self.scenario_types), src, "scenario_types",
+                f"names among {', '.join((*IND_TYPES, *OOD_TYPES))}", unknown or self.scenario_types)  # fmt: skip
 
     def settings(self) -> dict:
         """What the data depends on (not where it goes or how many workers write it)."""
@@ -210,11 +245,9 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
     """Collect ``episodes_per_type`` episodes of each scenario type; finished ones are kept."""
     from tqdm import tqdm
 
+    cfg.check()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    unknown = [t for t in cfg.scenario_types if t not in (*IND_TYPES, *OOD_TYPES)]
-    if unknown:
-        raise ValueError(f"unknown scenario types {unknown}; known: {IND_TYPES + OOD_TYPES}")
     info_path = out / DATASET_INFO
     info = {
         "name": out.name,

@@ -10,13 +10,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from lit_safety.config import read_mapping
+from lit_safety.config import ConfigError, read_mapping
 
 SPEC_KEYS = {"name", "data", "store_root", "ood_towns", "pool", "methods", "backbones", "large",
              "consensus", "table2", "bootstrap", "weights", "reports", "split_seed", "references"}  # fmt: skip
 
 
-class SpecError(ValueError):
+class SpecError(ConfigError):
     """A spec that cannot be built; raised before any scoring."""
 
 

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lit_safety.config import ConfigError
 from lit_safety.data.simulator import BOUNDS, Counterfactual, safe_alternative
 from lit_safety.ensembles import aggregator_names, create_aggregator
 from lit_safety.ensembles.spec import resolve
@@ -25,7 +26,7 @@ from lit_safety.members import client, load_member
 BASELINES = ("none", "no-accel", "random-brake", "oracle")
 
 
-class SpecError(ValueError):
+class SpecError(ConfigError):
     """A closed-loop spec that cannot run; raised before any episode."""
 
 

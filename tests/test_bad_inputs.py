@@ -1,0 +1,124 @@
+"""Bad input on the command line: exit 2, one message naming the field and what was expected,
+no traceback, and nothing written. Each case runs before any data is read or any work starts."""
+
+import pytest
+import yaml
+
+from lit_safety.cli import main
+
+
+def run(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return e.value.code, err
+
+
+def spec(tmp_path, name, body) -> str:
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(body))
+    return str(path)
+
+
+COLLECT = [
+    (["--episodes", "-3"], "episodes_per_type: expected a number >= 1, got -3"),
+    (["--episodes", "0"], "episodes_per_type"),
+    (["--view-size", "0"], "view_size"),
+    (["--view-size", "8"], "view_size: expected at least 16 pixels"),
+    (["--seconds", "0"], "seconds: expected a number >= 0.2"),
+    (["--aggressive-fraction", "1.5"], "aggressive_fraction: expected a fraction in [0, 1]"),
+    (["--explore-rate", "-0.1"], "explore_rate"),
+    (["--types", "highway", "nowhere"], "scenario_types: expected names among highway"),
+    (["--workers", "0"], "workers"),
+    (["--vehicles", "-1"], "vehicles: expected a number >= 0"),
+]
+
+
+@pytest.mark.parametrize("args, message", COLLECT, ids=[c[1][:30] for c in COLLECT])
+def test_collect_refuses_before_writing_anything(tmp_path, capsys, args, message):
+    out = tmp_path / "data"
+    code, err = run(["collect", "--out", str(out), *args], capsys)
+    assert code == 2 and message in err and "collect:" in err
+    assert not out.exists()  # no dataset.json left behind to block a later valid collect
+
+
+TRAIN = [
+    (["--max-epochs", "0"], "max_epochs: expected a number >= 1, got 0"),
+    (["--batch-size", "0"], "batch_size"),
+    (["--backbone", "../../x"], "backbone: expected a name"),
+    (["--backbone", "a/b"], "backbone: expected a name"),
+    (["--hidden", "0"], "hidden[0]: expected a number >= 1"),
+    (["--hidden", "32", "-4"], "hidden[1]"),
+    (["--latent", "0"], "latent"),
+    (["--lr", "0"], "lr"),
+    (["--method", "cbf"], "unknown method 'cbf'"),
+]
+
+
+@pytest.mark.parametrize("args, message", TRAIN, ids=[c[1][:30] for c in TRAIN])
+def test_train_refuses_before_reading_data(tmp_path, capsys, args, message):
+    code, err = run(["train", "--data", str(tmp_path / "missing"), "--no-register", *args], capsys)
+    assert code == 2 and message in err and "command line" in err
+
+
+def test_train_config_file_with_an_unknown_key_is_named(tmp_path, capsys):
+    path = spec(tmp_path, "train.yaml", {"method": "idbf", "learning_rate": 0.1})
+    code, err = run(["train", "--config", path, "--no-register"], capsys)
+    assert code == 2 and "train.yaml: unknown key 'learning_rate'" in err
+
+
+SWEEP = [
+    ({"trials": -1, "pool_size": 1}, "trials: expected a number >= 1, got -1"),
+    ({"trials": 5, "pool_size": -2}, "pool_size"),
+    ({"max_epochs": 0}, "max_epochs"),
+    ({"pairs": [{"method": "idbf", "backbone": "../x"}]}, "pairs.backbone: expected a name"),
+]
+
+
+@pytest.mark.parametrize("change, message", SWEEP, ids=[c[1][:30] for c in SWEEP])
+def test_sweep_refuses_bad_counts_and_names(tmp_path, capsys, change, message):
+    body = {"name": "t", "data": str(tmp_path), "trials": 2, "pool_size": 1,
+            "pairs": [{"method": "idbf", "backbone": "tiny"}], **change}  # fmt: skip
+    code, err = run(["sweep", spec(tmp_path, "s.yaml", body)], capsys)
+    assert code == 2 and message in err and "s.yaml" in err
+
+
+CLOSED_LOOP = [
+    ({"episodes_per_seed": 3}, "unknown key(s) ['episodes_per_seed']"),
+    ({"filters": [{"name": "m", "aggregation": "median"}]}, "aggregation 'median' is not one of"),
+    (
+        {"filters": [{"name": "m", "aggregation": "majority", "weight": 1}]},
+        "unknown key(s) ['weight']",
+    ),
+    ({"scenario_types": {"ood": ["twoway"]}}, "scenario_types.ood: unknown ['twoway']"),
+    (
+        {"filters": [{"name": "r", "aggregation": "random-brake", "rate": "match:ghost"}]},
+        "names no filter",
+    ),
+]
+
+
+@pytest.mark.parametrize("change, message", CLOSED_LOOP, ids=[c[1][:30] for c in CLOSED_LOOP])
+def test_closed_loop_refuses_a_bad_spec_before_any_episode(tmp_path, capsys, change, message):
+    body = {"name": "t", "data": str(tmp_path), "filters": [{"name": "none", "aggregation": "none"}],
+            **change}  # fmt: skip
+    code, err = run(["closed-loop", "--filter", spec(tmp_path, "cl.yaml", body)], capsys)
+    assert code == 2 and message in err and "cl.yaml" in err
+
+
+def test_a_misspelt_ood_town_is_named_not_dropped(fake_root, capsys):
+    from lit_safety.data.scenarios import read_scenarios
+    from lit_safety.data.store import embed
+    from tests.test_store import TinyBackbone
+
+    root, _ = fake_root
+    embed(read_scenarios(root), TinyBackbone(), progress=False, workers=0)
+    code, err = run(
+        ["data", "--data", str(root), "--backbones", "tiny", "--ood-towns", "Town_02"], capsys
+    )
+    assert (
+        code == 2
+        and "ood_towns ['Town_02'] are not towns of this dataset" in err
+        and "Town02" in err
+    )
