@@ -9,7 +9,6 @@ points elsewhere (a tracking server, for several machines).
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
 import subprocess
@@ -19,6 +18,7 @@ from pathlib import Path
 import pandas as pd
 from safetensors.torch import load_file, save_file
 
+from lit_safety.locks import file_lock
 from lit_safety.methods import create_method
 
 MEMBER_FORMAT = 1
@@ -41,13 +41,8 @@ def sqlite_init_lock(uri: str):
         yield
         return
     db = Path(uri.removeprefix("sqlite:///"))
-    db.parent.mkdir(parents=True, exist_ok=True)
-    with open(db.with_name(db.name + ".lock"), "w") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
+    with file_lock(db.with_name(db.name + ".lock")):
+        yield
 
 
 _READY: set[str] = set()

@@ -169,3 +169,32 @@ def test_stores_of_different_datasets_are_refused(fake_root, tmp_path):
     dm = SafetyDataModule(str(root), ["tiny", "tiny2"], str(tmp_path))
     with pytest.raises(DataError, match="different datasets: .*tiny has dataset hash"):
         dm.setup()
+
+
+class SlowBackbone(TinyBackbone):
+    def forward(self, pixels):
+        import time
+
+        time.sleep(0.05)
+        return super().forward(pixels)
+
+
+def test_two_writers_on_one_store_never_leave_wrong_rows(fake_root, tmp_path, capsys):
+    import threading
+    import time
+
+    root, _ = fake_root
+    scenarios = read_scenarios(root)
+    clean = run(scenarios, TinyBackbone(), tmp_path / "clean").load()
+    first, second = SlowBackbone(), TinyBackbone()
+    a = threading.Thread(target=run, args=(scenarios, first, tmp_path / "shared"))
+    a.start()
+    while first.calls < 2:  # the first writer is mid-way through the store
+        time.sleep(0.01)
+    b = threading.Thread(target=run, args=(scenarios, second, tmp_path / "shared"))
+    b.start()
+    a.join(), b.join()
+    assert "waiting for another process writing the embedding store" in capsys.readouterr().out
+    assert second.calls == 0  # it waited, then found the store current
+    store = EmbeddingStore(tmp_path / "shared" / "tiny")
+    torch.testing.assert_close(store.load(), clean)

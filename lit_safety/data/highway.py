@@ -31,6 +31,7 @@ from lit_safety.data.simulator import (
     make_env,
 )
 from lit_safety.data.views import CAMERAS, object_lines, observe, view_grid
+from lit_safety.locks import file_lock
 
 
 @dataclass
@@ -242,11 +243,18 @@ def _job(args) -> dict:
 
 
 def collect(cfg: CollectConfig, progress: bool = True) -> dict:
-    """Collect ``episodes_per_type`` episodes of each scenario type; finished ones are kept."""
-    from tqdm import tqdm
-
+    """Collect ``episodes_per_type`` episodes of each scenario type; finished ones are kept.
+    One collector per folder at a time (a second waits, then skips the finished episodes).
+    """
     cfg.check()
     out = Path(cfg.out)
+    with file_lock(out.parent / f".{out.name}.collect.lock", what=f"the dataset {out}"):
+        return _collect(cfg, out, progress)
+
+
+def _collect(cfg: CollectConfig, out: Path, progress: bool) -> dict:
+    from tqdm import tqdm
+
     out.mkdir(parents=True, exist_ok=True)
     info_path = out / DATASET_INFO
     info = {

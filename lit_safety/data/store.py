@@ -20,6 +20,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from lit_safety.data.labels import DataError
 from lit_safety.data.scenarios import ScenarioSet
+from lit_safety.locks import file_lock
 
 MANIFEST, PROGRESS, ARRAY, INDEX = (
     "manifest.json",
@@ -124,10 +125,19 @@ def embed(
     workers: int = 2,
     progress: bool = True,
 ) -> EmbeddingStore:
-    """Embed every frame and camera once; a no-op when the store is current, resumable when not."""
+    """Embed every frame and camera once; a no-op when the store is current, resumable when not.
+
+    One writer per store at a time: a second ``embed`` of the same store waits for the first,
+    then finds the store current (before, its fresh start deleted the files the first was writing).
+    """
+    out = store_path(scenarios, backbone.name, root)
+    with file_lock(out.parent / f".{out.name}.lock", what=f"the embedding store {out}"):
+        return _embed(scenarios, backbone, out, batch_frames, workers, progress)
+
+
+def _embed(scenarios, backbone, out: Path, batch_frames: int, workers: int, progress: bool):
     from tqdm import tqdm
 
-    out = store_path(scenarios, backbone.name, root)
     want = {
         "format": FORMAT_VERSION,
         "dataset": scenarios.name,
