@@ -42,7 +42,12 @@ def require_name(source: str, field: str, name) -> None:
 
 def read_mapping(path: str | os.PathLike, allowed: set[str], error: type[Exception]) -> dict:
     """The YAML mapping in ``path``; ``error`` names the file for anything else or an unknown key."""
-    raw = yaml.safe_load(Path(path).read_text())
+    if not Path(path).is_file():
+        raise error(f"{path}: no such file")
+    try:
+        raw = yaml.safe_load(Path(path).read_text())
+    except yaml.YAMLError as e:
+        raise error(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
     if not isinstance(raw, dict):
         raise error(f"{path}: expected a mapping")
     unknown = set(raw) - allowed

@@ -56,24 +56,37 @@ def client():
     mlflow.set_tracking_uri(uri)
     if uri in _READY:
         return MlflowClient(uri)
-    with sqlite_init_lock(uri):
+    with sqlite_init_lock(uri), _bounded_retries():
         c = MlflowClient(uri)
-        c.search_experiments(max_results=1)  # creates or migrates the schema
+        try:
+            c.search_experiments(max_results=1)  # creates or migrates the schema
+        except Exception as e:  # any failure to talk to the store
+            raise RegistryUnavailable(
+                f"MLflow tracking store {uri} cannot be reached: {e}"
+                " (set MLFLOW_TRACKING_URI, or unset it for the local mlruns/)"
+            ) from e
     _READY.add(uri)
     return c
 
 
-def check_reachable():
-    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")
-    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
+@contextmanager
+def _bounded_retries():
+    """The first contact with a tracking server: 2 retries of 10 s at most, not MLflow's default
+    of several minutes, so a wrong or stopped server fails every command at once. Later requests
+    (a long sweep) keep MLflow's defaults; a value the user set is kept.
+    """
+    mine = {k: v for k, v in (("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2"),
+                              ("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")) if k not in os.environ}  # fmt: skip
+    os.environ.update(mine)
     try:
-        c = client()
-        c.search_experiments(max_results=1)
-        return c
-    except Exception as e:  # any failure to talk to the store
-        raise RegistryUnavailable(
-            f"MLflow tracking store {tracking_uri()} cannot be reached: {e}"
-        ) from e
+        yield
+    finally:
+        for k in mine:
+            os.environ.pop(k, None)
+
+
+def check_reachable():
+    return client()
 
 
 def experiment_id(name: str) -> str:

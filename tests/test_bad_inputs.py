@@ -122,3 +122,27 @@ def test_a_misspelt_ood_town_is_named_not_dropped(fake_root, capsys):
         and "ood_towns ['Town_02'] are not towns of this dataset" in err
         and "Town02" in err
     )
+
+
+def test_an_unreachable_tracking_server_fails_fast(monkeypatch, capsys):
+    import os
+    import time
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:9")  # nothing listens there
+    t = time.perf_counter()
+    code, err = run(["members", "list"], capsys)
+    assert code == 2 and time.perf_counter() - t < 60  # MLflow's own retries take minutes
+    assert "http://127.0.0.1:9 cannot be reached" in err
+    assert "MLFLOW_HTTP_REQUEST_MAX_RETRIES" not in os.environ  # later requests keep MLflow's
+
+
+@pytest.mark.parametrize(
+    "command", [["sweep"], ["ensembles", "--spec"], ["closed-loop", "--filter"]]
+)
+def test_a_missing_or_broken_spec_file_is_named(tmp_path, capsys, command):
+    code, err = run([*command, str(tmp_path / "missing.yaml")], capsys)
+    assert code == 2 and "missing.yaml: no such file" in err
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("name: [unclosed\n")
+    code, err = run([*command, str(broken)], capsys)
+    assert code == 2 and "broken.yaml: not valid YAML" in err
