@@ -27,11 +27,13 @@ CLI := $(BIN)/lit-safety
 demo: setup ## The paper's whole study on highway-env: collect, embed, sweep, ensembles, closed loop, report
 	$(CLI) demo
 
-test: setup ## Run the test suite (offline, CPU; slow tests excluded)
-	HF_HUB_OFFLINE=1 $(BIN)/pytest
+TEST_WORKERS ?= 2
+
+test: setup ## Run the test suite (offline, CPU; slow tests excluded; TEST_WORKERS=2 processes)
+	HF_HUB_OFFLINE=1 $(BIN)/pytest -n $(TEST_WORKERS)
 
 test-all: setup ## Run every test, slow ones included
-	HF_HUB_OFFLINE=1 $(BIN)/pytest -m ''
+	HF_HUB_OFFLINE=1 $(BIN)/pytest -n $(TEST_WORKERS) -m ''
 
 lint: setup ## ruff: lint and format check
 	$(BIN)/ruff check .

@@ -119,14 +119,17 @@ def git_commit() -> str:
         return "unknown"
 
 
-def save_member(model, folder: str | os.PathLike) -> Path:
-    """Write ``model.safetensors`` and ``config.json`` atomically into ``folder``."""
+def save_member(model, folder: str | os.PathLike, split: dict | None = None) -> Path:
+    """Write ``model.safetensors`` and ``config.json`` atomically into ``folder``; ``split``: the
+    fingerprint of the split it was trained on (``SafetyDataModule.split_fingerprint``).
+    """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     config = {
         "format": MEMBER_FORMAT,
         "method": model.registered_name,
         "hparams": dict(model.hparams),
+        **({"split": split} if split else {}),
     }
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     save_file(state, str(folder / (MODEL_FILE + ".tmp")))

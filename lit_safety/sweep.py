@@ -335,9 +335,7 @@ def run_pair(spec: SweepSpec, pair: Pair, datamodule, register: bool = True, log
             durations.append(time.time() - t0)
         trial.set_user_attr("run_id", r.run_id)
         trial.set_user_attr("folder", str(r.folder))
-        trial.set_user_attr(
-            "member_tags", member_tags(cfg, r.model, datamodule.dataset_hash, r.metrics)
-        )
+        trial.set_user_attr("member_tags", member_tags(cfg, r.model, datamodule, r.metrics))
         return r.metrics[spec.objective]
 
     def progress(study, trial) -> None:

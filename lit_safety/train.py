@@ -217,16 +217,14 @@ def train_member(
     metrics = {**keep.metrics, **test}
     run_id = logger.run_id if logger else None
     folder = Path(cfg.out) / name / (run_id or f"s{cfg.seed}-{uuid.uuid4().hex[:8]}")
-    save_member(model.cpu(), folder)
+    save_member(model.cpu(), folder, split=dm.split_fingerprint())
     (folder / "metrics.json").write_text(json.dumps(metrics, indent=2))
     version = None
     if logger is not None:
         try:
             log_member_artifacts(folder, run_id)
             if cfg.register:
-                version = create_version(
-                    run_id, name, member_tags(cfg, model, dm.dataset_hash, metrics)
-                )
+                version = create_version(run_id, name, member_tags(cfg, model, dm, metrics))
         except Exception as e:  # the store went away during training
             registry_error = RegistryUnavailable(f"{tracking_uri()}: {e}")
     if registry_error is not None:
@@ -237,11 +235,14 @@ def train_member(
     return TrainResult(model, folder, metrics, run_id, version)
 
 
-def member_tags(cfg: TrainConfig, model, dataset_hash: str, metrics: dict) -> dict:
+def member_tags(cfg: TrainConfig, model, dm: SafetyDataModule, metrics: dict) -> dict:
+    """The version's tags: what it is, and the split it was trained on (``split_hash``)."""
     return {
         "method": cfg.method, "backbone": cfg.backbone, "seed": cfg.seed, "head": model.hparams.head,
         "hparams": json.dumps(cfg.hparams, sort_keys=True), "git_commit": git_commit(),
-        "dataset_hash": dataset_hash, **cfg.tags, **{k: f"{v:.6g}" for k, v in metrics.items()},
+        "dataset_hash": dm.dataset_hash, "split_hash": dm.split_hash,
+        "split": json.dumps(dm.split_fingerprint(), sort_keys=True), **cfg.tags,
+        **{k: f"{v:.6g}" for k, v in metrics.items()},
     }  # fmt: skip
 
 

@@ -164,3 +164,13 @@ def test_a_score_only_set_from_other_backbone_weights_is_refused(registry, monke
             str(ensemble_spec(tmp, root, name="refused")), eval_data=[str(other)], **QUIET
         )
     assert not (tmp / "reports" / "refused").exists()  # refused before any scoring
+
+
+def test_members_trained_on_another_split_are_refused(registry, monkeypatch):
+    # the members held out Town04; a spec that does not would score them on their own training towns
+    tmp, root = registry
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp / 'mlruns' / 'mlflow.db'}")
+    path = ensemble_spec(tmp, root, ood_towns=[], name="other-split")
+    with pytest.raises(SpecError, match=r"idbf-tiny:\d+ was trained on another split"):
+        build_ensembles(str(path), **QUIET)
+    assert not (tmp / "reports" / "other-split").exists()

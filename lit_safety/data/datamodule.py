@@ -10,6 +10,8 @@ as copying its embeddings once.
 
 from __future__ import annotations
 
+import hashlib
+import json
 from pathlib import Path
 
 import lightning as L
@@ -255,6 +257,22 @@ class SafetyDataModule(L.LightningDataModule):
 
     def test_dataloader(self) -> list[DataLoader]:
         return [self.loader(s) for s in self.test_split_names]
+
+    def split_fingerprint(self) -> dict:
+        """What decides which segment is in which split, and how it is labelled: members record it,
+        and an ensemble refuses members whose fingerprints differ from its own data's.
+        """
+        hp = self.hparams
+        labels = self.scenarios.info.get("labels", hp.labels) if self.scenarios else hp.labels
+        return {"dataset_hash": self.dataset_hash, "split": hp.split, "split_seed": hp.split_seed,
+                "val_fraction": hp.val_fraction, "test_fraction": hp.test_fraction,
+                "ood_towns": sorted(hp.ood_towns), "window": hp.window, "labels": labels,
+                "match_controls": hp.match_controls}  # fmt: skip
+
+    @property
+    def split_hash(self) -> str:
+        text = json.dumps(self.split_fingerprint(), sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     @property
     def dataset_hash(self) -> str:

@@ -13,7 +13,7 @@ import numpy as np
 from lit_safety.ensembles import create_aggregator
 from lit_safety.ensembles.outputs import Outputs, cached_outputs
 from lit_safety.ensembles.scoring import Bank, ensemble_scores, labels, member_scores
-from lit_safety.ensembles.spec import EnsembleSpec, MemberRef
+from lit_safety.ensembles.spec import EnsembleSpec, MemberRef, SpecError
 from lit_safety.stats import balanced_accuracy, paired_balanced
 
 AGGREGATIONS = {
@@ -44,6 +44,10 @@ def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=prin
                                                  split_seed=spec.split_seed, batch_size=512)  # fmt: skip
             modules[backbone].setup()
         dm = modules[backbone]
+        if ref.split_hash and ref.split_hash != dm.split_hash:
+            raise SpecError(f"{ref.key} was trained on another split (split_hash {ref.split_hash}) than "
+                            f"{spec.source} gives ({dm.split_hash}: {dm.split_fingerprint()}); "
+                            "its scores would include scenarios it was trained on")  # fmt: skip
         for split in ("val", *dm.test_split_names):
             context = (
                 f"{dm.dataset_hash}|{split}|{spec.split_seed}|{sorted(spec.ood_towns)}|{ref.run_id}"

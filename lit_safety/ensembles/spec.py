@@ -29,6 +29,7 @@ class MemberRef:
     head: str
     source: str
     run_id: str
+    split_hash: str = ""  # the split it was trained on ("" for members trained before it was kept)
 
     @property
     def key(self) -> str:
@@ -105,7 +106,8 @@ def resolve(selector: dict, client) -> list[MemberRef]:
     else:
         raise SpecError(f"selector {selector} needs one of version, alias, pool or tag")
     return [MemberRef(name, str(mv.version), mv.tags.get("method", ""), mv.tags.get("backbone", ""),
-                      mv.tags.get("head", "member"), mv.source, mv.run_id) for mv in versions]  # fmt: skip
+                      mv.tags.get("head", "member"), mv.source, mv.run_id, mv.tags.get("split_hash", ""))
+            for mv in versions]  # fmt: skip
 
 
 def resolve_all(spec: EnsembleSpec, client) -> tuple[dict[str, list[MemberRef]], dict[str, dict]]:
