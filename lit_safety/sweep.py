@@ -243,10 +243,31 @@ def create_study(spec: SweepSpec, pair: Pair):
     )  # fmt: skip
 
 
+OVER_BUDGET = "over_budget"  # a trial started past the budget by a concurrent worker: not counted
+
+
 def counted(study) -> int:
+    """Finished trials of the budget."""
     from optuna.trial import TrialState
 
-    return len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED)))
+    states = (TrialState.COMPLETE, TrialState.PRUNED)
+    return sum(
+        not t.user_attrs.get(OVER_BUDGET) for t in study.get_trials(deepcopy=False, states=states)
+    )
+
+
+def over_budget(study, trial, budget: int) -> bool:
+    """Do ``budget`` trials numbered before this one already count (finished or running)?
+
+    Workers on one study draw trial numbers from the storage, so the budget holds exactly with N
+    workers: a trial that finds the budget taken by lower numbers ends at once, uncounted.
+    """
+    from optuna.trial import TrialState
+
+    states = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING)
+    ahead = [t for t in study.get_trials(deepcopy=False, states=states)
+             if t.number < trial.number and not t.user_attrs.get(OVER_BUDGET)]  # fmt: skip
+    return len(ahead) >= budget
 
 
 def best_value(study) -> float | None:
@@ -313,6 +334,10 @@ def run_pair(spec: SweepSpec, pair: Pair, datamodule, register: bool = True, log
     started, durations = time.time(), []
 
     def objective(trial) -> float:
+        if over_budget(study, trial, spec.trials):
+            trial.set_user_attr(OVER_BUDGET, True)
+            study.stop()
+            raise optuna.TrialPruned("the trial budget is taken by other workers")
         t0 = time.time()
         seed = spec.seed * 1000 + trial.number
         trial.set_user_attr("worker", worker)
@@ -471,7 +496,7 @@ def sweep_status(spec: SweepSpec):
                     "FAIL": "failed",
                     "RUNNING": "running",
                 }.get(t.state.name)
-                if key:
+                if key and not t.user_attrs.get(OVER_BUDGET):  # past the budget: not a trial of it
                     row[key] += 1
             row["best"] = best_value(study)
         name = registered_name(pair.method, pair.backbone, pair.head)

@@ -139,7 +139,8 @@ def two_workers(path, tracking_uri, study, storage):
         print(o[-4000:])
     assert all(p.returncode == 0 for p in procs)
     states = trial_states(storage, study)
-    assert 6 <= states.count(TrialState.COMPLETE) <= 7  # each worker may start one last trial
+    assert states.count(TrialState.COMPLETE) == 6  # the budget holds exactly with two workers
+    assert len(versions("dh-tiny")) == 2  # and nothing is registered outside the pool
     assert TrialState.FAIL not in states
     vs = versions("dh-tiny")
     assert len(vs) == 2 and len({v.tags["trial_key"] for v in vs}) == 2
