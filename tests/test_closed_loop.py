@@ -121,3 +121,15 @@ def test_a_paired_verdict_needs_the_exact_test_too():
         0
     ]  # 12 discordant pairs: p < 0.001
     assert many.mcnemar_p < 0.001 and many.fewer_failures == "holds"
+
+
+def test_a_filter_of_members_from_different_splits_is_refused():
+    from lit_safety.ensembles.spec import MemberRef
+    from lit_safety.filter.policies import SpecError, check_one_split
+
+    ref = lambda v, h: MemberRef("idbf-x", v, "idbf", "x", "member", "", "", h)  # noqa: E731
+    check_one_split("ok", [ref("1", "aaa"), ref("2", "aaa"), ref("3", "")])  # "": not recorded
+    with pytest.raises(
+        SpecError, match=r"filter bad: .*different splits \(aaa: idbf-x:1; bbb: idbf-x:2\)"
+    ):
+        check_one_split("bad", [ref("1", "aaa"), ref("2", "bbb")])

@@ -138,6 +138,17 @@ def learned_aggregator(f: dict, keys: list[str]):
     return create_aggregator(kind)
 
 
+def check_one_split(name: str, refs) -> None:
+    """The members of one filter were trained on one split (their ``split_hash`` tags agree)."""
+    by_split: dict[str, list[str]] = {}
+    for r in refs:
+        if r.split_hash:
+            by_split.setdefault(r.split_hash, []).append(r.key)
+    if len(by_split) > 1:
+        found = "; ".join(f"{h}: {', '.join(keys)}" for h, keys in by_split.items())
+        raise SpecError(f"filter {name}: its members were trained on different splits ({found})")
+
+
 def build_policies(spec: dict, filters: list[dict], rates: dict[str, float]) -> dict[str, Policy]:
     """Every filter of ``filters`` by name; ``rates`` gives matched random-braking rates."""
     out: dict[str, Policy] = {}
@@ -158,6 +169,7 @@ def build_policies(spec: dict, filters: list[dict], rates: dict[str, float]) -> 
             if not refs:
                 raise SpecError(f"filter {f['name']} resolves to no registered members")
             refs = refs[:1] if kind == "member" else refs
+            check_one_split(f["name"], refs)
             models = [load_member(r.name, version=r.version)[0] for r in refs]
             flt = SafetyFilter(models, BOUNDS, learned_aggregator(f, [r.key for r in refs]),
                                f.get("solver", "auto"), keys=[r.key for r in refs],
