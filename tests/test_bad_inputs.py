@@ -146,3 +146,31 @@ def test_a_missing_or_broken_spec_file_is_named(tmp_path, capsys, command):
     broken.write_text("name: [unclosed\n")
     code, err = run([*command, str(broken)], capsys)
     assert code == 2 and "broken.yaml: not valid YAML" in err
+
+
+MORE_SPECS = [
+    (["ensembles", "--spec"], {"name": "e", "data": "d", "pools": "p"}, "unknown key(s) ['pools']"),
+    (["ensembles", "--spec"], ["not", "a", "mapping"], "expected a mapping"),
+    (["sweep"], {"name": "t", "data": "d", "epochs": 3}, "unknown key(s) ['epochs']"),
+    (
+        ["sweep"],
+        {
+            "name": "t",
+            "data": "d",
+            "pairs": [{"method": "idbf", "backbone": "tiny"}],
+            "search": {"lr": {"low": 1e-2, "high": 1e-3}},
+        },
+        "low < high",
+    ),  # fmt: skip
+    (["closed-loop", "--filter"], "just a string", "expected a mapping"),
+    (["train", "--no-register", "--config"], [1, 2], "expected a mapping of config keys"),
+]
+
+
+@pytest.mark.parametrize("command, body, message", MORE_SPECS, ids=[c[2][:30] for c in MORE_SPECS])
+def test_spec_files_of_the_wrong_shape_are_named(
+    tmp_path, tracking, capsys, command, body, message
+):
+    path = spec(tmp_path, "f.yaml", body)
+    code, err = run([*command, path], capsys)
+    assert code == 2 and message in err and "f.yaml" in err
