@@ -218,6 +218,27 @@ def fail_dead_local_trials(study) -> None:
             study._storage.set_trial_state_values(t._trial_id, state=TrialState.FAIL)
 
 
+def end_orphan_runs(spec: SweepSpec, study) -> int:
+    """End as FAILED the MLflow runs of this study whose trial no longer runs (a killed worker's),
+    so the UI never shows them RUNNING forever. Returns how many were ended.
+    """
+    from optuna.trial import TrialState
+
+    from lit_safety.members import client, experiment_id
+
+    running = {t.number for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))}
+    c = client()
+    runs = c.search_runs([experiment_id(spec.experiment_name)],
+                         filter_string=f"tags.`optuna.study` = '{study.study_name}' and attributes.status = 'RUNNING'")  # fmt: skip
+    ended = 0
+    for run in runs:
+        trial = run.data.tags.get("optuna.trial")
+        if trial is not None and trial.isdigit() and int(trial) not in running:
+            c.set_terminated(run.info.run_id, "FAILED")
+            ended += 1
+    return ended
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -329,6 +350,7 @@ def run_pair(spec: SweepSpec, pair: Pair, datamodule, register: bool = True, log
 
     study = create_study(spec, pair)
     fail_dead_local_trials(study)  # now, not after the RDB heartbeat's grace period
+    end_orphan_runs(spec, study)
     parent = _parent_run(spec, study)
     worker = f"{socket.gethostname()}:{os.getpid()}"
     started, durations = time.time(), []
@@ -383,6 +405,8 @@ def run_pair(spec: SweepSpec, pair: Pair, datamodule, register: bool = True, log
             f"[sweep {spec.name}] {pair.label}: {counted(study)}/{spec.trials} trials already done",
             flush=True,
         )
+    if counted(study) >= spec.trials and parent:  # the study's parent run ends with its budget
+        _retry(client().set_terminated, parent, "FINISHED")
     if register and counted(study) >= spec.trials:
         pool = register_pool(spec, pair, study)
         log(f"[sweep {spec.name}] {pair.label}: pool {spec.name} = versions {[v for v, _ in pool]}"

@@ -54,6 +54,9 @@ def test_tiny_sweep_registers_exactly_the_pools(sweep_data, tracking, tmp_path):
         assert len({v.tags["trial_key"] for v in vs}) == 2
     status = sweep_status(spec)
     assert status.complete.tolist() == [3, 3] and all(p.count("v") == 2 for p in status.pool)
+    for pair in spec.pairs:  # each study's parent run ended with its budget
+        study = optuna.load_study(study_name=spec.study_name(pair), storage=spec.storage_url)
+        assert client().get_run(study.user_attrs["mlflow_parent_run"]).info.status == "FINISHED"
     run_sweep(spec, log=lambda *a, **k: None)  # a re-run trains nothing and registers nothing new
     assert len(versions("dh-tiny")) == 2
     assert sweep_status(spec).complete.tolist() == [3, 3]
@@ -209,3 +212,22 @@ def test_pruning_callback_reports_and_prunes():
         cb.on_validation_end(bad, None)
     assert cb.run_id == "r1"
     assert study.trials[0].intermediate_values == {0: pytest.approx(0.7), 1: pytest.approx(0.5)}
+
+
+def test_runs_of_trials_that_no_longer_run_end_failed(sweep_data, tracking, tmp_path):
+    from lit_safety.members import experiment_id
+    from lit_safety.sweep import create_study, end_orphan_runs
+
+    spec = load_spec(write_spec(tmp_path, sweep_data, pairs=[{"method": "dh", "backbone": "tiny"}]))
+    study = create_study(spec, spec.pairs[0])
+    c, exp = client(), experiment_id(spec.experiment_name)
+    runs = {}
+    for state in ("killed", "running"):
+        trial = study.ask()
+        tags = {"optuna.study": study.study_name, "optuna.trial": str(trial.number)}
+        runs[state] = c.create_run(exp, tags=tags).info.run_id
+        if state == "killed":  # its worker died: the trial is failed, its run was left RUNNING
+            study.tell(trial, state=TrialState.FAIL)
+    assert end_orphan_runs(spec, study) == 1
+    assert c.get_run(runs["killed"]).info.status == "FAILED"
+    assert c.get_run(runs["running"]).info.status == "RUNNING"  # a live trial's run is left alone
