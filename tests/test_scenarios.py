@@ -141,3 +141,15 @@ def test_object_lines_make_a_ground_truth_store(fake_root, tmp_path):
     dm = SafetyDataModule(str(root), ["objects"], str(tmp_path))
     dm.setup()
     assert dm.camera_counts == {"objects": 1} and dm.embed_dims == {"objects": 41}
+
+
+def test_content_hash_sees_an_image_changed_in_place_at_the_same_size(fake_root):
+    root, _ = fake_root
+    h = read_scenarios(root).content_hash()
+    assert (root / ".image_digests.json").exists()  # digests cached by size and mtime
+    img = next(root.glob("*/ego_vehicle/Camera_Front/*/*_002.jpg"))
+    data = bytearray(img.read_bytes())
+    data[-3] ^= 0xFF  # one byte flipped: same size
+    img.write_bytes(bytes(data))
+    assert img.stat().st_size == len(data)
+    assert read_scenarios(root).content_hash() != h

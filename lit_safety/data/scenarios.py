@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 from PIL import Image
 
+from lit_safety.data.digests import image_digests
 from lit_safety.data.labels import COUNTERFACTUAL, EGO, DataError, town_of
 from lit_safety.data.segments import (
     read_collision_flags,
@@ -69,6 +70,7 @@ class ScenarioSet:
     window: int
     info: dict = field(default_factory=dict)
     image_ext: str = "jpg"
+    images: list = field(default_factory=list)  # (path under root, size, mtime_ns) per image
 
     @property
     def name(self) -> str:
@@ -109,12 +111,19 @@ class ScenarioSet:
         return img.convert("RGB")
 
     def content_hash(self) -> str:
-        """Fingerprint of what embeddings depend on: frame list, controls, cameras, image sizes."""
-        h = hashlib.sha256()
-        h.update(json.dumps(list(self.cameras)).encode())
-        cols = ["scenario_type", "scenario", "frame", "image_bytes"]
-        h.update(pd.util.hash_pandas_object(self.frames[cols], index=False).to_numpy().tobytes())
-        return h.hexdigest()[:16]
+        """Fingerprint of what embeddings depend on: frame list, cameras and every image's bytes
+        (digests cached by size and mtime, ``data/digests.py``).
+        """
+        if getattr(self, "_content_hash", None) is None:
+            h = hashlib.sha256()
+            h.update(json.dumps(list(self.cameras)).encode())
+            cols = ["scenario_type", "scenario", "frame", "image_bytes"]
+            h.update(
+                pd.util.hash_pandas_object(self.frames[cols], index=False).to_numpy().tobytes()
+            )
+            h.update("".join(image_digests(self.root, self.images)).encode())
+            self._content_hash = h.hexdigest()[:16]
+        return self._content_hash
 
 
 def read_scenarios(
@@ -146,7 +155,10 @@ def read_scenarios(
         )
 
     split_of = _read_split_files(root)
-    frames = pd.concat([_read_type(root, t, cameras, image_ext) for t in types], ignore_index=True)
+    images: list = []
+    frames = pd.concat(
+        [_read_type(root, t, cameras, image_ext, images) for t in types], ignore_index=True
+    )
     frames["split"] = frames.scenario.map(split_of).astype(object)
 
     revised = sorted(root.glob("*_revised.txt"))
@@ -162,7 +174,7 @@ def read_scenarios(
     else:
         segments = segments_from_rule(root, frames, window)
     info = {**info, "labels": labels}
-    return ScenarioSet(root, cameras, frames, segments, window, info, image_ext)
+    return ScenarioSet(root, cameras, frames, segments, window, info, image_ext, images)
 
 
 def _read_split_files(root: Path) -> dict[str, str]:
@@ -183,7 +195,9 @@ def _read_split_files(root: Path) -> dict[str, str]:
     return out
 
 
-def _read_type(root: Path, scenario_type: str, cameras: tuple[str, ...], ext: str) -> pd.DataFrame:
+def _read_type(root: Path, scenario_type: str, cameras: tuple[str, ...], ext: str,
+               images: list) -> pd.DataFrame:  # fmt: skip
+    """The frames of one scenario type; appends (path, size, mtime_ns) of each image to ``images``."""
     ego = root / scenario_type / EGO
     for cam in cameras:
         if not (ego / cam).is_dir():
@@ -203,11 +217,14 @@ def _read_type(root: Path, scenario_type: str, cameras: tuple[str, ...], ext: st
             u = _read_control(path)
             total = 0
             for cam in cameras:
-                size = sizes[cam].get(frame)
-                if size is None:
+                stat = sizes[cam].get(frame)
+                if stat is None:
                     want = ego / cam / scenario / f"{path.stem}.{ext}"
                     raise DataError(f"{want}: frame image is missing (label file {path} exists)")
-                total += size
+                total += stat[0]
+                images.append(
+                    (f"{scenario_type}/{EGO}/{cam}/{scenario}/{stat[2]}", stat[0], stat[1])
+                )
             rows.append((scenario_type, scenario, town_of(scenario), frame, *u, total))
     m = len(rows[0]) - 5 if rows else 2
     cols = [
@@ -221,14 +238,20 @@ def _read_type(root: Path, scenario_type: str, cameras: tuple[str, ...], ext: st
     return pd.DataFrame(rows, columns=cols)
 
 
-def _image_sizes(folder: Path, ext: str) -> dict[int, int]:
+def _image_sizes(folder: Path, ext: str) -> dict[int, tuple[int, int, str]]:
+    """Frame -> (size, mtime_ns, file name) of one camera's images of one scenario."""
     if not folder.is_dir():
         raise DataError(f"{folder}: camera folder for this scenario is missing")
     scenario = folder.name
     out = {}
     for entry in os.scandir(folder):
         if entry.name.endswith("." + ext):
-            out[frame_number(entry.name.rsplit(".", 1)[0], scenario)] = entry.stat().st_size
+            st = entry.stat()
+            out[frame_number(entry.name.rsplit(".", 1)[0], scenario)] = (
+                st.st_size,
+                st.st_mtime_ns,
+                entry.name,
+            )
     return out
 
 
