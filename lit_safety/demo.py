@@ -131,7 +131,7 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
     stage("pretrain", [cfg.pretrain_frames, cfg.pretrain_epochs, str(weights)],
           lambda: _pretrain(cfg, weights), weights.exists)  # fmt: skip
     stage("embed", [cfg.backbones, file_digest(weights)], lambda: _embed(cfg),
-          lambda: all((data / "embeddings" / b / "manifest.json").exists() for b in cfg.backbones))  # fmt: skip
+          lambda: _stores_current(cfg))  # fmt: skip
     # a sweep that finished on other inputs starts its studies afresh; an unfinished one resumes
     # "control-matched": the action labels are trained and scored on control-matched frames
     stage(
@@ -193,6 +193,19 @@ def _embed(cfg: DemoConfig) -> None:
     s = read_scenarios(cfg.data)
     for name in cfg.backbones:
         embed(s, create_backbone(name), workers=cfg.workers)
+
+
+def _stores_current(cfg: DemoConfig) -> bool:
+    """Every store exists and was made from the data as it is now (its images' contents)."""
+    import json
+
+    from lit_safety.data.scenarios import read_scenarios
+
+    manifests = [Path(cfg.data) / "embeddings" / b / "manifest.json" for b in cfg.backbones]
+    if not all(m.exists() for m in manifests):
+        return False
+    current = read_scenarios(cfg.data).content_hash()
+    return all(json.loads(m.read_text()).get("dataset_hash") == current for m in manifests)
 
 
 def _sweep(cfg: DemoConfig) -> None:
