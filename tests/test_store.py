@@ -198,3 +198,14 @@ def test_two_writers_on_one_store_never_leave_wrong_rows(fake_root, tmp_path, ca
     assert second.calls == 0  # it waited, then found the store current
     store = EmbeddingStore(tmp_path / "shared" / "tiny")
     torch.testing.assert_close(store.load(), clean)
+
+
+def test_a_corrupt_jpeg_in_a_loader_worker_is_one_line_with_the_path_first(fake_root, tmp_path):
+    root, _ = fake_root
+    s = read_scenarios(root)
+    path = s.image_path(9, s.cameras[2])
+    path.write_bytes(path.read_bytes()[:60])
+    with pytest.raises(DataError) as e:
+        embed(s, TinyBackbone(), tmp_path, batch_frames=16, workers=1, progress=False)
+    message = str(e.value)
+    assert message.startswith(f"{path}: corrupt or truncated") and "\n" not in message

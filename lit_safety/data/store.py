@@ -12,6 +12,7 @@ import json
 import os
 import shutil
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -101,6 +102,21 @@ class EmbeddingStore:
         return out
 
 
+@contextmanager
+def worker_errors():
+    """A ``DataError`` raised in a DataLoader worker arrives wrapped in the worker's traceback text;
+    re-raise it as its own one-line message, the path first.
+    """
+    try:
+        yield
+    except DataError as e:
+        text = str(e)
+        if "Original Traceback" not in text:
+            raise
+        last = text.strip().splitlines()[-1]
+        raise DataError(last.split("DataError: ", 1)[-1]) from None
+
+
 class _FrameImages(Dataset):
     """All cameras of one frame, preprocessed: runs in loader workers."""
 
@@ -185,7 +201,7 @@ def _embed(scenarios, backbone, out: Path, batch_frames: int, workers: int, prog
         disable=not progress,
     )
     t0, images = time.time(), 0
-    with torch.inference_mode():
+    with torch.inference_mode(), worker_errors():
         for pixels in loader:
             b = len(pixels)
             emb = backbone(pixels.flatten(0, 1)).view(b, n_cams, -1).to(torch.float16)
