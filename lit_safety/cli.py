@@ -221,6 +221,7 @@ def cmd_demo(a: argparse.Namespace) -> None:
     cfg = DemoConfig(**raw)
     if a.test_episodes:
         cfg.test_episodes = a.test_episodes
+    cfg.check(a.config or "demo")
     seconds = run_demo(cfg)
     print("[demo] stage seconds: " + ", ".join(f"{k} {v:.0f}" for k, v in seconds.items()))
 

@@ -19,6 +19,9 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from lit_safety.config import require, require_positive
+from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
+
 STAGES = (
     "collect",
     "pretrain",
@@ -54,6 +57,23 @@ class DemoConfig:
     reference_epochs: int = 40
     reports: str = "reports"
     workers: int = 2
+
+    def check(self, source: str = "demo") -> None:
+        """Counts in range, scenario types known and held-out towns among them, spec files present."""
+        require_positive(source, {"train_episodes": self.train_episodes, "val_episodes": self.val_episodes,
+                                  "test_episodes": self.test_episodes, "workers": self.workers,
+                                  "view_size": self.view_size, "pretrain_frames": self.pretrain_frames,
+                                  "pretrain_epochs": self.pretrain_epochs, "reference_epochs": self.reference_epochs})  # fmt: skip
+        require_positive(source, {"ood_episodes": self.ood_episodes}, 0)
+        require_positive(source, {"seconds": self.seconds}, 0.2)
+        known = (*IND_TYPES, *OOD_TYPES)
+        bad = [t for t in self.scenario_types if t not in known]
+        require(not bad, source, "scenario_types", f"names among {', '.join(known)}", bad)
+        stray = [t for t in self.ood_towns if t not in self.scenario_types]
+        require(not stray, source, "ood_towns", "scenario types of the demo", stray)
+        for name in ("sweep", "ensembles", "closed_loop"):
+            path = getattr(self, name)
+            require(Path(path).is_file(), source, name, "an existing spec file", path)
 
 
 def file_digest(*paths) -> str:

@@ -174,3 +174,30 @@ def test_spec_files_of_the_wrong_shape_are_named(
     path = spec(tmp_path, "f.yaml", body)
     code, err = run([*command, path], capsys)
     assert code == 2 and message in err and "f.yaml" in err
+
+
+RANGES = [
+    (["demo", "--config"], {"test_episodes": 0}, "test_episodes: expected a number >= 1, got 0"),
+    (
+        ["demo", "--config"],
+        {"ood_towns": ["u_turn"]},
+        "ood_towns: expected scenario types of the demo",
+    ),
+    (["demo", "--config"], {"sweep": "sweeps/none.yaml"}, "sweep: expected an existing spec file"),
+    (
+        ["closed-loop", "--filter"],
+        {"name": "t", "data": "d", "episodes": 0},
+        "episodes: expected a number >= 1",
+    ),
+    (
+        ["closed-loop", "--filter"],
+        {"name": "t", "data": "d", "stall_fraction": 2},
+        "stall_fraction",
+    ),
+]
+
+
+@pytest.mark.parametrize("command, body, message", RANGES, ids=[c[2][:30] for c in RANGES])
+def test_demo_and_closed_loop_values_out_of_range(tmp_path, capsys, command, body, message):
+    code, err = run([*command, spec(tmp_path, "f.yaml", body)], capsys)
+    assert code == 2 and message in err

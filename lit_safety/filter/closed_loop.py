@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lit_safety.config import read_mapping
+from lit_safety.config import read_mapping, require, require_positive
 from lit_safety.data.simulator import (
     BOUNDS,
     Counterfactual,
@@ -49,6 +49,19 @@ FILTER_KEYS = {"name", "aggregation", "members", "solver", "rate", "fallback", "
 
 def load_spec(path: str) -> dict:
     spec = read_mapping(path, SPEC_KEYS, SpecError)
+    counts = {k: spec[k] for k in ("episodes", "workers", "window") if k in spec}
+    require_positive(str(path), counts)
+    if "seconds" in spec:
+        require_positive(str(path), {"seconds": spec["seconds"]}, 0.2)
+    if "stall_fraction" in spec:
+        v = spec["stall_fraction"]
+        require(
+            isinstance(v, int | float) and 0 <= v <= 1,
+            str(path),
+            "stall_fraction",
+            "a fraction in [0, 1]",
+            v,
+        )
     from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
 
     for split, types in spec.get("scenario_types", {}).items():
