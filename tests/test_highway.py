@@ -2,9 +2,10 @@ import numpy as np
 import pytest
 
 from lit_safety.data import driver as driver_mod
-from lit_safety.data.highway import CAMERAS, IND_TYPES, OOD_TYPES, CollectConfig, collect, view_grid
+from lit_safety.data.highway import CAMERAS, CollectConfig, collect, view_grid
 from lit_safety.data.labels import COLLISION, PRE_COLLISION, segments_from_flags
 from lit_safety.data.scenarios import read_collision_flags, read_scenarios
+from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
 
 
 def test_view_grid_geometry():

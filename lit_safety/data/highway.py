@@ -12,101 +12,22 @@ import json
 import os
 import shutil
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 
-from lit_safety.config import require, require_positive
+from lit_safety.data.collect_config import CollectConfig
 from lit_safety.data.labels import DataError
 from lit_safety.data.scenarios import COUNTERFACTUAL, DATASET_INFO, EGO
 from lit_safety.data.simulator import (
     BOUNDS,
-    IND_TYPES,
-    OOD_TYPES,
     Counterfactual,
     advance,
     label_frame,
-    make_env,
 )
 from lit_safety.data.views import CAMERAS, object_lines, observe, view_grid
 from lit_safety.locks import file_lock
-
-
-@dataclass
-class CollectConfig:
-    out: str
-    scenario_types: list[str] = field(default_factory=lambda: [*IND_TYPES, "two-way", "exit"])
-    episodes_per_type: int = 20
-    seconds: float = 15.0
-    after_crash_frames: int = 4  # frames kept after a crash (unsafe states)
-    policy_hz: int = 5
-    sim_hz: int = 15
-    view_size: int = 64
-    vehicles: int = 20
-    aggressive_fraction: float = 0.8
-    explore_rate: float = 0.2  # per step: hold a random control for a few steps, any scene
-    labels: str = "counterfactual"  # or "rule": the paper's pre-collision rule on the flags only
-    seed: int = 0
-    workers: int = 2
-    # each type's first train_episodes episodes are train, the next val_episodes val, the rest
-    # test; written as train.txt / val.txt / test.txt (OOD types are held out by the reader)
-    train_episodes: int = 24
-    val_episodes: int = 8
-
-    def check(self) -> None:
-        """Every value in range and every scenario type known, before anything is written."""
-        src = "collect"
-        require_positive(src, {"episodes_per_type": self.episodes_per_type, "policy_hz": self.policy_hz,
-                               "workers": self.workers, "view_size": self.view_size}, 1)  # fmt: skip
-        require_positive(src, {"seconds": self.seconds}, 0.2)
-        require_positive(src, {"vehicles": self.vehicles, "after_crash_frames": self.after_crash_frames,
-                               "train_episodes": self.train_episodes, "val_episodes": self.val_episodes}, 0)  # fmt: skip
-        require(self.view_size >= 16, src, "view_size", "at least 16 pixels", self.view_size)
-        require(
-            self.sim_hz >= self.policy_hz,
-            src,
-            "sim_hz",
-            f">= policy_hz ({self.policy_hz})",
-            self.sim_hz,
-        )
-        for field_, v in (
-            ("aggressive_fraction", self.aggressive_fraction),
-            ("explore_rate", self.explore_rate),
-        ):
-            require(
-                isinstance(v, int | float) and 0 <= v <= 1, src, field_, "a fraction in [0, 1]", v
-            )
-        require(
-            self.labels in ("counterfactual", "rule"),
-            src,
-            "labels",
-            "counterfactual or rule",
-            self.labels,
-        )
-        unknown = [t for t in self.scenario_types if t not in (*IND_TYPES, *OOD_TYPES)]
-        require(not unknown and bool(self.scenario_types), src, "scenario_types",
-                f"names among {', '.join((*IND_TYPES, *OOD_TYPES))}", unknown or self.scenario_types)  # fmt: skip
-
-    def settings(self) -> dict:
-        """What the data depends on (not where it goes or how many workers write it)."""
-        d = asdict(self)
-        for k in (
-            "out",
-            "workers",
-            "episodes_per_type",
-            "scenario_types",
-            "train_episodes",
-            "val_episodes",
-        ):
-            d.pop(k)
-        if self.labels == "counterfactual":
-            d["counterfactual"] = Counterfactual().describe()
-        return d
-
-    def env(self, scenario_type: str):
-        return make_env(scenario_type, self.policy_hz, self.sim_hz, self.seconds, self.vehicles)
 
 
 def episode_seed(cfg: CollectConfig, scenario_type: str, episode: int) -> int:

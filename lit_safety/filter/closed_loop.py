@@ -149,8 +149,8 @@ def _init_worker(setting: Setting, rates: dict[str, float]) -> None:
 
 
 def _episode_job(job: tuple) -> list[dict]:
+    from lit_safety.data.collect_config import CollectConfig
     from lit_safety.data.driver import DriverStyle, ReferenceDriver
-    from lit_safety.data.highway import CollectConfig
     from lit_safety.data.views import view_grid
 
     split, stype, ep, seed = job
@@ -195,7 +195,7 @@ def _run(setting: Setting, jobs: list, rates: dict, workers: int, log) -> list[d
 
 def evaluate(spec_path: str, log=print) -> Path:
     """Run every filter of a spec on the same seeded episodes; write the tables and tests."""
-    from lit_safety.data.highway import CollectConfig
+    from lit_safety.data.collect_config import CollectConfig
     from lit_safety.filter.closed_loop_report import write_results
 
     spec = load_spec(spec_path)
