@@ -424,6 +424,21 @@ def _retry(fn, *args, attempts: int = 8):
             time.sleep(0.2 * (i + 1))
 
 
+def _delete_version(c, name: str, version) -> None:
+    """Delete a duplicate version; the other worker that saw it may have deleted it first."""
+    from mlflow.exceptions import MlflowException
+
+    for i in range(8):
+        try:
+            return c.delete_model_version(name, version)
+        except MlflowException as e:
+            if e.error_code == "RESOURCE_DOES_NOT_EXIST":
+                return None
+            if i == 7:
+                raise
+            time.sleep(0.2 * (i + 1))
+
+
 def register_pool(spec: SweepSpec, pair: Pair, study) -> list[tuple[str, int]]:
     """Register the best ``pool_size`` trials (once each) and point the pool's aliases at them."""
     from optuna.trial import TrialState
@@ -460,7 +475,7 @@ def register_pool(spec: SweepSpec, pair: Pair, study) -> list[tuple[str, int]]:
                 key=lambda mv: int(mv.version),
             )
         for extra in same[1:]:  # another worker registered it at the same moment: keep the first
-            _retry(c.delete_model_version, name, extra.version)
+            _delete_version(c, name, extra.version)
         version = str(same[0].version)
         _retry(c.set_model_version_tag, name, version, pool_tag, str(rank))
         _retry(c.set_registered_model_alias, name, f"{spec.name}-{rank}", version)

@@ -231,3 +231,18 @@ def test_runs_of_trials_that_no_longer_run_end_failed(sweep_data, tracking, tmp_
     assert end_orphan_runs(spec, study) == 1
     assert c.get_run(runs["killed"]).info.status == "FAILED"
     assert c.get_run(runs["running"]).info.status == "RUNNING"  # a live trial's run is left alone
+
+
+def test_a_duplicate_version_deleted_by_the_other_worker_first_is_not_an_error(tracking):
+    import mlflow
+
+    from lit_safety.sweep import _delete_version
+
+    c = client()
+    c.create_registered_model("dup")
+    with mlflow.start_run() as run:
+        pass
+    v = c.create_model_version("dup", f"runs:/{run.info.run_id}/m", run.info.run_id)
+    _delete_version(c, "dup", v.version)  # this worker deletes it
+    _delete_version(c, "dup", v.version)  # the other worker, a moment later: nothing to do
+    assert c.search_model_versions("name = 'dup'") == []
