@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from lit_safety.ensembles import create_aggregator
+from lit_safety.aggregators import create_aggregator
 from lit_safety.ensembles.metrics import accuracies, eir, relu_loss, zero_one_loss
 from lit_safety.ensembles.outputs import Outputs
 

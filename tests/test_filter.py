@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from lit_safety.ensembles import create_aggregator
-from lit_safety.ensembles.base import unsafe_votes
+from lit_safety.aggregators import create_aggregator
+from lit_safety.aggregators.base import unsafe_votes
 from lit_safety.filter.qp import solve
 from lit_safety.filter.safety_filter import SafetyFilter
 

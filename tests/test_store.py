@@ -16,7 +16,7 @@ class TinyBackbone(Backbone):
 
     def __init__(self, name="tiny", fail_after=None, nan=False):
         super().__init__()
-        self.name, self.embed_dim = name, 4
+        self.registered_name, self.embed_dim = name, 4  # as if registered under ``name``
         self.preprocess = Preprocess(16, (0.5,) * 3, (0.5,) * 3)
         self.proj = torch.nn.Linear(3, 4)
         torch.nn.init.eye_(self.proj.weight)

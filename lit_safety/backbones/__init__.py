@@ -1,101 +1,31 @@
 """Frozen vision backbones behind one registry: ``create_backbone(name, weights=...)``.
 
-Every backbone maps a batch of preprocessed images to one embedding per image, carries its own
-preprocessing, and reports a hash of its weights so that embedding stores record what made them.
+A backbone is one file in this folder that registers a ``Backbone`` subclass with
+``@BACKBONES.register("name")``; the registry imports the folder's modules on first use.
 """
 
 from __future__ import annotations
 
-import hashlib
-import os
-from dataclasses import asdict, dataclass
-from pathlib import Path
+from lit_safety.backbones.base import (
+    CLIP_MEAN,
+    CLIP_STD,
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    Backbone,
+    MissingWeights,
+    Preprocess,
+    weights_dir,
+)
+from lit_safety.registry import BACKBONES
 
-import numpy as np
-import torch
-from PIL import Image
-from torch import nn
-
-from lit_safety.registry import Registry
-
-BACKBONES = Registry("backbone")
-IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
-CLIP_MEAN, CLIP_STD = (0.48145466, 0.4578275, 0.40821073), (0.26862954, 0.26130258, 0.27577711)
-
-
-def weights_dir() -> Path:
-    """Where local weights live: ``$LIT_SAFETY_WEIGHTS``, else ``~/.cache/lit_safety/weights``."""
-    default = Path.home() / ".cache" / "lit_safety" / "weights"
-    return Path(os.environ.get("LIT_SAFETY_WEIGHTS", default))
-
-
-class MissingWeights(FileNotFoundError):
-    """A backbone's weights are not on this machine; the message says how to get them."""
-
-
-@dataclass(frozen=True)
-class Preprocess:
-    """Resize the short side, centre-crop, scale to [0, 1], normalise: runs in loader workers."""
-
-    size: int
-    mean: tuple[float, float, float]
-    std: tuple[float, float, float]
-    resample: str = "bicubic"
-
-    def __call__(self, img: Image.Image) -> torch.Tensor:
-        w, h = img.size
-        scale = self.size / min(w, h)
-        if img.format == "JPEG" and scale < 0.5:
-            img.draft("RGB", (max(self.size, round(w * scale)), max(self.size, round(h * scale))))
-            w, h = img.size
-            scale = self.size / min(w, h)
-        nw, nh = max(self.size, round(w * scale)), max(self.size, round(h * scale))
-        if (nw, nh) != (w, h):
-            img = img.resize((nw, nh), getattr(Image.Resampling, self.resample.upper()))
-        left, top = (nw - self.size) // 2, (nh - self.size) // 2
-        img = img.crop((left, top, left + self.size, top + self.size))
-        x = torch.from_numpy(np.asarray(img.convert("RGB"), dtype=np.float32) / 255.0)
-        mean, std = torch.tensor(self.mean), torch.tensor(self.std)
-        return ((x - mean) / std).permute(2, 0, 1).contiguous()
-
-
-class Backbone(nn.Module):
-    """A frozen image encoder: ``forward(pixels [N, 3, S, S]) -> [N, embed_dim]``."""
-
-    name: str = ""
-    embed_dim: int = 0
-    preprocess: Preprocess
-
-    def freeze(self) -> Backbone:
-        self.eval()
-        for p in self.parameters():
-            p.requires_grad_(False)
-        return self
-
-    def weights_hash(self) -> str:
-        h = hashlib.sha256()
-        for key, value in sorted(self.state_dict().items()):
-            h.update(key.encode())
-            h.update(value.detach().cpu().contiguous().numpy().tobytes())
-        return h.hexdigest()[:16]
-
-    def describe(self) -> dict:
-        return {
-            "backbone": self.name,
-            "embed_dim": self.embed_dim,
-            "weights_hash": self.weights_hash(),
-            "preprocessing": asdict(self.preprocess),
-        }
+__all__ = ["BACKBONES", "CLIP_MEAN", "CLIP_STD", "IMAGENET_MEAN", "IMAGENET_STD", "Backbone",
+           "MissingWeights", "Preprocess", "backbone_names", "create_backbone", "weights_dir"]  # fmt: skip
 
 
 def create_backbone(name: str, weights: str | None = None, **kwargs) -> Backbone:
     """Build a registered backbone, frozen and in eval mode."""
-    from lit_safety.backbones import autoencoder, clip, vit  # noqa: F401  (register)
-
     return BACKBONES.get(name)(weights=weights, **kwargs).freeze()
 
 
 def backbone_names() -> list[str]:
-    from lit_safety.backbones import autoencoder, clip, vit  # noqa: F401
-
     return BACKBONES.names()

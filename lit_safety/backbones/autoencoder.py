@@ -17,7 +17,8 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from lit_safety.backbones import BACKBONES, Backbone, MissingWeights, Preprocess, weights_dir
+from lit_safety.backbones.base import Backbone, MissingWeights, Preprocess, weights_dir
+from lit_safety.registry import BACKBONES
 
 AE_NAME = "ae-conv"
 
@@ -45,8 +46,6 @@ def default_path() -> Path:
 
 @BACKBONES.register(AE_NAME)
 class ConvAutoencoder(Backbone):
-    name = AE_NAME
-
     def __init__(self, weights: str | None = None):
         super().__init__()
         path = Path(weights) if weights else default_path()

@@ -6,14 +6,14 @@ import os
 
 import torch
 
-from lit_safety.backbones import (
-    BACKBONES,
+from lit_safety.backbones.base import (
     CLIP_MEAN,
     CLIP_STD,
     Backbone,
     MissingWeights,
     Preprocess,
 )
+from lit_safety.registry import BACKBONES
 
 CLIP_HUB_ID = "openai/clip-vit-base-patch32"
 
@@ -21,8 +21,6 @@ CLIP_HUB_ID = "openai/clip-vit-base-patch32"
 @BACKBONES.register("clip-vit-b32")
 class CLIP(Backbone):
     """Embedding = mean over all output tokens (768-d), as in the authors' PVR-CBF code."""
-
-    name = "clip-vit-b32"
 
     def __init__(self, weights: str | None = None, config=None):
         super().__init__()

@@ -10,8 +10,7 @@ from pathlib import Path
 import torch
 from transformers import ViTConfig, ViTModel
 
-from lit_safety.backbones import (
-    BACKBONES,
+from lit_safety.backbones.base import (
     IMAGENET_MEAN,
     IMAGENET_STD,
     Backbone,
@@ -19,6 +18,7 @@ from lit_safety.backbones import (
     Preprocess,
     weights_dir,
 )
+from lit_safety.registry import BACKBONES
 
 VC1_URL = "https://dl.fbaipublicfiles.com/eai-vc/vc1_vitb.pth"
 
@@ -109,8 +109,6 @@ def vc1_config(**overrides) -> ViTConfig:
 class VC1(ViTBackbone):
     """VC-1 ViT-B/16 (Majumdar et al. 2023) from its MAE checkpoint file (key ``"model"``)."""
 
-    name = "vc1-vitb"
-
     def __init__(self, weights: str | None = None, config: ViTConfig | None = None):
         config = config or vc1_config()
         super().__init__(config, "cls", Preprocess(config.image_size, IMAGENET_MEAN, IMAGENET_STD))
@@ -137,8 +135,6 @@ class VC1(ViTBackbone):
 @BACKBONES.register("random-vit")
 class RandomViT(ViTBackbone):
     """A small ViT with seeded random weights: an offline default with no download."""
-
-    name = "random-vit"
 
     def __init__(self, weights: str | None = None, image_size: int = 64, seed: int = 0):
         config = ViTConfig(

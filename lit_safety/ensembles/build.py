@@ -10,7 +10,7 @@ import itertools
 
 import numpy as np
 
-from lit_safety.ensembles import create_aggregator
+from lit_safety.aggregators import create_aggregator
 from lit_safety.ensembles.outputs import Outputs, cached_outputs
 from lit_safety.ensembles.scoring import Bank, ensemble_scores, labels, member_scores
 from lit_safety.ensembles.spec import EnsembleSpec, MemberRef, SpecError

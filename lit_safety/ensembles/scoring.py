@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from lit_safety.ensembles.base import Decision
+from lit_safety.aggregators.base import Decision
 from lit_safety.ensembles.metrics import EIR_LAMBDA, eir, frames, relu_loss, zero_one_loss
 from lit_safety.ensembles.outputs import Outputs
 from lit_safety.stats import (

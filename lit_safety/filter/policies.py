@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lit_safety.aggregators import aggregator_names, create_aggregator
 from lit_safety.config import ConfigError
 from lit_safety.data.simulator import BOUNDS, Counterfactual, safe_alternative
-from lit_safety.ensembles import aggregator_names, create_aggregator
 from lit_safety.ensembles.spec import resolve
 from lit_safety.filter.embedder import OnlineEmbedder
 from lit_safety.filter.safety_filter import ALIASES, SafetyFilter

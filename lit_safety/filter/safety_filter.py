@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from lit_safety.ensembles import create_aggregator
-from lit_safety.ensembles.base import Aggregator
+from lit_safety.aggregators import create_aggregator
+from lit_safety.aggregators.base import Aggregator
 from lit_safety.filter.qp import FALLBACKS, available_solvers, closed_form, fallback, solve
 
 ALIASES = {

@@ -1,18 +1,17 @@
-"""Member training methods behind one registry: ``create_method("idbf", **hparams)``."""
+"""Member training methods behind one registry: ``create_method("idbf", **hparams)``.
+
+A method is one file in this folder that registers a ``SafetyTask`` subclass with
+``@METHODS.register("name")``; the registry imports the folder's modules on first use.
+"""
 
 from __future__ import annotations
 
-from lit_safety.registry import Registry
+from lit_safety.registry import METHODS
 
-METHODS = Registry("method")
-
-
-def _load_all() -> None:
-    from lit_safety.methods import dh, idbf, sablas  # noqa: F401  (register)
+__all__ = ["METHODS", "create_method", "method_class", "method_names"]
 
 
 def method_class(name: str):
-    _load_all()
     return METHODS.get(name)
 
 
@@ -29,5 +28,4 @@ def create_method(name: str, **hparams):
 
 
 def method_names() -> list[str]:
-    _load_all()
     return METHODS.names()

@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import torch
 
-from lit_safety.methods import METHODS
 from lit_safety.methods.base import SafetyTask, action_scored, hinge
 from lit_safety.methods.encoder import mlp
+from lit_safety.registry import METHODS
 
 
 @METHODS.register("dh")

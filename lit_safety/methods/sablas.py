@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import torch
 
-from lit_safety.methods import METHODS
 from lit_safety.methods.cbf import ControlAffineCBF
+from lit_safety.registry import METHODS
 
 
 def straight_through(nominal: torch.Tensor, true: torch.Tensor) -> torch.Tensor:

@@ -8,11 +8,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from lit_safety.ensembles import AGGREGATORS
-from lit_safety.ensembles.base import Aggregator, Decision, Selection
+from lit_safety.aggregators.base import Aggregator, Decision, Selection
 from lit_safety.ensembles.metrics import frames, scored_labels
 from lit_safety.ensembles.outputs import Outputs
 from lit_safety.ensembles.scoring import labels
+from lit_safety.registry import AGGREGATORS
 
 
 def weighted(values: torch.Tensor, w: torch.Tensor) -> torch.Tensor:

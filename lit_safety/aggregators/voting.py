@@ -7,9 +7,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from lit_safety.ensembles import AGGREGATORS
-from lit_safety.ensembles.base import Aggregator, Decision, Selection, unsafe_votes
+from lit_safety.aggregators.base import Aggregator, Decision, Selection, unsafe_votes
 from lit_safety.ensembles.outputs import Outputs
+from lit_safety.registry import AGGREGATORS
 
 
 def majority(votes: torch.Tensor) -> torch.Tensor:
