@@ -109,6 +109,18 @@ def registered_name(method: str, backbone: str, head: str = "member") -> str:
     return f"{method}-{backbone}" + ("" if head == "member" else f"-{head}")
 
 
+def pool_alias(pool: str, rank: int) -> str:
+    """The alias of a pool's rank-th member (1 = best on validation)."""
+    return f"{pool}-{rank}"
+
+
+def pool_versions(aliases: dict[str, str], pool: str) -> list[tuple[int, str]]:
+    """(rank, version) of every pool alias among a registered model's aliases, best first."""
+    prefix = pool_alias(pool, 0)[:-1]
+    return sorted((int(a[len(prefix):]), v) for a, v in aliases.items()
+                  if a.startswith(prefix) and a[len(prefix):].isdigit())  # fmt: skip
+
+
 def git_commit() -> str:
     try:
         out = subprocess.run(

@@ -24,6 +24,7 @@ from pathlib import Path
 import lightning as L
 
 from lit_safety.config import ConfigError, read_mapping, require_name, require_positive
+from lit_safety.members import client, create_version, pool_alias, pool_versions, registered_name
 from lit_safety.methods import method_class, method_names
 from lit_safety.train import DATA_KEYS, TrainConfig, hyperparameter_defaults
 
@@ -45,7 +46,7 @@ class Pair:
 
     @property
     def label(self) -> str:
-        return f"{self.method}-{self.backbone}" + ("" if self.head == "member" else f"-{self.head}")
+        return registered_name(self.method, self.backbone, self.head)
 
 
 @dataclass
@@ -443,8 +444,6 @@ def register_pool(spec: SweepSpec, pair: Pair, study) -> list[tuple[str, int]]:
     """Register the best ``pool_size`` trials (once each) and point the pool's aliases at them."""
     from optuna.trial import TrialState
 
-    from lit_safety.members import client, create_version, registered_name
-
     c = client()
     name = registered_name(pair.method, pair.backbone, pair.head)
     complete = [
@@ -478,7 +477,7 @@ def register_pool(spec: SweepSpec, pair: Pair, study) -> list[tuple[str, int]]:
             _delete_version(c, name, extra.version)
         version = str(same[0].version)
         _retry(c.set_model_version_tag, name, version, pool_tag, str(rank))
-        _retry(c.set_registered_model_alias, name, f"{spec.name}-{rank}", version)
+        _retry(c.set_registered_model_alias, name, pool_alias(spec.name, rank), version)
         chosen.append((version, t.number))
     keep = {v for v, _ in chosen}
     for mv in versions():
@@ -508,8 +507,6 @@ def run_sweep(spec: SweepSpec, register: bool = True, log=print) -> None:
 def sweep_status(spec: SweepSpec):
     import optuna
     import pandas as pd
-
-    from lit_safety.members import client, registered_name
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     storage = open_storage(spec.storage_url)
@@ -541,8 +538,7 @@ def sweep_status(spec: SweepSpec):
         name = registered_name(pair.method, pair.backbone, pair.head)
         if c.search_registered_models(f"name = '{name}'", max_results=1):
             aliases = c.get_registered_model(name).aliases
-            pool = sorted((int(a.rsplit("-", 1)[1]), v) for a, v in aliases.items()
-                          if a.startswith(f"{spec.name}-") and a.rsplit("-", 1)[1].isdigit())  # fmt: skip
+            pool = pool_versions(aliases, spec.name)
             row["pool"] = " ".join(f"v{v}" for _, v in pool)
         rows.append(row)
     return pd.DataFrame(rows)

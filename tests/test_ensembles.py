@@ -111,3 +111,19 @@ def test_averaging_beats_its_members_when_errors_are_independent():
     assert eir(
         zero_one_loss(members >= 0, safe), zero_one_loss(d.action.flatten(), safe)
     ) == pytest.approx(1.0)
+
+
+def test_table1_method_rows_come_from_the_spec(tmp_path):
+    import yaml
+
+    from lit_safety.ensembles.spec import SpecError, load_spec
+
+    base = {"name": "t", "data": "d", "pool": "p", "methods": ["idbf", "dh"], "backbones": ["b"]}
+    path = tmp_path / "spec.yaml"
+    path.write_text(yaml.safe_dump(base))
+    assert load_spec(path).combos() == [("idbf",), ("dh",)]  # the paper's rows that fit
+    path.write_text(yaml.safe_dump({**base, "method_combos": [["dh", "idbf"]]}))
+    assert load_spec(path).combos() == [("dh", "idbf")]
+    path.write_text(yaml.safe_dump({**base, "method_combos": [["sablas"]]}))
+    with pytest.raises(SpecError, match="method_combos"):
+        load_spec(path)

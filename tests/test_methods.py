@@ -6,7 +6,7 @@ import torch
 from lit_safety.data.labels import COLLISION, NORMAL, PRE_COLLISION
 from lit_safety.data.synthetic import SyntheticDataModule
 from lit_safety.members import RegistryUnavailable, client, load_member, load_member_dir
-from lit_safety.methods import create_method
+from lit_safety.methods import create_method, method_class, method_names
 from lit_safety.methods.base import hinge
 from lit_safety.methods.sablas import straight_through
 from lit_safety.train import TrainConfig, train_member
@@ -141,7 +141,7 @@ def test_large_heads_by_config():
     assert sizes(create_method("dh", **DIMS).hyperplane) == [64, 64, 3]
 
 
-@pytest.mark.parametrize("method", ["idbf", "sablas", "dh"])
+@pytest.mark.parametrize("method", method_names())  # every registered method, plugins included
 def test_each_method_learns_a_known_safe_set(method, tmp_path):
     dm = SyntheticDataModule(600, seed=0)
     r = train_member(
@@ -157,7 +157,7 @@ def test_each_method_learns_a_known_safe_set(method, tmp_path):
     )
     m = r.metrics
     assert m["val/action_safe_acc"] > 0.8 and m["val/action_unsafe_acc"] > 0.8
-    if method != "dh":
+    if method_class(method).has_barrier:
         assert m["val/state_safe_acc"] > 0.85 and m["val/state_unsafe_acc"] > 0.85
     else:
         assert not any("state" in k for k in m)  # not applicable, not zero

@@ -14,6 +14,7 @@ from lit_safety.aggregators import create_aggregator
 from lit_safety.ensembles.outputs import Outputs, cached_outputs
 from lit_safety.ensembles.scoring import Bank, ensemble_scores, labels, member_scores
 from lit_safety.ensembles.spec import EnsembleSpec, MemberRef, SpecError
+from lit_safety.members import registered_name
 from lit_safety.stats import balanced_accuracy, paired_balanced
 
 AGGREGATIONS = {
@@ -21,7 +22,6 @@ AGGREGATIONS = {
     "uniform": "Averaging (w=1/N)",
     "weighted": "Weighted averaging",
 }
-METHOD_COMBOS = (("idbf",), ("sablas",), ("dh",), ("sablas", "idbf", "dh"), ("sablas", "idbf"))
 
 
 def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=print) -> Bank:
@@ -157,11 +157,9 @@ def table1(
     rs = bank.resamples.get(split)
     decisions = {}  # (aggregation, methods, backbones) -> test action decisions, for paired claims
     for agg_name, label in AGGREGATIONS.items():
-        for methods in METHOD_COMBOS:
-            if not set(methods) <= set(spec.methods):
-                continue
+        for methods in spec.combos():
             for backbones in backbone_combos:
-                refs = [r for m in methods for b in backbones for r in pools[f"{m}-{b}"]]
+                refs = [r for m in methods for b in backbones for r in pools[registered_name(m, b)]]
                 test_out, val_out = bank.pick(split, refs), bank.pick("val", refs)
                 agg = aggregator(agg_name, spec, bank, refs, val_out)
                 scores = ensemble_scores(agg, test_out, rs, val_out, bank.bounds)
@@ -206,7 +204,7 @@ def table2(spec: EnsembleSpec, pools, bank: Bank) -> list[dict]:
     backbone = spec.table2.get("backbone", spec.backbones[0])
     rows = []
     for method in spec.table2.get("methods", [m for m in ("sablas", "idbf") if m in spec.methods]):
-        refs = pools[f"{method}-{backbone}"]
+        refs = pools[registered_name(method, backbone)]
         for split, name in (("test", "IND"), ("ood_test", "OOD")):
             if split not in bank.splits:
                 continue

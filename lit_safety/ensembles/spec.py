@@ -11,9 +11,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from lit_safety.config import ConfigError, read_mapping
+from lit_safety.members import pool_versions, registered_name
 
 SPEC_KEYS = {"name", "data", "store_root", "ood_towns", "pool", "methods", "backbones", "large",
-             "consensus", "table2", "bootstrap", "weights", "reports", "split_seed", "references"}  # fmt: skip
+             "consensus", "table2", "bootstrap", "weights", "reports", "split_seed", "references",
+             "method_combos"}  # fmt: skip
+# Table 1's rows: each method alone, all three, and the two CBFs (those the spec's methods allow)
+PAPER_COMBOS = (("idbf",), ("sablas",), ("dh",), ("sablas", "idbf", "dh"), ("sablas", "idbf"))
 
 
 class SpecError(ConfigError):
@@ -55,19 +59,22 @@ class EnsembleSpec:
     references: dict = field(default_factory=dict)
     reports: str = "reports"
     source: str = "spec"
+    method_combos: list[list[str]] | None = None  # Table 1's method rows; None: PAPER_COMBOS
+
+    def combos(self) -> list[tuple[str, ...]]:
+        """The method combinations of Table 1: the spec's own, else the paper's that fit."""
+        if self.method_combos is not None:
+            return [tuple(c) for c in self.method_combos]
+        return [c for c in PAPER_COMBOS if set(c) <= set(self.methods)]
 
     def pools(self) -> dict[str, dict]:
         """Every pool the spec needs, as selectors, keyed by row label."""
-        out = {
-            f"{m}-{b}": {"model": f"{m}-{b}", "pool": self.pool}
-            for m in self.methods
-            for b in self.backbones
+        grid = [(m, b, "member") for m in self.methods for b in self.backbones]
+        grid += [(m, self.large["backbone"], h) for m in self.large.get("methods", [])
+                 for h in self.large.get("heads", [])]  # fmt: skip
+        return {
+            registered_name(*k): {"model": registered_name(*k), "pool": self.pool} for k in grid
         }
-        for m in self.large.get("methods", []):
-            for h in self.large.get("heads", []):
-                b = self.large["backbone"]
-                out[f"{m}-{b}-{h}"] = {"model": f"{m}-{b}-{h}", "pool": self.pool}
-        return out
 
 
 def load_spec(path: str | Path) -> EnsembleSpec:
@@ -75,6 +82,10 @@ def load_spec(path: str | Path) -> EnsembleSpec:
     missing = {"name", "data", "pool", "methods", "backbones"} - set(raw)
     if missing:
         raise SpecError(f"{path}: missing key(s) {sorted(missing)}")
+    for combo in raw.get("method_combos") or []:
+        if not isinstance(combo, list) or not combo or set(combo) - set(raw["methods"]):
+            raise SpecError(f"{path}: method_combos: {combo!r} must be a non-empty list of the "
+                            f"spec's methods {raw['methods']}")  # fmt: skip
     return EnsembleSpec(**raw, source=str(path))
 
 
@@ -92,9 +103,7 @@ def resolve(selector: dict, client) -> list[MemberRef]:
         v = rm.aliases.get(selector["alias"])
         versions = [client.get_model_version(name, v)] if v else []
     elif "pool" in selector:
-        prefix = f"{selector['pool']}-"
-        ranked = sorted((int(a[len(prefix):]), v) for a, v in rm.aliases.items()
-                        if a.startswith(prefix) and a[len(prefix):].isdigit())  # fmt: skip
+        ranked = pool_versions(rm.aliases, selector["pool"])
         versions = [client.get_model_version(name, v) for _, v in ranked]
     elif "tag" in selector:
         key, _, value = str(selector["tag"]).partition("=")
