@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import re
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import yaml
@@ -26,9 +27,9 @@ def require(ok: bool, source: str, field: str, expected: str, got) -> None:
 
 def require_positive(source: str, values: dict[str, object], minimum: float = 1) -> None:
     """Each value a number >= ``minimum`` (counts, sizes, epochs)."""
-    for field, v in values.items():
+    for key, v in values.items():
         ok = isinstance(v, int | float) and not isinstance(v, bool) and v >= minimum
-        require(ok, source, field, f"a number >= {minimum}", v)
+        require(ok, source, key, f"a number >= {minimum}", v)
 
 
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
@@ -40,7 +41,7 @@ def require_name(source: str, field: str, name) -> None:
     require(ok, source, field, "a name of letters, digits and _ . + - (no path)", name)
 
 
-def read_mapping(path: str | os.PathLike, allowed: set[str], error: type[Exception]) -> dict:
+def read_mapping(path: str | os.PathLike, allowed: set[str] | None, error: type[Exception]) -> dict:
     """The YAML mapping in ``path``; ``error`` names the file for anything else or an unknown key."""
     if not Path(path).is_file():
         raise error(f"{path}: no such file")
@@ -50,7 +51,69 @@ def read_mapping(path: str | os.PathLike, allowed: set[str], error: type[Excepti
         raise error(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
     if not isinstance(raw, dict):
         raise error(f"{path}: expected a mapping")
+    if allowed is None:  # the caller checks the keys
+        return raw
     unknown = set(raw) - allowed
     if unknown:
         raise error(f"{path}: unknown key(s) {sorted(unknown)}; allowed: {sorted(allowed)}")
     return raw
+
+
+def load_config(path: str | os.PathLike, cls: type, error: type[Exception] = ConfigError):
+    """A config dataclass from a YAML file: only its fields, then its own ``check``.
+
+    A class with ``from_dict(raw, source)`` (one that takes more than its fields, such as a
+    member's hyper-parameters) builds itself; otherwise the fields are passed as they are.
+    """
+    allowed = getattr(cls, "extra_keys", set()) | {f.name for f in fields(cls)}
+    if hasattr(cls, "from_dict"):
+        allowed = None
+    raw = read_mapping(path, allowed, error)
+    if hasattr(cls, "from_dict"):
+        return cls.from_dict(raw, source=str(path))
+    cfg = cls(**raw)
+    if hasattr(cfg, "check"):
+        cfg.check(str(path))
+    return cfg
+
+
+LABELS = ("auto", "revised", "counterfactual", "rule")
+
+
+@dataclass(kw_only=True)
+class DataConfig:
+    """What every job that reads a dataset shares: where it is, its labels, and its split.
+
+    Train, sweep and ensemble configs extend it, so these names, defaults and checks are
+    written once, and ``datamodule`` is the one place a ``SafetyDataModule`` is built from them.
+    """
+
+    data: str = "data/highway-demo"  # dataset folder in DeepAccident layout
+    store_root: str | None = None  # where embedding stores live (default: DATA/embeddings)
+    cameras: list[str] | None = None  # camera folders to use (default: the dataset's own)
+    labels: str = "auto"  # revised lists, counterfactual, rule, or auto (what the data has)
+    window: int = 5  # frames per segment (T)
+    ood_towns: list[str] = field(default_factory=list)  # towns held out as ood_test
+    split_seed: int = 0
+    val_fraction: float = 0.2  # of the IND scenarios, where the dataset has no split lists
+    test_fraction: float = 0.2
+    batch_size: int = 48
+
+    def check_data(self, source: str) -> None:
+        require_positive(source, {"window": self.window, "batch_size": self.batch_size})
+        require(self.labels in LABELS, source, "labels", f"one of {', '.join(LABELS)}", self.labels)
+        for key in ("val_fraction", "test_fraction"):
+            v = getattr(self, key)
+            require(isinstance(v, int | float) and 0 <= v < 1, source, key, "a fraction in [0, 1)", v)
+        total = self.val_fraction + self.test_fraction
+        require(total < 1, source, "val_fraction + test_fraction", "less than 1", total)
+
+    def data_fields(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(DataConfig)}
+
+    def datamodule(self, backbones, **overrides):
+        """The ``SafetyDataModule`` these settings describe (``overrides``: e.g. ``score_only``)."""
+        # torch and Lightning load only when a job reads data, not for every command's parse
+        from lit_safety.data.datamodule import SafetyDataModule
+
+        return SafetyDataModule(backbones=backbones, **{**self.data_fields(), **overrides})

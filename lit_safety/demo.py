@@ -19,7 +19,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from lit_safety.config import require, require_positive
+from lit_safety.config import DataConfig, require, require_positive
 from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
 
 STAGES = (
@@ -34,9 +34,10 @@ STAGES = (
 )
 
 
-@dataclass
-class DemoConfig:
-    data: str = "data/highway-demo"
+@dataclass(kw_only=True)
+class DemoConfig(DataConfig):
+    """The staged study: how much to collect, which spec files to run (and ``DataConfig``)."""
+
     # per IND scenario type; test and OOD episodes cost collection and embedding, not training,
     # so they are many: enough for a 2-point minimum detectable difference (see the report)
     train_episodes: int = 24
@@ -60,6 +61,7 @@ class DemoConfig:
 
     def check(self, source: str = "demo") -> None:
         """Counts in range, scenario types known and held-out towns among them, spec files present."""
+        self.check_data(source)
         require_positive(source, {"train_episodes": self.train_episodes, "val_episodes": self.val_episodes,
                                   "test_episodes": self.test_episodes, "workers": self.workers,
                                   "view_size": self.view_size, "pretrain_frames": self.pretrain_frames,

@@ -19,10 +19,8 @@ def _balanced(m: dict, split: str, kind: str) -> float | None:
 
 
 def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
-    from lit_safety.data.datamodule import SafetyDataModule
-
     folder = out.parent
-    dm = SafetyDataModule(cfg.data, cfg.backbones[:1], ood_towns=cfg.ood_towns)
+    dm = cfg.datamodule(cfg.backbones[:1])
     dm.setup()
     s = dm.scenarios
     accidents = int(

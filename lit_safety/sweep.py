@@ -18,20 +18,16 @@ import os
 import socket
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import lightning as L
 
-from lit_safety.config import ConfigError, read_mapping, require_name, require_positive
+from lit_safety.config import ConfigError, DataConfig, read_mapping, require_name, require_positive
+from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.members import client, create_version, pool_alias, pool_versions, registered_name
 from lit_safety.methods import method_class, method_names
 from lit_safety.train import DATA_KEYS, TrainConfig, hyperparameter_defaults
-
-SPEC_KEYS = {
-    "name", "data", "store_root", "ood_towns", "storage", "experiment", "objective", "trials",
-    "pool_size", "max_epochs", "batch_size", "seed", "pruning", "pairs", "grid", "search", "fixed",
-}  # fmt: skip
 
 
 class SweepError(ConfigError):
@@ -49,20 +45,18 @@ class Pair:
         return registered_name(self.method, self.backbone, self.head)
 
 
-@dataclass
-class SweepSpec:
+@dataclass(kw_only=True)
+class SweepSpec(DataConfig):
+    """Pools of members per (method, backbone[, head]) pair, over one data split (``DataConfig``)."""
+
     name: str
     pairs: list[Pair]
-    data: str = "data/highway-demo"
-    store_root: str | None = None
-    ood_towns: list[str] = field(default_factory=list)
     storage: str | None = None
     experiment: str | None = None
     objective: str = "val/bal_acc"
     trials: int = 8
     pool_size: int = 5
     max_epochs: int = 15
-    batch_size: int = 48
     seed: int = 0
     pruning: bool = True
     search: dict = field(default_factory=dict)
@@ -106,7 +100,7 @@ def _check_range(src: str, key: str, rule) -> None:
 def load_spec(path: str | os.PathLike) -> SweepSpec:
     """Read and check a sweep file: every error is raised here, before any training."""
     src = str(path)
-    raw = read_mapping(path, SPEC_KEYS, SweepError)
+    raw = read_mapping(path, {f.name for f in fields(SweepSpec)} - {"source"} | {"grid"}, SweepError)
     if "name" not in raw:
         raise SweepError(f"{src}: 'name' is required (it names the studies and the pool)")
     pairs = [Pair(**p) for p in raw.get("pairs", [])]
@@ -148,8 +142,9 @@ def load_spec(path: str | os.PathLike) -> SweepSpec:
         source=src,
         **{k: v for k, v in raw.items() if k not in ("pairs", "grid") and v is not None},
     )
+    spec.check_data(src)
     require_positive(src, {"trials": spec.trials, "pool_size": spec.pool_size,
-                           "max_epochs": spec.max_epochs, "batch_size": spec.batch_size})  # fmt: skip
+                           "max_epochs": spec.max_epochs})  # fmt: skip
     for pair in spec.pairs:
         require_name(src, "pairs.backbone", pair.backbone)
     if spec.trials < spec.pool_size:
@@ -367,8 +362,7 @@ def run_pair(spec: SweepSpec, pair: Pair, datamodule, register: bool = True, log
         trial.set_user_attr("seed", seed)
         pruning = [OptunaPruning(trial, spec.objective)] if spec.pruning else []
         cfg = TrainConfig(
-            method=pair.method, backbone=pair.backbone, seed=seed, data=spec.data, store_root=spec.store_root,
-            ood_towns=spec.ood_towns, batch_size=spec.batch_size, max_epochs=spec.max_epochs,
+            method=pair.method, backbone=pair.backbone, seed=seed, **spec.data_fields(), max_epochs=spec.max_epochs,
             hparams=sample_hparams(trial, spec, pair), experiment=spec.experiment_name, register=False,
             parent_run_id=parent, run_name=f"{pair.label}-t{trial.number}", progress=False,
             tags={"sweep": spec.name, "optuna.study": study.study_name, "optuna.trial": str(trial.number)},
@@ -487,19 +481,11 @@ def register_pool(spec: SweepSpec, pair: Pair, study) -> list[tuple[str, int]]:
 
 
 def run_sweep(spec: SweepSpec, register: bool = True, log=print) -> None:
-    from lit_safety.data.datamodule import SafetyDataModule
-
     check_objective(spec)
     modules: dict[str, SafetyDataModule] = {}
     for pair in spec.pairs:
         if pair.backbone not in modules:  # one in-memory copy of each store, shared by its trials
-            modules[pair.backbone] = SafetyDataModule(
-                spec.data,
-                [pair.backbone],
-                spec.store_root,
-                batch_size=spec.batch_size,
-                ood_towns=spec.ood_towns,
-            )
+            modules[pair.backbone] = spec.datamodule([pair.backbone])
             modules[pair.backbone].setup()
         run_pair(spec, pair, modules[pair.backbone], register=register, log=log)
 

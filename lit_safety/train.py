@@ -21,7 +21,7 @@ from pathlib import Path
 
 import lightning as L
 
-from lit_safety.config import require_name, require_positive
+from lit_safety.config import DataConfig, require_name, require_positive
 from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.members import (
     RegistryUnavailable,
@@ -42,24 +42,21 @@ for _name in ("lightning.pytorch.utilities.rank_zero", "lightning.pytorch.accele
 DATA_KEYS = {"backbone", "embed_dim", "num_cameras", "control_dim", "control_scale"}
 
 
-@dataclass
-class TrainConfig:
-    method: str = "idbf"
-    backbone: str = "ae-conv"
+@dataclass(kw_only=True)
+class TrainConfig(DataConfig):
+    """One member: its method and backbone, its seed and epochs, and the data (``DataConfig``)."""
+
+    method: str = "idbf"  # a registered method (lit-safety train --help lists them)
+    backbone: str = "ae-conv"  # whose embedding store to train on
     seed: int = 42
-    data: str = "data/highway-demo"
-    store_root: str | None = None
-    ood_towns: list[str] = field(default_factory=list)
-    split_seed: int = 0
-    batch_size: int = 48
     max_epochs: int = 15
-    hparams: dict = field(default_factory=dict)
-    experiment: str = "members"
+    hparams: dict = field(default_factory=dict)  # the method's hyper-parameters
+    experiment: str = "members"  # the MLflow experiment
     track: bool = True  # an MLflow run with metrics and the member's files
     register: bool = True  # and a registered model version
     parent_run_id: str | None = None
     run_name: str | None = None
-    out: str = "mlruns/members"
+    out: str = "mlruns/members"  # where member files are kept
     progress: bool = True
     tags: dict = field(default_factory=dict)
 
@@ -94,7 +91,8 @@ class TrainConfig:
 
     def check(self, source: str = "config") -> None:
         """Ranges and names, before any data is read: an untrained member is never registered."""
-        require_positive(source, {"max_epochs": self.max_epochs, "batch_size": self.batch_size})
+        self.check_data(source)
+        require_positive(source, {"max_epochs": self.max_epochs})
         require_name(source, "backbone", self.backbone)
         widths = {
             k: self.hparams[k]
@@ -176,14 +174,7 @@ def train_member(
     cfg: TrainConfig, datamodule: SafetyDataModule | None = None, callbacks=()
 ) -> TrainResult:
     L.seed_everything(cfg.seed, workers=True, verbose=False)
-    dm = datamodule or SafetyDataModule(
-        cfg.data,
-        [cfg.backbone],
-        cfg.store_root,
-        batch_size=cfg.batch_size,
-        ood_towns=cfg.ood_towns,
-        split_seed=cfg.split_seed,
-    )
+    dm = datamodule or cfg.datamodule([cfg.backbone])
     dm.setup()
     model = build_model(cfg, dm)
     registry_error = None

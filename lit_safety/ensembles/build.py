@@ -11,6 +11,7 @@ import itertools
 import numpy as np
 
 from lit_safety.aggregators import create_aggregator
+from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.ensembles.outputs import Outputs, cached_outputs
 from lit_safety.ensembles.scoring import Bank, ensemble_scores, labels, member_scores
 from lit_safety.ensembles.spec import EnsembleSpec, MemberRef, SpecError
@@ -30,7 +31,6 @@ def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=prin
     The control-only baseline is fitted on the same training split and joins the bank as the
     member ``control-only``; every segment's scenario is kept for the clustered resamples.
     """
-    from lit_safety.data.datamodule import SafetyDataModule
     from lit_safety.ensembles.baselines import NAME, control_only_outputs
     from lit_safety.members import load_member
 
@@ -40,8 +40,7 @@ def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=prin
         model, _ = load_member(ref.name, version=ref.version)
         backbone = model.hparams.backbone
         if backbone not in modules:
-            modules[backbone] = SafetyDataModule(spec.data, [backbone], spec.store_root, ood_towns=spec.ood_towns,
-                                                 split_seed=spec.split_seed, batch_size=512)  # fmt: skip
+            modules[backbone] = spec.datamodule([backbone], batch_size=512)
             modules[backbone].setup()
         dm = modules[backbone]
         if ref.split_hash and ref.split_hash != dm.split_hash:
@@ -98,7 +97,6 @@ def score_eval_set(
 
     Each backbone's store there must come from the same weights as the one the members trained on.
     """
-    from lit_safety.data.datamodule import SafetyDataModule
     from lit_safety.ensembles.baselines import NAME, control_only_outputs
     from lit_safety.members import load_member
 
@@ -109,9 +107,7 @@ def score_eval_set(
         model, _ = load_member(ref.name, version=ref.version)
         backbone = model.hparams.backbone
         if backbone not in modules:
-            dm = SafetyDataModule(
-                data, [backbone], spec.store_root, batch_size=512, score_only=True
-            )
+            dm = spec.datamodule([backbone], data=data, batch_size=512, score_only=True, ood_towns=[])
             dm.setup()
             modules[backbone] = dm
         dm = modules[backbone]

@@ -7,15 +7,12 @@ Pools for the Table 1 grid are ``{method}-{backbone}`` under the spec's ``pool``
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
-from lit_safety.config import ConfigError, read_mapping
+from lit_safety.config import ConfigError, DataConfig, read_mapping
 from lit_safety.members import pool_versions, registered_name
 
-SPEC_KEYS = {"name", "data", "store_root", "ood_towns", "pool", "methods", "backbones", "large",
-             "consensus", "table2", "bootstrap", "weights", "reports", "split_seed", "references",
-             "method_combos"}  # fmt: skip
 # Table 1's rows: each method alone, all three, and the two CBFs (those the spec's methods allow)
 PAPER_COMBOS = (("idbf",), ("sablas",), ("dh",), ("sablas", "idbf", "dh"), ("sablas", "idbf"))
 
@@ -40,16 +37,14 @@ class MemberRef:
         return f"{self.name}:{self.version}"
 
 
-@dataclass
-class EnsembleSpec:
+@dataclass(kw_only=True)
+class EnsembleSpec(DataConfig):
+    """Which pools to score, on the split their members were trained on (``DataConfig``)."""
+
     name: str
-    data: str
     pool: str
     methods: list[str]
     backbones: list[str]
-    store_root: str | None = None
-    ood_towns: list[str] = field(default_factory=list)
-    split_seed: int = 0
     large: dict = field(default_factory=dict)  # {methods: [...], backbone: B, heads: [...]}
     consensus: dict = field(default_factory=dict)
     table2: dict = field(default_factory=dict)  # {backbone: B, methods: [...]}
@@ -78,7 +73,7 @@ class EnsembleSpec:
 
 
 def load_spec(path: str | Path) -> EnsembleSpec:
-    raw = read_mapping(path, SPEC_KEYS, SpecError)
+    raw = read_mapping(path, {f.name for f in fields(EnsembleSpec)} - {"source"}, SpecError)
     missing = {"name", "data", "pool", "methods", "backbones"} - set(raw)
     if missing:
         raise SpecError(f"{path}: missing key(s) {sorted(missing)}")
@@ -86,7 +81,9 @@ def load_spec(path: str | Path) -> EnsembleSpec:
         if not isinstance(combo, list) or not combo or set(combo) - set(raw["methods"]):
             raise SpecError(f"{path}: method_combos: {combo!r} must be a non-empty list of the "
                             f"spec's methods {raw['methods']}")  # fmt: skip
-    return EnsembleSpec(**raw, source=str(path))
+    spec = EnsembleSpec(**raw, source=str(path))
+    spec.check_data(str(path))
+    return spec
 
 
 def resolve(selector: dict, client) -> list[MemberRef]:
