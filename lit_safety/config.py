@@ -104,7 +104,9 @@ class DataConfig:
         require(self.labels in LABELS, source, "labels", f"one of {', '.join(LABELS)}", self.labels)
         for key in ("val_fraction", "test_fraction"):
             v = getattr(self, key)
-            require(isinstance(v, int | float) and 0 <= v < 1, source, key, "a fraction in [0, 1)", v)
+            require(
+                isinstance(v, int | float) and 0 <= v < 1, source, key, "a fraction in [0, 1)", v
+            )
         total = self.val_fraction + self.test_fraction
         require(total < 1, source, "val_fraction + test_fraction", "less than 1", total)
 

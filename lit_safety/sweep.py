@@ -100,7 +100,9 @@ def _check_range(src: str, key: str, rule) -> None:
 def load_spec(path: str | os.PathLike) -> SweepSpec:
     """Read and check a sweep file: every error is raised here, before any training."""
     src = str(path)
-    raw = read_mapping(path, {f.name for f in fields(SweepSpec)} - {"source"} | {"grid"}, SweepError)
+    raw = read_mapping(
+        path, {f.name for f in fields(SweepSpec)} - {"source"} | {"grid"}, SweepError
+    )
     if "name" not in raw:
         raise SweepError(f"{src}: 'name' is required (it names the studies and the pool)")
     pairs = [Pair(**p) for p in raw.get("pairs", [])]

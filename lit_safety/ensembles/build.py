@@ -107,7 +107,9 @@ def score_eval_set(
         model, _ = load_member(ref.name, version=ref.version)
         backbone = model.hparams.backbone
         if backbone not in modules:
-            dm = spec.datamodule([backbone], data=data, batch_size=512, score_only=True, ood_towns=[])
+            dm = spec.datamodule(
+                [backbone], data=data, batch_size=512, score_only=True, ood_towns=[]
+            )
             dm.setup()
             modules[backbone] = dm
         dm = modules[backbone]
