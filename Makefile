@@ -71,7 +71,7 @@ members: setup ## List the registered members
 SWEEP ?= sweeps/demo.yaml
 
 sweep: setup ## Run or resume an Optuna sweep: make sweep SWEEP=sweeps/demo.yaml (pools land in the registry)
-	$(CLI) sweep $(SWEEP)
+	$(CLI) sweep run $(SWEEP)
 	$(CLI) sweep status $(SWEEP)
 
 ENSEMBLES ?= sweeps/ensembles-demo.yaml

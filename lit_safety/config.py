@@ -81,18 +81,31 @@ LABELS = ("auto", "revised", "counterfactual", "rule")
 
 
 @dataclass(kw_only=True)
-class DataConfig:
-    """What every job that reads a dataset shares: where it is, its labels, and its split.
-
-    Train, sweep and ensemble configs extend it, so these names, defaults and checks are
-    written once, and ``datamodule`` is the one place a ``SafetyDataModule`` is built from them.
-    """
+class DatasetConfig:
+    """Which frames a job reads: the dataset, its embedding stores, cameras, labels, window."""
 
     data: str = "data/highway-demo"  # dataset folder in DeepAccident layout
     store_root: str | None = None  # where embedding stores live (default: DATA/embeddings)
     cameras: list[str] | None = None  # camera folders to use (default: the dataset's own)
     labels: str = "auto"  # revised lists, counterfactual, rule, or auto (what the data has)
     window: int = 5  # frames per segment (T)
+
+    def scenarios(self):
+        """The dataset as read (``ScenarioSet``)."""
+        # pandas and the readers load only when a job reads data, not for every command's parse
+        from lit_safety.data.scenarios import read_scenarios
+
+        return read_scenarios(self.data, self.cameras, self.labels, self.window)
+
+
+@dataclass(kw_only=True)
+class DataConfig(DatasetConfig):
+    """What every job that trains or scores shares: the dataset, its split and batch size.
+
+    Train, sweep, ensemble and demo configs extend it, so these names, defaults and checks are
+    written once, and ``datamodule`` is the one place a ``SafetyDataModule`` is built from them.
+    """
+
     ood_towns: list[str] = field(default_factory=list)  # towns held out as ood_test
     split_seed: int = 0
     val_fraction: float = 0.2  # of the IND scenarios, where the dataset has no split lists

@@ -1,6 +1,6 @@
 """Optuna sweeps that grow a pool of members per (method, backbone[, head]).
 
-    lit-safety sweep sweeps/demo.yaml            # run (or resume) every pair's study
+    lit-safety sweep run sweeps/demo.yaml        # run (or resume) every pair's study
     lit-safety sweep status sweeps/demo.yaml     # trials, best value and pool per pair
 
 One study per pair, in ``storage`` (default: SQLite at ``sweeps/<name>.db``; any RDB URL such as

@@ -14,6 +14,7 @@ import json
 import logging
 import math
 import os
+import typing
 import uuid
 import warnings
 from dataclasses import asdict, dataclass, field, fields
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import lightning as L
 
-from lit_safety.config import DataConfig, require_name, require_positive
+from lit_safety.config import DataConfig, require, require_name, require_positive
 from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.members import (
     RegistryUnavailable,
@@ -92,6 +93,8 @@ class TrainConfig(DataConfig):
     def check(self, source: str = "config") -> None:
         """Ranges and names, before any data is read: an untrained member is never registered."""
         self.check_data(source)
+        require(self.method in method_names(), source, "method",
+                f"a registered method ({', '.join(method_names())})", self.method)  # fmt: skip
         require_positive(source, {"max_epochs": self.max_epochs})
         require_name(source, "backbone", self.backbone)
         widths = {
@@ -235,6 +238,19 @@ def member_tags(cfg: TrainConfig, model, dm: SafetyDataModule, metrics: dict) ->
         "split": json.dumps(dm.split_fingerprint(), sort_keys=True), **cfg.tags,
         **{k: f"{v:.6g}" for k, v in metrics.items()},
     }  # fmt: skip
+
+
+def hyperparameter_types() -> dict[str, object]:
+    """Every method hyper-parameter with its annotated type, for the CLI's flags."""
+    out: dict[str, object] = {}
+    names = hyperparameter_defaults()
+    for name in method_names():
+        for klass in method_class(name).__mro__:
+            if "__init__" in vars(klass) and klass is not object:
+                for key, kind in typing.get_type_hints(klass.__init__).items():
+                    if key in names:
+                        out.setdefault(key, kind)
+    return out
 
 
 def hyperparameter_defaults() -> dict[str, object]:

@@ -22,14 +22,14 @@ def spec(tmp_path, name, body) -> str:
 
 
 COLLECT = [
-    (["--episodes", "-3"], "episodes_per_type: expected a number >= 1, got -3"),
-    (["--episodes", "0"], "episodes_per_type"),
+    (["--episodes-per-type", "-3"], "episodes_per_type: expected a number >= 1, got -3"),
+    (["--episodes_per_type", "0"], "episodes_per_type"),
     (["--view-size", "0"], "view_size"),
     (["--view-size", "8"], "view_size: expected at least 16 pixels"),
     (["--seconds", "0"], "seconds: expected a number >= 0.2"),
     (["--aggressive-fraction", "1.5"], "aggressive_fraction: expected a fraction in [0, 1]"),
     (["--explore-rate", "-0.1"], "explore_rate"),
-    (["--types", "highway", "nowhere"], "scenario_types: expected names among highway"),
+    (["--scenario-types", "[highway, nowhere]"], "scenario_types: expected names among highway"),
     (["--workers", "0"], "workers"),
     (["--vehicles", "-1"], "vehicles: expected a number >= 0"),
 ]
@@ -48,24 +48,26 @@ TRAIN = [
     (["--batch-size", "0"], "batch_size"),
     (["--backbone", "../../x"], "backbone: expected a name"),
     (["--backbone", "a/b"], "backbone: expected a name"),
-    (["--hidden", "0"], "hidden[0]: expected a number >= 1"),
-    (["--hidden", "32", "-4"], "hidden[1]"),
+    (["--hidden", "[0]"], "hidden[0]: expected a number >= 1"),
+    (["--hidden", "[32, -4]"], "hidden[1]"),
     (["--latent", "0"], "latent"),
     (["--lr", "0"], "lr"),
-    (["--method", "cbf"], "unknown method 'cbf'"),
+    (["--method", "cbf"], "method: expected a registered method"),
 ]
 
 
 @pytest.mark.parametrize("args, message", TRAIN, ids=[c[1][:30] for c in TRAIN])
 def test_train_refuses_before_reading_data(tmp_path, capsys, args, message):
-    code, err = run(["train", "--data", str(tmp_path / "missing"), "--no-register", *args], capsys)
+    code, err = run(
+        ["train", "--data", str(tmp_path / "missing"), "--register", "false", *args], capsys
+    )
     assert code == 2 and message in err and "command line" in err
 
 
 def test_train_config_file_with_an_unknown_key_is_named(tmp_path, capsys):
     path = spec(tmp_path, "train.yaml", {"method": "idbf", "learning_rate": 0.1})
-    code, err = run(["train", "--config", path, "--no-register"], capsys)
-    assert code == 2 and "train.yaml: unknown key 'learning_rate'" in err
+    code, err = run(["train", "--config", path, "--register", "false"], capsys)
+    assert code == 2 and "train.yaml: unknown key(s) ['learning_rate']" in err
 
 
 SWEEP = [
@@ -80,7 +82,7 @@ SWEEP = [
 def test_sweep_refuses_bad_counts_and_names(tmp_path, capsys, change, message):
     body = {"name": "t", "data": str(tmp_path), "trials": 2, "pool_size": 1,
             "pairs": [{"method": "idbf", "backbone": "tiny"}], **change}  # fmt: skip
-    code, err = run(["sweep", spec(tmp_path, "s.yaml", body)], capsys)
+    code, err = run(["sweep", "run", spec(tmp_path, "s.yaml", body)], capsys)
     assert code == 2 and message in err and "s.yaml" in err
 
 
@@ -115,7 +117,7 @@ def test_a_misspelt_ood_town_is_named_not_dropped(fake_root, capsys):
     root, _ = fake_root
     embed(read_scenarios(root), TinyBackbone(), progress=False, workers=0)
     code, err = run(
-        ["data", "--data", str(root), "--backbones", "tiny", "--ood-towns", "Town_02"], capsys
+        ["data", "--data", str(root), "--backbones", "[tiny]", "--ood-towns", "[Town_02]"], capsys
     )
     assert (
         code == 2
@@ -137,7 +139,7 @@ def test_an_unreachable_tracking_server_fails_fast(monkeypatch, capsys):
 
 
 @pytest.mark.parametrize(
-    "command", [["sweep"], ["ensembles", "--spec"], ["closed-loop", "--filter"]]
+    "command", [["sweep", "run"], ["ensembles", "--spec"], ["closed-loop", "--filter"]]
 )
 def test_a_missing_or_broken_spec_file_is_named(tmp_path, capsys, command):
     code, err = run([*command, str(tmp_path / "missing.yaml")], capsys)
@@ -151,9 +153,9 @@ def test_a_missing_or_broken_spec_file_is_named(tmp_path, capsys, command):
 MORE_SPECS = [
     (["ensembles", "--spec"], {"name": "e", "data": "d", "pools": "p"}, "unknown key(s) ['pools']"),
     (["ensembles", "--spec"], ["not", "a", "mapping"], "expected a mapping"),
-    (["sweep"], {"name": "t", "data": "d", "epochs": 3}, "unknown key(s) ['epochs']"),
+    (["sweep", "run"], {"name": "t", "data": "d", "epochs": 3}, "unknown key(s) ['epochs']"),
     (
-        ["sweep"],
+        ["sweep", "run"],
         {
             "name": "t",
             "data": "d",
@@ -163,7 +165,7 @@ MORE_SPECS = [
         "low < high",
     ),  # fmt: skip
     (["closed-loop", "--filter"], "just a string", "expected a mapping"),
-    (["train", "--no-register", "--config"], [1, 2], "expected a mapping of config keys"),
+    (["train", "--register", "false", "--config"], [1, 2], "expected a mapping"),
 ]
 
 

@@ -26,7 +26,7 @@ def test_console_script_runs():
 def test_train_then_list_members(fake_root, tracking, tmp_path, capsys):
     root, _ = fake_root
     embed(read_scenarios(root), TinyBackbone(), progress=False, workers=0)
-    main(["data", "--data", str(root), "--backbones", "tiny"])
+    main(["data", "--data", str(root), "--backbones", "[tiny]"])
     assert "Town02" in capsys.readouterr().out
     main(
         [
@@ -41,7 +41,8 @@ def test_train_then_list_members(fake_root, tracking, tmp_path, capsys):
             "1",
             "--gamma-neg",
             "3",
-            "--quiet",
+            "--progress",
+            "false",
             "--out",
             str(tmp_path / "m"),
         ]
@@ -58,10 +59,39 @@ def test_yaml_config_with_an_unknown_key_fails_clearly(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["train", "--config", str(cfg)])
     assert e.value.code == 2
-    assert "unknown key 'learning_rate'" in capsys.readouterr().err
+    assert "member.yaml: unknown key(s) ['learning_rate']" in capsys.readouterr().err
 
 
 def test_missing_dataset_fails_clearly(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["embed", "--data", str(tmp_path / "nope"), "--backbone", "random-vit"])
     assert "dataset folder does not exist" in capsys.readouterr().err
+
+
+def test_config_file_and_flags_compose_and_print(tmp_path, capsys):
+    cfg = tmp_path / "member.yaml"
+    cfg.write_text("method: sablas\nseed: 7\nlr: 0.01\nood_towns: [Town05]\n")
+    with pytest.raises(SystemExit) as e:
+        main(
+            ["train", "--config", str(cfg), "--seed", "9", "--hidden", "32", "16", "--print_config"]
+        )
+    assert e.value.code == 0
+    import yaml
+
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert printed["method"] == "sablas" and printed["lr"] == 0.01  # from the file
+    assert printed["seed"] == 9 and printed["hidden"] == [32, 16]  # the flags win
+    assert printed["ood_towns"] == ["Town05"] and printed["max_epochs"] == 15  # the default
+
+
+def test_flags_keep_their_dashed_and_word_list_spellings():
+    from lit_safety.cli import normalise_argv
+
+    argv = ["train", "--max-epochs", "3", "--ood-towns", "a", "b", "--no-register", "--quiet"]
+    assert normalise_argv(argv) == ["train", "--max_epochs", "3", "--ood_towns", "[a, b]",
+                                    "--register", "false", "--progress", "false"]  # fmt: skip
+    assert normalise_argv(["ensembles", "--spec", "s.yaml", "--dry-run"])[-2:] == [
+        "--dry_run",
+        "true",
+    ]
+    assert normalise_argv(["embed", "--backbone", "[x, y]"])[-1] == "[x, y]"

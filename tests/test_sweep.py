@@ -96,7 +96,7 @@ def test_objective_a_method_does_not_log_fails_before_training(sweep_data, track
 
 def sweep_process(path, tracking_uri, *extra):
     env = {**os.environ, "MLFLOW_TRACKING_URI": tracking_uri, "HF_HUB_OFFLINE": "1"}
-    return subprocess.Popen([sys.executable, "-m", "lit_safety.cli", "sweep", str(path), *extra], env=env,
+    return subprocess.Popen([sys.executable, "-m", "lit_safety.cli", "sweep", "run", str(path), *extra], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
 
 

@@ -1,0 +1,193 @@
+"""What each ``lit-safety`` command does: its config dataclass (or parameters) and its runner.
+
+``cli.py`` turns each dataclass into the command's flags; a runner takes the built config.
+Heavy libraries (the simulator, Optuna, torch's loaders) are imported inside the runner that
+needs them, so that ``lit-safety --help`` and every other command start fast.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from lit_safety.config import DataConfig, DatasetConfig
+from lit_safety.data.collect_config import CollectConfig
+from lit_safety.demo import DemoConfig
+from lit_safety.train import TrainConfig
+
+
+@dataclass(kw_only=True)
+class PretrainConfig(DatasetConfig):
+    out: str | None = None  # weights file (default: $LIT_SAFETY_WEIGHTS/ae-conv.safetensors)
+    epochs: int = 6
+    max_frames: int = 3000  # frames sampled for training
+    seed: int = 0
+    force: bool = False  # train again even if the weights exist
+    progress: bool = True
+
+
+@dataclass(kw_only=True)
+class EmbedConfig(DatasetConfig):
+    backbone: list[str]  # registered backbone names (lit-safety backbones lists them)
+    weights: str | None = None  # local weights (file or folder) for the backbone
+    batch_frames: int = 32
+    workers: int = 2  # image decoding processes
+    progress: bool = True
+
+
+@dataclass(kw_only=True)
+class SummaryConfig(DataConfig):
+    backbones: list[str] = field(default_factory=lambda: ["random-vit"])
+
+
+@dataclass
+class SweepRunConfig:
+    spec: str  # the sweep file, e.g. sweeps/demo.yaml
+    storage: str | None = None  # Optuna storage URL (sqlite:///…, postgresql://…, journal:PATH)
+    trials: int | None = None  # overrides the file's trials per pair
+    register: bool = True  # false: run trials only (extra workers)
+
+
+@dataclass
+class EnsemblesConfig:
+    spec: str  # ensemble spec, e.g. sweeps/ensembles-demo.yaml
+    dry_run: bool = False  # list the members the spec resolves to, score nothing
+    eval_data: list[str] = field(default_factory=list)  # score-only datasets: a section each
+
+
+def run_collect(cfg: CollectConfig, progress: bool = True) -> None:
+    from lit_safety.data.highway import collect  # the simulator: gymnasium and highway-env
+
+    cfg.check()
+    print(collect(cfg, progress=progress))
+
+
+def run_pretrain(cfg: PretrainConfig) -> None:
+    from lit_safety.backbones.autoencoder import default_path, pretrain_on
+
+    out = Path(cfg.out) if cfg.out else default_path()
+    if out.exists() and not cfg.force:
+        print(f"[pretrain-backbone] {out} exists; keeping it (--force true to train again)")
+        return
+    path = pretrain_on(
+        cfg.scenarios(), out, cfg.max_frames, cfg.epochs, cfg.seed, progress=cfg.progress
+    )
+    print(f"[pretrain-backbone] wrote {path}")
+
+
+def run_embed(cfg: EmbedConfig) -> None:
+    from lit_safety.backbones import create_backbone
+    from lit_safety.data.store import embed  # torch's DataLoader and the image readers
+
+    s = cfg.scenarios()
+    for name in cfg.backbone:
+        store = embed(s, create_backbone(name, weights=cfg.weights), cfg.store_root,
+                      batch_frames=cfg.batch_frames, workers=cfg.workers, progress=cfg.progress)  # fmt: skip
+        m = store.manifest
+        print(f"[embed] {store.path}: {m['frames']} frames x {len(m['cameras'])} cameras x "
+              f"{m['embed_dim']} ({m['backbone']}, weights {m['weights_hash']})")  # fmt: skip
+
+
+def run_summary(cfg: SummaryConfig) -> None:
+    import pandas as pd
+
+    cfg.check_data("data")
+    dm = cfg.datamodule(cfg.backbones)
+    dm.setup()
+    s = dm.scenarios
+    print(f"dataset {s.root}: {s.frames.scenario.nunique()} scenarios ({s.accident_scenarios} with "
+          f"a collision), {len(s.frames)} frames, {len(s.cameras)} cameras, control dim {dm.control_dim}")  # fmt: skip
+    print(f"backbones: {dm.embed_dims}")
+    with pd.option_context("display.max_rows", 200):
+        print(dm.summary())
+
+
+def run_train(cfg: TrainConfig) -> None:
+    from lit_safety.train import train_member
+
+    r = train_member(cfg)
+    shown = {k: round(v, 4) for k, v in r.metrics.items() if k.endswith("acc") or k == "best_epoch"}
+    print(f"[train] {cfg.method}-{cfg.backbone} seed {cfg.seed}: {shown}")
+    name = r.folder.parent.name
+    where = f"registered as {name} version {r.version}" if r.version else "not registered"
+    print(f"[train] member saved at {r.folder}; {where}")
+
+
+def run_members(name: str | None = None) -> None:
+    """Print the registered members as a table (``--name``: one registered model)."""
+    import pandas as pd
+
+    from lit_safety.members import list_members, tracking_uri
+
+    df = list_members(name)
+    if df.empty:
+        print(f"no registered members in {tracking_uri()}")
+        return
+    with pd.option_context(
+        "display.max_rows", 500, "display.width", 200, "display.max_columns", 20
+    ):
+        print(df.drop(columns=["run_id"]).to_string(index=False))
+
+
+def run_sweep(cfg: SweepRunConfig) -> None:
+    from lit_safety.sweep import load_spec, run_sweep  # Optuna and the trial loop
+
+    spec = load_spec(cfg.spec)
+    spec.storage = cfg.storage or spec.storage
+    spec.trials = cfg.trials or spec.trials
+    run_sweep(spec, register=cfg.register)
+
+
+def run_sweep_status(spec: str) -> None:
+    """Trials, best value and pool per pair of a sweep file."""
+    from lit_safety.sweep import load_spec, sweep_status
+
+    s = load_spec(spec)
+    print(f"sweep {s.name}: storage {s.storage_url}, {s.trials} trials and a pool of "
+          f"{s.pool_size} per pair, objective {s.objective}")  # fmt: skip
+    print(sweep_status(s).to_string(index=False))
+
+
+def run_ensembles(cfg: EnsemblesConfig) -> None:
+    from lit_safety.ensembles.run import build_ensembles
+
+    build_ensembles(cfg.spec, dry_run=cfg.dry_run, eval_data=cfg.eval_data)
+
+
+def run_closed_loop(filter: str) -> None:  # noqa: A002  (the flag's name: --filter FILE)
+    """highway-env episodes with and without the safety filters of a closed-loop spec."""
+    from lit_safety.filter.closed_loop import evaluate  # the simulator
+
+    evaluate(filter)
+
+
+def run_demo(cfg: DemoConfig) -> None:
+    from lit_safety.demo import run_demo as run
+
+    cfg.check("demo")
+    seconds = run(cfg)
+    print("[demo] stage seconds: " + ", ".join(f"{k} {v:.0f}" for k, v in seconds.items()))
+
+
+def run_backbones() -> None:
+    """List the registered backbones."""
+    from lit_safety.backbones import backbone_names
+
+    print("\n".join(backbone_names()))
+
+
+# command -> (help, config dataclass or None, runner)
+COMMANDS = {
+    "collect": ("collect highway-env scenarios in DeepAccident layout", CollectConfig, run_collect),
+    "pretrain-backbone": ("self-supervised pre-training of the ae-conv backbone", PretrainConfig, run_pretrain),
+    "embed": ("embed every frame and camera once with frozen backbones", EmbedConfig, run_embed),
+    "data": ("the data module's summary: segments per label, town and split", SummaryConfig, run_summary),
+    "train": ("train one member, log it to MLflow and register it", TrainConfig, run_train),
+    "members": ("registered members", None, {"list": run_members}),
+    "sweep": ("Optuna sweeps that grow pools", None, {"run": run_sweep, "status": run_sweep_status}),
+    "ensembles": ("build and score every ensemble of a spec (paper Tables 1, 2)", EnsemblesConfig, run_ensembles),
+    "closed-loop": ("highway-env episodes with and without safety filters", None, run_closed_loop),
+    "demo": ("the paper's whole study on highway-env, incremental (make demo)", DemoConfig, run_demo),
+    "backbones": ("list the registered backbones", None, run_backbones),
+}  # fmt: skip
+TRAIN_ONLY = {"hparams", "tags", "parent_run_id", "run_name", "track"}  # set by sweeps, not users
