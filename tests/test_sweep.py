@@ -56,7 +56,12 @@ def test_tiny_sweep_registers_exactly_the_pools(sweep_data, tracking, tmp_path):
     assert status.complete.tolist() == [3, 3] and all(p.count("v") == 2 for p in status.pool)
     for pair in spec.pairs:  # each study's parent run ended with its budget
         study = optuna.load_study(study_name=spec.study_name(pair), storage=spec.storage_url)
-        assert client().get_run(study.user_attrs["mlflow_parent_run"]).info.status == "FINISHED"
+        parent = study.user_attrs["mlflow_parent_run"]
+        assert client().get_run(parent).info.status == "FINISHED"
+        logged = yaml.safe_load(
+            open(client().download_artifacts(parent, "sweep.yaml", str(tmp_path)))
+        )
+        assert logged["trials"] == spec.trials and logged["val_fraction"] == 0.2  # defaults too
     run_sweep(spec, log=lambda *a, **k: None)  # a re-run trains nothing and registers nothing new
     assert len(versions("dh-tiny")) == 2
     assert sweep_status(spec).complete.tolist() == [3, 3]

@@ -1,0 +1,132 @@
+"""The trial loop: one member per trial, nested MLflow runs, pruning, then the pool."""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from dataclasses import asdict
+
+import lightning as L
+import optuna
+from optuna.trial import TrialState
+
+from lit_safety.data.datamodule import SafetyDataModule
+from lit_safety.members import client, experiment_id
+from lit_safety.sweep.pools import _retry, register_pool
+from lit_safety.sweep.spec import Pair, SweepSpec, sample_hparams
+from lit_safety.sweep.storage import (
+    OVER_BUDGET,
+    best_value,
+    check_objective,
+    counted,
+    create_study,
+    end_orphan_runs,
+    fail_dead_local_trials,
+    over_budget,
+)
+from lit_safety.train import TrainConfig, member_tags, train_member
+
+
+class OptunaPruning(L.Callback):
+    """Reports the objective each epoch and prunes hopeless trials (Optuna's median rule)."""
+
+    def __init__(self, trial, monitor: str):
+        self.trial, self.monitor, self.run_id = trial, monitor, None
+
+    def on_validation_end(self, trainer, module) -> None:
+        value = trainer.callback_metrics.get(self.monitor)
+        if trainer.sanity_checking or value is None:
+            return
+        self.trial.report(float(value), trainer.current_epoch)
+        if self.trial.should_prune():
+            self.run_id = getattr(trainer.logger, "run_id", None)
+            raise optuna.TrialPruned(f"pruned at epoch {trainer.current_epoch}")
+
+
+def _parent_run(spec: SweepSpec, study) -> str | None:
+    run_id = study.user_attrs.get("mlflow_parent_run")
+    if run_id:
+        return run_id
+    c = client()
+    run = c.create_run(experiment_id(spec.experiment_name), run_name=study.study_name,
+                       tags={"sweep": spec.name, "optuna.study": study.study_name})  # fmt: skip
+    c.log_param(run.info.run_id, "sweep_file", spec.source)
+    c.log_dict(run.info.run_id, asdict(spec), "sweep.yaml")  # the resolved spec, defaults and all
+    study.set_user_attr("mlflow_parent_run", run.info.run_id)
+    return run.info.run_id
+
+
+def run_pair(spec: SweepSpec, pair: Pair, datamodule, register: bool = True, log=print) -> None:
+    study = create_study(spec, pair)
+    fail_dead_local_trials(study)  # now, not after the RDB heartbeat's grace period
+    end_orphan_runs(spec, study)
+    parent = _parent_run(spec, study)
+    worker = f"{socket.gethostname()}:{os.getpid()}"
+    started, durations = time.time(), []
+
+    def objective(trial) -> float:
+        if over_budget(study, trial, spec.trials):
+            trial.set_user_attr(OVER_BUDGET, True)
+            study.stop()
+            raise optuna.TrialPruned("the trial budget is taken by other workers")
+        t0 = time.time()
+        seed = spec.seed * 1000 + trial.number
+        trial.set_user_attr("worker", worker)
+        trial.set_user_attr("seed", seed)
+        pruning = [OptunaPruning(trial, spec.objective)] if spec.pruning else []
+        cfg = TrainConfig(
+            method=pair.method, backbone=pair.backbone, seed=seed, **spec.data_fields(), max_epochs=spec.max_epochs,
+            hparams=sample_hparams(trial, spec, pair), experiment=spec.experiment_name, register=False,
+            parent_run_id=parent, run_name=f"{pair.label}-t{trial.number}", progress=False,
+            tags={"sweep": spec.name, "optuna.study": study.study_name, "optuna.trial": str(trial.number)},
+        )  # fmt: skip
+        try:
+            r = train_member(cfg, datamodule=datamodule, callbacks=pruning)
+        except optuna.TrialPruned:
+            if pruning[0].run_id:
+                client().set_terminated(pruning[0].run_id, "KILLED")
+            raise
+        finally:
+            durations.append(time.time() - t0)
+        trial.set_user_attr("run_id", r.run_id)
+        trial.set_user_attr("folder", str(r.folder))
+        trial.set_user_attr("member_tags", member_tags(cfg, r.model, datamodule, r.metrics))
+        return r.metrics[spec.objective]
+
+    def progress(study, trial) -> None:
+        done = counted(study)
+        left = max(spec.trials - done, 0)
+        eta = left * (sum(durations) / max(len(durations), 1))
+        best = best_value(study)
+        log(f"[sweep {spec.name}] {pair.label}: {done}/{spec.trials} trials "
+            f"(#{trial.number} {trial.state.name.lower()}), best {spec.objective} "
+            f"{'n/a' if best is None else f'{best:.4f}'}, ETA {eta:.0f} s", flush=True)  # fmt: skip
+
+    left = spec.trials - counted(study)
+    if left > 0:
+        stop = optuna.study.MaxTrialsCallback(
+            spec.trials, states=(TrialState.COMPLETE, TrialState.PRUNED)
+        )
+        study.optimize(objective, n_trials=left, callbacks=[stop, progress], gc_after_trial=False)
+    else:
+        log(
+            f"[sweep {spec.name}] {pair.label}: {counted(study)}/{spec.trials} trials already done",
+            flush=True,
+        )
+    if counted(study) >= spec.trials and parent:  # the study's parent run ends with its budget
+        _retry(client().set_terminated, parent, "FINISHED")
+    if register and counted(study) >= spec.trials:
+        pool = register_pool(spec, pair, study)
+        log(f"[sweep {spec.name}] {pair.label}: pool {spec.name} = versions {[v for v, _ in pool]}"
+            f" ({time.time() - started:.0f} s)", flush=True)  # fmt: skip
+
+
+def run_sweep(spec: SweepSpec, register: bool = True, log=print) -> None:
+    check_objective(spec)
+    modules: dict[str, SafetyDataModule] = {}
+    for pair in spec.pairs:
+        if pair.backbone not in modules:  # one in-memory copy of each store, shared by its trials
+            modules[pair.backbone] = spec.datamodule([pair.backbone])
+            modules[pair.backbone].setup()
+        run_pair(spec, pair, modules[pair.backbone], register=register, log=log)

@@ -1,0 +1,161 @@
+"""Sweep files: the pairs, the search space and the budget, checked before any training."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+from lit_safety.config import ConfigError, DataConfig, read_mapping, require_name, require_positive
+from lit_safety.members import registered_name
+from lit_safety.methods import method_class, method_names
+from lit_safety.methods.base import HEADS
+from lit_safety.train import DATA_KEYS, hyperparameter_defaults
+
+
+class SweepError(ConfigError):
+    """A sweep file that cannot run; raised before any training."""
+
+
+@dataclass(frozen=True)
+class Pair:
+    method: str
+    backbone: str
+    head: str = "member"
+
+    @property
+    def label(self) -> str:
+        return registered_name(self.method, self.backbone, self.head)
+
+
+@dataclass(kw_only=True)
+class SweepSpec(DataConfig):
+    """Pools of members per (method, backbone[, head]) pair, over one data split (``DataConfig``)."""
+
+    name: str
+    pairs: list[Pair]
+    storage: str | None = None
+    experiment: str | None = None
+    objective: str = "val/bal_acc"
+    trials: int = 8
+    pool_size: int = 5
+    max_epochs: int = 15
+    seed: int = 0
+    pruning: bool = True
+    search: dict = field(default_factory=dict)
+    fixed: dict = field(default_factory=dict)
+    source: str = "sweep"
+
+    @property
+    def storage_url(self) -> str:
+        return self.storage or f"sqlite:///{Path('sweeps').resolve() / (self.name + '.db')}"
+
+    @property
+    def experiment_name(self) -> str:
+        return self.experiment or f"sweep-{self.name}"
+
+    def study_name(self, pair: Pair) -> str:
+        return f"{self.name}:{pair.label}"
+
+
+def _check_range(src: str, key: str, rule) -> None:
+    if isinstance(rule, dict):
+        extra = set(rule) - {"low", "high", "log", "choices", "int"}
+        if extra:
+            raise SweepError(
+                f"{src}: search.{key} has unknown field(s) {sorted(extra)}; use low/high/log/int or choices"
+            )
+        if "choices" in rule:
+            if not isinstance(rule["choices"], list) or not rule["choices"]:
+                raise SweepError(f"{src}: search.{key}.choices must be a non-empty list")
+            return
+        if "low" not in rule or "high" not in rule:
+            raise SweepError(f"{src}: search.{key} needs low and high (or choices)")
+        low, high = rule["low"], rule["high"]
+        if not all(isinstance(v, int | float) for v in (low, high)) or not low < high:
+            raise SweepError(
+                f"{src}: search.{key} range [{low}, {high}] must have numbers with low < high"
+            )
+        if rule.get("log") and low <= 0:
+            raise SweepError(f"{src}: search.{key} is log-scaled, so low must be > 0 (got {low})")
+
+
+def load_spec(path: str | os.PathLike) -> SweepSpec:
+    """Read and check a sweep file: every error is raised here, before any training."""
+    src = str(path)
+    raw = read_mapping(
+        path, {f.name for f in fields(SweepSpec)} - {"source"} | {"grid"}, SweepError
+    )
+    if "name" not in raw:
+        raise SweepError(f"{src}: 'name' is required (it names the studies and the pool)")
+    pairs = [Pair(**p) for p in raw.get("pairs", [])]
+    grid = raw.get("grid")
+    if grid:
+        bad = set(grid) - {"methods", "backbones", "heads"}
+        if bad:
+            raise SweepError(
+                f"{src}: grid has unknown key(s) {sorted(bad)}; use methods, backbones, heads"
+            )
+        pairs += [
+            Pair(m, b, h)
+            for m in grid["methods"]
+            for b in grid["backbones"]
+            for h in grid.get("heads", ["member"])
+        ]
+    if not pairs:
+        raise SweepError(f"{src}: no pairs: give 'pairs' or 'grid'")
+
+    for p in pairs:
+        if p.method not in method_names():
+            raise SweepError(f"{src}: unknown method {p.method!r}; known: {method_names()}")
+        if p.head not in HEADS:
+            raise SweepError(
+                f"{src}: unknown head {p.head!r} for {p.label}; known: {sorted(HEADS)}"
+            )
+    known = set(hyperparameter_defaults())
+    for section in ("search", "fixed"):
+        bad = set(raw.get(section) or {}) - known
+        if bad:
+            raise SweepError(
+                f"{src}: {section} names unknown hyper-parameter(s) {sorted(bad)}; known: {sorted(known)}"
+            )
+    for key, rule in (raw.get("search") or {}).items():
+        _check_range(src, key, rule)
+    spec = SweepSpec(
+        pairs=pairs,
+        source=src,
+        **{k: v for k, v in raw.items() if k not in ("pairs", "grid") and v is not None},
+    )
+    spec.check_data(src)
+    require_positive(src, {"trials": spec.trials, "pool_size": spec.pool_size,
+                           "max_epochs": spec.max_epochs})  # fmt: skip
+    for pair in spec.pairs:
+        require_name(src, "pairs.backbone", pair.backbone)
+    if spec.trials < spec.pool_size:
+        raise SweepError(
+            f"{src}: trials ({spec.trials}) must be at least pool_size ({spec.pool_size})"
+        )
+    return spec
+
+
+def sample_hparams(trial, spec: SweepSpec, pair: Pair) -> dict:
+    """Sample the search space; names a method does not take are left out for it."""
+    allowed = method_class(pair.method).hyperparameter_names() - DATA_KEYS
+    out = {k: v for k, v in spec.fixed.items() if k in allowed}
+    out["head"] = pair.head
+    for key, rule in sorted(spec.search.items()):
+        if key not in allowed:
+            continue
+        if not isinstance(rule, dict):
+            out[key] = rule
+        elif "choices" in rule:
+            out[key] = trial.suggest_categorical(key, rule["choices"])
+        elif rule.get("int") or (
+            isinstance(rule["low"], int) and isinstance(rule["high"], int) and not rule.get("log")
+        ):
+            out[key] = trial.suggest_int(key, rule["low"], rule["high"], log=bool(rule.get("log")))
+        else:
+            out[key] = trial.suggest_float(
+                key, float(rule["low"]), float(rule["high"]), log=bool(rule.get("log"))
+            )
+    return out
