@@ -13,6 +13,7 @@ is written ``'[a, b]'`` (or one item at a time with ``--ood_towns+ a``).
 
 from __future__ import annotations
 
+import importlib
 import os
 import sys
 import types
@@ -22,57 +23,76 @@ from dataclasses import fields
 
 from jsonargparse import ArgumentParser
 
-from lit_safety.backbones.base import MissingWeights
-from lit_safety.commands import COMMANDS, TRAIN_ONLY, SweepRunConfig, run_sweep
+from lit_safety.commands import COLLECT, COMMANDS, TRAIN, TRAIN_ONLY, SweepRunConfig, run_sweep
 from lit_safety.config import ConfigError, read_mapping
-from lit_safety.data.collect_config import CollectConfig
-from lit_safety.data.labels import DataError
-from lit_safety.members import RegistryUnavailable
-from lit_safety.train import TrainConfig, hyperparameter_types
 
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
 
-def command_parser(name: str, cls, runner) -> ArgumentParser:
+def config_class(spec):
+    """A command's config dataclass; a ``"module:Class"`` entry is imported now, for its command."""
+    if not isinstance(spec, str):
+        return spec
+    module, _, name = spec.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def hyperparameter_types() -> dict:
+    # the methods' classes load Lightning: only for the train command's parser
+    from lit_safety.train import hyperparameter_types as types_of
+
+    return types_of()
+
+
+def command_parser(name: str, spec, runner) -> ArgumentParser:
     """One command's parser: its dataclass's fields (or its function's parameters) as flags."""
     p = ArgumentParser(prog=f"lit-safety {name}", description=COMMANDS[name][0])
-    if cls is not None:
+    if spec is not None:
         p.add_argument("--config", action="config", help="a YAML file of these flags")
-        p.add_class_arguments(cls, skip=TRAIN_ONLY if cls is TrainConfig else None)
+        p.add_class_arguments(config_class(spec), skip=TRAIN_ONLY if spec == TRAIN else None)
     elif callable(runner):
         p.add_function_arguments(runner)
-    if cls is TrainConfig:  # the methods' hyper-parameters, each the method's default when unset
+    if spec == TRAIN:  # the methods' hyper-parameters, each the method's default when unset
         group = p.add_argument_group("method hyper-parameters (default: the method's own)")
         for key, kind in sorted(hyperparameter_types().items()):
             group.add_argument(f"--{key}", type=kind | None, default=None)
-    if cls is CollectConfig:
+    if spec == COLLECT:
         p.add_argument("--progress", type=bool, default=True)
     return p
 
 
-def build_parser() -> ArgumentParser:
+def build_parser(command: str | None = None) -> ArgumentParser:
+    """The parser of ``command`` with all its flags; the others are listed by name and help only,
+    so that no command pays for another's imports.
+    """
     parser = ArgumentParser(prog="lit-safety", description=__doc__)
     sub = parser.add_subcommands(dest="command")
-    for name, (text, cls, runner) in COMMANDS.items():
-        if not isinstance(runner, dict):
-            sub.add_subcommand(name, command_parser(name, cls, runner), help=text)
-            continue
-        p = ArgumentParser(prog=f"lit-safety {name}", description=text)  # subcommands of its own
-        sub.add_subcommand(name, p, help=text)
-        inner = p.add_subcommands(dest="action")
-        for action, fn in runner.items():
-            q = ArgumentParser(prog=f"lit-safety {name} {action}")
-            if fn is run_sweep:
-                q.add_class_arguments(SweepRunConfig, as_positional=True)
-            else:
-                q.add_function_arguments(fn, as_positional=True)
-            inner.add_subcommand(action, q, help=(fn.__doc__ or "").split("\n")[0] or None)
+    for name, (text, spec, runner) in COMMANDS.items():
+        if name != command:
+            sub.add_subcommand(name, ArgumentParser(prog=f"lit-safety {name}"), help=text)
+        elif not isinstance(runner, dict):
+            sub.add_subcommand(name, command_parser(name, spec, runner), help=text)
+        else:
+            add_actions(sub, name, text, runner)
     return parser
+
+
+def add_actions(sub, name: str, text: str, runner: dict) -> None:
+    p = ArgumentParser(prog=f"lit-safety {name}", description=text)  # subcommands of its own
+    sub.add_subcommand(name, p, help=text)
+    inner = p.add_subcommands(dest="action")
+    for action, fn in runner.items():
+        q = ArgumentParser(prog=f"lit-safety {name} {action}")
+        if fn is run_sweep:
+            q.add_class_arguments(SweepRunConfig, as_positional=True)
+        else:
+            q.add_function_arguments(fn, as_positional=True)
+        inner.add_subcommand(action, q, help=(fn.__doc__ or "").split("\n")[0] or None)
 
 
 def instantiate(name: str, ns) -> tuple:
     """The runner and its argument (a config dataclass, or keyword arguments) from a namespace."""
-    text, cls, runner = COMMANDS[name]
+    text, spec, runner = COMMANDS[name]
     if isinstance(runner, dict):
         action = ns.action
         args = ns[action].as_dict()
@@ -80,37 +100,45 @@ def instantiate(name: str, ns) -> tuple:
             return run_sweep, (SweepRunConfig(**args),)
         return runner[action], tuple(args.values())
     args = {k: v for k, v in ns.as_dict().items() if k != "config"}
-    if cls is None:
+    if spec is None:
         return runner, tuple(args.values())
+    cls = config_class(spec)
     own = {f.name for f in fields(cls)}
     cfg = cls(**{k: v for k, v in args.items() if k in own})
-    if cls is TrainConfig:
+    if spec == TRAIN:
         cfg.hparams = {k: v for k, v in args.items() if k not in own and v is not None}
         cfg.check(str(ns.config[-1]) if ns.get("config") else "command line")
-    if cls is CollectConfig:  # progress is not a setting of the data
+    if spec == COLLECT:  # progress is not a setting of the data
         return runner, (cfg, args.get("progress", True))
     return runner, (cfg,)
 
 
-def config_keys(cls) -> set[str]:
-    keys = {f.name for f in fields(cls)} - (TRAIN_ONLY if cls is TrainConfig else set())
-    if cls is TrainConfig:
+def command_spec(argv: list[str]):
+    """The config (class or ``"module:Class"``) of the command that ``argv`` names, if any."""
+    if argv[:2] == ["sweep", "run"]:
+        return SweepRunConfig
+    return COMMANDS.get(argv[0], (None, None))[1] if argv else None
+
+
+def config_keys(spec) -> set[str]:
+    keys = {f.name for f in fields(config_class(spec))} - (TRAIN_ONLY if spec == TRAIN else set())
+    if spec == TRAIN:
         keys |= set(hyperparameter_types())
-    return keys | ({"progress"} if cls is CollectConfig else set())
+    return keys | ({"progress"} if spec == COLLECT else set())
 
 
 def check_config_files(argv: list[str]) -> None:
     """Each ``--config`` file is one mapping of the command's own keys, else the file is named."""
-    cls = command_class(argv)
+    spec = command_spec(argv)
     for i, a in enumerate(argv[:-1]):
-        if cls is not None and a == "--config":
-            read_mapping(argv[i + 1], config_keys(cls), ConfigError)
+        if spec is not None and a == "--config":
+            read_mapping(argv[i + 1], config_keys(spec), ConfigError)
 
 
-def typed_flags(cls) -> tuple[set[str], set[str]]:
+def typed_flags(spec) -> tuple[set[str], set[str]]:
     """The command's flags that take a list, and those that are true or false."""
-    hints = typing.get_type_hints(cls) if cls is not None else {}
-    if cls is TrainConfig:
+    hints = typing.get_type_hints(config_class(spec)) if spec is not None else {}
+    if spec == TRAIN:
         hints.update(hyperparameter_types())
     lists, bools = set(), set()
     for key, kind in hints.items():
@@ -120,13 +148,7 @@ def typed_flags(cls) -> tuple[set[str], set[str]]:
             lists.add(key)
         if bool in kinds:
             bools.add(key)
-    return lists, bools | ({"progress"} if cls is CollectConfig else set())
-
-
-def command_class(argv: list[str]):
-    if argv[:2] == ["sweep", "run"]:
-        return SweepRunConfig
-    return COMMANDS.get(argv[0], (None, None))[1] if argv else None
+    return lists, bools | ({"progress"} if spec == COLLECT else set())
 
 
 def normalise_argv(argv: list[str]) -> list[str]:
@@ -135,7 +157,7 @@ def normalise_argv(argv: list[str]) -> list[str]:
     true-or-false flag alone is true (``--dry-run``), or false with ``no-`` (``--no-register``;
     ``--quiet`` is ``--no-progress``).
     """
-    lists, bools = typed_flags(command_class(argv))
+    lists, bools = typed_flags(command_spec(argv))
     out, i = [], 0
     while i < len(argv):
         a = argv[i]
@@ -164,23 +186,30 @@ def normalise_argv(argv: list[str]) -> list[str]:
     return out
 
 
-def main(argv: list[str] | None = None) -> None:
-    from lit_safety.ensembles.spec import SpecError
-    from lit_safety.sweep import SweepError
+def user_errors() -> tuple[type[Exception], ...]:
+    """The mistakes a user can fix, printed in one line with exit status 2."""
+    # each module is loaded by the runner that raises its error; only a failed command reads this
+    from lit_safety.backbones.base import MissingWeights
+    from lit_safety.data.labels import DataError
+    from lit_safety.members import RegistryUnavailable
 
+    return (DataError, MissingWeights, KeyError, RegistryUnavailable, ConfigError)
+
+
+def main(argv: list[str] | None = None) -> None:
     warnings.filterwarnings("ignore", message=".*treespec.*")  # Lightning's own deprecation notice
     warnings.filterwarnings("ignore", message=".*heartbeat_interval.*")  # Optuna: experimental flag
-    argv = normalise_argv(sys.argv[1:] if argv is None else list(argv))
+    argv = sys.argv[1:] if argv is None else list(argv)
     command = argv[0] if argv else "lit-safety"
     try:
+        argv = normalise_argv(argv)
         check_config_files(argv)
-        ns = build_parser().parse_args(argv)
+        ns = build_parser(command).parse_args(argv)
         runner, args = instantiate(command, ns[command])
         runner(*args)
-    except (DataError, MissingWeights, KeyError, RegistryUnavailable, SweepError, SpecError,
-            ConfigError) as e:  # fmt: skip
-        if os.environ.get("LIT_SAFETY_DEBUG"):  # the traceback, for a bug report
-            raise
+    except Exception as e:
+        if not isinstance(e, user_errors()) or os.environ.get("LIT_SAFETY_DEBUG"):
+            raise  # a bug, or the traceback asked for, for a bug report
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"lit-safety {command}: error: {msg}", file=sys.stderr)
         print("  (LIT_SAFETY_DEBUG=1 shows the traceback)", file=sys.stderr)

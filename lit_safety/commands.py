@@ -1,8 +1,9 @@
 """What each ``lit-safety`` command does: its config dataclass (or parameters) and its runner.
 
 ``cli.py`` turns each dataclass into the command's flags; a runner takes the built config.
-Heavy libraries (the simulator, Optuna, torch's loaders) are imported inside the runner that
-needs them, so that ``lit-safety --help`` and every other command start fast.
+Heavy libraries (the simulator, Optuna, Lightning, torch's loaders) are imported inside the
+runner that needs them, so that ``lit-safety --help`` and every other command start fast; the
+heavy configs (``TrainConfig``, ``DemoConfig``, ``CollectConfig``) are named by string.
 """
 
 from __future__ import annotations
@@ -11,9 +12,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from lit_safety.config import DataConfig, DatasetConfig
-from lit_safety.data.collect_config import CollectConfig
-from lit_safety.demo import DemoConfig
-from lit_safety.train import TrainConfig
 
 
 @dataclass(kw_only=True)
@@ -55,7 +53,7 @@ class EnsemblesConfig:
     eval_data: list[str] = field(default_factory=list)  # score-only datasets: a section each
 
 
-def run_collect(cfg: CollectConfig, progress: bool = True) -> None:
+def run_collect(cfg: CollectConfig, progress: bool = True) -> None:  # noqa: F821
     from lit_safety.data.highway import collect  # the simulator: gymnasium and highway-env
 
     cfg.check()
@@ -102,7 +100,7 @@ def run_summary(cfg: SummaryConfig) -> None:
         print(dm.summary())
 
 
-def run_train(cfg: TrainConfig) -> None:
+def run_train(cfg: TrainConfig) -> None:  # noqa: F821
     from lit_safety.train import train_member
 
     r = train_member(cfg)
@@ -161,7 +159,7 @@ def run_closed_loop(filter: str) -> None:  # noqa: A002  (the flag's name: --fil
     evaluate(filter)
 
 
-def run_demo(cfg: DemoConfig) -> None:
+def run_demo(cfg: DemoConfig) -> None:  # noqa: F821
     from lit_safety.demo import run_demo as run
 
     cfg.check("demo")
@@ -176,18 +174,20 @@ def run_backbones() -> None:
     print("\n".join(backbone_names()))
 
 
-# command -> (help, config dataclass or None, runner)
+TRAIN, COLLECT = "lit_safety.train:TrainConfig", "lit_safety.data.collect_config:CollectConfig"
+# command -> (help, config dataclass or "module:Class" (imported only when that command runs, as
+# the heavy ones load Lightning), or None for a runner whose parameters are the flags, runner)
 COMMANDS = {
-    "collect": ("collect highway-env scenarios in DeepAccident layout", CollectConfig, run_collect),
+    "collect": ("collect highway-env scenarios in DeepAccident layout", COLLECT, run_collect),
     "pretrain-backbone": ("self-supervised pre-training of the ae-conv backbone", PretrainConfig, run_pretrain),
     "embed": ("embed every frame and camera once with frozen backbones", EmbedConfig, run_embed),
     "data": ("the data module's summary: segments per label, town and split", SummaryConfig, run_summary),
-    "train": ("train one member, log it to MLflow and register it", TrainConfig, run_train),
+    "train": ("train one member, log it to MLflow and register it", TRAIN, run_train),
     "members": ("registered members", None, {"list": run_members}),
     "sweep": ("Optuna sweeps that grow pools", None, {"run": run_sweep, "status": run_sweep_status}),
     "ensembles": ("build and score every ensemble of a spec (paper Tables 1, 2)", EnsemblesConfig, run_ensembles),
     "closed-loop": ("highway-env episodes with and without safety filters", None, run_closed_loop),
-    "demo": ("the paper's whole study on highway-env, incremental (make demo)", DemoConfig, run_demo),
+    "demo": ("the paper's whole study on highway-env, incremental (make demo)", "lit_safety.demo:DemoConfig", run_demo),
     "backbones": ("list the registered backbones", None, run_backbones),
 }  # fmt: skip
 TRAIN_ONLY = {"hparams", "tags", "parent_run_id", "run_name", "track"}  # set by sweeps, not users

@@ -19,8 +19,20 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from lit_safety.backbones import create_backbone
+from lit_safety.backbones.autoencoder import default_path, pretrain_on
 from lit_safety.config import DataConfig, require, require_positive
+from lit_safety.data.highway import CollectConfig, collect
+from lit_safety.data.objects import OBJECTS, build_object_store
+from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
+from lit_safety.data.store import embed
+from lit_safety.ensembles.run import build_ensembles
+from lit_safety.filter.closed_loop import evaluate
+from lit_safety.members import client
+from lit_safety.report import write_demo_report
+from lit_safety.sweep import load_spec, open_storage, run_sweep
+from lit_safety.train import TrainConfig, train_member
 
 STAGES = (
     "collect",
@@ -115,8 +127,6 @@ class Stamps:
 
 def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
     """Run every stage that is not current; returns the seconds each stage took (0 if skipped)."""
-    from lit_safety.backbones.autoencoder import default_path
-
     data = Path(cfg.data)
     stamps = Stamps(data.parent / f"{data.name}.stages.json")
     seconds: dict[str, float] = {}
@@ -188,7 +198,6 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
 
 
 def _collect(kw: dict, plan: list) -> None:
-    from lit_safety.data.highway import CollectConfig, collect
 
     for types, episodes in plan:
         if types and episodes:
@@ -197,9 +206,6 @@ def _collect(kw: dict, plan: list) -> None:
 
 def _pretrain(cfg: DemoConfig, weights: Path) -> None:
     """ae-conv learns from training scenarios only: no val, test or OOD image shapes it."""
-    from lit_safety.backbones.autoencoder import pretrain_on
-    from lit_safety.data.scenarios import read_scenarios
-
     s = read_scenarios(cfg.data)
     train = s.frames.scenario[
         (s.frames.split == "train") & ~s.frames.town.isin(cfg.ood_towns)
@@ -208,9 +214,6 @@ def _pretrain(cfg: DemoConfig, weights: Path) -> None:
 
 
 def _embed(cfg: DemoConfig) -> None:
-    from lit_safety.backbones import create_backbone
-    from lit_safety.data.scenarios import read_scenarios
-    from lit_safety.data.store import embed
 
     s = read_scenarios(cfg.data)
     for name in cfg.backbones:
@@ -219,10 +222,6 @@ def _embed(cfg: DemoConfig) -> None:
 
 def _stores_current(cfg: DemoConfig) -> bool:
     """Every store exists and was made from the data as it is now (its images' contents)."""
-    import json
-
-    from lit_safety.data.scenarios import read_scenarios
-
     manifests = [Path(cfg.data) / "embeddings" / b / "manifest.json" for b in cfg.backbones]
     if not all(m.exists() for m in manifests):
         return False
@@ -231,15 +230,12 @@ def _stores_current(cfg: DemoConfig) -> bool:
 
 
 def _sweep(cfg: DemoConfig) -> None:
-    from lit_safety.sweep import load_spec, run_sweep
 
     run_sweep(load_spec(cfg.sweep))
 
 
 def _forget_studies(cfg: DemoConfig, log) -> None:
     import optuna
-
-    from lit_safety.sweep import load_spec, open_storage
 
     spec = load_spec(cfg.sweep)
     storage = open_storage(spec.storage_url)
@@ -255,11 +251,6 @@ def _reference(cfg: DemoConfig, out: Path) -> None:
     registered (alias ``reference``) so that the ensembles spec scores them beside the members.
     The control-only baseline is fitted by the ensembles stage itself, on the same splits.
     """
-    from lit_safety.data.objects import OBJECTS, build_object_store
-    from lit_safety.data.scenarios import read_scenarios
-    from lit_safety.members import client
-    from lit_safety.train import TrainConfig, train_member
-
     build_object_store(read_scenarios(cfg.data))
     rows = {}
     for method in ("idbf", "dh"):
@@ -275,18 +266,15 @@ def _reference(cfg: DemoConfig, out: Path) -> None:
 
 
 def _ensembles(cfg: DemoConfig) -> None:
-    from lit_safety.ensembles.run import build_ensembles
 
     build_ensembles(cfg.ensembles)
 
 
 def _closed_loop(cfg: DemoConfig) -> None:
-    from lit_safety.filter.closed_loop import evaluate
 
     evaluate(cfg.closed_loop)
 
 
 def _report(cfg: DemoConfig, seconds: dict, out: Path) -> None:
-    from lit_safety.report import write_demo_report
 
     write_demo_report(cfg, seconds, out)

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
+from tqdm import tqdm
 
 from lit_safety.backbones.base import Backbone, MissingWeights, Preprocess, weights_dir
 from lit_safety.registry import BACKBONES
@@ -77,8 +78,6 @@ def pretrain(
     progress: bool = True,
 ) -> Path:
     """Train encoder and decoder on ``images`` [N, 3, 64, 64] (preprocessed) by reconstruction."""
-    from tqdm import tqdm
-
     out = Path(out) if out else default_path()
     torch.manual_seed(seed)
     enc, dec = conv_encoder(latent), conv_decoder(latent)

@@ -16,8 +16,10 @@ from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from lit_safety.data.collect_config import CollectConfig
+from lit_safety.data.driver import DriverStyle, ReferenceDriver
 from lit_safety.data.labels import DataError
 from lit_safety.data.scenarios import COUNTERFACTUAL, DATASET_INFO, EGO
 from lit_safety.data.simulator import (
@@ -42,8 +44,6 @@ def run_episode(cfg: CollectConfig, scenario_type: str, episode: int, staging: P
     """Simulate one episode and write it under ``staging`` in the dataset layout."""
     import torch
     from PIL import Image
-
-    from lit_safety.data.driver import DriverStyle, ReferenceDriver
 
     torch.set_num_threads(1)
     seed = episode_seed(cfg, scenario_type, episode)
@@ -174,7 +174,6 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
 
 
 def _collect(cfg: CollectConfig, out: Path, progress: bool) -> dict:
-    from tqdm import tqdm
 
     out.mkdir(parents=True, exist_ok=True)
     info_path = out / DATASET_INFO

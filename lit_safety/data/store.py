@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
+from tqdm import tqdm
 
 from lit_safety.data.labels import DataError
 from lit_safety.data.scenarios import ScenarioSet
@@ -152,7 +153,6 @@ def embed(
 
 
 def _embed(scenarios, backbone, out: Path, batch_frames: int, workers: int, progress: bool):
-    from tqdm import tqdm
 
     want = {
         "format": FORMAT_VERSION,

@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from lit_safety.data.datamodule import SafetyDataModule
+from lit_safety.data.datamodule import SafetyDataModule, assign_splits
 from lit_safety.data.labels import COLLISION, NORMAL, PRE_COLLISION
 
 
@@ -82,7 +82,6 @@ class SyntheticDataModule(SafetyDataModule):
     def setup(self, stage: str | None = None) -> None:
         if self.splits:
             return
-        from lit_safety.data.datamodule import assign_splits
 
         segments, cameras, dim, seed = self.size
         emb, controls, seg = synthetic_windows(segments, cameras, dim, self.hparams.window, seed)

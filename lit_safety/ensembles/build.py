@@ -12,10 +12,14 @@ import numpy as np
 
 from lit_safety.aggregators import create_aggregator
 from lit_safety.data.datamodule import SafetyDataModule
+from lit_safety.data.labels import DataError
+from lit_safety.data.scenarios import read_scenarios
+from lit_safety.data.store import EmbeddingStore, store_path
+from lit_safety.ensembles.baselines import NAME, control_only_outputs
 from lit_safety.ensembles.outputs import Outputs, cached_outputs
 from lit_safety.ensembles.scoring import Bank, ensemble_scores, labels, member_scores
 from lit_safety.ensembles.spec import EnsembleSpec, MemberRef, SpecError
-from lit_safety.members import registered_name
+from lit_safety.members import load_member, registered_name
 from lit_safety.stats import balanced_accuracy, paired_balanced
 
 AGGREGATIONS = {
@@ -31,9 +35,6 @@ def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=prin
     The control-only baseline is fitted on the same training split and joins the bank as the
     member ``control-only``; every segment's scenario is kept for the clustered resamples.
     """
-    from lit_safety.ensembles.baselines import NAME, control_only_outputs
-    from lit_safety.members import load_member
-
     modules: dict[str, SafetyDataModule] = {}
     per_split: dict[str, list[Outputs]] = {}
     for ref in refs:
@@ -76,10 +77,6 @@ def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=prin
 
 def check_eval_set(spec: EnsembleSpec, refs: list[MemberRef], data: str) -> None:
     """Before any scoring: each backbone's store in ``data`` comes from the members' weights."""
-    from lit_safety.data.labels import DataError
-    from lit_safety.data.scenarios import read_scenarios
-    from lit_safety.data.store import EmbeddingStore, store_path
-
     own, other = read_scenarios(spec.data), read_scenarios(data)
     for backbone in sorted({r.backbone for r in refs}):
         theirs = EmbeddingStore(store_path(other, backbone, spec.store_root)).manifest
@@ -97,9 +94,6 @@ def score_eval_set(
 
     Each backbone's store there must come from the same weights as the one the members trained on.
     """
-    from lit_safety.ensembles.baselines import NAME, control_only_outputs
-    from lit_safety.members import load_member
-
     own = bank.datamodule
     modules: dict[str, SafetyDataModule] = {}
     parts = []

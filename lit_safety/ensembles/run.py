@@ -22,6 +22,7 @@ from lit_safety.ensembles.claims import (
 )
 from lit_safety.ensembles.report import write_report
 from lit_safety.ensembles.spec import load_spec, resolve_all
+from lit_safety.members import client, experiment_id
 
 
 def all_claims(t1, t2, cons, bank, pools) -> tuple[list[dict], list[dict]]:
@@ -42,8 +43,6 @@ def build_ensembles(
     """Build and score every ensemble of a spec; ``eval_data``: score-only datasets, one report
     section (folder ``eval-<name>``) each, with fitting kept on the pools' own validation split.
     """
-    from lit_safety.members import client, experiment_id
-
     spec = load_spec(path)
     c = client()
     pools, picks = resolve_all(spec, c)

@@ -32,13 +32,19 @@ import numpy as np
 import torch
 
 from lit_safety.config import read_mapping, require, require_positive
+from lit_safety.data.collect_config import CollectConfig
+from lit_safety.data.driver import DriverStyle, ReferenceDriver
 from lit_safety.data.simulator import (
     BOUNDS,
+    IND_TYPES,
+    OOD_TYPES,
     Counterfactual,
     advance,
     failed,
     rollout,
 )
+from lit_safety.data.views import observe, view_grid
+from lit_safety.filter.closed_loop_report import write_results
 from lit_safety.filter.policies import Policy, SpecError, build_policies, filter_kinds
 
 SPEC_KEYS = {"name", "data", "reports", "episodes", "seconds", "seed", "scenario_types", "filters",
@@ -62,7 +68,6 @@ def load_spec(path: str) -> dict:
             "a fraction in [0, 1]",
             v,
         )
-    from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
 
     for split, types in spec.get("scenario_types", {}).items():
         bad = [t for t in types if t not in (*IND_TYPES, *OOD_TYPES)]
@@ -93,8 +98,6 @@ def at_corner(u: np.ndarray, tol: float = 1e-6) -> bool:
 
 def run_episode(env, driver, policy: Policy, steps: int, cf: Counterfactual, grid) -> dict:
     """One episode of ``policy`` in front of ``driver``; ends at a collision."""
-    from lit_safety.data.views import observe
-
     c = {"interventions": 0, "false_interventions": 0, "ref_safe_steps": 0, "corner_steps": 0,
          "fallback_steps": 0, "off_road_steps": 0}  # fmt: skip
     corrections, reward, progress, t = [], 0.0, 0.0, 0
@@ -149,9 +152,6 @@ def _init_worker(setting: Setting, rates: dict[str, float]) -> None:
 
 
 def _episode_job(job: tuple) -> list[dict]:
-    from lit_safety.data.collect_config import CollectConfig
-    from lit_safety.data.driver import DriverStyle, ReferenceDriver
-    from lit_safety.data.views import view_grid
 
     split, stype, ep, seed = job
     setting: Setting = _WORKER["setting"]
@@ -195,9 +195,6 @@ def _run(setting: Setting, jobs: list, rates: dict, workers: int, log) -> list[d
 
 def evaluate(spec_path: str, log=print) -> Path:
     """Run every filter of a spec on the same seeded episodes; write the tables and tests."""
-    from lit_safety.data.collect_config import CollectConfig
-    from lit_safety.filter.closed_loop_report import write_results
-
     spec = load_spec(spec_path)
     data = Path(spec["data"])
     info = json.loads((data / "dataset.json").read_text())

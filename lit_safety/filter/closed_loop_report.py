@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 
 from lit_safety.filter.policies import BASELINES
+from lit_safety.members import experiment_id
 from lit_safety.stats import Resamples, mcnemar_p, paired_rate, wilson
 
 
@@ -115,8 +116,6 @@ def plot(table: pd.DataFrame, path: Path) -> None:
 
 def write_results(spec: dict, rows: list[dict], log) -> Path:
     import mlflow
-
-    from lit_safety.members import experiment_id
 
     folder = Path(spec.get("reports", "reports")) / spec.get("name", "closed-loop")
     folder.mkdir(parents=True, exist_ok=True)
