@@ -100,14 +100,11 @@ def test_weighted_and_consensus_filters_check_their_members():
 
 
 def test_a_paired_verdict_needs_the_exact_test_too():
+    from lit_safety.filter.closed_loop import ClosedLoopSpec
     from lit_safety.filter.closed_loop_report import paired_tests
 
-    spec = {
-        "filters": [
-            {"name": "none", "aggregation": "none"},
-            {"name": "f", "aggregation": "majority"},
-        ]
-    }
+    spec = ClosedLoopSpec(filters=[{"name": "none", "aggregation": "none"},
+                                   {"name": "f", "aggregation": "majority"}])  # fmt: skip
 
     def episodes(n_fail_none, n):
         rows = [{"seed": s, "filter": "none", "failed": s < n_fail_none} for s in range(n)]

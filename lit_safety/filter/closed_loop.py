@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -47,47 +47,73 @@ from lit_safety.data.views import observe, view_grid
 from lit_safety.filter.closed_loop_report import write_results
 from lit_safety.filter.policies import Policy, SpecError, build_policies, filter_kinds
 
-SPEC_KEYS = {"name", "data", "reports", "episodes", "seconds", "seed", "scenario_types", "filters",
-             "window", "workers", "stall_fraction", "fallback", "metric"}  # fmt: skip
 FILTER_KEYS = {"name", "aggregation", "members", "solver", "rate", "fallback", "metric", "weights",
                "consensus"}  # fmt: skip
 
 
-def load_spec(path: str) -> dict:
-    spec = read_mapping(path, SPEC_KEYS, SpecError)
-    counts = {k: spec[k] for k in ("episodes", "workers", "window") if k in spec}
-    require_positive(str(path), counts)
-    if "seconds" in spec:
-        require_positive(str(path), {"seconds": spec["seconds"]}, 0.2)
-    if "stall_fraction" in spec:
-        v = spec["stall_fraction"]
+@dataclass
+class ClosedLoopSpec:
+    """The episodes every filter drives and the filters; a filter's own keys are ``FILTER_KEYS``."""
+
+    name: str = "closed-loop"
+    data: str = "data/highway-demo"  # the collected dataset: its settings replay its scenarios
+    reports: str = "reports"
+    episodes: int = 5  # per scenario type
+    seconds: float | None = None  # per episode (default: the dataset's own)
+    seed: int = 10_000
+    scenario_types: dict = field(default_factory=dict)  # {ind: [...], ood: [...]}
+    filters: list[dict] = field(default_factory=list)
+    window: int = 5  # frames the members see
+    workers: int = 2
+    stall_fraction: float = 0.5  # stalled: less than this fraction of the unfiltered distance
+    fallback: str = "brake"  # an infeasible QP's control (qp.FALLBACKS); a filter may override
+    metric: str = "box"  # the QP's distance (README: measured); a filter may override
+    source: str = "spec"
+
+    def check(self, path: str) -> None:
+        require_positive(
+            path, {"episodes": self.episodes, "workers": self.workers, "window": self.window}
+        )
+        if self.seconds is not None:
+            require_positive(path, {"seconds": self.seconds}, 0.2)
+        v = self.stall_fraction
         require(
             isinstance(v, int | float) and 0 <= v <= 1,
-            str(path),
+            path,
             "stall_fraction",
             "a fraction in [0, 1]",
             v,
         )
+        for split, types in self.scenario_types.items():
+            bad = [t for t in types if t not in (*IND_TYPES, *OOD_TYPES)]
+            if bad:
+                raise SpecError(
+                    f"{path}: scenario_types.{split}: unknown {bad}; known: {IND_TYPES + OOD_TYPES}"
+                )
+        names = [f.get("name") for f in self.filters]
+        for f in self.filters:
+            bad = set(f) - FILTER_KEYS
+            if bad:
+                raise SpecError(f"{path}: filter {f.get('name')}: unknown key(s) {sorted(bad)}")
+            if f.get("aggregation", "none") not in filter_kinds():
+                raise SpecError(
+                    f"{path}: filter {f.get('name')}: aggregation {f.get('aggregation')!r} "
+                    f"is not one of {filter_kinds()}"
+                )
+            rate = str(f.get("rate", ""))
+            if rate.startswith("match:") and rate[6:] not in names:
+                raise SpecError(
+                    f"{path}: filter {f['name']}: rate {rate} names no filter of the spec"
+                )
 
-    for split, types in spec.get("scenario_types", {}).items():
-        bad = [t for t in types if t not in (*IND_TYPES, *OOD_TYPES)]
-        if bad:
-            raise SpecError(
-                f"{path}: scenario_types.{split}: unknown {bad}; known: {IND_TYPES + OOD_TYPES}"
-            )
-    names = [f.get("name") for f in spec.get("filters", [])]
-    for f in spec.get("filters", []):
-        bad = set(f) - FILTER_KEYS
-        if bad:
-            raise SpecError(f"{path}: filter {f.get('name')}: unknown key(s) {sorted(bad)}")
-        if f.get("aggregation", "none") not in filter_kinds():
-            raise SpecError(f"{path}: filter {f.get('name')}: aggregation {f.get('aggregation')!r} "
-                            f"is not one of {filter_kinds()}")  # fmt: skip
-        rate = str(f.get("rate", ""))
-        if rate.startswith("match:") and rate[6:] not in names:
-            raise SpecError(f"{path}: filter {f['name']}: rate {rate} names no filter of the spec")
-    if "none" not in [f.get("aggregation") for f in spec.get("filters", [])]:
-        spec.setdefault("filters", []).insert(0, {"name": "none", "aggregation": "none"})
+
+def load_spec(path: str) -> ClosedLoopSpec:
+    """Read and check a closed-loop spec; the unfiltered baseline ``none`` is always driven."""
+    raw = read_mapping(path, {f.name for f in fields(ClosedLoopSpec)} - {"source"}, SpecError)
+    spec = ClosedLoopSpec(**raw, source=str(path))
+    spec.check(str(path))
+    if "none" not in [f.get("aggregation") for f in spec.filters]:
+        spec.filters.insert(0, {"name": "none", "aggregation": "none"})
     return spec
 
 
@@ -196,17 +222,18 @@ def _run(setting: Setting, jobs: list, rates: dict, workers: int, log) -> list[d
 def evaluate(spec_path: str, log=print) -> Path:
     """Run every filter of a spec on the same seeded episodes; write the tables and tests."""
     spec = load_spec(spec_path)
-    data = Path(spec["data"])
+    data = Path(spec.data)
     info = json.loads((data / "dataset.json").read_text())
     collect = {k: v for k, v in info["settings"].items() if k in CollectConfig.__dataclass_fields__}
     collect["out"] = str(data)
-    steps = int(float(spec.get("seconds", collect.get("seconds", 8))) * collect.get("policy_hz", 5))
-    jobs = [(split, stype, ep, int(spec.get("seed", 10_000)) + 1000 * sum(map(ord, stype)) + ep)
-            for split, types in spec["scenario_types"].items() for stype in types
-            for ep in range(int(spec.get("episodes", 5)))]  # fmt: skip
-    matched = [f for f in spec["filters"] if str(f.get("rate", "")).startswith("match:")]
-    first = [f for f in spec["filters"] if f not in matched]
-    workers = int(spec.get("workers", 2))
+    seconds = spec.seconds if spec.seconds is not None else collect.get("seconds", 8)
+    steps = int(float(seconds) * collect.get("policy_hz", 5))
+    jobs = [(split, stype, ep, spec.seed + 1000 * sum(map(ord, stype)) + ep)
+            for split, types in spec.scenario_types.items() for stype in types
+            for ep in range(spec.episodes)]  # fmt: skip
+    matched = [f for f in spec.filters if str(f.get("rate", "")).startswith("match:")]
+    first = [f for f in spec.filters if f not in matched]
+    workers = spec.workers
     rows = _run(Setting(spec, collect, steps, first), jobs, {}, workers, log)
     if matched:  # the matched baselines need their targets' intervention rates
         rates = {}

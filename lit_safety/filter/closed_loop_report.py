@@ -54,22 +54,22 @@ def summary(df: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def baseline_names(spec: dict) -> set[str]:
-    return {f["name"] for f in spec["filters"] if f.get("aggregation", "none") in BASELINES}
+def baseline_names(spec) -> set[str]:
+    return {f["name"] for f in spec.filters if f.get("aggregation", "none") in BASELINES}
 
 
-def paired_tests(df: pd.DataFrame, spec: dict, n_boot: int = 2000) -> pd.DataFrame:
+def paired_tests(df: pd.DataFrame, spec, n_boot: int = 2000) -> pd.DataFrame:
     """Each learned filter against each baseline, on all episodes (IND and OOD together)."""
     base = baseline_names(spec)
-    learned = [f["name"] for f in spec["filters"] if f["name"] not in base]
+    learned = [f["name"] for f in spec.filters if f["name"] not in base]
     against = [
-        f["name"] for f in spec["filters"] if f["name"] in base and f.get("aggregation") != "oracle"
+        f["name"] for f in spec.filters if f["name"] in base and f.get("aggregation") != "oracle"
     ]
     wide = df.pivot_table(index="seed", columns="filter", values="failed", aggfunc="first").astype(
         bool
     )
     # a random-braking baseline matched to filter F is compared with F only
-    matched = {f["name"]: str(f["rate"])[6:] for f in spec["filters"]
+    matched = {f["name"]: str(f["rate"])[6:] for f in spec.filters
                if str(f.get("rate", "")).startswith("match:")}  # fmt: skip
     r = Resamples.draw(wide.index.to_numpy(), n_boot, seed=0)
     rows = []
@@ -114,12 +114,12 @@ def plot(table: pd.DataFrame, path: Path) -> None:
     plt.close(fig)
 
 
-def write_results(spec: dict, rows: list[dict], log) -> Path:
+def write_results(spec, rows: list[dict], log) -> Path:
     import mlflow
 
-    folder = Path(spec.get("reports", "reports")) / spec.get("name", "closed-loop")
+    folder = Path(spec.reports) / spec.name
     folder.mkdir(parents=True, exist_ok=True)
-    df = mark_failures(pd.DataFrame(rows), float(spec.get("stall_fraction", 0.5)))
+    df = mark_failures(pd.DataFrame(rows), spec.stall_fraction)
     df.to_csv(folder / "closed_loop_episodes.csv", index=False)
     table = summary(df)
     tests = paired_tests(df, spec)
@@ -129,9 +129,7 @@ def write_results(spec: dict, rows: list[dict], log) -> Path:
           + (tests.to_markdown(index=False, floatfmt=".3f") if len(tests) else "_no learned filter_") + "\n")  # fmt: skip
     (folder / "closed_loop.md").write_text(md)
     plot(table, folder / "closed_loop.png")
-    with mlflow.start_run(
-        experiment_id=experiment_id("closed-loop"), run_name=spec.get("name", "closed-loop")
-    ):
+    with mlflow.start_run(experiment_id=experiment_id("closed-loop"), run_name=spec.name):
         for _, r in table.iterrows():
             p = re.sub(
                 r"[^\w\-. :/]", "_", f"{r['split']}.{r['filter']}"

@@ -149,10 +149,10 @@ def check_one_split(name: str, refs) -> None:
         raise SpecError(f"filter {name}: its members were trained on different splits ({found})")
 
 
-def build_policies(spec: dict, filters: list[dict], rates: dict[str, float]) -> dict[str, Policy]:
+def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[str, Policy]:
     """Every filter of ``filters`` by name; ``rates`` gives matched random-braking rates."""
     out: dict[str, Policy] = {}
-    data = Path(spec["data"])
+    data = Path(spec.data)
     for f in filters:
         kind = f.get("aggregation", "none")
         if kind == "none":
@@ -173,7 +173,7 @@ def build_policies(spec: dict, filters: list[dict], rates: dict[str, float]) -> 
             models = [load_member(r.name, version=r.version)[0] for r in refs]
             flt = SafetyFilter(models, BOUNDS, learned_aggregator(f, [r.key for r in refs]),
                                f.get("solver", "auto"), keys=[r.key for r in refs],
-                               fallback=f.get("fallback", spec.get("fallback", "brake")),
-                               metric=f.get("metric", spec.get("metric", "box")))  # fmt: skip
-            out[f["name"]] = Learned(flt, OnlineEmbedder(models, data), int(spec.get("window", 5)))
+                               fallback=f.get("fallback", spec.fallback),
+                               metric=f.get("metric", spec.metric))  # fmt: skip
+            out[f["name"]] = Learned(flt, OnlineEmbedder(models, data), spec.window)
     return out
