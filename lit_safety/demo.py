@@ -126,7 +126,10 @@ class Stamps:
 
 
 def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
-    """Run every stage that is not current; returns the seconds each stage took (0 if skipped)."""
+    """Run every stage that is not current; returns the seconds each stage took (0 if skipped).
+
+    One function (72 lines) on purpose: the stages in order, each a few lines, read as the study.
+    """
     data = Path(cfg.data)
     stamps = Stamps(data.parent / f"{data.name}.stages.json")
     seconds: dict[str, float] = {}

@@ -1,5 +1,6 @@
 """One advisory file lock (``fcntl.flock``) for whatever two local processes could write at once:
-an embedding store, a dataset folder being collected, a SQLite file's first schema.
+an embedding store, a dataset folder being collected, a SQLite file's first schema (MLflow and
+Optuna each create theirs on first use: ``sqlite_init_lock``).
 
 The lock file lives beside what it guards, never inside a folder that a writer may delete. A
 second writer says what it waits for, then waits; when its turn comes, it sees the first one's
@@ -31,3 +32,14 @@ def file_lock(path: str | os.PathLike, what: str = "", log=print) -> Iterator[No
             yield
         finally:
             fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+@contextmanager
+def sqlite_init_lock(uri: str):
+    """Serialise first-time schema creation of a SQLite file between local processes."""
+    if not uri.startswith("sqlite:///"):
+        yield
+        return
+    db = Path(uri.removeprefix("sqlite:///"))
+    with file_lock(db.with_name(db.name + ".lock")):
+        yield

@@ -18,7 +18,7 @@ from pathlib import Path
 import pandas as pd
 from safetensors.torch import load_file, save_file
 
-from lit_safety.locks import file_lock
+from lit_safety.locks import sqlite_init_lock
 from lit_safety.methods import create_method
 
 MEMBER_FORMAT = 1
@@ -32,17 +32,6 @@ class RegistryUnavailable(RuntimeError):
 
 def tracking_uri() -> str:
     return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{(MLRUNS / 'mlflow.db').resolve()}"
-
-
-@contextmanager
-def sqlite_init_lock(uri: str):
-    """Serialise first-time schema creation of a SQLite file between local processes."""
-    if not uri.startswith("sqlite:///"):
-        yield
-        return
-    db = Path(uri.removeprefix("sqlite:///"))
-    with file_lock(db.with_name(db.name + ".lock")):
-        yield
 
 
 _READY: set[str] = set()

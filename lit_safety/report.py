@@ -19,6 +19,7 @@ def _balanced(m: dict, split: str, kind: str) -> float | None:
 
 
 def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
+    """The demo's report; one function (70 lines) as it writes the document top to bottom."""
     folder = out.parent
     dm = cfg.datamodule(cfg.backbones[:1])
     dm.setup()

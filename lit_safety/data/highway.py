@@ -41,7 +41,10 @@ def scenario_name(scenario_type: str, episode: int) -> str:
 
 
 def run_episode(cfg: CollectConfig, scenario_type: str, episode: int, staging: Path) -> dict:
-    """Simulate one episode and write it under ``staging`` in the dataset layout."""
+    """Simulate one episode and write it under ``staging`` in the dataset layout.
+
+    One function (61 lines): one simulation loop, whose per-step records are written together.
+    """
     import torch
     from PIL import Image
 

@@ -153,7 +153,11 @@ def embed(
 
 
 def _embed(scenarios, backbone, out: Path, batch_frames: int, workers: int, progress: bool):
+    """Embed into ``out``, resuming from its progress file.
 
+    One function (75 lines) on purpose: the resume state (manifest, progress, the memory map)
+    and the loop that advances it are read together, as one crash-safe procedure.
+    """
     want = {
         "format": FORMAT_VERSION,
         "dataset": scenarios.name,

@@ -42,6 +42,7 @@ def build_ensembles(
 ) -> Path | None:
     """Build and score every ensemble of a spec; ``eval_data``: score-only datasets, one report
     section (folder ``eval-<name>``) each, with fitting kept on the pools' own validation split.
+    One function (70 lines): the build's steps in order, under the one MLflow run they log to.
     """
     spec = load_spec(path)
     c = client()

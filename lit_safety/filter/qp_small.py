@@ -1,6 +1,6 @@
 """The exact 2-D safety QP in pure Python, for a few rows: numpy's per-call cost is larger than the
 work there. The same scale-free form and candidate enumeration as ``qp.Scaled`` and
-``qp.project_2d`` (see their docstrings for why the candidates suffice).
+``qp_check.project_2d`` (see their docstrings for why the candidates suffice).
 """
 
 from __future__ import annotations

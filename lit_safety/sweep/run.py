@@ -58,6 +58,11 @@ def _parent_run(spec: SweepSpec, study) -> str | None:
 
 
 def run_pair(spec: SweepSpec, pair: Pair, datamodule, register: bool = True, log=print) -> None:
+    """Run one pair's study to its budget, then register its pool.
+
+    One function (63 lines): the trial objective is a closure over the study, its parent run and
+    the shared datamodule, which a split would have to pass around.
+    """
     study = create_study(spec, pair)
     fail_dead_local_trials(study)  # now, not after the RDB heartbeat's grace period
     end_orphan_runs(spec, study)

@@ -15,7 +15,8 @@ import optuna
 from optuna.storages.journal import JournalFileBackend
 from optuna.trial import TrialState
 
-from lit_safety.members import client, experiment_id, sqlite_init_lock
+from lit_safety.locks import sqlite_init_lock
+from lit_safety.members import client, experiment_id
 from lit_safety.methods import method_class
 from lit_safety.sweep.spec import Pair, SweepError, SweepSpec
 
