@@ -4,9 +4,61 @@ os.environ["HF_HUB_OFFLINE"] = "1"
 os.environ["TRANSFORMERS_OFFLINE"] = "1"
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+import torch  # noqa: E402
 
+from lit_safety.backbones import Backbone, Preprocess  # noqa: E402
+from lit_safety.ensembles.outputs import Outputs  # noqa: E402
 from tests.fake_deepaccident import FakeSpec, make_fake_deepaccident  # noqa: E402
+
+# shared helpers, imported by the test files as ``from tests.conftest import ...``
+DIMS = dict(backbone="syn", embed_dim=8, num_cameras=2, control_dim=2)  # a member's data dimensions
+BOUNDS = (np.array([-5.0, -0.8]), np.array([5.0, 0.8]))
+
+
+def constraints(values_at_zero, n_batch=1):
+    """Members with a = (1, 0) and b = value: at u_ref = 0 each member's value is b."""
+    b = np.asarray(values_at_zero, float)[:, None].repeat(n_batch, 1)
+    a = np.zeros((len(values_at_zero), n_batch, 2))
+    a[..., 0] = 1.0
+    return a, b
+
+
+class TinyBackbone(Backbone):
+    """Mean colour through a fixed linear map; counts its calls, fails or gives NaN on demand."""
+
+    def __init__(self, name="tiny", fail_after=None, nan=False):
+        super().__init__()
+        self.registered_name, self.embed_dim = name, 4  # as if registered under ``name``
+        self.preprocess = Preprocess(16, (0.5,) * 3, (0.5,) * 3)
+        self.proj = torch.nn.Linear(3, 4)
+        torch.nn.init.eye_(self.proj.weight)
+        torch.nn.init.zeros_(self.proj.bias)
+        self.calls, self.fail_after, self.nan = 0, fail_after, nan
+
+    def forward(self, pixels):
+        self.calls += 1
+        if self.fail_after is not None and self.calls > self.fail_after:
+            raise KeyboardInterrupt("killed")
+        out = self.proj(pixels.mean((2, 3)))
+        return out * float("nan") if self.nan else out
+
+
+def outputs(action, state=None, is_cbf=None, safe=None):
+    """Hand-made member outputs: action [N, S, T] values, one frame per segment unless given."""
+    action = torch.as_tensor(action, dtype=torch.float32)
+    n, s, t = action.shape
+    state = (
+        torch.as_tensor(state, dtype=torch.float32)
+        if state is not None
+        else torch.full_like(action, float("nan"))
+    )
+    is_cbf = torch.as_tensor(is_cbf if is_cbf is not None else [True] * n)
+    safe = torch.as_tensor(safe if safe is not None else [[True] * t] * s)
+    a = torch.stack([action, torch.zeros_like(action)], -1)  # u = (1, 0): a·u + b = a0 + b
+    return Outputs([f"m:{i}" for i in range(n)], is_cbf, state, a, torch.zeros_like(action), action,
+                   safe, safe, torch.arange(s))  # fmt: skip
 
 
 @pytest.fixture(autouse=True)

@@ -6,7 +6,7 @@ import pytest
 from lit_safety.cli import main
 from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.store import embed
-from tests.test_store import TinyBackbone
+from tests.conftest import TinyBackbone
 
 
 def test_every_subcommand_has_help():

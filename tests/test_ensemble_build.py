@@ -11,8 +11,8 @@ from lit_safety.ensembles.run import build_ensembles
 from lit_safety.ensembles.spec import SpecError
 from lit_safety.members import client
 from lit_safety.sweep import load_spec, run_sweep
+from tests.conftest import TinyBackbone
 from tests.fake_deepaccident import FakeSpec, make_fake_deepaccident
-from tests.test_store import TinyBackbone
 
 QUIET = dict(log=lambda *a, **k: None)
 

@@ -4,22 +4,7 @@ import torch
 from lit_safety.aggregators import create_aggregator
 from lit_safety.ensembles.metrics import accuracies, eir, relu_loss, zero_one_loss
 from lit_safety.ensembles.outputs import Outputs
-
-
-def outputs(action, state=None, is_cbf=None, safe=None):
-    """Hand-made member outputs: action [N, S, T] values, one frame per segment unless given."""
-    action = torch.as_tensor(action, dtype=torch.float32)
-    n, s, t = action.shape
-    state = (
-        torch.as_tensor(state, dtype=torch.float32)
-        if state is not None
-        else torch.full_like(action, float("nan"))
-    )
-    is_cbf = torch.as_tensor(is_cbf if is_cbf is not None else [True] * n)
-    safe = torch.as_tensor(safe if safe is not None else [[True] * t] * s)
-    a = torch.stack([action, torch.zeros_like(action)], -1)  # u = (1, 0): a·u + b = a0 + b
-    return Outputs([f"m:{i}" for i in range(n)], is_cbf, state, a, torch.zeros_like(action), action,
-                   safe, safe, torch.arange(s))  # fmt: skip
+from tests.conftest import outputs
 
 
 def test_majority_tie_is_unsafe():

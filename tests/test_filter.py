@@ -5,16 +5,7 @@ from lit_safety.aggregators import create_aggregator
 from lit_safety.aggregators.base import unsafe_votes
 from lit_safety.filter.qp import solve
 from lit_safety.filter.safety_filter import SafetyFilter
-
-BOUNDS = (np.array([-5.0, -0.8]), np.array([5.0, 0.8]))
-
-
-def constraints(values_at_zero, n_batch=1):
-    """Members with a = (1, 0) and b = value: at u_ref = 0 each member's value is b."""
-    b = np.asarray(values_at_zero, float)[:, None].repeat(n_batch, 1)
-    a = np.zeros((len(values_at_zero), n_batch, 2))
-    a[..., 0] = 1.0
-    return a, b
+from tests.conftest import BOUNDS, constraints
 
 
 def test_unsafe_votes_by_hand():

@@ -10,8 +10,7 @@ from lit_safety.methods import create_method, method_class, method_names
 from lit_safety.methods.base import hinge
 from lit_safety.methods.sablas import straight_through
 from lit_safety.train import TrainConfig, train_member
-
-DIMS = dict(backbone="syn", embed_dim=8, num_cameras=2, control_dim=2)
+from tests.conftest import DIMS
 
 
 class Lambda(torch.nn.Module):

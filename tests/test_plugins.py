@@ -9,9 +9,7 @@ from lit_safety.aggregators import aggregator_names, create_aggregator
 from lit_safety.backbones import backbone_names, create_backbone
 from lit_safety.filter.safety_filter import SafetyFilter
 from lit_safety.methods import create_method, method_names
-from tests.test_ensembles import outputs
-from tests.test_filter import BOUNDS
-from tests.test_methods import DIMS
+from tests.conftest import BOUNDS, DIMS, outputs
 
 
 def test_plugins_are_discovered_without_an_import_list():

@@ -4,31 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from lit_safety.backbones import Backbone, Preprocess
 from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.data.labels import COLLISION, NORMAL, DataError
 from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.store import MANIFEST, PROGRESS, EmbeddingStore, embed
-
-
-class TinyBackbone(Backbone):
-    """Mean colour through a fixed linear map; counts its calls, fails or gives NaN on demand."""
-
-    def __init__(self, name="tiny", fail_after=None, nan=False):
-        super().__init__()
-        self.registered_name, self.embed_dim = name, 4  # as if registered under ``name``
-        self.preprocess = Preprocess(16, (0.5,) * 3, (0.5,) * 3)
-        self.proj = torch.nn.Linear(3, 4)
-        torch.nn.init.eye_(self.proj.weight)
-        torch.nn.init.zeros_(self.proj.bias)
-        self.calls, self.fail_after, self.nan = 0, fail_after, nan
-
-    def forward(self, pixels):
-        self.calls += 1
-        if self.fail_after is not None and self.calls > self.fail_after:
-            raise KeyboardInterrupt("killed")
-        out = self.proj(pixels.mean((2, 3)))
-        return out * float("nan") if self.nan else out
+from tests.conftest import TinyBackbone
 
 
 def run(scenarios, backbone, root, **kw):

@@ -13,7 +13,7 @@ from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.store import embed
 from lit_safety.members import client
 from lit_safety.sweep import SweepError, load_spec, run_sweep, sweep_status
-from tests.test_store import TinyBackbone
+from tests.conftest import TinyBackbone
 
 
 @pytest.fixture

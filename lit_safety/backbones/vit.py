@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import pickle
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
-from transformers import ViTConfig, ViTModel
 
 from lit_safety.backbones.base import (
     IMAGENET_MEAN,
@@ -19,6 +19,9 @@ from lit_safety.backbones.base import (
     weights_dir,
 )
 from lit_safety.registry import BACKBONES
+
+if TYPE_CHECKING:  # annotations only: transformers loads when a ViT is built
+    from transformers import ViTConfig
 
 VC1_URL = "https://dl.fbaipublicfiles.com/eai-vc/vc1_vitb.pth"
 
@@ -80,6 +83,8 @@ class ViTBackbone(Backbone):
 
     def __init__(self, config: ViTConfig, pool: str, preprocess: Preprocess):
         super().__init__()
+        from transformers import ViTModel  # transformers loads in seconds: only for a ViT
+
         self.model = ViTModel(config, add_pooling_layer=False)
         self.pool = pool
         self.embed_dim = config.hidden_size
@@ -102,6 +107,8 @@ def vc1_config(**overrides) -> ViTConfig:
         qkv_bias=True,
         hidden_act="gelu",
     )
+    from transformers import ViTConfig  # transformers loads in seconds: only for a ViT
+
     return ViTConfig(**{**base, **overrides})
 
 
@@ -137,6 +144,8 @@ class RandomViT(ViTBackbone):
     """A small ViT with seeded random weights: an offline default with no download."""
 
     def __init__(self, weights: str | None = None, image_size: int = 64, seed: int = 0):
+        from transformers import ViTConfig  # transformers loads in seconds: only for a ViT
+
         config = ViTConfig(
             image_size=image_size,
             patch_size=8,
