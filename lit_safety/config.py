@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 import re
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 
 import yaml
@@ -60,18 +60,23 @@ def read_mapping(path: str | os.PathLike, allowed: set[str] | None, error: type[
 
 
 def load_config(path: str | os.PathLike, cls: type, error: type[Exception] = ConfigError):
-    """A config dataclass from a YAML file: only its fields, then its own ``check``.
+    """A config dataclass from a YAML file: its fields only, the required ones present, then its
+    own ``check(source)``. Every spec file (ensembles, closed loop) is read this way.
 
     A class with ``from_dict(raw, source)`` (one that takes more than its fields, such as a
-    member's hyper-parameters) builds itself; otherwise the fields are passed as they are.
+    member's hyper-parameters) builds itself from the mapping.
     """
-    allowed = getattr(cls, "extra_keys", set()) | {f.name for f in fields(cls)}
     if hasattr(cls, "from_dict"):
-        allowed = None
-    raw = read_mapping(path, allowed, error)
-    if hasattr(cls, "from_dict"):
-        return cls.from_dict(raw, source=str(path))
-    cfg = cls(**raw)
+        return cls.from_dict(read_mapping(path, None, error), source=str(path))
+    names = {f.name for f in fields(cls)}
+    raw = read_mapping(path, names - {"source"}, error)
+    required = {
+        f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING
+    }
+    missing = required - set(raw)
+    if missing:
+        raise error(f"{path}: missing key(s) {sorted(missing)}")
+    cfg = cls(**raw, **({"source": str(path)} if "source" in names else {}))
     if hasattr(cfg, "check"):
         cfg.check(str(path))
     return cfg

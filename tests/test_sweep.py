@@ -251,3 +251,25 @@ def test_a_duplicate_version_deleted_by_the_other_worker_first_is_not_an_error(t
     _delete_version(c, "dup", v.version)  # this worker deletes it
     _delete_version(c, "dup", v.version)  # the other worker, a moment later: nothing to do
     assert c.search_model_versions("name = 'dup'") == []
+
+
+def test_a_schema_race_on_a_server_database_is_retried(monkeypatch):
+    """Two hosts create the first schema at once: the loser's CREATE fails, its retry finds it."""
+    import sqlalchemy
+
+    from lit_safety.sweep import storage
+
+    calls = []
+
+    def flaky(url, **kw):
+        calls.append(url)
+        if len(calls) == 1:
+            raise sqlalchemy.exc.IntegrityError("CREATE TYPE studydirection", {}, Exception("dup"))
+        return "storage"
+
+    monkeypatch.setattr(storage.optuna.storages, "RDBStorage", flaky)
+    monkeypatch.setattr(storage.time, "sleep", lambda s: None)
+    assert storage.open_storage("postgresql://h/db") == "storage" and len(calls) == 2
+    calls.clear()
+    with pytest.raises(sqlalchemy.exc.IntegrityError):  # SQLite has its lock: no retry there
+        storage.open_storage("sqlite:////tmp/x.db")

@@ -7,10 +7,10 @@ Pools for the Table 1 grid are ``{method}-{backbone}`` under the spec's ``pool``
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from lit_safety.config import ConfigError, DataConfig, read_mapping
+from lit_safety.config import ConfigError, DataConfig, load_config
 from lit_safety.members import pool_versions, registered_name
 
 # Table 1's rows: each method alone, all three, and the two CBFs (those the spec's methods allow)
@@ -56,6 +56,13 @@ class EnsembleSpec(DataConfig):
     source: str = "spec"
     method_combos: list[list[str]] | None = None  # Table 1's method rows; None: PAPER_COMBOS
 
+    def check(self, source: str) -> None:
+        self.check_data(source)
+        for combo in self.method_combos or []:
+            if not isinstance(combo, list) or not combo or set(combo) - set(self.methods):
+                raise SpecError(f"{source}: method_combos: {combo!r} must be a non-empty list of "
+                                f"the spec's methods {self.methods}")  # fmt: skip
+
     def combos(self) -> list[tuple[str, ...]]:
         """The method combinations of Table 1: the spec's own, else the paper's that fit."""
         if self.method_combos is not None:
@@ -73,17 +80,7 @@ class EnsembleSpec(DataConfig):
 
 
 def load_spec(path: str | Path) -> EnsembleSpec:
-    raw = read_mapping(path, {f.name for f in fields(EnsembleSpec)} - {"source"}, SpecError)
-    missing = {"name", "data", "pool", "methods", "backbones"} - set(raw)
-    if missing:
-        raise SpecError(f"{path}: missing key(s) {sorted(missing)}")
-    for combo in raw.get("method_combos") or []:
-        if not isinstance(combo, list) or not combo or set(combo) - set(raw["methods"]):
-            raise SpecError(f"{path}: method_combos: {combo!r} must be a non-empty list of the "
-                            f"spec's methods {raw['methods']}")  # fmt: skip
-    spec = EnsembleSpec(**raw, source=str(path))
-    spec.check_data(str(path))
-    return spec
+    return load_config(path, EnsembleSpec, SpecError)
 
 
 def resolve(selector: dict, client) -> list[MemberRef]:

@@ -24,14 +24,14 @@ from __future__ import annotations
 
 import json
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from lit_safety.config import read_mapping, require, require_positive
+from lit_safety.config import load_config, require, require_positive
 from lit_safety.data.collect_config import CollectConfig
 from lit_safety.data.driver import DriverStyle, ReferenceDriver
 from lit_safety.data.simulator import (
@@ -109,9 +109,7 @@ class ClosedLoopSpec:
 
 def load_spec(path: str) -> ClosedLoopSpec:
     """Read and check a closed-loop spec; the unfiltered baseline ``none`` is always driven."""
-    raw = read_mapping(path, {f.name for f in fields(ClosedLoopSpec)} - {"source"}, SpecError)
-    spec = ClosedLoopSpec(**raw, source=str(path))
-    spec.check(str(path))
+    spec = load_config(path, ClosedLoopSpec, SpecError)
     if "none" not in [f.get("aggregation") for f in spec.filters]:
         spec.filters.insert(0, {"name": "none", "aggregation": "none"})
     return spec

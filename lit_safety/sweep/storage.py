@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import os
 import socket
+import time
 import warnings
 from pathlib import Path
 
 import optuna
+import sqlalchemy
 from optuna.storages.journal import JournalFileBackend
 from optuna.trial import TrialState
 
@@ -30,15 +32,21 @@ def open_storage(url: str):
     engine = (
         {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {"pool_pre_ping": True}
     )
-    with (
-        sqlite_init_lock(url),
-        warnings.catch_warnings(),
-    ):  # first-time schema creation, one process at a time
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        # heartbeats: a trial whose process died is failed by the next worker, never counted twice
-        return optuna.storages.RDBStorage(
-            url, engine_kwargs=engine, heartbeat_interval=10, grace_period=30
-        )
+    for attempt in range(5):
+        try:
+            with sqlite_init_lock(url), warnings.catch_warnings():  # SQLite: one process at a time
+                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+                # heartbeats: a trial whose process died is failed by the next worker, never
+                # counted twice
+                return optuna.storages.RDBStorage(
+                    url, engine_kwargs=engine, heartbeat_interval=10, grace_period=30
+                )
+        except sqlalchemy.exc.DBAPIError:
+            # a server database: workers on other hosts create the first schema at the same
+            # moment, and the loser's CREATE fails; the schema is there on the next try
+            if attempt == 4 or url.startswith("sqlite"):
+                raise
+            time.sleep(0.5 * (attempt + 1))
 
 
 def fail_dead_local_trials(study) -> None:
