@@ -259,3 +259,27 @@ def test_feasibility_penalty_by_hand():
     )  # unsafe states are free
     off = create_method("dh", **DIMS, control_bounds=[[-5.0, -1.0], [5.0, 1.0]])
     assert float(off.feasibility_penalty(a, b, torch.tensor([True, True]))) == 0.0  # off by default
+
+
+@pytest.mark.parametrize("method", ["idbf", "sablas"])
+@pytest.mark.parametrize("feasibility", [0.0, 1.0])
+def test_the_loss_evaluated_once_per_batch_equals_the_one_evaluated_term_by_term(method, feasibility):
+    """f, g and B are computed once per batch in ``losses``; each term must equal the term built
+    from ``constraint`` / ``next_state`` afresh, value and gradient."""
+    torch.manual_seed(0)
+    model = create_method(method, **DIMS, feasibility_weight=feasibility,
+                          control_bounds=[[-1.0, -1.0], [1.0, 1.0]])  # fmt: skip
+    leaf = torch.randn(4, 3, 16, requires_grad=True)
+    x = leaf * 1.0  # a non-leaf with a graph, as the encoder's output
+    batch = batch_of([NORMAL, PRE_COLLISION, NORMAL, COLLISION], torch.randn(4, 3, 2))
+    fast = model.losses(batch, x)
+    slow = model.derivative(x, batch)  # no step: everything afresh
+    deriv = hinge(slow, batch["action_safe"][:, :-1], model.hparams.eps_deriv, 1.0, model.hparams.unsafe_weight)
+    torch.testing.assert_close(fast["derivative"], deriv, rtol=1e-6, atol=1e-7)
+    (g_fast,) = torch.autograd.grad(fast["derivative"], leaf, retain_graph=True)
+    (g_slow,) = torch.autograd.grad(deriv, leaf)
+    torch.testing.assert_close(g_fast, g_slow, rtol=1e-5, atol=1e-7)
+    if feasibility:
+        a, b = model.constraint(x[:, :-1], create_graph=True)
+        expected = model.feasibility_penalty(a, b, batch["state_safe"][:, :-1])
+        torch.testing.assert_close(fast["feasibility"], expected, rtol=1e-6, atol=1e-7)

@@ -8,10 +8,22 @@ differ only in the derivative value their loss enforces.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 from lit_safety.methods.base import SafetyTask, action_scored, hinge
 from lit_safety.methods.encoder import mlp
+
+
+@dataclass
+class Step:
+    """What a batch's loss evaluates once: f, g at x[:, :-1], x + dt (f + g u), B(x) [B, T]."""
+
+    f: torch.Tensor
+    g: torch.Tensor
+    nominal: torch.Tensor
+    barrier: torch.Tensor
 
 
 class ControlAffineCBF(SafetyTask):
@@ -59,9 +71,25 @@ class ControlAffineCBF(SafetyTask):
         b = (grad * f).sum(-1) + self.hparams.alpha * b_val
         return a, b
 
-    def derivative(self, x: torch.Tensor, batch: dict) -> torch.Tensor:
-        """The value ``Ḃ + αB`` that the loss asks to be >= eps on safe actions, [B, T-1]."""
+    def derivative(self, x: torch.Tensor, batch: dict, step: Step | None = None) -> torch.Tensor:
+        """The value ``Ḃ + αB`` that the loss asks to be >= eps on safe actions, [B, T-1].
+
+        ``step``: f, g, the nominal next state and B already evaluated for this batch's loss.
+        """
         raise NotImplementedError
+
+    def step_constraint(self, x: torch.Tensor, step: Step | None, create_graph: bool):
+        """(a, b) at x[:, :-1] from the batch's f, g and B; only ∇B is new (``constraint``
+        again where x carries no graph, as in the by-hand tests).
+        """
+        if step is None or not (x.requires_grad and torch.is_grad_enabled()):
+            return self.constraint(x[:, :-1], create_graph)
+        (grad,) = torch.autograd.grad(step.barrier[:, :-1].sum(), x, create_graph=create_graph,
+                                      retain_graph=True)  # fmt: skip
+        grad = grad[:, :-1]  # B of one frame depends on that frame's x only
+        a = (grad.unsqueeze(-1) * step.g).sum(-2) / self.control_scale
+        b = (grad * step.f).sum(-1) + self.hparams.alpha * step.barrier[:, :-1]
+        return a, b
 
     def losses(self, batch: dict, x: torch.Tensor) -> dict[str, torch.Tensor]:
         hp = self.hparams
@@ -69,9 +97,10 @@ class ControlAffineCBF(SafetyTask):
         f, g = self.dynamics(x[:, :-1])
         predicted = x[:, :-1] + hp.dt * (f + (g @ u.unsqueeze(-1)).squeeze(-1))
         dyn = torch.nn.functional.mse_loss(predicted, x[:, 1:])
-        state = hinge(self.barrier(x), batch["state_safe"], hp.eps, 1.0, hp.unsafe_weight)
+        step = Step(f, g, predicted, self.barrier(x))  # each evaluated once per batch
+        state = hinge(step.barrier, batch["state_safe"], hp.eps, 1.0, hp.unsafe_weight)
         deriv = hinge(
-            self.derivative(x, batch),
+            self.derivative(x, batch, step),
             batch["action_safe"][:, :-1],
             hp.eps_deriv,
             1.0,
@@ -81,7 +110,7 @@ class ControlAffineCBF(SafetyTask):
         loss = hp.dynamics_weight * dyn + state + hp.derivative_weight * deriv
         terms = {"dynamics": dyn, "state": state, "derivative": deriv}
         if hp.feasibility_weight:
-            a, b = self.constraint(x[:, :-1], create_graph=torch.is_grad_enabled())
+            a, b = self.step_constraint(x, step, create_graph=torch.is_grad_enabled())
             terms["feasibility"] = self.feasibility_penalty(a, b, batch["state_safe"][:, :-1])
             loss = loss + terms["feasibility"]
         return {"loss": loss, **terms}

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from lit_safety.methods.cbf import ControlAffineCBF
+from lit_safety.methods.cbf import ControlAffineCBF, Step
 from lit_safety.registry import METHODS
 
 
@@ -17,8 +17,7 @@ class IDBF(ControlAffineCBF):
     def __init__(self, *args, create_graph: bool = True, **kwargs):
         super().__init__(*args, **kwargs)
 
-    def derivative(self, x: torch.Tensor, batch: dict) -> torch.Tensor:
-        a, b = self.constraint(
-            x[:, :-1], create_graph=self.hparams.create_graph and torch.is_grad_enabled()
-        )
+    def derivative(self, x: torch.Tensor, batch: dict, step: Step | None = None) -> torch.Tensor:
+        create_graph = self.hparams.create_graph and torch.is_grad_enabled()
+        a, b = self.step_constraint(x, step, create_graph)
         return (a * batch["controls"][:, :-1]).sum(-1) + b

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from lit_safety.methods.cbf import ControlAffineCBF
+from lit_safety.methods.cbf import ControlAffineCBF, Step
 from lit_safety.registry import METHODS
 
 
@@ -26,7 +26,10 @@ class SABLAS(ControlAffineCBF):
         nominal = x[:, :-1] + self.hparams.dt * (f + (g @ u).squeeze(-1))
         return straight_through(nominal, x[:, 1:])
 
-    def derivative(self, x: torch.Tensor, batch: dict) -> torch.Tensor:
-        b_now = self.barrier(x[:, :-1])
-        b_next = self.barrier(self.next_state(x, batch["controls"]))
+    def derivative(self, x: torch.Tensor, batch: dict, step: Step | None = None) -> torch.Tensor:
+        if step is None:
+            b_now, x_next = self.barrier(x[:, :-1]), self.next_state(x, batch["controls"])
+        else:  # the loss's own B and nominal next state
+            b_now, x_next = step.barrier[:, :-1], straight_through(step.nominal, x[:, 1:])
+        b_next = self.barrier(x_next)
         return (b_next - b_now) / self.hparams.dt + self.hparams.alpha * b_now
