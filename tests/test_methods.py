@@ -263,7 +263,9 @@ def test_feasibility_penalty_by_hand():
 
 @pytest.mark.parametrize("method", ["idbf", "sablas"])
 @pytest.mark.parametrize("feasibility", [0.0, 1.0])
-def test_the_loss_evaluated_once_per_batch_equals_the_one_evaluated_term_by_term(method, feasibility):
+def test_the_loss_evaluated_once_per_batch_equals_the_one_evaluated_term_by_term(
+    method, feasibility
+):
     """f, g and B are computed once per batch in ``losses``; each term must equal the term built
     from ``constraint`` / ``next_state`` afresh, value and gradient."""
     torch.manual_seed(0)
@@ -274,7 +276,13 @@ def test_the_loss_evaluated_once_per_batch_equals_the_one_evaluated_term_by_term
     batch = batch_of([NORMAL, PRE_COLLISION, NORMAL, COLLISION], torch.randn(4, 3, 2))
     fast = model.losses(batch, x)
     slow = model.derivative(x, batch)  # no step: everything afresh
-    deriv = hinge(slow, batch["action_safe"][:, :-1], model.hparams.eps_deriv, 1.0, model.hparams.unsafe_weight)
+    deriv = hinge(
+        slow,
+        batch["action_safe"][:, :-1],
+        model.hparams.eps_deriv,
+        1.0,
+        model.hparams.unsafe_weight,
+    )
     torch.testing.assert_close(fast["derivative"], deriv, rtol=1e-6, atol=1e-7)
     (g_fast,) = torch.autograd.grad(fast["derivative"], leaf, retain_graph=True)
     (g_slow,) = torch.autograd.grad(deriv, leaf)
