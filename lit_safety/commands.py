@@ -44,6 +44,7 @@ class SweepRunConfig:
     storage: str | None = None  # Optuna storage URL (sqlite:///…, postgresql://…, journal:PATH)
     trials: int | None = None  # overrides the file's trials per pair
     register: bool = True  # false: run trials only (extra workers)
+    workers: int = 1  # processes on this machine, each taking whole pairs and its share of cores
 
 
 @dataclass
@@ -133,7 +134,7 @@ def run_sweep(cfg: SweepRunConfig) -> None:
     spec = load_spec(cfg.spec)
     spec.storage = cfg.storage or spec.storage
     spec.trials = cfg.trials or spec.trials
-    run_sweep(spec, register=cfg.register)
+    run_sweep(spec, register=cfg.register, workers=cfg.workers)
 
 
 def run_sweep_status(spec: str) -> None:

@@ -234,7 +234,7 @@ def _stores_current(cfg: DemoConfig) -> bool:
 
 def _sweep(cfg: DemoConfig) -> None:
 
-    run_sweep(load_spec(cfg.sweep))
+    run_sweep(load_spec(cfg.sweep), workers=cfg.workers)
 
 
 def _forget_studies(cfg: DemoConfig, log) -> None:

@@ -273,3 +273,17 @@ def test_a_schema_race_on_a_server_database_is_retried(monkeypatch):
     calls.clear()
     with pytest.raises(sqlalchemy.exc.IntegrityError):  # SQLite has its lock: no retry there
         storage.open_storage("sqlite:////tmp/x.db")
+
+
+def test_sweep_processes_take_whole_pairs(sweep_data, tracking, tmp_path):
+    spec = load_spec(write_spec(tmp_path, sweep_data))
+    run_sweep(spec, log=lambda *a, **k: None, workers=2)
+    workers = {}
+    for pair in spec.pairs:
+        study = optuna.load_study(study_name=spec.study_name(pair), storage=spec.storage_url)
+        states = [t.state for t in study.trials]
+        assert states.count(TrialState.COMPLETE) == 3  # the budget, in that pair's one process
+        workers[pair.label] = {t.user_attrs["worker"] for t in study.trials}
+        assert len(workers[pair.label]) == 1  # its trials ran one after another: reproducible
+        assert set(client().get_registered_model(pair.label).aliases) == {"t-1", "t-2"}
+    assert workers["dh-tiny"] != workers["idbf-tiny2"]  # in two processes

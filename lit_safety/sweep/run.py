@@ -5,10 +5,13 @@ from __future__ import annotations
 import os
 import socket
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
+from multiprocessing import get_context
 
 import lightning as L
 import optuna
+import torch
 from optuna.trial import TrialState
 
 from lit_safety.data.datamodule import SafetyDataModule
@@ -127,10 +130,37 @@ def run_pair(spec: SweepSpec, pair: Pair, datamodule, register: bool = True, log
             f" ({time.time() - started:.0f} s)", flush=True)  # fmt: skip
 
 
-def run_sweep(spec: SweepSpec, register: bool = True, log=print) -> None:
+def run_sweep(spec: SweepSpec, register: bool = True, log=print, workers: int = 1) -> None:
+    """Run every pair's study; ``workers`` > 1 runs the pairs in that many processes.
+
+    Each process takes whole pairs (pair i goes to process i mod N) and one torch thread per
+    share of the cores, so a study's trials stay sequential and the same spec gives the same
+    pools whatever the order the processes finish in. (Several processes on one study, as on
+    several machines, also work: the budget holds, but the trials then depend on timing.)
+    """
     check_objective(spec)
+    if workers <= 1:
+        _run_pairs(spec, spec.pairs, register, log)
+        return
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    shares = [spec.pairs[i::workers] for i in range(workers)]
+    log(f"[sweep {spec.name}] {len(spec.pairs)} pairs in {workers} processes, {threads} torch "
+        f"thread(s) each", flush=True)  # fmt: skip
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        jobs = [pool.submit(_worker, spec, share, register, threads) for share in shares if share]
+        for job in jobs:
+            job.result()  # a worker's error is raised here
+
+
+def _worker(spec: SweepSpec, pairs: list[Pair], register: bool, threads: int) -> None:
+    """One sweep process: its progress lines go to the terminal the sweep was started from."""
+    torch.set_num_threads(threads)
+    _run_pairs(spec, pairs, register, print)
+
+
+def _run_pairs(spec: SweepSpec, pairs: list[Pair], register: bool, log) -> None:
     modules: dict[str, SafetyDataModule] = {}
-    for pair in spec.pairs:
+    for pair in pairs:
         if pair.backbone not in modules:  # one in-memory copy of each store, shared by its trials
             modules[pair.backbone] = spec.datamodule([pair.backbone])
             modules[pair.backbone].setup()
