@@ -168,10 +168,11 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
     stage("embed", [cfg.backbones, file_digest(weights)], lambda: _embed(cfg),
           lambda: _stores_current(cfg))  # fmt: skip
     # a sweep that finished on other inputs starts its studies afresh; an unfinished one resumes
-    # "control-matched": the action labels are trained and scored on control-matched frames
+    # "control-matched": the action labels are trained and scored on control-matched frames;
+    # the processes (each with its share of torch threads) change the floating-point sums
     stage(
         "sweep",
-        [file_digest(cfg.sweep), "control-matched"],
+        [file_digest(cfg.sweep), "control-matched", f"processes={cfg.workers}"],
         lambda: _sweep(cfg),
         restart=lambda: _forget_studies(cfg, log),
     )

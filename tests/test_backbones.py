@@ -148,6 +148,7 @@ def test_random_vit_is_seeded():
     assert create_backbone("random-vit", seed=1).weights_hash() != a.weights_hash()
 
 
+@pytest.mark.slow  # 22 s of learning; `make test-all` runs it
 def test_autoencoder_pretraining_reduces_error_and_loads(tmp_path):
     g = torch.Generator().manual_seed(0)
     # images with structure an autoencoder can learn: smooth random blobs
