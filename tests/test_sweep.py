@@ -287,3 +287,14 @@ def test_sweep_processes_take_whole_pairs(sweep_data, tracking, tmp_path):
         assert len(workers[pair.label]) == 1  # its trials ran one after another: reproducible
         assert set(client().get_registered_model(pair.label).aliases) == {"t-1", "t-2"}
     assert workers["dh-tiny"] != workers["idbf-tiny2"]  # in two processes
+
+
+def test_a_study_started_afresh_registers_its_own_members(sweep_data, tracking, tmp_path):
+    spec = load_spec(write_spec(tmp_path, sweep_data, pairs=[{"method": "dh", "backbone": "tiny"}]))
+    run_sweep(spec, log=lambda *a, **k: None)
+    first = {v.version for v in versions("dh-tiny")}
+    optuna.delete_study(study_name=spec.study_name(spec.pairs[0]), storage=spec.storage_url)
+    run_sweep(spec, log=lambda *a, **k: None)  # trial numbers 0, 1, 2 again, new runs
+    pool = set(client().get_registered_model("dh-tiny").aliases.values())
+    assert pool and not pool & first  # the new study's members, not the old ones
+    assert all("pool.t" not in v.tags for v in versions("dh-tiny") if v.version in first)

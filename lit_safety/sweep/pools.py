@@ -57,7 +57,9 @@ def register_pool(spec: SweepSpec, pair: Pair, study) -> list[tuple[str, int]]:
 
     chosen = []
     for rank, t in enumerate(best, start=1):
-        key = f"{study.study_name}#{t.number}"
+        # the run id too: a study started afresh numbers its trials from 0 again, and its
+        # members must not be mistaken for the old study's
+        key = f"{study.study_name}#{t.number}@{t.user_attrs['run_id']}"
         same = sorted(
             (mv for mv in versions() if mv.tags.get("trial_key") == key),
             key=lambda mv: int(mv.version),
