@@ -13,6 +13,7 @@ is written ``'[a, b]'`` (or one item at a time with ``--ood_towns+ a``).
 
 from __future__ import annotations
 
+import functools
 import importlib
 import os
 import sys
@@ -37,11 +38,17 @@ def config_class(spec):
     return getattr(importlib.import_module(module), name)
 
 
-def hyperparameter_types() -> dict:
-    # the methods' classes load Lightning: only for the train command's parser
-    from lit_safety.train import hyperparameter_types as types_of
+@functools.cache
+def extra_flags(spec) -> dict[str, tuple[object, object]]:
+    """Flags beside the config's fields, as (type, default): train's method hyper-parameters
+    (unset: the method's own default) and collect's ``progress`` (not a setting of the data).
+    """
+    if spec == TRAIN:
+        # the methods' classes load Lightning: only for the train command
+        from lit_safety.train import hyperparameter_types
 
-    return types_of()
+        return {k: (kind | None, None) for k, kind in hyperparameter_types().items()}
+    return {"progress": (bool, True)} if spec == COLLECT else {}
 
 
 def command_parser(name: str, spec, runner) -> ArgumentParser:
@@ -52,12 +59,13 @@ def command_parser(name: str, spec, runner) -> ArgumentParser:
         p.add_class_arguments(config_class(spec), skip=TRAIN_ONLY if spec == TRAIN else None)
     elif callable(runner):
         p.add_function_arguments(runner)
-    if spec == TRAIN:  # the methods' hyper-parameters, each the method's default when unset
-        group = p.add_argument_group("method hyper-parameters (default: the method's own)")
-        for key, kind in sorted(hyperparameter_types().items()):
-            group.add_argument(f"--{key}", type=kind | None, default=None)
-    if spec == COLLECT:
-        p.add_argument("--progress", type=bool, default=True)
+    group = (
+        p.add_argument_group("method hyper-parameters (default: the method's own)")
+        if spec == TRAIN
+        else p
+    )
+    for key, (kind, default) in sorted(extra_flags(spec).items()):
+        group.add_argument(f"--{key}", type=kind, default=default)
     return p
 
 
@@ -122,9 +130,7 @@ def command_spec(argv: list[str]):
 
 def config_keys(spec) -> set[str]:
     keys = {f.name for f in fields(config_class(spec))} - (TRAIN_ONLY if spec == TRAIN else set())
-    if spec == TRAIN:
-        keys |= set(hyperparameter_types())
-    return keys | ({"progress"} if spec == COLLECT else set())
+    return keys | set(extra_flags(spec))
 
 
 def check_config_files(argv: list[str]) -> None:
@@ -138,8 +144,7 @@ def check_config_files(argv: list[str]) -> None:
 def typed_flags(spec) -> tuple[set[str], set[str]]:
     """The command's flags that take a list, and those that are true or false."""
     hints = typing.get_type_hints(config_class(spec)) if spec is not None else {}
-    if spec == TRAIN:
-        hints.update(hyperparameter_types())
+    hints.update({k: kind for k, (kind, _) in extra_flags(spec).items()})
     lists, bools = set(), set()
     for key, kind in hints.items():
         union = typing.get_origin(kind) in (typing.Union, types.UnionType)
@@ -148,7 +153,7 @@ def typed_flags(spec) -> tuple[set[str], set[str]]:
             lists.add(key)
         if bool in kinds:
             bools.add(key)
-    return lists, bools | ({"progress"} if spec == COLLECT else set())
+    return lists, bools
 
 
 def normalise_argv(argv: list[str]) -> list[str]:

@@ -102,12 +102,13 @@ def run_summary(cfg: SummaryConfig) -> None:
 
 
 def run_train(cfg: TrainConfig) -> None:  # noqa: F821
+    from lit_safety.members import registered_name
     from lit_safety.train import train_member
 
     r = train_member(cfg)
+    name = registered_name(cfg.method, cfg.backbone, r.model.hparams.head)
     shown = {k: round(v, 4) for k, v in r.metrics.items() if k.endswith("acc") or k == "best_epoch"}
-    print(f"[train] {cfg.method}-{cfg.backbone} seed {cfg.seed}: {shown}")
-    name = r.folder.parent.name
+    print(f"[train] {name} seed {cfg.seed}: {shown}")
     where = f"registered as {name} version {r.version}" if r.version else "not registered"
     print(f"[train] member saved at {r.folder}; {where}")
 

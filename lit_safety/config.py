@@ -41,7 +41,7 @@ def require_name(source: str, field: str, name) -> None:
     require(ok, source, field, "a name of letters, digits and _ . + - (no path)", name)
 
 
-def read_mapping(path: str | os.PathLike, allowed: set[str] | None, error: type[Exception]) -> dict:
+def read_mapping(path: str | os.PathLike, allowed: set[str], error: type[Exception]) -> dict:
     """The YAML mapping in ``path``; ``error`` names the file for anything else or an unknown key."""
     if not Path(path).is_file():
         raise error(f"{path}: no such file")
@@ -51,8 +51,6 @@ def read_mapping(path: str | os.PathLike, allowed: set[str] | None, error: type[
         raise error(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
     if not isinstance(raw, dict):
         raise error(f"{path}: expected a mapping")
-    if allowed is None:  # the caller checks the keys
-        return raw
     unknown = set(raw) - allowed
     if unknown:
         raise error(f"{path}: unknown key(s) {sorted(unknown)}; allowed: {sorted(allowed)}")
@@ -62,12 +60,7 @@ def read_mapping(path: str | os.PathLike, allowed: set[str] | None, error: type[
 def load_config(path: str | os.PathLike, cls: type, error: type[Exception] = ConfigError):
     """A config dataclass from a YAML file: its fields only, the required ones present, then its
     own ``check(source)``. Every spec file (ensembles, closed loop) is read this way.
-
-    A class with ``from_dict(raw, source)`` (one that takes more than its fields, such as a
-    member's hyper-parameters) builds itself from the mapping.
     """
-    if hasattr(cls, "from_dict"):
-        return cls.from_dict(read_mapping(path, None, error), source=str(path))
     names = {f.name for f in fields(cls)}
     raw = read_mapping(path, names - {"source"}, error)
     required = {

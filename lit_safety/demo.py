@@ -19,20 +19,13 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from lit_safety.backbones import create_backbone
-from lit_safety.backbones.autoencoder import default_path, pretrain_on
+from lit_safety.backbones.autoencoder import default_path
 from lit_safety.config import DataConfig, require, require_positive
-from lit_safety.data.highway import CollectConfig, collect
-from lit_safety.data.objects import OBJECTS, build_object_store
 from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
-from lit_safety.data.store import embed
-from lit_safety.ensembles.run import build_ensembles
-from lit_safety.filter.closed_loop import evaluate
-from lit_safety.members import client
-from lit_safety.report import write_demo_report
-from lit_safety.sweep import load_spec, open_storage, run_sweep
-from lit_safety.train import TrainConfig, train_member
+
+# Each stage imports its libraries (Lightning, Optuna, the simulator) inside its function: the
+# demo runs only the stages that are not current, and a second demo does no work at all.
 
 STAGES = (
     "collect",
@@ -202,6 +195,7 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
 
 
 def _collect(kw: dict, plan: list) -> None:
+    from lit_safety.data.highway import CollectConfig, collect
 
     for types, episodes in plan:
         if types and episodes:
@@ -210,6 +204,8 @@ def _collect(kw: dict, plan: list) -> None:
 
 def _pretrain(cfg: DemoConfig, weights: Path) -> None:
     """ae-conv learns from training scenarios only: no val, test or OOD image shapes it."""
+    from lit_safety.backbones.autoencoder import pretrain_on
+
     s = read_scenarios(cfg.data)
     train = s.frames.scenario[
         (s.frames.split == "train") & ~s.frames.town.isin(cfg.ood_towns)
@@ -218,6 +214,8 @@ def _pretrain(cfg: DemoConfig, weights: Path) -> None:
 
 
 def _embed(cfg: DemoConfig) -> None:
+    from lit_safety.backbones import create_backbone
+    from lit_safety.data.store import embed
 
     s = read_scenarios(cfg.data)
     for name in cfg.backbones:
@@ -234,12 +232,15 @@ def _stores_current(cfg: DemoConfig) -> bool:
 
 
 def _sweep(cfg: DemoConfig) -> None:
+    from lit_safety.sweep import load_spec, run_sweep
 
     run_sweep(load_spec(cfg.sweep), workers=cfg.workers)
 
 
 def _forget_studies(cfg: DemoConfig, log) -> None:
     import optuna
+
+    from lit_safety.sweep import load_spec, open_storage
 
     spec = load_spec(cfg.sweep)
     storage = open_storage(spec.storage_url)
@@ -255,6 +256,10 @@ def _reference(cfg: DemoConfig, out: Path) -> None:
     registered (alias ``reference``) so that the ensembles spec scores them beside the members.
     The control-only baseline is fitted by the ensembles stage itself, on the same splits.
     """
+    from lit_safety.data.objects import OBJECTS, build_object_store
+    from lit_safety.members import client, registered_name
+    from lit_safety.train import TrainConfig, train_member
+
     build_object_store(read_scenarios(cfg.data))
     rows = {}
     for method in ("idbf", "dh"):
@@ -263,22 +268,26 @@ def _reference(cfg: DemoConfig, out: Path) -> None:
                          hparams={"lr": 3e-3}, run_name=f"{method}-ground-truth")  # fmt: skip
         result = train_member(tc)
         if result.version is not None:
-            client().set_registered_model_alias(f"{method}-{OBJECTS}", "reference", result.version)
+            name = registered_name(method, OBJECTS)
+            client().set_registered_model_alias(name, "reference", result.version)
         rows[f"{method.upper()}, ground truth (label object lines, no images)"] = result.metrics
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rows, indent=2))
 
 
 def _ensembles(cfg: DemoConfig) -> None:
+    from lit_safety.ensembles.run import build_ensembles
 
     build_ensembles(cfg.ensembles)
 
 
 def _closed_loop(cfg: DemoConfig) -> None:
+    from lit_safety.filter.closed_loop import evaluate
 
     evaluate(cfg.closed_loop)
 
 
 def _report(cfg: DemoConfig, seconds: dict, out: Path) -> None:
+    from lit_safety.report import write_demo_report
 
     write_demo_report(cfg, seconds, out)

@@ -10,11 +10,11 @@ the member is still trained and saved on disk, and the command says where.
 
 from __future__ import annotations
 
+import inspect
 import json
 import logging
 import math
 import os
-import typing
 import uuid
 import warnings
 from dataclasses import asdict, dataclass, field, fields
@@ -240,24 +240,21 @@ def member_tags(cfg: TrainConfig, model, dm: SafetyDataModule, metrics: dict) ->
     }  # fmt: skip
 
 
-def hyperparameter_types() -> dict[str, object]:
-    """Every method hyper-parameter with its annotated type, for the CLI's flags."""
-    out: dict[str, object] = {}
-    names = hyperparameter_defaults()
-    for name in method_names():
-        for klass in method_class(name).__mro__:
-            if "__init__" in vars(klass) and klass is not object:
-                for key, kind in typing.get_type_hints(klass.__init__).items():
-                    if key in names:
-                        out.setdefault(key, kind)
-    return out
-
-
-def hyperparameter_defaults() -> dict[str, object]:
-    """Every method hyper-parameter with its default, for the CLI's flags."""
-    out: dict[str, object] = {}
+def hyperparameters() -> dict[str, inspect.Parameter]:
+    """Every method hyper-parameter (a keyword with a default, not set by the data), by name."""
+    out: dict[str, inspect.Parameter] = {}
     for name in method_names():
         for p in method_class(name).init_parameters():
             if p.default is not p.empty and p.name not in DATA_KEYS:
-                out.setdefault(p.name, p.default)
+                out.setdefault(p.name, p)
     return out
+
+
+def hyperparameter_types() -> dict[str, object]:
+    """Every method hyper-parameter with its annotated type, for the CLI's flags."""
+    return {k: p.annotation for k, p in hyperparameters().items()}
+
+
+def hyperparameter_defaults() -> dict[str, object]:
+    """Every method hyper-parameter with its default."""
+    return {k: p.default for k, p in hyperparameters().items()}

@@ -177,7 +177,6 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict:
 
 
 def _collect(cfg: CollectConfig, out: Path, progress: bool) -> dict:
-
     out.mkdir(parents=True, exist_ok=True)
     info_path = out / DATASET_INFO
     info = {

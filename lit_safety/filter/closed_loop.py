@@ -176,7 +176,6 @@ def _init_worker(setting: Setting, rates: dict[str, float]) -> None:
 
 
 def _episode_job(job: tuple) -> list[dict]:
-
     split, stype, ep, seed = job
     setting: Setting = _WORKER["setting"]
     cfg = CollectConfig(**setting.collect)

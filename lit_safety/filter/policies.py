@@ -106,12 +106,9 @@ class Learned(Policy):
         return Step(r.u[0], bool(r.intervened[0]), r.status[0])
 
 
-BASELINE_KINDS = ("none", "no-accel", "random-brake", "oracle")
-
-
 def filter_kinds() -> list[str]:
     """Every ``aggregation`` a closed-loop filter may name: the baselines, then the registry's."""
-    return [*BASELINE_KINDS, *ALIASES, *aggregator_names()]
+    return [*BASELINES, *ALIASES, *aggregator_names()]
 
 
 def learned_aggregator(f: dict, keys: list[str]):

@@ -98,11 +98,13 @@ class SafetyTask(L.LightningModule):
 
     @classmethod
     def init_parameters(cls) -> list[inspect.Parameter]:
-        """The keyword parameters of every ``__init__`` from this method up to ``SafetyTask``."""
+        """The keyword parameters of every ``__init__`` from this method up to ``SafetyTask``,
+        with their annotations evaluated (the CLI's flag types).
+        """
         out: dict[str, inspect.Parameter] = {}
         for klass in cls.__mro__:
             if "__init__" in vars(klass) and issubclass(klass, SafetyTask):
-                for p in inspect.signature(klass.__init__).parameters.values():
+                for p in inspect.signature(klass.__init__, eval_str=True).parameters.values():
                     if p.name not in ("self", "args", "kwargs"):
                         out.setdefault(p.name, p)
         return list(out.values())

@@ -66,10 +66,12 @@ class ControlAffineCBF(SafetyTask):
     def constraint(self, x: torch.Tensor, create_graph: bool = False):
         """(a, b) in the data's control units: u is normalised inside, so a is divided by the scale."""
         b_val, grad = self.barrier_and_grad(x, create_graph)
-        f, g = self.dynamics(x)
+        return self.affine(grad, *self.dynamics(x), b_val)
+
+    def affine(self, grad, f, g, barrier) -> tuple[torch.Tensor, torch.Tensor]:
+        """A = ∇B g / scale and b = ∇B f + αB, from the pieces however they were computed."""
         a = (grad.unsqueeze(-1) * g).sum(-2) / self.control_scale
-        b = (grad * f).sum(-1) + self.hparams.alpha * b_val
-        return a, b
+        return a, (grad * f).sum(-1) + self.hparams.alpha * barrier
 
     def derivative(self, x: torch.Tensor, batch: dict, step: Step | None = None) -> torch.Tensor:
         """The value ``Ḃ + αB`` that the loss asks to be >= eps on safe actions, [B, T-1].
@@ -86,10 +88,8 @@ class ControlAffineCBF(SafetyTask):
             return self.constraint(x[:, :-1], create_graph)
         (grad,) = torch.autograd.grad(step.barrier[:, :-1].sum(), x, create_graph=create_graph,
                                       retain_graph=True)  # fmt: skip
-        grad = grad[:, :-1]  # B of one frame depends on that frame's x only
-        a = (grad.unsqueeze(-1) * step.g).sum(-2) / self.control_scale
-        b = (grad * step.f).sum(-1) + self.hparams.alpha * step.barrier[:, :-1]
-        return a, b
+        # B of one frame depends on that frame's x only
+        return self.affine(grad[:, :-1], step.f, step.g, step.barrier[:, :-1])
 
     def losses(self, batch: dict, x: torch.Tensor) -> dict[str, torch.Tensor]:
         hp = self.hparams

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import optuna
 import pandas as pd
 from mlflow.exceptions import MlflowException
@@ -11,31 +9,13 @@ from optuna.trial import TrialState
 
 from lit_safety.members import client, create_version, pool_alias, pool_versions, registered_name
 from lit_safety.sweep.spec import Pair, SweepSpec
-from lit_safety.sweep.storage import OVER_BUDGET, best_value, open_storage
-
-
-def _retry(fn, *args, attempts: int = 8):
-    """Registry writes from several workers can collide (a tag written twice at once): retry."""
-    for i in range(attempts):
-        try:
-            return fn(*args)
-        except Exception:
-            if i == attempts - 1:
-                raise
-            time.sleep(0.2 * (i + 1))
+from lit_safety.sweep.storage import OVER_BUDGET, best_value, open_storage, retry
 
 
 def _delete_version(c, name: str, version) -> None:
     """Delete a duplicate version; the other worker that saw it may have deleted it first."""
-    for i in range(8):
-        try:
-            return c.delete_model_version(name, version)
-        except MlflowException as e:
-            if e.error_code == "RESOURCE_DOES_NOT_EXIST":
-                return None
-            if i == 7:
-                raise
-            time.sleep(0.2 * (i + 1))
+    gone = lambda e: isinstance(e, MlflowException) and e.error_code == "RESOURCE_DOES_NOT_EXIST"  # noqa: E731
+    retry(c.delete_model_version, name, version, done_if=gone)
 
 
 def register_pool(spec: SweepSpec, pair: Pair, study) -> list[tuple[str, int]]:
@@ -66,7 +46,7 @@ def register_pool(spec: SweepSpec, pair: Pair, study) -> list[tuple[str, int]]:
         )
         if not same:
             tags = {**t.user_attrs["member_tags"], "trial_key": key, "sweep": spec.name}
-            _retry(create_version, t.user_attrs["run_id"], name, tags)
+            retry(create_version, t.user_attrs["run_id"], name, tags)
             same = sorted(
                 (mv for mv in versions() if mv.tags.get("trial_key") == key),
                 key=lambda mv: int(mv.version),
@@ -74,13 +54,13 @@ def register_pool(spec: SweepSpec, pair: Pair, study) -> list[tuple[str, int]]:
         for extra in same[1:]:  # another worker registered it at the same moment: keep the first
             _delete_version(c, name, extra.version)
         version = str(same[0].version)
-        _retry(c.set_model_version_tag, name, version, pool_tag, str(rank))
-        _retry(c.set_registered_model_alias, name, pool_alias(spec.name, rank), version)
+        retry(c.set_model_version_tag, name, version, pool_tag, str(rank))
+        retry(c.set_registered_model_alias, name, pool_alias(spec.name, rank), version)
         chosen.append((version, t.number))
     keep = {v for v, _ in chosen}
     for mv in versions():
         if pool_tag in mv.tags and str(mv.version) not in keep:
-            _retry(c.delete_model_version_tag, name, mv.version, pool_tag)
+            retry(c.delete_model_version_tag, name, mv.version, pool_tag)
     return chosen
 
 

@@ -16,7 +16,7 @@ from optuna.trial import TrialState
 
 from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.members import client, experiment_id
-from lit_safety.sweep.pools import _retry, register_pool
+from lit_safety.sweep.pools import register_pool
 from lit_safety.sweep.spec import Pair, SweepSpec, sample_hparams
 from lit_safety.sweep.storage import (
     OVER_BUDGET,
@@ -27,6 +27,7 @@ from lit_safety.sweep.storage import (
     end_orphan_runs,
     fail_dead_local_trials,
     over_budget,
+    retry,
 )
 from lit_safety.train import TrainConfig, member_tags, train_member
 
@@ -123,7 +124,7 @@ def run_pair(spec: SweepSpec, pair: Pair, datamodule, register: bool = True, log
             flush=True,
         )
     if counted(study) >= spec.trials and parent:  # the study's parent run ends with its budget
-        _retry(client().set_terminated, parent, "FINISHED")
+        retry(client().set_terminated, parent, "FINISHED")
     if register and counted(study) >= spec.trials:
         pool = register_pool(spec, pair, study)
         log(f"[sweep {spec.name}] {pair.label}: pool {spec.name} = versions {[v for v, _ in pool]}"

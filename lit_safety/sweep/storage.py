@@ -29,24 +29,36 @@ def open_storage(url: str):
         path.parent.mkdir(parents=True, exist_ok=True)
         return optuna.storages.JournalStorage(JournalFileBackend(str(path)))
 
-    engine = (
-        {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {"pool_pre_ping": True}
-    )
-    for attempt in range(5):
+    sqlite = url.startswith("sqlite")
+    engine = {"connect_args": {"timeout": 60}} if sqlite else {"pool_pre_ping": True}
+
+    def connect():
+        with sqlite_init_lock(url), warnings.catch_warnings():  # SQLite: one process at a time
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            # heartbeats: a trial whose process died is failed by the next worker, never
+            # counted twice
+            return optuna.storages.RDBStorage(
+                url, engine_kwargs=engine, heartbeat_interval=10, grace_period=30
+            )
+
+    # a server database: workers on other hosts create the first schema at the same moment,
+    # and the loser's CREATE fails; the schema is there on the next try
+    return retry(connect, attempts=1 if sqlite else 5, on=sqlalchemy.exc.DBAPIError, delay=0.5)
+
+
+def retry(fn, *args, attempts: int = 8, on=Exception, done_if=lambda e: False, delay=0.2):
+    """``fn(*args)``, tried again after an ``on`` error (workers on one registry or database
+    collide); an error that ``done_if`` accepts means another worker did the work: None.
+    """
+    for i in range(attempts):
         try:
-            with sqlite_init_lock(url), warnings.catch_warnings():  # SQLite: one process at a time
-                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-                # heartbeats: a trial whose process died is failed by the next worker, never
-                # counted twice
-                return optuna.storages.RDBStorage(
-                    url, engine_kwargs=engine, heartbeat_interval=10, grace_period=30
-                )
-        except sqlalchemy.exc.DBAPIError:
-            # a server database: workers on other hosts create the first schema at the same
-            # moment, and the loser's CREATE fails; the schema is there on the next try
-            if attempt == 4 or url.startswith("sqlite"):
+            return fn(*args)
+        except on as e:
+            if done_if(e):
+                return None
+            if i == attempts - 1:
                 raise
-            time.sleep(0.5 * (attempt + 1))
+            time.sleep(delay * (i + 1))
 
 
 def fail_dead_local_trials(study) -> None:
