@@ -24,6 +24,7 @@ from lit_safety.methods import create_method
 MEMBER_FORMAT = 1
 MODEL_FILE, CONFIG_FILE = "model.safetensors", "config.json"
 MLRUNS = Path("mlruns")
+MEMBER_IN_MODEL = "artifacts/member"  # where an MLflow model of a member keeps its files
 
 
 class RegistryUnavailable(RuntimeError):
@@ -140,44 +141,60 @@ def save_member(model, folder: str | os.PathLike, split: dict | None = None) -> 
     return folder
 
 
+def read_format_json(path: Path, what: str, version: int) -> dict:
+    """A saved member's or ensemble's JSON, refused if missing or of another format version."""
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: not a saved {what} (no {path.name})")
+    config = json.loads(path.read_text())
+    if config.get("format") != version:
+        raise ValueError(f"{path}: {what} format {config.get('format')}, expected {version}")
+    return config
+
+
 def load_member_dir(folder: str | os.PathLike):
+    """A saved member; ``folder`` holds its files, or is the MLflow model they travel in."""
     folder = Path(folder)
-    config_path = folder / CONFIG_FILE
-    if not config_path.exists():
-        raise FileNotFoundError(f"{config_path}: not a saved member (no {CONFIG_FILE})")
-    config = json.loads(config_path.read_text())
-    if config.get("format") != MEMBER_FORMAT:
-        raise ValueError(
-            f"{config_path}: member format {config.get('format')}, expected {MEMBER_FORMAT}"
-        )
+    if (folder / MEMBER_IN_MODEL / CONFIG_FILE).exists():
+        folder = folder / MEMBER_IN_MODEL
+    config = read_format_json(folder / CONFIG_FILE, "member", MEMBER_FORMAT)
     model = create_method(config["method"], **config["hparams"])
     model.load_state_dict(load_file(str(folder / MODEL_FILE), device="cpu"))
     return model.eval()
 
 
-def log_member_artifacts(folder: Path, run_id: str) -> None:
-    import mlflow
+def log_member_artifacts(folder: Path, run_id: str, model=None) -> None:
+    """The run's ``member`` artifact: an MLflow model (``filter/pyfunc.py``) holding the files."""
+    from lit_safety.aggregators import create_aggregator
+    from lit_safety.ensembles.artifact import FittedEnsemble
+    from lit_safety.filter import pyfunc
 
     client()
-    with mlflow.start_run(run_id=run_id):
-        mlflow.log_artifacts(str(folder), artifact_path="member")
+    model = load_member_dir(folder) if model is None else model
+    one = FittedEnsemble(
+        create_aggregator("uniform"), [model], [{"name": "member", "version": "0"}]
+    )
+    pyfunc.log_model(run_id, "member", {"member": str(folder)}, one)
 
 
-def create_version(run_id: str, name: str, tags: dict) -> str:
-    """A new version of ``name`` whose files are the run's ``member`` artifacts."""
+def create_version(run_id: str, name: str, tags: dict, artifact: str = "member",
+                   model_tags: dict | None = None) -> str:  # fmt: skip
+    """A new version of ``name`` whose files are the run's ``artifact`` (an MLflow model)."""
     c = client()
     if c.search_registered_models(f"name = '{name}'", max_results=1) == []:
-        method, backbone = tags.get("method", ""), tags.get("backbone", "")
-        c.create_registered_model(name, tags={"method": str(method), "backbone": str(backbone)})
-    source = f"{c.get_run(run_id).info.artifact_uri}/member"
+        model_tags = model_tags or {
+            "method": tags.get("method", ""),
+            "backbone": tags.get("backbone", ""),
+        }
+        c.create_registered_model(name, tags={k: str(v) for k, v in model_tags.items()})
+    source = f"{c.get_run(run_id).info.artifact_uri}/{artifact}"
     version = c.create_model_version(
         name, source=source, run_id=run_id, tags={k: str(v) for k, v in tags.items()}
     )
     return str(version.version)
 
 
-def load_member(name: str, version: str | int | None = None, alias: str | None = None):
-    """A registered member by name and version, or by alias; returns (model, ModelVersion)."""
+def download_version(name: str, version: str | int | None = None, alias: str | None = None):
+    """(local folder of a registered version's files, ModelVersion), by version or alias."""
     import mlflow
 
     c = client()
@@ -187,7 +204,14 @@ def load_member(name: str, version: str | int | None = None, alias: str | None =
         mv = c.get_model_version(name, str(version))
     else:
         raise ValueError("give a version or an alias")
-    path = mlflow.artifacts.download_artifacts(artifact_uri=mv.source)
+    return Path(mlflow.artifacts.download_artifacts(artifact_uri=mv.source)), mv
+
+
+def load_member(name: str, version: str | int | None = None, alias: str | None = None):
+    """A registered member by name and version, or by alias; returns (model, ModelVersion).
+    Reads safetensors and JSON only: no code from the artifact runs.
+    """
+    path, mv = download_version(name, version, alias)
     return load_member_dir(path), mv
 
 

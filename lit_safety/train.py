@@ -145,9 +145,8 @@ def build_model(cfg: TrainConfig, dm: SafetyDataModule):
     hparams = dict(cfg.hparams)
     if "dt" in method_class(cfg.method).hyperparameter_names():
         hparams.setdefault("dt", dm.dt)  # the data's own frame period
-    bounds = dm.scenarios.info.get("control_bounds") if getattr(dm, "scenarios", None) else None
-    if bounds is not None:
-        hparams.setdefault("control_bounds", bounds)  # the box the filter's QP will use
+    if getattr(dm, "control_bounds", None) is not None:
+        hparams.setdefault("control_bounds", dm.control_bounds)  # the box the filter's QP will use
     return create_method(
         cfg.method, backbone=cfg.backbone, embed_dim=dm.embed_dims[cfg.backbone], num_cameras=dm.camera_counts[cfg.backbone],
         control_dim=dm.control_dim, control_scale=dm.control_scale.tolist(), **hparams,

@@ -1,5 +1,6 @@
 import json
 
+import numpy as np
 import pandas as pd
 import pytest
 import torch
@@ -7,6 +8,7 @@ import yaml
 
 from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.store import embed
+from lit_safety.ensembles.registered import load_ensemble
 from lit_safety.ensembles.run import build_ensembles
 from lit_safety.ensembles.spec import SpecError
 from lit_safety.members import client
@@ -102,6 +104,15 @@ def test_build_writes_every_table_from_the_registry(registry, monkeypatch):
     assert (folder / "ensemble_vs_members.png").exists() and (folder / "eir.png").exists()
     runs = client().search_runs([client().get_experiment_by_name("ensembles").experiment_id])
     assert runs and runs[0].data.params["members.idbf-tiny"] == "v1,v2"
+    # every Table 1 ensemble is registered, fitted as it was scored
+    aliases = client().get_registered_model("ensemble-e").aliases
+    assert len(aliases) == 3 * 5 * 3 and "weighted-sablas_idbf-tiny_tiny2" in aliases
+    row = next(r for r in results["table1"] if r["aggregation"] == "weighted" and r["methods"] == "SABLAS-IDBF"
+               and r["backbones"] == "tiny+tiny2")  # fmt: skip
+    ens, mv = load_ensemble("ensemble-e", alias="weighted-sablas_idbf-tiny_tiny2")
+    np.testing.assert_allclose(ens.aggregator.params()["weights"], row["weights"], rtol=1e-6)
+    assert ens.keys == mv.tags["members"].split(",") and len(ens.keys) == 8
+    assert set(ens.backbones) == {"tiny", "tiny2"}
 
 
 def test_missing_pools_fail_before_scoring_and_are_listed(registry, monkeypatch):

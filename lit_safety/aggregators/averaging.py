@@ -81,6 +81,14 @@ class WeightedAverage(UniformAverage):
     def filter_weights(self, n: int) -> np.ndarray:
         return self.weights(None).numpy().astype(float)
 
+    def params(self) -> dict:
+        return {
+            "weights": self.weights(None).tolist(),
+            "lam": self.lam,
+            "steps": self.steps,
+            "lr": self.lr,
+        }
+
     def weights(self, out: Outputs | None) -> torch.Tensor:
         if self.learned is None:
             raise RuntimeError("weighted averaging needs fit() on the validation split first")

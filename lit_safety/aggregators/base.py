@@ -54,6 +54,12 @@ class Aggregator:
     def fit(self, val: Outputs) -> None:
         """Learn from the validation split (never the test split); most aggregators need nothing."""
 
+    def params(self) -> dict:
+        """The keyword arguments that rebuild this aggregator as fitted (JSON values): what a
+        saved ensemble stores, so that loading it learns nothing again.
+        """
+        return {}
+
     def decide(self, out: Outputs) -> Decision:
         raise NotImplementedError
 

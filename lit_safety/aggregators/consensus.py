@@ -25,6 +25,9 @@ class Consensus(Aggregator):
         self.m1, self.m2, self.m3 = m1, m2, list(m3)
         self.unsafe_acc = dict(unsafe_acc or {})
 
+    def params(self) -> dict:
+        return {"m1": self.m1, "m2": self.m2, "m3": self.m3, "unsafe_acc": self.unsafe_acc}
+
     def _index(self, members: list[str]) -> dict[str, int]:
         index = {k: i for i, k in enumerate(members)}
         missing = [k for k in (self.m1, self.m2, *self.m3) if k not in index]

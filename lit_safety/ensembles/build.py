@@ -17,6 +17,7 @@ from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.store import EmbeddingStore, store_path
 from lit_safety.ensembles.baselines import NAME, control_only_outputs
 from lit_safety.ensembles.outputs import Outputs, cached_outputs
+from lit_safety.ensembles.registered import row_alias
 from lit_safety.ensembles.scoring import Bank, ensemble_scores, labels, member_scores
 from lit_safety.ensembles.spec import EnsembleSpec, MemberRef, SpecError
 from lit_safety.members import load_member, registered_name
@@ -138,10 +139,12 @@ def aggregator(name: str, spec: EnsembleSpec, bank: Bank, refs: list[MemberRef],
     return agg
 
 
-def table1(
-    spec: EnsembleSpec, pools: dict[str, list[MemberRef]], bank: Bank, split: str = "test"
-) -> list[dict]:
-    """Every ensemble row with its clustered intervals and paired Δs, then the member rows."""
+def table1(spec: EnsembleSpec, pools: dict[str, list[MemberRef]], bank: Bank, split: str = "test",
+           fitted: dict | None = None) -> list[dict]:  # fmt: skip
+    """Every ensemble row with its clustered intervals and paired Δs, then the member rows.
+
+    ``fitted``, if given, collects each row's ensemble: {alias: (refs, aggregator, scores)}.
+    """
     rows = []
     backbone_combos = [(b,) for b in spec.backbones] + (
         [tuple(spec.backbones)] if len(spec.backbones) > 1 else []
@@ -159,6 +162,12 @@ def table1(
                 decisions[key] = agg.decide(test_out).action[:, :-1].numpy()
                 scores["val_action_bal"] = balanced_accuracy(agg.decide(val_out).action[:, :-1].numpy(),
                                                              labels(val_out, "action").numpy())  # fmt: skip
+                if fitted is not None:
+                    summary = {
+                        "val_action_bal": scores["val_action_bal"],
+                        f"{split}_action_bal": scores["action_bal"],
+                    }
+                    fitted[row_alias(agg_name, methods, backbones)] = (refs, agg, summary)
                 rows.append({"group": label, "aggregation": agg_name, "methods": "-".join(m.upper() for m in methods),
                              "backbones": "+".join(backbones), "backbone_set": list(backbones), "members": len(refs), **scores,
                              **({"weights": agg.learned.tolist()} if agg_name == "weighted" else {})})  # fmt: skip

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from lit_safety.ensembles.artifact import FittedEnsemble
 from lit_safety.ensembles.build import (
     check_eval_set,
     consensus,
@@ -20,9 +21,10 @@ from lit_safety.ensembles.claims import (
     multi_backbone_claims,
     vision_rows,
 )
+from lit_safety.ensembles.registered import ensemble_name, register_ensemble
 from lit_safety.ensembles.report import write_report
 from lit_safety.ensembles.spec import load_spec, resolve_all
-from lit_safety.members import client, experiment_id
+from lit_safety.members import client, experiment_id, load_member
 
 
 def all_claims(t1, t2, cons, bank, pools) -> tuple[list[dict], list[dict]]:
@@ -35,6 +37,25 @@ def all_claims(t1, t2, cons, bank, pools) -> tuple[list[dict], list[dict]]:
 def sizes_of(bank) -> dict:
     return {s: {"segments": int(out.action.shape[1]), "scenarios": len(bank.resamples[s].names)}
             for s, out in bank.splits.items()}  # fmt: skip
+
+
+def register_all(spec, fitted: dict, bounds, run_id: str, log=print) -> dict[str, str]:
+    """Every Table 1 ensemble as a version of ``ensemble-<spec>`` under its row's alias."""
+    models: dict[str, object] = {}  # each member loaded once, whatever the rows that share it
+    name, versions, new = ensemble_name(spec.name), {}, 0
+    t0 = time.perf_counter()
+    for alias, (refs, agg, scores) in fitted.items():
+        for r in refs:
+            if r.key not in models:
+                models[r.key] = load_member(r.name, version=r.version)[0]
+        ensemble = FittedEnsemble(agg, [models[r.key] for r in refs],
+                                  [{"name": r.name, "version": r.version} for r in refs],
+                                  bounds=bounds, info={"spec": spec.name, **scores})  # fmt: skip
+        versions[alias], made = register_ensemble(ensemble, name, alias, run_id)
+        new += made
+    log(f"[ensembles] registered {len(versions)} ensembles as {name}@<aggregation>-<methods>-<backbones> "
+        f"({new} new versions, {time.perf_counter() - t0:.1f} s)", flush=True)  # fmt: skip
+    return versions
 
 
 def build_ensembles(
@@ -69,7 +90,8 @@ def build_ensembles(
     t0 = time.perf_counter()
     bank = score_members(spec, refs, folder / "cache", log=log)
     t1_start = time.perf_counter()
-    t1 = table1(spec, pools, bank)
+    fitted: dict = {}
+    t1 = table1(spec, pools, bank, fitted=fitted)
     t2 = table2(spec, pools, bank) if "ood_test" in bank.splits else []
     cons = consensus(spec, pools, picks, bank) if picks else []
     vision, found = all_claims(t1, t2, cons, bank, pools)
@@ -104,5 +126,7 @@ def build_ensembles(
                 mlflow.log_artifact(str(f))
         for i, c_ in enumerate(found, start=1):
             mlflow.set_tag(f"claim.{i}", f"{c_['verdict']}: {c_['claim']}"[:5000])
+        if spec.register:
+            register_all(spec, fitted, bank.bounds, mlflow.active_run().info.run_id, log)
     log(f"[ensembles] report in {folder}/ (table1.md, table2.md, consensus.md, claims.md, plots)")
     return folder

@@ -55,6 +55,7 @@ class EnsembleSpec(DataConfig):
     reports: str = "reports"
     source: str = "spec"
     method_combos: list[list[str]] | None = None  # Table 1's method rows; None: PAPER_COMBOS
+    register: bool = True  # each Table 1 ensemble as a version of ensemble-<name> (registered.py)
 
     def check(self, source: str) -> None:
         self.check_data(source)

@@ -98,9 +98,9 @@ class Learned(Policy):
         past = [*self.controls, u_ref][-len(self.history) :]  # the last entry is not read
         batch = {"embeddings": {k: torch.stack([h[k] for h in self.history])[None] for k in self.history[0]},
                  "controls": torch.tensor(np.array(past), dtype=torch.float32)[None]}  # fmt: skip
-        a, b, _ = self.flt.constraints_at(batch)
+        h = self.flt.heads(batch)
         t2 = time.perf_counter()
-        r = self.flt.filter(a, b, u_ref[None])
+        r = self.flt.filter(h.a, h.b, u_ref[None])
         self.timing += (t1 - t0, t2 - t1, time.perf_counter() - t2)
         self.controls.append(r.u[0])
         return Step(r.u[0], bool(r.intervened[0]), r.status[0])

@@ -15,6 +15,7 @@ import torch
 
 from lit_safety.aggregators import create_aggregator
 from lit_safety.aggregators.base import Aggregator
+from lit_safety.filter.heads import HeadValues, MemberHeads
 from lit_safety.filter.qp import FALLBACKS, available_solvers, closed_form, fallback, solve
 
 ALIASES = {
@@ -35,6 +36,7 @@ class FilterResult:
     active: list[np.ndarray]  # per sample: which of its constraints hold with equality
     constraints: list[np.ndarray] = field(default_factory=list)  # per sample: member indices used
     seconds: np.ndarray | None = None  # [B] solve time
+    barrier: np.ndarray | None = None  # [N, B]: each member's B at the state (NaN: no barrier)
 
 
 class SafetyFilter:
@@ -66,22 +68,20 @@ class SafetyFilter:
         self.metric = metric
         self.scale = (self.hi - self.lo) / 2 if metric == "box" else np.ones_like(self.lo)
         self.solver = solver
+        self._heads = None  # built on first use: the QP-only callers (``filter``) pass no members
 
     @torch.no_grad()
-    def constraints_at(self, batch: dict) -> tuple[np.ndarray, np.ndarray, float]:
-        """(a [N, B, m], b [N, B]) at the last frame of each window, and the heads' seconds."""
-        t0 = time.perf_counter()
-        a, b = [], []
-        for model in self.members:
-            x = model.encode(batch)[:, -1]
-            ai, bi = model.constraint(x)
-            a.append(ai.numpy())
-            b.append(bi.numpy())
-        return np.stack(a), np.stack(b), time.perf_counter() - t0
+    def heads(self, batch: dict) -> HeadValues:
+        """Every member's (a, b) and B at the last frame of each window."""
+        if self._heads is None:
+            self._heads = MemberHeads(self.members)
+        return self._heads(batch)
 
     def __call__(self, batch: dict, u_ref) -> FilterResult:
-        a, b, _ = self.constraints_at(batch)
-        return self.filter(a, b, np.asarray(u_ref, float))
+        h = self.heads(batch)
+        out = self.filter(h.a, h.b, np.asarray(u_ref, float))
+        out.barrier = h.barrier
+        return out
 
     def filter(self, a: np.ndarray, b: np.ndarray, u_ref: np.ndarray) -> FilterResult:
         """Filter B reference controls given every member's constraint at each state.

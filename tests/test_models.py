@@ -1,0 +1,169 @@
+"""Members and ensembles as files and as MLflow models: saved, loaded, served."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+
+import numpy as np
+import pytest
+import torch
+
+from lit_safety.aggregators import create_aggregator
+from lit_safety.ensembles.artifact import FittedEnsemble, load_bundle
+from lit_safety.filter import pyfunc
+from lit_safety.methods import create_method
+from tests.conftest import BOUNDS, DIMS
+
+BOX = [BOUNDS[0].tolist(), BOUNDS[1].tolist()]
+
+
+def members(n=3):
+    torch.manual_seed(0)
+    methods = ["idbf", "sablas", "dh"]
+    return [create_method(methods[i % 3], **DIMS, control_bounds=BOX).eval() for i in range(n)]
+
+
+def batch_of(example):
+    return {"embeddings": {"syn": torch.as_tensor(example["embeddings/syn"])},
+            "controls": torch.as_tensor(example["controls"])}  # fmt: skip
+
+
+def example(n=6):
+    x = pyfunc.example_input({"syn": (2, 8)}, batch=n)
+    x["u_ref"] = np.random.default_rng(1).uniform(-4, 4, (n, 2)) * [1, 0.15]
+    return x
+
+
+@pytest.mark.parametrize(
+    "agg",
+    [
+        create_aggregator("weighted", weights=[0.5, 0.3, 0.2]),
+        create_aggregator(
+            "consensus",
+            m1="a:1",
+            m2="b:1",
+            m3=["a:1", "b:1", "c:1"],
+            unsafe_acc={"a:1": 0.4, "b:1": 0.9},
+        ),  # fmt: skip
+        create_aggregator("majority"),
+    ],
+    ids=["weighted", "consensus", "majority"],
+)
+def test_a_saved_ensemble_filters_as_the_one_that_was_fitted(tmp_path, agg):
+    refs = [{"name": k, "version": "1"} for k in "abc"]
+    fitted = FittedEnsemble(agg, members(), refs, metric="euclidean")
+    back = load_bundle(fitted.save(tmp_path / "ens"))
+    assert back.aggregator.params() == agg.params() and back.keys == ["a:1", "b:1", "c:1"]
+    assert back.bounds == BOX  # the box the members were trained for
+    x = example()
+    want = fitted.safety_filter()(batch_of(x), x["u_ref"])
+    got = back.safety_filter()(batch_of(x), x["u_ref"])
+    np.testing.assert_allclose(got.u, want.u)
+    assert got.status == want.status and np.isnan(got.barrier[2]).all()  # DH has no barrier
+
+
+def test_saving_over_an_ensemble_leaves_no_half_written_folder(tmp_path):
+    fitted = FittedEnsemble(create_aggregator("uniform"), members(2), [{"name": "a", "version": "1"},
+                                                                       {"name": "b", "version": "1"}])  # fmt: skip
+    fitted.save(tmp_path / "ens")
+    fitted.save(tmp_path / "ens")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ens"]
+    with pytest.raises(FileNotFoundError, match="not a saved ensemble"):
+        load_bundle(tmp_path)
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory):
+    """An MLflow model of a 3-member weighted ensemble, and the ensemble itself."""
+    tmp = tmp_path_factory.mktemp("model")
+    refs = [{"name": k, "version": "1"} for k in "abc"]
+    fitted = FittedEnsemble(create_aggregator("weighted", weights=[0.6, 0.3, 0.1]), members(), refs)
+    folder = fitted.save(tmp / "ens")
+    return pyfunc.save_model(tmp / "model", {"ensemble": str(folder)}, fitted), fitted
+
+
+def test_the_mlflow_model_filters_a_batch_as_the_ensemble_does(model_dir):
+    import mlflow
+
+    path, fitted = model_dir
+    x = example()
+    got = mlflow.pyfunc.load_model(str(path)).predict(x)
+    want = fitted.safety_filter()(batch_of(x), x["u_ref"])
+    np.testing.assert_allclose(got["u"], want.u)
+    assert list(got["status"]) == want.status and got["B"].shape == (6, 3)
+    assert (got["intervened"] == want.intervened).all()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_served_model_answers_a_post_on_localhost(model_dir):
+    path, fitted = model_dir
+    port = free_port()
+    mlflow_cli = os.path.join(os.path.dirname(sys.executable), "mlflow")
+    server = subprocess.Popen([mlflow_cli, "models", "serve", "-m", str(path), "--env-manager", "local",
+                               "--host", "127.0.0.1", "--port", str(port), "--workers", "1"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              env={**os.environ, "PATH": f"{os.path.dirname(mlflow_cli)}:{os.environ['PATH']}"})  # fmt: skip
+    try:
+        url = f"http://127.0.0.1:{port}"
+        for _ in range(240):
+            try:
+                urllib.request.urlopen(f"{url}/ping", timeout=1)
+                break
+            except OSError:
+                assert server.poll() is None, server.stderr.read().decode()[-2000:]
+                time.sleep(0.25)
+        x = example(4)
+        body = json.dumps({"inputs": {k: v.tolist() for k, v in x.items()}}).encode()
+        request = urllib.request.Request(
+            f"{url}/invocations", body, {"Content-Type": "application/json"}
+        )
+        answer = json.loads(urllib.request.urlopen(request, timeout=30).read())["predictions"]
+    finally:
+        server.terminate()
+        server.wait(10)
+    want = fitted.safety_filter()(batch_of(x), x["u_ref"])
+    np.testing.assert_allclose(np.array(answer["u"]), want.u, rtol=1e-6)
+    assert answer["status"] == want.status
+
+
+def test_a_registered_ensemble_loads_by_alias_in_a_fresh_process(model_dir, tracking, tmp_path):
+    import mlflow
+
+    from lit_safety.ensembles.registered import load_ensemble, register_ensemble
+    from lit_safety.members import client, experiment_id
+
+    _, fitted = model_dir
+    client()
+    with mlflow.start_run(experiment_id=experiment_id("ensembles")) as run:
+        first, made = register_ensemble(fitted, "ensemble-t", "weighted-all", run.info.run_id)
+        again, made_again = register_ensemble(fitted, "ensemble-t", "weighted-all", run.info.run_id)
+        other = FittedEnsemble(
+            create_aggregator("weighted", weights=[0.2, 0.2, 0.6]), fitted.models, fitted.refs
+        )
+        changed, _ = register_ensemble(other, "ensemble-t", "weighted-all", run.info.run_id)
+    assert (first, made, again, made_again, changed) == ("1", True, "1", False, "2")
+    np.testing.assert_allclose(load_ensemble("ensemble-t", alias="weighted-all")[0].aggregator.params()["weights"],
+                               [0.2, 0.2, 0.6], rtol=1e-6)  # fmt: skip
+    x = example(3)
+    np.savez(tmp_path / "x.npz", **x)
+    code = (
+        "import json, sys, mlflow, numpy as np\n"
+        "x = dict(np.load(sys.argv[1]))\n"
+        "out = mlflow.pyfunc.load_model('models:/ensemble-t@weighted-all').predict(x)\n"
+        "print(json.dumps({'u': out['u'].tolist(), 'status': list(out['status'])}))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code, str(tmp_path / "x.npz")], capture_output=True, text=True,
+                          check=True, env={**os.environ, "MLFLOW_TRACKING_URI": tracking})  # fmt: skip
+    answer = json.loads(done.stdout.strip().splitlines()[-1])
+    want = other.safety_filter()(batch_of(x), x["u_ref"])
+    np.testing.assert_allclose(np.array(answer["u"]), want.u)
+    assert answer["status"] == want.status
