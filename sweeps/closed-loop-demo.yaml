@@ -22,7 +22,11 @@ filters:
   - name: cbf-majority
     aggregation: majority
     members: [{model: idbf-ae-conv, pool: demo}, {model: sablas-ae-conv, pool: demo}]
+  # a registered ensemble by alias (lit-safety ensembles registers every Table 1 row)
+  - name: weighted-cbf
+    ensemble: {model: ensemble-demo, alias: weighted-sablas_idbf-ae-conv}
   # no perception, braking as often as each learned filter intervenes
   - {name: random-brake:idbf-member, aggregation: random-brake, rate: "match:idbf-member"}
   - {name: random-brake:idbf-average, aggregation: random-brake, rate: "match:idbf-average"}
   - {name: random-brake:cbf-majority, aggregation: random-brake, rate: "match:cbf-majority"}
+  - {name: random-brake:weighted-cbf, aggregation: random-brake, rate: "match:weighted-cbf"}

@@ -22,6 +22,7 @@ def test_short_closed_loop_run_writes_its_table(tmp_path, tracking):
         r = train_member(TrainConfig(method=method, backbone="random-vit", max_epochs=1, progress=False,
                                      out=str(tmp_path / "m")), datamodule=dm)  # fmt: skip
         client().set_registered_model_alias(f"{method}-random-vit", "cl-1", r.version)
+    register_test_ensemble(tmp_path)
     spec = {
         "name": "cl", "data": str(data), "reports": str(tmp_path / "reports"), "episodes": 1, "seconds": 1.5,
         "scenario_types": {"ind": ["merge"], "ood": ["two-way"]}, "workers": 1,
@@ -30,6 +31,7 @@ def test_short_closed_loop_run_writes_its_table(tmp_path, tracking):
             {"name": "oracle", "aggregation": "oracle"},
             {"name": "brake@dh", "aggregation": "random-brake", "rate": "match:dh"},
             {"name": "dh", "aggregation": "member", "members": [{"model": "dh-random-vit", "pool": "cl"}]},
+            {"name": "ens", "ensemble": {"model": "ensemble-cl", "alias": "uniform-both"}},
             {"name": "vote", "aggregation": "majority", "members": [{"model": "dh-random-vit", "pool": "cl"},
                                                                      {"model": "idbf-random-vit", "pool": "cl"}]},
         ],
@@ -38,12 +40,19 @@ def test_short_closed_loop_run_writes_its_table(tmp_path, tracking):
     path.write_text(yaml.safe_dump(spec))
     folder = evaluate(str(path), log=lambda *a, **k: None)
     table = pd.read_csv(folder / "closed_loop.csv")
-    assert len(table) == 10 and set(table["filter"]) == {"none", "oracle", "brake@dh", "dh", "vote"}
+    assert len(table) == 12 and set(table["filter"]) == {
+        "none",
+        "oracle",
+        "brake@dh",
+        "dh",
+        "vote",
+        "ens",
+    }
     assert set(table["split"]) == {"ind", "ood"}
     none = table[table["filter"] == "none"]
     assert (none.interventions_per_step == 0).all() and (none.mean_correction == 0).all()
     assert (none.stall == 0).all()  # the unfiltered car is the yardstick of progress
-    assert (table[table["filter"].isin(["dh", "vote"])].backbone_ms > 0).all()
+    assert (table[table["filter"].isin(["dh", "vote", "ens"])].backbone_ms > 0).all()
     for col in (
         "collision",
         "off_road",
@@ -58,10 +67,27 @@ def test_short_closed_loop_run_writes_its_table(tmp_path, tracking):
     assert set(zip(tests["filter"], tests["against"], strict=True)) == {
         ("dh", "none"),
         ("vote", "none"),
+        ("ens", "none"),
         ("dh", "brake@dh"),
     }
     assert set(tests.fewer_failures) <= {"holds", "fails", "not significant"}
     assert (folder / "closed_loop.png").exists()
+
+
+def register_test_ensemble(tmp_path) -> None:
+    """The two members' average as the registered ensemble ``ensemble-cl@uniform-both``."""
+    import mlflow
+
+    from lit_safety.aggregators import create_aggregator
+    from lit_safety.ensembles.artifact import FittedEnsemble
+    from lit_safety.ensembles.registered import register_ensemble
+    from lit_safety.members import experiment_id, load_member
+
+    loaded = [load_member(f"{m}-random-vit", alias="cl-1") for m in ("dh", "idbf")]
+    fitted = FittedEnsemble(create_aggregator("uniform"), [m for m, _ in loaded],
+                            [{"name": mv.name, "version": mv.version} for _, mv in loaded])  # fmt: skip
+    with mlflow.start_run(experiment_id=experiment_id("ensembles")) as run:
+        register_ensemble(fitted, "ensemble-cl", "uniform-both", run.info.run_id)
 
 
 def spec_file(tmp_path, filters) -> str:
@@ -81,6 +107,15 @@ def test_every_registry_aggregation_is_a_closed_loop_filter_and_others_are_named
     )
     with pytest.raises(SpecError, match="aggregation 'median' is not one of"):
         load_spec(spec_file(tmp_path, [{"name": "m", "aggregation": "median"}]))
+    with pytest.raises(SpecError, match="ensemble must be {model: ensemble-<spec>, alias: A}"):
+        load_spec(spec_file(tmp_path, [{"name": "e", "ensemble": {"model": "ensemble-demo"}}]))
+    with pytest.raises(SpecError, match="takes its members and aggregation from the registered"):
+        load_spec(spec_file(tmp_path, [{"name": "e", "aggregation": "majority",
+                                        "ensemble": {"model": "ensemble-demo", "alias": "a"}}]))  # fmt: skip
+    spec = load_spec(
+        spec_file(tmp_path, [{"name": "e", "ensemble": {"model": "ensemble-demo", "version": 3}}])
+    )
+    assert spec.filters[-1]["aggregation"] == "ensemble"
 
 
 def test_weighted_and_consensus_filters_check_their_members():

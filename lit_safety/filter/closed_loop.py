@@ -45,10 +45,17 @@ from lit_safety.data.simulator import (
 )
 from lit_safety.data.views import observe, view_grid
 from lit_safety.filter.closed_loop_report import write_results
-from lit_safety.filter.policies import Policy, SpecError, build_policies, filter_kinds
+from lit_safety.filter.policies import (
+    ENSEMBLE,
+    Policy,
+    SpecError,
+    build_policies,
+    ensemble_selector,
+    filter_kinds,
+)
 
 FILTER_KEYS = {"name", "aggregation", "members", "solver", "rate", "fallback", "metric", "weights",
-               "consensus"}  # fmt: skip
+               "consensus", "ensemble"}  # fmt: skip
 
 
 @dataclass
@@ -92,6 +99,12 @@ class ClosedLoopSpec:
                 )
         names = [f.get("name") for f in self.filters]
         for f in self.filters:
+            if "ensemble" in f:  # a registered ensemble brings its own aggregation
+                f.setdefault("aggregation", ENSEMBLE)
+                ensemble_selector(f)
+                if f["aggregation"] != ENSEMBLE or "members" in f:
+                    raise SpecError(f"{path}: filter {f.get('name')}: an ensemble filter takes its "
+                                    "members and aggregation from the registered ensemble")  # fmt: skip
             bad = set(f) - FILTER_KEYS
             if bad:
                 raise SpecError(f"{path}: filter {f.get('name')}: unknown key(s) {sorted(bad)}")

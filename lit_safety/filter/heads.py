@@ -1,8 +1,8 @@
 """Every member's constraint (a, b) and barrier B at the last frame of a window, in one call.
 
 The filter's per-step cost is the members' heads: each re-encodes the window and, for a CBF,
-takes ∇B. ``MemberHeads`` evaluates them one member at a time; the stacked evaluation of
-members that share a shape is in ``stacked.py``.
+takes ∇B. ``MemberHeads`` evaluates the members that share a shape together (``stacked.py``)
+and any other one at a time.
 """
 
 from __future__ import annotations
@@ -20,16 +20,37 @@ class HeadValues:
 
 
 class MemberHeads:
-    def __init__(self, members):
+    """Members grouped by shape (``stacked.StackedGroup``); the rest one at a time."""
+
+    def __init__(self, members, stack: bool = True):
+        from lit_safety.filter.stacked import StackedGroup, group_key
+
         self.members = list(members)
+        groups: dict[tuple, list[int]] = {}
+        self.single = []
+        for i, m in enumerate(self.members):
+            key = group_key(m) if stack else None
+            if key is None:
+                self.single.append(i)
+            else:
+                groups.setdefault(key, []).append(i)
+        self.groups = [
+            (idx, StackedGroup([self.members[i] for i in idx])) for idx in groups.values()
+        ]
 
     def __call__(self, batch: dict) -> HeadValues:
-        a, b, barrier = [], [], []
-        for model in self.members:
+        n, size = len(self.members), len(batch["controls"])
+        m = self.members[0].hparams.control_dim
+        a, b = np.empty((n, size, m), np.float32), np.empty((n, size), np.float32)
+        barrier = np.full((n, size), np.nan, np.float32)
+        for idx, group in self.groups:
+            ga, gb, gbar = group(batch)
+            a[idx], b[idx], barrier[idx] = ga.numpy(), gb.numpy(), gbar.numpy()
+        for i in self.single:
+            model = self.members[i]
             x = model.encode(batch)[:, -1]
             ai, bi = model.constraint(x)
-            a.append(ai.detach().numpy())
-            b.append(bi.detach().numpy())
-            barrier.append(model.barrier(x).detach().numpy() if model.has_barrier
-                           else np.full(len(x), np.nan, np.float32))  # fmt: skip
-        return HeadValues(np.stack(a), np.stack(b), np.stack(barrier))
+            a[i], b[i] = ai.detach().numpy(), bi.detach().numpy()
+            if model.has_barrier:
+                barrier[i] = model.barrier(x).detach().numpy()
+        return HeadValues(a, b, barrier)

@@ -7,23 +7,23 @@ control that drives.
 
 from __future__ import annotations
 
-import time
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from lit_safety.aggregators import aggregator_names, create_aggregator
 from lit_safety.config import ConfigError
 from lit_safety.data.simulator import BOUNDS, Counterfactual, safe_alternative
+from lit_safety.ensembles.registered import load_ensemble
 from lit_safety.ensembles.spec import resolve
 from lit_safety.filter.embedder import OnlineEmbedder
 from lit_safety.filter.safety_filter import ALIASES, SafetyFilter
+from lit_safety.filter.wrapper import OnlineFilter
 from lit_safety.members import client, load_member
 
 BASELINES = ("none", "no-accel", "random-brake", "oracle")
+ENSEMBLE = "ensemble"  # a registered ensemble: {ensemble: {model: ensemble-<spec>, alias: A}}
 
 
 class SpecError(ConfigError):
@@ -78,37 +78,38 @@ class Oracle(Policy):
 
 
 class Learned(Policy):
-    """A SafetyFilter over members, with the online embedding of the current views."""
+    """A SafetyFilter over members, behind the same ``OnlineFilter`` as ``SafetyFilterWrapper``."""
 
     needs_views = True
 
     def __init__(self, flt, embedder, window: int):
-        self.flt, self.embedder, self.window = flt, embedder, window
+        self.online = OnlineFilter(flt, embedder, window)
+
+    @property
+    def timing(self) -> np.ndarray:
+        return self.online.timing
 
     def reset(self, seed: int) -> None:
         super().reset(seed)
-        self.history: deque = deque(maxlen=self.window)
-        self.controls: deque = deque(maxlen=self.window)
-        self.timing = np.zeros(3)
+        self.online.reset()
 
     def act(self, env, views, u_ref, ref_safe):
-        t0 = time.perf_counter()
-        self.history.append(self.embedder(views))
-        t1 = time.perf_counter()
-        past = [*self.controls, u_ref][-len(self.history) :]  # the last entry is not read
-        batch = {"embeddings": {k: torch.stack([h[k] for h in self.history])[None] for k in self.history[0]},
-                 "controls": torch.tensor(np.array(past), dtype=torch.float32)[None]}  # fmt: skip
-        h = self.flt.heads(batch)
-        t2 = time.perf_counter()
-        r = self.flt.filter(h.a, h.b, u_ref[None])
-        self.timing += (t1 - t0, t2 - t1, time.perf_counter() - t2)
-        self.controls.append(r.u[0])
-        return Step(r.u[0], bool(r.intervened[0]), r.status[0])
+        u, info = self.online(views, u_ref)
+        return Step(u, info["intervened"], info["status"])
 
 
 def filter_kinds() -> list[str]:
     """Every ``aggregation`` a closed-loop filter may name: the baselines, then the registry's."""
-    return [*BASELINES, *ALIASES, *aggregator_names()]
+    return [*BASELINES, ENSEMBLE, *ALIASES, *aggregator_names()]
+
+
+def ensemble_selector(f: dict) -> dict:
+    """``load_ensemble``'s arguments from a filter's ``ensemble: {model, alias | version}``."""
+    sel = f.get("ensemble")
+    if not isinstance(sel, dict) or "model" not in sel or not ({"alias", "version"} & set(sel)):
+        raise SpecError(f"filter {f.get('name')}: ensemble must be {{model: ensemble-<spec>, alias: A}} "
+                        f"(or version: N), got {sel!r}")  # fmt: skip
+    return {"name": sel["model"], "alias": sel.get("alias"), "version": sel.get("version")}
 
 
 def learned_aggregator(f: dict, keys: list[str]):
@@ -161,6 +162,11 @@ def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[s
             out[f["name"]] = RandomBrake(rate)
         elif kind == "oracle":
             out[f["name"]] = Oracle(Counterfactual())
+        elif kind == ENSEMBLE:
+            ensemble = load_ensemble(**ensemble_selector(f))[0]
+            flt = ensemble.safety_filter(f.get("solver", "auto"), fallback=f.get("fallback", spec.fallback),
+                                         metric=f.get("metric", spec.metric), bounds=BOUNDS)  # fmt: skip
+            out[f["name"]] = Learned(flt, OnlineEmbedder(ensemble.models, data), spec.window)
         else:
             refs = [r for sel in f["members"] for r in resolve(sel, client())]
             if not refs:

@@ -23,6 +23,10 @@ ALIASES = {
     "average": "uniform",
 }  # the closed loop's names for one or N members
 
+# from this many samples on, one-row QPs are solved as arrays (``closed_form``); below it the
+# scalar exact path is faster (a closed-loop step: about 40 µs against 270 µs for one sample)
+BATCHED_FROM = 16
+
 # the QP's distance: controls scaled by the box's half-ranges, raw, or acceleration only (the
 # steering stays the driver's, and the QP is 1-D)
 METRICS = ("box", "euclidean", "longitudinal")
@@ -109,7 +113,8 @@ class SafetyFilter:
         n_batch = len(u_ref)
         sel = self.aggregator.select(a, b, u_ref, self.keys)
         every = [np.arange(len(a))] * n_batch
-        if sel.A is not None and self.solver in ("auto", "closed-form") and u_ref.shape[1] == 2:
+        if (sel.A is not None and self.solver in ("auto", "closed-form") and u_ref.shape[1] == 2
+                and n_batch > BATCHED_FROM):  # fmt: skip
             return self._batched(sel.A, sel.b, u_ref, lo, hi, every)  # one row per sample, exact
         if sel.A is not None:
             rows_of, systems = every, [(sel.A[i : i + 1], sel.b[i : i + 1]) for i in range(n_batch)]

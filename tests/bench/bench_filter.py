@@ -4,6 +4,7 @@ reach for; batched throughput for 10k states; closed-loop steps per second."""
 from __future__ import annotations
 
 import time
+from functools import partial
 
 import numpy as np
 
@@ -81,6 +82,72 @@ def main() -> None:
         print(
             f"  batched, {n} states x 5 members, {agg} ({solver}): {dt:.3f} s = {n / dt:,.0f} states/s"
         )
+
+    step_latency()
+
+
+def percentiles(fn, n: int = 400, passes: int = 3) -> tuple[float, float]:
+    """(p50, p99) in ms of ``fn()``: ``n`` calls per pass after a warm-up, the quietest of
+    ``passes`` passes (the one with the lowest p50: this machine is shared)."""
+    best = (np.inf, np.inf)
+    for _ in range(passes):
+        for _ in range(20):
+            fn()
+        times = []
+        for _ in range(n):
+            t = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t)
+        p50, p99 = 1e3 * float(np.median(times)), 1e3 * float(np.quantile(times, 0.99))
+        best = min(best, (p50, p99))
+    return best
+
+
+def one_step(flt, batch, u_ref):
+    h = flt.heads(batch)
+    return flt.filter(h.a, h.b, u_ref)
+
+
+def step_latency() -> None:
+    """One closed-loop step per component, for 1, 5 and 15 members (iDBF and SABLAS, the demo's
+    shapes: 5 cameras x 256, a window of 5): the backbone on 5 views, the heads stacked against
+    one member at a time (the baseline), and the QP of the average and of the majority vote."""
+    import torch
+    from PIL import Image
+
+    from lit_safety.backbones import create_backbone
+    from lit_safety.filter.heads import MemberHeads
+    from lit_safety.methods import create_method
+
+    torch.set_num_threads(1)
+    print(
+        "per-step latency, 1 thread, p50 / p99 in ms, quietest of 3 passes (window 5, 5 cameras x 256, batch 1):"
+    )
+    backbone = create_backbone("ae-conv")
+    views = [Image.fromarray(np.full((64, 64, 3), 90 + 20 * i, np.uint8)) for i in range(5)]
+    with torch.no_grad():
+        p50, p99 = percentiles(
+            lambda: backbone(torch.stack([backbone.preprocess(v) for v in views])), 100
+        )
+    print(f"  backbone ae-conv, 5 views: {p50:.2f} / {p99:.2f}")
+    torch.manual_seed(0)
+    batch = {"embeddings": {"ae-conv": torch.randn(1, 5, 5, 256)}, "controls": torch.randn(1, 5, 2)}
+    u_ref = np.array([[2.0, 0.1]])
+    for n in (1, 5, 15):
+        members = [create_method(("idbf", "sablas")[i % 2], backbone="ae-conv", embed_dim=256,
+                                 num_cameras=5).eval() for i in range(n)]  # fmt: skip
+        stacked, loop = MemberHeads(members), MemberHeads(members, stack=False)
+        with torch.no_grad():
+            s50, s99 = percentiles(partial(stacked, batch))
+            l50, l99 = percentiles(partial(loop, batch), 100)
+        line = f"  {n:2d} members: heads stacked {s50:.2f} / {s99:.2f}, one at a time {l50:.2f} / {l99:.2f} ({l50 / s50:.1f}x)"
+        for agg in ("average", "majority"):
+            flt = SafetyFilter(members, (LO, HI), agg)
+            h = flt.heads(batch)
+            q50, q99 = percentiles(partial(flt.filter, h.a, h.b, u_ref))
+            both50, both99 = percentiles(partial(one_step, flt, batch, u_ref))
+            line += f"; QP {agg} {q50:.3f} / {q99:.3f}, heads + QP {both50:.2f} / {both99:.2f}"
+        print(line, flush=True)
 
 
 if __name__ == "__main__":

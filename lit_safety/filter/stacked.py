@@ -1,0 +1,153 @@
+"""Members that share a shape evaluated as one: each layer a single batched matmul over members.
+
+One step of a 5-member filter otherwise runs 5 encoders and 5 autograd passes, each a few
+dozen tiny ops whose fixed cost dominates on a CPU. Here the weights of G members are stacked
+[G, out, in] and every op serves all G at once; ∇B is taken in closed form back through the
+barrier's ReLU layers and tanh (relu'(0) = 0, as autograd takes it). ``tests/test_heads.py``
+holds it to the members' own ``encode`` and ``constraint``; members of any other shape (a plugin
+that overrides them, ``blind``) are evaluated one at a time.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from lit_safety.methods.base import SafetyTask
+from lit_safety.methods.cbf import ControlAffineCBF
+from lit_safety.methods.dh import DH
+from lit_safety.methods.encoder import StateEncoder
+
+# per Linear: W [G, out, in] and its transpose [G, in, out], each contiguous (a transposed view
+# makes every matmul about twice as slow at these sizes), and b [G, 1, out]
+Layers = list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+
+
+def _same(model, base: type, names: tuple[str, ...]) -> bool:
+    return isinstance(model, base) and all(
+        getattr(type(model), n) is getattr(base, n) for n in names
+    )
+
+
+def kind_of(model) -> str | None:
+    """The method kind ("cbf" or "dh"), or None where stacking would not be the member's own arithmetic."""
+    if model.hparams.get("blind") or type(model.encoder) is not StateEncoder:
+        return None
+    if not _same(model, SafetyTask, ("encode", "normalised")):
+        return None
+    if _same(
+        model, ControlAffineCBF, ("constraint", "barrier", "affine", "dynamics", "barrier_and_grad")
+    ):
+        return "cbf"
+    if _same(model, DH, ("constraint",)):
+        return "dh"
+    return None
+
+
+def group_key(model) -> tuple | None:
+    kind = kind_of(model)
+    if kind is None:
+        return None
+    shapes = tuple((k, tuple(v.shape)) for k, v in model.state_dict().items())
+    return kind, model.hparams.backbone, shapes
+
+
+def stack_layers(modules: list[nn.Module]) -> Layers:
+    """The Linear layers of G Sequentials of one shape (Linear and ReLU only), stacked."""
+    flat = [[m for m in seq.modules() if not isinstance(m, nn.Sequential)] for seq in modules]
+    if any(not isinstance(m, nn.Linear | nn.ReLU) for m in flat[0]):
+        raise TypeError("only Sequentials of Linear and ReLU layers stack")
+    return [linear(torch.stack([f[i].weight for f in flat]), torch.stack([f[i].bias for f in flat])[:, None])
+            for i, m in enumerate(flat[0]) if isinstance(m, nn.Linear)]  # fmt: skip
+
+
+def linear(w: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    return w.contiguous(), w.transpose(1, 2).contiguous(), b
+
+
+def run_mlp(layers: Layers, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """X [G, N, in] through Linear (ReLU Linear)*: the output and the hidden pre-activations."""
+    hidden = []
+    for j, (_, wt, b) in enumerate(layers):
+        x = torch.bmm(x, wt).add_(b)
+        if j < len(layers) - 1:
+            hidden.append(x)
+            x = torch.relu(x)
+    return x, hidden
+
+
+class StackedGroup:
+    """G members of one method kind, backbone and shape; ``__call__`` gives a, b, B [G, B, ...]."""
+
+    @torch.no_grad()
+    def __init__(self, models: list):
+        self.kind, self.backbone = kind_of(models[0]), models[0].hparams.backbone
+        enc = [m.encoder for m in models]
+        d, c = enc[0].norm.normalized_shape[0], enc[0].num_cameras
+        self.eps, self.g = enc[0].norm.eps, len(models)
+        ln_w, ln_b = (
+            torch.stack([e.norm.weight for e in enc]),
+            torch.stack([e.norm.bias for e in enc]),
+        )
+        (w1, _, b1), self.camera2 = stack_layers([e.camera for e in enc])
+        # the LayerNorm's affine folded into the first camera layer; the camera's one-hot code
+        # is a column of that layer's weight, added per camera
+        self.camera1 = linear(w1[:, :, :d] * ln_w[:, None, :],
+                              b1 + torch.einsum("ghd,gd->gh", w1[:, :, :d], ln_b)[:, None])  # fmt: skip
+        self.position = w1[:, :, d : d + c].transpose(1, 2)[:, None]  # [G, 1, C, H]
+        self.score = stack_layers([e.score for e in enc])[0]
+        (ws1, _, bs1), self.state2 = stack_layers([e.state for e in enc])
+        hdim, latent = w1.shape[1], enc[0].latent
+        self.state_h = linear(ws1[:, :, :hdim], bs1)
+        self.state_x = linear(ws1[:, :, hdim : hdim + latent], bs1)
+        self.state_u = linear(ws1[:, :, hdim + latent :], bs1)
+        self.scale = torch.stack([m.control_scale for m in models])  # [G, m]
+        if self.kind == "cbf":
+            self.barrier = stack_layers([m.barrier_net for m in models])
+            self.f, self.gx = (
+                stack_layers([m.f for m in models]),
+                stack_layers([m.g for m in models]),
+            )
+            self.alpha = torch.tensor([[m.hparams.alpha] for m in models], dtype=torch.float32)
+        else:
+            self.hyperplane = stack_layers([m.hyperplane for m in models])
+
+    def encode(self, emb: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+        """Embeddings [B, T, C, D], controls [B, T, m] -> the last frame's state [G, B, latent]."""
+        b, t, c, d = emb.shape
+        g = self.g
+        n = F.layer_norm(emb, (d,), eps=self.eps).reshape(1, b * t * c, d).expand(g, -1, -1)
+        r = run_mlp([self.camera1], n)[0].view(g, b * t, c, -1) + self.position
+        r = torch.relu(run_mlp([self.camera2], torch.relu(r).view(g, b * t * c, -1))[0])
+        weights = run_mlp([self.score], r)[0].view(g, b * t, c).softmax(-1)
+        h = (weights.unsqueeze(-1) * r.view(g, b * t, c, -1)).sum(2)
+        hp = run_mlp([self.state_h], h)[0].view(g, b, t, -1)
+        # u_{t-1}'s term for every step at once (u_{-1} = 0): only x_{t-1}'s is left in the loop
+        u = controls[:, :-1].reshape(1, -1, controls.shape[-1]) / self.scale[:, None]
+        if t > 1:
+            hp[:, :, 1:] += torch.bmm(u, self.state_u[1]).view(g, b, t - 1, -1)
+        wx, (_, ws2, bs2) = self.state_x[1], self.state2
+        x = torch.bmm(torch.relu(hp[:, :, 0]), ws2).add_(bs2)  # x_{-1} = 0
+        for i in range(1, t):
+            x = torch.bmm(torch.relu(torch.baddbmm(hp[:, :, i], x, wx)), ws2).add_(bs2)
+        return x
+
+    @torch.inference_mode()
+    def __call__(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        x = self.encode(batch["embeddings"][self.backbone], batch["controls"])
+        scale = self.scale[:, None]
+        if self.kind == "dh":
+            out, _ = run_mlp(self.hyperplane, x)
+            m = scale.shape[-1]
+            return out[..., :m] / scale, out[..., m], torch.full(out.shape[:2], float("nan"))
+        out, hidden = run_mlp(self.barrier, x)
+        barrier = torch.tanh(out[..., 0])
+        grad = (1 - barrier**2).unsqueeze(-1) * self.barrier[-1][0]  # [G, B, in]: W is [G, 1, in]
+        for (w, _, _), z in zip(reversed(self.barrier[:-1]), reversed(hidden), strict=True):
+            grad = torch.bmm(grad * (z > 0), w)
+        f, _ = run_mlp(self.f, x)
+        g, _ = run_mlp(self.gx, x)
+        g = g.view(*g.shape[:2], f.shape[-1], -1)
+        a = (grad.unsqueeze(-1) * g).sum(-2) / scale
+        return a, (grad * f).sum(-1) + self.alpha * barrier, barrier

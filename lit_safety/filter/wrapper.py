@@ -1,0 +1,87 @@
+"""A safety filter in front of any gymnasium environment's actions.
+
+    env = SafetyFilterWrapper(env, load_ensemble("ensemble-demo", alias="uniform-idbf-ae-conv")[0],
+                              embedder, views=highway_views(64))
+
+``OnlineFilter`` keeps what the members read (the last T frames' embeddings and the controls
+that drove them), embeds the current views, and filters u_ref; the closed loop drives its
+learned filters through the same object.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+
+class OnlineFilter:
+    """Step by step: views and u_ref in, the filtered control and what the filter did out."""
+
+    def __init__(self, flt, embedder: Callable, window: int = 5):
+        """``flt``: a ``SafetyFilter`` (or a fitted ensemble, whose filter is used);
+        ``embedder``: views [cameras, H, W, 3] -> {backbone: [cameras, width]}.
+        """
+        self.flt = flt.safety_filter() if hasattr(flt, "safety_filter") else flt
+        self.embedder, self.window = embedder, window
+        self.reset()
+
+    def reset(self) -> None:
+        self.history: deque = deque(maxlen=self.window)
+        self.controls: deque = deque(maxlen=self.window)
+        self.timing = np.zeros(3)  # seconds in the backbone, the heads and the QP, summed
+
+    def __call__(self, views, u_ref) -> tuple[np.ndarray, dict]:
+        u_ref = np.asarray(u_ref, float)
+        t0 = time.perf_counter()
+        self.history.append(self.embedder(views))
+        t1 = time.perf_counter()
+        past = [*self.controls, u_ref][-len(self.history) :]  # the last entry is not read
+        batch = {"embeddings": {k: torch.stack([h[k] for h in self.history])[None] for k in self.history[0]},
+                 "controls": torch.tensor(np.array(past), dtype=torch.float32)[None]}  # fmt: skip
+        h = self.flt.heads(batch)
+        t2 = time.perf_counter()
+        r = self.flt.filter(h.a, h.b, u_ref[None])
+        spent = np.array([t1 - t0, t2 - t1, time.perf_counter() - t2])
+        self.timing += spent
+        self.controls.append(r.u[0])
+        info = {"u_ref": u_ref, "u": r.u[0], "intervened": bool(r.intervened[0]), "status": r.status[0],
+                "barrier": h.barrier[:, 0], "latency_ms": dict(zip(("backbone", "heads", "qp"), 1000 * spent,
+                                                                   strict=True))}  # fmt: skip
+        return r.u[0], info
+
+
+def highway_views(view_size: int = 64) -> Callable:
+    """The collector's camera views of a highway-env environment (``render_mode="rgb_array"``)."""
+    from lit_safety.data.views import observe, view_grid
+
+    grid = view_grid(view_size)
+    return lambda env: observe(env.unwrapped, grid)
+
+
+class SafetyFilterWrapper(gym.ActionWrapper):
+    """Filters every action; ``info`` gains ``u_ref``, ``u``, ``intervened``, ``status``,
+    ``barrier`` (each member's B) and ``latency_ms`` (backbone, heads, QP).
+    """
+
+    def __init__(self, env, ensemble, embedder: Callable, views: Callable, window: int = 5):
+        """``views``: env -> the camera views the members' backbones embed."""
+        super().__init__(env)
+        self.online, self.views = OnlineFilter(ensemble, embedder, window), views
+        self.last: dict = {}
+
+    def reset(self, **kwargs):
+        self.online.reset()
+        return self.env.reset(**kwargs)
+
+    def action(self, action):
+        u, self.last = self.online(self.views(self.env), action)
+        return u.astype(np.asarray(action).dtype, copy=False)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        return obs, reward, terminated, truncated, {**info, **self.last}

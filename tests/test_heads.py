@@ -1,0 +1,55 @@
+"""The stacked heads are the members' own arithmetic: a, b and B as each member computes them."""
+
+import numpy as np
+import pytest
+import torch
+
+from lit_safety.filter.heads import MemberHeads
+from lit_safety.methods import create_method
+
+
+def mixed_members():
+    torch.manual_seed(0)
+    dims = dict(embed_dim=12, num_cameras=3, control_scale=[2.0, 0.3])
+    specs = [("idbf", "a", {}), ("idbf", "a", {"alpha": 2.0}), ("sablas", "a", {}),  # one group
+             ("idbf", "a", {"head": "deeper"}), ("dh", "a", {}), ("dh", "a", {}),  # two groups
+             ("idbf", "b", {"latent": 8}), ("dh-logistic", "a", {}),  # stacked with the DHs
+             ("idbf", "a", {"blind": True})]  # one at a time  # fmt: skip
+    models = [create_method(m, backbone=bb, **dims, **hp).eval() for m, bb, hp in specs]
+    for m in models:  # off the initialisation, so that every layer matters
+        for p in m.parameters():
+            p.data.add_(0.3 * torch.randn_like(p))
+    return models
+
+
+def test_stacked_heads_match_each_members_encode_and_constraint():
+    models = mixed_members()
+    batch = {"embeddings": {"a": torch.randn(7, 4, 3, 12), "b": torch.randn(7, 4, 3, 12)},
+             "controls": torch.randn(7, 4, 2)}  # fmt: skip
+    heads = MemberHeads(models)
+    assert sorted(len(idx) for idx, _ in heads.groups) == [1, 1, 3, 3] and heads.single == [8]
+    got = heads(batch)
+    want = MemberHeads(models, stack=False)(batch)
+    np.testing.assert_allclose(got.a, want.a, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(got.b, want.b, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(got.barrier, want.barrier, rtol=1e-4, atol=1e-6)
+    assert np.isnan(got.barrier[[4, 5, 7]]).all() and not np.isnan(got.barrier[[0, 6]]).any()
+    # and the one-at-a-time values are the members' own
+    x = models[0].encode(batch)[:, -1]
+    a0, b0 = models[0].constraint(x)
+    np.testing.assert_allclose(want.a[0], a0.detach().numpy(), rtol=1e-6)
+    np.testing.assert_allclose(want.barrier[0], models[0].barrier(x).detach().numpy(), rtol=1e-6)
+
+
+@pytest.mark.parametrize("window", [1, 5])
+def test_a_relu_at_exactly_zero_takes_autograds_derivative(window):
+    torch.manual_seed(1)
+    m = create_method("idbf", backbone="a", embed_dim=4, num_cameras=2).eval()
+    m.barrier_net[0].bias.data.fill_(0.0)
+    m.barrier_net[0].weight.data[:5] = 0.0  # 5 hidden units with pre-activation exactly 0
+    batch = {
+        "embeddings": {"a": torch.randn(3, window, 2, 4)},
+        "controls": torch.randn(3, window, 2),
+    }
+    got, want = MemberHeads([m])(batch), MemberHeads([m], stack=False)(batch)
+    np.testing.assert_allclose(got.a, want.a, rtol=1e-4, atol=1e-6)
