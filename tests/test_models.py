@@ -104,38 +104,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_a_served_model_answers_a_post_on_localhost(model_dir):
-    path, fitted = model_dir
-    port = free_port()
-    mlflow_cli = os.path.join(os.path.dirname(sys.executable), "mlflow")
-    server = subprocess.Popen([mlflow_cli, "models", "serve", "-m", str(path), "--env-manager", "local",
-                               "--host", "127.0.0.1", "--port", str(port), "--workers", "1"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                              env={**os.environ, "PATH": f"{os.path.dirname(mlflow_cli)}:{os.environ['PATH']}"})  # fmt: skip
-    try:
-        url = f"http://127.0.0.1:{port}"
-        for _ in range(240):
-            try:
-                urllib.request.urlopen(f"{url}/ping", timeout=1)
-                break
-            except OSError:
-                assert server.poll() is None, server.stderr.read().decode()[-2000:]
-                time.sleep(0.25)
-        x = example(4)
-        body = json.dumps({"inputs": {k: v.tolist() for k, v in x.items()}}).encode()
-        request = urllib.request.Request(
-            f"{url}/invocations", body, {"Content-Type": "application/json"}
-        )
-        answer = json.loads(urllib.request.urlopen(request, timeout=30).read())["predictions"]
-    finally:
-        server.terminate()
-        server.wait(10)
-    want = fitted.safety_filter()(batch_of(x), x["u_ref"])
-    np.testing.assert_allclose(np.array(answer["u"]), want.u, rtol=1e-6)
-    assert answer["status"] == want.status
-
-
-def test_a_registered_ensemble_loads_by_alias_in_a_fresh_process(model_dir, tracking, tmp_path):
+def test_a_registered_ensemble_is_served_by_alias_and_answers_a_post(model_dir, tracking):
     import mlflow
 
     from lit_safety.ensembles.registered import load_ensemble, register_ensemble
@@ -153,17 +122,36 @@ def test_a_registered_ensemble_loads_by_alias_in_a_fresh_process(model_dir, trac
     assert (first, made, again, made_again, changed) == ("1", True, "1", False, "2")
     np.testing.assert_allclose(load_ensemble("ensemble-t", alias="weighted-all")[0].aggregator.params()["weights"],
                                [0.2, 0.2, 0.6], rtol=1e-6)  # fmt: skip
-    x = example(3)
-    np.savez(tmp_path / "x.npz", **x)
-    code = (
-        "import json, sys, mlflow, numpy as np\n"
-        "x = dict(np.load(sys.argv[1]))\n"
-        "out = mlflow.pyfunc.load_model('models:/ensemble-t@weighted-all').predict(x)\n"
-        "print(json.dumps({'u': out['u'].tolist(), 'status': list(out['status'])}))\n"
-    )
-    done = subprocess.run([sys.executable, "-c", code, str(tmp_path / "x.npz")], capture_output=True, text=True,
-                          check=True, env={**os.environ, "MLFLOW_TRACKING_URI": tracking})  # fmt: skip
-    answer = json.loads(done.stdout.strip().splitlines()[-1])
+    # a fresh process, the MLflow server of the registry: served by alias on 127.0.0.1, one POST
+    x = example(4)
+    answer = serve_and_post("models:/ensemble-t@weighted-all", x, {"MLFLOW_TRACKING_URI": tracking})
     want = other.safety_filter()(batch_of(x), x["u_ref"])
-    np.testing.assert_allclose(np.array(answer["u"]), want.u)
-    assert answer["status"] == want.status
+    np.testing.assert_allclose(np.array(answer["u"]), want.u, rtol=1e-6)
+    assert answer["status"] == want.status and np.array(answer["B"]).shape == (4, 3)
+
+
+def serve_and_post(model_uri: str, x: dict, env: dict) -> dict:
+    """``mlflow models serve`` on a free port of 127.0.0.1, then one POST of ``x``; the answer."""
+    port = free_port()
+    mlflow_cli = os.path.join(os.path.dirname(sys.executable), "mlflow")
+    env = {**os.environ, **env, "PATH": f"{os.path.dirname(mlflow_cli)}:{os.environ['PATH']}"}
+    server = subprocess.Popen([mlflow_cli, "models", "serve", "-m", model_uri, "--env-manager", "local",
+                               "--host", "127.0.0.1", "--port", str(port), "--workers", "1"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)  # fmt: skip
+    try:
+        url = f"http://127.0.0.1:{port}"
+        for _ in range(240):
+            try:
+                urllib.request.urlopen(f"{url}/ping", timeout=1)
+                break
+            except OSError:
+                assert server.poll() is None, server.stderr.read().decode()[-2000:]
+                time.sleep(0.25)
+        body = json.dumps({"inputs": {k: v.tolist() for k, v in x.items()}}).encode()
+        request = urllib.request.Request(
+            f"{url}/invocations", body, {"Content-Type": "application/json"}
+        )
+        return json.loads(urllib.request.urlopen(request, timeout=30).read())["predictions"]
+    finally:
+        server.terminate()
+        server.wait(10)
