@@ -44,6 +44,8 @@ def client():
 
     uri = tracking_uri()
     mlflow.set_tracking_uri(uri)
+    # a progress bar per downloaded member floods the logs of the ensembles and the closed loop
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     if uri in _READY:
         return MlflowClient(uri)
     with sqlite_init_lock(uri), _bounded_retries():

@@ -12,6 +12,7 @@ import json
 import os
 import shutil
 import time
+import warnings
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -93,8 +94,15 @@ class EmbeddingStore:
             )
 
     def load(self, chunk: int = 8192) -> torch.Tensor:
-        """The whole array in memory as float16, checked for NaN and Inf."""
-        out = torch.from_numpy(np.array(self.array))
+        """The array as a float16 tensor over the memory map, checked for NaN and Inf.
+
+        Nothing is copied: a batch reads its rows through the OS page cache, which every process
+        on the host shares, so N sweep workers hold one copy of the store, not N. The tensor is
+        read-only (the map is), and ``SegmentWindows`` only ever indexes it.
+        """
+        with warnings.catch_warnings():  # torch warns that the mapped array is not writable
+            warnings.simplefilter("ignore", UserWarning)
+            out = torch.from_numpy(self.array)
         for start in range(0, len(out), chunk):
             block = out[start : start + chunk]
             if not torch.isfinite(block).all():

@@ -101,11 +101,104 @@ def datamodule_epoch(
     )
 
 
+def _memory() -> dict[str, float]:
+    """This process's peak RSS, and its RSS and PSS now, in GB (Linux /proc)."""
+    import resource
+
+    now = {}
+    for line in open("/proc/self/smaps_rollup"):
+        key, *rest = line.split()
+        if key in ("Rss:", "Pss:"):
+            now[key[:-1].lower()] = int(rest[0]) / 1e6
+    return {"peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, **now}
+
+
+def _mapped_pss(name: str) -> float:
+    """GB of PSS in this process's mappings of files named ``name``."""
+    total, inside = 0, False
+    for line in open("/proc/self/smaps"):
+        parts = line.split()
+        if "-" in parts[0] and len(parts) >= 5:  # a mapping's header line
+            inside = parts[-1].endswith(name)
+        elif inside and parts[0] == "Pss:":
+            total += int(parts[1])
+    return total / 1e6
+
+
+def _store_worker(path: str, copy: bool, epochs: int, barrier, out) -> None:
+    """One sweep worker's view of a store: load it, then ``epochs`` of shuffled batches of 48."""
+    from lit_safety.data.datamodule import SegmentWindows
+    from lit_safety.data.store import ARRAY, EmbeddingStore
+
+    torch.set_num_threads(1)
+    before = _memory()["pss"]  # the interpreter, torch and the project, before any store
+    emb = EmbeddingStore(path).load()
+    emb = emb.clone() if copy else emb  # the old load(): a private copy of the whole array
+    n = len(emb)
+    first = np.arange(0, n - 5, 5)
+    segs = pd.DataFrame({"first": first, "label": first % 3, "town": "Town01", "scenario": "s"})
+    ds = SegmentWindows({"b": emb}, torch.zeros(n, 2), segs, 5)
+    barrier.wait()  # every worker holds its store before any trains
+    rng = np.random.default_rng(0)
+    for _ in range(epochs):
+        for idx in np.array_split(rng.permutation(len(ds)), len(ds) // 48):
+            ds[idx]["embeddings"]["b"].sum()
+    barrier.wait()  # and is alive while each measures: PSS splits what they share
+    got = {**_memory(), "before": before, "mapped": _mapped_pss(ARRAY)}
+    barrier.wait()
+    out.put(got)
+
+
+def store_memory(frames: int = 57_000, cameras: int = 6, dim: int = 768) -> None:
+    """Peak RSS and PSS per worker, 1 and 2 workers, training from the memory-mapped store
+    against the private copy every worker held before (the baseline), in the same run."""
+    import json
+    import multiprocessing as mp
+    import tempfile
+    from pathlib import Path
+
+    from lit_safety.data.store import ARRAY, FORMAT_VERSION, MANIFEST
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "store"
+        path.mkdir()
+        arr = np.lib.format.open_memmap(path / ARRAY, "w+", np.float16, (frames, cameras, dim))
+        for s in range(0, frames, 4096):
+            arr[s : s + 4096] = np.random.default_rng(s).standard_normal(
+                (min(4096, frames - s), cameras, dim)
+            )
+        arr.flush()
+        del arr
+        (path / MANIFEST).write_text(json.dumps({"format": FORMAT_VERSION, "frames": frames, "embed_dim": dim,
+                                                 "cameras": [f"c{i}" for i in range(cameras)]}))  # fmt: skip
+        gb = frames * cameras * dim * 2 / 1e9
+        print(
+            f"store memory, {frames} frames x {cameras} x {dim} float16 ({gb:.2f} GB), one epoch per worker:"
+        )
+        ctx = mp.get_context("spawn")
+        for copy in (True, False):
+            for n in (1, 2):
+                barrier, out = ctx.Barrier(n), ctx.Queue()
+                args = (str(path), copy, 1, barrier, out)
+                procs = [ctx.Process(target=_store_worker, args=args) for _ in range(n)]
+                for p in procs:
+                    p.start()
+                got = [out.get() for _ in procs]
+                for p in procs:
+                    p.join()
+                label = "private copy (before)" if copy else "memory map (now)"
+                print(f"  {label}, {n} worker(s): per worker peak RSS "
+                      f"{max(g['peak_rss'] for g in got):.2f} GB, PSS {max(g['pss'] for g in got):.2f} GB; "
+                      f"PSS of all workers {sum(g['pss'] for g in got):.2f} GB, of which the mapped store "
+                      f"{sum(g['mapped'] for g in got):.2f} GB", flush=True)  # fmt: skip
+
+
 def main() -> None:
     torch.manual_seed(0)
     backbone_throughput()
     decode_throughput()
     datamodule_epoch()
+    store_memory()
 
 
 if __name__ == "__main__":
