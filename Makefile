@@ -30,10 +30,10 @@ demo: setup ## The paper's whole study on highway-env: collect, embed, sweep, en
 TEST_WORKERS ?= 2
 
 test: setup ## Run the test suite (offline, CPU; slow tests excluded; TEST_WORKERS=2 processes)
-	HF_HUB_OFFLINE=1 $(BIN)/pytest -n $(TEST_WORKERS)
+	HF_HUB_OFFLINE=1 $(BIN)/pytest -n $(TEST_WORKERS) --dist loadgroup
 
 test-all: setup ## Run every test, slow ones included
-	HF_HUB_OFFLINE=1 $(BIN)/pytest -n $(TEST_WORKERS) -m ''
+	HF_HUB_OFFLINE=1 $(BIN)/pytest -n $(TEST_WORKERS) --dist loadgroup -m ''
 
 lint: setup ## ruff: lint and format check
 	$(BIN)/ruff check .

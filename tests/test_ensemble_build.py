@@ -17,6 +17,8 @@ from tests.conftest import TinyBackbone
 from tests.fake_deepaccident import FakeSpec, make_fake_deepaccident
 
 QUIET = dict(log=lambda *a, **k: None)
+# one xdist worker runs this module (make test: --dist loadgroup), so its registry is built once
+pytestmark = pytest.mark.xdist_group("ensemble-registry")
 
 
 @pytest.fixture(scope="module")

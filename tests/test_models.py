@@ -19,6 +19,7 @@ from lit_safety.methods import create_method
 from tests.conftest import BOUNDS, DIMS
 
 BOX = [BOUNDS[0].tolist(), BOUNDS[1].tolist()]
+pytestmark = pytest.mark.xdist_group("mlflow-models")  # the module's model is built once
 
 
 def members(n=3):
