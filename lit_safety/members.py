@@ -93,7 +93,14 @@ def experiment_id(name: str) -> str:
             .resolve()
             .as_uri()
         )
-    return c.create_experiment(name, artifact_location=location)
+    from mlflow.exceptions import MlflowException
+
+    try:
+        return c.create_experiment(name, artifact_location=location)
+    except MlflowException as e:  # another worker created it between the two calls
+        if e.error_code != "RESOURCE_ALREADY_EXISTS":
+            raise
+        return c.get_experiment_by_name(name).experiment_id
 
 
 def registered_name(method: str, backbone: str, head: str = "member") -> str:

@@ -45,6 +45,37 @@ class TinyBackbone(Backbone):
         return out * float("nan") if self.nan else out
 
 
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(url: str, server, seconds: float = 60.0) -> None:
+    """Until ``url`` answers, failing with the server's own error if it dies first."""
+    import time
+    import urllib.request
+
+    for _ in range(int(seconds * 4)):
+        try:
+            urllib.request.urlopen(url, timeout=1)
+            return
+        except OSError:
+            assert server.poll() is None, server.stderr.read().decode()[-2000:]
+            time.sleep(0.25)
+    raise TimeoutError(f"{url} did not answer in {seconds} s")
+
+
+def venv_env(**extra) -> dict:
+    """The environment with this venv's bin first (mlflow's servers start uvicorn by name)."""
+    import sys
+
+    bin_dir = os.path.dirname(sys.executable)
+    return {**os.environ, **extra, "PATH": f"{bin_dir}:{os.environ['PATH']}"}
+
+
 def outputs(action, state=None, is_cbf=None, safe=None):
     """Hand-made member outputs: action [N, S, T] values, one frame per segment unless given."""
     action = torch.as_tensor(action, dtype=torch.float32)

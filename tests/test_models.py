@@ -2,10 +2,8 @@
 
 import json
 import os
-import socket
 import subprocess
 import sys
-import time
 import urllib.request
 
 import numpy as np
@@ -16,7 +14,7 @@ from lit_safety.aggregators import create_aggregator
 from lit_safety.ensembles.artifact import FittedEnsemble, load_bundle
 from lit_safety.filter import pyfunc
 from lit_safety.methods import create_method
-from tests.conftest import BOUNDS, DIMS
+from tests.conftest import BOUNDS, DIMS, free_port, venv_env, wait_for
 
 BOX = [BOUNDS[0].tolist(), BOUNDS[1].tolist()]
 pytestmark = pytest.mark.xdist_group("mlflow-models")  # the module's model is built once
@@ -99,12 +97,6 @@ def test_the_mlflow_model_filters_a_batch_as_the_ensemble_does(model_dir):
     assert (got["intervened"] == want.intervened).all()
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_a_registered_ensemble_is_served_by_alias_and_answers_a_post(model_dir, tracking):
     import mlflow
 
@@ -135,19 +127,12 @@ def serve_and_post(model_uri: str, x: dict, env: dict) -> dict:
     """``mlflow models serve`` on a free port of 127.0.0.1, then one POST of ``x``; the answer."""
     port = free_port()
     mlflow_cli = os.path.join(os.path.dirname(sys.executable), "mlflow")
-    env = {**os.environ, **env, "PATH": f"{os.path.dirname(mlflow_cli)}:{os.environ['PATH']}"}
     server = subprocess.Popen([mlflow_cli, "models", "serve", "-m", model_uri, "--env-manager", "local",
                                "--host", "127.0.0.1", "--port", str(port), "--workers", "1"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)  # fmt: skip
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=venv_env(**env))  # fmt: skip
     try:
         url = f"http://127.0.0.1:{port}"
-        for _ in range(240):
-            try:
-                urllib.request.urlopen(f"{url}/ping", timeout=1)
-                break
-            except OSError:
-                assert server.poll() is None, server.stderr.read().decode()[-2000:]
-                time.sleep(0.25)
+        wait_for(f"{url}/ping", server)
         body = json.dumps({"inputs": {k: v.tolist() for k, v in x.items()}}).encode()
         request = urllib.request.Request(
             f"{url}/invocations", body, {"Content-Type": "application/json"}

@@ -3,6 +3,7 @@ import signal
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 
 import optuna
 import pytest
@@ -13,7 +14,7 @@ from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.store import embed
 from lit_safety.members import client
 from lit_safety.sweep import SweepError, load_spec, run_sweep, sweep_status
-from tests.conftest import TinyBackbone
+from tests.conftest import TinyBackbone, free_port, venv_env, wait_for
 
 
 @pytest.fixture
@@ -167,8 +168,29 @@ POSTGRES = os.environ.get("LIT_SAFETY_TEST_POSTGRES")
     not POSTGRES,
     reason="no PostgreSQL server: .ci/run starts one and sets LIT_SAFETY_TEST_POSTGRES",
 )
-def test_two_workers_share_one_postgres_study(sweep_data, tracking, tmp_path):
+@contextmanager
+def mlflow_server(folder):
+    """An MLflow tracking server on 127.0.0.1 that stores and serves the artifacts itself, as
+    machines that share nothing but the network would use it."""
+    port = free_port()
+    cmd = [os.path.join(os.path.dirname(sys.executable), "mlflow"), "server", "--host", "127.0.0.1",
+           "--port", str(port), "--workers", "1", "--backend-store-uri", f"sqlite:///{folder / 'server.db'}",
+           "--artifacts-destination", str(folder / "server-artifacts"), "--serve-artifacts"]  # fmt: skip
+    env = venv_env(MLFLOW_SERVER_ENABLE_JOB_EXECUTION="false")
+    server = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    try:
+        wait_for(f"http://127.0.0.1:{port}/health", server, 120)
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.terminate()
+        server.wait(10)
+
+
+def test_two_workers_share_one_postgres_study(sweep_data, tracking, tmp_path, monkeypatch):
+    """Several machines' set-up: one Optuna database, one MLflow server, one set of pools."""
     import sqlalchemy
+
+    from lit_safety.members import load_member
 
     engine = sqlalchemy.create_engine(POSTGRES)
     with engine.begin() as conn:  # a clean database for this test
@@ -180,7 +202,13 @@ def test_two_workers_share_one_postgres_study(sweep_data, tracking, tmp_path):
         storage=POSTGRES,
         pairs=[{"method": "dh", "backbone": "tiny"}],
     )
-    two_workers(path, tracking, "t:dh-tiny", POSTGRES)
+    with mlflow_server(tmp_path) as server:
+        monkeypatch.setenv("MLFLOW_TRACKING_URI", server)
+        two_workers(path, server, "t:dh-tiny", POSTGRES)
+        # the pool's files went up through the server: its members load from it by alias
+        model, mv = load_member("dh-tiny", alias="t-1")
+        assert mv.source.startswith("mlflow-artifacts:") and type(model).__name__ == "DH"
+    assert (tmp_path / "server-artifacts").is_dir()
 
 
 @pytest.mark.parametrize("name", ["demo", "paper", "paper-large", "paper-ood"])
