@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from lit_safety.config import DataConfig, DatasetConfig
+from lit_safety.config import DataConfig, DatasetConfig, require
 
 
 @dataclass(kw_only=True)
@@ -31,6 +31,25 @@ class EmbedConfig(DatasetConfig):
     batch_frames: int = 32
     workers: int = 2  # image decoding processes
     progress: bool = True
+    device: str = "cpu"  # cpu, cuda, cuda:N, or auto (cuda where this machine has one)
+    shard: str = "0/1"  # i/n: embed the i-th of n frame ranges (n processes or machines, one store)
+
+    def shard_of(self, source: str = "embed") -> tuple[int, int]:
+        i, _, n = self.shard.partition("/")
+        ok = i.isdigit() and n.isdigit() and 0 <= int(i) < int(n)
+        require(ok, source, "shard", "i/n with 0 <= i < n, e.g. 0/4", self.shard)
+        return int(i), int(n)
+
+    def torch_device(self, source: str = "embed") -> str:
+        import torch
+
+        if self.device == "auto":
+            return "cuda" if torch.cuda.is_available() else "cpu"
+        kind = self.device.split(":")[0]
+        require(kind in ("cpu", "cuda"), source, "device", "cpu, cuda, cuda:N or auto", self.device)
+        require(kind == "cpu" or torch.cuda.is_available(), source, "device",
+                "a device this machine has (torch.cuda.is_available() is False here)", self.device)  # fmt: skip
+        return self.device
 
 
 @dataclass(kw_only=True)
@@ -78,10 +97,13 @@ def run_embed(cfg: EmbedConfig) -> None:
     from lit_safety.backbones import create_backbone
     from lit_safety.data.store import embed  # torch's DataLoader and the image readers
 
+    shard, device = cfg.shard_of(), cfg.torch_device()
     s = cfg.scenarios()
     for name in cfg.backbone:
-        store = embed(s, create_backbone(name, weights=cfg.weights), cfg.store_root,
-                      batch_frames=cfg.batch_frames, workers=cfg.workers, progress=cfg.progress)  # fmt: skip
+        store = embed(s, create_backbone(name, weights=cfg.weights), cfg.store_root, batch_frames=cfg.batch_frames,
+                      workers=cfg.workers, progress=cfg.progress, device=device, shard=shard)  # fmt: skip
+        if store is None:  # another shard completes it
+            continue
         m = store.manifest
         print(f"[embed] {store.path}: {m['frames']} frames x {len(m['cameras'])} cameras x "
               f"{m['embed_dim']} ({m['backbone']}, weights {m['weights_hash']})")  # fmt: skip

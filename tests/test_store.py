@@ -189,3 +189,59 @@ def test_a_corrupt_jpeg_in_a_loader_worker_is_one_line_with_the_path_first(fake_
         embed(s, TinyBackbone(), tmp_path, batch_frames=16, workers=1, progress=False)
     message = str(e.value)
     assert message.startswith(f"{path}: corrupt or truncated") and "\n" not in message
+
+
+def test_shards_fill_one_store_and_the_last_one_completes_it(fake_root, tmp_path):
+    root, spec = fake_root
+    s = read_scenarios(root)
+    whole = run(s, TinyBackbone(), tmp_path / "whole")
+    n = len(s.frames)
+    # shard 1 of 3 is killed mid-way and resumed; the others run once each, out of order
+    with pytest.raises(KeyboardInterrupt):
+        run(s, TinyBackbone(fail_after=1), tmp_path / "sharded", shard=(1, 3))
+    assert run(s, TinyBackbone(), tmp_path / "sharded", shard=(2, 3)) is None  # others not done
+    out = tmp_path / "sharded" / "tiny"
+    assert not (out / MANIFEST).exists()
+    assert json.loads((out / "progress-1of3.json").read_text())["done"] == n // 3 + 16
+    resumed = TinyBackbone()
+    assert run(s, resumed, tmp_path / "sharded", shard=(1, 3)) is None
+    assert resumed.calls == int(np.ceil((2 * n // 3 - n // 3 - 16) / 16))  # only what was left
+    with pytest.raises(DataError, match="being embedded in 3 shards"):
+        run(s, TinyBackbone(), tmp_path / "sharded", shard=(0, 2))
+    last = run(s, TinyBackbone(), tmp_path / "sharded", shard=(0, 3))
+    np.testing.assert_array_equal(last.array, whole.array)
+    assert sorted(p.name for p in out.iterdir()) == [
+        "embeddings.npy",
+        "frames.parquet",
+        "manifest.json",
+    ]
+    again = TinyBackbone()
+    assert run(s, again, tmp_path / "sharded", shard=(2, 3)).manifest == last.manifest
+    assert again.calls == 0  # a finished store is current for every shard
+
+
+@pytest.mark.parametrize(
+    "flag, message",
+    [(["--shard", "3/3"], "shard: expected i/n with 0 <= i < n"), (["--shard", "x"], "shard: expected i/n"),
+     (["--device", "tpu"], "device: expected cpu, cuda, cuda:N or auto")],
+)  # fmt: skip
+def test_bad_shard_or_device_exits_2(fake_root, flag, message, capsys):
+    from lit_safety.cli import main
+
+    root, _ = fake_root
+    with pytest.raises(SystemExit) as e:
+        main(["embed", "--data", str(root), "--backbone", "random-vit", *flag])
+    assert e.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_a_cuda_device_on_a_machine_without_one_is_named(fake_root, capsys):
+    from lit_safety.cli import main
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    root, _ = fake_root
+    with pytest.raises(SystemExit) as e:
+        main(["embed", "--data", str(root), "--backbone", "random-vit", "--device", "cuda"])
+    assert (
+        e.value.code == 2 and "torch.cuda.is_available() is False here" in capsys.readouterr().err
+    )

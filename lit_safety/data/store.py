@@ -3,7 +3,8 @@
 A store is a folder: ``embeddings.npy`` (float16 [frames, cameras, D], memory-mapped while it is
 written), ``frames.parquet`` (the frame index) and ``manifest.json`` (dataset hash, backbone,
 weights hash, preprocessing). The manifest is written last, atomically: a folder without it is
-unfinished, and ``embed`` resumes it from ``progress.json``.
+unfinished, and ``embed`` resumes it from ``progress.json`` (one ``progress-<i>of<n>.json`` per
+shard when n processes embed it together; ``layout.json`` says for which inputs the array was made).
 """
 
 from __future__ import annotations
@@ -25,11 +26,12 @@ from lit_safety.data.labels import DataError
 from lit_safety.data.scenarios import ScenarioSet
 from lit_safety.locks import file_lock
 
-MANIFEST, PROGRESS, ARRAY, INDEX = (
+MANIFEST, PROGRESS, ARRAY, INDEX, LAYOUT = (
     "manifest.json",
     "progress.json",
     "embeddings.npy",
     "frames.parquet",
+    "layout.json",
 )
 FORMAT_VERSION = 1
 
@@ -127,19 +129,29 @@ def worker_errors():
 
 
 class _FrameImages(Dataset):
-    """All cameras of one frame, preprocessed: runs in loader workers."""
+    """All cameras of frames ``start`` .. ``stop - 1``, preprocessed: runs in loader workers."""
 
-    def __init__(self, scenarios: ScenarioSet, preprocess, start: int):
-        self.scenarios, self.preprocess, self.start = scenarios, preprocess, start
+    def __init__(self, scenarios: ScenarioSet, preprocess, start: int, stop: int):
+        self.scenarios, self.preprocess, self.start, self.stop = scenarios, preprocess, start, stop
 
     def __len__(self) -> int:
-        return len(self.scenarios.frames) - self.start
+        return self.stop - self.start
 
     def __getitem__(self, i: int) -> torch.Tensor:
         row = self.start + i
         return torch.stack(
             [self.preprocess(self.scenarios.load_image(row, c)) for c in self.scenarios.cameras]
         )
+
+
+def shard_range(frames: int, shard: tuple[int, int]) -> tuple[int, int]:
+    """The frames [start, stop) of shard i of n: n nearly equal, contiguous ranges."""
+    i, n = shard
+    return frames * i // n, frames * (i + 1) // n
+
+
+def _progress_path(out: Path, shard: tuple[int, int]) -> Path:
+    return out / (PROGRESS if shard[1] == 1 else f"progress-{shard[0]}of{shard[1]}.json")
 
 
 def embed(
@@ -149,21 +161,53 @@ def embed(
     batch_frames: int = 32,
     workers: int = 2,
     progress: bool = True,
-) -> EmbeddingStore:
+    device: str = "cpu",
+    shard: tuple[int, int] = (0, 1),
+) -> EmbeddingStore | None:
     """Embed every frame and camera once; a no-op when the store is current, resumable when not.
 
-    One writer per store at a time: a second ``embed`` of the same store waits for the first,
-    then finds the store current (before, its fresh start deleted the files the first was writing).
+    ``shard`` (i, n): embed only the i-th of n frame ranges, so that n processes, on one machine
+    or on several that share the folder, fill one store together. Each shard keeps its own
+    progress file; the last to finish writes the index and the manifest and returns the store,
+    the others return None. One writer per shard at a time: a second ``embed`` of the same shard
+    waits for the first, then finds its work done.
     """
+    i, n = shard
+    if not 0 <= i < n:
+        raise ValueError(f"shard {i}/{n}: expected 0 <= i < n")
     out = store_path(scenarios, backbone.name, root)
-    with file_lock(out.parent / f".{out.name}.lock", what=f"the embedding store {out}"):
-        return _embed(scenarios, backbone, out, batch_frames, workers, progress)
+    part = "" if n == 1 else f".{i}of{n}"
+    what = f"the embedding store {out}" + (f" (shard {i}/{n})" if n > 1 else "")
+    with file_lock(out.parent / f".{out.name}{part}.lock", what=what):
+        return _embed(
+            scenarios, backbone, out, batch_frames, workers, progress, torch.device(device), shard
+        )
 
 
-def _embed(scenarios, backbone, out: Path, batch_frames: int, workers: int, progress: bool):
-    """Embed into ``out``, resuming from its progress file.
+def _layout(out: Path, key: dict, shape: tuple, n: int) -> None:
+    """The array for ``key``, created once for every shard (under the store's layout lock): kept
+    if it was made for the same inputs and shard count, else made afresh.
+    """
+    layout = {"key": key, "shards": n, "shape": list(shape)}
+    path = out / LAYOUT
+    have = json.loads(path.read_text()) if path.exists() and (out / ARRAY).exists() else None
+    if have is not None and have["key"] == key:
+        if have["shards"] != n:
+            raise DataError(f"{out}: being embedded in {have['shards']} shards; run the other shards "
+                            f"with --shard i/{have['shards']}, or delete the folder to start again")  # fmt: skip
+        return
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    np.lib.format.open_memmap(out / ARRAY, mode="w+", dtype=np.float16, shape=shape).flush()
+    write_json(path, layout)
 
-    One function (75 lines) on purpose: the resume state (manifest, progress, the memory map)
+
+def _embed(scenarios, backbone, out: Path, batch_frames: int, workers: int, progress: bool,
+           device: torch.device, shard: tuple[int, int]):  # fmt: skip
+    """Embed this shard's frames into ``out``, resuming from its progress file; the last shard
+    to finish completes the store.
+
+    One function (80 lines) on purpose: the resume state (manifest, progress, the memory map)
     and the loop that advances it are read together, as one crash-safe procedure.
     """
     want = {
@@ -185,38 +229,35 @@ def _embed(scenarios, backbone, out: Path, batch_frames: int, workers: int, prog
             return EmbeddingStore(out)
         changed = [k for k, v in key.items() if have.get(k) != v]
         print(f"[embed] {out}: inputs changed ({', '.join(changed)}); embedding again")
-    done = 0
-    progress_path = out / PROGRESS
-    if progress_path.exists() and (out / ARRAY).exists():
+    shape = (len(scenarios.frames), len(scenarios.cameras), backbone.embed_dim)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    layout_lock = out.parent / f".{out.name}.layout.lock"
+    with file_lock(layout_lock, what=f"the layout of {out}"):
+        _layout(out, key, shape, shard[1])
+    start, stop = shard_range(shape[0], shard)
+    done, progress_path = start, _progress_path(out, shard)
+    if progress_path.exists():
         prog = json.loads(progress_path.read_text())
         if prog.get("key") == key:
             done = prog["done"]
-    if done == 0:
-        shutil.rmtree(out, ignore_errors=True)
-        out.mkdir(parents=True)
-        shape = (len(scenarios.frames), len(scenarios.cameras), backbone.embed_dim)
-        np.lib.format.open_memmap(out / ARRAY, mode="w+", dtype=np.float16, shape=shape).flush()
-        write_json(progress_path, {"key": key, "done": 0})
+    if done == start:
+        write_json(progress_path, {"key": key, "done": done})
     array = np.load(out / ARRAY, mmap_mode="r+")
-    n_frames, n_cams = array.shape[:2]
-    loader = DataLoader(
-        _FrameImages(scenarios, backbone.preprocess, done),
-        batch_size=batch_frames,
-        num_workers=workers,
-        persistent_workers=False,
-    )
+    n_cams = array.shape[1]
+    cuda = device.type == "cuda"
+    loader = DataLoader(_FrameImages(scenarios, backbone.preprocess, done, stop), batch_size=batch_frames,
+                        num_workers=workers, persistent_workers=False, pin_memory=cuda)  # fmt: skip
+    label = f"embed {backbone.name}" + (f" {shard[0]}/{shard[1]}" if shard[1] > 1 else "")
     bar = tqdm(
-        total=n_frames,
-        initial=done,
-        desc=f"embed {backbone.name}",
-        unit="frame",
-        disable=not progress,
+        total=stop - start, initial=done - start, desc=label, unit="frame", disable=not progress
     )
+    backbone = backbone.to(device)
     t0, images = time.time(), 0
     with torch.inference_mode(), worker_errors():
         for pixels in loader:
             b = len(pixels)
-            emb = backbone(pixels.flatten(0, 1)).view(b, n_cams, -1).to(torch.float16)
+            pixels = pixels.to(device, non_blocking=True).flatten(0, 1)
+            emb = backbone(pixels).view(b, n_cams, -1).to("cpu", torch.float16)
             if not torch.isfinite(emb).all():
                 row = done + int((~torch.isfinite(emb)).flatten(1).any(1).nonzero()[0])
                 raise DataError(
@@ -232,9 +273,24 @@ def _embed(scenarios, backbone, out: Path, batch_frames: int, workers: int, prog
             bar.set_postfix(img_s=f"{images / max(time.time() - t0, 1e-9):.0f}")
     bar.close()
     del array
-    index = scenarios.frames.drop(columns=["split"])
-    index.to_parquet(out / (INDEX + ".tmp"), index=False)
-    os.replace(out / (INDEX + ".tmp"), out / INDEX)
-    write_json(out / MANIFEST, {**want, "seconds": round(time.time() - t0, 2)})
-    progress_path.unlink(missing_ok=True)
+    with file_lock(layout_lock, what=f"the layout of {out}"):
+        for j in range(shard[1]):  # every shard done: this one completes the store
+            path = _progress_path(out, (j, shard[1]))
+            prog = json.loads(path.read_text()) if path.exists() else {}
+            if (
+                prog.get("key") != key
+                or prog.get("done") != shard_range(shape[0], (j, shard[1]))[1]
+            ):
+                print(f"[embed] {out}: shard {shard[0]}/{shard[1]} done; the store is complete when "
+                      "every shard is (the last one writes its manifest)")  # fmt: skip
+                return None
+        index = scenarios.frames.drop(columns=["split"])
+        index.to_parquet(out / (INDEX + ".tmp"), index=False)
+        os.replace(out / (INDEX + ".tmp"), out / INDEX)
+        write_json(
+            out / MANIFEST, {**want, "seconds": round(time.time() - t0, 2), "device": str(device)}
+        )
+        for j in range(shard[1]):
+            _progress_path(out, (j, shard[1])).unlink(missing_ok=True)
+        (out / LAYOUT).unlink(missing_ok=True)
     return EmbeddingStore(out)
