@@ -95,9 +95,19 @@ class ScenarioSet:
         return np.array(self.frames[[f"u{i}" for i in range(self.control_dim)]], dtype=np.float32)
 
     def image_path(self, row: int, camera: str) -> Path:
-        f = self.frames.iloc[row]
-        name = f"{f.scenario}_{f.frame:03d}.{self.image_ext}"
-        return self.root / f.scenario_type / EGO / camera / f.scenario / name
+        scenario, frame, stype = (c[row] for c in self._path_columns())
+        return self.root / stype / EGO / camera / scenario / f"{scenario}_{frame:03d}.{self.image_ext}"
+
+    def _path_columns(self) -> tuple:
+        """The frame table's scenario, frame and type as plain arrays, made once per table: a
+        pandas ``iloc`` row costs about 100 µs, as much as decoding the image (embed reads one
+        per image)."""
+        cached = getattr(self, "_columns", None)
+        if cached is None or cached[0] is not self.frames:
+            f = self.frames
+            cached = (f, (f.scenario.to_numpy(), f.frame.to_numpy(), f.scenario_type.to_numpy()))
+            self._columns = cached
+        return cached[1]
 
     def load_image(self, row: int, camera: str) -> Image.Image:
         path = self.image_path(row, camera)
