@@ -96,12 +96,15 @@ class ScenarioSet:
 
     def image_path(self, row: int, camera: str) -> Path:
         scenario, frame, stype = (c[row] for c in self._path_columns())
-        return self.root / stype / EGO / camera / scenario / f"{scenario}_{frame:03d}.{self.image_ext}"
+        return (
+            self.root / stype / EGO / camera / scenario / f"{scenario}_{frame:03d}.{self.image_ext}"
+        )
 
     def _path_columns(self) -> tuple:
         """The frame table's scenario, frame and type as plain arrays, made once per table: a
         pandas ``iloc`` row costs about 100 µs, as much as decoding the image (embed reads one
-        per image)."""
+        per image).
+        """
         cached = getattr(self, "_columns", None)
         if cached is None or cached[0] is not self.frames:
             f = self.frames
