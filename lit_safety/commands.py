@@ -135,15 +135,17 @@ def run_train(cfg: TrainConfig) -> None:  # noqa: F821
     print(f"[train] member saved at {r.folder}; {where}")
 
 
-def run_members(name: str | None = None) -> None:
-    """Print the registered members as a table (``--name``: one registered model)."""
+def run_members(name: str | None = None, ensembles: bool = False) -> None:
+    """Print the registered members as a table (``--name``: one registered model;
+    ``--ensembles true``: the fitted ensembles instead, with their aliases and scores).
+    """
     import pandas as pd
 
     from lit_safety.members import list_members, tracking_uri
 
-    df = list_members(name)
+    df = list_members(name, kind="ensemble" if ensembles else "member")
     if df.empty:
-        print(f"no registered members in {tracking_uri()}")
+        print(f"no registered {'ensembles' if ensembles else 'members'} in {tracking_uri()}")
         return
     with pd.option_context(
         "display.max_rows", 500, "display.width", 200, "display.max_columns", 20

@@ -224,14 +224,23 @@ def load_member(name: str, version: str | int | None = None, alias: str | None =
     return load_member_dir(path), mv
 
 
-def list_members(name: str | None = None) -> pd.DataFrame:
+def list_members(name: str | None = None, kind: str = "member") -> pd.DataFrame:
+    """Registered versions as a table: members, or (``kind="ensemble"``) fitted ensembles."""
     c = client()
     query = f"name = '{name}'" if name else ""
     rows = []
     for mv in c.search_model_versions(query):
+        t = mv.tags
+        if (t.get("kind") == "ensemble") != (kind == "ensemble"):
+            continue
         rm = c.get_registered_model(mv.name)
         aliases = [a for a, v in rm.aliases.items() if str(v) == str(mv.version)]
-        t = mv.tags
+        if kind == "ensemble":
+            rows.append({"name": mv.name, "version": int(mv.version), "aliases": ",".join(sorted(aliases)),
+                         "aggregation": t.get("aggregation"), "members": len(t.get("members", "").split(",")),
+                         "val_action_bal": float(t.get("val_action_bal", "nan")),
+                         "test_action_bal": float(t.get("test_action_bal", "nan")), "run_id": mv.run_id})  # fmt: skip
+            continue
         rows.append({
             "name": mv.name, "version": int(mv.version), "aliases": ",".join(sorted(aliases)),
             "method": t.get("method"), "backbone": t.get("backbone"), "seed": t.get("seed"),

@@ -113,6 +113,11 @@ def test_a_registered_ensemble_is_served_by_alias_and_answers_a_post(model_dir, 
         )
         changed, _ = register_ensemble(other, "ensemble-t", "weighted-all", run.info.run_id)
     assert (first, made, again, made_again, changed) == ("1", True, "1", False, "2")
+    from lit_safety.members import list_members
+
+    table = list_members(kind="ensemble")
+    assert list(table.version) == [1, 2] and list(table.aliases) == ["", "weighted-all"]
+    assert list(table.members) == [3, 3] and list_members().empty  # members list no ensembles
     np.testing.assert_allclose(load_ensemble("ensemble-t", alias="weighted-all")[0].aggregator.params()["weights"],
                                [0.2, 0.2, 0.6], rtol=1e-6)  # fmt: skip
     # a fresh process, the MLflow server of the registry: served by alias on 127.0.0.1, one POST
