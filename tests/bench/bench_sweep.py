@@ -15,16 +15,32 @@ from lit_safety.data.synthetic import SyntheticDataModule
 from lit_safety.methods.base import hinge
 from lit_safety.train import TrainConfig, build_model, train_member
 
-PAPER_GRID = {("idbf", "member"): 10, ("sablas", "member"): 10, ("dh", "member"): 10,
-              ("idbf", "deeper"): 5, ("idbf", "wider"): 5, ("sablas", "deeper"): 5, ("sablas", "wider"): 5}  # fmt: skip
+PAPER_FILES = ("sweeps/paper.yaml", "sweeps/paper-large.yaml", "sweeps/paper-ood.yaml")
+SPEEDUP_2 = 1.52  # 2 sweep processes against 1, measured on the demo sweep (README)
 
 
-def trial_breakdown(dm, epochs: int = 2) -> dict:
+def paper_grid() -> tuple[dict[tuple[str, str], int], int]:
+    """Trials per (method, head) over the paper's three sweep files, and their epochs."""
+    from lit_safety.sweep import load_spec
+
+    counts: dict[tuple[str, str], int] = {}
+    epochs = set()
+    for path in PAPER_FILES:
+        spec = load_spec(path)
+        epochs.add(spec.max_epochs)
+        for pair in spec.pairs:
+            counts[(pair.method, pair.head)] = counts.get((pair.method, pair.head), 0) + spec.trials
+    if len(epochs) != 1:
+        raise ValueError(f"the paper's sweep files differ in max_epochs: {sorted(epochs)}")
+    return counts, epochs.pop()
+
+
+def trial_breakdown(dm, kinds, epochs: int = 2) -> dict:
     """Seconds per epoch and the fixed cost (MLflow run, test, saving) of one tracked trial."""
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{tmp}/mlflow.db"
-        for method, head in PAPER_GRID:
+        for method, head in kinds:
             times = {}
             for n in (1, epochs + 1):
                 cfg = TrainConfig(method=method, backbone="synthetic", max_epochs=n, progress=False,
@@ -92,21 +108,19 @@ def stacked_speed(dm, k: int = 5, steps: int = 30) -> tuple[float, float]:
 def main(segments: int = 11_400, cameras: int = 6, dim: int = 768) -> None:
     dm = SyntheticDataModule(segments, cameras, dim, batch_size=48)
     dm.setup()
-    parts = trial_breakdown(dm)
+    grid, max_epochs = paper_grid()
+    parts = trial_breakdown(dm, grid)
     print(f"one tracked trial at DeepAccident size ({segments * 5} frames x {cameras} x {dim}):")
     total = 0.0
     for (method, head), (epoch, fixed) in parts.items():
-        n = PAPER_GRID[(method, head)]
-        cost = n * (15 * epoch + fixed)
+        n = grid[(method, head)]
+        cost = n * (max_epochs * epoch + fixed)
         total += cost
-        print(
-            f"  {method:6s} {head:6s}: {epoch:5.2f} s/epoch (train + val), {fixed:5.2f} s fixed per trial "
-            f"(MLflow run, test pass, save); {n} x 15 epochs = {cost / 60:5.1f} min"
-        )
-    print(
-        f"  paper grid, 30 members + 20 large models, 15 epochs each, one process: {total / 60:.1f} min "
-        f"(extrapolated from 1- and 3-epoch runs of each kind); trials beyond the pools add the same per trial"
-    )
+        print(f"  {method:6s} {head:6s}: {epoch:5.2f} s/epoch (train + val), {fixed:5.2f} s fixed per trial "
+              f"(MLflow run, test pass, save); {n} trials x {max_epochs} epochs = {cost / 60:5.1f} min")  # fmt: skip
+    print(f"  the paper's grid ({', '.join(PAPER_FILES)}: {sum(grid.values())} trials x {max_epochs} epochs), "
+          f"extrapolated from 1- and 3-epoch runs of each kind: one process {total / 60:.1f} min, "
+          f"2 processes about {total / SPEEDUP_2 / 60:.1f} min (the demo's measured {SPEEDUP_2}x)")  # fmt: skip
     seq, stk = stacked_speed(dm)
     print(
         f"  5 DH members for 30 steps: {seq:.2f} s one after another, {stk:.2f} s stacked with torch.func.vmap "
