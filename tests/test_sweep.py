@@ -164,10 +164,6 @@ def test_two_workers_share_one_sqlite_study(sweep_data, tracking, tmp_path):
 POSTGRES = os.environ.get("LIT_SAFETY_TEST_POSTGRES")
 
 
-@pytest.mark.skipif(
-    not POSTGRES,
-    reason="no PostgreSQL server: .ci/run starts one and sets LIT_SAFETY_TEST_POSTGRES",
-)
 @contextmanager
 def mlflow_server(folder):
     """An MLflow tracking server on 127.0.0.1 that stores and serves the artifacts itself, as
@@ -186,6 +182,10 @@ def mlflow_server(folder):
         server.wait(10)
 
 
+@pytest.mark.skipif(
+    not POSTGRES,
+    reason="no PostgreSQL server: .ci/run starts one and sets LIT_SAFETY_TEST_POSTGRES",
+)
 def test_two_workers_share_one_postgres_study(sweep_data, tracking, tmp_path, monkeypatch):
     """Several machines' set-up: one Optuna database, one MLflow server, one set of pools."""
     import sqlalchemy
