@@ -39,7 +39,9 @@ def run_notebook(report, tracking_uri):
     assert not [o for o in outputs if o.output_type == "error"]
     assert any("Weighted averaging" in str(o.get("data", {})) for o in outputs)
     # a registered ensemble, loaded by alias through MLflow's pyfunc, filtered a batch
-    assert any("ensemble-demo@" in o.get("text", "") and "'status'" in o.get("text", "") for o in outputs)
+    assert any(
+        "ensemble-demo@" in o.get("text", "") and "'status'" in o.get("text", "") for o in outputs
+    )
 
 
 def tiny_demo(tmp_path):
