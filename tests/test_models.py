@@ -146,3 +146,31 @@ def serve_and_post(model_uri: str, x: dict, env: dict) -> dict:
     finally:
         server.terminate()
         server.wait(10)
+
+
+def test_an_ensemble_from_registry_references(tracking, tmp_path):
+    import mlflow
+
+    from lit_safety.ensembles.registered import ensemble_from_registry
+    from lit_safety.members import (
+        client,
+        create_version,
+        experiment_id,
+        log_member_artifacts,
+        save_member,
+    )
+
+    client()
+    for i, model in enumerate(members(2)):  # an iDBF and a SABLAS member, each in its own run
+        with mlflow.start_run(experiment_id=experiment_id("t")) as run:
+            folder = save_member(model, tmp_path / str(i))
+            log_member_artifacts(folder, run.info.run_id, model)
+            create_version(run.info.run_id, f"m{i}", {"method": model.registered_name})
+        client().set_registered_model_alias(f"m{i}", "best", "1")
+    ens = ensemble_from_registry(
+        ["m0@best", "m1:1"], "consensus", m1="m0:1", m2="m1:1", m3=["m0:1", "m1:1"]
+    )
+    assert ens.keys == ["m0:1", "m1:1"] and ens.aggregation == "consensus"
+    assert [type(m).__name__ for m in ens.models] == ["IDBF", "SABLAS"]
+    with pytest.raises(ValueError, match="expected name:version or name@alias"):
+        ensemble_from_registry(["m0"])

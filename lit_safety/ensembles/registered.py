@@ -58,6 +58,30 @@ def register_ensemble(
     return version, True
 
 
+def ensemble_from_registry(
+    members: list[str], aggregation: str = "uniform", **params
+) -> FittedEnsemble:
+    """An ensemble of registered members named ``name:version`` or ``name@alias``, e.g.
+    ``ensemble_from_registry(["idbf-ae-conv@demo-1", "sablas-ae-conv:3"], "majority")``;
+    ``params``: the aggregator's (``weights=[...]`` for ``weighted``, the roles for ``consensus``,
+    whose member keys are ``name:version``).
+    """
+    from lit_safety.aggregators import create_aggregator
+    from lit_safety.members import load_member
+
+    models, refs = [], []
+    for ref in members:
+        name, sep, alias = ref.partition("@")
+        if not sep:
+            name, sep, version = ref.rpartition(":")
+            if not sep or not version.isdigit():
+                raise ValueError(f"member {ref!r}: expected name:version or name@alias")
+        model, mv = load_member(name, alias=alias) if alias else load_member(name, version=version)
+        models.append(model)
+        refs.append({"name": mv.name, "version": str(mv.version)})
+    return FittedEnsemble(create_aggregator(aggregation, **params), models, refs)
+
+
 def load_ensemble(name: str, alias: str | None = None, version: str | int | None = None):
     """A registered ensemble by alias or version: (FittedEnsemble, ModelVersion); runs no code."""
     path, mv = download_version(name, version, alias)
