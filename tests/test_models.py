@@ -120,6 +120,9 @@ def test_a_registered_ensemble_is_served_by_alias_and_answers_a_post(model_dir, 
     assert list(table.members) == [3, 3] and list_members().empty  # members list no ensembles
     np.testing.assert_allclose(load_ensemble("ensemble-t", alias="weighted-all")[0].aggregator.params()["weights"],
                                [0.2, 0.2, 0.6], rtol=1e-6)  # fmt: skip
+    # version 1 keeps its own files, though the same run registered version 2 under its alias
+    np.testing.assert_allclose(load_ensemble("ensemble-t", version=1)[0].aggregator.params()["weights"],
+                               [0.6, 0.3, 0.1], rtol=1e-6)  # fmt: skip
     # a fresh process, the MLflow server of the registry: served by alias on 127.0.0.1, one POST
     x = example(4)
     answer = serve_and_post("models:/ensemble-t@weighted-all", x, {"MLFLOW_TRACKING_URI": tracking})

@@ -46,13 +46,14 @@ def register_ensemble(
         current = c.get_registered_model(name).aliases.get(alias)
         if current and c.get_model_version(name, current).tags.get("content_hash") == digest:
             return str(current), False
+    artifact = f"ensembles/{alias}-{digest}"  # a version's files are never overwritten by the next
     with tempfile.TemporaryDirectory() as tmp:
         folder = fitted.save(Path(tmp) / "ensemble")
-        pyfunc.log_model(run_id, f"ensembles/{alias}", {"ensemble": str(folder)}, fitted)
+        pyfunc.log_model(run_id, artifact, {"ensemble": str(folder)}, fitted)
     tags = {"kind": "ensemble", "aggregation": fitted.aggregation, "content_hash": digest,
             "members": ",".join(fitted.keys)[:5000],
             **{k: f"{v:.6g}" if isinstance(v, float) else str(v) for k, v in fitted.info.items()}}  # fmt: skip
-    version = create_version(run_id, name, tags, artifact=f"ensembles/{alias}",
+    version = create_version(run_id, name, tags, artifact=artifact,
                              model_tags={"kind": "ensemble"})  # fmt: skip
     c.set_registered_model_alias(name, alias, version)
     return version, True
