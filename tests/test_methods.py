@@ -291,3 +291,21 @@ def test_the_loss_evaluated_once_per_batch_equals_the_one_evaluated_term_by_term
         a, b = model.constraint(x[:, :-1], create_graph=True)
         expected = model.feasibility_penalty(a, b, batch["state_safe"][:, :-1])
         torch.testing.assert_close(fast["feasibility"], expected, rtol=1e-6, atol=1e-7)
+
+
+def test_camera_fusion_is_the_layer_over_the_embedding_and_its_one_hot_code():
+    from lit_safety.methods.encoder import StateEncoder
+
+    torch.manual_seed(0)
+    enc = StateEncoder(embed_dim=8, num_cameras=3, control_dim=2, camera_hidden=5)
+    emb = torch.randn(4, 2, 3, 8, requires_grad=True)
+    h, w = enc.fuse(emb)
+    # the paper's form, built by hand: [norm(h^i), onehot(i)] through the camera MLP
+    code = torch.eye(3).expand(4, 2, 3, 3)
+    r = enc.camera(torch.cat([enc.norm(emb), code], -1))
+    w_ref = enc.score(r).squeeze(-1).softmax(-1)
+    torch.testing.assert_close(w, w_ref)
+    torch.testing.assert_close(h, (w_ref.unsqueeze(-1) * r).sum(-2))
+    (g,) = torch.autograd.grad(h.sum(), emb)
+    (g_ref,) = torch.autograd.grad((w_ref.unsqueeze(-1) * r).sum(-2).sum(), emb)
+    torch.testing.assert_close(g, g_ref)

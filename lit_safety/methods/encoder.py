@@ -8,6 +8,7 @@ x_t = MLP(h*_t, x_{t-1}, u_{t-1}) with x_{-1} = 0 and u_{-1} = 0.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -39,12 +40,18 @@ class StateEncoder(nn.Module):
         )
         self.score = nn.Linear(camera_hidden, 1)
         self.state = mlp([camera_hidden + latent + control_dim, state_hidden, latent])
-        self.register_buffer("position", torch.eye(num_cameras), persistent=False)
 
     def fuse(self, embeddings: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """[..., M, D] -> h* [..., H] and the camera weights [..., M]."""
-        pos = self.position.expand(*embeddings.shape[:-1], self.num_cameras)
-        r = self.camera(torch.cat([self.norm(embeddings), pos], dim=-1))
+        """[..., M, D] -> h* [..., H] and the camera weights [..., M].
+
+        The first camera layer sees [h^i, onehot(i)]; the one-hot part of its product is column
+        D + i of the weight, added per camera, so the [..., M, D + M] concatenation (a copy of
+        every embedding, and its backward) is never built.
+        """
+        first, d = self.camera[0][0], embeddings.shape[-1]
+        r = F.linear(self.norm(embeddings), first.weight[:, :d], first.bias) + first.weight[:, d:].T
+        for layer in (*self.camera[0][1:], *self.camera[1:]):
+            r = layer(r)
         w = self.score(r).squeeze(-1).softmax(dim=-1)
         return (w.unsqueeze(-1) * r).sum(dim=-2), w
 
