@@ -82,6 +82,8 @@ class SegmentWindows(torch.utils.data.Dataset):
             else torch.from_numpy(np.asarray(scored, bool))[self.rows]
         )
         self.ids = torch.tensor(np.array(segments.index), dtype=torch.long)
+        # as arrays once: pandas column access on every batch costs more than the batch's rows
+        self.towns, self.scenario_names = segments.town.to_numpy(), segments.scenario.to_numpy()
 
     def __len__(self) -> int:
         return len(self.segments)
@@ -97,8 +99,8 @@ class SegmentWindows(torch.utils.data.Dataset):
             "action_safe": self.action_safe[idx],
             "action_scored": self.action_scored[idx],
             "segment": self.ids[idx],
-            "town": self.segments.town.to_numpy()[idx.numpy()].tolist(),
-            "scenario": self.segments.scenario.to_numpy()[idx.numpy()].tolist(),
+            "town": self.towns[idx.numpy()].tolist(),
+            "scenario": self.scenario_names[idx.numpy()].tolist(),
         }
 
 
