@@ -44,10 +44,10 @@ def client():
 
     uri = tracking_uri()
     mlflow.set_tracking_uri(uri)
-    # a progress bar per downloaded member floods the logs of the ensembles and the closed loop
-    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     if uri in _READY:
         return MlflowClient(uri)
+    # a progress bar per downloaded member floods the logs of the ensembles and the closed loop
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     with sqlite_init_lock(uri), _bounded_retries():
         c = MlflowClient(uri)
         try:
@@ -173,16 +173,12 @@ def load_member_dir(folder: str | os.PathLike):
 
 def log_member_artifacts(folder: Path, run_id: str, model=None) -> None:
     """The run's ``member`` artifact: an MLflow model (``filter/pyfunc.py``) holding the files."""
-    from lit_safety.aggregators import create_aggregator
     from lit_safety.ensembles.artifact import FittedEnsemble
     from lit_safety.filter import pyfunc
 
     client()
     model = load_member_dir(folder) if model is None else model
-    one = FittedEnsemble(
-        create_aggregator("uniform"), [model], [{"name": "member", "version": "0"}]
-    )
-    pyfunc.log_model(run_id, "member", {"member": str(folder)}, one)
+    pyfunc.log_model(run_id, "member", {"member": str(folder)}, FittedEnsemble.of_member(model))
 
 
 def create_version(run_id: str, name: str, tags: dict, artifact: str = "member",

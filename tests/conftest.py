@@ -1,4 +1,5 @@
 import os
+from contextlib import contextmanager
 
 os.environ["HF_HUB_OFFLINE"] = "1"
 os.environ["TRANSFORMERS_OFFLINE"] = "1"
@@ -45,35 +46,47 @@ class TinyBackbone(Backbone):
         return out * float("nan") if self.nan else out
 
 
-def free_port() -> int:
+@contextmanager
+def mlflow_serving(*args: str, ready: str, env: dict | None = None, seconds: float = 120):
+    """``mlflow <args> --host 127.0.0.1 --port P`` on a free port, until it answers ``ready``
+    (a path); yields its URL, and stops it. A server that dies first fails with its own error."""
     import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(url: str, server, seconds: float = 60.0) -> None:
-    """Until ``url`` answers, failing with the server's own error if it dies first."""
+    import subprocess
+    import sys
     import time
     import urllib.request
 
-    for _ in range(int(seconds * 4)):
-        try:
-            urllib.request.urlopen(url, timeout=1)
-            return
-        except OSError:
-            assert server.poll() is None, server.stderr.read().decode()[-2000:]
-            time.sleep(0.25)
-    raise TimeoutError(f"{url} did not answer in {seconds} s")
-
-
-def venv_env(**extra) -> dict:
-    """The environment with this venv's bin first (mlflow's servers start uvicorn by name)."""
-    import sys
-
-    bin_dir = os.path.dirname(sys.executable)
-    return {**os.environ, **extra, "PATH": f"{bin_dir}:{os.environ['PATH']}"}
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    bin_dir = os.path.dirname(sys.executable)  # mlflow's servers start uvicorn by name
+    env = {**os.environ, **(env or {}), "PATH": f"{bin_dir}:{os.environ['PATH']}"}
+    cmd = [
+        os.path.join(bin_dir, "mlflow"),
+        *args,
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--workers",
+        "1",
+    ]
+    server = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(int(seconds * 4)):
+            try:
+                urllib.request.urlopen(url + ready, timeout=1)
+                break
+            except OSError:
+                assert server.poll() is None, server.stderr.read().decode()[-2000:]
+                time.sleep(0.25)
+        else:
+            raise TimeoutError(f"{url}{ready} did not answer in {seconds} s")
+        yield url
+    finally:
+        server.terminate()
+        server.wait(10)
 
 
 def outputs(action, state=None, is_cbf=None, safe=None):

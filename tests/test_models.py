@@ -1,9 +1,6 @@
 """Members and ensembles as files and as MLflow models: saved, loaded, served."""
 
 import json
-import os
-import subprocess
-import sys
 import urllib.request
 
 import numpy as np
@@ -14,7 +11,7 @@ from lit_safety.aggregators import create_aggregator
 from lit_safety.ensembles.artifact import FittedEnsemble, load_bundle
 from lit_safety.filter import pyfunc
 from lit_safety.methods import create_method
-from tests.conftest import BOUNDS, DIMS, free_port, venv_env, wait_for
+from tests.conftest import BOUNDS, DIMS, mlflow_serving
 
 BOX = [BOUNDS[0].tolist(), BOUNDS[1].tolist()]
 pytestmark = pytest.mark.xdist_group("mlflow-models")  # the module's model is built once
@@ -132,23 +129,14 @@ def test_a_registered_ensemble_is_served_by_alias_and_answers_a_post(model_dir, 
 
 
 def serve_and_post(model_uri: str, x: dict, env: dict) -> dict:
-    """``mlflow models serve`` on a free port of 127.0.0.1, then one POST of ``x``; the answer."""
-    port = free_port()
-    mlflow_cli = os.path.join(os.path.dirname(sys.executable), "mlflow")
-    server = subprocess.Popen([mlflow_cli, "models", "serve", "-m", model_uri, "--env-manager", "local",
-                               "--host", "127.0.0.1", "--port", str(port), "--workers", "1"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=venv_env(**env))  # fmt: skip
-    try:
-        url = f"http://127.0.0.1:{port}"
-        wait_for(f"{url}/ping", server)
+    """``mlflow models serve`` on 127.0.0.1, then one POST of ``x``; the answer."""
+    serve = ("models", "serve", "-m", model_uri, "--env-manager", "local")
+    with mlflow_serving(*serve, ready="/ping", env=env) as url:
         body = json.dumps({"inputs": {k: v.tolist() for k, v in x.items()}}).encode()
         request = urllib.request.Request(
             f"{url}/invocations", body, {"Content-Type": "application/json"}
         )
         return json.loads(urllib.request.urlopen(request, timeout=30).read())["predictions"]
-    finally:
-        server.terminate()
-        server.wait(10)
 
 
 def test_an_ensemble_from_registry_references(tracking, tmp_path):

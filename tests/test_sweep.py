@@ -3,7 +3,6 @@ import signal
 import subprocess
 import sys
 import time
-from contextlib import contextmanager
 
 import optuna
 import pytest
@@ -14,7 +13,7 @@ from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.store import embed
 from lit_safety.members import client
 from lit_safety.sweep import SweepError, load_spec, run_sweep, sweep_status
-from tests.conftest import TinyBackbone, free_port, venv_env, wait_for
+from tests.conftest import TinyBackbone, mlflow_serving
 
 
 @pytest.fixture
@@ -164,22 +163,12 @@ def test_two_workers_share_one_sqlite_study(sweep_data, tracking, tmp_path):
 POSTGRES = os.environ.get("LIT_SAFETY_TEST_POSTGRES")
 
 
-@contextmanager
 def mlflow_server(folder):
     """An MLflow tracking server on 127.0.0.1 that stores and serves the artifacts itself, as
     machines that share nothing but the network would use it."""
-    port = free_port()
-    cmd = [os.path.join(os.path.dirname(sys.executable), "mlflow"), "server", "--host", "127.0.0.1",
-           "--port", str(port), "--workers", "1", "--backend-store-uri", f"sqlite:///{folder / 'server.db'}",
-           "--artifacts-destination", str(folder / "server-artifacts"), "--serve-artifacts"]  # fmt: skip
-    env = venv_env(MLFLOW_SERVER_ENABLE_JOB_EXECUTION="false")
-    server = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
-    try:
-        wait_for(f"http://127.0.0.1:{port}/health", server, 120)
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.terminate()
-        server.wait(10)
+    return mlflow_serving("server", "--backend-store-uri", f"sqlite:///{folder / 'server.db'}",
+                          "--artifacts-destination", str(folder / "server-artifacts"), "--serve-artifacts",
+                          ready="/health", env={"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"})  # fmt: skip
 
 
 @pytest.mark.skipif(

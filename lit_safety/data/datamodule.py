@@ -218,9 +218,7 @@ class SafetyDataModule(L.LightningDataModule):
             self.control_scale = controls[window_rows].std(0).clamp_min(1e-3)
             # the box a filter's QP searches: the data's own where it records one, else the range
             # the training controls span
-            recorded = getattr(self, "scenarios", None) and self.scenarios.info.get(
-                "control_bounds"
-            )
+            recorded = self.scenarios and self.scenarios.info.get("control_bounds")
             lo, hi = controls[window_rows].min(0).values, controls[window_rows].max(0).values
             self.control_bounds = recorded or [lo.tolist(), hi.tolist()]
         for name in ("train", *EVAL_SPLITS):

@@ -48,6 +48,11 @@ class FittedEnsemble:
             if len(boxes) == 1:
                 self.bounds = json.loads(boxes.pop())
 
+    @classmethod
+    def of_member(cls, model) -> FittedEnsemble:
+        """One member as an ensemble of one (its MLflow model filters through the same code)."""
+        return cls(create_aggregator("uniform"), [model], [{"name": "member", "version": "0"}])
+
     @property
     def keys(self) -> list[str]:
         return [f"{r['name']}:{r['version']}" for r in self.refs]

@@ -38,8 +38,9 @@ def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=prin
     """
     modules: dict[str, SafetyDataModule] = {}
     per_split: dict[str, list[Outputs]] = {}
+    models = {}
     for ref in refs:
-        model, _ = load_member(ref.name, version=ref.version)
+        model = models[ref.key] = load_member(ref.name, version=ref.version)[0]
         backbone = model.hparams.backbone
         if backbone not in modules:
             modules[backbone] = spec.datamodule([backbone], batch_size=512)
@@ -71,7 +72,8 @@ def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=prin
         s: dm.segments.scenario.to_numpy()[out.segment.numpy()] for s, out in splits.items()
     }
     bounds = dm.scenarios.info.get("control_bounds")
-    bank = Bank(splits, {k: i for i, k in enumerate(keys)}, scenarios, datamodule=dm, bounds=bounds)
+    bank = Bank(splits, {k: i for i, k in enumerate(keys)}, scenarios, datamodule=dm, bounds=bounds,
+                models=models)  # fmt: skip
     bank.draw(spec.bootstrap, seed=0)
     return bank
 
@@ -99,7 +101,7 @@ def score_eval_set(
     modules: dict[str, SafetyDataModule] = {}
     parts = []
     for ref in refs:
-        model, _ = load_member(ref.name, version=ref.version)
+        model = bank.models[ref.key]
         backbone = model.hparams.backbone
         if backbone not in modules:
             dm = spec.datamodule(
@@ -123,7 +125,7 @@ def score_eval_set(
         "test": dm.segments.scenario.to_numpy()[test.segment.numpy()],
     }
     out = Bank({"val": bank.splits["val"], "test": test}, {k: i for i, k in enumerate(keys)}, scenarios,
-               datamodule=own, bounds=bank.bounds)  # fmt: skip
+               datamodule=own, bounds=bank.bounds, models=bank.models)  # fmt: skip
     out.draw(spec.bootstrap, seed=0)
     return out
 

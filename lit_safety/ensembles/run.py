@@ -24,7 +24,7 @@ from lit_safety.ensembles.claims import (
 from lit_safety.ensembles.registered import ensemble_name, register_ensemble
 from lit_safety.ensembles.report import write_report
 from lit_safety.ensembles.spec import load_spec, resolve_all
-from lit_safety.members import client, experiment_id, load_member
+from lit_safety.members import client, experiment_id
 
 
 def all_claims(t1, t2, cons, bank, pools) -> tuple[list[dict], list[dict]]:
@@ -39,18 +39,16 @@ def sizes_of(bank) -> dict:
             for s, out in bank.splits.items()}  # fmt: skip
 
 
-def register_all(spec, fitted: dict, bounds, run_id: str, log=print) -> dict[str, str]:
-    """Every Table 1 ensemble as a version of ``ensemble-<spec>`` under its row's alias."""
-    models: dict[str, object] = {}  # each member loaded once, whatever the rows that share it
+def register_all(spec, fitted: dict, bank, run_id: str, log=print) -> dict[str, str]:
+    """Every Table 1 ensemble as a version of ``ensemble-<spec>`` under its row's alias, from the
+    members the bank already loaded.
+    """
     name, versions, new = ensemble_name(spec.name), {}, 0
     t0 = time.perf_counter()
     for alias, (refs, agg, scores) in fitted.items():
-        for r in refs:
-            if r.key not in models:
-                models[r.key] = load_member(r.name, version=r.version)[0]
-        ensemble = FittedEnsemble(agg, [models[r.key] for r in refs],
+        ensemble = FittedEnsemble(agg, [bank.models[r.key] for r in refs],
                                   [{"name": r.name, "version": r.version} for r in refs],
-                                  bounds=bounds, info={"spec": spec.name, **scores})  # fmt: skip
+                                  bounds=bank.bounds, info={"spec": spec.name, **scores})  # fmt: skip
         versions[alias], made = register_ensemble(ensemble, name, alias, run_id)
         new += made
     log(f"[ensembles] registered {len(versions)} ensembles as {name}@<aggregation>-<methods>-<backbones> "
@@ -127,6 +125,6 @@ def build_ensembles(
         for i, c_ in enumerate(found, start=1):
             mlflow.set_tag(f"claim.{i}", f"{c_['verdict']}: {c_['claim']}"[:5000])
         if spec.register:
-            register_all(spec, fitted, bank.bounds, mlflow.active_run().info.run_id, log)
+            register_all(spec, fitted, bank, mlflow.active_run().info.run_id, log)
     log(f"[ensembles] report in {folder}/ (table1.md, table2.md, consensus.md, claims.md, plots)")
     return folder

@@ -39,6 +39,7 @@ class Bank:
     resamples: dict[str, Resamples] = field(default_factory=dict)
     datamodule: object = None  # the pools' own data (their train split fits the baselines)
     bounds: tuple | None = None  # the control box [lo, hi] of the data, if it records one
+    models: dict = field(default_factory=dict)  # each member by key, loaded once per build
 
     def pick(self, split: str, refs) -> Outputs:
         return self.splits[split].select([self.index[r.key] for r in refs])

@@ -147,6 +147,12 @@ def check_one_split(name: str, refs) -> None:
         raise SpecError(f"filter {name}: its members were trained on different splits ({found})")
 
 
+def qp_settings(f: dict, spec) -> dict:
+    """A learned filter's QP: its own solver, fallback and metric, else the spec's."""
+    return {"solver": f.get("solver", "auto"), "fallback": f.get("fallback", spec.fallback),
+            "metric": f.get("metric", spec.metric)}  # fmt: skip
+
+
 def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[str, Policy]:
     """Every filter of ``filters`` by name; ``rates`` gives matched random-braking rates."""
     out: dict[str, Policy] = {}
@@ -164,8 +170,7 @@ def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[s
             out[f["name"]] = Oracle(Counterfactual())
         elif kind == ENSEMBLE:
             ensemble = load_ensemble(**ensemble_selector(f))[0]
-            flt = ensemble.safety_filter(f.get("solver", "auto"), fallback=f.get("fallback", spec.fallback),
-                                         metric=f.get("metric", spec.metric), bounds=BOUNDS)  # fmt: skip
+            flt = ensemble.safety_filter(**qp_settings(f, spec), bounds=BOUNDS)
             out[f["name"]] = Learned(flt, OnlineEmbedder(ensemble.models, data), spec.window)
         else:
             refs = [r for sel in f["members"] for r in resolve(sel, client())]
@@ -175,8 +180,6 @@ def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[s
             check_one_split(f["name"], refs)
             models = [load_member(r.name, version=r.version)[0] for r in refs]
             flt = SafetyFilter(models, BOUNDS, learned_aggregator(f, [r.key for r in refs]),
-                               f.get("solver", "auto"), keys=[r.key for r in refs],
-                               fallback=f.get("fallback", spec.fallback),
-                               metric=f.get("metric", spec.metric))  # fmt: skip
+                               keys=[r.key for r in refs], **qp_settings(f, spec))  # fmt: skip
             out[f["name"]] = Learned(flt, OnlineEmbedder(models, data), spec.window)
     return out

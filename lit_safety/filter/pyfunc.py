@@ -30,16 +30,12 @@ ENTRY = Path(__file__).with_name("pyfunc_entry.py")
 
 def load_artifact(artifacts: dict):
     """The FittedEnsemble of a model's artifacts: an ensemble folder, or one member's."""
-    from lit_safety.aggregators import create_aggregator
     from lit_safety.ensembles.artifact import FittedEnsemble, load_bundle
     from lit_safety.members import load_member_dir
 
     if "ensemble" in artifacts:
         return load_bundle(artifacts["ensemble"])
-    model = load_member_dir(artifacts["member"])
-    return FittedEnsemble(
-        create_aggregator("uniform"), [model], [{"name": "member", "version": "0"}]
-    )
+    return FittedEnsemble.of_member(load_member_dir(artifacts["member"]))
 
 
 class FilterModel(PythonModel):

@@ -100,8 +100,9 @@ class StackedGroup:
         (ws1, _, bs1), self.state2 = stack_layers([e.state for e in enc])
         hdim, latent = w1.shape[1], enc[0].latent
         self.state_h = linear(ws1[:, :, :hdim], bs1)
-        self.state_x = linear(ws1[:, :, hdim : hdim + latent], bs1)
-        self.state_u = linear(ws1[:, :, hdim + latent :], bs1)
+        # x_{t-1}'s and u_{t-1}'s parts of that layer: the bias is added once, with h*'s
+        self.wx_t = ws1[:, :, hdim : hdim + latent].transpose(1, 2).contiguous()
+        self.wu_t = ws1[:, :, hdim + latent :].transpose(1, 2).contiguous()
         self.scale = torch.stack([m.control_scale for m in models])  # [G, m]
         if self.kind == "cbf":
             self.barrier = stack_layers([m.barrier_net for m in models])
@@ -126,8 +127,8 @@ class StackedGroup:
         # u_{t-1}'s term for every step at once (u_{-1} = 0): only x_{t-1}'s is left in the loop
         u = controls[:, :-1].reshape(1, -1, controls.shape[-1]) / self.scale[:, None]
         if t > 1:
-            hp[:, :, 1:] += torch.bmm(u, self.state_u[1]).view(g, b, t - 1, -1)
-        wx, (_, ws2, bs2) = self.state_x[1], self.state2
+            hp[:, :, 1:] += torch.bmm(u, self.wu_t).view(g, b, t - 1, -1)
+        wx, (_, ws2, bs2) = self.wx_t, self.state2
         x = torch.bmm(torch.relu(hp[:, :, 0]), ws2).add_(bs2)  # x_{-1} = 0
         for i in range(1, t):
             x = torch.bmm(torch.relu(torch.baddbmm(hp[:, :, i], x, wx)), ws2).add_(bs2)
