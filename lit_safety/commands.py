@@ -63,7 +63,8 @@ class SweepRunConfig:
     storage: str | None = None  # Optuna storage URL (sqlite:///…, postgresql://…, journal:PATH)
     trials: int | None = None  # overrides the file's trials per pair
     register: bool = True  # false: run trials only (extra workers)
-    workers: int = 1  # processes on this machine, each taking whole pairs and its share of cores
+    workers: int = 0  # processes on this machine, each taking whole pairs and its share of
+    # cores; 0: one per core, at most one per pair
 
 
 @dataclass

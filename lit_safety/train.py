@@ -191,6 +191,7 @@ def train_member(
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", ".*does not have many workers.*")
         warnings.filterwarnings("ignore", ".*isn't set as a rank zero only.*")
+        warnings.filterwarnings("ignore", ".*overridden `transfer_batch_to_device`.*")  # on purpose
         trainer = L.Trainer(
             max_epochs=cfg.max_epochs, deterministic=True, inference_mode=False, logger=logger or False,
             callbacks=[keep, *callbacks], enable_checkpointing=False, enable_progress_bar=cfg.progress,

@@ -101,14 +101,21 @@ def test_datamodule_batches_follow_the_labels(fake_root, tmp_path):
     dm = make_dm(root, tmp_path)
     assert set(dm.splits) == {"train", "val", "test"}  # from the split files
     assert dm.segments.groupby("scenario").split.nunique().max() == 1
-    batch = next(iter(dm.loader("val")))
-    assert batch["embeddings"]["tiny"].shape == (4, 5, 6, 4)
-    assert batch["controls"].shape == (4, 5, 2)
-    first = dm.splits["val"].segments["first"].to_numpy()[:4]
+    batch = next(iter(dm.loader("val")))  # scoring batches: SCORING_BATCH, all 7 val segments
+    n_val = len(dm.splits["val"])
+    assert n_val == 7 and batch["embeddings"]["tiny"].shape == (n_val, 5, 6, 4)
+    assert batch["controls"].shape == (n_val, 5, 2)
+    assert [len(b["label"]) for b in dm.train_dataloader()][0] == 4  # training: batch_size
+    first = dm.splits["val"].segments["first"].to_numpy()
     rows = first[:, None] + np.arange(5)
     np.testing.assert_array_equal(
         batch["embeddings"]["tiny"].numpy(), store.array[rows].astype(np.float32)
     )
+    # each embedding's LayerNorm statistics, as nn.LayerNorm computes them
+    emb = torch.from_numpy(store.array[rows].astype(np.float32))
+    stats = batch["embedding_stats"]["tiny"]
+    torch.testing.assert_close(stats[..., 0], emb.mean(-1))
+    torch.testing.assert_close(stats[..., 1], 1 / torch.sqrt(emb.var(-1, correction=0) + 1e-5))
     np.testing.assert_allclose(
         batch["controls"][..., 0].numpy(), s.frames.frame.to_numpy()[rows] / 10, rtol=1e-6
     )

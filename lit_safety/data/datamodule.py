@@ -23,7 +23,7 @@ from torch.utils.data import BatchSampler, DataLoader, RandomSampler, Sequential
 from lit_safety.data.labels import COLLISION, NORMAL, DataError, segment_counts
 from lit_safety.data.matching import cached_matched_frames
 from lit_safety.data.scenarios import ScenarioSet, read_scenarios
-from lit_safety.data.store import EmbeddingStore, store_path
+from lit_safety.data.store import EmbeddingStore, layer_norm_stats, store_path
 
 EVAL_SPLITS = ("val", "test", "ood_test")
 
@@ -51,6 +51,9 @@ def assign_splits(
     return segments.scenario.map(split)
 
 
+SCORING_BATCH = 256  # segments per batch where nothing is learned (val, test)
+
+
 class SegmentWindows(torch.utils.data.Dataset):
     """Indexed by a list of segment positions; returns the whole batch at once."""
 
@@ -61,11 +64,15 @@ class SegmentWindows(torch.utils.data.Dataset):
         segments: pd.DataFrame,
         window: int,
         frame_labels: tuple[np.ndarray, ...] | None = None,
+        stats: dict[str, torch.Tensor] | None = None,
     ):
-        """``frame_labels``: per-frame (state safe, action safe[, action scored]); else from the
+        """``stats``: each backbone's per-frame LayerNorm statistics (``layer_norm_stats``).
+
+        ``frame_labels``: per-frame (state safe, action safe[, action scored]); else from the
         segment label. Unscored actions (not control-matched) count in no loss and no score.
         """
         self.embeddings, self.controls, self.segments = embeddings, controls, segments
+        self.stats = stats or {}
         first = torch.tensor(np.array(segments["first"]), dtype=torch.long)
         self.rows = first[:, None] + torch.arange(window)
         self.label = torch.tensor(np.array(segments.label), dtype=torch.long)
@@ -92,7 +99,12 @@ class SegmentWindows(torch.utils.data.Dataset):
         idx = torch.as_tensor(idx, dtype=torch.long)
         rows = self.rows[idx]
         return {
-            "embeddings": {k: v[rows].float() for k, v in self.embeddings.items()},
+            # index_select on the flat rows: 2.4x faster than advanced indexing of the store
+            "embeddings": {
+                k: v.index_select(0, rows.flatten()).unflatten(0, rows.shape).float()
+                for k, v in self.embeddings.items()
+            },
+            "embedding_stats": {k: v[rows] for k, v in self.stats.items()},
             "controls": self.controls[rows],
             "label": self.label[idx],
             "state_safe": self.state_safe[idx],
@@ -221,11 +233,13 @@ class SafetyDataModule(L.LightningDataModule):
             recorded = self.scenarios and self.scenarios.info.get("control_bounds")
             lo, hi = controls[window_rows].min(0).values, controls[window_rows].max(0).values
             self.control_bounds = recorded or [lo.tolist(), hi.tolist()]
+        # computed once here, so no batch normalises its embeddings again (``StateEncoder.fuse``)
+        stats = {b: layer_norm_stats(e) for b, e in embeddings.items()}
         for name in ("train", *EVAL_SPLITS):
             part = segments[segments.split == name]
             if len(part):
                 self.splits[name] = SegmentWindows(
-                    embeddings, controls, part, hp.window, frame_labels
+                    embeddings, controls, part, hp.window, frame_labels, stats
                 )
         if "val" not in self.splits and not hp.score_only:
             raise DataError(
@@ -250,11 +264,10 @@ class SafetyDataModule(L.LightningDataModule):
             )
         else:
             base = SequentialSampler(ds)
-        return DataLoader(
-            ds,
-            sampler=BatchSampler(base, self.hparams.batch_size, drop_last=False),
-            batch_size=None,
-        )
+        # scoring only counts, so its batches are as large as memory allows: a quarter of the
+        # operations of batch 48 (the validation pass each epoch, the test pass each trial)
+        size = self.hparams.batch_size if shuffle else max(self.hparams.batch_size, SCORING_BATCH)
+        return DataLoader(ds, sampler=BatchSampler(base, size, drop_last=False), batch_size=None)
 
     def train_dataloader(self) -> DataLoader:
         return self.loader("train", shuffle=True)

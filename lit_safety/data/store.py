@@ -294,3 +294,19 @@ def _embed(scenarios, backbone, out: Path, batch_frames: int, workers: int, prog
             _progress_path(out, (j, shard[1])).unlink(missing_ok=True)
         (out / LAYOUT).unlink(missing_ok=True)
     return EmbeddingStore(out)
+
+
+@torch.no_grad()
+def layer_norm_stats(
+    embeddings: torch.Tensor, eps: float = 1e-5, chunk: int = 2048
+) -> torch.Tensor:
+    """[N, M, D] (any float dtype, memory-mapped is fine) -> [N, M, 2] float32 (mean, 1/std),
+    the statistics the members' ``nn.LayerNorm`` (eps 1e-5) computes, read in chunks so no copy
+    of the store is made; ``StateEncoder.fuse`` takes them instead of normalising each batch.
+    """
+    out = torch.empty(*embeddings.shape[:-1], 2)
+    for i in range(0, len(embeddings), chunk):
+        part = embeddings[i : i + chunk].float()
+        _, mean, rstd = torch.native_layer_norm(part, part.shape[-1:], None, None, eps)
+        out[i : i + chunk, ..., 0], out[i : i + chunk, ..., 1] = mean[..., 0], rstd[..., 0]
+    return out

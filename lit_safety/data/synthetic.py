@@ -38,7 +38,9 @@ def synthetic_windows(
     frames = segments * window
     emb = rng.standard_normal((frames, cameras, dim), dtype=np.float32)
     emb *= noise
-    emb += (2.0 * np.repeat(d, window)[:, None, None] * direction[None]).astype(np.float32)
+    shift = 2.0 * np.repeat(d, window)
+    for i in range(0, frames, 4096):  # in chunks: no float64 temporary of the whole array
+        emb[i : i + 4096] += (shift[i : i + 4096, None, None] * direction[None]).astype(np.float32)
     controls = np.stack([np.repeat(u0, window), np.zeros(frames)], 1) + 0.1 * rng.normal(
         size=(frames, 2)
     )

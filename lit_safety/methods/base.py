@@ -165,8 +165,9 @@ class SafetyTask(L.LightningModule):
                 f"built for ({self.hparams.num_cameras}, {self.hparams.embed_dim})"
             )
         if self.hparams.blind:
-            emb = torch.zeros_like(emb)
-        return self.encoder(emb, self.normalised(batch["controls"]))
+            return self.encoder(torch.zeros_like(emb), self.normalised(batch["controls"]))
+        stats = batch.get("embedding_stats", {}).get(name)
+        return self.encoder(emb, self.normalised(batch["controls"]), stats)
 
     def action_value(self, x: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
         a, b = self.constraint(x)
@@ -184,10 +185,31 @@ class SafetyTask(L.LightningModule):
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         terms = self.losses(batch, self.encode(batch))
+        # the epoch's batch-weighted means, summed here and logged once at the epoch's end:
+        # ``self.log`` on every step cost 5 ms a step, a third of a DH step at batch 48
         n = len(batch["label"])
+        sums = self._train_sums
         for k, v in terms.items():
-            self.log(f"train/{k}", v, on_step=False, on_epoch=True, batch_size=n)
+            sums[k] = sums.get(k, 0.0) + v.detach() * n
+        sums[""] = sums.get("", 0) + n
         return terms["loss"]
+
+    def on_train_epoch_start(self) -> None:
+        self._train_sums: dict = {}
+
+    def on_train_epoch_end(self) -> None:
+        sums = self.__dict__.pop("_train_sums", {})
+        n = sums.pop("", 0)
+        if n:
+            self.log_dict({f"train/{k}": v / n for k, v in sums.items()})
+
+    def transfer_batch_to_device(self, batch, device, dataloader_idx: int):
+        """A batch is already in place on the CPU: Lightning's generic walk of it (every
+        scenario name included) cost 2 ms a step for nothing.
+        """
+        if device.type == "cpu":
+            return batch
+        return super().transfer_batch_to_device(batch, device, dataloader_idx)
 
     def _score(self, batch: dict, split: str) -> None:
         out = self.predict_batch(batch)
@@ -233,6 +255,8 @@ class SafetyTask(L.LightningModule):
             self._log_split(split)
 
     def configure_optimizers(self):
+        # fused: one kernel for every parameter's update (CPU and CUDA), the same arithmetic
         return torch.optim.Adam(
-            self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay
-        )
+            self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay,
+            fused=True,
+        )  # fmt: skip

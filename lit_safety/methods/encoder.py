@@ -41,23 +41,42 @@ class StateEncoder(nn.Module):
         self.score = nn.Linear(camera_hidden, 1)
         self.state = mlp([camera_hidden + latent + control_dim, state_hidden, latent])
 
-    def fuse(self, embeddings: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def fuse(
+        self, embeddings: torch.Tensor, stats: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """[..., M, D] -> h* [..., H] and the camera weights [..., M].
 
         The first camera layer sees [h^i, onehot(i)]; the one-hot part of its product is column
         D + i of the weight, added per camera, so the [..., M, D + M] concatenation (a copy of
         every embedding, and its backward) is never built.
+
+        ``stats`` [..., M, 2]: each embedding's LayerNorm mean and 1/std, computed once for a
+        whole store (``layer_norm_stats``); the normalised copy is then never built either.
         """
         first, d = self.camera[0][0], embeddings.shape[-1]
-        r = F.linear(self.norm(embeddings), first.weight[:, :d], first.bias) + first.weight[:, d:].T
+        # LayerNorm's affine folded into the first layer: W(γ⊙ẑ + β) + c = (Wγ)ẑ + (Wβ + c).
+        # The embeddings carry no gradient, so ẑ needs no backward and the [..., M, D]
+        # elementwise scale and shift (and their backward) are never computed.
+        w = first.weight[:, :d] * self.norm.weight
+        bias = first.bias + first.weight[:, :d] @ self.norm.bias
+        if stats is None:
+            ones = embeddings.new_ones(d)  # the CPU kernel is 2x faster given a weight
+            z = F.layer_norm(embeddings, (d,), ones, torch.zeros_like(ones), self.norm.eps)
+            r = F.linear(z, w, bias)
+        else:  # (Wγ)(h - μ)/σ = ((Wγ)h - μ Σ_j (Wγ)_j) / σ
+            mean, rstd = stats[..., 0:1], stats[..., 1:2]
+            r = (F.linear(embeddings, w) - mean * w.sum(1)) * rstd + bias
+        r = r + first.weight[:, d:].T
         for layer in (*self.camera[0][1:], *self.camera[1:]):
             r = layer(r)
         w = self.score(r).squeeze(-1).softmax(dim=-1)
         return (w.unsqueeze(-1) * r).sum(dim=-2), w
 
-    def forward(self, embeddings: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, embeddings: torch.Tensor, controls: torch.Tensor, stats: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Embeddings [B, T, M, D], controls [B, T, m] (normalised) -> states [B, T, latent]."""
-        h, _ = self.fuse(embeddings)
+        h, _ = self.fuse(embeddings, stats)
         b, t = h.shape[:2]
         x = h.new_zeros(b, self.latent)
         u = controls.new_zeros(b, controls.shape[-1])

@@ -131,8 +131,18 @@ def run_pair(spec: SweepSpec, pair: Pair, datamodule, register: bool = True, log
             f" ({time.time() - started:.0f} s)", flush=True)  # fmt: skip
 
 
+def sweep_workers(requested: int, pairs: int) -> int:
+    """The thread policy: ``requested`` processes, or (0) one per core and at most one per pair.
+
+    Member steps are small (batch 48), so a second torch thread in one process gave 1.25x
+    for 1.67x the CPU, and under load it ran 4-30x slower; a second process gives 1.5x.
+    """
+    return requested if requested > 0 else max(1, min(os.cpu_count() or 1, pairs))
+
+
 def run_sweep(spec: SweepSpec, register: bool = True, log=print, workers: int = 1) -> None:
-    """Run every pair's study; ``workers`` > 1 runs the pairs in that many processes.
+    """Run every pair's study; ``workers`` (0: ``sweep_workers``) > 1 runs the pairs in that many
+    processes.
 
     Each process takes whole pairs (pair i goes to process i mod N) and one torch thread per
     share of the cores, so a study's trials stay sequential and the same spec gives the same
@@ -140,6 +150,7 @@ def run_sweep(spec: SweepSpec, register: bool = True, log=print, workers: int = 
     several machines, also work: the budget holds, but the trials then depend on timing.)
     """
     check_objective(spec)
+    workers = sweep_workers(workers, len(spec.pairs))
     if workers <= 1:
         _run_pairs(spec, spec.pairs, register, log)
         return

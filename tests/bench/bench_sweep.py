@@ -16,7 +16,6 @@ from lit_safety.methods.base import hinge
 from lit_safety.train import TrainConfig, build_model, train_member
 
 PAPER_FILES = ("sweeps/paper.yaml", "sweeps/paper-large.yaml", "sweeps/paper-ood.yaml")
-SPEEDUP_2 = 1.52  # 2 sweep processes against 1, measured on the demo sweep (README)
 
 
 def paper_grid() -> tuple[dict[tuple[str, str], int], int]:
@@ -40,7 +39,7 @@ def trial_breakdown(dm, kinds, epochs: int = 2) -> dict:
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{tmp}/mlflow.db"
-        for method, head in kinds:
+        for method, head in [next(iter(kinds)), *kinds]:  # the first: a warm-up, not counted
             times = {}
             for n in (1, epochs + 1):
                 cfg = TrainConfig(method=method, backbone="synthetic", max_epochs=n, progress=False,
@@ -105,22 +104,49 @@ def stacked_speed(dm, k: int = 5, steps: int = 30) -> tuple[float, float]:
     return sequential, stacked
 
 
-def main(segments: int = 11_400, cameras: int = 6, dim: int = 768) -> None:
+def _concurrent_worker(args) -> dict:
+    """One of two sweep processes measured at once, each with one torch thread (the policy)."""
+    segments, cameras, dim, grid = args
+    torch.set_num_threads(1)
     dm = SyntheticDataModule(segments, cameras, dim, batch_size=48)
     dm.setup()
+    return trial_breakdown(dm, grid)
+
+
+def grid_minutes(parts: dict, grid: dict, max_epochs: int) -> float:
+    return sum(n * (max_epochs * parts[k][0] + parts[k][1]) for k, n in grid.items()) / 60
+
+
+def main(segments: int = 11_400, cameras: int = 6, dim: int = 768) -> None:
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
     grid, max_epochs = paper_grid()
-    parts = trial_breakdown(dm, grid)
-    print(f"one tracked trial at DeepAccident size ({segments * 5} frames x {cameras} x {dim}):")
-    total = 0.0
-    for (method, head), (epoch, fixed) in parts.items():
-        n = grid[(method, head)]
-        cost = n * (max_epochs * epoch + fixed)
-        total += cost
-        print(f"  {method:6s} {head:6s}: {epoch:5.2f} s/epoch (train + val), {fixed:5.2f} s fixed per trial "
-              f"(MLflow run, test pass, save); {n} trials x {max_epochs} epochs = {cost / 60:5.1f} min")  # fmt: skip
-    print(f"  the paper's grid ({', '.join(PAPER_FILES)}: {sum(grid.values())} trials x {max_epochs} epochs), "
-          f"extrapolated from 1- and 3-epoch runs of each kind: one process {total / 60:.1f} min, "
-          f"2 processes about {total / SPEEDUP_2 / 60:.1f} min (the demo's measured {SPEEDUP_2}x)")  # fmt: skip
+    dm = SyntheticDataModule(segments, cameras, dim, batch_size=48)
+    dm.setup()
+    threads = torch.get_num_threads()
+    solo = trial_breakdown(dm, grid)
+    del dm
+    with ProcessPoolExecutor(2, mp_context=get_context("spawn")) as pool:
+        pair = list(pool.map(_concurrent_worker, [(segments, cameras, dim, grid)] * 2))
+    # each of the two processes trains half the trials, both under the other's load
+    both = {
+        k: tuple((a + b) / 2 for a, b in zip(pair[0][k], pair[1][k], strict=True)) for k in grid
+    }
+    print(f"one tracked trial at DeepAccident size ({segments * 5} frames x {cameras} x {dim}, "
+          f"batch 48); seconds per epoch (train + val) and fixed per trial (MLflow run, test "
+          f"pass, save), alone with {threads} threads | one of 2 processes at once, 1 thread each:")  # fmt: skip
+    for (method, head), n in grid.items():
+        (e1, f1), (e2, f2) = solo[(method, head)], both[(method, head)]
+        print(f"  {method:6s} {head:6s}: {e1:5.2f} s/epoch {f1:5.2f} s fixed | {e2:5.2f} s/epoch "
+              f"{f2:5.2f} s fixed; {n} trials x {max_epochs} epochs")  # fmt: skip
+    one, two = grid_minutes(solo, grid, max_epochs), grid_minutes(both, grid, max_epochs) / 2
+    print(f"  the paper's grid ({', '.join(PAPER_FILES)}: {sum(grid.values())} trials x {max_epochs} "
+          f"epochs), extrapolated from 1- and 3-epoch runs of each kind: one process "
+          f"({threads} threads) {one:.1f} min; 2 processes x 1 thread (`--workers 2`, the default "
+          f"on 2 cores) {two:.1f} min ({one / two:.2f}x)")  # fmt: skip
+    dm = SyntheticDataModule(segments, cameras, dim, batch_size=48)
+    dm.setup()
     seq, stk = stacked_speed(dm)
     print(
         f"  5 DH members for 30 steps: {seq:.2f} s one after another, {stk:.2f} s stacked with torch.func.vmap "
