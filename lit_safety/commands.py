@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from lit_safety.config import DataConfig, DatasetConfig, require
+from lit_safety.config import DataConfig, DatasetConfig, require, require_accelerator
 
 
 @dataclass(kw_only=True)
@@ -33,6 +33,7 @@ class EmbedConfig(DatasetConfig):
     progress: bool = True
     device: str = "cpu"  # cpu, cuda, cuda:N, or auto (cuda where this machine has one)
     shard: str = "0/1"  # i/n: embed the i-th of n frame ranges (n processes or machines, one store)
+    precision: str = "auto"  # 32, 16-mixed, bf16-mixed; auto: 16-mixed on CUDA, else 32
 
     def shard_of(self, source: str = "embed") -> tuple[int, int]:
         i, _, n = self.shard.partition("/")
@@ -63,6 +64,7 @@ class SweepRunConfig:
     storage: str | None = None  # Optuna storage URL (sqlite:///…, postgresql://…, journal:PATH)
     trials: int | None = None  # overrides the file's trials per pair
     register: bool = True  # false: run trials only (extra workers)
+    accelerator: str | None = None  # overrides the file's (cpu, gpu, mps, auto)
     workers: int = 0  # processes on this machine, each taking whole pairs and its share of
     # cores; 0: one per core, at most one per pair
 
@@ -99,10 +101,13 @@ def run_embed(cfg: EmbedConfig) -> None:
     from lit_safety.data.store import embed  # torch's DataLoader and the image readers
 
     shard, device = cfg.shard_of(), cfg.torch_device()
+    require(cfg.precision in ("auto", "32", "16-mixed", "bf16-mixed"), "embed", "precision",
+            "auto, 32, 16-mixed or bf16-mixed", cfg.precision)  # fmt: skip
     s = cfg.scenarios()
     for name in cfg.backbone:
         store = embed(s, create_backbone(name, weights=cfg.weights), cfg.store_root, batch_frames=cfg.batch_frames,
-                      workers=cfg.workers, progress=cfg.progress, device=device, shard=shard)  # fmt: skip
+                      workers=cfg.workers, progress=cfg.progress, device=device, shard=shard,
+                      precision=cfg.precision)  # fmt: skip
         if store is None:  # another shard completes it
             continue
         m = store.manifest
@@ -160,6 +165,8 @@ def run_sweep(cfg: SweepRunConfig) -> None:
     spec = load_spec(cfg.spec)
     spec.storage = cfg.storage or spec.storage
     spec.trials = cfg.trials or spec.trials
+    spec.accelerator = cfg.accelerator or spec.accelerator
+    require_accelerator(cfg.spec, spec.accelerator)
     run_sweep(spec, register=cfg.register, workers=cfg.workers)
 
 

@@ -76,6 +76,13 @@ def load_config(path: str | os.PathLike, cls: type, error: type[Exception] = Con
 
 
 LABELS = ("auto", "revised", "counterfactual", "rule")
+# Lightning's names; a member trains on one device (a sweep: one process per GPU, README)
+ACCELERATORS = ("cpu", "gpu", "cuda", "mps", "auto")
+
+
+def require_accelerator(source: str, accelerator) -> None:
+    require(accelerator in ACCELERATORS, source, "accelerator", f"one of {', '.join(ACCELERATORS)}",
+            accelerator)  # fmt: skip
 
 
 @dataclass(kw_only=True)

@@ -22,7 +22,13 @@ from pathlib import Path
 
 import lightning as L
 
-from lit_safety.config import DataConfig, require, require_name, require_positive
+from lit_safety.config import (
+    DataConfig,
+    require,
+    require_accelerator,
+    require_name,
+    require_positive,
+)
 from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.members import (
     RegistryUnavailable,
@@ -60,6 +66,7 @@ class TrainConfig(DataConfig):
     out: str = "mlruns/members"  # where member files are kept
     progress: bool = True
     tags: dict = field(default_factory=dict)
+    accelerator: str = "cpu"  # cpu, gpu, mps or auto; one device (CUDA_VISIBLE_DEVICES picks it)
 
     @classmethod
     def from_dict(cls, raw: dict, source: str = "config") -> TrainConfig:
@@ -97,6 +104,7 @@ class TrainConfig(DataConfig):
                 f"a registered method ({', '.join(method_names())})", self.method)  # fmt: skip
         require_positive(source, {"max_epochs": self.max_epochs})
         require_name(source, "backbone", self.backbone)
+        require_accelerator(source, self.accelerator)
         widths = {
             k: self.hparams[k]
             for k in ("latent", "camera_hidden", "state_hidden")
@@ -194,6 +202,7 @@ def train_member(
         warnings.filterwarnings("ignore", ".*overridden `transfer_batch_to_device`.*")  # on purpose
         trainer = L.Trainer(
             max_epochs=cfg.max_epochs, deterministic=True, inference_mode=False, logger=logger or False,
+            accelerator=cfg.accelerator, devices=1,
             callbacks=[keep, *callbacks], enable_checkpointing=False, enable_progress_bar=cfg.progress,
             enable_model_summary=False, log_every_n_steps=1, num_sanity_val_steps=0,
         )  # fmt: skip

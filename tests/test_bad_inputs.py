@@ -53,6 +53,7 @@ TRAIN = [
     (["--latent", "0"], "latent"),
     (["--lr", "0"], "lr"),
     (["--method", "cbf"], "method: expected a registered method"),
+    (["--accelerator", "tpu"], "accelerator: expected one of cpu, gpu, cuda, mps, auto, got 'tpu'"),
 ]
 
 
@@ -75,6 +76,7 @@ SWEEP = [
     ({"trials": 5, "pool_size": -2}, "pool_size"),
     ({"max_epochs": 0}, "max_epochs"),
     ({"pairs": [{"method": "idbf", "backbone": "../x"}]}, "pairs.backbone: expected a name"),
+    ({"accelerator": "tpu"}, "accelerator: expected one of cpu, gpu"),
 ]
 
 

@@ -230,9 +230,10 @@ def test_shards_fill_one_store_and_the_last_one_completes_it(fake_root, tmp_path
 @pytest.mark.parametrize(
     "flag, message",
     [(["--shard", "3/3"], "shard: expected i/n with 0 <= i < n"), (["--shard", "x"], "shard: expected i/n"),
-     (["--device", "tpu"], "device: expected cpu, cuda, cuda:N or auto")],
+     (["--device", "tpu"], "device: expected cpu, cuda, cuda:N or auto"),
+     (["--precision", "fp8"], "precision: expected auto, 32, 16-mixed or bf16-mixed")],
 )  # fmt: skip
-def test_bad_shard_or_device_exits_2(fake_root, flag, message, capsys):
+def test_bad_shard_device_or_precision_exits_2(fake_root, flag, message, capsys):
     from lit_safety.cli import main
 
     root, _ = fake_root
@@ -252,3 +253,27 @@ def test_a_cuda_device_on_a_machine_without_one_is_named(fake_root, capsys):
     assert (
         e.value.code == 2 and "torch.cuda.is_available() is False here" in capsys.readouterr().err
     )
+
+
+def test_mixed_precision_is_part_of_the_store_key(fake_root, tmp_path):
+    """bf16 autocast (the CPU's mixed precision; CUDA's default is 16-mixed) gives embeddings
+    within bf16 rounding of full precision, is recorded, and a change of precision embeds again."""
+    root, _ = fake_root
+    s = read_scenarios(root)
+    backbone = TinyBackbone()
+    full = run(s, backbone, tmp_path).array.copy()
+    assert (
+        "precision" not in run(s, backbone, tmp_path).manifest
+    )  # a full-precision store: as before
+    calls = backbone.calls
+    mixed = run(s, backbone, tmp_path, precision="bf16-mixed")
+    assert backbone.calls > calls and mixed.manifest["precision"] == "bf16-mixed"
+    np.testing.assert_allclose(mixed.array.astype(np.float32), full.astype(np.float32), atol=2e-2)
+    calls = backbone.calls
+    run(s, backbone, tmp_path, precision="bf16-mixed")
+    assert backbone.calls == calls  # current: nothing embedded
+    again = run(s, backbone, tmp_path, precision="32")
+    assert backbone.calls > calls and "precision" not in again.manifest
+    np.testing.assert_array_equal(again.array, full)
+    with pytest.raises(ValueError, match="precision 'fp8'"):
+        run(s, backbone, tmp_path, precision="fp8")

@@ -163,8 +163,13 @@ def embed(
     progress: bool = True,
     device: str = "cpu",
     shard: tuple[int, int] = (0, 1),
+    precision: str = "auto",
 ) -> EmbeddingStore | None:
     """Embed every frame and camera once; a no-op when the store is current, resumable when not.
+
+    ``precision``: ``32``, ``16-mixed`` or ``bf16-mixed`` (the backbone under ``torch.autocast``),
+    or ``auto``: 16-mixed on CUDA where the backbone allows it, else 32. Mixed precision is part
+    of the store's key, so changing it embeds again.
 
     ``shard`` (i, n): embed only the i-th of n frame ranges, so that n processes, on one machine
     or on several that share the folder, fill one store together. Each shard keeps its own
@@ -175,13 +180,27 @@ def embed(
     i, n = shard
     if not 0 <= i < n:
         raise ValueError(f"shard {i}/{n}: expected 0 <= i < n")
+    precision = resolve_precision(precision, torch.device(device), backbone)
     out = store_path(scenarios, backbone.name, root)
     part = "" if n == 1 else f".{i}of{n}"
     what = f"the embedding store {out}" + (f" (shard {i}/{n})" if n > 1 else "")
     with file_lock(out.parent / f".{out.name}{part}.lock", what=what):
-        return _embed(
-            scenarios, backbone, out, batch_frames, workers, progress, torch.device(device), shard
+        return _embed(scenarios, backbone, out, batch_frames, workers, progress,
+                      torch.device(device), shard, precision)  # fmt: skip
+
+
+PRECISIONS = {"32": None, "16-mixed": torch.float16, "bf16-mixed": torch.bfloat16}
+
+
+def resolve_precision(precision: str, device: torch.device, backbone) -> str:
+    if precision == "auto":
+        mixed_ok = getattr(backbone, "mixed_precision", True)
+        return "16-mixed" if device.type == "cuda" and mixed_ok else "32"
+    if precision not in PRECISIONS:
+        raise ValueError(
+            f"precision {precision!r}: expected auto or one of {', '.join(PRECISIONS)}"
         )
+    return precision
 
 
 def _layout(out: Path, key: dict, shape: tuple, n: int) -> None:
@@ -203,7 +222,7 @@ def _layout(out: Path, key: dict, shape: tuple, n: int) -> None:
 
 
 def _embed(scenarios, backbone, out: Path, batch_frames: int, workers: int, progress: bool,
-           device: torch.device, shard: tuple[int, int]):  # fmt: skip
+           device: torch.device, shard: tuple[int, int], precision: str = "32"):  # fmt: skip
     """Embed this shard's frames into ``out``, resuming from its progress file; the last shard
     to finish completes the store.
 
@@ -219,13 +238,19 @@ def _embed(scenarios, backbone, out: Path, batch_frames: int, workers: int, prog
         "frames": len(scenarios.frames),
         **backbone.describe(),
     }
+    if precision != "32":  # full-precision stores keep the key they always had
+        want["precision"] = precision
     want = json.loads(json.dumps(want))  # tuples become lists, as they read back from disk
     key = {
         k: want[k] for k in ("dataset_hash", "cameras", "frames", "weights_hash", "preprocessing")
     }
+    if "precision" in want:
+        key["precision"] = want["precision"]
     if (out / MANIFEST).exists():
         have = json.loads((out / MANIFEST).read_text())
-        if all(have.get(k) == v for k, v in key.items()):
+        if all(have.get(k) == v for k, v in key.items()) and have.get("precision") == key.get(
+            "precision"
+        ):
             return EmbeddingStore(out)
         changed = [k for k, v in key.items() if have.get(k) != v]
         print(f"[embed] {out}: inputs changed ({', '.join(changed)}); embedding again")
@@ -253,11 +278,16 @@ def _embed(scenarios, backbone, out: Path, batch_frames: int, workers: int, prog
     )
     backbone = backbone.to(device)
     t0, images = time.time(), 0
+    dtype = PRECISIONS[precision]
     with torch.inference_mode(), worker_errors():
         for pixels in loader:
             b = len(pixels)
             pixels = pixels.to(device, non_blocking=True).flatten(0, 1)
-            emb = backbone(pixels).view(b, n_cams, -1).to("cpu", torch.float16)
+            with torch.autocast(
+                device.type, dtype=dtype or torch.float32, enabled=dtype is not None
+            ):
+                emb = backbone(pixels)
+            emb = emb.view(b, n_cams, -1).to("cpu", torch.float16)
             if not torch.isfinite(emb).all():
                 row = done + int((~torch.isfinite(emb)).flatten(1).any(1).nonzero()[0])
                 raise DataError(

@@ -145,7 +145,7 @@ class SafetyTask(L.LightningModule):
         hp = self.hparams
         if not hp.feasibility_weight or hp.control_bounds is None:
             return a.new_zeros(())
-        lo, hi = (torch.tensor(v, dtype=a.dtype) for v in hp.control_bounds)
+        lo, hi = (torch.tensor(v, dtype=a.dtype, device=a.device) for v in hp.control_bounds)
         best = b + torch.maximum(a * lo, a * hi).sum(-1)
         return hp.feasibility_weight * masked_mean(torch.relu(hp.eps - best), state_safe)
 

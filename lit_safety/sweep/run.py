@@ -89,6 +89,7 @@ def run_pair(spec: SweepSpec, pair: Pair, datamodule, register: bool = True, log
             hparams=sample_hparams(trial, spec, pair), experiment=spec.experiment_name, register=False,
             parent_run_id=parent, run_name=f"{pair.label}-t{trial.number}", progress=False,
             tags={"sweep": spec.name, "optuna.study": study.study_name, "optuna.trial": str(trial.number)},
+            accelerator=spec.accelerator,
         )  # fmt: skip
         try:
             r = train_member(cfg, datamodule=datamodule, callbacks=pruning)

@@ -6,7 +6,14 @@ import os
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
-from lit_safety.config import ConfigError, DataConfig, read_mapping, require_name, require_positive
+from lit_safety.config import (
+    ConfigError,
+    DataConfig,
+    read_mapping,
+    require_accelerator,
+    require_name,
+    require_positive,
+)
 from lit_safety.members import registered_name
 from lit_safety.methods import method_class, method_names
 from lit_safety.methods.base import HEADS
@@ -44,6 +51,7 @@ class SweepSpec(DataConfig):
     pruning: bool = True
     search: dict = field(default_factory=dict)
     fixed: dict = field(default_factory=dict)
+    accelerator: str = "cpu"  # where each trial trains (TrainConfig.accelerator)
     source: str = "sweep"
 
     @property
@@ -127,6 +135,7 @@ def load_spec(path: str | os.PathLike) -> SweepSpec:
         **{k: v for k, v in raw.items() if k not in ("pairs", "grid") and v is not None},
     )
     spec.check_data(src)
+    require_accelerator(src, spec.accelerator)
     require_positive(src, {"trials": spec.trials, "pool_size": spec.pool_size,
                            "max_epochs": spec.max_epochs})  # fmt: skip
     for pair in spec.pairs:
