@@ -98,16 +98,17 @@ def run_pretrain(cfg: PretrainConfig) -> None:
 
 def run_embed(cfg: EmbedConfig) -> None:
     from lit_safety.backbones import create_backbone
-    from lit_safety.data.store import embed  # torch's DataLoader and the image readers
+    from lit_safety.data.embedding import embed  # torch's DataLoader and the image readers
 
     shard, device = cfg.shard_of(), cfg.torch_device()
     require(cfg.precision in ("auto", "32", "16-mixed", "bf16-mixed"), "embed", "precision",
             "auto, 32, 16-mixed or bf16-mixed", cfg.precision)  # fmt: skip
     s = cfg.scenarios()
-    for name in cfg.backbone:
-        store = embed(s, create_backbone(name, weights=cfg.weights), cfg.store_root, batch_frames=cfg.batch_frames,
-                      workers=cfg.workers, progress=cfg.progress, device=device, shard=shard,
-                      precision=cfg.precision)  # fmt: skip
+    backbones = [create_backbone(name, weights=cfg.weights) for name in cfg.backbone]
+    # one pass for every backbone: each image is decoded once
+    stores = embed(s, backbones, cfg.store_root, batch_frames=cfg.batch_frames, workers=cfg.workers,
+                   progress=cfg.progress, device=device, shard=shard, precision=cfg.precision)  # fmt: skip
+    for store in stores:
         if store is None:  # another shard completes it
             continue
         m = store.manifest

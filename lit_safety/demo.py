@@ -216,11 +216,10 @@ def _pretrain(cfg: DemoConfig, weights: Path) -> None:
 
 def _embed(cfg: DemoConfig) -> None:
     from lit_safety.backbones import create_backbone
-    from lit_safety.data.store import embed
+    from lit_safety.data.embedding import embed
 
     s = read_scenarios(cfg.data)
-    for name in cfg.backbones:
-        embed(s, create_backbone(name), workers=cfg.workers)
+    embed(s, [create_backbone(name) for name in cfg.backbones], workers=cfg.workers)
 
 
 def _stores_current(cfg: DemoConfig) -> bool:

@@ -50,7 +50,11 @@ class FakeSpec:
                     yield split, f"{stype} ego_vehicle {name} {s} {s + 4} 0"
 
 
-def make_fake_deepaccident(root: Path, spec: FakeSpec, collision_flags: bool = True) -> Path:
+def make_fake_deepaccident(
+    root: Path, spec: FakeSpec, collision_flags: bool = True, image_size: tuple[int, int] = (32, 18)
+) -> Path:
+    """``image_size`` other than 32x18: the random pixels upscaled smoothly (benchmarks: JPEGs
+    that compress and decode like photographs at DeepAccident's 1600x900)."""
     rng = np.random.default_rng(0)
     for stype, name, _, accident, town_no in spec.scenarios():
         ego = root / stype / "ego_vehicle"
@@ -58,7 +62,10 @@ def make_fake_deepaccident(root: Path, spec: FakeSpec, collision_flags: bool = T
             (ego / cam / name).mkdir(parents=True)
             for f in range(spec.frames):
                 pixels = rng.integers(0, 255, (18, 32, 3), dtype=np.uint8)
-                Image.fromarray(pixels).save(ego / cam / name / f"{name}_{f:03d}.jpg")
+                img = Image.fromarray(pixels)
+                if image_size != (32, 18):
+                    img = img.resize(image_size, Image.Resampling.BILINEAR)
+                img.save(ego / cam / name / f"{name}_{f:03d}.jpg")
         (ego / "label" / name).mkdir(parents=True)
         for f in range(spec.frames):
             objects = "car 4.0 0.5 0 4.5 2.0 1.5 0.0 1.0 0.0 7 120 1\n"

@@ -112,8 +112,8 @@ def test_closed_loop_refuses_a_bad_spec_before_any_episode(tmp_path, capsys, cha
 
 
 def test_a_misspelt_ood_town_is_named_not_dropped(fake_root, capsys):
+    from lit_safety.data.embedding import embed
     from lit_safety.data.scenarios import read_scenarios
-    from lit_safety.data.store import embed
     from tests.conftest import TinyBackbone
 
     root, _ = fake_root

@@ -4,8 +4,8 @@ import sys
 import pytest
 
 from lit_safety.cli import main
+from lit_safety.data.embedding import embed
 from lit_safety.data.scenarios import read_scenarios
-from lit_safety.data.store import embed
 from tests.conftest import TinyBackbone
 
 

@@ -3,9 +3,9 @@ import pytest
 import yaml
 
 from lit_safety.backbones import create_backbone
+from lit_safety.data.embedding import embed
 from lit_safety.data.highway import CollectConfig, collect
 from lit_safety.data.scenarios import read_scenarios
-from lit_safety.data.store import embed
 from lit_safety.data.synthetic import SyntheticDataModule
 from lit_safety.filter.closed_loop import evaluate
 from lit_safety.members import client

@@ -6,8 +6,8 @@ import pytest
 import torch
 import yaml
 
+from lit_safety.data.embedding import embed
 from lit_safety.data.scenarios import read_scenarios
-from lit_safety.data.store import embed
 from lit_safety.ensembles.registered import load_ensemble
 from lit_safety.ensembles.run import build_ensembles
 from lit_safety.ensembles.spec import SpecError

@@ -5,9 +5,10 @@ import pytest
 import torch
 
 from lit_safety.data.datamodule import SafetyDataModule
+from lit_safety.data.embedding import embed
 from lit_safety.data.labels import COLLISION, NORMAL, DataError
 from lit_safety.data.scenarios import read_scenarios
-from lit_safety.data.store import MANIFEST, PROGRESS, EmbeddingStore, embed
+from lit_safety.data.store import MANIFEST, PROGRESS, EmbeddingStore
 from tests.conftest import TinyBackbone
 
 
@@ -277,3 +278,53 @@ def test_mixed_precision_is_part_of_the_store_key(fake_root, tmp_path):
     np.testing.assert_array_equal(again.array, full)
     with pytest.raises(ValueError, match="precision 'fp8'"):
         run(s, backbone, tmp_path, precision="fp8")
+
+
+def test_backbones_embedded_together_decode_each_image_once(fake_root, tmp_path, monkeypatch):
+    """One pass for two backbones of one preprocessing reads each image once and gives each the
+    store it gets alone; a pass killed half-way resumes and loses nothing."""
+    from lit_safety.data.scenarios import ScenarioSet
+
+    root, _ = fake_root
+    s = read_scenarios(root)
+    alone = [run(s, TinyBackbone(name), tmp_path / "alone").array.copy() for name in ("t1", "t2")]
+    reads = []
+    load = ScenarioSet.load_image
+    monkeypatch.setattr(
+        ScenarioSet, "load_image", lambda self, *a, **k: reads.append(1) or load(self, *a, **k)
+    )
+    with pytest.raises(KeyboardInterrupt):  # t2 dies after its first batch; t1 has written it too
+        run(s, [TinyBackbone("t1"), TinyBackbone("t2", fail_after=1)], tmp_path / "together")
+    reads.clear()
+    stores = run(s, [TinyBackbone("t1"), TinyBackbone("t2")], tmp_path / "together")
+    images = len(s.frames) * len(s.cameras)
+    assert len(reads) == images - 16 * len(s.cameras)  # the first batch of 16 frames was kept
+    for store, want in zip(stores, alone, strict=True):
+        np.testing.assert_array_equal(store.array, want)
+
+
+def test_large_jpegs_decode_at_the_draft_scale(tmp_path):
+    """A 1600x900 JPEG for a 224 backbone: request 398x224 (224/900 of it), and the decoder's
+    1/4 DCT scale gives 400x225, the smallest at least that big."""
+    from PIL import Image
+
+    from lit_safety.backbones import Preprocess
+    from lit_safety.data.scenarios import ScenarioSet
+
+    p = Preprocess(224, (0.5,) * 3, (0.5,) * 3)
+    assert p.draft_request((1600, 900)) == (398, 224)
+    assert p.draft_request((400, 300)) is None  # under twice the target: a full decode
+    path = tmp_path / "big.jpg"
+    Image.new("RGB", (1600, 900), (200, 40, 10)).save(path)
+
+    class One(ScenarioSet):
+        def __init__(self):
+            pass
+
+        def image_path(self, row, camera):
+            return path
+
+    img = One().load_image(0, "Camera_Front", p.draft_request)
+    assert img.size == (400, 225) and img.mode == "RGB"
+    assert One().load_image(0, "Camera_Front").size == (1600, 900)
+    assert p(img).shape == (3, 224, 224)

@@ -9,8 +9,8 @@ import pytest
 import yaml
 from optuna.trial import TrialState
 
+from lit_safety.data.embedding import embed
 from lit_safety.data.scenarios import read_scenarios
-from lit_safety.data.store import embed
 from lit_safety.members import client
 from lit_safety.sweep import SweepError, load_spec, run_sweep, sweep_status
 from tests.conftest import TinyBackbone, mlflow_serving

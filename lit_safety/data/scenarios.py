@@ -112,10 +112,15 @@ class ScenarioSet:
             self._columns = cached
         return cached[1]
 
-    def load_image(self, row: int, camera: str) -> Image.Image:
+    def load_image(self, row: int, camera: str, draft=None) -> Image.Image:
+        """The frame's image as RGB; ``draft(size) -> (w, h) | None`` lets a JPEG decode at a
+        reduced scale (``Preprocess.draft_request``).
+        """
         path = self.image_path(row, camera)
         try:
             img = Image.open(path)
+            if draft is not None and img.format == "JPEG" and (request := draft(img.size)):
+                img.draft("RGB", request)
             img.load()
         except FileNotFoundError:
             raise DataError(f"{path}: frame image is missing") from None

@@ -75,6 +75,72 @@ def decode_throughput(n: int = 24) -> None:
     )
 
 
+def embed_pipeline(
+    frames: int = 48, towns: int = 2, workers: int = 2, vit_frames: int = 16
+) -> None:
+    """``embed`` on 1600x900 JPEGs (DeepAccident's size) against its bound, 1 / (1/forward +
+    1/decode): the forward measured bare with every thread, decode-and-preprocess in one
+    process times the cores, as if the two shared the machine without loss.
+    """
+    import os
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from lit_safety.backbones import IMAGENET_MEAN, IMAGENET_STD, create_backbone
+    from lit_safety.backbones.vit import ViTBackbone, vc1_config
+    from lit_safety.data.embedding import _FrameImages, embed
+    from lit_safety.data.scenarios import read_scenarios
+    from tests.fake_deepaccident import FakeSpec, make_fake_deepaccident
+
+    cores = os.cpu_count() or 1
+    tmp = Path(tempfile.mkdtemp())
+    spec = FakeSpec(towns=tuple(f"Town0{i + 1}" for i in range(towns)), frames=frames,
+                    collision_frame=frames // 2, split_of_town={f"Town0{i + 1}": "train" for i in range(towns)})  # fmt: skip
+    root = make_fake_deepaccident(tmp / "data", spec, image_size=(1600, 900))
+    s = read_scenarios(root)
+    vitb = ViTBackbone(vc1_config(), "cls", Preprocess(224, IMAGENET_MEAN, IMAGENET_STD)).freeze()
+    vitb.registered_name = "vitb-random"
+    print(f"embed on 1600x900 JPEGs x {len(s.cameras)} cameras ({len(s.frames)} frames; ViT-B "
+          f"{vit_frames}), {workers} loader workers, {cores} cores:")  # fmt: skip
+    small = read_scenarios(make_fake_deepaccident(tmp / "small", FakeSpec(
+        towns=("Town01",), frames=vit_frames, collision_frame=vit_frames // 2,
+        split_of_town={"Town01": "train"}), image_size=(1600, 900)))  # fmt: skip
+    for model, data in ((create_backbone("random-vit"), s), (vitb, small)):
+        images = len(data.frames) * len(data.cameras)
+        x = torch.randn(32, 3, model.preprocess.size, model.preprocess.size)
+        with torch.inference_mode():
+            forward = 32 / timed(lambda m=model, x=x: m(x), repeat=2)
+        frames_ds = _FrameImages(data, [model.preprocess], 0, min(len(data.frames), 24))
+        decode = (
+            len(frames_ds)
+            * len(data.cameras)
+            / timed(lambda d=frames_ds: [d[i] for i in range(len(d))], 1)
+        )
+        bound = 1 / (1 / forward + 1 / (decode * cores))
+        data.content_hash()  # the images' digests: once per dataset, not the pipeline
+        t = time.perf_counter()
+        embed(data, model, tmp / "stores", batch_frames=8, workers=workers, progress=False)
+        got = images / (time.perf_counter() - t)
+        print(f"  {model.name:12s} ({model.preprocess.size} px): {got:6.1f} img/s; bare forward "
+              f"{forward:6.1f}, decode+preprocess {decode:5.1f} per process, bound {bound:6.1f} "
+              f"img/s: {got / bound:4.0%} of the bound, {got / forward:4.0%} of the forward")  # fmt: skip
+    pixels = create_backbone("pixels")
+    two, images = [create_backbone("random-vit"), pixels], len(s.frames) * len(s.cameras)
+    t = time.perf_counter()
+    for b in two:
+        embed(s, b, tmp / "apart", batch_frames=8, workers=workers, progress=False)
+    apart = time.perf_counter() - t
+    t = time.perf_counter()
+    embed(s, two, tmp / "together", batch_frames=8, workers=workers, progress=False)
+    together = time.perf_counter() - t
+    print(
+        f"  random-vit + pixels: one pass {together:.2f} s (each image decoded once), "
+        f"a pass each {apart:.2f} s ({apart / together:.2f}x)"
+    )
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
 def datamodule_epoch(
     frames: int = 57_000, cameras: int = 6, dim: int = 768, batch: int = 48
 ) -> None:
@@ -197,6 +263,7 @@ def main() -> None:
     torch.manual_seed(0)
     backbone_throughput()
     decode_throughput()
+    embed_pipeline()
     datamodule_epoch()
     store_memory()
 
