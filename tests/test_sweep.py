@@ -163,10 +163,12 @@ def test_two_workers_share_one_sqlite_study(sweep_data, tracking, tmp_path):
 POSTGRES = os.environ.get("LIT_SAFETY_TEST_POSTGRES")
 
 
-def mlflow_server(folder):
+def mlflow_server(folder, backend: str | None = None):
     """An MLflow tracking server on 127.0.0.1 that stores and serves the artifacts itself, as
-    machines that share nothing but the network would use it."""
-    return mlflow_serving("server", "--backend-store-uri", f"sqlite:///{folder / 'server.db'}",
+    machines that share nothing but the network would use it (runs in ``backend``, a database
+    URL; SQLite by default)."""
+    backend = backend or f"sqlite:///{folder / 'server.db'}"
+    return mlflow_serving("server", "--backend-store-uri", backend,
                           "--artifacts-destination", str(folder / "server-artifacts"), "--serve-artifacts",
                           ready="/health", env={"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"})  # fmt: skip
 
@@ -175,15 +177,21 @@ def mlflow_server(folder):
     not POSTGRES,
     reason="no PostgreSQL server: .ci/run starts one and sets LIT_SAFETY_TEST_POSTGRES",
 )
-def test_two_workers_share_one_postgres_study(sweep_data, tracking, tmp_path, monkeypatch):
-    """Several machines' set-up: one Optuna database, one MLflow server, one set of pools."""
+def test_two_workers_share_one_postgres_study_through_a_tracking_server(
+    sweep_data, tracking, tmp_path, monkeypatch
+):
+    """Several machines' set-up: one PostgreSQL database for the Optuna studies and the MLflow
+    server's runs, artifacts uploaded through the server, one set of pools."""
     import sqlalchemy
 
     from lit_safety.members import load_member
 
     engine = sqlalchemy.create_engine(POSTGRES)
-    with engine.begin() as conn:  # a clean database for this test
+    with engine.begin() as conn:  # a clean database: Optuna's tables and, apart, MLflow's
         conn.execute(sqlalchemy.text("DROP SCHEMA public CASCADE; CREATE SCHEMA public;"))
+        conn.execute(sqlalchemy.text("DROP SCHEMA IF EXISTS mlflow CASCADE; CREATE SCHEMA mlflow;"))
+    # both keep an alembic_version table, so the server's runs live in their own schema
+    runs_db = POSTGRES + ("&" if "?" in POSTGRES else "?") + "options=-csearch_path%3Dmlflow"
     path = write_spec(
         tmp_path,
         sweep_data,
@@ -191,9 +199,12 @@ def test_two_workers_share_one_postgres_study(sweep_data, tracking, tmp_path, mo
         storage=POSTGRES,
         pairs=[{"method": "dh", "backbone": "tiny"}],
     )
-    with mlflow_server(tmp_path) as server:
+    with mlflow_server(tmp_path, runs_db) as server:
         monkeypatch.setenv("MLFLOW_TRACKING_URI", server)
         two_workers(path, server, "t:dh-tiny", POSTGRES)
+        with engine.begin() as conn:  # the runs are in PostgreSQL, not in a file beside it
+            runs = conn.execute(sqlalchemy.text("SELECT count(*) FROM mlflow.runs")).scalar()
+        assert runs >= 6 and not (tmp_path / "server.db").exists()
         # the pool's files went up through the server: its members load from it by alias
         model, mv = load_member("dh-tiny", alias="t-1")
         assert mv.source.startswith("mlflow-artifacts:") and type(model).__name__ == "DH"
