@@ -4,12 +4,12 @@ name: demo
 data: data/highway-demo
 ood_towns: [two-way, exit]
 objective: val/bal_acc       # mean of state and action balanced accuracy (action only for DH)
-trials: 8               # the best 5 of 8 become the pool
+trials: 5
 pool_size: 5
 max_epochs: 15          # the authors' setting
 batch_size: 48
 seed: 0
-pruning: false          # eight trials is too few for the median to mean much
+pruning: false          # five trials is too few for the median to mean much
 pairs:
   - {method: idbf, backbone: ae-conv}
   - {method: sablas, backbone: ae-conv}
