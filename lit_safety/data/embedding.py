@@ -204,7 +204,7 @@ def _advance(scenarios, jobs: list[_Job], batch_frames: int, workers: int, progr
     bar = tqdm(total=stop - jobs[0].start, initial=done - jobs[0].start, desc=label, unit="frame",
                disable=not progress)  # fmt: skip
     t0, images = time.time(), 0
-    with torch.inference_mode(), worker_errors():
+    with torch.inference_mode(), worker_errors(), _threads_beside(workers, device):
         for batch in loader:
             b = len(batch[0])
             for job, model, array, k in zip(jobs, models, arrays, which, strict=True):
@@ -294,6 +294,21 @@ class _FrameImages(Dataset):
                     decoded[p.size] = self.scenarios.load_image(row, camera, p.draft_request)
                 views.append(p(decoded[p.size]))
         return tuple(torch.stack(views) for views in out)
+
+
+@contextmanager
+def _threads_beside(workers: int, device: torch.device):
+    """On the CPU, the forward keeps the cores the loader workers leave: torch's idle threads
+    spin, and two of them beside two decoding workers on 2 cores ran 1.5x slower than one.
+    (A backbone whose forward dominates wants ``workers=0``: every core for the forward.)
+    """
+    before = torch.get_num_threads()
+    if device.type == "cpu" and workers > 0:
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) - workers))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 @contextmanager

@@ -102,11 +102,13 @@ def embed_pipeline(
     vitb = ViTBackbone(vc1_config(), "cls", Preprocess(224, IMAGENET_MEAN, IMAGENET_STD)).freeze()
     vitb.registered_name = "vitb-random"
     print(f"embed on 1600x900 JPEGs x {len(s.cameras)} cameras ({len(s.frames)} frames; ViT-B "
-          f"{vit_frames}), {workers} loader workers, {cores} cores:")  # fmt: skip
+          f"{vit_frames}), {cores} cores:")  # fmt: skip
     small = read_scenarios(make_fake_deepaccident(tmp / "small", FakeSpec(
         towns=("Town01",), frames=vit_frames, collision_frame=vit_frames // 2,
         split_of_town={"Town01": "train"}), image_size=(1600, 900)))  # fmt: skip
-    for model, data in ((create_backbone("random-vit"), s), (vitb, small)):
+    # decoding dominates a small backbone: loader workers; the forward dominates ViT-B: none,
+    # so the forward keeps every core
+    for model, data, loaders in ((create_backbone("random-vit"), s, workers), (vitb, small, 0)):
         images = len(data.frames) * len(data.cameras)
         x = torch.randn(32, 3, model.preprocess.size, model.preprocess.size)
         with torch.inference_mode():
@@ -120,13 +122,14 @@ def embed_pipeline(
         bound = 1 / (1 / forward + 1 / (decode * cores))
         data.content_hash()  # the images' digests: once per dataset, not the pipeline
         t = time.perf_counter()
-        embed(data, model, tmp / "stores", batch_frames=8, workers=workers, progress=False)
+        embed(data, model, tmp / "stores", batch_frames=8, workers=loaders, progress=False)
         got = images / (time.perf_counter() - t)
-        print(f"  {model.name:12s} ({model.preprocess.size} px): {got:6.1f} img/s; bare forward "
+        print(f"  {model.name:12s} ({model.preprocess.size} px, {loaders} workers): {got:6.1f} img/s; bare forward "
               f"{forward:6.1f}, decode+preprocess {decode:5.1f} per process, bound {bound:6.1f} "
               f"img/s: {got / bound:4.0%} of the bound, {got / forward:4.0%} of the forward")  # fmt: skip
-    pixels = create_backbone("pixels")
-    two, images = [create_backbone("random-vit"), pixels], len(s.frames) * len(s.cameras)
+    second = create_backbone("random-vit")  # another backbone of the same preprocessing
+    second.registered_name = "random-vit-2"
+    two = [create_backbone("random-vit"), second]
     t = time.perf_counter()
     for b in two:
         embed(s, b, tmp / "apart", batch_frames=8, workers=workers, progress=False)
@@ -135,7 +138,7 @@ def embed_pipeline(
     embed(s, two, tmp / "together", batch_frames=8, workers=workers, progress=False)
     together = time.perf_counter() - t
     print(
-        f"  random-vit + pixels: one pass {together:.2f} s (each image decoded once), "
+        f"  two 64 px backbones: one pass {together:.2f} s (each image decoded and preprocessed once), "
         f"a pass each {apart:.2f} s ({apart / together:.2f}x)"
     )
     shutil.rmtree(tmp, ignore_errors=True)
@@ -263,9 +266,9 @@ def main() -> None:
     torch.manual_seed(0)
     backbone_throughput()
     decode_throughput()
-    embed_pipeline()
     datamodule_epoch()
-    store_memory()
+    store_memory()  # before the embedding bench, whose models the forked workers would inherit
+    embed_pipeline()
 
 
 if __name__ == "__main__":
