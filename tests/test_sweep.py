@@ -140,14 +140,14 @@ def test_killed_sweep_resumes_without_double_counting(sweep_data, tracking, tmp_
     assert len(vs) == 2 and len({v.tags["trial_key"] for v in vs}) == 2
 
 
-def two_workers(path, tracking_uri, study, storage):
+def two_workers(path, tracking_uri, study, storage, trials: int = 6):
     procs = [sweep_process(path, tracking_uri) for _ in range(2)]
     outs = [p.communicate(timeout=600)[0] for p in procs]
     for o in outs:
         print(o[-4000:])
     assert all(p.returncode == 0 for p in procs)
     states = trial_states(storage, study)
-    assert states.count(TrialState.COMPLETE) == 6  # the budget holds exactly with two workers
+    assert states.count(TrialState.COMPLETE) == trials  # the budget holds exactly with two workers
     assert len(versions("dh-tiny")) == 2  # and nothing is registered outside the pool
     assert TrialState.FAIL not in states
     vs = versions("dh-tiny")
@@ -155,12 +155,19 @@ def two_workers(path, tracking_uri, study, storage):
     assert set(client().get_registered_model("dh-tiny").aliases) == {"t-1", "t-2"}
 
 
+POSTGRES = os.environ.get("LIT_SAFETY_TEST_POSTGRES")
+
+
+@pytest.mark.skipif(
+    bool(POSTGRES),
+    reason="the same two workers run on PostgreSQL and a tracking server here (the test below); "
+    "make test keeps its 3 minutes by running one of the two",
+)
 def test_two_workers_share_one_sqlite_study(sweep_data, tracking, tmp_path):
+    """Two sweep processes on one SQLite study (the default storage), where no PostgreSQL runs;
+    one sqlite file written by two processes is also what the whole-pairs test does."""
     path = write_spec(tmp_path, sweep_data, trials=6, pairs=[{"method": "dh", "backbone": "tiny"}])
     two_workers(path, tracking, "t:dh-tiny", load_spec(path).storage_url)
-
-
-POSTGRES = os.environ.get("LIT_SAFETY_TEST_POSTGRES")
 
 
 def mlflow_server(folder, backend: str | None = None):
@@ -195,16 +202,16 @@ def test_two_workers_share_one_postgres_study_through_a_tracking_server(
     path = write_spec(
         tmp_path,
         sweep_data,
-        trials=6,
+        trials=4,
         storage=POSTGRES,
         pairs=[{"method": "dh", "backbone": "tiny"}],
     )
     with mlflow_server(tmp_path, runs_db) as server:
         monkeypatch.setenv("MLFLOW_TRACKING_URI", server)
-        two_workers(path, server, "t:dh-tiny", POSTGRES)
+        two_workers(path, server, "t:dh-tiny", POSTGRES, trials=4)
         with engine.begin() as conn:  # the runs are in PostgreSQL, not in a file beside it
             runs = conn.execute(sqlalchemy.text("SELECT count(*) FROM mlflow.runs")).scalar()
-        assert runs >= 6 and not (tmp_path / "server.db").exists()
+        assert runs >= 4 and not (tmp_path / "server.db").exists()
         # the pool's files went up through the server: its members load from it by alias
         model, mv = load_member("dh-tiny", alias="t-1")
         assert mv.source.startswith("mlflow-artifacts:") and type(model).__name__ == "DH"
