@@ -157,7 +157,7 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
           lambda: (data / "dataset.json").exists())  # fmt: skip
     weights = default_path()
     stage("pretrain", [cfg.pretrain_frames, cfg.pretrain_epochs, str(weights)],
-          lambda: _pretrain(cfg, weights), weights.exists)  # fmt: skip
+          lambda: _pretrain(cfg, weights), lambda: weights_current(cfg, weights))  # fmt: skip
     stage("embed", [cfg.backbones, file_digest(weights)], lambda: _embed(cfg),
           lambda: _stores_current(cfg))  # fmt: skip
     # a sweep that finished on other inputs starts its studies afresh; an unfinished one resumes
@@ -220,6 +220,22 @@ def _embed(cfg: DemoConfig) -> None:
 
     s = read_scenarios(cfg.data)
     embed(s, [create_backbone(name) for name in cfg.backbones], workers=cfg.workers)
+
+
+def weights_current(cfg: DemoConfig, weights: Path) -> bool:
+    """The weights file holds what this demo pre-trained: on its own data, with its epochs.
+
+    The file's folder is shared ($LIT_SAFETY_WEIGHTS, else ~/.cache): another dataset's
+    pre-training (another clone, a script) replaces it, and the stage then runs again.
+    """
+    meta = weights.with_suffix(".json")
+    if not (weights.exists() and meta.exists()):
+        return False
+    made = json.loads(meta.read_text())
+    return (
+        Path(str(made.get("dataset", ""))).resolve() == Path(cfg.data).resolve()
+        and made.get("epochs") == cfg.pretrain_epochs
+    )
 
 
 def _stores_current(cfg: DemoConfig) -> bool:

@@ -138,3 +138,22 @@ def test_killed_demo_resumes_where_it_stopped(tmp_path, tracking):
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     assert "[demo] collect: current, skipped" in out.stdout
     assert (tmp_path / "reports" / "demo" / "index.md").exists()
+
+
+def test_weights_pretrained_on_another_dataset_are_not_current(tmp_path):
+    """The weights folder is shared: a file another dataset's pre-training wrote (another clone,
+    a script) must send the demo's pretrain stage to run again, not feed its embeddings."""
+    from lit_safety.demo import weights_current
+
+    cfg = DemoConfig(data=str(tmp_path / "hw"), pretrain_epochs=5)
+    weights = tmp_path / "weights" / "ae-conv.safetensors"
+    assert not weights_current(cfg, weights)  # nothing there
+    weights.parent.mkdir()
+    weights.write_bytes(b"w")
+    meta = weights.with_suffix(".json")
+    meta.write_text(json.dumps({"dataset": str(tmp_path / "hw"), "epochs": 5}))
+    assert weights_current(cfg, weights)
+    meta.write_text(json.dumps({"dataset": "/tmp/elsewhere/hw", "epochs": 5}))
+    assert not weights_current(cfg, weights)
+    meta.write_text(json.dumps({"dataset": str(tmp_path / "hw"), "epochs": 1}))
+    assert not weights_current(cfg, weights)
