@@ -98,11 +98,11 @@ def run_pretrain(cfg: PretrainConfig) -> None:
 
 def run_embed(cfg: EmbedConfig) -> None:
     from lit_safety.backbones import create_backbone
-    from lit_safety.data.embedding import embed  # torch's DataLoader and the image readers
+    from lit_safety.data.embedding import PRECISIONS, embed  # torch's DataLoader, image readers
 
     shard, device = cfg.shard_of(), cfg.torch_device()
-    require(cfg.precision in ("auto", "32", "16-mixed", "bf16-mixed"), "embed", "precision",
-            "auto, 32, 16-mixed or bf16-mixed", cfg.precision)  # fmt: skip
+    require(cfg.precision in ("auto", *PRECISIONS), "embed", "precision",
+            f"auto, {', '.join(list(PRECISIONS)[:-1])} or {list(PRECISIONS)[-1]}", cfg.precision)  # fmt: skip
     s = cfg.scenarios()
     backbones = [create_backbone(name, weights=cfg.weights) for name in cfg.backbone]
     # one pass for every backbone: each image is decoded once

@@ -12,9 +12,7 @@ stopped.
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -23,6 +21,7 @@ from lit_safety.backbones.autoencoder import default_path
 from lit_safety.config import DataConfig, require, require_positive
 from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
+from lit_safety.stages import Stamps, file_digest, fingerprint
 
 # Each stage imports its libraries (Lightning, Optuna, the simulator) inside its function: the
 # demo runs only the stages that are not current, and a second demo does no work at all.
@@ -81,41 +80,6 @@ class DemoConfig(DataConfig):
         for name in ("sweep", "ensembles", "closed_loop"):
             path = getattr(self, name)
             require(Path(path).is_file(), source, name, "an existing spec file", path)
-
-
-def file_digest(*paths) -> str:
-    h = hashlib.sha256()
-    for p in paths:
-        p = Path(p)
-        h.update(p.read_bytes() if p.is_file() else b"-")
-    return h.hexdigest()[:16]
-
-
-def fingerprint(*parts) -> str:
-    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-class Stamps:
-    """Fingerprints of finished stages, rewritten atomically after each one."""
-
-    def __init__(self, path: Path):
-        self.path = path
-        self.done = json.loads(path.read_text()) if path.exists() else {}
-
-    def current(self, stage: str, fp: str) -> bool:
-        entry = self.done.get(stage)
-        return isinstance(entry, dict) and entry.get("fingerprint") == fp
-
-    def last_seconds(self) -> dict[str, float]:
-        """How long each stage took when it last ran."""
-        return {k: v["seconds"] for k, v in self.done.items() if isinstance(v, dict)}
-
-    def record(self, stage: str, fp: str, seconds: float) -> None:
-        self.done[stage] = {"fingerprint": fp, "seconds": round(seconds, 1)}
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.done, indent=2))
-        os.replace(tmp, self.path)
 
 
 def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:

@@ -18,9 +18,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from lit_safety.data.frame_images import FrameImages, worker_errors
 from lit_safety.data.labels import DataError
 from lit_safety.data.scenarios import ScenarioSet
 from lit_safety.data.store import (
@@ -71,15 +72,13 @@ def embed(
     backbones = list(backbone) if isinstance(backbone, list | tuple) else [backbone]
     dev = torch.device(device)
     part = "" if n == 1 else f".{i}of{n}"
+    outs = {b.name: store_path(scenarios, b.name, root) for b in backbones}
     with ExitStack() as locks:
-        jobs: list[_Job | EmbeddingStore] = []
-        for b in sorted(backbones, key=lambda b: b.name):  # one lock order: no deadlock
-            out = store_path(scenarios, b.name, root)
+        for _, out in sorted(outs.items()):  # one lock order: no deadlock
             what = f"the embedding store {out}" + (f" (shard {i}/{n})" if n > 1 else "")
             locks.enter_context(file_lock(out.parent / f".{out.name}{part}.lock", what=what))
-        for b in backbones:
-            out = store_path(scenarios, b.name, root)
-            jobs.append(_prepare(scenarios, b, out, shard, resolve_precision(precision, dev, b)))
+        jobs = [_prepare(scenarios, b, outs[b.name], shard, resolve_precision(precision, dev, b))
+                for b in backbones]  # fmt: skip
         pending = [j for j in jobs if isinstance(j, _Job)]
         for start in sorted({j.done for j in pending}):  # stores that resume from one frame
             group = [j for j in pending if j.done == start]
@@ -194,7 +193,7 @@ def _advance(scenarios, jobs: list[_Job], batch_frames: int, workers: int, progr
         return
     preprocesses = list(dict.fromkeys(j.backbone.preprocess for j in jobs))  # each distinct once
     which = [preprocesses.index(j.backbone.preprocess) for j in jobs]
-    loader = DataLoader(_FrameImages(scenarios, preprocesses, done, stop), batch_size=batch_frames,
+    loader = DataLoader(FrameImages(scenarios, preprocesses, done, stop), batch_size=batch_frames,
                         num_workers=workers, persistent_workers=False,
                         pin_memory=device.type == "cuda")  # fmt: skip
     arrays = [np.load(j.out / ARRAY, mmap_mode="r+") for j in jobs]
@@ -269,33 +268,6 @@ def _progress_path(out: Path, shard: tuple[int, int]) -> Path:
     return out / (PROGRESS if shard[1] == 1 else f"progress-{shard[0]}of{shard[1]}.json")
 
 
-class _FrameImages(Dataset):
-    """All cameras of frames ``start`` .. ``stop - 1``, for each distinct preprocessing: runs in
-    loader workers. An image is read once, at the JPEG draft size the preprocessings need.
-    """
-
-    def __init__(self, scenarios: ScenarioSet, preprocesses: list, start: int, stop: int):
-        self.scenarios, self.preprocesses, self.start, self.stop = (
-            scenarios,
-            preprocesses,
-            start,
-            stop,
-        )
-
-    def __len__(self) -> int:
-        return self.stop - self.start
-
-    def __getitem__(self, i: int) -> tuple[torch.Tensor, ...]:
-        row, out = self.start + i, [[] for _ in self.preprocesses]
-        for camera in self.scenarios.cameras:
-            decoded = {}  # the draft size depends on the target size only: one decode per size
-            for p, views in zip(self.preprocesses, out, strict=True):
-                if p.size not in decoded:
-                    decoded[p.size] = self.scenarios.load_image(row, camera, p.draft_request)
-                views.append(p(decoded[p.size]))
-        return tuple(torch.stack(views) for views in out)
-
-
 @contextmanager
 def _threads_beside(workers: int, device: torch.device):
     """On the CPU, the forward keeps the cores the loader workers leave: torch's idle threads
@@ -309,18 +281,3 @@ def _threads_beside(workers: int, device: torch.device):
         yield
     finally:
         torch.set_num_threads(before)
-
-
-@contextmanager
-def worker_errors():
-    """A ``DataError`` raised in a DataLoader worker arrives wrapped in the worker's traceback text;
-    re-raise it as its own one-line message, the path first.
-    """
-    try:
-        yield
-    except DataError as e:
-        text = str(e)
-        if "Original Traceback" not in text:
-            raise
-        last = text.strip().splitlines()[-1]
-        raise DataError(last.split("DataError: ", 1)[-1]) from None

@@ -188,20 +188,19 @@ class SafetyTask(L.LightningModule):
         # the epoch's batch-weighted means, summed here and logged once at the epoch's end:
         # ``self.log`` on every step cost 5 ms a step, a third of a DH step at batch 48
         n = len(batch["label"])
-        sums = self._train_sums
         for k, v in terms.items():
-            sums[k] = sums.get(k, 0.0) + v.detach() * n
-        sums[""] = sums.get("", 0) + n
+            self._train_sums[k] = self._train_sums.get(k, 0.0) + v.detach() * n
+        self._train_count += n
         return terms["loss"]
 
     def on_train_epoch_start(self) -> None:
-        self._train_sums: dict = {}
+        self._train_sums, self._train_count = {}, 0
 
     def on_train_epoch_end(self) -> None:
-        sums = self.__dict__.pop("_train_sums", {})
-        n = sums.pop("", 0)
-        if n:
-            self.log_dict({f"train/{k}": v / n for k, v in sums.items()})
+        if self._train_count:
+            self.log_dict(
+                {f"train/{k}": v / self._train_count for k, v in self._train_sums.items()}
+            )
 
     def transfer_batch_to_device(self, batch, device, dataloader_idx: int):
         """A batch is already in place on the CPU: Lightning's generic walk of it (every

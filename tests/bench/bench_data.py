@@ -89,7 +89,8 @@ def embed_pipeline(
 
     from lit_safety.backbones import IMAGENET_MEAN, IMAGENET_STD, create_backbone
     from lit_safety.backbones.vit import ViTBackbone, vc1_config
-    from lit_safety.data.embedding import _FrameImages, embed
+    from lit_safety.data.embedding import embed
+    from lit_safety.data.frame_images import FrameImages
     from lit_safety.data.scenarios import read_scenarios
     from tests.fake_deepaccident import FakeSpec, make_fake_deepaccident
 
@@ -113,7 +114,7 @@ def embed_pipeline(
         x = torch.randn(32, 3, model.preprocess.size, model.preprocess.size)
         with torch.inference_mode():
             forward = 32 / timed(lambda m=model, x=x: m(x), repeat=2)
-        frames_ds = _FrameImages(data, [model.preprocess], 0, min(len(data.frames), 24))
+        frames_ds = FrameImages(data, [model.preprocess], 0, min(len(data.frames), 24))
         decode = (
             len(frames_ds)
             * len(data.cameras)
@@ -149,7 +150,7 @@ def datamodule_epoch(
 ) -> None:
     from torch.utils.data import BatchSampler, DataLoader, RandomSampler
 
-    from lit_safety.data.datamodule import SegmentWindows
+    from lit_safety.data.windows import SegmentWindows
 
     emb = torch.randn(frames, cameras, dim).to(torch.float16)
     controls = torch.randn(frames, 2)
@@ -196,8 +197,8 @@ def _mapped_pss(name: str) -> float:
 
 def _store_worker(path: str, copy: bool, epochs: int, barrier, out) -> None:
     """One sweep worker's view of a store: load it, then ``epochs`` of shuffled batches of 48."""
-    from lit_safety.data.datamodule import SegmentWindows
     from lit_safety.data.store import ARRAY, EmbeddingStore
+    from lit_safety.data.windows import SegmentWindows
 
     torch.set_num_threads(1)
     before = _memory()["pss"]  # the interpreter, torch and the project, before any store
