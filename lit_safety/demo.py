@@ -42,11 +42,12 @@ STAGES = (
 class DemoConfig(DataConfig):
     """The staged study: how much to collect, which spec files to run (and ``DataConfig``)."""
 
-    # per IND scenario type; test and OOD episodes cost collection and embedding, not training,
-    # so they are many: enough for a 2-point minimum detectable difference (see the report)
-    train_episodes: int = 24
+    # per IND scenario type. Test and OOD episodes cost collection and embedding, not training;
+    # 56 test episodes give a minimum detectable difference of about 2.5 points (the report
+    # prints it). 24 train episodes left the state accuracy 7 points short (README: measured)
+    train_episodes: int = 48
     val_episodes: int = 8
-    test_episodes: int = 80
+    test_episodes: int = 56
     ood_episodes: int = 20  # per OOD scenario type
     seconds: float = 8.0
     view_size: int = 64
@@ -134,10 +135,10 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
         restart=lambda: _forget_studies(cfg, log),
     )
     reference = Path(cfg.reports) / "demo" / "reference.json"
-    # "v3": registered ground-truth members; the control-only baseline moved to the ensembles
+    # "v4": the ground-truth members' camera projection is as wide as the demo members' (64)
     stage(
         "reference",
-        ["v3", cfg.reference_epochs],
+        ["v4", cfg.reference_epochs],
         lambda: _reference(cfg, reference),
         reference.exists,
     )
@@ -245,7 +246,7 @@ def _reference(cfg: DemoConfig, out: Path) -> None:
     for method in ("idbf", "dh"):
         tc = TrainConfig(method=method, backbone=OBJECTS, data=cfg.data, ood_towns=cfg.ood_towns,
                          max_epochs=cfg.reference_epochs, progress=False, experiment="reference",
-                         hparams={"lr": 3e-3}, run_name=f"{method}-ground-truth")  # fmt: skip
+                         hparams={"lr": 3e-3, "camera_hidden": 64}, run_name=f"{method}-ground-truth")  # fmt: skip
         result = train_member(tc)
         if result.version is not None:
             name = registered_name(method, OBJECTS)
