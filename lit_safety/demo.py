@@ -43,11 +43,11 @@ class DemoConfig(DataConfig):
     """The staged study: how much to collect, which spec files to run (and ``DataConfig``)."""
 
     # per IND scenario type. Test and OOD episodes cost collection and embedding, not training;
-    # 56 test episodes give a minimum detectable difference of about 2.5 points (the report
-    # prints it). 24 train episodes left the state accuracy 7 points short (README: measured)
+    # 48 test episodes give a median minimum detectable difference of about 2 points (the
+    # report prints it). 24 train episodes left the state accuracy 7 points short (README)
     train_episodes: int = 48
     val_episodes: int = 8
-    test_episodes: int = 56
+    test_episodes: int = 48
     ood_episodes: int = 20  # per OOD scenario type
     seconds: float = 8.0
     view_size: int = 64
