@@ -156,6 +156,9 @@ def two_workers(path, tracking_uri, study, storage, trials: int = 6):
 
 
 POSTGRES = os.environ.get("LIT_SAFETY_TEST_POSTGRES")
+# The tests that spawn sweep processes run one after another on one test worker: two of them at
+# once put 4 sweep processes beside the other test worker on 2 cores, which took 98 s, not 20
+SPAWNS = pytest.mark.xdist_group("spawned-sweep-processes")
 
 
 @pytest.mark.skipif(
@@ -163,6 +166,7 @@ POSTGRES = os.environ.get("LIT_SAFETY_TEST_POSTGRES")
     reason="the same two workers run on PostgreSQL and a tracking server here (the test below); "
     "make test keeps its 3 minutes by running one of the two",
 )
+@SPAWNS
 def test_two_workers_share_one_sqlite_study(sweep_data, tracking, tmp_path):
     """Two sweep processes on one SQLite study (the default storage), where no PostgreSQL runs;
     one sqlite file written by two processes is also what the whole-pairs test does."""
@@ -184,6 +188,7 @@ def mlflow_server(folder, backend: str | None = None):
     not POSTGRES,
     reason="no PostgreSQL server: .ci/run starts one and sets LIT_SAFETY_TEST_POSTGRES",
 )
+@SPAWNS
 def test_two_workers_share_one_postgres_study_through_a_tracking_server(
     sweep_data, tracking, tmp_path, monkeypatch
 ):
@@ -310,6 +315,7 @@ def test_a_schema_race_on_a_server_database_is_retried(monkeypatch):
         storage.open_storage("sqlite:////tmp/x.db")
 
 
+@SPAWNS
 def test_sweep_processes_take_whole_pairs(sweep_data, tracking, tmp_path):
     spec = load_spec(write_spec(tmp_path, sweep_data))
     run_sweep(spec, log=lambda *a, **k: None, workers=2)
