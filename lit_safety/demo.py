@@ -135,7 +135,7 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
         restart=lambda: _forget_studies(cfg, log),
     )
     reference = Path(cfg.reports) / "demo" / "reference.json"
-    # "v4": the ground-truth members' camera projection is as wide as the demo members' (64)
+    # "v4": the ground-truth members' camera projection is as wide as the demo sweep's members'
     stage(
         "reference",
         ["v4", cfg.reference_epochs],
@@ -239,14 +239,18 @@ def _reference(cfg: DemoConfig, out: Path) -> None:
     """
     from lit_safety.data.objects import OBJECTS, build_object_store
     from lit_safety.members import client, registered_name
+    from lit_safety.sweep.spec import load_spec
     from lit_safety.train import TrainConfig, train_member
 
     build_object_store(read_scenarios(cfg.data))
+    # the members' architecture, from the demo sweep, so that only the perception differs
+    fixed = load_spec(cfg.sweep).fixed
+    hparams = {"lr": 3e-3, **{k: fixed[k] for k in ("camera_hidden",) if k in fixed}}
     rows = {}
     for method in ("idbf", "dh"):
         tc = TrainConfig(method=method, backbone=OBJECTS, data=cfg.data, ood_towns=cfg.ood_towns,
                          max_epochs=cfg.reference_epochs, progress=False, experiment="reference",
-                         hparams={"lr": 3e-3, "camera_hidden": 64}, run_name=f"{method}-ground-truth")  # fmt: skip
+                         hparams=hparams, run_name=f"{method}-ground-truth")  # fmt: skip
         result = train_member(tc)
         if result.version is not None:
             name = registered_name(method, OBJECTS)

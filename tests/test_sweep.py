@@ -140,14 +140,17 @@ def test_killed_sweep_resumes_without_double_counting(sweep_data, tracking, tmp_
     assert len(vs) == 2 and len({v.tags["trial_key"] for v in vs}) == 2
 
 
-def two_workers(path, tracking_uri, study, storage, trials: int = 6):
+def two_workers(path, tracking_uri, study):
+    spec = load_spec(path)
     procs = [sweep_process(path, tracking_uri) for _ in range(2)]
     outs = [p.communicate(timeout=600)[0] for p in procs]
     for o in outs:
         print(o[-4000:])
     assert all(p.returncode == 0 for p in procs)
-    states = trial_states(storage, study)
-    assert states.count(TrialState.COMPLETE) == trials  # the budget holds exactly with two workers
+    states = trial_states(spec.storage_url, study)
+    assert (
+        states.count(TrialState.COMPLETE) == spec.trials
+    )  # the budget holds exactly with two workers
     assert len(versions("dh-tiny")) == 2  # and nothing is registered outside the pool
     assert TrialState.FAIL not in states
     vs = versions("dh-tiny")
@@ -171,7 +174,7 @@ def test_two_workers_share_one_sqlite_study(sweep_data, tracking, tmp_path):
     """Two sweep processes on one SQLite study (the default storage), where no PostgreSQL runs;
     one sqlite file written by two processes is also what the whole-pairs test does."""
     path = write_spec(tmp_path, sweep_data, trials=6, pairs=[{"method": "dh", "backbone": "tiny"}])
-    two_workers(path, tracking, "t:dh-tiny", load_spec(path).storage_url)
+    two_workers(path, tracking, "t:dh-tiny")
 
 
 def mlflow_server(folder, backend: str | None = None):
@@ -213,7 +216,7 @@ def test_two_workers_share_one_postgres_study_through_a_tracking_server(
     )
     with mlflow_server(tmp_path, runs_db) as server:
         monkeypatch.setenv("MLFLOW_TRACKING_URI", server)
-        two_workers(path, server, "t:dh-tiny", POSTGRES, trials=4)
+        two_workers(path, server, "t:dh-tiny")
         with engine.begin() as conn:  # the runs are in PostgreSQL, not in a file beside it
             runs = conn.execute(sqlalchemy.text("SELECT count(*) FROM mlflow.runs")).scalar()
         assert runs >= 4 and not (tmp_path / "server.db").exists()

@@ -17,12 +17,8 @@ class FrameImages(Dataset):
     """
 
     def __init__(self, scenarios: ScenarioSet, preprocesses: list, start: int, stop: int):
-        self.scenarios, self.preprocesses, self.start, self.stop = (
-            scenarios,
-            preprocesses,
-            start,
-            stop,
-        )
+        self.scenarios, self.preprocesses = scenarios, preprocesses
+        self.start, self.stop = start, stop
 
     def __len__(self) -> int:
         return self.stop - self.start
