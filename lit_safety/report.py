@@ -54,6 +54,10 @@ def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
         "Δ in points, paired, * where the interval excludes 0)",
         "",
         _section(folder, "table1.md"),
+        "One-class members: a pool's members that give one answer (safe, or unsafe) to at least 99 % of the "
+        "test frames, for actions or (CBF members) for states. They have collapsed and tell nothing apart, "
+        "though their balanced accuracy reads 50 %.",
+        "",
         "![ensembles against members](ensemble_vs_members.png)",
         "",
         "![EIR](eir.png)",

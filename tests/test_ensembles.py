@@ -112,3 +112,38 @@ def test_table1_method_rows_come_from_the_spec(tmp_path):
     path.write_text(yaml.safe_dump({**base, "method_combos": [["sablas"]]}))
     with pytest.raises(SpecError, match="method_combos"):
         load_spec(path)
+
+
+def test_members_that_collapsed_to_one_answer_are_counted():
+    import numpy as np
+
+    from lit_safety.ensembles.build import member_row
+    from lit_safety.ensembles.report import one_class_cell
+    from lit_safety.ensembles.scoring import one_class
+    from lit_safety.ensembles.spec import MemberRef
+
+    assert one_class(np.array([1] * 99 + [0])) and one_class(np.array([0] * 100))
+    assert not one_class(np.array([1] * 98 + [0] * 2))
+    # 3 DH members on 100 segments of 2 frames (actions on the first): half of them unsafe.
+    # m:0 calls every action safe, m:1 every action unsafe, m:2 is right on all of them
+    safe = torch.tensor([[True, True]] * 50 + [[False, False]] * 50)
+    sign = torch.where(safe, 1.0, -1.0)
+    out = outputs(torch.stack([torch.ones(100, 2), -torch.ones(100, 2), sign]), is_cbf=[False] * 3,
+                  safe=safe)  # fmt: skip
+
+    class OneSplit:
+        bounds = None
+
+        def pick(self, split, refs):
+            return out
+
+    refs = [MemberRef(f"dh-x:{i}", str(i), "dh", "x", "member", "", "") for i in range(3)]
+    row = member_row(refs, OneSplit(), "test")
+    assert row["one_class"] == 2  # two collapsed, whatever their balanced accuracy (50 % each)
+    assert row["action_bal"] == pytest.approx((0.5 + 0.5 + 1.0) / 3)
+    assert row["action_one_class"] == 2 and "state_one_class" not in row  # DH: actions only
+    assert "action_one_class_std" not in row  # counted, not averaged
+    assert one_class_cell(row) == "2 of 3"
+    cbf = {**row, "state_one_class": 1, "one_class": 3}
+    assert one_class_cell(cbf) == "3 of 3 (actions 2, states 1)"
+    assert one_class_cell({"members": 3}) == "-"  # an ensemble row

@@ -196,6 +196,14 @@ def member_row(refs: list[MemberRef], bank: Bank, split: str) -> dict:
     group = "Member models" if head == "member" else f"Large single models ({head})"
     row = {"group": group, "aggregation": "member", "methods": refs[0].method.upper(), "backbones": refs[0].backbone,
            "members": len(refs)}  # fmt: skip
+    # members that collapsed to one answer, for actions or states: counted, not averaged
+    collapsed = np.zeros(len(refs), bool)
+    for kind in ("action", "state"):
+        flags = s.pop(f"{kind}_one_class", [])
+        if len(flags) == len(refs):  # states: CBF members only
+            row[f"{kind}_one_class"] = int(sum(flags))
+            collapsed |= np.asarray(flags, bool)
+    row["one_class"] = int(collapsed.sum())
     for key, values in s.items():
         values = [v for v in values if v == v]
         if values:

@@ -44,7 +44,18 @@ def table1_frame(rows: list[dict]) -> pd.DataFrame:
         "Infeasible (safe states)": cell(r, "infeasible"), "AUC states": cell(r, "state_auc"),
         "AUC actions": cell(r, "action_auc"), "Δ vs mean member": delta(r.get("action_vs_mean")),
         "Δ vs best member (val)": delta(r.get("action_vs_best")),
+        "One-class members": one_class_cell(r),
     } for r in rows])  # fmt: skip
+
+
+def one_class_cell(row: dict) -> str:
+    """The members that collapsed, and on what: "2 of 5 (actions 2, states 1)"."""
+    if "one_class" not in row:
+        return "-"
+    text = f"{row['one_class']} of {row['members']}"
+    if "state_one_class" in row:
+        text += f" (actions {row['action_one_class']}, states {row['state_one_class']})"
+    return text
 
 
 def claims_frame(claims: list[dict]) -> pd.DataFrame:

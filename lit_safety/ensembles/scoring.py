@@ -27,6 +27,7 @@ from lit_safety.stats import (
 )
 
 KINDS = ("action", "state")
+ONE_CLASS_SHARE = 0.99  # a member answering one class on this share of the frames has collapsed
 
 
 @dataclass
@@ -93,9 +94,18 @@ def member_scores(out: Outputs, bounds=None) -> dict[str, list[float]]:
                 ("unsafe", u),
                 ("bal", (s + u) / 2),
                 ("auc", auc(v, safe)),
+                ("one_class", float(one_class(d))),
             ):
                 rows.setdefault(f"{kind}_{key}", []).append(float(val))
     return rows
+
+
+def one_class(decisions: np.ndarray, share: float = ONE_CLASS_SHARE) -> bool:
+    """Whether a member gives one answer to at least ``share`` of the frames: it has collapsed to
+    "everything safe" (or unsafe) and tells nothing apart, whatever its balanced accuracy says.
+    """
+    safe = float(np.mean(decisions))
+    return max(safe, 1.0 - safe) >= share
 
 
 _VAL_SCORES: dict = {}  # (id of the split's labels, member, kind) -> validation balanced accuracy
