@@ -14,6 +14,10 @@ fixed:
   # each camera's projection: 64 units, not the platform's 16. On this data, 16 lost 3-4.5
   # points of test action accuracy and 9 of state accuracy (README: measured)
   camera_hidden: 64
+  # the hinges are already averaged per class, so 1 is the balanced weight. Searched over
+  # 0.5-1.5, 10 of 50 members collapsed to one answer (Table 1's one-class count); the DH ones
+  # had 0.52 and 1.29. Fixed at 1, a DH and a SABLAS random-vit sweep of 5 trials: none
+  unsafe_weight: 1.0
 pairs:
   - {method: idbf, backbone: ae-conv}
   - {method: sablas, backbone: ae-conv}
@@ -29,7 +33,4 @@ search:
   lr: {low: 1.0e-3, high: 5.0e-3, log: true}
   weight_decay: {low: 1.0e-5, high: 1.0e-3, log: true}
   eps: {low: 0.05, high: 0.2}
-  # the hinges are already averaged per class; a larger unsafe weight made members collapse to
-  # "everything unsafe" (4 of 5 iDBF members in one measured run)
-  unsafe_weight: {low: 0.5, high: 1.5}
   latent: {choices: [16, 32]}
