@@ -42,12 +42,12 @@ STAGES = (
 class DemoConfig(DataConfig):
     """The staged study: how much to collect, which spec files to run (and ``DataConfig``)."""
 
-    # per IND scenario type. Test and OOD episodes cost collection and embedding, not training;
-    # 48 test episodes give a median minimum detectable difference of about 2 points (the
-    # report prints it). 24 train episodes left the state accuracy 7 points short (README)
+    # per IND scenario type. Test and OOD episodes cost collection and embedding, not training.
+    # 24 train episodes left the state accuracy 7 points short; with 8 val episodes, picking the
+    # best of 50 members on val chose one 4.5 points below the best pool on test (README)
     train_episodes: int = 48
-    val_episodes: int = 8
-    test_episodes: int = 48
+    val_episodes: int = 16
+    test_episodes: int = 40
     ood_episodes: int = 20  # per OOD scenario type
     seconds: float = 8.0
     view_size: int = 64
