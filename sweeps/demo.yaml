@@ -15,8 +15,8 @@ fixed:
   # points of test action accuracy and 9 of state accuracy (README: measured)
   camera_hidden: 64
   # the hinges are already averaged per class, so 1 is the balanced weight. Searched over
-  # 0.5-1.5, 10 of 50 members collapsed to one answer (Table 1's one-class count); the DH ones
-  # had 0.52 and 1.29. Fixed at 1, a DH and a SABLAS random-vit sweep of 5 trials: none
+  # 0.5-1.5, 10 of 50 members collapsed to one answer (Table 1's one-class count); in a DH
+  # random-vit sweep the two that did had 0.52 and 1.29. Fixed at 1: 1 of 50 (README)
   unsafe_weight: 1.0
 pairs:
   - {method: idbf, backbone: ae-conv}
