@@ -20,6 +20,8 @@ def _balanced(m: dict, split: str, kind: str) -> float | None:
 
 def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
     """The demo's report; one function (70 lines) as it writes the document top to bottom."""
+    from lit_safety.ensembles.scoring import ONE_CLASS_SHARE
+
     folder = out.parent
     dm = cfg.datamodule(cfg.backbones[:1])
     dm.setup()
@@ -54,9 +56,9 @@ def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
         "Δ in points, paired, * where the interval excludes 0)",
         "",
         _section(folder, "table1.md"),
-        "One-class members: a pool's members that give one answer (safe, or unsafe) to at least 99 % of the "
-        "test frames, for actions or (CBF members) for states. They have collapsed and tell nothing apart, "
-        "though their balanced accuracy reads 50 %.",
+        f"One-class members: a pool's members that give one answer (safe, or unsafe) to at least "
+        f"{100 * ONE_CLASS_SHARE:.0f} % of the scored test frames, for actions or (CBF members) for states. They have "
+        "collapsed and tell nothing apart, though their balanced accuracy reads 50 %.",
         "",
         "![ensembles against members](ensemble_vs_members.png)",
         "",

@@ -147,3 +147,15 @@ def test_members_that_collapsed_to_one_answer_are_counted():
     cbf = {**row, "state_one_class": 1, "one_class": 3}
     assert one_class_cell(cbf) == "3 of 3 (actions 2, states 1)"
     assert one_class_cell({"members": 3}) == "-"  # an ensemble row
+
+
+def test_one_class_counts_the_scored_frames_only():
+    import numpy as np
+
+    from lit_safety.ensembles.scoring import one_class
+
+    # safe on the 90 unscored frames (-1), unsafe on all 10 scored ones: one answer where it counts
+    labels = np.array([-1] * 90 + [1] * 5 + [0] * 5, dtype=np.int8)
+    decisions = np.array([True] * 90 + [False] * 10)
+    assert one_class(decisions, labels)
+    assert not one_class(decisions)  # over every frame it looks mixed (90 % safe)

@@ -148,9 +148,8 @@ def two_workers(path, tracking_uri, study):
         print(o[-4000:])
     assert all(p.returncode == 0 for p in procs)
     states = trial_states(spec.storage_url, study)
-    assert (
-        states.count(TrialState.COMPLETE) == spec.trials
-    )  # the budget holds exactly with two workers
+    # the budget holds exactly with two workers
+    assert states.count(TrialState.COMPLETE) == spec.trials
     assert len(versions("dh-tiny")) == 2  # and nothing is registered outside the pool
     assert TrialState.FAIL not in states
     vs = versions("dh-tiny")

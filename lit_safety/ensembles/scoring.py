@@ -21,6 +21,7 @@ from lit_safety.stats import (
     auc,
     balanced_accuracy,
     class_accuracies,
+    label_masks,
     paired_against_mean,
     paired_balanced,
     paired_eir,
@@ -94,18 +95,23 @@ def member_scores(out: Outputs, bounds=None) -> dict[str, list[float]]:
                 ("unsafe", u),
                 ("bal", (s + u) / 2),
                 ("auc", auc(v, safe)),
-                ("one_class", float(one_class(d))),
+                ("one_class", one_class(d, safe)),
             ):
                 rows.setdefault(f"{kind}_{key}", []).append(float(val))
     return rows
 
 
-def one_class(decisions: np.ndarray, share: float = ONE_CLASS_SHARE) -> bool:
-    """Whether a member gives one answer to at least ``share`` of the frames: it has collapsed to
-    "everything safe" (or unsafe) and tells nothing apart, whatever its balanced accuracy says.
+def one_class(decisions: np.ndarray, safe=None) -> bool:
+    """Whether a member gives one answer to at least ``ONE_CLASS_SHARE`` of the scored frames
+    (``safe``: labels as ``stats.label_masks`` reads them; None scores every frame): it has
+    collapsed to "everything safe" (or unsafe) and tells nothing apart, whatever its balanced
+    accuracy says.
     """
-    safe = float(np.mean(decisions))
-    return max(safe, 1.0 - safe) >= share
+    decisions = np.asarray(decisions, bool)
+    if safe is not None:
+        decisions = decisions[label_masks(safe)[1]]
+    share = float(decisions.mean()) if decisions.size else 0.5
+    return max(share, 1.0 - share) >= ONE_CLASS_SHARE
 
 
 _VAL_SCORES: dict = {}  # (id of the split's labels, member, kind) -> validation balanced accuracy
