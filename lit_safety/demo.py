@@ -244,8 +244,9 @@ def _reference(cfg: DemoConfig, out: Path) -> None:
 
     build_object_store(read_scenarios(cfg.data))
     # the members' architecture, from the demo sweep, so that only the perception differs
-    fixed = load_spec(cfg.sweep).fixed
-    hparams = {"lr": 3e-3, **{k: fixed[k] for k in ("camera_hidden",) if k in fixed}}
+    hparams = {"lr": 3e-3}
+    if "camera_hidden" in (fixed := load_spec(cfg.sweep).fixed):
+        hparams["camera_hidden"] = fixed["camera_hidden"]
     rows = {}
     for method in ("idbf", "dh"):
         tc = TrainConfig(method=method, backbone=OBJECTS, data=cfg.data, ood_towns=cfg.ood_towns,
