@@ -117,3 +117,26 @@ def test_collected_counterfactual_labels_reach_the_segments(tmp_path):
         len(state_safe) == len(s.frames) and (state_safe | ~action_safe).all()
     )  # unsafe state: unsafe action
     assert (s.segments["first"].diff().dropna() == 5).all()  # tiled windows
+
+
+def test_intersection_rules_predicted_once_give_the_librarys_traffic():
+    # the same seeded intersection, stepped under highway-env's RegulatedRoad and under the
+    # speed-up that predicts each vehicle once per check: every vehicle ends where it did
+    from highway_env.road.regulation import RegulatedRoad
+
+    def drive(library: bool):
+        env = make_env("intersection", 5, 15, 8.0, 10)
+        env.reset(seed=0)  # a vehicle yields from step 15 on
+        road = env.unwrapped.road
+        assert type(road) is not RegulatedRoad and isinstance(road, RegulatedRoad)
+        if library:
+            road.__class__ = RegulatedRoad
+        yielded = 0
+        for _ in range(25):
+            advance(env, np.array([0.5, 0.0]))
+            yielded += sum(bool(getattr(v, "is_yielding", False)) for v in road.vehicles)
+        return [(*v.position, v.heading, v.speed) for v in road.vehicles], yielded
+
+    (ours, yielded), (library, _) = drive(False), drive(True)
+    assert yielded > 0  # the check made vehicles yield, in the middle of its pairs
+    assert ours == library

@@ -16,6 +16,7 @@ road without computing observations, so one 2 s rollout costs about 10 ms.
 from __future__ import annotations
 
 import copy
+import functools
 import os
 from dataclasses import asdict, dataclass
 
@@ -49,6 +50,10 @@ def make_env(scenario_type: str, policy_hz: int, sim_hz: int, seconds: float, ve
     base = gym.envs.registration.load_env_creator(spec.entry_point)
 
     class Env(base):
+        def _make_road(self):
+            super()._make_road()
+            _speed_up_regulation(self.road)
+
         def _rewards(self, action):
             return {}
 
@@ -78,6 +83,68 @@ def make_env(scenario_type: str, policy_hz: int, sim_hz: int, seconds: float, ve
     if scenario_type in ("highway", "two-way", "exit"):
         config["vehicles_count"] = vehicles
     return Env(config=config, render_mode="rgb_array")
+
+
+def _shared_network(road, memo: dict | None = None) -> dict:
+    """A ``deepcopy`` memo that keeps the road network shared: it never changes after a reset, and
+    copying its lanes was most of the cost of copying a scene.
+    """
+    return {**(memo or {}), id(road.network): road.network}
+
+
+def _speed_up_regulation(road) -> None:
+    """Give an intersection's ``RegulatedRoad`` the same rules at a fraction of their cost."""
+    from highway_env.road.regulation import RegulatedRoad
+
+    if type(road) is RegulatedRoad:
+        road.__class__ = _predict_once_road()
+
+
+_PREDICTIONS: dict[int, dict] = {}  # a road's trajectory predictions during one conflict check
+
+
+@functools.cache
+def _predict_once_road():
+    """highway-env's ``RegulatedRoad``, whose conflict check predicts each vehicle once per check.
+
+    The library predicts both vehicles of every pair, and the ego's prediction (a plain
+    ``Vehicle``'s) deep-copies the whole road: an intersection episode cost 1.6x any other. Here
+    each vehicle's own prediction is made once per check. A check changes only the target speeds
+    and colours of the vehicles it makes yield, which no prediction reads (it extrapolates the
+    position, speed and lane), and the pairwise test is the library's own: the answers are the
+    library's.
+    """
+    from highway_env.road.regulation import RegulatedRoad
+
+    class _Prediction:  # what RegulatedRoad.is_conflict_possible reads of a vehicle
+        def __init__(self, vehicle, trajectory):
+            self.LENGTH, self.WIDTH, self.trajectory = vehicle.LENGTH, vehicle.WIDTH, trajectory
+
+        def predict_trajectory_constant_speed(self, times):
+            return self.trajectory
+
+    class PredictOnceRoad(RegulatedRoad):
+        def enforce_road_rules(self) -> None:
+            _PREDICTIONS[id(self)] = {}
+            try:
+                super().enforce_road_rules()
+            finally:
+                del _PREDICTIONS[id(self)]
+
+        def is_conflict_possible(self, v1, v2, horizon: int = 3, step: float = 0.25) -> bool:
+            times = np.arange(step, horizon, step)
+            return RegulatedRoad.is_conflict_possible(
+                self._predicted(v1, times), self._predicted(v2, times), horizon, step
+            )
+
+        def _predicted(self, vehicle, times) -> _Prediction:
+            cache = _PREDICTIONS[id(self)]
+            if id(vehicle) not in cache:
+                trajectory = vehicle.predict_trajectory_constant_speed(times)
+                cache[id(vehicle)] = _Prediction(vehicle, trajectory)
+            return cache[id(vehicle)]
+
+    return PredictOnceRoad
 
 
 def env_action(u: np.ndarray, speed: float | None = None) -> np.ndarray:
@@ -185,7 +252,7 @@ def _local_lane_update(vehicle, cache: dict) -> None:
 
 def _sandbox(env, radius: float):
     """A copy of the scene that a rollout may change: far vehicles dropped, no observation."""
-    sim = copy.deepcopy(env.unwrapped)
+    sim = copy.deepcopy(env.unwrapped, _shared_network(env.unwrapped.road))
     ego = sim.vehicle
     sim.road.record_history = False
     cache: dict = {}
