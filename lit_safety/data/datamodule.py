@@ -55,6 +55,13 @@ def assign_splits(
 SCORING_BATCH = 256  # segments per batch where nothing is learned (val, test)
 
 
+def whole_batch(batch: dict) -> dict:
+    """A ``SegmentWindows`` batch is made whole, tensors and all: the default conversion walked
+    every name of it, a third of the loader's time per batch.
+    """
+    return batch
+
+
 class SafetyDataModule(L.LightningDataModule):
     def __init__(
         self,
@@ -206,7 +213,8 @@ class SafetyDataModule(L.LightningDataModule):
         # scoring only counts, so its batches are as large as memory allows: a quarter of the
         # operations of batch 48 (the validation pass each epoch, the test pass each trial)
         size = self.hparams.batch_size if shuffle else max(self.hparams.batch_size, SCORING_BATCH)
-        return DataLoader(ds, sampler=BatchSampler(base, size, drop_last=False), batch_size=None)
+        return DataLoader(ds, sampler=BatchSampler(base, size, drop_last=False), batch_size=None,
+                          collate_fn=whole_batch)  # fmt: skip
 
     def train_dataloader(self) -> DataLoader:
         return self.loader("train", shuffle=True)
