@@ -128,6 +128,16 @@ def embed_pipeline(
         print(f"  {model.name:12s} ({model.preprocess.size} px, {loaders} workers): {got:6.1f} img/s; bare forward "
               f"{forward:6.1f}, decode+preprocess {decode:5.1f} per process, bound {bound:6.1f} "
               f"img/s: {got / bound:4.0%} of the bound, {got / forward:4.0%} of the forward")  # fmt: skip
+        if loaders:  # the bound takes decoding to scale with the cores: how far it does here
+            everything = FrameImages(data, [model.preprocess], 0, len(data.frames))
+            t = time.perf_counter()
+            for _ in torch.utils.data.DataLoader(everything, batch_size=8, num_workers=loaders):
+                pass
+            apart = images / (time.perf_counter() - t)
+            print(f"  {'':12s} decode+preprocess alone in {loaders} workers: {apart:6.1f} img/s "
+                  f"({apart / decode:.2f}x one process, not {cores}x); against that decode the bound is "
+                  f"{1 / (1 / forward + 1 / apart):6.1f} img/s, and embed reaches "
+                  f"{got * (1 / forward + 1 / apart):4.0%} of it")  # fmt: skip
     second = create_backbone("random-vit")  # another backbone of the same preprocessing
     second.registered_name = "random-vit-2"
     two = [create_backbone("random-vit"), second]
