@@ -12,13 +12,15 @@ help: ## List the targets
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  \033[36m%-10s\033[0m %s\n", $$1, $$2}'
 
 # torch comes first, by pip, from the wheel on disk (pip's constraints keep a multi-GB CUDA build
-# out). The rest goes in by uv, held to that torch: 10 s against pip's 100 s here; pip if uv fails.
+# out). The rest goes in by uv, held to that torch and compiled to bytecode as pip does (else each
+# fresh clone's first tests compile it: make test took 3.5 min, not 2.7); pip if uv fails.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip uv
 	$(BIN)/pip install --quiet torch==$(TORCH_VERSION)
 	echo "torch==$(TORCH_VERSION)" > $(VENV)/torch-pin.txt
-	$(BIN)/uv pip install --quiet --native-tls --python $(BIN)/python --constraint $(VENV)/torch-pin.txt \
+	$(BIN)/uv pip install --quiet --native-tls --compile-bytecode --python $(BIN)/python \
+		--constraint $(VENV)/torch-pin.txt \
 		-e '.[dev]' || $(BIN)/pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
