@@ -8,15 +8,13 @@ The collector and the closed loop share this module. A frame's labels are counte
 - **state** unsafe iff no control of a small candidate set (nor the recorded one) avoids that:
   the state is outside the viable set.
 
-A rollout deep-copies the environment (highway-env's ``__deepcopy__`` skips the viewer), drops the
-vehicles far from the ego (their lane-change logic is quadratic in their number) and steps the
-road without computing observations, so one 2 s rollout costs about 10 ms.
+A rollout runs in a copy of the scene (``traffic.sandbox``: far vehicles dropped, no
+observation) and steps the road without computing observations, so one 2 s rollout costs about
+10 ms.
 """
 
 from __future__ import annotations
 
-import copy
-import functools
 import os
 from dataclasses import asdict, dataclass
 
@@ -43,6 +41,8 @@ def make_env(scenario_type: str, policy_hz: int, sim_hz: int, seconds: float, ve
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers the environments on import)
 
+    from lit_safety.data.traffic import speed_up_regulation
+
     known = (*IND_TYPES, *OOD_TYPES)
     if scenario_type not in known:
         raise ValueError(f"unknown scenario type {scenario_type!r}; known: {', '.join(known)}")
@@ -52,7 +52,7 @@ def make_env(scenario_type: str, policy_hz: int, sim_hz: int, seconds: float, ve
     class Env(base):
         def _make_road(self):
             super()._make_road()
-            _speed_up_regulation(self.road)
+            speed_up_regulation(self.road)
 
         def _rewards(self, action):
             return {}
@@ -83,68 +83,6 @@ def make_env(scenario_type: str, policy_hz: int, sim_hz: int, seconds: float, ve
     if scenario_type in ("highway", "two-way", "exit"):
         config["vehicles_count"] = vehicles
     return Env(config=config, render_mode="rgb_array")
-
-
-def _shared_network(road, memo: dict | None = None) -> dict:
-    """A ``deepcopy`` memo that keeps the road network shared: it never changes after a reset, and
-    copying its lanes was most of the cost of copying a scene.
-    """
-    return {**(memo or {}), id(road.network): road.network}
-
-
-def _speed_up_regulation(road) -> None:
-    """Give an intersection's ``RegulatedRoad`` the same rules at a fraction of their cost."""
-    from highway_env.road.regulation import RegulatedRoad
-
-    if type(road) is RegulatedRoad:
-        road.__class__ = _predict_once_road()
-
-
-_PREDICTIONS: dict[int, dict] = {}  # a road's trajectory predictions during one conflict check
-
-
-@functools.cache
-def _predict_once_road():
-    """highway-env's ``RegulatedRoad``, whose conflict check predicts each vehicle once per check.
-
-    The library predicts both vehicles of every pair, and the ego's prediction (a plain
-    ``Vehicle``'s) deep-copies the whole road: an intersection episode cost 1.6x any other. Here
-    each vehicle's own prediction is made once per check. A check changes only the target speeds
-    and colours of the vehicles it makes yield, which no prediction reads (it extrapolates the
-    position, speed and lane), and the pairwise test is the library's own: the answers are the
-    library's.
-    """
-    from highway_env.road.regulation import RegulatedRoad
-
-    class _Prediction:  # what RegulatedRoad.is_conflict_possible reads of a vehicle
-        def __init__(self, vehicle, trajectory):
-            self.LENGTH, self.WIDTH, self.trajectory = vehicle.LENGTH, vehicle.WIDTH, trajectory
-
-        def predict_trajectory_constant_speed(self, times):
-            return self.trajectory
-
-    class PredictOnceRoad(RegulatedRoad):
-        def enforce_road_rules(self) -> None:
-            _PREDICTIONS[id(self)] = {}
-            try:
-                super().enforce_road_rules()
-            finally:
-                del _PREDICTIONS[id(self)]
-
-        def is_conflict_possible(self, v1, v2, horizon: int = 3, step: float = 0.25) -> bool:
-            times = np.arange(step, horizon, step)
-            return RegulatedRoad.is_conflict_possible(
-                self._predicted(v1, times), self._predicted(v2, times), horizon, step
-            )
-
-        def _predicted(self, vehicle, times) -> _Prediction:
-            cache = _PREDICTIONS[id(self)]
-            if id(vehicle) not in cache:
-                trajectory = vehicle.predict_trajectory_constant_speed(times)
-                cache[id(vehicle)] = _Prediction(vehicle, trajectory)
-            return cache[id(vehicle)]
-
-    return PredictOnceRoad
 
 
 def env_action(u: np.ndarray, speed: float | None = None) -> np.ndarray:
@@ -229,47 +167,11 @@ class Counterfactual:
         return d
 
 
-def _nearby_lanes(network, lane_index, cache: dict) -> list:
-    """The lanes of a vehicle's road and of the roads it leads to."""
-    _from, _to, _ = lane_index
-    key = (_from, _to)
-    if key not in cache:
-        edges = [(_from, _to), *((_to, nxt) for nxt in network.graph.get(_to, {}))]
-        cache[key] = [(a, b, i) for a, b in edges for i in range(len(network.graph[a][b]))]
-    return cache[key]
-
-
-def _local_lane_update(vehicle, cache: dict) -> None:
-    """``on_state_update`` for the other vehicles of a rollout: the closest lane among the nearby
-    ones, not among every lane of the network (highway-env's cost per vehicle and step).
-    """
-    net = vehicle.road.network
-    lanes = _nearby_lanes(net, vehicle.lane_index, cache)
-    d = [net.get_lane(i).distance_with_heading(vehicle.position, vehicle.heading) for i in lanes]
-    vehicle.lane_index = lanes[int(np.argmin(d))]
-    vehicle.lane = net.get_lane(vehicle.lane_index)
-
-
-def _sandbox(env, radius: float):
-    """A copy of the scene that a rollout may change: far vehicles dropped, no observation."""
-    sim = copy.deepcopy(env.unwrapped, _shared_network(env.unwrapped.road))
-    ego = sim.vehicle
-    sim.road.record_history = False
-    cache: dict = {}
-    kept = []
-    for v in sim.road.vehicles:
-        if v is not ego and np.linalg.norm(v.position - ego.position) > radius:
-            continue
-        if v is not ego:
-            v.on_state_update = lambda v=v: _local_lane_update(v, cache)
-        kept.append(v)
-    sim.road.vehicles = kept
-    return sim
-
-
 def rollout(env, control, cf: Counterfactual) -> str | None:
     """The failure (or None) of holding ``control`` (None: recover at once), then recovering."""
-    sim = _sandbox(env, cf.radius_m)
+    from lit_safety.data.traffic import sandbox  # highway-env's import, once a rollout runs
+
+    sim = sandbox(env, cf.radius_m)
     hz = sim.config["policy_frequency"]
     hold = 0 if control is None else int(round(cf.horizon_s * hz))
     for k in range(hold + int(round(cf.recovery_s * hz))):
