@@ -19,6 +19,7 @@ from pathlib import Path
 
 from lit_safety.backbones.autoencoder import default_path
 from lit_safety.config import DataConfig, require, require_positive
+from lit_safety.data.collect_config import CollectConfig
 from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
 from lit_safety.stages import Stamps, file_digest, fingerprint
@@ -118,8 +119,10 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
         (ind, cfg.train_episodes + cfg.val_episodes + cfg.test_episodes),
         (ood, cfg.ood_episodes),
     ]
-    stage("collect", [collect_cfg, plan], lambda: _collect(collect_cfg, plan),
-          lambda: (data / "dataset.json").exists())  # fmt: skip
+    # every setting the data depends on, the collector's defaults included (the cameras' trail)
+    settings = CollectConfig(**collect_cfg).settings()
+    stage("collect", [collect_cfg, plan, settings], lambda: _collect(collect_cfg, plan),
+          lambda: (data / "dataset.json").exists(), lambda: _set_aside(data, settings, log))  # fmt: skip
     weights = default_path()
     stage("pretrain", [cfg.pretrain_frames, cfg.pretrain_epochs, str(weights)],
           lambda: _pretrain(cfg, weights), lambda: weights_current(cfg, weights))  # fmt: skip
@@ -166,6 +169,18 @@ def _collect(kw: dict, plan: list) -> None:
     for types, episodes in plan:
         if types and episodes:
             collect(CollectConfig(**kw, scenario_types=types, episodes_per_type=episodes))
+
+
+def _set_aside(data: Path, settings: dict, log) -> None:
+    """A dataset collected with other settings is renamed, not deleted, before collecting anew."""
+    info = data / "dataset.json"
+    if not info.exists() or json.loads(info.read_text()).get("settings") == settings:
+        return  # the same settings: collection resumes, keeping every finished episode
+    n = 1
+    while (aside := data.with_name(f"{data.name}.before-{n}")).exists():
+        n += 1
+    data.rename(aside)
+    log(f"[demo] {data} was collected with other settings: moved to {aside}", flush=True)
 
 
 def _pretrain(cfg: DemoConfig, weights: Path) -> None:

@@ -30,7 +30,9 @@ pairs:
   - {method: idbf, backbone: ae-conv, head: wider}
   - {method: sablas, backbone: ae-conv, head: wider}
 search:
-  lr: {low: 1.0e-3, high: 5.0e-3, log: true}
+  # measured on this data (single iDBF random-vit members, val action accuracy, 2 seeds): 54 at
+  # 5e-3, 58-60 at 3e-3, 58-61 at 1e-3 and 2e-3, 58-59 at 5e-4 (README)
+  lr: {low: 7.0e-4, high: 2.5e-3, log: true}
   weight_decay: {low: 1.0e-5, high: 1.0e-3, log: true}
   eps: {low: 0.05, high: 0.2}
   latent: {choices: [16, 32]}

@@ -157,3 +157,21 @@ def test_weights_pretrained_on_another_dataset_are_not_current(tmp_path):
     assert not weights_current(cfg, weights)
     meta.write_text(json.dumps({"dataset": str(tmp_path / "hw"), "epochs": 1}))
     assert not weights_current(cfg, weights)
+
+
+def test_a_collection_made_with_other_settings_is_set_aside_not_deleted(tmp_path):
+    from lit_safety.demo import _set_aside
+
+    data = tmp_path / "hw"
+    data.mkdir()
+    (data / "dataset.json").write_text(json.dumps({"settings": {"motion_trail": []}}))
+    (data / "keep.txt").write_text("episode")
+    _set_aside(data, {"motion_trail": []}, QUIET["log"])  # the same settings: resumed in place
+    assert (data / "keep.txt").exists()
+    _set_aside(data, {"motion_trail": [0.3, 0.15]}, QUIET["log"])
+    assert not data.exists()
+    assert (tmp_path / "hw.before-1" / "keep.txt").read_text() == "episode"
+    data.mkdir()
+    (data / "dataset.json").write_text(json.dumps({"settings": {"seed": 1}}))
+    _set_aside(data, {"seed": 2}, QUIET["log"])
+    assert (tmp_path / "hw.before-2" / "dataset.json").exists()  # the first one is kept

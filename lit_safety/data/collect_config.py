@@ -5,7 +5,13 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from lit_safety.config import require, require_positive
-from lit_safety.data.simulator import IND_TYPES, OOD_TYPES, Counterfactual, make_env
+from lit_safety.data.simulator import (
+    IND_TYPES,
+    MOTION_TRAIL,
+    OOD_TYPES,
+    Counterfactual,
+    make_env,
+)
 
 
 @dataclass
@@ -18,6 +24,9 @@ class CollectConfig:
     policy_hz: int = 5
     sim_hz: int = 15
     view_size: int = 64
+    # each camera frame also shows the renders 1 and 2 policy steps before, at these weights, so
+    # that one frame shows how the ego and the traffic move (speeds decide safety); [] for none
+    motion_trail: list[float] = field(default_factory=lambda: list(MOTION_TRAIL))
     vehicles: int = 20
     aggressive_fraction: float = 0.8
     explore_rate: float = 0.2  # per step: hold a random control for a few steps, any scene
@@ -59,6 +68,11 @@ class CollectConfig:
             "counterfactual or rule",
             self.labels,
         )
+        trail = self.motion_trail
+        require(
+            all(isinstance(w, int | float) and w >= 0 for w in trail) and sum(trail) < 1,
+            src, "motion_trail", "weights >= 0 that sum to less than 1", trail,
+        )  # fmt: skip
         unknown = [t for t in self.scenario_types if t not in (*IND_TYPES, *OOD_TYPES)]
         require(not unknown and bool(self.scenario_types), src, "scenario_types",
                 f"names among {', '.join((*IND_TYPES, *OOD_TYPES))}", unknown or self.scenario_types)  # fmt: skip

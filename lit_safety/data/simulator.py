@@ -30,6 +30,8 @@ ACC_MAX, STEER_MAX = 5.0, np.pi / 4  # highway-env's ContinuousAction ranges
 BOUNDS = (np.array([-ACC_MAX, -STEER_MAX]), np.array([ACC_MAX, STEER_MAX]))
 RENDER_PX, PX_PER_M = 256, 3.0
 FAILURES = ("collision", "off_road")
+# the cameras' default: the renders 0.2 s and 0.4 s before (at 5 Hz) blended in, fainter with age
+MOTION_TRAIL = (0.3, 0.15)
 
 
 def make_env(scenario_type: str, policy_hz: int, sim_hz: int, seconds: float, vehicles: int):

@@ -133,7 +133,8 @@ def at_corner(u: np.ndarray, tol: float = 1e-6) -> bool:
     return bool(np.all((np.abs(u - lo) < tol) | (np.abs(u - hi) < tol)))
 
 
-def run_episode(env, driver, policy: Policy, steps: int, cf: Counterfactual, grid) -> dict:
+def run_episode(env, driver, policy: Policy, steps: int, cf: Counterfactual, grid,
+                trail: tuple = ()) -> dict:  # fmt: skip
     """One episode of ``policy`` in front of ``driver``; ends at a collision."""
     c = {"interventions": 0, "false_interventions": 0, "ref_safe_steps": 0, "corner_steps": 0,
          "fallback_steps": 0, "off_road_steps": 0}  # fmt: skip
@@ -143,7 +144,7 @@ def run_episode(env, driver, policy: Policy, steps: int, cf: Counterfactual, gri
     while t < steps:
         t += 1
         ego = env.unwrapped.vehicle
-        views = observe(env, grid) if policy.needs_views else None
+        views = observe(env, grid, trail) if policy.needs_views else None
         u_ref = driver.act(ego, env.unwrapped.road)
         ref_safe = rollout(env, u_ref, cf) is None
         step = policy.act(env, views, u_ref, ref_safe)
@@ -200,7 +201,7 @@ def _episode_job(job: tuple) -> list[dict]:
         style = DriverStyle.sample(rng, cfg.aggressive_fraction, cfg.explore_rate)
         driver = ReferenceDriver(style, rng, 1 / cfg.policy_hz)
         policy.reset(seed)
-        stats = run_episode(env, driver, policy, setting.steps, cf, grid)
+        stats = run_episode(env, driver, policy, setting.steps, cf, grid, tuple(cfg.motion_trail))
         env.close()
         rows.append({"filter": name, "scenario_type": stype, "split": split, "episode": ep, "seed": seed,
                      "normal_driver": not style.aggressive, **stats})  # fmt: skip
@@ -236,6 +237,7 @@ def evaluate(spec_path: str, log=print) -> Path:
     info = json.loads((data / "dataset.json").read_text())
     collect = {k: v for k, v in info["settings"].items() if k in CollectConfig.__dataclass_fields__}
     collect["out"] = str(data)
+    collect.setdefault("motion_trail", [])  # collected before the cameras showed motion
     seconds = spec.seconds if spec.seconds is not None else collect.get("seconds", 8)
     steps = int(float(seconds) * collect.get("policy_hz", 5))
     jobs = [(split, stype, ep, spec.seed + 1000 * sum(map(ord, stype)) + ep)

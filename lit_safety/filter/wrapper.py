@@ -55,12 +55,16 @@ class OnlineFilter:
         return r.u[0], info
 
 
-def highway_views(view_size: int = 64) -> Callable:
-    """The collector's camera views of a highway-env environment (``render_mode="rgb_array"``)."""
+def highway_views(view_size: int = 64, motion_trail: tuple[float, ...] | None = None) -> Callable:
+    """The collector's camera views of a highway-env environment (``render_mode="rgb_array"``);
+    ``motion_trail`` as the data was collected (``dataset.json``; the collector's default if None).
+    """
+    from lit_safety.data.simulator import MOTION_TRAIL
     from lit_safety.data.views import observe, view_grid
 
     grid = view_grid(view_size)
-    return lambda env: observe(env.unwrapped, grid)
+    trail = MOTION_TRAIL if motion_trail is None else tuple(motion_trail)
+    return lambda env: observe(env.unwrapped, grid, trail)
 
 
 class SafetyFilterWrapper(gym.ActionWrapper):
