@@ -3,7 +3,10 @@
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
+from lit_safety.config import ConfigError
+from lit_safety.data.collect_config import CollectConfig
 from lit_safety.data.views import observe, render_views, view_grid
 
 SCALE = 3.0  # px per metre, as the collector renders
@@ -83,3 +86,11 @@ def test_trail_weights_age_and_a_new_road_forgets():
     env.road = SimpleNamespace(vehicles=[env.vehicle])
     env.car = None
     assert observe(env, grid, (0.3, 0.1))[0].max() == 0
+
+
+def test_trail_weights_that_would_outshine_the_frame_are_refused():
+    CollectConfig(out="x", motion_trail=[]).check()
+    with pytest.raises(ConfigError, match="motion_trail"):
+        CollectConfig(out="x", motion_trail=[0.7, 0.5]).check()
+    with pytest.raises(ConfigError, match="motion_trail"):
+        CollectConfig(out="x", motion_trail=[-0.1]).check()
