@@ -7,7 +7,7 @@ from lit_safety.data.embedding import embed
 from lit_safety.data.highway import CollectConfig, collect
 from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.synthetic import SyntheticDataModule
-from lit_safety.filter.closed_loop import evaluate
+from lit_safety.filter.closed_loop import evaluate, replay_settings
 from lit_safety.members import client
 from lit_safety.train import TrainConfig, train_member
 
@@ -165,3 +165,14 @@ def test_a_filter_of_members_from_different_splits_is_refused():
         SpecError, match=r"filter bad: .*different splits \(aaa: idbf-x:1; bbb: idbf-x:2\)"
     ):
         check_one_split("bad", [ref("1", "aaa"), ref("2", "bbb")])
+
+
+def test_a_dataset_replays_with_its_own_camera_trail(tmp_path):
+    # collected with a trail: replayed with it; collected before the setting existed: with none,
+    # so a member sees in closed loop the frames it was trained on
+    new = replay_settings({"settings": {"motion_trail": [0.3, 0.15], "view_size": 32}}, tmp_path)
+    assert new["motion_trail"] == [0.3, 0.15] and new["view_size"] == 32
+    assert CollectConfig(**new).motion_trail == [0.3, 0.15]
+    old = replay_settings({"settings": {"view_size": 32, "unknown": 1}}, tmp_path)
+    assert CollectConfig(**old).motion_trail == []
+    assert "unknown" not in old and old["out"] == str(tmp_path)

@@ -230,14 +230,19 @@ def _run(setting: Setting, jobs: list, rates: dict, workers: int, log) -> list[d
     return rows
 
 
+def replay_settings(info: dict, data: Path) -> dict:
+    """The collector's settings of a dataset (``dataset.json``), to replay its scenarios as seen."""
+    collect = {k: v for k, v in info["settings"].items() if k in CollectConfig.__dataclass_fields__}
+    collect["out"] = str(data)
+    collect.setdefault("motion_trail", [])  # collected before the cameras showed motion
+    return collect
+
+
 def evaluate(spec_path: str, log=print) -> Path:
     """Run every filter of a spec on the same seeded episodes; write the tables and tests."""
     spec = load_spec(spec_path)
     data = Path(spec.data)
-    info = json.loads((data / "dataset.json").read_text())
-    collect = {k: v for k, v in info["settings"].items() if k in CollectConfig.__dataclass_fields__}
-    collect["out"] = str(data)
-    collect.setdefault("motion_trail", [])  # collected before the cameras showed motion
+    collect = replay_settings(json.loads((data / "dataset.json").read_text()), data)
     seconds = spec.seconds if spec.seconds is not None else collect.get("seconds", 8)
     steps = int(float(seconds) * collect.get("policy_hz", 5))
     jobs = [(split, stype, ep, spec.seed + 1000 * sum(map(ord, stype)) + ep)
