@@ -64,7 +64,7 @@ def run_episode(cfg: CollectConfig, scenario_type: str, episode: int, staging: P
     t = 0
     while t < steps or (crash_frame is not None and t < crash_frame + cfg.after_crash_frames):
         ego, road = env.vehicle, env.road
-        views = observe(env, grid, tuple(cfg.motion_trail))
+        views = observe(env, grid, cfg.motion_trail)
         u = driver.act(ego, road)
         crashed = bool(ego.crashed)
         if crashed and crash_frame is None:

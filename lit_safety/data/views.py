@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import weakref
 from collections import deque
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -39,18 +40,22 @@ def view_grid(size: int) -> np.ndarray:
     return np.stack(grids)
 
 
-def _sample(frame: np.ndarray, centre_px: np.ndarray, heading: float, grid: np.ndarray):
-    """[cameras, 3, S, S] float views of ``frame`` around ``centre_px``, and [cameras, S, S]
-    whether each pixel lies inside the frame.
+def _as_tensor(frame: np.ndarray) -> torch.Tensor:
+    """[1, 3, H, W] float: a render converted once, sampled now and by the next frames' trail."""
+    return torch.from_numpy(frame).permute(2, 0, 1)[None].float()
+
+
+def _sample(frame: torch.Tensor, centre_px: np.ndarray, heading: float, grid: np.ndarray):
+    """[cameras, 3, S, S] float views of ``frame`` ([1, 3, H, W]) around ``centre_px``, and
+    [cameras, S, S] whether each pixel lies inside the frame.
     """
     c, s = np.cos(heading), np.sin(heading)
     fwd, lat = grid[..., 0], grid[..., 1]
     px = centre_px[0] + PX_PER_M * (fwd * c - lat * s)
     py = centre_px[1] + PX_PER_M * (fwd * s + lat * c)
-    h, w = frame.shape[:2]
+    h, w = frame.shape[-2:]
     norm = np.stack([px / (w - 1) * 2 - 1, py / (h - 1) * 2 - 1], axis=-1).astype(np.float32)
-    img = torch.from_numpy(frame).permute(2, 0, 1)[None].float()
-    img = img.expand(len(grid), -1, -1, -1)
+    img = frame.expand(len(grid), -1, -1, -1)
     out = F.grid_sample(img, torch.from_numpy(norm), mode="bilinear", align_corners=True)
     return out, torch.from_numpy((np.abs(norm) <= 1).all(-1))
 
@@ -61,14 +66,14 @@ def _to_images(views: torch.Tensor) -> np.ndarray:
 
 def render_views(frame: np.ndarray, ego_px: np.ndarray, heading: float, grid: np.ndarray):
     """Crop heading-aligned camera views out of one top-down render with ``grid_sample``."""
-    return _to_images(_sample(frame, ego_px, heading, grid)[0])
+    return _to_images(_sample(_as_tensor(frame), ego_px, heading, grid)[0])
 
 
 # per environment: its road (a reset makes a new one) and its latest renders, newest first
 _PAST: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def observe(env, grid: np.ndarray, trail: tuple[float, ...] = ()) -> np.ndarray:
+def observe(env, grid: np.ndarray, trail: Sequence[float] = ()) -> np.ndarray:
     """The camera views [cameras, size, size, 3] of the current frame.
 
     ``trail``: the weights of the renders 1, 2, ... policy steps before, blended in where they
@@ -80,8 +85,9 @@ def observe(env, grid: np.ndarray, trail: tuple[float, ...] = ()) -> np.ndarray:
     ego = env.vehicle
     for v in env.road.vehicles:  # a crashed car would otherwise turn red: a colour leak
         v.color = (50, 200, 0) if v is ego else (100, 200, 255)
-    image = env.render()
-    ego_px = np.array(env.viewer.sim_surface.pos2pix(*ego.position), dtype=float)
+    image = _as_tensor(env.render())
+    surface = env.viewer.sim_surface
+    ego_px = np.array(surface.pos2pix(*ego.position), dtype=float)
     views, _ = _sample(image, ego_px, ego.heading, grid)
     if not trail:
         return _to_images(views)
@@ -89,7 +95,6 @@ def observe(env, grid: np.ndarray, trail: tuple[float, ...] = ()) -> np.ndarray:
     if road is not env.road or past.maxlen != len(trail):  # a new episode, or other weights
         road, past = env.road, deque(maxlen=len(trail))
         _PAST[env] = (road, past)
-    surface = env.viewer.sim_surface
     mixed = views.clone()
     for weight, (frame, origin) in zip(trail, past, strict=False):
         centre = (ego.position - origin) * surface.scaling  # where the ego is now, in that render

@@ -134,7 +134,7 @@ def at_corner(u: np.ndarray, tol: float = 1e-6) -> bool:
 
 
 def run_episode(env, driver, policy: Policy, steps: int, cf: Counterfactual, grid,
-                trail: tuple = ()) -> dict:  # fmt: skip
+                trail=()) -> dict:  # fmt: skip
     """One episode of ``policy`` in front of ``driver``; ends at a collision."""
     c = {"interventions": 0, "false_interventions": 0, "ref_safe_steps": 0, "corner_steps": 0,
          "fallback_steps": 0, "off_road_steps": 0}  # fmt: skip
@@ -201,7 +201,7 @@ def _episode_job(job: tuple) -> list[dict]:
         style = DriverStyle.sample(rng, cfg.aggressive_fraction, cfg.explore_rate)
         driver = ReferenceDriver(style, rng, 1 / cfg.policy_hz)
         policy.reset(seed)
-        stats = run_episode(env, driver, policy, setting.steps, cf, grid, tuple(cfg.motion_trail))
+        stats = run_episode(env, driver, policy, setting.steps, cf, grid, cfg.motion_trail)
         env.close()
         rows.append({"filter": name, "scenario_type": stype, "split": split, "episode": ep, "seed": seed,
                      "normal_driver": not style.aggressive, **stats})  # fmt: skip

@@ -63,7 +63,7 @@ def highway_views(view_size: int = 64, motion_trail: tuple[float, ...] | None = 
     from lit_safety.data.views import observe, view_grid
 
     grid = view_grid(view_size)
-    trail = MOTION_TRAIL if motion_trail is None else tuple(motion_trail)
+    trail = MOTION_TRAIL if motion_trail is None else motion_trail
     return lambda env: observe(env.unwrapped, grid, trail)
 
 
