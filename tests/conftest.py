@@ -1,13 +1,20 @@
 import os
+import shutil
 from contextlib import contextmanager
+from pathlib import Path
 
 os.environ["HF_HUB_OFFLINE"] = "1"
 os.environ["TRANSFORMERS_OFFLINE"] = "1"
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+# One thread per test process (and the processes it starts): `make test` runs one process per
+# core, and two threads each on busy cores ran torch 4-30x slower than one (README, threads)
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
+
+torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 from lit_safety.backbones import Backbone, Preprocess  # noqa: E402
 from lit_safety.ensembles.outputs import Outputs  # noqa: E402
@@ -118,9 +125,37 @@ def fake_root(tmp_path):
     return root, spec
 
 
+@pytest.fixture(scope="session")
+def migrated_mlflow_db(tmp_path_factory) -> Path:
+    """One MLflow SQLite database with its schema made, per test process. Making the schema runs
+    MLflow's migrations, 2.7-3.3 s on 2 cores, where copying the file takes 0.1 s."""
+    from lit_safety.members import client
+
+    db = tmp_path_factory.mktemp("mlflow-template") / "mlflow.db"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{db}")
+        client()
+    return db
+
+
+def private_tracking_store(folder: Path, template: Path) -> str:
+    """A private MLflow store in ``folder`` (artifacts beside the database), from ``template``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(template, folder / "mlflow.db")
+    return f"sqlite:///{folder / 'mlflow.db'}"
+
+
 @pytest.fixture
-def tracking(tmp_path, monkeypatch):
-    """A private MLflow store (SQLite + artifacts) for one test."""
+def tracking(tmp_path, monkeypatch, migrated_mlflow_db):
+    """A private MLflow store (SQLite + artifacts) for one test, its schema already made."""
+    uri = private_tracking_store(tmp_path / "mlruns", migrated_mlflow_db)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    return uri
+
+
+@pytest.fixture
+def fresh_tracking(tmp_path, monkeypatch):
+    """A private MLflow store with no database yet: the first client makes its schema."""
     uri = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
     return uri

@@ -96,22 +96,90 @@ def test_tiny_demo_covers_every_stage_and_a_rerun_does_nothing(tmp_path, trackin
     (tmp_path / "loop.yaml").write_text(yaml.safe_dump(loop))
     third = run_demo(cfg, **QUIET)
     assert [s for s, v in third.items() if v > 0] == ["closed-loop", "report"]
-    # a changed sweep file retrains from fresh studies, and everything after it reruns
-    sweep = yaml.safe_load((tmp_path / "sweep.yaml").read_text())
-    sweep["max_epochs"] = 1
-    (tmp_path / "sweep.yaml").write_text(yaml.safe_dump(sweep))
-    fourth = run_demo(cfg, **QUIET)
-    assert [s for s, v in fourth.items() if v > 0] == [
+    # what each other change reruns: test_each_changed_input_reruns_its_stage_and_what_follows
+
+
+def test_each_changed_input_reruns_its_stage_and_what_follows(tmp_path, monkeypatch):
+    """The stage graph, each stage's work replaced by a note of its name and its output files:
+    cheap enough to change every input in turn (the tiny demo above runs one change for real)."""
+    from pathlib import Path
+
+    import lit_safety.demo as demo
+
+    cfg = tiny_demo(tmp_path)
+    data, reports, ran = Path(cfg.data), Path(cfg.reports) / "demo", []
+
+    def work(name, *outputs):
+        def run(*args):
+            ran.append(name)
+            for out in outputs:
+                out.parent.mkdir(parents=True, exist_ok=True)
+                out.write_text("{}")
+
+        return run
+
+    for fn, name, outputs in [
+        ("_collect", "collect", [data / "dataset.json"]),
+        ("_set_aside", "set-aside", []),
+        ("_pretrain", "pretrain", [demo.default_path()]),
+        ("_embed", "embed", [data / "embeddings" / "made"]),
+        ("_sweep", "sweep", []),
+        ("_forget_studies", "forget-studies", []),
+        ("_reference", "reference", [reports / "reference.json"]),
+        ("_ensembles", "ensembles", [reports / "table1.md"]),
+        ("_closed_loop", "closed-loop", [reports / "closed_loop.md"]),
+        ("_report", "report", [reports / "index.md"]),
+    ]:
+        monkeypatch.setattr(demo, fn, work(name, *outputs))
+    monkeypatch.setattr(demo, "weights_current", lambda cfg, weights: weights.exists())
+    monkeypatch.setattr(
+        demo, "_stores_current", lambda cfg: (data / "embeddings" / "made").exists()
+    )
+
+    def rerun(change=lambda: None):
+        ran.clear()
+        change()
+        run_demo(cfg, **QUIET)
+        return list(ran)
+
+    def edit(name):
+        return lambda: (tmp_path / f"{name}.yaml").write_text(
+            (tmp_path / f"{name}.yaml").read_text() + "# edited\n"
+        )
+
+    every = [
+        "collect",
+        "pretrain",
+        "embed",
         "sweep",
         "reference",
         "ensembles",
         "closed-loop",
         "report",
     ]
+    assert rerun() == every
+    assert rerun() == []
+    # a sweep that finished on other inputs starts its studies afresh, then the stages after it
+    assert rerun(edit("sweep")) == ["forget-studies", *every[3:]]
+    assert rerun(edit("ens")) == every[5:]
+    assert rerun(edit("loop")) == every[6:]
+    assert rerun(lambda: (reports / "closed_loop.md").unlink()) == ["closed-loop"]  # output lost
+    cfg.seconds = 3.0  # other collection settings: the old data set aside, every stage again
+    assert rerun() == ["set-aside", *every[:3], "forget-studies", *every[3:]]
+
+
+def test_a_sweep_that_starts_afresh_deletes_only_its_own_studies(tmp_path):
     import optuna
 
-    study = optuna.load_study(study_name="demo:dh-ae-conv", storage=sweep["storage"])
-    assert len(study.trials) == 2
+    from lit_safety.demo import _forget_studies
+
+    cfg = tiny_demo(tmp_path)
+    storage = f"sqlite:///{tmp_path / 'sweep.db'}"
+    for name in ("demo:idbf-ae-conv", "demo:dh-random-vit", "another:idbf-ae-conv"):
+        optuna.create_study(study_name=name, storage=storage).optimize(lambda t: 0.0, n_trials=1)
+    _forget_studies(cfg, **QUIET)
+    left = {s.study_name for s in optuna.get_all_study_summaries(storage)}
+    assert left == {"another:idbf-ae-conv"}
 
 
 @pytest.mark.slow  # 40 s: two subprocess demos; `make test-all` runs it

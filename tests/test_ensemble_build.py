@@ -13,7 +13,7 @@ from lit_safety.ensembles.run import build_ensembles
 from lit_safety.ensembles.spec import SpecError
 from lit_safety.members import client
 from lit_safety.sweep import load_spec, run_sweep
-from tests.conftest import TinyBackbone
+from tests.conftest import TinyBackbone, private_tracking_store
 from tests.fake_deepaccident import FakeSpec, make_fake_deepaccident
 
 QUIET = dict(log=lambda *a, **k: None)
@@ -22,11 +22,11 @@ pytestmark = pytest.mark.xdist_group("ensemble-registry")
 
 
 @pytest.fixture(scope="module")
-def registry(tmp_path_factory):
+def registry(tmp_path_factory, migrated_mlflow_db):
     """Pools of two members for every (method, backbone) and two large ones, in a private store."""
     tmp = tmp_path_factory.mktemp("ens")
     mp = pytest.MonkeyPatch()
-    mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp / 'mlruns' / 'mlflow.db'}")
+    mp.setenv("MLFLOW_TRACKING_URI", private_tracking_store(tmp / "mlruns", migrated_mlflow_db))
     spec = FakeSpec(towns=("Town01", "Town02", "Town03", "Town04"),
                     split_of_town={"Town01": "train", "Town02": "val", "Town03": "test", "Town04": "test"})  # fmt: skip
     root = make_fake_deepaccident(tmp / "da", spec)

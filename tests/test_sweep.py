@@ -169,11 +169,12 @@ SPAWNS = pytest.mark.xdist_group("spawned-sweep-processes")
     "make test keeps its 3 minutes by running one of the two",
 )
 @SPAWNS
-def test_two_workers_share_one_sqlite_study(sweep_data, tracking, tmp_path):
+def test_two_workers_share_one_sqlite_study(sweep_data, fresh_tracking, tmp_path):
     """Two sweep processes on one SQLite study (the default storage), where no PostgreSQL runs;
-    one sqlite file written by two processes is also what the whole-pairs test does."""
+    one sqlite file written by two processes is also what the whole-pairs test does. The MLflow
+    store does not exist yet: both processes make its schema at once."""
     path = write_spec(tmp_path, sweep_data, trials=6, pairs=[{"method": "dh", "backbone": "tiny"}])
-    two_workers(path, tracking, "t:dh-tiny")
+    two_workers(path, fresh_tracking, "t:dh-tiny")
 
 
 def mlflow_server(folder, backend: str | None = None):
