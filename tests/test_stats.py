@@ -5,7 +5,13 @@ import pandas as pd
 import pytest
 import torch
 
-from lit_safety.ensembles.baselines import control_history, control_only_outputs
+from lit_safety.ensembles.baselines import (
+    NAME,
+    control_history,
+    control_only_outputs,
+    inputs_digest,
+)
+from lit_safety.ensembles.outputs import cached
 from lit_safety.stats import (
     Resamples,
     accuracy_intervals,
@@ -130,6 +136,22 @@ def test_control_only_baseline_learns_what_the_controls_say_and_no_more():
     assert balanced(control_only_outputs(told, ["test"])["test"]) > 0.9
     blind = fake_datamodule(lambda u, prev, rng: rng.random(len(u)) < 0.7)  # independent of them
     assert abs(balanced(control_only_outputs(blind, ["test"])["test"]) - 0.5) < 0.06
+
+
+def test_the_baseline_is_fitted_again_only_when_what_it_learns_from_changes(tmp_path):
+    dm = fake_datamodule(lambda u, prev, rng: (u[:, 0] + prev[:, 1]) < 0.5)
+    fits = []
+
+    def fit():
+        fits.append(1)
+        return control_only_outputs(dm, ["test"])["test"]
+
+    first = cached(fit, NAME, inputs_digest(dm), tmp_path)
+    again = cached(fit, NAME, inputs_digest(dm), tmp_path)
+    assert len(fits) == 1 and torch.equal(first.action, again.action)
+    assert torch.equal(first.action_scored, again.action_scored)
+    relabelled = fake_datamodule(lambda u, prev, rng: u[:, 0] < 0)  # the same controls
+    assert inputs_digest(relabelled) != inputs_digest(dm)
 
 
 def test_control_history_stays_within_a_scenario():

@@ -9,6 +9,8 @@ overstate that gap.
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import torch
 
@@ -22,6 +24,22 @@ def _features(dm, history: int) -> np.ndarray:
     frames = dm.scenarios.frames
     controls = dm.scenarios.controls().astype(np.float64)
     return control_history(controls, frames.scenario.to_numpy(), history)
+
+
+def inputs_digest(dm, history: int = 5, seed: int = 0) -> str:
+    """Everything the baseline's fit and scores on ``dm`` depend on: its controls, scenarios,
+    every split's segments and labels, and the learner's settings. It keys the outputs' cache:
+    one fit costs 2.5-4 s on 2 cores even on small data (scikit-learn's weighted binning).
+    """
+    h = hashlib.sha256(f"{NAME}|gb-300-0.1-balanced|history={history}|seed={seed}".encode())
+    h.update(np.ascontiguousarray(dm.scenarios.controls()).tobytes())
+    h.update("\0".join(map(str, dm.scenarios.frames.scenario)).encode())
+    for name in sorted(dm.splits):
+        ds = dm.splits[name]
+        h.update(name.encode())
+        for t in (ds.rows, ds.ids, ds.action_safe, ds.state_safe, ds.action_scored):
+            h.update(t.numpy().tobytes())
+    return h.hexdigest()[:20]
 
 
 def control_only_outputs(

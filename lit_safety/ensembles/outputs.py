@@ -76,25 +76,32 @@ def member_outputs(model, loader, key: str) -> Outputs:
                    action_scored=cat["sc"].bool())  # fmt: skip
 
 
-def cached_outputs(model, loader, key: str, context: str, cache_dir: Path | None) -> Outputs:
-    """``member_outputs`` through an on-disk cache keyed by member, dataset and split."""
+def cached(compute, name: str, context: str, cache_dir: Path | None) -> Outputs:
+    """``compute()``, one member's outputs named ``name``, through an on-disk cache keyed by
+    ``name`` and ``context`` (everything the outputs depend on).
+    """
     if cache_dir is None:
-        return member_outputs(model, loader, key)
-    digest = hashlib.sha256(f"{key}|{context}".encode()).hexdigest()[:20]
+        return compute()
+    digest = hashlib.sha256(f"{name}|{context}".encode()).hexdigest()[:20]
     path = Path(cache_dir) / f"{digest}.safetensors"
     if path.exists():
         t = load_file(str(path))
         if "action_scored" in t:  # older caches lack the scored frames: computed again
-            return Outputs([key], t["is_cbf"].bool(), t["state"], t["a"], t["b"], t["action"],
+            return Outputs([name], t["is_cbf"].bool(), t["state"], t["a"], t["b"], t["action"],
                            t["state_safe"].bool(), t["action_safe"].bool(), t["segment"],
                            action_scored=t["action_scored"].bool())  # fmt: skip
-    out = member_outputs(model, loader, key)
+    out = compute()
     path.parent.mkdir(parents=True, exist_ok=True)
     tensors = {"is_cbf": out.is_cbf.to(torch.uint8), "state": out.state, "a": out.a, "b": out.b,
                "action": out.action, "state_safe": out.state_safe.to(torch.uint8),
                "action_safe": out.action_safe.to(torch.uint8), "segment": out.segment,
                "action_scored": out.action_scored.to(torch.uint8)}  # fmt: skip
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
     save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp))
     os.replace(tmp, path)
     return out
+
+
+def cached_outputs(model, loader, key: str, context: str, cache_dir: Path | None) -> Outputs:
+    """``member_outputs`` through the cache, keyed by member, dataset and split."""
+    return cached(lambda: member_outputs(model, loader, key), key, context, cache_dir)
