@@ -147,16 +147,7 @@ def test_each_changed_input_reruns_its_stage_and_what_follows(tmp_path, monkeypa
             (tmp_path / f"{name}.yaml").read_text() + "# edited\n"
         )
 
-    every = [
-        "collect",
-        "pretrain",
-        "embed",
-        "sweep",
-        "reference",
-        "ensembles",
-        "closed-loop",
-        "report",
-    ]
+    every = list(demo.STAGES)  # the fakes above bear the stages' names
     assert rerun() == every
     assert rerun() == []
     # a sweep that finished on other inputs starts its studies afresh, then the stages after it
