@@ -126,16 +126,22 @@ def fake_root(tmp_path):
 
 
 @pytest.fixture(scope="session")
-def migrated_mlflow_db(tmp_path_factory) -> Path:
+def migrated_mlflow_db(tmp_path_factory):
     """One MLflow SQLite database with its schema made, per test process. Making the schema runs
     MLflow's migrations, 2.7-3.3 s on 2 cores, where copying the file takes 0.1 s."""
+    import hashlib
+
     from lit_safety.members import client
 
     db = tmp_path_factory.mktemp("mlflow-template") / "mlflow.db"
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{db}")
         client()
-    return db
+    made = hashlib.sha256(db.read_bytes()).hexdigest()
+    yield db
+    # a test that wrote into the template (MLflow's global URI left on it) would leak its runs
+    # into every later test's store: that is an error, not a silent shared state
+    assert hashlib.sha256(db.read_bytes()).hexdigest() == made, f"{db} was written to by a test"
 
 
 def private_tracking_store(folder: Path, template: Path) -> str:
