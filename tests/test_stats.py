@@ -5,13 +5,8 @@ import pandas as pd
 import pytest
 import torch
 
-from lit_safety.ensembles.baselines import (
-    NAME,
-    control_history,
-    control_only_outputs,
-    inputs_digest,
-)
-from lit_safety.ensembles.outputs import cached
+from lit_safety.ensembles import baselines
+from lit_safety.ensembles.baselines import control_history, control_only_outputs, inputs_digest
 from lit_safety.stats import (
     Resamples,
     accuracy_intervals,
@@ -138,16 +133,17 @@ def test_control_only_baseline_learns_what_the_controls_say_and_no_more():
     assert abs(balanced(control_only_outputs(blind, ["test"])["test"]) - 0.5) < 0.06
 
 
-def test_the_baseline_is_fitted_again_only_when_what_it_learns_from_changes(tmp_path):
+def test_the_baseline_is_fitted_again_only_when_what_it_learns_from_changes(tmp_path, monkeypatch):
     dm = fake_datamodule(lambda u, prev, rng: (u[:, 0] + prev[:, 1]) < 0.5)
-    fits = []
+    fits, fit_and_score = [], baselines._fit_and_score
 
-    def fit():
+    def counted(*args):
         fits.append(1)
-        return control_only_outputs(dm, ["test"])["test"]
+        return fit_and_score(*args)
 
-    first = cached(fit, NAME, inputs_digest(dm), tmp_path)
-    again = cached(fit, NAME, inputs_digest(dm), tmp_path)
+    monkeypatch.setattr(baselines, "_fit_and_score", counted)
+    first = control_only_outputs(dm, ["test"], cache_dir=tmp_path)["test"]
+    again = control_only_outputs(dm, ["test"], cache_dir=tmp_path)["test"]
     assert len(fits) == 1 and torch.equal(first.action, again.action)
     assert torch.equal(first.action_scored, again.action_scored)
     relabelled = fake_datamodule(lambda u, prev, rng: u[:, 0] < 0)  # the same controls

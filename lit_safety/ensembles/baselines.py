@@ -9,15 +9,18 @@ overstate that gap.
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import json
 
 import numpy as np
 import torch
 
 from lit_safety.data.matching import control_history
-from lit_safety.ensembles.outputs import Outputs
+from lit_safety.ensembles.outputs import Outputs, cached
 
 NAME = "control-only"
+LEARNER = dict(max_iter=300, learning_rate=0.1, class_weight="balanced")  # gradient boosting
 
 
 def _features(dm, history: int) -> np.ndarray:
@@ -31,7 +34,7 @@ def inputs_digest(dm, history: int = 5, seed: int = 0) -> str:
     every split's segments and labels, and the learner's settings. It keys the outputs' cache:
     one fit costs 2.5-4 s on 2 cores even on small data (scikit-learn's weighted binning).
     """
-    h = hashlib.sha256(f"{NAME}|gb-300-0.1-balanced|history={history}|seed={seed}".encode())
+    h = hashlib.sha256(f"{NAME}|{json.dumps(LEARNER, sort_keys=True)}|{history}|{seed}".encode())
     h.update(np.ascontiguousarray(dm.scenarios.controls()).tobytes())
     h.update("\0".join(map(str, dm.scenarios.frames.scenario)).encode())
     for name in sorted(dm.splits):
@@ -43,11 +46,22 @@ def inputs_digest(dm, history: int = 5, seed: int = 0) -> str:
 
 
 def control_only_outputs(
-    dm, splits, history: int = 5, seed: int = 0, score_on=None
+    dm, splits, history: int = 5, seed: int = 0, score_on=None, cache_dir=None
 ) -> dict[str, Outputs]:
     """Fit on ``dm``'s training split; outputs shaped like a member's on each split asked for,
-    of ``score_on`` (another datamodule, a score-only set) or of ``dm`` itself.
+    of ``score_on`` (another datamodule, a score-only set) or of ``dm`` itself. With a
+    ``cache_dir``, kept there beside the members' outputs and fitted only if a split is missing.
     """
+    if cache_dir is None:
+        return _fit_and_score(dm, splits, history, seed, score_on)
+    digest = inputs_digest(dm, history, seed)
+    if score_on is not None:
+        digest += f"|score-only|{inputs_digest(score_on, history, seed)}"
+    fitted = functools.cache(lambda: _fit_and_score(dm, splits, history, seed, score_on))
+    return {s: cached(lambda s=s: fitted()[s], NAME, f"{digest}|{s}", cache_dir) for s in splits}
+
+
+def _fit_and_score(dm, splits, history: int, seed: int, score_on) -> dict[str, Outputs]:
     from sklearn.ensemble import HistGradientBoostingClassifier
 
     X = _features(dm, history)
@@ -64,9 +78,7 @@ def control_only_outputs(
         if len(np.unique(y)) < 2:
             models[kind] = None  # one class only: predict it
             continue
-        models[kind] = HistGradientBoostingClassifier(
-            max_iter=300, learning_rate=0.1, class_weight="balanced", random_state=seed
-        ).fit(X[r], y)
+        models[kind] = HistGradientBoostingClassifier(**LEARNER, random_state=seed).fit(X[r], y)
     out = {}
     target = score_on or dm
     if score_on is not None:

@@ -6,7 +6,6 @@ tensor arithmetic over the stacked outputs, so the whole Table 1 grid costs one 
 
 from __future__ import annotations
 
-import functools
 import itertools
 
 import numpy as np
@@ -16,8 +15,8 @@ from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.data.labels import DataError
 from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.store import EmbeddingStore, store_path
-from lit_safety.ensembles.baselines import NAME, control_only_outputs, inputs_digest
-from lit_safety.ensembles.outputs import Outputs, cached, cached_outputs
+from lit_safety.ensembles.baselines import NAME, control_only_outputs
+from lit_safety.ensembles.outputs import Outputs, cached_outputs
 from lit_safety.ensembles.registered import row_alias
 from lit_safety.ensembles.scoring import Bank, ensemble_scores, labels, member_scores
 from lit_safety.ensembles.spec import EnsembleSpec, MemberRef, SpecError
@@ -60,14 +59,8 @@ def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=prin
             )
         log(f"[ensembles] scored {ref.key} ({backbone})", flush=True)
     dm = next(iter(modules.values()))
-    fit, digest = (
-        functools.cache(lambda: control_only_outputs(dm, list(per_split))),
-        inputs_digest(dm),
-    )
-    for split in per_split:  # fitted once, and only if a split is not in the cache
-        per_split[split].append(
-            cached(lambda s=split: fit()[s], NAME, f"{digest}|{split}", cache_dir)
-        )
+    for split, out in control_only_outputs(dm, list(per_split), cache_dir=cache_dir).items():
+        per_split[split].append(out)
     log(
         "[ensembles] scored the control-only baseline (gradient boosting on u_{t-4..t})", flush=True
     )
@@ -120,15 +113,7 @@ def score_eval_set(
         context = f"{dm.dataset_hash}|score-only|{ref.run_id}"
         parts.append(cached_outputs(model, dm.loader("test"), ref.key, context, cache_dir))
     dm = next(iter(modules.values()))
-    context = f"{inputs_digest(own)}|score-only|{inputs_digest(dm)}"
-    parts.append(
-        cached(
-            lambda: control_only_outputs(own, ["test"], score_on=dm)["test"],
-            NAME,
-            context,
-            cache_dir,
-        )
-    )
+    parts.append(control_only_outputs(own, ["test"], score_on=dm, cache_dir=cache_dir)["test"])
     test = Outputs.stack(parts)
     log(
         f"[ensembles] scored {len(refs)} members and the control-only baseline on {data}",
