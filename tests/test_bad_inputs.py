@@ -100,6 +100,10 @@ CLOSED_LOOP = [
         {"filters": [{"name": "r", "aggregation": "random-brake", "rate": "match:ghost"}]},
         "names no filter",
     ),
+    (
+        {"filters": [{"name": "m", "aggregation": "average", "margin": "low", "members": []}]},
+        "filter m: margin: expected a number",
+    ),
 ]
 
 

@@ -60,6 +60,7 @@ def test_short_closed_loop_run_writes_its_table(tmp_path, tracking):
         "corner_steps",
         "fallback_steps",
         "false_intervention_rate",
+        "true_intervention_rate",
     ):
         assert table[col].between(0, 1).all()
     tests = pd.read_csv(folder / "closed_loop_tests.csv")
@@ -176,3 +177,22 @@ def test_a_dataset_replays_with_its_own_camera_trail(tmp_path):
     old = replay_settings({"settings": {"view_size": 32, "unknown": 1}}, tmp_path)
     assert CollectConfig(**old).motion_trail == []
     assert "unknown" not in old and old["out"] == str(tmp_path)
+
+
+def test_intervention_rates_split_by_the_simulators_verdict_on_u_ref():
+    from lit_safety.filter.closed_loop_report import mark_failures, summary
+
+    # filter f, 2 episodes: 10 + 10 steps, u_ref safe on 6 + 4 of them; 5 + 3 interventions,
+    # 2 + 1 of them on safe steps -> false 3 / 10, true (3 + 2) / (4 + 6) = 0.5, rate 8 / 20
+    base = {"split": "ind", "collided": False, "off_road": False, "progress": 100.0, "steps": 10,
+            "normal_driver": False, "correction": 0.0, "corner_steps": 0, "off_road_steps": 0,
+            "fallback_steps": 0, "reward": 0.0, "backbone_ms": 0.0, "heads_ms": 0.0, "qp_ms": 0.0}  # fmt: skip
+    rows = [{**base, "filter": "none", "seed": s, "interventions": 0, "false_interventions": 0,
+             "ref_safe_steps": 5} for s in (1, 2)]  # fmt: skip
+    rows += [{**base, "filter": "f", "seed": 1, "interventions": 5, "false_interventions": 2, "ref_safe_steps": 6},
+             {**base, "filter": "f", "seed": 2, "interventions": 3, "false_interventions": 1, "ref_safe_steps": 4}]  # fmt: skip
+    t = summary(mark_failures(pd.DataFrame(rows), 0.5)).set_index("filter")
+    assert t.loc["f", "interventions_per_step"] == pytest.approx(0.4)
+    assert t.loc["f", "false_intervention_rate"] == pytest.approx(0.3)
+    assert t.loc["f", "true_intervention_rate"] == pytest.approx(0.5)
+    assert t.loc["none", "true_intervention_rate"] == 0

@@ -160,3 +160,19 @@ def test_longitudinal_metric_keeps_the_steering_and_corrects_the_acceleration():
     r = f.filter(np.array([[[1.0, 5.0]]]), np.array([[-10.0]]), np.array([[0.0, 0.1]]))
     assert r.status == ["infeasible"]
     np.testing.assert_allclose(r.u, [[BOUNDS[0][0], 0.1]])
+
+
+def test_a_margin_moves_the_operating_point_of_every_row():
+    # a·u + b >= margin with a = (1, 5), b = -1 at u_ref = (0, 0.1): u0 + 0.5 - 1 >= margin
+    a, b, u_ref = np.array([[[1.0, 5.0]]]), np.array([[-1.0]]), np.array([[0.0, 0.1]])
+    lenient = SafetyFilter([object()], BOUNDS, "member", metric="longitudinal", margin=-0.75)
+    r = lenient.filter(a, b, u_ref)  # 0 + 0.5 - 1 = -0.5 >= -0.75: u_ref passes
+    assert r.status == ["unconstrained"] and not r.intervened[0]
+    np.testing.assert_allclose(r.u, u_ref)
+    strict = SafetyFilter([object()], BOUNDS, "member", metric="longitudinal", margin=0.25)
+    r = strict.filter(a, b, u_ref)  # u0 - 0.5 >= 0.25 -> u0 = 0.75
+    assert r.status == ["optimal"] and r.intervened[0]
+    np.testing.assert_allclose(r.u, [[0.75, 0.1]], atol=1e-9)
+    # batched (one row per sample, closed form) agrees with the scalar path
+    many = strict.filter(np.repeat(a, 20, 1), np.repeat(b, 20, 1), np.repeat(u_ref, 20, 0))
+    np.testing.assert_allclose(many.u, np.repeat([[0.75, 0.1]], 20, 0), atol=1e-9)

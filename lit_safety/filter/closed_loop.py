@@ -55,7 +55,7 @@ from lit_safety.filter.policies import (
 )
 
 FILTER_KEYS = {"name", "aggregation", "members", "solver", "rate", "fallback", "metric", "weights",
-               "consensus", "ensemble"}  # fmt: skip
+               "consensus", "ensemble", "margin"}  # fmt: skip
 
 
 @dataclass
@@ -105,6 +105,9 @@ class ClosedLoopSpec:
                 if f["aggregation"] != ENSEMBLE or "members" in f:
                     raise SpecError(f"{path}: filter {f.get('name')}: an ensemble filter takes its "
                                     "members and aggregation from the registered ensemble")  # fmt: skip
+            margin = f.get("margin", 0.0)
+            require(isinstance(margin, int | float) and not isinstance(margin, bool), path,
+                    f"filter {f.get('name')}: margin", "a number (rows ask a·u + b >= margin)", margin)  # fmt: skip
             bad = set(f) - FILTER_KEYS
             if bad:
                 raise SpecError(f"{path}: filter {f.get('name')}: unknown key(s) {sorted(bad)}")

@@ -45,6 +45,8 @@ def summary(df: pd.DataFrame) -> pd.DataFrame:
             "stall": (g.failure == "stall").mean(), "progress_m": g.progress.mean(),
             "interventions_per_step": g.interventions.sum() / steps,
             "false_intervention_rate": g.false_interventions.sum() / max(1, g.ref_safe_steps.sum()),
+            "true_intervention_rate": (g.interventions - g.false_interventions).sum()
+            / max(1, (g.steps - g.ref_safe_steps).sum()),
             "normal_driver_interventions_per_step": normal.interventions.sum() / max(1, normal.steps.sum()),
             "mean_correction": g.correction.mean(), "corner_steps": g.corner_steps.sum() / steps,
             "off_road_steps": g.off_road_steps.sum() / steps, "fallback_steps": g.fallback_steps.sum() / steps,

@@ -150,7 +150,7 @@ def check_one_split(name: str, refs) -> None:
 def qp_settings(f: dict, spec) -> dict:
     """A learned filter's QP: its own solver, fallback and metric, else the spec's."""
     return {"solver": f.get("solver", "auto"), "fallback": f.get("fallback", spec.fallback),
-            "metric": f.get("metric", spec.metric)}  # fmt: skip
+            "metric": f.get("metric", spec.metric), "margin": float(f.get("margin", 0.0))}  # fmt: skip
 
 
 def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[str, Policy]:

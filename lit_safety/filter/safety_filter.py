@@ -46,11 +46,12 @@ class FilterResult:
 class SafetyFilter:
     def __init__(self, members, bounds, aggregation: str | Aggregator = "average",
                  solver: str = "auto", keys: list[str] | None = None, fallback: str = "brake",
-                 metric: str = "box"):  # fmt: skip
+                 metric: str = "box", margin: float = 0.0):  # fmt: skip
         """``aggregation``: an aggregator (fitted where it learns), or a registry name
         (``member`` and ``average`` are ``uniform``); ``keys``: the members' names, which
         consensus refers to (default "0", "1", ...); ``fallback``: what an infeasible QP returns
-        (``qp.FALLBACKS``).
+        (``qp.FALLBACKS``); ``margin``: each row asks a·u + b >= margin, the filter's operating
+        point (negative: it intervenes less often).
         """
         if fallback not in FALLBACKS:
             raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
@@ -72,6 +73,7 @@ class SafetyFilter:
         self.metric = metric
         self.scale = (self.hi - self.lo) / 2 if metric == "box" else np.ones_like(self.lo)
         self.solver = solver
+        self.margin = float(margin)
         self._heads = None  # built on first use: the QP-only callers (``filter``) pass no members
 
     @torch.no_grad()
@@ -99,6 +101,7 @@ class SafetyFilter:
         """
         s = self.scale
         u_ref = np.atleast_2d(u_ref)
+        b = np.asarray(b) - self.margin
         if self.metric == "longitudinal":
             steer = np.clip(u_ref[:, 1:], self.lo[1:], self.hi[1:])
             b1 = b + (a[..., 1:] * steer[None]).sum(-1)

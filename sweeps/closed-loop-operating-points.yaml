@@ -1,0 +1,25 @@
+# Is the learned filter better than braking at random at *any* intervention rate, not only at
+# its own? The average of the demo's iDBF pool at three operating points (``margin``: each row
+# asks a·u + b >= margin; negative: fewer interventions), each against random braking matched to
+# its rate, on the same seeded IND episodes. Run after `make demo` (README: "Operating points"):
+#   lit-safety closed-loop --filter sweeps/closed-loop-operating-points.yaml
+name: operating-points
+data: data/highway-demo
+reports: reports
+episodes: 20            # per scenario type: 40 paired episodes per filter
+seconds: 8
+seed: 20000             # not the demo's seeds: the margins were chosen on its unfiltered episodes
+workers: 2
+stall_fraction: 0.5
+fallback: brake
+metric: longitudinal
+scenario_types:
+  ind: [highway, merge]
+filters:
+  - {name: none, aggregation: none}
+  - {name: idbf-average, aggregation: average, members: [{model: idbf-ae-conv, pool: demo}]}
+  - {name: idbf-average@-0.08, aggregation: average, margin: -0.08, members: [{model: idbf-ae-conv, pool: demo}]}
+  - {name: idbf-average@-0.09, aggregation: average, margin: -0.09, members: [{model: idbf-ae-conv, pool: demo}]}
+  - {name: random-brake:idbf-average, aggregation: random-brake, rate: "match:idbf-average"}
+  - {name: random-brake:idbf-average@-0.08, aggregation: random-brake, rate: "match:idbf-average@-0.08"}
+  - {name: random-brake:idbf-average@-0.09, aggregation: random-brake, rate: "match:idbf-average@-0.09"}
