@@ -140,3 +140,74 @@ def test_intersection_rules_predicted_once_give_the_librarys_traffic():
     (ours, yielded), (library, _) = drive(False), drive(True)
     assert yielded > 0  # the check made vehicles yield, in the middle of its pairs
     assert ours == library
+
+
+def test_fast_straight_lanes_are_the_librarys_geometry_up_to_rounding():
+    from fractions import Fraction
+
+    from highway_env.road.lane import StraightLane
+
+    from lit_safety.data.traffic import FastStraightLane
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        start, end = rng.uniform(-300, 300, 2), rng.uniform(-300, 300, 2)
+        library, ours = StraightLane(start, end), StraightLane(start, end)
+        FastStraightLane.adopt(ours)
+        dx, dy = library.direction.tolist()
+        for _ in range(20):
+            p, heading = rng.uniform(-400, 400, 2), float(rng.uniform(-10, 10))
+            s, r = rng.uniform(-50, 350, 2)
+            # each product rounded, then the sum: the IEEE answer, whatever BLAS np.dot reaches
+            ex, ey = p[0] - start[0], p[1] - start[1]
+            assert ours.local_coordinates(p) == (ex * dx + ey * dy, ex * -dy + ey * dx)
+            exact = float(Fraction(ex) * Fraction(dx) + Fraction(ey) * Fraction(dy))
+            np.testing.assert_allclose(
+                ours.local_coordinates(p), library.local_coordinates(p), rtol=0, atol=1e-12
+            )
+            assert abs(ours.local_coordinates(p)[0] - exact) <= 1e-12
+            np.testing.assert_allclose(ours.distance_with_heading(p, heading),
+                                       library.distance_with_heading(p, heading), rtol=0, atol=1e-12)  # fmt: skip
+            assert ours.distance_with_heading(p, None) == pytest.approx(
+                library.distance_with_heading(p, None), abs=1e-12
+            )
+            assert (
+                ours.position(s, r).tolist() == library.position(s, r).tolist()
+            )  # no dot: the same bits
+
+
+def test_scalar_clip_is_numpys_clip_bit_for_bit():
+    from lit_safety.data.traffic import scalar_clip
+
+    values = [0.3, -0.0, 0.0, -2.0, 2.0, 1.0, -1.0, float("nan"), float("inf"), -float("inf"),
+              np.float64(0.7), np.float64(-5.5)]  # fmt: skip
+    for a in values:
+        for lo, hi in ((-1, 1), (-1.0, 1.0), (0, np.float64(0.5)), (0.0, -0.0), (2.0, -2.0)):
+            want, got = np.clip(a, lo, hi), scalar_clip(a, lo, hi)
+            assert type(got) is type(want) and np.array_equal(got, want, equal_nan=True)
+            assert np.signbit(got) == np.signbit(want)
+    # anything else goes to numpy: arrays, integers, out=
+    np.testing.assert_array_equal(scalar_clip(np.array([-3.0, 3.0]), -1, 1), [-1.0, 1.0])
+    assert type(scalar_clip(5, 0, 3)) is type(np.clip(5, 0, 3))
+
+
+@pytest.mark.parametrize("scenario_type", ["highway", "roundabout", "intersection"])
+def test_the_faster_traffic_is_the_librarys_traffic(monkeypatch, scenario_type):
+    # the same seeded scene, driven with traffic.speed_up and with highway-env as it is:
+    # every vehicle ends where it did, to the bit
+    from highway_env.vehicle import behavior
+
+    import lit_safety.data.traffic as traffic
+
+    def drive(fast: bool):
+        monkeypatch.setattr(traffic, "FAST", fast)
+        env = make_env(scenario_type, 5, 15, 8.0, 10)
+        env.reset(seed=3)
+        assert (behavior.np is np) is not fast
+        for _ in range(15):
+            advance(env, np.array([0.5, 0.02]))
+        out = [(*v.position, v.heading, v.speed, v.lane_index) for v in env.unwrapped.road.vehicles]
+        env.close()
+        return out
+
+    assert drive(True) == drive(False)

@@ -43,7 +43,7 @@ def make_env(scenario_type: str, policy_hz: int, sim_hz: int, seconds: float, ve
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers the environments on import)
 
-    from lit_safety.data.traffic import speed_up_regulation
+    from lit_safety.data.traffic import speed_up
 
     known = (*IND_TYPES, *OOD_TYPES)
     if scenario_type not in known:
@@ -52,9 +52,13 @@ def make_env(scenario_type: str, policy_hz: int, sim_hz: int, seconds: float, ve
     base = gym.envs.registration.load_env_creator(spec.entry_point)
 
     class Env(base):
-        def _make_road(self):
+        def _make_road(self):  # the types that have one build their road here, then traffic
             super()._make_road()
-            speed_up_regulation(self.road)
+            speed_up(self.road)
+
+        def _reset(self):  # every type: its road is complete after a reset
+            super()._reset()
+            speed_up(self.road)
 
         def _rewards(self, action):
             return {}

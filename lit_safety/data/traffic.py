@@ -8,8 +8,11 @@ highway-env costs about a second.
 from __future__ import annotations
 
 import copy
+import math
+import types
 
 import numpy as np
+from highway_env.road.lane import StraightLane
 from highway_env.road.regulation import RegulatedRoad
 
 
@@ -53,14 +56,92 @@ def _local_lane_update(vehicle, cache: dict) -> None:
     net = vehicle.road.network
     lanes = _nearby_lanes(net, vehicle.lane_index, cache)
     d = [net.get_lane(i).distance_with_heading(vehicle.position, vehicle.heading) for i in lanes]
-    vehicle.lane_index = lanes[int(np.argmin(d))]
+    vehicle.lane_index = lanes[min(range(len(d)), key=d.__getitem__)]  # the first closest
     vehicle.lane = net.get_lane(vehicle.lane_index)
 
 
-def speed_up_regulation(road) -> None:
-    """Give an intersection's ``RegulatedRoad`` the same rules at a fraction of their cost."""
+class FastStraightLane(StraightLane):
+    """highway-env's ``StraightLane`` in Python floats, without numpy's cost per call on
+    2-vectors. Every vehicle looks up its closest lane among all lanes at every simulation step,
+    and the IDM traffic projects positions onto lanes: with ``scalar_clip``, a collection runs
+    1.4-1.5x faster (``make bench SUITES=simulator``).
+
+    Not always the library's last bits: its ``np.dot`` goes through BLAS, which on x86 with FMA
+    fuses the second multiply-add; here each product is rounded, the same on every machine. The
+    coordinates differ by under 1e-12 m, and the benchmark's episodes write the same bytes.
+    """
+
+    @classmethod
+    def adopt(cls, lane: StraightLane) -> None:
+        """Make ``lane`` one of these in place; it keeps its geometry, as Python floats too."""
+        lane.__class__ = cls
+        (sx, sy), (dx, dy) = lane.start.tolist(), lane.direction.tolist()
+        lane._xy = (sx, sy, dx, dy)
+
+    def local_coordinates(self, position) -> tuple[float, float]:
+        sx, sy, dx, dy = self._xy
+        ex, ey = float(position[0]) - sx, float(position[1]) - sy
+        return ex * dx + ey * dy, ex * -dy + ey * dx  # direction_lateral = (-dy, dx)
+
+    def position(self, longitudinal: float, lateral: float) -> np.ndarray:
+        sx, sy, dx, dy = self._xy
+        lon, lat = float(longitudinal), float(lateral)
+        return np.array([sx + lon * dx + lat * -dy, sy + lon * dy + lat * dx])
+
+    def distance_with_heading(self, position, heading, heading_weight: float = 1.0):
+        if heading is None:
+            return self.distance(position)
+        s, r = self.local_coordinates(position)
+        angle = abs((heading - self.heading + math.pi) % (2 * math.pi) - math.pi)
+        return abs(r) + max(s - self.length, 0) + max(0 - s, 0) + heading_weight * angle
+
+
+_F64, _NUMBERS = np.float64, (float, int, np.float64)
+
+
+def scalar_clip(a, a_min, a_max, *args, **kwargs):
+    """``np.clip`` with numpy's own rule for one float (max, then min; a NaN kept), at a tenth of
+    its cost: IDM vehicles clip several scalars per vehicle and step, a sixth of a rollout.
+    """
+    t = type(a)
+    if (t is float or t is _F64) and not args and not kwargs and type(a_min) in _NUMBERS \
+            and type(a_max) in _NUMBERS:  # fmt: skip
+        v = a if (a != a or a >= a_min) else a_min  # numpy's max, then min: ties and NaN keep a
+        v = v if (v != v or v <= a_max) else a_max
+        return _F64(v)
+    return np.clip(a, a_min, a_max, *args, **kwargs)
+
+
+FAST = True  # off only for the benchmark's baseline (``tests/bench/bench_simulator.py``)
+
+
+def _numpy_for_vehicles(fast: bool) -> None:
+    """highway-env's vehicle modules read ``np.clip`` through their module's ``np``."""
+    from highway_env.vehicle import behavior, controller
+
+    for module in (behavior, controller):
+        if fast and module.np is np:
+            fast_np = types.ModuleType("numpy")
+            fast_np.__dict__.update(np.__dict__, clip=scalar_clip)
+            module.np = fast_np
+        elif not fast:
+            module.np = np
+
+
+def speed_up(road) -> None:
+    """The same traffic at a fraction of highway-env's cost, after each reset: straight lanes in
+    Python floats, scalar clips, and intersection rules that predict each vehicle once.
+    """
+    _numpy_for_vehicles(FAST)
+    if not FAST:
+        return
     if type(road) is RegulatedRoad:
         road.__class__ = PredictOnceRoad
+    for to_dict in road.network.graph.values():
+        for lanes in to_dict.values():
+            for lane in lanes:
+                if type(lane) is StraightLane:
+                    FastStraightLane.adopt(lane)
 
 
 # a road's predictions during one conflict check; kept off the road, which the ego's prediction

@@ -12,6 +12,7 @@ from tests.bench import (  # noqa: E402
     bench_filter,
     bench_methods,
     bench_qp,
+    bench_simulator,
     bench_sweep,
 )
 
@@ -22,6 +23,7 @@ SUITES = {
     "ensembles": bench_ensembles.main,
     "filter": bench_filter.main,
     "qp": bench_qp.main,
+    "simulator": bench_simulator.main,
     "demo": bench_demo.main,
 }
 
