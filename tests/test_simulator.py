@@ -200,7 +200,8 @@ def test_the_faster_traffic_is_the_librarys_traffic(monkeypatch, scenario_type):
     import lit_safety.data.traffic as traffic
 
     def drive(fast: bool):
-        monkeypatch.setattr(traffic, "FAST", fast)
+        monkeypatch.setattr(traffic, "FAST_GEOMETRY", fast)
+        monkeypatch.setattr(traffic, "PREDICT_ONCE", fast)
         env = make_env(scenario_type, 5, 15, 8.0, 10)
         env.reset(seed=3)
         assert (behavior.np is np) is not fast

@@ -63,8 +63,8 @@ def _local_lane_update(vehicle, cache: dict) -> None:
 class FastStraightLane(StraightLane):
     """highway-env's ``StraightLane`` in Python floats, without numpy's cost per call on
     2-vectors. Every vehicle looks up its closest lane among all lanes at every simulation step,
-    and the IDM traffic projects positions onto lanes: with ``scalar_clip``, a collection runs
-    1.4-1.5x faster (``make bench SUITES=simulator``).
+    and the IDM traffic projects positions onto lanes: with ``scalar_clip``, a collection episode
+    runs 1.26x and a rollout 1.49x faster (``make bench SUITES=simulator``).
 
     Not always the library's last bits: its ``np.dot`` goes through BLAS, which on x86 with FMA
     fuses the second multiply-add; here each product is rounded, the same on every machine. The
@@ -112,7 +112,9 @@ def scalar_clip(a, a_min, a_max, *args, **kwargs):
     return np.clip(a, a_min, a_max, *args, **kwargs)
 
 
-FAST = True  # off only for the benchmark's baseline (``tests/bench/bench_simulator.py``)
+# both on; off only for the benchmark's baselines (``tests/bench/bench_simulator.py``)
+PREDICT_ONCE = True  # intersection rules
+FAST_GEOMETRY = True  # straight lanes in Python floats, scalar clips
 
 
 def _numpy_for_vehicles(fast: bool) -> None:
@@ -132,11 +134,11 @@ def speed_up(road) -> None:
     """The same traffic at a fraction of highway-env's cost, after each reset: straight lanes in
     Python floats, scalar clips, and intersection rules that predict each vehicle once.
     """
-    _numpy_for_vehicles(FAST)
-    if not FAST:
-        return
-    if type(road) is RegulatedRoad:
+    _numpy_for_vehicles(FAST_GEOMETRY)
+    if PREDICT_ONCE and type(road) is RegulatedRoad:
         road.__class__ = PredictOnceRoad
+    if not FAST_GEOMETRY:
+        return
     for to_dict in road.network.graph.values():
         for lanes in to_dict.values():
             for lane in lanes:

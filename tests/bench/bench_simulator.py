@@ -1,6 +1,7 @@
 """The simulator's cost: one collection episode per IND scenario type (render, driver and
-counterfactual labels) and one counterfactual rollout, with highway-env's own lanes and clips as
-the baseline, in the same process, alternating. Both must write the same bytes."""
+counterfactual labels) and one counterfactual rollout, in one process, alternating between
+highway-env as it is, with intersection rules that predict each vehicle once, and with the
+faster lane geometry and clips too (``traffic.speed_up``). All must write the same bytes."""
 
 from __future__ import annotations
 
@@ -11,13 +12,20 @@ import time
 from pathlib import Path
 
 TYPES = ("highway", "merge", "roundabout", "intersection")
+MODES = {"highway-env as it is": (False, False), "+ rules predicted once": (True, False),
+         "+ lane geometry and clips": (True, True)}  # fmt: skip
 
 
-def _episodes(fast: bool) -> tuple[float, str]:
+def _set(mode: tuple[bool, bool]) -> None:
     import lit_safety.data.traffic as traffic
+
+    traffic.PREDICT_ONCE, traffic.FAST_GEOMETRY = mode
+
+
+def _episodes(mode) -> tuple[float, str]:
     from lit_safety.data.highway import CollectConfig, run_episode
 
-    traffic.FAST = fast
+    _set(mode)
     cfg = CollectConfig(out="unused", seconds=8.0, view_size=64, workers=1)
     digest, t0 = hashlib.sha256(), time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -30,14 +38,13 @@ def _episodes(fast: bool) -> tuple[float, str]:
     return seconds, digest.hexdigest()
 
 
-def _rollouts(fast: bool, n: int = 40) -> float:
+def _rollouts(mode, n: int = 40) -> float:
     import numpy as np
 
-    import lit_safety.data.traffic as traffic
     from lit_safety.data.collect_config import CollectConfig
     from lit_safety.data.simulator import Counterfactual, advance, rollout
 
-    traffic.FAST = fast
+    _set(mode)
     env = CollectConfig(out="unused").env("highway")
     env.reset(seed=0)
     for _ in range(5):
@@ -51,27 +58,24 @@ def _rollouts(fast: bool, n: int = 40) -> float:
 
 
 def main(rounds: int = 3) -> None:
-    _episodes(True)  # imports and first renders, outside the timings
-    times: dict[bool, list[float]] = {False: [], True: []}
-    digests: dict[bool, set[str]] = {False: set(), True: set()}
-    roll: dict[bool, list[float]] = {False: [], True: []}
+    _episodes((True, True))  # imports and first renders, outside the timings
+    times = {m: [] for m in MODES}
+    roll = {m: [] for m in MODES}
+    digests = set()
     for _ in range(rounds):
-        for fast in (False, True):
-            s, d = _episodes(fast)
-            times[fast].append(s)
-            digests[fast].add(d)
-            roll[fast].append(_rollouts(fast))
-    base, fast = (statistics.median(times[k]) for k in (False, True))
-    rb, rf = (1000 * statistics.median(roll[k]) for k in (False, True))
-    same = digests[False] == digests[True] and len(digests[True]) == 1
-    print(
-        f"collection, one 8 s episode of each of {', '.join(TYPES)} (median of {rounds}, one process):"
-    )
-    print(f"  highway-env's lanes and clips {base:.1f} s, traffic.speed_up {fast:.1f} s: {base / fast:.2f}x; "
-          f"same bytes written: {same}")  # fmt: skip
-    print(
-        f"  one 2 s counterfactual rollout on highway: {rb:.1f} ms against {rf:.1f} ms: {rb / rf:.2f}x"
-    )
+        for name, mode in MODES.items():
+            s, d = _episodes(mode)
+            times[name].append(s)
+            digests.add(d)
+            roll[name].append(_rollouts(mode))
+    _set((True, True))
+    base = statistics.median(times[next(iter(MODES))])
+    print(f"one 8 s collection episode of each of {', '.join(TYPES)}, and one 2 s counterfactual "
+          f"rollout on highway (median of {rounds}, one process, alternating):")  # fmt: skip
+    for name in MODES:
+        s, r = statistics.median(times[name]), 1000 * statistics.median(roll[name])
+        print(f"  {name:26s} episodes {s:5.1f} s ({base / s:.2f}x)  rollout {r:5.1f} ms")
+    print(f"  every mode wrote the same bytes: {len(digests) == 1}")
 
 
 if __name__ == "__main__":
