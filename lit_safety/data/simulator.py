@@ -9,8 +9,8 @@ The collector and the closed loop share this module. A frame's labels are counte
   the state is outside the viable set.
 
 A rollout runs in a copy of the scene (``traffic.sandbox``: far vehicles dropped, no
-observation) and steps the road without computing observations, so one 2 s rollout costs about
-10 ms.
+observation) and steps the road without computing observations: one 2 s highway rollout cost
+25 ms on this project's 2-core machine (``make bench SUITES=simulator``).
 """
 
 from __future__ import annotations

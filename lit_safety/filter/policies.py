@@ -148,7 +148,9 @@ def check_one_split(name: str, refs) -> None:
 
 
 def qp_settings(f: dict, spec) -> dict:
-    """A learned filter's QP: its own solver, fallback and metric, else the spec's."""
+    """A learned filter's QP: its own solver, fallback and metric, else the spec's; its margin
+    (the operating point: rows ask a·u + b >= margin), 0 unless it names one.
+    """
     return {"solver": f.get("solver", "auto"), "fallback": f.get("fallback", spec.fallback),
             "metric": f.get("metric", spec.metric), "margin": float(f.get("margin", 0.0))}  # fmt: skip
 
