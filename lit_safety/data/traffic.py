@@ -24,19 +24,24 @@ def sandbox(env, radius: float):
     vehicles' lane-change logic is quadratic in their number, hence the radius.
     """
     road = env.unwrapped.road
-    sim = copy.deepcopy(env.unwrapped, {id(road.network): road.network})
-    ego = sim.vehicle
+    everyone = road.vehicles
+    if COPY_NEAR_ONLY:  # the far vehicles are not copied only to be dropped: half a rollout's cost
+        road.vehicles = _near(everyone, env.unwrapped.vehicle, radius)
+    try:
+        sim = copy.deepcopy(env.unwrapped, {id(road.network): road.network})
+    finally:
+        road.vehicles = everyone
+    sim.road.vehicles = _near(sim.road.vehicles, sim.vehicle, radius)
     sim.road.record_history = False
     cache: dict = {}
-    kept = []
     for v in sim.road.vehicles:
-        if v is not ego and np.linalg.norm(v.position - ego.position) > radius:
-            continue
-        if v is not ego:
+        if v is not sim.vehicle:
             v.on_state_update = lambda v=v: _local_lane_update(v, cache)
-        kept.append(v)
-    sim.road.vehicles = kept
     return sim
+
+
+def _near(vehicles: list, ego, radius: float) -> list:
+    return [v for v in vehicles if v is ego or np.linalg.norm(v.position - ego.position) <= radius]
 
 
 def _nearby_lanes(network, lane_index, cache: dict) -> list:
@@ -63,8 +68,8 @@ def _local_lane_update(vehicle, cache: dict) -> None:
 class FastStraightLane(StraightLane):
     """highway-env's ``StraightLane`` in Python floats, without numpy's cost per call on
     2-vectors. Every vehicle looks up its closest lane among all lanes at every simulation step,
-    and the IDM traffic projects positions onto lanes: with ``scalar_clip``, a collection episode
-    runs 1.26x and a rollout 1.49x faster (``make bench SUITES=simulator``).
+    and the IDM traffic projects positions onto lanes (``make bench SUITES=simulator`` measures
+    it with ``scalar_clip``).
 
     Not always the library's last bits: its ``np.dot`` goes through BLAS, which on x86 with FMA
     fuses the second multiply-add; here each product is rounded, the same on every machine. The
@@ -112,7 +117,8 @@ def scalar_clip(a, a_min, a_max, *args, **kwargs):
     return np.clip(a, a_min, a_max, *args, **kwargs)
 
 
-# both on; off only for the benchmark's baselines (``tests/bench/bench_simulator.py``)
+# all on; off only for the benchmark's baselines (``tests/bench/bench_simulator.py``)
+COPY_NEAR_ONLY = True  # a rollout's scene copy: the vehicles within its radius only
 PREDICT_ONCE = True  # intersection rules
 FAST_GEOMETRY = True  # straight lanes in Python floats, scalar clips
 

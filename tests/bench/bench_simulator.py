@@ -1,7 +1,9 @@
 """The simulator's cost: one collection episode per IND scenario type (render, driver and
 counterfactual labels) and one counterfactual rollout, in one process, alternating between
-highway-env as it is, with intersection rules that predict each vehicle once, and with the
-faster lane geometry and clips too (``traffic.speed_up``). All must write the same bytes."""
+rollouts that copy every vehicle of the scene, that copy the near ones only, with intersection
+rules that predict each vehicle once, and with the faster lane geometry and clips too
+(``traffic.speed_up``). All must write the same bytes. Timed in process CPU seconds (one
+thread): on this shared machine wall time varied by 40 % between passes of the same work."""
 
 from __future__ import annotations
 
@@ -12,14 +14,16 @@ import time
 from pathlib import Path
 
 TYPES = ("highway", "merge", "roundabout", "intersection")
-MODES = {"highway-env as it is": (False, False), "+ rules predicted once": (True, False),
-         "+ lane geometry and clips": (True, True)}  # fmt: skip
+# (copy near vehicles only, predict once, fast geometry); the first two were the code before
+MODES = {"every vehicle copied": (False, False, False), "+ near ones only": (True, False, False),
+         "+ rules predicted once": (True, True, False), "+ lane geometry and clips": (True, True, True)}  # fmt: skip
+ALL = (True, True, True)
 
 
-def _set(mode: tuple[bool, bool]) -> None:
+def _set(mode: tuple[bool, bool, bool]) -> None:
     import lit_safety.data.traffic as traffic
 
-    traffic.PREDICT_ONCE, traffic.FAST_GEOMETRY = mode
+    traffic.COPY_NEAR_ONLY, traffic.PREDICT_ONCE, traffic.FAST_GEOMETRY = mode
 
 
 def _episodes(mode) -> tuple[float, str]:
@@ -27,18 +31,18 @@ def _episodes(mode) -> tuple[float, str]:
 
     _set(mode)
     cfg = CollectConfig(out="unused", seconds=8.0, view_size=64, workers=1)
-    digest, t0 = hashlib.sha256(), time.perf_counter()
+    digest, t0 = hashlib.sha256(), time.process_time()
     with tempfile.TemporaryDirectory() as tmp:
         for i, stype in enumerate(TYPES):
             run_episode(cfg, stype, 0, Path(tmp) / str(i))
-        seconds = time.perf_counter() - t0
+        seconds = time.process_time() - t0
         for f in sorted(Path(tmp).rglob("*")):
             if f.is_file():
                 digest.update(f.read_bytes())
     return seconds, digest.hexdigest()
 
 
-def _rollouts(mode, n: int = 40) -> float:
+def _rollouts(mode, n: int = 100) -> float:
     import numpy as np
 
     from lit_safety.data.collect_config import CollectConfig
@@ -50,15 +54,15 @@ def _rollouts(mode, n: int = 40) -> float:
     for _ in range(5):
         advance(env, np.zeros(2))
     cf, u = Counterfactual(), np.array([1.0, 0.0])
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for _ in range(n):
         rollout(env, u, cf)
     env.close()
-    return (time.perf_counter() - t0) / n
+    return (time.process_time() - t0) / n
 
 
 def main(rounds: int = 3) -> None:
-    _episodes((True, True))  # imports and first renders, outside the timings
+    _episodes(ALL)  # imports and first renders, outside the timings
     times = {m: [] for m in MODES}
     roll = {m: [] for m in MODES}
     digests = set()
@@ -68,10 +72,10 @@ def main(rounds: int = 3) -> None:
             times[name].append(s)
             digests.add(d)
             roll[name].append(_rollouts(mode))
-    _set((True, True))
+    _set(ALL)
     base = statistics.median(times[next(iter(MODES))])
     print(f"one 8 s collection episode of each of {', '.join(TYPES)}, and one 2 s counterfactual "
-          f"rollout on highway (median of {rounds}, one process, alternating):")  # fmt: skip
+          f"rollout on highway, CPU time (median of {rounds}, one process, alternating):")  # fmt: skip
     for name in MODES:
         s, r = statistics.median(times[name]), 1000 * statistics.median(roll[name])
         print(f"  {name:26s} episodes {s:5.1f} s ({base / s:.2f}x)  rollout {r:5.1f} ms")
