@@ -49,7 +49,7 @@ format: setup ## ruff: fix what can be fixed and format
 	$(BIN)/ruff check --fix .
 	$(BIN)/ruff format .
 
-bench: setup ## Benchmarks, figures printed: backbones, DataModule, member epochs, sweep grid, ensembles, filter
+bench: setup ## Benchmarks, figures printed: backbones, DataModule, member epochs, sweep grid, ensembles, filter, QP, simulator, toy demo
 	@$(BIN)/python -c "import cvxpy" 2>/dev/null || $(BIN)/pip install --quiet cvxpy \
 		|| echo "cvxpy did not install: the filter benchmark runs without its baseline"
 	HF_HUB_OFFLINE=1 $(BIN)/python -m tests.bench.run $(SUITES)
