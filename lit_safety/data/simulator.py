@@ -9,8 +9,8 @@ The collector and the closed loop share this module. A frame's labels are counte
   the state is outside the viable set.
 
 A rollout runs in a copy of the scene (``traffic.sandbox``: far vehicles dropped, no
-observation) and steps the road without computing observations: one 2 s highway rollout cost
-25 ms on this project's 2-core machine (``make bench SUITES=simulator``).
+observation) and steps the road without computing observations: one 2 s highway rollout costs
+10-20 ms on this project's 2-core machine (``make bench SUITES=simulator``).
 """
 
 from __future__ import annotations
@@ -52,12 +52,13 @@ def make_env(scenario_type: str, policy_hz: int, sim_hz: int, seconds: float, ve
     base = gym.envs.registration.load_env_creator(spec.entry_point)
 
     class Env(base):
-        def _make_road(self):  # the types that have one build their road here, then traffic
-            super()._make_road()
+        # every type builds its road in one of these, before its traffic: sped up once a reset
+        def _make_road(self, *args, **kwargs):
+            super()._make_road(*args, **kwargs)
             speed_up(self.road)
 
-        def _reset(self):  # every type: its road is complete after a reset
-            super()._reset()
+        def _create_road(self, *args, **kwargs):
+            super()._create_road(*args, **kwargs)
             speed_up(self.road)
 
         def _rewards(self, action):

@@ -8,7 +8,6 @@ highway-env costs about a second.
 from __future__ import annotations
 
 import copy
-import math
 import types
 
 import numpy as np
@@ -31,7 +30,8 @@ def sandbox(env, radius: float):
         sim = copy.deepcopy(env.unwrapped, {id(road.network): road.network})
     finally:
         road.vehicles = everyone
-    sim.road.vehicles = _near(sim.road.vehicles, sim.vehicle, radius)
+    if not COPY_NEAR_ONLY:
+        sim.road.vehicles = _near(sim.road.vehicles, sim.vehicle, radius)
     sim.road.record_history = False
     cache: dict = {}
     for v in sim.road.vehicles:
@@ -67,9 +67,10 @@ def _local_lane_update(vehicle, cache: dict) -> None:
 
 class FastStraightLane(StraightLane):
     """highway-env's ``StraightLane`` in Python floats, without numpy's cost per call on
-    2-vectors. Every vehicle looks up its closest lane among all lanes at every simulation step,
-    and the IDM traffic projects positions onto lanes (``make bench SUITES=simulator`` measures
-    it with ``scalar_clip``).
+    2-vectors. Every vehicle looks up its closest lane among all lanes at every simulation step
+    (the library's ``distance_with_heading``, over these coordinates), and the IDM traffic
+    projects positions onto lanes (``make bench SUITES=simulator`` measures it with
+    ``scalar_clip``).
 
     Not always the library's last bits: its ``np.dot`` goes through BLAS, which on x86 with FMA
     fuses the second multiply-add; here each product is rounded, the same on every machine. The
@@ -92,13 +93,6 @@ class FastStraightLane(StraightLane):
         sx, sy, dx, dy = self._xy
         lon, lat = float(longitudinal), float(lateral)
         return np.array([sx + lon * dx + lat * -dy, sy + lon * dy + lat * dx])
-
-    def distance_with_heading(self, position, heading, heading_weight: float = 1.0):
-        if heading is None:
-            return self.distance(position)
-        s, r = self.local_coordinates(position)
-        angle = abs((heading - self.heading + math.pi) % (2 * math.pi) - math.pi)
-        return abs(r) + max(s - self.length, 0) + max(0 - s, 0) + heading_weight * angle
 
 
 _F64, _NUMBERS = np.float64, (float, int, np.float64)

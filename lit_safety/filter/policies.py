@@ -152,7 +152,7 @@ def qp_settings(f: dict, spec) -> dict:
     (the operating point: rows ask a·u + b >= margin), 0 unless it names one.
     """
     return {"solver": f.get("solver", "auto"), "fallback": f.get("fallback", spec.fallback),
-            "metric": f.get("metric", spec.metric), "margin": float(f.get("margin", 0.0))}  # fmt: skip
+            "metric": f.get("metric", spec.metric), "margin": f.get("margin", 0.0)}  # fmt: skip
 
 
 def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[str, Policy]:

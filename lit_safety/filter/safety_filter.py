@@ -101,7 +101,8 @@ class SafetyFilter:
         """
         s = self.scale
         u_ref = np.atleast_2d(u_ref)
-        b = np.asarray(b) - self.margin
+        if self.margin:
+            b = np.asarray(b) - self.margin
         if self.metric == "longitudinal":
             steer = np.clip(u_ref[:, 1:], self.lo[1:], self.hi[1:])
             b1 = b + (a[..., 1:] * steer[None]).sum(-1)

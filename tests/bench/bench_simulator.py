@@ -1,8 +1,8 @@
 """The simulator's cost: one collection episode per IND scenario type (render, driver and
 counterfactual labels) and one counterfactual rollout, in one process, alternating between
-rollouts that copy every vehicle of the scene, that copy the near ones only, with intersection
-rules that predict each vehicle once, and with the faster lane geometry and clips too
-(``traffic.speed_up``). All must write the same bytes. Timed in process CPU seconds (one
+highway-env as it is (rollouts copying every vehicle of the scene), with intersection rules
+that predict each vehicle once (the code before), with rollouts that copy the near vehicles
+only, and with the faster lane geometry and clips too (``traffic.speed_up``). All must write the same bytes. Timed in process CPU seconds (one
 thread): on this shared machine wall time varied by 40 % between passes of the same work."""
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ import time
 from pathlib import Path
 
 TYPES = ("highway", "merge", "roundabout", "intersection")
-# (copy near vehicles only, predict once, fast geometry); the first two were the code before
-MODES = {"every vehicle copied": (False, False, False), "+ near ones only": (True, False, False),
-         "+ rules predicted once": (True, True, False), "+ lane geometry and clips": (True, True, True)}  # fmt: skip
+# (copy near vehicles only, predict once, fast geometry), each mode adding one to the one before
+MODES = {"highway-env as it is": (False, False, False), "+ rules predicted once": (False, True, False),
+         "+ near vehicles copied": (True, True, False), "+ lane geometry and clips": (True, True, True)}  # fmt: skip
 ALL = (True, True, True)
 
 
