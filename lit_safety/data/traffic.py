@@ -24,7 +24,7 @@ def sandbox(env, radius: float):
     """
     road = env.unwrapped.road
     everyone = road.vehicles
-    if COPY_NEAR_ONLY:  # the far vehicles are not copied only to be dropped: half a rollout's cost
+    if COPY_NEAR_ONLY:  # the far vehicles are not copied only to be dropped
         road.vehicles = _near(everyone, env.unwrapped.vehicle, radius)
     try:
         sim = copy.deepcopy(env.unwrapped, {id(road.network): road.network})
@@ -131,7 +131,7 @@ def _numpy_for_vehicles(fast: bool) -> None:
 
 
 def speed_up(road) -> None:
-    """The same traffic at a fraction of highway-env's cost, after each reset: straight lanes in
+    """The same traffic at a fraction of highway-env's cost, once a road is built: straight lanes in
     Python floats, scalar clips, and intersection rules that predict each vehicle once.
     """
     _numpy_for_vehicles(FAST_GEOMETRY)
