@@ -11,7 +11,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from lit_safety.config import DataConfig, DatasetConfig, require, require_accelerator
+from lit_safety.config import (
+    DataConfig,
+    DatasetConfig,
+    require,
+    require_accelerator,
+    require_positive,
+)
 
 
 @dataclass(kw_only=True)
@@ -20,6 +26,7 @@ class PretrainConfig(DatasetConfig):
     epochs: int = 6
     max_frames: int = 3000  # frames sampled for training
     seed: int = 0
+    objects_weight: float = 1.0  # also regress the label files' objects (0: reconstruction only)
     force: bool = False  # train again even if the weights exist
     progress: bool = True
 
@@ -86,12 +93,19 @@ def run_collect(cfg: CollectConfig, progress: bool = True) -> None:  # noqa: F82
 def run_pretrain(cfg: PretrainConfig) -> None:
     from lit_safety.backbones.autoencoder import default_path, pretrain_on
 
+    require_positive("pretrain-backbone", {"objects_weight": cfg.objects_weight}, 0)
     out = Path(cfg.out) if cfg.out else default_path()
     if out.exists() and not cfg.force:
         print(f"[pretrain-backbone] {out} exists; keeping it (--force true to train again)")
         return
     path = pretrain_on(
-        cfg.scenarios(), out, cfg.max_frames, cfg.epochs, cfg.seed, progress=cfg.progress
+        cfg.scenarios(),
+        out,
+        cfg.max_frames,
+        cfg.epochs,
+        cfg.seed,
+        progress=cfg.progress,
+        objects_weight=cfg.objects_weight,
     )
     print(f"[pretrain-backbone] wrote {path}")
 
@@ -214,7 +228,7 @@ TRAIN, COLLECT = "lit_safety.train:TrainConfig", "lit_safety.data.collect_config
 # the heavy ones load Lightning), or None for a runner whose parameters are the flags, runner)
 COMMANDS = {
     "collect": ("collect highway-env scenarios in DeepAccident layout", COLLECT, run_collect),
-    "pretrain-backbone": ("self-supervised pre-training of the ae-conv backbone", PretrainConfig, run_pretrain),
+    "pretrain-backbone": ("pre-training of the ae-conv backbone: reconstruction and the label files' objects", PretrainConfig, run_pretrain),
     "embed": ("embed every frame and camera once with frozen backbones", EmbedConfig, run_embed),
     "data": ("the data module's summary: segments per label, town and split", SummaryConfig, run_summary),
     "train": ("train one member, log it to MLflow and register it", TRAIN, run_train),

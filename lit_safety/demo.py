@@ -57,6 +57,7 @@ class DemoConfig(DataConfig):
     ood_towns: list[str] = field(default_factory=lambda: ["two-way", "exit"])
     pretrain_frames: int = 1200
     pretrain_epochs: int = 5
+    pretrain_objects_weight: float = 1.0  # ae-conv also regresses the label files' objects
     backbones: list[str] = field(default_factory=lambda: ["ae-conv", "random-vit"])
     sweep: str = "sweeps/demo.yaml"
     ensembles: str = "sweeps/ensembles-demo.yaml"
@@ -72,7 +73,14 @@ class DemoConfig(DataConfig):
                                   "test_episodes": self.test_episodes, "workers": self.workers,
                                   "view_size": self.view_size, "pretrain_frames": self.pretrain_frames,
                                   "pretrain_epochs": self.pretrain_epochs, "reference_epochs": self.reference_epochs})  # fmt: skip
-        require_positive(source, {"ood_episodes": self.ood_episodes}, 0)
+        require_positive(
+            source,
+            {
+                "ood_episodes": self.ood_episodes,
+                "pretrain_objects_weight": self.pretrain_objects_weight,
+            },
+            0,
+        )
         require_positive(source, {"seconds": self.seconds}, 0.2)
         known = (*IND_TYPES, *OOD_TYPES)
         bad = [t for t in self.scenario_types if t not in known]
@@ -124,7 +132,7 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
     stage("collect", [collect_cfg, plan, settings], lambda: _collect(collect_cfg, plan),
           lambda: (data / "dataset.json").exists(), lambda: _set_aside(data, settings, log))  # fmt: skip
     weights = default_path()
-    stage("pretrain", [cfg.pretrain_frames, cfg.pretrain_epochs, str(weights)],
+    stage("pretrain", [cfg.pretrain_frames, cfg.pretrain_epochs, cfg.pretrain_objects_weight, str(weights)],
           lambda: _pretrain(cfg, weights), lambda: weights_current(cfg, weights))  # fmt: skip
     stage("embed", [cfg.backbones, file_digest(weights)], lambda: _embed(cfg),
           lambda: _stores_current(cfg))  # fmt: skip
@@ -191,7 +199,8 @@ def _pretrain(cfg: DemoConfig, weights: Path) -> None:
     train = s.frames.scenario[
         (s.frames.split == "train") & ~s.frames.town.isin(cfg.ood_towns)
     ].unique()
-    pretrain_on(s, weights, cfg.pretrain_frames, cfg.pretrain_epochs, scenario_names=train)
+    pretrain_on(s, weights, cfg.pretrain_frames, cfg.pretrain_epochs, scenario_names=train,
+                objects_weight=cfg.pretrain_objects_weight)  # fmt: skip
 
 
 def _embed(cfg: DemoConfig) -> None:
@@ -215,6 +224,7 @@ def weights_current(cfg: DemoConfig, weights: Path) -> bool:
     return (
         Path(str(made.get("dataset", ""))).resolve() == Path(cfg.data).resolve()
         and made.get("epochs") == cfg.pretrain_epochs
+        and made.get("objects_weight", 0.0) == cfg.pretrain_objects_weight
     )
 
 

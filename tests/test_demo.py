@@ -210,11 +210,15 @@ def test_weights_pretrained_on_another_dataset_are_not_current(tmp_path):
     weights.parent.mkdir()
     weights.write_bytes(b"w")
     meta = weights.with_suffix(".json")
-    meta.write_text(json.dumps({"dataset": str(tmp_path / "hw"), "epochs": 5}))
+    mine = {"dataset": str(tmp_path / "hw"), "epochs": 5, "objects_weight": 1.0}
+    meta.write_text(json.dumps(mine))
     assert weights_current(cfg, weights)
-    meta.write_text(json.dumps({"dataset": "/tmp/elsewhere/hw", "epochs": 5}))
+    meta.write_text(json.dumps({**mine, "dataset": "/tmp/elsewhere/hw"}))
     assert not weights_current(cfg, weights)
-    meta.write_text(json.dumps({"dataset": str(tmp_path / "hw"), "epochs": 1}))
+    meta.write_text(json.dumps({**mine, "epochs": 1}))
+    assert not weights_current(cfg, weights)
+    # reconstruction-only weights (written before the objects' head, whose JSON lacks the key)
+    meta.write_text(json.dumps({k: v for k, v in mine.items() if k != "objects_weight"}))
     assert not weights_current(cfg, weights)
 
 

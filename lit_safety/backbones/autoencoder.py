@@ -1,7 +1,8 @@
 """A small convolutional autoencoder, pre-trained by the platform on collected frames.
 
-It is the offline backbone that has really been trained: a few minutes of self-supervised
-reconstruction on CPU, with no download. ``pretrain`` writes safetensors weights plus a JSON
+It is the offline backbone that has really been trained: a few minutes on CPU, with no download,
+of reconstruction and, where the label files give them, of regressing the objects around the ego
+(``pretrain(targets=...)``). ``pretrain`` writes safetensors weights plus a JSON
 config; ``ae-conv`` loads them and embeds with the encoder.
 """
 
@@ -76,24 +77,47 @@ def pretrain(
     lr: float = 2e-3,
     seed: int = 0,
     progress: bool = True,
+    targets: torch.Tensor | None = None,
+    targets_weight: float = 1.0,
 ) -> Path:
-    """Train encoder and decoder on ``images`` [N, 3, 64, 64] (preprocessed) by reconstruction."""
+    """Train encoder and decoder on ``images`` [N, 3, 64, 64] (preprocessed) by reconstruction.
+
+    ``targets`` [F, K] (F frames, N = F·M images, a frame's M cameras in a row): a head on the
+    frame's M latents also regresses them, weighted by ``targets_weight``. Reconstruction spends
+    the latent on the road, which fills the image; the few pixels of a car barely move the error,
+    yet where the cars are and how fast they go decide the labels. The head is dropped after
+    training: the backbone stays an image encoder, one camera at a time.
+    """
     out = Path(out) if out else default_path()
+    group = 1 if targets is None else len(images) // len(targets)
+    if targets is not None and len(targets) * group != len(images):
+        raise ValueError(
+            f"{len(images)} images are not a whole number of cameras for {len(targets)} target rows"
+        )
     torch.manual_seed(seed)
     enc, dec = conv_encoder(latent), conv_decoder(latent)
-    params = [*enc.parameters(), *dec.parameters()]
+    head = None if targets is None else nn.Sequential(
+        nn.Linear(latent * group, 256), nn.GELU(), nn.Linear(256, targets.shape[1])
+    )  # fmt: skip
+    params = [*enc.parameters(), *dec.parameters(), *(head.parameters() if head else [])]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
-    steps = epochs * int(np.ceil(len(images) / batch_size))
+    frames, per_batch = len(images) // group, max(1, batch_size // group)
+    steps = epochs * int(np.ceil(frames / per_batch))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=steps)
     gen = torch.Generator().manual_seed(seed)
     bar = tqdm(total=steps, desc=f"pretrain {AE_NAME}", disable=not progress)
-    t0, loss = time.time(), torch.tensor(0.0)
+    t0, loss, obj = time.time(), torch.tensor(0.0), torch.tensor(0.0)
     for _ in range(epochs):
-        for idx in torch.randperm(len(images), generator=gen).split(batch_size):
-            x = images[idx]
-            loss = nn.functional.mse_loss(dec(enc(x)), x)
+        for idx in torch.randperm(frames, generator=gen).split(per_batch):
+            x = images[(idx[:, None] * group + torch.arange(group)).flatten()]
+            z = enc(x)
+            loss = nn.functional.mse_loss(dec(z), x)
+            total = loss
+            if head is not None:
+                obj = nn.functional.mse_loss(head(z.view(len(idx), -1)), targets[idx])
+                total = loss + targets_weight * obj
             opt.zero_grad()
-            loss.backward()
+            total.backward()
             opt.step()
             sched.step()
             bar.update()
@@ -109,8 +133,11 @@ def pretrain(
         "seed": seed,
         "images": len(images),
         "final_mse": loss.item(),
+        "objects_weight": 0.0 if targets is None else targets_weight,
         "seconds": round(time.time() - t0, 1),
     }
+    if head is not None:
+        cfg["final_objects_mse"] = obj.item()
     tmp_cfg = out.with_suffix(".json.tmp")
     tmp_cfg.write_text(json.dumps(cfg, indent=2))
     os.replace(tmp_cfg, out.with_suffix(".json"))
@@ -119,12 +146,14 @@ def pretrain(
 
 
 def pretrain_on(scenarios, out: Path | None = None, max_frames: int = 3000, epochs: int = 6, seed: int = 0,
-                progress: bool = True, log=print, scenario_names=None) -> Path:  # fmt: skip
+                progress: bool = True, log=print, scenario_names=None, objects_weight: float = 1.0) -> Path:  # fmt: skip
     """Pre-train on ``max_frames`` randomly chosen frames (every camera) of a dataset.
 
     ``scenario_names`` limits the frames to those scenarios: the training split, so that no
     val, test or OOD image shapes the features that the members are scored on. The names are
-    recorded in the weights' JSON.
+    recorded in the weights' JSON. ``objects_weight`` > 0 also regresses each frame's label-file
+    object lines (``objects.frames_objects``: the ego speed and the nearest objects' positions
+    and velocities) from its cameras; 0 trains by reconstruction only.
     """
     rng = np.random.default_rng(seed)
     frames = scenarios.frames
@@ -144,7 +173,13 @@ def pretrain_on(scenarios, out: Path | None = None, max_frames: int = 3000, epoc
     log(
         f"[pretrain-backbone] {len(images)} images from {len(rows)} frames of {len(used)} scenarios of {scenarios.root}"
     )
-    path = pretrain(images, out, epochs=epochs, seed=seed, progress=progress)
+    targets = None
+    if objects_weight:
+        from lit_safety.data.objects import frames_objects
+
+        targets = torch.from_numpy(frames_objects(scenarios, rows))
+    path = pretrain(images, out, epochs=epochs, seed=seed, progress=progress, targets=targets,
+                    targets_weight=objects_weight)  # fmt: skip
     meta_path = path.with_suffix(".json")
     meta = json.loads(meta_path.read_text())
     meta["dataset"] = str(scenarios.root)

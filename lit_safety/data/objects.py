@@ -57,6 +57,24 @@ def frame_objects(path, k: int) -> np.ndarray:
     return np.concatenate([[ego_speed / 20], feats.ravel()]).astype(np.float32)
 
 
+def label_path(scenarios: ScenarioSet, row):
+    """The label file of frame ``row`` (an ``itertuples`` row of ``scenarios.frames``)."""
+    return (
+        scenarios.root
+        / row.scenario_type
+        / EGO
+        / "label"
+        / row.scenario
+        / f"{row.scenario}_{row.frame:03d}.txt"
+    )
+
+
+def frames_objects(scenarios: ScenarioSet, rows=None, k: int = 8) -> np.ndarray:
+    """[frames, 1 + 5k] float32 object features of ``rows`` (positions in ``frames``; all if None)."""
+    f = scenarios.frames if rows is None else scenarios.frames.iloc[list(rows)]
+    return np.stack([frame_objects(label_path(scenarios, r), k) for r in f.itertuples()])
+
+
 def build_object_store(scenarios: ScenarioSet, root=None, k: int = 8) -> EmbeddingStore:
     out = store_path(scenarios, OBJECTS, root)
     want = {"dataset_hash": scenarios.content_hash(), "k": k}
@@ -69,10 +87,7 @@ def build_object_store(scenarios: ScenarioSet, root=None, k: int = 8) -> Embeddi
             return EmbeddingStore(out)
     out.mkdir(parents=True, exist_ok=True)
     f = scenarios.frames
-    feats = np.stack([
-        frame_objects(scenarios.root / r.scenario_type / EGO / "label" / r.scenario / f"{r.scenario}_{r.frame:03d}.txt", k)
-        for r in f.itertuples()
-    ])[:, None].astype(np.float16)  # fmt: skip
+    feats = frames_objects(scenarios, k=k)[:, None].astype(np.float16)
     np.save(out / (ARRAY + ".tmp.npy"), feats)
     os.replace(out / (ARRAY + ".tmp.npy"), out / ARRAY)
     f.drop(columns=["split"]).to_parquet(out / (INDEX + ".tmp"), index=False)
