@@ -162,6 +162,29 @@ def test_autoencoder_pretraining_reduces_error_and_loads(tmp_path):
     assert model.weights_hash() == create_backbone("ae-conv", weights=str(path)).weights_hash()
 
 
+def test_pretraining_with_targets_regresses_each_frames_objects_from_its_cameras(tmp_path):
+    """Known answer: a bright bar in camera 0 of each frame sits at the target's position, camera 1
+    is noise. The head sees a frame's two latents together, so it can learn the position only if
+    the batches keep each frame's cameras side by side, in order (shuffled targets: 0.94 of the
+    variance left, against 0.12 here)."""
+    g = torch.Generator().manual_seed(0)
+    frames = 32
+    where = torch.rand(frames, generator=g)
+    images = torch.rand(frames, 2, 3, 64, 64, generator=g) * 0.2 - 1
+    for i, w in enumerate(where):
+        col = int(w * 56)
+        images[i, 0, :, :, col : col + 8] = 1.0
+    targets = where[:, None] * 2 - 1
+    path = pretrain(images.flatten(0, 1), tmp_path / "ae.safetensors", epochs=12, batch_size=16,
+                    progress=False, targets=targets)  # fmt: skip
+    cfg = __import__("json").loads(path.with_suffix(".json").read_text())
+    assert cfg["objects_weight"] == 1.0
+    assert cfg["final_objects_mse"] < 0.25 * targets.var().item()
+    assert create_backbone("ae-conv", weights=str(path))(images[0]).shape == (2, 256)
+    with pytest.raises(ValueError, match="whole number of cameras"):
+        pretrain(images.flatten(0, 1)[:-1], tmp_path / "x.safetensors", epochs=1, targets=targets)
+
+
 def test_preprocess_resizes_crops_and_normalises():
     img = Image.fromarray(np.full((90, 160, 3), 255, dtype=np.uint8))
     x = Preprocess(32, (0.5, 0.5, 0.5), (0.25, 0.25, 0.25))(img)

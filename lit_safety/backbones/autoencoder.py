@@ -106,8 +106,9 @@ def pretrain(
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=steps)
     gen = torch.Generator().manual_seed(seed)
     bar = tqdm(total=steps, desc=f"pretrain {AE_NAME}", disable=not progress)
-    t0, loss, obj = time.time(), torch.tensor(0.0), torch.tensor(0.0)
+    t0, loss, obj_sum = time.time(), torch.tensor(0.0), 0.0
     for _ in range(epochs):
+        obj_sum = 0.0  # the last epoch's mean objects error is recorded: one batch is noisy
         for idx in torch.randperm(frames, generator=gen).split(per_batch):
             x = images[(idx[:, None] * group + torch.arange(group)).flatten()]
             z = enc(x)
@@ -116,6 +117,7 @@ def pretrain(
             if head is not None:
                 obj = nn.functional.mse_loss(head(z.view(len(idx), -1)), targets[idx])
                 total = loss + targets_weight * obj
+                obj_sum += obj.item() * len(idx)
             opt.zero_grad()
             total.backward()
             opt.step()
@@ -137,7 +139,7 @@ def pretrain(
         "seconds": round(time.time() - t0, 1),
     }
     if head is not None:
-        cfg["final_objects_mse"] = obj.item()
+        cfg["final_objects_mse"] = obj_sum / frames
     tmp_cfg = out.with_suffix(".json.tmp")
     tmp_cfg.write_text(json.dumps(cfg, indent=2))
     os.replace(tmp_cfg, out.with_suffix(".json"))
