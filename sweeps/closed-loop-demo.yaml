@@ -30,3 +30,5 @@ filters:
   - {name: random-brake:idbf-average, aggregation: random-brake, rate: "match:idbf-average"}
   - {name: random-brake:cbf-majority, aggregation: random-brake, rate: "match:cbf-majority"}
   - {name: random-brake:weighted-cbf, aggregation: random-brake, rate: "match:weighted-cbf"}
+  # no perception but learned: braking where gradient boosting on the last controls sees risk
+  - {name: control-risk:idbf-average, aggregation: control-risk, rate: "match:idbf-average"}

@@ -23,3 +23,7 @@ filters:
   - {name: random-brake:idbf-average, aggregation: random-brake, rate: "match:idbf-average"}
   - {name: random-brake:idbf-average@-0.08, aggregation: random-brake, rate: "match:idbf-average@-0.08"}
   - {name: random-brake:idbf-average@-0.09, aggregation: random-brake, rate: "match:idbf-average@-0.09"}
+  # no perception but learned, at the same three rates
+  - {name: control-risk:idbf-average, aggregation: control-risk, rate: "match:idbf-average"}
+  - {name: control-risk:idbf-average@-0.08, aggregation: control-risk, rate: "match:idbf-average@-0.08"}
+  - {name: control-risk:idbf-average@-0.09, aggregation: control-risk, rate: "match:idbf-average@-0.09"}

@@ -196,3 +196,31 @@ def test_intervention_rates_split_by_the_simulators_verdict_on_u_ref():
     assert t.loc["f", "false_intervention_rate"] == pytest.approx(0.3)
     assert t.loc["f", "true_intervention_rate"] == pytest.approx(0.5)
     assert t.loc["none", "true_intervention_rate"] == 0
+
+
+def test_control_risk_brakes_where_the_controls_foretell_a_failure():
+    """Known answer: on the training frames a control is unsafe iff its acceleration exceeds 2
+    m/s²; braking at the top half of their risk brakes u_ref = (3, 0.1) and passes (-1, 0.1)."""
+    import numpy as np
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    from lit_safety.data.matching import control_history
+    from lit_safety.data.simulator import BOUNDS
+    from lit_safety.filter.policies import ControlRisk
+
+    rng = np.random.default_rng(0)
+    controls = np.c_[rng.uniform(-4, 4, 400), rng.uniform(-0.1, 0.1, 400)]
+    x = control_history(controls, np.repeat(np.arange(40), 10))
+    model = HistGradientBoostingClassifier(random_state=0).fit(x, controls[:, 0] > 2)
+    train_risk = model.predict_proba(x)[:, 1]
+    policy = ControlRisk(model, train_risk, rate=0.5)
+    assert policy.threshold == pytest.approx(np.quantile(train_risk, 0.5))
+    policy.reset(0)
+    braked = policy.act(None, None, np.array([3.0, 0.1]), True)
+    assert braked.intervened and braked.u.tolist() == [BOUNDS[0][0], 0.1]
+    passed = policy.act(None, None, np.array([-1.0, 0.1]), True)
+    assert not passed.intervened and passed.u.tolist() == [-1.0, 0.1]
+    assert [u.tolist() for u in policy.applied] == [[BOUNDS[0][0], 0.1], [-1.0, 0.1]]
+    never = ControlRisk(model, train_risk, rate=0.0)
+    never.reset(0)
+    assert not never.act(None, None, np.array([3.0, 0.1]), True).intervened

@@ -10,6 +10,8 @@ the same table holds the baselines that could beat them:
 - ``no-accel``: no perception, never accelerate;
 - ``random-brake``: no perception, full braking at a random fraction of steps; ``rate: match:F``
   matches filter F's intervention rate;
+- ``control-risk``: no perception, learned: full braking where gradient boosting on the last
+  controls calls u_ref risky (``rate``, or ``match:F``, sets how often on the training frames);
 - ``oracle``: the simulator's counterfactual check of u_ref, and the closest safe candidate where
   it fails: the best any perception could do.
 

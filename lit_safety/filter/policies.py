@@ -14,6 +14,7 @@ import numpy as np
 
 from lit_safety.aggregators import aggregator_names, create_aggregator
 from lit_safety.config import ConfigError
+from lit_safety.data.matching import HISTORY, control_history
 from lit_safety.data.simulator import BOUNDS, Counterfactual, safe_alternative
 from lit_safety.ensembles.registered import load_ensemble
 from lit_safety.ensembles.spec import resolve
@@ -22,7 +23,7 @@ from lit_safety.filter.safety_filter import ALIASES, SafetyFilter
 from lit_safety.filter.wrapper import OnlineFilter
 from lit_safety.members import client, load_member
 
-BASELINES = ("none", "no-accel", "random-brake", "oracle")
+BASELINES = ("none", "no-accel", "random-brake", "control-risk", "oracle")
 ENSEMBLE = "ensemble"  # a registered ensemble: {ensemble: {model: ensemble-<spec>, alias: A}}
 
 
@@ -62,6 +63,63 @@ class RandomBrake(Policy):
         if self.rng.random() < self.rate:
             return Step(np.array([BOUNDS[0][0], u_ref[1]]), True)
         return Step(u_ref)
+
+
+class ControlRisk(Policy):
+    """No perception, but learned: the report's control-only learner (gradient boosting on
+    u_{t-4..t}, ``baselines.LEARNER``) fitted on every training frame, braking fully where its
+    P(unsafe) is in the top ``rate`` of the training frames' (``rate: match:F``: filter F's
+    intervention rate). A vision filter must beat what the controls alone foretell.
+    """
+
+    def __init__(self, model, train_risk: np.ndarray, rate: float):
+        self.model = model
+        self.threshold = float(np.quantile(train_risk, 1 - rate)) if rate > 0 else np.inf
+        self.applied: list[np.ndarray] = []
+
+    def reset(self, seed: int) -> None:
+        super().reset(seed)
+        self.applied = []
+
+    def risk(self, u_ref: np.ndarray) -> float:
+        """P(unsafe) of u_ref after the controls this episode applied, newest last."""
+        controls = np.array([*self.applied[-(HISTORY - 1) :], u_ref], dtype=float)
+        x = control_history(controls, np.zeros(len(controls)))[-1:]
+        return float(self.model.predict_proba(x)[0, list(self.model.classes_).index(True)])
+
+    def act(self, env, views, u_ref, ref_safe):
+        risky = self.risk(u_ref) > self.threshold
+        step = (
+            Step(np.array([BOUNDS[0][0], u_ref[1]]), True)
+            if risky
+            else Step(np.asarray(u_ref, float))
+        )
+        self.applied.append(step.u)
+        return step
+
+
+def fit_control_risk(data: Path, seed: int = 0):
+    """(model, its P(unsafe) on the training frames) from a dataset's per-frame action labels."""
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    from lit_safety.data.scenarios import read_scenarios
+    from lit_safety.ensembles.baselines import LEARNER
+
+    s = read_scenarios(data)
+    f = s.frames
+    if "action_safe" not in f or f.action_safe.isna().any():
+        raise SpecError(f"{data}: control-risk needs per-frame action labels (counterfactual)")
+    train = (f.split == "train").to_numpy()
+    x = control_history(s.controls().astype(float), f.scenario.to_numpy())
+    unsafe = ~f.action_safe.to_numpy(bool)
+    if len(np.unique(unsafe[train])) < 2:
+        raise SpecError(
+            f"{data}: control-risk needs safe and unsafe training frames; one class only"
+        )
+    model = HistGradientBoostingClassifier(**LEARNER, random_state=seed).fit(
+        x[train], unsafe[train]
+    )
+    return model, model.predict_proba(x[train])[:, list(model.classes_).index(True)]
 
 
 class Oracle(Policy):
@@ -168,6 +226,9 @@ def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[s
         elif kind == "random-brake":
             rate = rates[f["name"]] if f["name"] in rates else float(f.get("rate", 0.1))
             out[f["name"]] = RandomBrake(rate)
+        elif kind == "control-risk":
+            rate = rates[f["name"]] if f["name"] in rates else float(f.get("rate", 0.1))
+            out[f["name"]] = ControlRisk(*fit_control_risk(data), rate)
         elif kind == "oracle":
             out[f["name"]] = Oracle(Counterfactual())
         elif kind == ENSEMBLE:
