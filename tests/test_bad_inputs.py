@@ -209,3 +209,11 @@ RANGES = [
 def test_demo_and_closed_loop_values_out_of_range(tmp_path, capsys, command, body, message):
     code, err = run([*command, spec(tmp_path, "f.yaml", body)], capsys)
     assert code == 2 and message in err
+
+
+def test_pretraining_refuses_a_negative_objects_weight(tmp_path, capsys):
+    out = tmp_path / "ae.safetensors"
+    code, err = run(["pretrain-backbone", "--data", str(tmp_path), "--objects_weight", "-1",
+                     "--out", str(out)], capsys)  # fmt: skip
+    assert code == 2 and "objects_weight: expected a number >= 0, got -1" in err
+    assert not out.exists()
