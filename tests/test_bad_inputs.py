@@ -217,3 +217,14 @@ def test_pretraining_refuses_a_negative_objects_weight(tmp_path, capsys):
                      "--out", str(out)], capsys)  # fmt: skip
     assert code == 2 and "objects_weight: expected a number >= 0, got -1" in err
     assert not out.exists()
+
+
+def test_control_risk_needs_per_frame_labels_and_says_so_before_any_episode(
+    fake_root, tmp_path, capsys
+):
+    root, _ = fake_root  # DeepAccident's segment lists: no per-frame action labels
+    body = {"name": "t", "data": str(root), "reports": str(tmp_path / "r"),
+            "filters": [{"name": "cr", "aggregation": "control-risk", "rate": 0.2}]}  # fmt: skip
+    code, err = run(["closed-loop", "--filter", spec(tmp_path, "cl.yaml", body)], capsys)
+    assert code == 2 and "control-risk needs per-frame action labels" in err and str(root) in err
+    assert not (tmp_path / "r").exists()

@@ -52,6 +52,7 @@ from lit_safety.filter.policies import (
     Policy,
     SpecError,
     build_policies,
+    control_risk_data,
     ensemble_selector,
     filter_kinds,
 )
@@ -247,6 +248,8 @@ def evaluate(spec_path: str, log=print) -> Path:
     """Run every filter of a spec on the same seeded episodes; write the tables and tests."""
     spec = load_spec(spec_path)
     data = Path(spec.data)
+    if any(f.get("aggregation") == "control-risk" for f in spec.filters):
+        control_risk_data(data)  # its labels checked here, not in a worker
     collect = replay_settings(json.loads((data / "dataset.json").read_text()), data)
     seconds = spec.seconds if spec.seconds is not None else collect.get("seconds", 8)
     steps = int(float(seconds) * collect.get("policy_hz", 5))

@@ -98,27 +98,34 @@ class ControlRisk(Policy):
         return step
 
 
-def fit_control_risk(data: Path, seed: int = 0):
-    """(model, its P(unsafe) on the training frames) from a dataset's per-frame action labels."""
-    from sklearn.ensemble import HistGradientBoostingClassifier
-
+def control_risk_data(data: Path):
+    """(u_{t-4..t} features, unsafe, training rows) of a dataset; a ``SpecError`` where its
+    labels cannot fit the learner. The closed loop calls it before any episode.
+    """
     from lit_safety.data.scenarios import read_scenarios
-    from lit_safety.ensembles.baselines import LEARNER
 
     s = read_scenarios(data)
     f = s.frames
     if "action_safe" not in f or f.action_safe.isna().any():
         raise SpecError(f"{data}: control-risk needs per-frame action labels (counterfactual)")
     train = (f.split == "train").to_numpy()
-    x = control_history(s.controls().astype(float), f.scenario.to_numpy())
     unsafe = ~f.action_safe.to_numpy(bool)
     if len(np.unique(unsafe[train])) < 2:
         raise SpecError(
             f"{data}: control-risk needs safe and unsafe training frames; one class only"
         )
-    model = HistGradientBoostingClassifier(**LEARNER, random_state=seed).fit(
-        x[train], unsafe[train]
-    )
+    return control_history(s.controls().astype(float), f.scenario.to_numpy()), unsafe, train
+
+
+def fit_control_risk(data: Path, seed: int = 0):
+    """(model, its P(unsafe) on the training frames) from a dataset's per-frame action labels."""
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    from lit_safety.ensembles.baselines import LEARNER
+
+    x, unsafe, train = control_risk_data(data)
+    model = HistGradientBoostingClassifier(**LEARNER, random_state=seed)
+    model.fit(x[train], unsafe[train])
     return model, model.predict_proba(x[train])[:, list(model.classes_).index(True)]
 
 
