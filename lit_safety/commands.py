@@ -30,6 +30,9 @@ class PretrainConfig(DatasetConfig):
     force: bool = False  # train again even if the weights exist
     progress: bool = True
 
+    def check(self, source: str = "pretrain-backbone") -> None:
+        require_positive(source, {"objects_weight": self.objects_weight}, 0)
+
 
 @dataclass(kw_only=True)
 class EmbedConfig(DatasetConfig):
@@ -93,7 +96,7 @@ def run_collect(cfg: CollectConfig, progress: bool = True) -> None:  # noqa: F82
 def run_pretrain(cfg: PretrainConfig) -> None:
     from lit_safety.backbones.autoencoder import default_path, pretrain_on
 
-    require_positive("pretrain-backbone", {"objects_weight": cfg.objects_weight}, 0)
+    cfg.check()
     out = Path(cfg.out) if cfg.out else default_path()
     if out.exists() and not cfg.force:
         print(f"[pretrain-backbone] {out} exists; keeping it (--force true to train again)")
@@ -236,7 +239,7 @@ COMMANDS = {
     "sweep": ("Optuna sweeps that grow pools", None, {"run": run_sweep, "status": run_sweep_status}),
     "ensembles": ("build and score every ensemble of a spec (paper Tables 1, 2)", EnsemblesConfig, run_ensembles),
     "closed-loop": ("highway-env episodes with and without safety filters", None, run_closed_loop),
-    "demo": ("the paper's whole study on highway-env, incremental (make demo)", "lit_safety.demo:DemoConfig", run_demo),
+    "demo": ("the paper's whole study on highway-env, incremental (make demo)", "lit_safety.demo_config:DemoConfig", run_demo),
     "backbones": ("list the registered backbones", None, run_backbones),
 }  # fmt: skip
 TRAIN_ONLY = {"hparams", "tags", "parent_run_id", "run_name", "track"}  # set by sweeps, not users

@@ -220,6 +220,11 @@ def qp_settings(f: dict, spec) -> dict:
             "metric": f.get("metric", spec.metric), "margin": f.get("margin", 0.0)}  # fmt: skip
 
 
+def braking_rate(f: dict, rates: dict[str, float]) -> float:
+    """A braking baseline's rate: its matched target's (``rate: match:F``), else its own number."""
+    return rates[f["name"]] if f["name"] in rates else float(f.get("rate", 0.1))
+
+
 def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[str, Policy]:
     """Every filter of ``filters`` by name; ``rates`` gives matched random-braking rates."""
     out: dict[str, Policy] = {}
@@ -231,11 +236,9 @@ def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[s
         elif kind == "no-accel":
             out[f["name"]] = NoAccel()
         elif kind == "random-brake":
-            rate = rates[f["name"]] if f["name"] in rates else float(f.get("rate", 0.1))
-            out[f["name"]] = RandomBrake(rate)
+            out[f["name"]] = RandomBrake(braking_rate(f, rates))
         elif kind == "control-risk":
-            rate = rates[f["name"]] if f["name"] in rates else float(f.get("rate", 0.1))
-            out[f["name"]] = ControlRisk(*fit_control_risk(data), rate)
+            out[f["name"]] = ControlRisk(*fit_control_risk(data), braking_rate(f, rates))
         elif kind == "oracle":
             out[f["name"]] = Oracle(Counterfactual())
         elif kind == ENSEMBLE:
