@@ -38,6 +38,50 @@ def test_majority_uses_the_constraints_of_the_members_that_voted_unsafe():
     assert not r.intervened[0] and r.constraints[0].tolist() == []
 
 
+def steering_bands(*half_widths):
+    """Members of two rows each, |u1| <= w: -u1 + w >= 0 and u1 + w >= 0 (a [N, 1, 2, 2])."""
+    a = np.array([[[[0.0, -1.0], [0.0, 1.0]]]] * len(half_widths))
+    b = np.array([[[w, w]] for w in half_widths])
+    return a, b
+
+
+def test_a_member_of_several_rows_keeps_its_whole_polytope():
+    a, b = steering_bands(0.3)
+    f = SafetyFilter([None], BOUNDS, "member", metric="box")
+    r = f.filter(a, b, np.array([[1.0, 0.5]]))
+    assert r.intervened[0] and r.status == ["optimal"]
+    np.testing.assert_allclose(r.u, [[1.0, 0.3]], atol=1e-9)  # steering into the band only
+    r = f.filter(a, b, np.array([[1.0, -0.5]]))
+    np.testing.assert_allclose(r.u, [[1.0, -0.3]], atol=1e-9)  # the other side's row
+    assert not f.filter(a, b, np.array([[1.0, 0.1]])).intervened[0]
+    # acceleration alone cannot bring the steering into the band: the fallback brakes
+    r = SafetyFilter([None], BOUNDS, "member", metric="longitudinal").filter(
+        a, b, np.array([[1.0, 0.5]])
+    )
+    assert r.status == ["infeasible"] and r.u[0, 0] == BOUNDS[0][0]
+
+
+def test_averaging_members_of_several_rows_averages_the_rows_that_bind_at_u_ref():
+    a, b = steering_bands(0.3, 0.5)  # at u1 = 0.6 both bind on -u1 + w: average -u1 + 0.4
+    r = SafetyFilter([None, None], BOUNDS, "average", metric="box").filter(
+        a, b, np.array([[1.0, 0.6]])
+    )
+    np.testing.assert_allclose(r.u, [[1.0, 0.4]], atol=1e-9)
+    # unanimity takes every row of every member: the narrower band wins
+    r = SafetyFilter([None, None], BOUNDS, "unanimous", metric="box").filter(
+        a, b, np.array([[1.0, 0.6]])
+    )
+    np.testing.assert_allclose(r.u, [[1.0, 0.3]], atol=1e-9)
+    # a vote counts a member once, by its least row: one of two rejects u1 = 0.4 (a tie: unsafe)
+    agg = create_aggregator("majority")
+    np.testing.assert_allclose(agg.values(a, b, np.array([[0.0, 0.4]])), [[-0.1], [0.1]])
+    r = SafetyFilter([None, None], BOUNDS, "majority", metric="box").filter(
+        a, b, np.array([[1.0, 0.4]])
+    )
+    assert r.constraints[0].tolist() == [0]
+    np.testing.assert_allclose(r.u, [[1.0, 0.3]], atol=1e-9)
+
+
 def test_consensus_selection_on_hand_made_votes():
     cons = create_aggregator("consensus", m1="0", m2="1", m3=["2", "3", "4"],
                              unsafe_acc={"0": 0.6, "1": 0.9})  # fmt: skip

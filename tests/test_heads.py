@@ -14,7 +14,8 @@ def mixed_members():
     specs = [("idbf", "a", {}), ("idbf", "a", {"alpha": 2.0}), ("sablas", "a", {}),  # one group
              ("idbf", "a", {"head": "deeper"}), ("dh", "a", {}), ("dh", "a", {}),  # two groups
              ("idbf", "b", {"latent": 8}), ("dh-logistic", "a", {}),  # stacked with the DHs
-             ("idbf", "a", {"blind": True})]  # one at a time  # fmt: skip
+             ("idbf", "a", {"blind": True}),  # one at a time
+             ("dh-polytope", "a", {}), ("dh-polytope", "a", {"rows": 3})]  # two more groups  # fmt: skip
     models = [create_method(m, backbone=bb, **dims, **hp).eval() for m, bb, hp in specs]
     for m in models:  # off the initialisation, so that every layer matters
         for p in m.parameters():
@@ -24,20 +25,28 @@ def mixed_members():
 
 def test_stacked_heads_match_each_members_encode_and_constraint():
     models = mixed_members()
+    torch.manual_seed(2)
     batch = {"embeddings": {"a": torch.randn(7, 4, 3, 12), "b": torch.randn(7, 4, 3, 12)},
              "controls": torch.randn(7, 4, 2)}  # fmt: skip
     heads = MemberHeads(models)
-    assert sorted(len(idx) for idx, _ in heads.groups) == [1, 1, 3, 3] and heads.single == [8]
+    assert sorted(len(idx) for idx, _ in heads.groups) == [1, 1, 1, 1, 3, 3] and heads.single == [8]
     got = heads(batch)
     want = MemberHeads(models, stack=False)(batch)
     np.testing.assert_allclose(got.a, want.a, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(got.b, want.b, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(got.barrier, want.barrier, rtol=1e-4, atol=1e-6)
-    assert np.isnan(got.barrier[[4, 5, 7]]).all() and not np.isnan(got.barrier[[0, 6]]).any()
-    # and the one-at-a-time values are the members' own
+    assert np.isnan(got.barrier[[4, 5, 7, 9, 10]]).all() and not np.isnan(got.barrier[[0, 6]]).any()
+    # and the one-at-a-time values are the members' own: K = 3 rows, the most any member has;
+    # a member with fewer repeats its last row (the same constraint)
+    assert got.a.shape == (11, 7, 3, 2) and got.b.shape == (11, 7, 3)
     x = models[0].encode(batch)[:, -1]
     a0, b0 = models[0].constraint(x)
-    np.testing.assert_allclose(want.a[0], a0.detach().numpy(), rtol=1e-6)
+    for k in range(3):
+        np.testing.assert_allclose(want.a[0, :, k], a0.detach().numpy(), rtol=1e-6)
+    a9, b9 = models[9].constraints(models[9].encode(batch)[:, -1])
+    assert a9.shape == (7, 2, 2)
+    np.testing.assert_allclose(want.b[9], b9[:, [0, 1, 1]].detach().numpy(), rtol=1e-6)
+    assert not np.allclose(want.b[9, :, 0], want.b[9, :, 1])
     np.testing.assert_allclose(want.barrier[0], models[0].barrier(x).detach().numpy(), rtol=1e-6)
 
 

@@ -162,6 +162,50 @@ def test_each_method_learns_a_known_safe_set(method, tmp_path):
         assert not any("state" in k for k in m)  # not applicable, not zero
 
 
+def test_a_polytope_learns_a_steering_band_that_one_hyperplane_cannot(tmp_path):
+    """Near the obstacle, steering hard either way is unsafe and straight ahead is safe: safe
+    iff |u1| small, which two rows express and one cannot (it rules out one side only).
+    """
+
+    def balanced(method: str) -> float:
+        # window 2: the one scored action is frame 0's, whose state sees no past control
+        dm = SyntheticDataModule(600, seed=0, steer=True, low=-0.2, window=2)
+        cfg = TrainConfig(method=method, backbone="synthetic", max_epochs=30, progress=False,
+                          register=False, out=str(tmp_path / method))  # fmt: skip
+        return train_member(cfg, datamodule=dm).metrics["val/action_bal_acc"]
+
+    # of the actions, 0.45 are far (safe), 0.23 straight in the band (safe), 0.23 steering hard
+    # in the band (unsafe, half to each side) and 0.09 collisions (unsafe). One row either
+    # catches one side (balanced (1 + 0.64) / 2 = 0.82) or calls the whole band unsafe
+    # ((0.66 + 1) / 2 = 0.83); mixing them is no better. Two rows can be exact
+    polytope, plane = balanced("dh-polytope"), balanced("dh")
+    assert polytope > 0.92 and plane < 0.88, (polytope, plane)
+
+
+def test_several_rows_value_and_binding_row_by_hand():
+    from lit_safety.methods.base import binding_row, row_values
+
+    # rows: u1 <= 0.3 (-u1 + 0.3 >= 0) and u1 >= -0.3 (u1 + 0.3 >= 0); u = (1, 0.5), (0, -0.1)
+    a = torch.tensor([[[0.0, -1.0], [0.0, 1.0]]] * 2)
+    b = torch.tensor([[0.3, 0.3]] * 2)
+    u = torch.tensor([[1.0, 0.5], [0.0, -0.1]])
+    torch.testing.assert_close(row_values(a, b, u), torch.tensor([[-0.2, 0.8], [0.4, 0.2]]))
+    a_k, b_k, value = binding_row(a, b, u)
+    torch.testing.assert_close(a_k, torch.tensor([[0.0, -1.0], [0.0, 1.0]]))
+    torch.testing.assert_close(b_k, torch.tensor([0.3, 0.3]))
+    torch.testing.assert_close(value, torch.tensor([-0.2, 0.2]))
+    # a member's action value is the least row's, and predict_batch reports that row
+    model = create_method("dh-polytope", **DIMS)
+    assert model.hparams.rows == 2 and model.hyperplane[-1].out_features == 6
+    with pytest.raises(ValueError, match="2 rows"):
+        model.constraint(torch.zeros(1, 16))
+    x = torch.randn(5, 16)
+    ak, bk = model.constraints(x)
+    u = torch.randn(5, 2)
+    want = ((ak * u[:, None]).sum(-1) + bk).min(-1).values
+    torch.testing.assert_close(model.action_value(x, u), want)
+
+
 def test_same_seed_same_metrics(tmp_path):
     def run():
         cfg = TrainConfig(

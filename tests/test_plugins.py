@@ -51,7 +51,7 @@ def test_pixels_backbone_is_the_shrunk_image():
 
 def test_logistic_dh_loss_by_hand():
     model = create_method("dh-logistic", **DIMS, eps=0.5)
-    model.constraint = lambda x: (torch.zeros(*x.shape[:-1], 2), x[..., 0])  # v = x0
+    model.constraints = lambda x: (torch.zeros(*x.shape[:-1], 1, 2), x[..., :1])  # v = x0
     x = torch.tensor([[[1.0], [-1.0], [0.0]]]).expand(1, 3, 16)
     batch = {"controls": torch.zeros(1, 3, 2), "action_safe": torch.tensor([[True, False, True]])}
     loss = model.losses(batch, x)["loss"]

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from lit_safety.aggregators.base import Aggregator, Decision, Selection
+from lit_safety.aggregators.base import Aggregator, Decision, Selection, as_rows, binding_rows
 from lit_safety.ensembles.metrics import frames, scored_labels
 from lit_safety.ensembles.outputs import Outputs
 from lit_safety.ensembles.scoring import labels
@@ -30,7 +30,14 @@ class UniformAverage(Aggregator):
         return np.full(n, 1.0 / n)
 
     def select(self, a, b, u_ref, members) -> Selection:
-        """One constraint: Σ w_i a_i·u + Σ w_i b_i >= 0."""
+        """One constraint: Σ w_i a_i·u + Σ w_i b_i >= 0. A member with several rows gives the
+        one that binds at u_ref: the average of its min_k, linearised there. One member alone
+        keeps every row (its polytope, exactly).
+        """
+        a, b = as_rows(a, b)
+        if len(a) == 1 and a.shape[2] > 1:
+            return Selection(rows=[np.zeros(1, int)] * len(u_ref))
+        a, b = binding_rows(a, b, u_ref)
         w = self.filter_weights(len(a))
         if len(w) != len(a):
             raise ValueError(f"{len(w)} weights for {len(a)} members")

@@ -39,6 +39,19 @@ class Selection:
     rows: list[np.ndarray] | None = None
 
 
+def as_rows(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Constraints as rows: a [N, B, K, m], b [N, B, K]; one row (a [N, B, m]) gets K = 1."""
+    a, b = np.asarray(a), np.asarray(b)
+    return (a[:, :, None], b[..., None]) if a.ndim == 3 else (a, b)
+
+
+def binding_rows(a: np.ndarray, b: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(a [N, B, m], b [N, B]): each member's row with the least a_k·u + b_k at u [B, m]."""
+    a, b = as_rows(a, b)
+    k = ((a * u[None, :, None]).sum(-1) + b).argmin(-1)[..., None]  # [N, B, 1]
+    return np.take_along_axis(a, k[..., None], 2)[:, :, 0], np.take_along_axis(b, k, 2)[..., 0]
+
+
 def unsafe_votes(values: np.ndarray) -> np.ndarray | None:
     """Indices of members that call u_ref unsafe, or None when the majority calls it safe
     (strictly more safe votes than unsafe ones; a tie is unsafe).
@@ -66,10 +79,13 @@ class Aggregator:
     def select(
         self, a: np.ndarray, b: np.ndarray, u_ref: np.ndarray, members: list[str]
     ) -> Selection:
-        """The QP constraints at u_ref [B, m], from every member's (a [N, B, m], b [N, B])."""
+        """The QP constraints at u_ref [B, m], from every member's rows (a [N, B, K, m],
+        b [N, B, K]; or one row each, a [N, B, m], b [N, B]).
+        """
         raise NotImplementedError(f"{type(self).__name__} does not filter")
 
     @staticmethod
     def values(a: np.ndarray, b: np.ndarray, u_ref: np.ndarray) -> np.ndarray:
-        """[N, B]: each member's a·u_ref + b."""
-        return (a * u_ref[None]).sum(-1) + b
+        """[N, B]: each member's a·u_ref + b, the least of its rows where it has several."""
+        a, b = as_rows(a, b)
+        return ((a * u_ref[None, :, None]).sum(-1) + b).min(-1)

@@ -5,6 +5,10 @@ along a fixed direction, plus noise. d < 0 is a collision (label 1). In the band
 control decides: pushing forward (u0 = +1) is pre-collision (label 2), backing off (u0 = -1) is
 normal. Far away (d >= 1) everything is normal. A constant classifier scores 0.5 balanced
 accuracy; the true rule needs both the image and the control.
+
+With ``steer=True`` the band's control is the steering's size instead: steering hard either way
+(u1 = ±1, the side at random each frame) is pre-collision, straight ahead is normal. No single hyperplane
+a·u + b >= 0 separates that (it rules out one side only); two do.
 """
 
 from __future__ import annotations
@@ -27,12 +31,18 @@ def synthetic_windows(
     seed: int = 0,
     towns: int = 4,
     noise: float = 0.3,
+    steer: bool = False,
+    low: float = -1.0,
 ):
+    """``low``: the least distance d (uniform on [low, 2)); above -1, fewer collisions."""
     rng = np.random.default_rng(seed)
-    d = rng.uniform(-1.0, 2.0, segments)
+    d = rng.uniform(low, 2.0, segments)
     push = rng.random(segments) < 0.5
     label = np.where(d < 0, COLLISION, np.where((d < 1) & push, PRE_COLLISION, NORMAL))
-    u0 = np.where((d >= 0) & (d < 1), np.where(push, 1.0, -1.0), rng.uniform(-1, 1, segments))
+    band = (d >= 0) & (d < 1)
+    free = rng.uniform(-1, 1, segments)
+    u0 = free if steer else np.where(band, np.where(push, 1.0, -1.0), free)
+    u1 = np.where(band & push, 1.0, 0.0) if steer else np.zeros(segments)
     direction = rng.normal(size=(cameras, dim))
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     frames = segments * window
@@ -41,9 +51,11 @@ def synthetic_windows(
     shift = 2.0 * np.repeat(d, window)
     for i in range(0, frames, 4096):  # in chunks: no float64 temporary of the whole array
         emb[i : i + 4096] += (shift[i : i + 4096, None, None] * direction[None]).astype(np.float32)
-    controls = np.stack([np.repeat(u0, window), np.zeros(frames)], 1) + 0.1 * rng.normal(
-        size=(frames, 2)
-    )
+    # the side is drawn per frame: the state, which sees u_{t-1}, cannot tell it for u_t
+    side = np.where(rng.random(frames) < 0.5, -1.0, 1.0) if steer else 1.0
+    controls = np.stack(
+        [np.repeat(u0, window), side * np.repeat(u1, window)], 1
+    ) + 0.1 * rng.normal(size=(frames, 2))
     seg = pd.DataFrame({
         "scenario": [f"syn{i:06d}" for i in range(segments)],
         "town": [f"town{i % towns}" for i in range(segments)],
@@ -69,10 +81,14 @@ class SyntheticDataModule(SafetyDataModule):
         backbone: str = "synthetic",
         batch_size: int = 48,
         ood_towns=(),
+        steer: bool = False,
+        low: float = -1.0,
         **kw,
     ):
+        """``steer`` and ``low``: as ``synthetic_windows``."""
         super().__init__(
-            data=f"synthetic:{segments}x{cameras}x{dim}:{seed}",
+            data=f"synthetic:{segments}x{cameras}x{dim}:{seed}"
+            + (f":steer:{low}" if steer else ""),
             backbones=[backbone],
             batch_size=batch_size,
             ood_towns=ood_towns,
@@ -80,16 +96,20 @@ class SyntheticDataModule(SafetyDataModule):
             **kw,
         )
         self.size = (segments, cameras, dim, seed)
+        self.rule = {"steer": steer, "low": low}
 
     def setup(self, stage: str | None = None) -> None:
         if self.splits:
             return
 
         segments, cameras, dim, seed = self.size
-        emb, controls, seg = synthetic_windows(segments, cameras, dim, self.hparams.window, seed)
+        emb, controls, seg = synthetic_windows(
+            segments, cameras, dim, self.hparams.window, seed, **self.rule
+        )
         hp = self.hparams
         seg["split"] = assign_splits(
             seg, hp.val_fraction, hp.test_fraction, hp.split_seed, tuple(hp.ood_towns)
         )
-        self._dataset_hash = hashlib.sha256(repr(self.size).encode()).hexdigest()[:16]
+        key = self.size if not self.rule["steer"] else (*self.size, self.rule["low"])
+        self._dataset_hash = hashlib.sha256(repr(key).encode()).hexdigest()[:16]
         self.build({self.backbones[0]: emb}, controls, seg)

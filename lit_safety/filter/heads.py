@@ -14,8 +14,8 @@ import numpy as np
 
 @dataclass
 class HeadValues:
-    a: np.ndarray  # [N, B, m]
-    b: np.ndarray  # [N, B]
+    a: np.ndarray  # [N, B, K, m]: K rows, the most any member has (``MemberHeads``)
+    b: np.ndarray  # [N, B, K]
     barrier: np.ndarray  # [N, B]: B(x) of each CBF member, NaN for a member with no barrier
 
 
@@ -39,18 +39,26 @@ class MemberHeads:
         ]
 
     def __call__(self, batch: dict) -> HeadValues:
+        """A member with fewer rows than K repeats its last one: the same constraint."""
         n, size = len(self.members), len(batch["controls"])
         m = self.members[0].hparams.control_dim
-        a, b = np.empty((n, size, m), np.float32), np.empty((n, size), np.float32)
+        k = max(m_.hparams.get("rows", 1) for m_ in self.members)
+        a, b = np.empty((n, size, k, m), np.float32), np.empty((n, size, k), np.float32)
         barrier = np.full((n, size), np.nan, np.float32)
+
+        def put(i, ai, bi) -> None:
+            a[i], b[i] = ai[..., -1:, :], bi[..., -1:]
+            a[i, ..., : ai.shape[-2], :], b[i, ..., : bi.shape[-1]] = ai, bi
+
         for idx, group in self.groups:
             ga, gb, gbar = group(batch)
-            a[idx], b[idx], barrier[idx] = ga.numpy(), gb.numpy(), gbar.numpy()
+            put(idx, ga.numpy(), gb.numpy())
+            barrier[idx] = gbar.numpy()
         for i in self.single:
             model = self.members[i]
             x = model.encode(batch)[:, -1]
-            ai, bi = model.constraint(x)
-            a[i], b[i] = ai.detach().numpy(), bi.detach().numpy()
+            ai, bi = model.constraints(x)
+            put(i, ai.detach().numpy(), bi.detach().numpy())
             if model.has_barrier:
                 barrier[i] = model.barrier(x).detach().numpy()
         return HeadValues(a, b, barrier)

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from lit_safety.aggregators import create_aggregator
-from lit_safety.aggregators.base import Aggregator
+from lit_safety.aggregators.base import Aggregator, as_rows
 from lit_safety.filter.heads import HeadValues, MemberHeads
 from lit_safety.filter.qp import FALLBACKS, available_solvers, closed_form, fallback, solve
 
@@ -101,11 +101,12 @@ class SafetyFilter:
         """
         s = self.scale
         u_ref = np.atleast_2d(u_ref)
+        a, b = as_rows(a, b)
         if self.margin:
-            b = np.asarray(b) - self.margin
+            b = b - self.margin
         if self.metric == "longitudinal":
             steer = np.clip(u_ref[:, 1:], self.lo[1:], self.hi[1:])
-            b1 = b + (a[..., 1:] * steer[None]).sum(-1)
+            b1 = b + (a[..., 1:] * steer[None, :, None]).sum(-1)
             out = self._filter(a[..., :1], b1, u_ref[:, :1], self.lo[:1], self.hi[:1])
             out.u = np.concatenate([out.u, steer], 1)
             return out
@@ -124,7 +125,8 @@ class SafetyFilter:
             rows_of, systems = every, [(sel.A[i : i + 1], sel.b[i : i + 1]) for i in range(n_batch)]
         else:
             rows_of = sel.rows
-            systems = [(a[r, i], b[r, i]) for i, r in enumerate(rows_of)]
+            m = a.shape[-1]  # each selected member gives every one of its rows
+            systems = [(a[r, i].reshape(-1, m), b[r, i].reshape(-1)) for i, r in enumerate(rows_of)]
         # "closed-form" applies where it fits (one halfspace in 2-D); qp.solve's "auto" does that
         solver = "auto" if self.solver == "closed-form" else self.solver
         results = [

@@ -78,7 +78,9 @@ def run_mlp(layers: Layers, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.T
 
 
 class StackedGroup:
-    """G members of one method kind, backbone and shape; ``__call__`` gives a, b, B [G, B, ...]."""
+    """G members of one method kind, backbone and shape; ``__call__`` gives a [G, B, K, m],
+    b [G, B, K] (K rows: 1 for a CBF) and B [G, B].
+    """
 
     @torch.no_grad()
     def __init__(self, models: list):
@@ -141,7 +143,12 @@ class StackedGroup:
         if self.kind == "dh":
             out, _ = run_mlp(self.hyperplane, x)
             m = scale.shape[-1]
-            return out[..., :m] / scale, out[..., m], torch.full(out.shape[:2], float("nan"))
+            out = out.unflatten(-1, (-1, m + 1))  # [G, B, K, m + 1]
+            return (
+                out[..., :m] / scale[:, :, None],
+                out[..., m],
+                torch.full(out.shape[:2], float("nan")),
+            )
         out, hidden = run_mlp(self.barrier, x)
         barrier = torch.tanh(out[..., 0])
         grad = (1 - barrier**2).unsqueeze(-1) * self.barrier[-1][0]  # [G, B, in]: W is [G, 1, in]
@@ -151,4 +158,4 @@ class StackedGroup:
         g, _ = run_mlp(self.gx, x)
         g = g.view(*g.shape[:2], f.shape[-1], -1)
         a = (grad.unsqueeze(-1) * g).sum(-2) / scale
-        return a, (grad * f).sum(-1) + self.alpha * barrier, barrier
+        return a[:, :, None], ((grad * f).sum(-1) + self.alpha * barrier)[..., None], barrier

@@ -40,6 +40,19 @@ def hinge(values, safe, eps: float, w_safe: float = 1.0, w_unsafe: float = 1.0,
     )
 
 
+def row_values(a: torch.Tensor, b: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+    """[..., K]: a_k·u + b_k for rows a [..., K, m], b [..., K] and controls [..., m]."""
+    return (a * controls.unsqueeze(-2)).sum(-1) + b
+
+
+def binding_row(a: torch.Tensor, b: torch.Tensor, controls: torch.Tensor):
+    """(a [..., m], b [...], value [...]): the row with the least a_k·u + b_k at each control."""
+    values = row_values(a, b, controls)
+    value, k = values.min(-1)
+    a_k = a.gather(-2, k[..., None, None].expand(*k.shape, 1, a.shape[-1])).squeeze(-2)
+    return a_k, b.gather(-1, k[..., None]).squeeze(-1), value
+
+
 def action_scored(batch: dict) -> torch.Tensor | None:
     """[B, T-1] the scored actions of a batch (control-matched frames), or None for all."""
     scored = batch.get("action_scored")
@@ -141,12 +154,16 @@ class SafetyTask(L.LightningModule):
 
         The maximum over a box has a closed form, b + Σ_j max(a_j lo_j, a_j hi_j), so a safe
         state whose best control still violates the constraint is pushed back to feasibility.
+        With several rows (b [..., K]) each row is held to it on its own: necessary for the
+        rows to have a common control, not sufficient.
         """
         hp = self.hparams
         if not hp.feasibility_weight or hp.control_bounds is None:
             return a.new_zeros(())
         lo, hi = (torch.tensor(v, dtype=a.dtype, device=a.device) for v in hp.control_bounds)
         best = b + torch.maximum(a * lo, a * hi).sum(-1)
+        if best.dim() > state_safe.dim():
+            state_safe = state_safe.unsqueeze(-1).expand_as(best)
         return hp.feasibility_weight * masked_mean(torch.relu(hp.eps - best), state_safe)
 
     def normalised(self, controls: torch.Tensor) -> torch.Tensor:
@@ -169,16 +186,27 @@ class SafetyTask(L.LightningModule):
         stats = batch.get("embedding_stats", {}).get(name)
         return self.encoder(emb, self.normalised(batch["controls"]), stats)
 
-    def action_value(self, x: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+    def constraints(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every row of the constraint: a [..., K, m], b [..., K]; the action is safe iff
+        a_k·u + b_k >= 0 for every k. One row (K = 1) unless a method learns several.
+        """
         a, b = self.constraint(x)
-        return (a * controls).sum(-1) + b
+        return a.unsqueeze(-2), b.unsqueeze(-1)
+
+    def action_value(self, x: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+        """min_k a_k·u + b_k: >= 0 iff every row holds (a·u + b for one row)."""
+        return row_values(*self.constraints(x), controls).amin(-1)
 
     @torch.no_grad()
     def predict_batch(self, batch: dict) -> dict[str, torch.Tensor]:
-        """Per-frame outputs for scoring: B [B, T] (CBF only), a [B, T, m], b [B, T], a·u+b."""
+        """Per-frame outputs for scoring: B [B, T] (CBF only), a [B, T, m], b [B, T], a·u+b.
+
+        With several rows, (a, b) is the row that binds at the logged control (the least
+        a_k·u + b_k), so a·u + b is still the action's value.
+        """
         x = self.encode(batch)
-        a, b = self.constraint(x)
-        out = {"a": a, "b": b, "action_value": (a * batch["controls"]).sum(-1) + b}
+        a, b, value = binding_row(*self.constraints(x), batch["controls"])
+        out = {"a": a, "b": b, "action_value": value}
         if self.has_barrier:
             out["state_value"] = self.barrier(x)
         return out

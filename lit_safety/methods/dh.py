@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import torch
 
-from lit_safety.methods.base import SafetyTask, action_scored, hinge
+from lit_safety.methods.base import SafetyTask, action_scored, hinge, row_values
 from lit_safety.methods.encoder import mlp
 from lit_safety.registry import METHODS
 
@@ -23,22 +23,35 @@ from lit_safety.registry import METHODS
 class DH(SafetyTask):
     has_barrier = False
 
-    def __init__(self, *args, gamma_pos: float = 1.0, gamma_neg: float = 1.0, **kwargs):
+    def __init__(self, *args, gamma_pos: float = 1.0, gamma_neg: float = 1.0, rows: int = 1,
+                 **kwargs):  # fmt: skip
+        """``rows`` > 1: the head outputs that many hyperplanes, and an action is safe iff it
+        satisfies all of them (a polytope of controls; ``dh_polytope.py``).
+        """
+        if rows < 1:
+            raise ValueError(f"rows must be at least 1, got {rows}")
         super().__init__(*args, **kwargs)
 
     def configure_models(self) -> None:
         n, m = self.hparams.latent, self.hparams.control_dim
-        self.hyperplane = mlp([n, *self.head_sizes, m + 1])
+        self.hyperplane = mlp([n, *self.head_sizes, self.hparams.rows * (m + 1)])
+
+    def constraints(self, x: torch.Tensor):
+        m = self.hparams.control_dim
+        out = self.hyperplane(x).unflatten(-1, (self.hparams.rows, m + 1))
+        return out[..., :m] / self.control_scale, out[..., m]
 
     def constraint(self, x: torch.Tensor, create_graph: bool = False):
-        out = self.hyperplane(x)
-        m = self.hparams.control_dim
-        return out[..., :m] / self.control_scale, out[..., m]
+        """The one row of a one-row DH; a polytope has no single row (``constraints``)."""
+        if self.hparams.rows != 1:
+            raise ValueError(f"this DH has {self.hparams.rows} rows: use constraints(x)")
+        a, b = self.constraints(x)
+        return a[..., 0, :], b[..., 0]
 
     def losses(self, batch: dict, x: torch.Tensor) -> dict[str, torch.Tensor]:
         hp = self.hparams
-        a, b = self.constraint(x[:, :-1])
-        v = (a * batch["controls"][:, :-1]).sum(-1) + b
+        a, b = self.constraints(x[:, :-1])
+        v = row_values(a, b, batch["controls"][:, :-1]).amin(-1)  # safe iff every row holds
         loss = hinge(
             v,
             batch["action_safe"][:, :-1],

@@ -23,8 +23,7 @@ class LogisticDH(DH):
 
     def losses(self, batch: dict, x: torch.Tensor) -> dict[str, torch.Tensor]:
         hp = self.hparams
-        a, b = self.constraint(x[:, :-1])
-        v = (a * batch["controls"][:, :-1]).sum(-1) + b
+        v = self.action_value(x[:, :-1], batch["controls"][:, :-1])
         safe = batch["action_safe"][:, :-1].bool()
         scored = action_scored(batch)
         scored = torch.ones_like(safe) if scored is None else scored.bool()
