@@ -116,6 +116,10 @@ class DataConfig(DatasetConfig):
     val_fraction: float = 0.2  # of the IND scenarios, where the dataset has no split lists
     test_fraction: float = 0.2
     batch_size: int = 48
+    # per-frame labels: train and score actions on the control-matched frames only, where the
+    # controls alone do not foretell the label (what vision adds). ``false``: every frame, for a
+    # filter that should use what the controls tell too (README: "Members for the closed loop")
+    match_controls: bool = True
 
     def check_data(self, source: str) -> None:
         require_positive(source, {"window": self.window, "batch_size": self.batch_size})

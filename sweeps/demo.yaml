@@ -25,6 +25,9 @@ pairs:
   - {method: idbf, backbone: random-vit}
   - {method: sablas, backbone: random-vit}
   - {method: dh, backbone: random-vit}
+  # two hyperplanes: a polytope of controls, which can bound the steering's size (README)
+  - {method: dh-polytope, backbone: ae-conv}
+  - {method: dh-polytope, backbone: random-vit}
   - {method: idbf, backbone: ae-conv, head: deeper}
   - {method: sablas, backbone: ae-conv, head: deeper}
   - {method: idbf, backbone: ae-conv, head: wider}

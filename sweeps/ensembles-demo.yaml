@@ -3,7 +3,7 @@ name: demo
 data: data/highway-demo
 ood_towns: [two-way, exit]
 pool: demo
-methods: [idbf, sablas, dh]
+methods: [idbf, sablas, dh, dh-polytope]
 backbones: [ae-conv, random-vit]
 large: {methods: [idbf, sablas], backbone: ae-conv, heads: [deeper, wider]}
 table2: {backbone: ae-conv, methods: [sablas, idbf]}

@@ -224,3 +224,21 @@ def test_control_risk_brakes_where_the_controls_foretell_a_failure():
     never = ControlRisk(model, train_risk, rate=0.0)
     never.reset(0)
     assert not never.act(None, None, np.array([3.0, 0.1]), True).intervened
+
+
+def test_a_worker_that_cannot_build_its_filters_raises_the_error_in_its_first_episode(
+    monkeypatch,
+):
+    """An initializer's exception only breaks a process pool (a traceback, BrokenProcessPool);
+    raised by the job, it reaches the parent and the CLI's one-line error (exit 2).
+    """
+    from lit_safety.backbones.base import MissingWeights
+    from lit_safety.filter import closed_loop
+
+    def no_weights(*args):
+        raise MissingWeights("ae-conv has no weights at /nowhere")
+
+    monkeypatch.setattr(closed_loop, "build_policies", no_weights)
+    closed_loop._init_worker(closed_loop.Setting(spec=None, collect={}, steps=1), {})
+    with pytest.raises(MissingWeights, match="/nowhere"):
+        closed_loop._episode_job(("ind", "merge", 0, 1))

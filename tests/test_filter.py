@@ -61,12 +61,25 @@ def test_a_member_of_several_rows_keeps_its_whole_polytope():
     assert r.status == ["infeasible"] and r.u[0, 0] == BOUNDS[0][0]
 
 
-def test_averaging_members_of_several_rows_averages_the_rows_that_bind_at_u_ref():
-    a, b = steering_bands(0.3, 0.5)  # at u1 = 0.6 both bind on -u1 + w: average -u1 + 0.4
-    r = SafetyFilter([None, None], BOUNDS, "average", metric="box").filter(
-        a, b, np.array([[1.0, 0.6]])
-    )
-    np.testing.assert_allclose(r.u, [[1.0, 0.4]], atol=1e-9)
+def test_averaging_members_of_several_rows_is_the_exact_average_of_their_minima():
+    # (min(-u1 + 0.3, u1 + 0.3) + min(-u1 + 0.5, u1 + 0.5)) / 2 >= 0 is |u1| <= 0.4: four rows,
+    # two of which (one row of each side from each member) are u1 <= 0.4 and u1 >= -0.4
+    a, b = steering_bands(0.3, 0.5)
+    f = SafetyFilter([None, None], BOUNDS, "average", metric="box")
+    sel = f.aggregator.select(a, b, np.array([[1.0, 0.6]]), ["0", "1"])
+    assert sel.A.shape == (1, 4, 2) and sel.b.shape == (1, 4)
+    np.testing.assert_allclose(sel.A[0, [0, 3]], [[0.0, -1.0], [0.0, 1.0]])
+    np.testing.assert_allclose(sel.A[0, [1, 2]], 0.0)  # one row of each side: no constraint
+    np.testing.assert_allclose(sel.b[0], [0.4, 0.4, 0.4, 0.4])
+    for u_ref, want in (
+        ([1.0, 0.6], [1.0, 0.4]),
+        ([1.0, -0.6], [1.0, -0.4]),
+        ([1.0, 0.2], [1.0, 0.2]),
+    ):
+        np.testing.assert_allclose(f.filter(a, b, np.array([u_ref])).u, [want], atol=1e-9)
+    too_many = np.zeros((13, 1, 2, 2)), np.ones((13, 1, 2))
+    with pytest.raises(ValueError, match="2\\^13 rows"):
+        SafetyFilter([None] * 13, BOUNDS, "average").filter(*too_many, np.zeros((1, 2)))
     # unanimity takes every row of every member: the narrower band wins
     r = SafetyFilter([None, None], BOUNDS, "unanimous", metric="box").filter(
         a, b, np.array([[1.0, 0.6]])

@@ -5,14 +5,18 @@ States are averaged over the CBF members only (DH has no barrier).
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import torch
 
-from lit_safety.aggregators.base import Aggregator, Decision, Selection, as_rows, binding_rows
+from lit_safety.aggregators.base import Aggregator, Decision, Selection, as_rows
 from lit_safety.ensembles.metrics import frames, scored_labels
 from lit_safety.ensembles.outputs import Outputs
 from lit_safety.ensembles.scoring import labels
 from lit_safety.registry import AGGREGATORS
+
+MAX_ROWS = 4096  # the most rows one average may give the QP (K^N for N members of K rows)
 
 
 def weighted(values: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -30,18 +34,29 @@ class UniformAverage(Aggregator):
         return np.full(n, 1.0 / n)
 
     def select(self, a, b, u_ref, members) -> Selection:
-        """One constraint: Σ w_i a_i·u + Σ w_i b_i >= 0. A member with several rows gives the
-        one that binds at u_ref: the average of its min_k, linearised there. One member alone
-        keeps every row (its polytope, exactly).
+        """One constraint: Σ w_i a_i·u + Σ w_i b_i >= 0.
+
+        Members of K rows: Σ_i w_i min_k (a_ik·u + b_ik) >= 0, which is exactly the K^N rows
+        Σ_i w_i (a_{i,k_i}·u + b_{i,k_i}) >= 0, one per choice (k_1 … k_N) of a row per member
+        (a sum of minima is the minimum of the sums). One member of K rows: its own K rows.
         """
         a, b = as_rows(a, b)
-        if len(a) == 1 and a.shape[2] > 1:
-            return Selection(rows=[np.zeros(1, int)] * len(u_ref))
-        a, b = binding_rows(a, b, u_ref)
-        w = self.filter_weights(len(a))
-        if len(w) != len(a):
-            raise ValueError(f"{len(w)} weights for {len(a)} members")
-        return Selection(A=np.einsum("n,nbm->bm", w, a), b=np.einsum("n,nb->b", w, b))
+        n, k = a.shape[0], a.shape[2]
+        w = self.filter_weights(n)
+        if len(w) != n:
+            raise ValueError(f"{len(w)} weights for {n} members")
+        if k == 1:
+            return Selection(
+                A=np.einsum("n,nbm->bm", w, a[:, :, 0]), b=np.einsum("n,nb->b", w, b[..., 0])
+            )
+        if k**n > MAX_ROWS:
+            raise ValueError(f"averaging {n} members of {k} rows is {k}^{n} rows (at most "
+                             f"{MAX_ROWS}); vote them (majority, unanimous) or average fewer")  # fmt: skip
+        choice = np.array(list(itertools.product(range(k), repeat=n)))  # [R, N]
+        member = np.arange(n)[None]
+        a_r = a.transpose(0, 2, 1, 3)[member, choice]  # [R, N, B, m]
+        b_r = b.transpose(0, 2, 1)[member, choice]  # [R, N, B]
+        return Selection(A=np.einsum("n,rnbm->brm", w, a_r), b=np.einsum("n,rnb->br", w, b_r))
 
     def decide(self, out: Outputs) -> Decision:
         w = self.weights(out)

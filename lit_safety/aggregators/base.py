@@ -31,7 +31,8 @@ class Decision:
 @dataclass
 class Selection:
     """What each sample's QP uses: one affine row per sample (``A`` [B, m], ``b`` [B], solved
-    batched), or per sample the indices of the members whose rows it takes (``rows``).
+    batched), R rows per sample (``A`` [B, R, m], ``b`` [B, R]), or per sample the indices of
+    the members whose rows it takes (``rows``).
     """
 
     A: np.ndarray | None = None
@@ -43,13 +44,6 @@ def as_rows(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Constraints as rows: a [N, B, K, m], b [N, B, K]; one row (a [N, B, m]) gets K = 1."""
     a, b = np.asarray(a), np.asarray(b)
     return (a[:, :, None], b[..., None]) if a.ndim == 3 else (a, b)
-
-
-def binding_rows(a: np.ndarray, b: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(a [N, B, m], b [N, B]): each member's row with the least a_k·u + b_k at u [B, m]."""
-    a, b = as_rows(a, b)
-    k = ((a * u[None, :, None]).sum(-1) + b).argmin(-1)[..., None]  # [N, B, 1]
-    return np.take_along_axis(a, k[..., None], 2)[:, :, 0], np.take_along_axis(b, k, 2)[..., 0]
 
 
 def unsafe_votes(values: np.ndarray) -> np.ndarray | None:

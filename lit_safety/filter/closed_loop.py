@@ -190,12 +190,23 @@ _WORKER: dict = {}
 
 
 def _init_worker(setting: Setting, rates: dict[str, float]) -> None:
+    """A worker's filters. What fails here (a backbone without weights, a pool not found) is
+    raised by its first episode instead: an initializer's error only breaks the pool, and the
+    user would read a traceback where a one-line error is due.
+    """
     torch.set_num_threads(1)
     _WORKER.clear()
-    _WORKER.update(setting=setting, policies=build_policies(setting.spec, setting.filters, rates))
+    try:
+        _WORKER.update(
+            setting=setting, policies=build_policies(setting.spec, setting.filters, rates)
+        )
+    except Exception as e:  # noqa: BLE001 (re-raised by _episode_job, in the parent's call)
+        _WORKER["error"] = e
 
 
 def _episode_job(job: tuple) -> list[dict]:
+    if "error" in _WORKER:
+        raise _WORKER["error"]
     split, stype, ep, seed = job
     setting: Setting = _WORKER["setting"]
     cfg = CollectConfig(**setting.collect)

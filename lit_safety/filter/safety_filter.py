@@ -118,11 +118,14 @@ class SafetyFilter:
         n_batch = len(u_ref)
         sel = self.aggregator.select(a, b, u_ref, self.keys)
         every = [np.arange(len(a))] * n_batch
-        if (sel.A is not None and self.solver in ("auto", "closed-form") and u_ref.shape[1] == 2
-                and n_batch > BATCHED_FROM):  # fmt: skip
+        if (sel.A is not None and sel.A.ndim == 2 and self.solver in ("auto", "closed-form")
+                and u_ref.shape[1] == 2 and n_batch > BATCHED_FROM):  # fmt: skip
             return self._batched(sel.A, sel.b, u_ref, lo, hi, every)  # one row per sample, exact
         if sel.A is not None:
-            rows_of, systems = every, [(sel.A[i : i + 1], sel.b[i : i + 1]) for i in range(n_batch)]
+            one = sel.A.ndim == 2  # one row per sample, else R rows each
+            systems = [(sel.A[i : i + 1], sel.b[i : i + 1]) if one else (sel.A[i], sel.b[i])
+                       for i in range(n_batch)]  # fmt: skip
+            rows_of = every
         else:
             rows_of = sel.rows
             m = a.shape[-1]  # each selected member gives every one of its rows
