@@ -22,6 +22,11 @@ filters:
   - name: cbf-majority
     aggregation: majority
     members: [{model: idbf-ae-conv, pool: demo}, {model: sablas-ae-conv, pool: demo}]
+  # two rows per member, a polygon of controls: the QP may correct the steering too (box metric)
+  - name: polytope-majority
+    aggregation: majority
+    metric: box
+    members: [{model: dh-polytope-ae-conv, pool: demo}]
   # a registered ensemble by alias (lit-safety ensembles registers every Table 1 row)
   - name: weighted-cbf
     ensemble: {model: ensemble-demo, alias: weighted-sablas_idbf-ae-conv}
@@ -30,5 +35,7 @@ filters:
   - {name: random-brake:idbf-average, aggregation: random-brake, rate: "match:idbf-average"}
   - {name: random-brake:cbf-majority, aggregation: random-brake, rate: "match:cbf-majority"}
   - {name: random-brake:weighted-cbf, aggregation: random-brake, rate: "match:weighted-cbf"}
+  - {name: random-brake:polytope-majority, aggregation: random-brake, rate: "match:polytope-majority"}
   # no perception but learned: braking where gradient boosting on the last controls sees risk
   - {name: control-risk:idbf-average, aggregation: control-risk, rate: "match:idbf-average"}
+  - {name: control-risk:polytope-majority, aggregation: control-risk, rate: "match:polytope-majority"}

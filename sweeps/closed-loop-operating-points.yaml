@@ -23,6 +23,10 @@ filters:
   - {name: random-brake:idbf-average, aggregation: random-brake, rate: "match:idbf-average"}
   - {name: random-brake:idbf-average@+0.093, aggregation: random-brake, rate: "match:idbf-average@+0.093"}
   - {name: random-brake:idbf-average@+0.098, aggregation: random-brake, rate: "match:idbf-average@+0.098"}
+  # perfect perception that can only brake, and random braking at its rate: what targeting
+  # alone buys a brake-only filter
+  - {name: oracle-brake, aggregation: oracle-brake}
+  - {name: random-brake:oracle-brake, aggregation: random-brake, rate: "match:oracle-brake"}
   # no perception but learned, at the same three rates
   - {name: control-risk:idbf-average, aggregation: control-risk, rate: "match:idbf-average"}
   - {name: control-risk:idbf-average@+0.093, aggregation: control-risk, rate: "match:idbf-average@+0.093"}

@@ -242,3 +242,17 @@ def test_a_worker_that_cannot_build_its_filters_raises_the_error_in_its_first_ep
     closed_loop._init_worker(closed_loop.Setting(spec=None, collect={}, steps=1), {})
     with pytest.raises(MissingWeights, match="/nowhere"):
         closed_loop._episode_job(("ind", "merge", 0, 1))
+
+
+def test_oracle_brake_brakes_straight_exactly_where_the_simulator_calls_u_ref_unsafe():
+    import numpy as np
+
+    from lit_safety.data.simulator import BOUNDS
+    from lit_safety.filter.policies import OracleBrake
+
+    policy = OracleBrake()
+    policy.reset(0)
+    kept = policy.act(None, None, np.array([2.0, 0.3]), True)
+    assert not kept.intervened and kept.u.tolist() == [2.0, 0.3]
+    braked = policy.act(None, None, np.array([2.0, 0.3]), False)
+    assert braked.intervened and braked.u.tolist() == [BOUNDS[0][0], 0.3]

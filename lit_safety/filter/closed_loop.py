@@ -13,7 +13,8 @@ the same table holds the baselines that could beat them:
 - ``control-risk``: no perception, learned: full braking where gradient boosting on the last
   controls calls u_ref risky (``rate``, or ``match:F``, sets how often on the training frames);
 - ``oracle``: the simulator's counterfactual check of u_ref, and the closest safe candidate where
-  it fails: the best any perception could do.
+  it fails: the best any perception could do;
+- ``oracle-brake``: the same check, but full braking where it fails: a brake-only filter's best.
 
 The learned filters see what training saw: the collector's camera views, each member's backbone
 (its weights checked against the embedding store), the state encoder over the last T frames,

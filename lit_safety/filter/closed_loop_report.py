@@ -65,8 +65,9 @@ def paired_tests(df: pd.DataFrame, spec, n_boot: int = 2000) -> pd.DataFrame:
     base = baseline_names(spec)
     learned = [f["name"] for f in spec.filters if f["name"] not in base]
     against = [
-        f["name"] for f in spec.filters if f["name"] in base and f.get("aggregation") != "oracle"
-    ]
+        f["name"] for f in spec.filters
+        if f["name"] in base and f.get("aggregation") not in ("oracle", "oracle-brake")
+    ]  # fmt: skip
     wide = df.pivot_table(index="seed", columns="filter", values="failed", aggfunc="first").astype(
         bool
     )

@@ -23,7 +23,7 @@ from lit_safety.filter.safety_filter import ALIASES, SafetyFilter
 from lit_safety.filter.wrapper import OnlineFilter
 from lit_safety.members import client, load_member
 
-BASELINES = ("none", "no-accel", "random-brake", "control-risk", "oracle")
+BASELINES = ("none", "no-accel", "random-brake", "control-risk", "oracle", "oracle-brake")
 ENSEMBLE = "ensemble"  # a registered ensemble: {ensemble: {model: ensemble-<spec>, alias: A}}
 
 
@@ -142,6 +142,17 @@ class Oracle(Policy):
         return Step(alt, True, "optimal")
 
 
+class OracleBrake(Policy):
+    """Perfect perception that can only brake: full braking, the driver's steering, exactly
+    where the simulator calls u_ref unsafe. What a brake-only filter could do at best.
+    """
+
+    def act(self, env, views, u_ref, ref_safe):
+        if ref_safe:
+            return Step(np.asarray(u_ref, float))
+        return Step(np.array([BOUNDS[0][0], u_ref[1]]), True)
+
+
 class Learned(Policy):
     """A SafetyFilter over members, behind the same ``OnlineFilter`` as ``SafetyFilterWrapper``."""
 
@@ -239,6 +250,8 @@ def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[s
             out[f["name"]] = RandomBrake(braking_rate(f, rates))
         elif kind == "control-risk":
             out[f["name"]] = ControlRisk(*fit_control_risk(data), braking_rate(f, rates))
+        elif kind == "oracle-brake":
+            out[f["name"]] = OracleBrake()
         elif kind == "oracle":
             out[f["name"]] = Oracle(Counterfactual())
         elif kind == ENSEMBLE:
