@@ -118,7 +118,7 @@ class DataConfig(DatasetConfig):
     batch_size: int = 48
     # per-frame labels: train and score actions on the control-matched frames only, where the
     # controls alone do not foretell the label (what vision adds). ``false``: every frame, for a
-    # filter that should use what the controls tell too (README: "Members for the closed loop")
+    # filter that should use what the controls tell too (README: "A filter that only brakes")
     match_controls: bool = True
 
     def check_data(self, source: str) -> None:

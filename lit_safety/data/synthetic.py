@@ -6,9 +6,9 @@ control decides: pushing forward (u0 = +1) is pre-collision (label 2), backing o
 normal. Far away (d >= 1) everything is normal. A constant classifier scores 0.5 balanced
 accuracy; the true rule needs both the image and the control.
 
-With ``steer=True`` the band's control is the steering's size instead: steering hard either way
-(u1 = ±1, the side at random each frame) is pre-collision, straight ahead is normal. No single hyperplane
-a·u + b >= 0 separates that (it rules out one side only); two do.
+With ``steer=True`` the band's control is the steering's size instead: steering hard either
+way (u1 = ±1, the side at random each frame) is pre-collision, straight ahead is normal. No
+single hyperplane a·u + b >= 0 separates that (it rules out one side only); two do.
 """
 
 from __future__ import annotations
