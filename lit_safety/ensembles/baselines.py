@@ -23,6 +23,11 @@ NAME = "control-only"
 LEARNER = dict(max_iter=300, learning_rate=0.1, class_weight="balanced")  # gradient boosting
 
 
+def true_proba(model, x: np.ndarray) -> np.ndarray:
+    """P(label True) of a fitted scikit-learn classifier, whatever the order of its classes."""
+    return model.predict_proba(x)[:, list(model.classes_).index(True)]
+
+
 def _features(dm, history: int) -> np.ndarray:
     frames = dm.scenarios.frames
     controls = dm.scenarios.controls().astype(np.float64)
@@ -92,7 +97,7 @@ def _fit_and_score(dm, splits, history: int, seed: int, score_on) -> dict[str, O
                 p = np.full(r.size, float(train.action_safe.float().mean() >= 0.5 if kind == "action"
                                              else train.state_safe.float().mean() >= 0.5))  # fmt: skip
             else:
-                p = model.predict_proba(X[r.ravel()])[:, list(model.classes_).index(True)]
+                p = true_proba(model, X[r.ravel()])
             values[kind] = torch.tensor(p.reshape(r.shape) - 0.5, dtype=torch.float32)
         s = values["action"].shape
         out[split] = Outputs([NAME], torch.tensor([True]), values["state"][None], torch.zeros(1, *s, dm.control_dim),

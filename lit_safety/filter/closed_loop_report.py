@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from lit_safety.filter.policies import BASELINES
+from lit_safety.filter.policies import BASELINES, ORACLES
 from lit_safety.members import experiment_id
 from lit_safety.stats import Resamples, mcnemar_p, paired_rate, wilson
 
@@ -65,9 +65,8 @@ def paired_tests(df: pd.DataFrame, spec, n_boot: int = 2000) -> pd.DataFrame:
     base = baseline_names(spec)
     learned = [f["name"] for f in spec.filters if f["name"] not in base]
     against = [
-        f["name"] for f in spec.filters
-        if f["name"] in base and f.get("aggregation") not in ("oracle", "oracle-brake")
-    ]  # fmt: skip
+        f["name"] for f in spec.filters if f["name"] in base and f.get("aggregation") not in ORACLES
+    ]
     wide = df.pivot_table(index="seed", columns="filter", values="failed", aggfunc="first").astype(
         bool
     )

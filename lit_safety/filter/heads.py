@@ -39,26 +39,27 @@ class MemberHeads:
         ]
 
     def __call__(self, batch: dict) -> HeadValues:
-        """A member with fewer rows than K repeats its last one: the same constraint."""
+        """K is the most rows any member gives; one with fewer repeats its last row (the same
+        constraint).
+        """
         n, size = len(self.members), len(batch["controls"])
-        m = self.members[0].hparams.control_dim
-        k = max(m_.hparams.get("rows", 1) for m_ in self.members)
-        a, b = np.empty((n, size, k, m), np.float32), np.empty((n, size, k), np.float32)
         barrier = np.full((n, size), np.nan, np.float32)
-
-        def put(i, ai, bi) -> None:
-            a[i], b[i] = ai[..., -1:, :], bi[..., -1:]
-            a[i, ..., : ai.shape[-2], :], b[i, ..., : bi.shape[-1]] = ai, bi
-
+        parts = []  # (member indices, a [.., B, K_i, m], b [.., B, K_i])
         for idx, group in self.groups:
             ga, gb, gbar = group(batch)
-            put(idx, ga.numpy(), gb.numpy())
+            parts.append((idx, ga.numpy(), gb.numpy()))
             barrier[idx] = gbar.numpy()
         for i in self.single:
             model = self.members[i]
             x = model.encode(batch)[:, -1]
             ai, bi = model.constraints(x)
-            put(i, ai.detach().numpy(), bi.detach().numpy())
+            parts.append((i, ai.detach().numpy(), bi.detach().numpy()))
             if model.has_barrier:
                 barrier[i] = model.barrier(x).detach().numpy()
+        k = max(p[1].shape[-2] for p in parts)
+        a = np.empty((n, size, k, parts[0][1].shape[-1]), np.float32)
+        b = np.empty((n, size, k), np.float32)
+        for i, ai, bi in parts:
+            a[i], b[i] = ai[..., -1:, :], bi[..., -1:]
+            a[i, ..., : ai.shape[-2], :], b[i, ..., : bi.shape[-1]] = ai, bi
         return HeadValues(a, b, barrier)

@@ -16,6 +16,7 @@ from lit_safety.aggregators import aggregator_names, create_aggregator
 from lit_safety.config import ConfigError
 from lit_safety.data.matching import HISTORY, control_history
 from lit_safety.data.simulator import BOUNDS, Counterfactual, safe_alternative
+from lit_safety.ensembles.baselines import LEARNER, true_proba
 from lit_safety.ensembles.registered import load_ensemble
 from lit_safety.ensembles.spec import resolve
 from lit_safety.filter.embedder import OnlineEmbedder
@@ -23,7 +24,11 @@ from lit_safety.filter.safety_filter import ALIASES, SafetyFilter
 from lit_safety.filter.wrapper import OnlineFilter
 from lit_safety.members import client, load_member
 
-BASELINES = ("none", "no-accel", "random-brake", "control-risk", "oracle", "oracle-brake")
+ORACLES = (
+    "oracle",
+    "oracle-brake",
+)  # read the simulator's verdict: no filter is tested against them
+BASELINES = ("none", "no-accel", "random-brake", "control-risk", *ORACLES)
 ENSEMBLE = "ensemble"  # a registered ensemble: {ensemble: {model: ensemble-<spec>, alias: A}}
 
 
@@ -36,6 +41,11 @@ class Step:
     u: np.ndarray
     intervened: bool = False
     status: str = "unconstrained"
+
+
+def brake(u_ref: np.ndarray, status: str = "unconstrained") -> Step:
+    """The braking baselines' intervention: full braking, the driver's steering."""
+    return Step(np.array([BOUNDS[0][0], u_ref[1]]), True, status)
 
 
 class Policy:
@@ -61,7 +71,7 @@ class RandomBrake(Policy):
 
     def act(self, env, views, u_ref, ref_safe):
         if self.rng.random() < self.rate:
-            return Step(np.array([BOUNDS[0][0], u_ref[1]]), True)
+            return brake(u_ref)
         return Step(u_ref)
 
 
@@ -85,15 +95,11 @@ class ControlRisk(Policy):
         """P(unsafe) of u_ref after the controls this episode applied, newest last."""
         controls = np.array([*self.applied[-(HISTORY - 1) :], u_ref], dtype=float)
         x = control_history(controls, np.zeros(len(controls)))[-1:]
-        return float(self.model.predict_proba(x)[0, list(self.model.classes_).index(True)])
+        return float(true_proba(self.model, x)[0])
 
     def act(self, env, views, u_ref, ref_safe):
         risky = self.risk(u_ref) > self.threshold
-        step = (
-            Step(np.array([BOUNDS[0][0], u_ref[1]]), True)
-            if risky
-            else Step(np.asarray(u_ref, float))
-        )
+        step = brake(u_ref) if risky else Step(np.asarray(u_ref, float))
         self.applied.append(step.u)
         return step
 
@@ -121,12 +127,10 @@ def fit_control_risk(data: Path, seed: int = 0):
     """(model, its P(unsafe) on the training frames) from a dataset's per-frame action labels."""
     from sklearn.ensemble import HistGradientBoostingClassifier
 
-    from lit_safety.ensembles.baselines import LEARNER
-
     x, unsafe, train = control_risk_data(data)
     model = HistGradientBoostingClassifier(**LEARNER, random_state=seed)
     model.fit(x[train], unsafe[train])
-    return model, model.predict_proba(x[train])[:, list(model.classes_).index(True)]
+    return model, true_proba(model, x[train])
 
 
 class Oracle(Policy):
@@ -138,7 +142,7 @@ class Oracle(Policy):
             return Step(u_ref)
         alt = safe_alternative(env, u_ref, self.cf)
         if alt is None:
-            return Step(np.array([BOUNDS[0][0], u_ref[1]]), True, "infeasible")
+            return brake(u_ref, "infeasible")
         return Step(alt, True, "optimal")
 
 
@@ -150,7 +154,7 @@ class OracleBrake(Policy):
     def act(self, env, views, u_ref, ref_safe):
         if ref_safe:
             return Step(np.asarray(u_ref, float))
-        return Step(np.array([BOUNDS[0][0], u_ref[1]]), True)
+        return brake(u_ref)
 
 
 class Learned(Policy):
