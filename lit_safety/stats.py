@@ -168,9 +168,11 @@ def paired_balanced(r: Resamples, decision_a, decision_b, safe, keys=(None, None
     return Comparison(pa - pb, interval(draws), float(draws.std()), len(safe), len(r.names))
 
 
-def paired_rate(r: Resamples, fail_a, fail_b) -> Comparison:
-    """Failure rate of A minus that of B over the same paired episodes, resampled by cluster."""
-    v = np.stack([np.asarray(fail_a, float), np.asarray(fail_b, float), np.ones(len(fail_a))], 1)
+def paired_mean(r: Resamples, a, b) -> Comparison:
+    """Mean of A minus mean of B over the same paired samples (episodes), resampled by cluster:
+    a failure rate's difference for 0/1 values, a progress difference for metres.
+    """
+    v = np.stack([np.asarray(a, float), np.asarray(b, float), np.ones(len(a))], 1)
     tot = r.totals(v)
     draws = (tot[:, 0] - tot[:, 1]) / np.maximum(tot[:, 2], 1)
     delta = float(v[:, 0].mean() - v[:, 1].mean())

@@ -1,3 +1,4 @@
+import numpy as np
 import pandas as pd
 import pytest
 import yaml
@@ -143,8 +144,10 @@ def test_a_paired_verdict_needs_the_exact_test_too():
                                    {"name": "f", "aggregation": "majority"}])  # fmt: skip
 
     def episodes(n_fail_none, n):
-        rows = [{"seed": s, "filter": "none", "failed": s < n_fail_none} for s in range(n)]
-        return pd.DataFrame(rows + [{"seed": s, "filter": "f", "failed": False} for s in range(n)])
+        rows = [{"seed": s, "filter": "none", "failed": s < n_fail_none, "progress": 100.0}
+                for s in range(n)]  # fmt: skip
+        return pd.DataFrame(rows + [{"seed": s, "filter": "f", "failed": False, "progress": 100.0}
+                                    for s in range(n)])  # fmt: skip
 
     # two episodes, both failing without the filter: the bootstrap says [-1, -1], McNemar p = 0.5
     two = paired_tests(episodes(2, 2), spec, n_boot=200).iloc[0]
@@ -154,6 +157,33 @@ def test_a_paired_verdict_needs_the_exact_test_too():
         0
     ]  # 12 discordant pairs: p < 0.001
     assert many.mcnemar_p < 0.001 and many.fewer_failures == "holds"
+    assert many.progress_diff_m == 0 and many.more_progress == "not significant"
+
+
+def test_the_paired_progress_difference_is_resampled_by_episode():
+    from lit_safety.filter.closed_loop import ClosedLoopSpec
+    from lit_safety.filter.closed_loop_report import paired_tests
+
+    spec = ClosedLoopSpec(filters=[{"name": "none", "aggregation": "none"},
+                                   {"name": "f", "aggregation": "majority"}])  # fmt: skip
+    # 40 episodes; the filter drives 4 m farther on every one: the difference is exactly 4 m and
+    # every resample says so. With ±4 m of alternating noise on top, half the episodes gain 8 m
+    # and half 0, so the mean stays 4 and the interval (sd 4 / sqrt(40) = 0.63) excludes 0
+    base = np.linspace(120, 180, 40)
+    for gain, lo in ((np.full(40, 4.0), 4.0), (4.0 + 4.0 * (-1.0) ** np.arange(40), 2.0)):
+        rows = [
+            {"seed": s, "filter": "none", "failed": False, "progress": base[s]} for s in range(40)
+        ]
+        rows += [{"seed": s, "filter": "f", "failed": False, "progress": base[s] + gain[s]}
+                 for s in range(40)]  # fmt: skip
+        t = paired_tests(pd.DataFrame(rows), spec, n_boot=500).iloc[0]
+        lo_ci, hi_ci = (float(x) for x in t.progress_ci.strip("[]").split(","))
+        assert t.progress_diff_m == pytest.approx(4.0) and t.more_progress == "holds"
+        assert lo <= lo_ci <= 4.0 <= hi_ci <= 8.0 - lo
+    # a filter that loses 4 m on every episode: "fails"
+    rows = [{"seed": s, "filter": n, "failed": False, "progress": base[s] - 4.0 * (n == "f")}
+            for s in range(40) for n in ("none", "f")]  # fmt: skip
+    assert paired_tests(pd.DataFrame(rows), spec, n_boot=200).iloc[0].more_progress == "fails"
 
 
 def test_a_filter_of_members_from_different_splits_is_refused():

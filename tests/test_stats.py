@@ -16,7 +16,7 @@ from lit_safety.stats import (
     paired_against_mean,
     paired_balanced,
     paired_eir,
-    paired_rate,
+    paired_mean,
     wilson,
 )
 
@@ -98,7 +98,7 @@ def test_paired_failure_rates_over_episodes():
     r = Resamples.draw(np.arange(40), 2000, seed=0)
     a = np.zeros(40, bool)
     b = np.arange(40) < 20
-    c = paired_rate(r, a, b)
+    c = paired_mean(r, a, b)
     assert c.delta == pytest.approx(-0.5) and c.ci[1] < 0
 
 

@@ -6,6 +6,9 @@ the failure-rate difference with a 95 % interval resampled by episode, the exact
 and a verdict (the filter fails less: ``holds``; more: ``fails``; else ``not significant``). A
 verdict needs both the interval to exclude 0 and McNemar's p < 0.05: on a handful of episodes
 the bootstrap interval collapses (two episodes give [-1, -1]) while the exact test does not.
+Each pair also carries the difference in distance travelled, on the same resamples, and its
+interval's verdict (``more_progress``): two filters that fail equally often are told apart by
+what they cost the driver.
 """
 
 from __future__ import annotations
@@ -18,7 +21,8 @@ import pandas as pd
 
 from lit_safety.filter.policies import BASELINES, ORACLES
 from lit_safety.members import experiment_id
-from lit_safety.stats import Resamples, mcnemar_p, paired_rate, wilson
+from lit_safety.stats import Resamples, mcnemar_p, paired_mean, wilson
+from lit_safety.stats import verdict as interval_verdict
 
 
 def mark_failures(df: pd.DataFrame, stall_fraction: float) -> pd.DataFrame:
@@ -70,6 +74,7 @@ def paired_tests(df: pd.DataFrame, spec, n_boot: int = 2000) -> pd.DataFrame:
     wide = df.pivot_table(index="seed", columns="filter", values="failed", aggfunc="first").astype(
         bool
     )
+    progress = df.pivot_table(index="seed", columns="filter", values="progress", aggfunc="first")
     # a random-braking baseline matched to filter F is compared with F only
     matched = {f["name"]: str(f["rate"])[6:] for f in spec.filters
                if str(f.get("rate", "")).startswith("match:")}  # fmt: skip
@@ -79,16 +84,20 @@ def paired_tests(df: pd.DataFrame, spec, n_boot: int = 2000) -> pd.DataFrame:
         for b in against:
             if matched.get(b, a) != a:
                 continue
-            c = paired_rate(r, wide[a].to_numpy(), wide[b].to_numpy())
+            c = paired_mean(r, wide[a].to_numpy(), wide[b].to_numpy())
             worse, better = int((wide[a] & ~wide[b]).sum()), int((~wide[a] & wide[b]).sum())
             # fewer failures is better, so the claim "a beats b" holds when a - b is below 0
             p = mcnemar_p(worse, better)
             verdict = ("not significant" if p >= 0.05 else "holds" if c.ci[1] < 0
                        else "fails" if c.ci[0] > 0 else "not significant")  # fmt: skip
+            # what the filter costs or saves in distance, on the same resamples: at an equal
+            # failure rate, the filter that keeps the car moving is the better one
+            m = paired_mean(r, progress[a].to_numpy(), progress[b].to_numpy())
             rows.append({"filter": a, "against": b, "episodes": c.n_samples, "failure_diff": c.delta,
                          "ci": f"[{c.ci[0]:+.3f}, {c.ci[1]:+.3f}]", "filter_only_fails": worse,
-                         "baseline_only_fails": better, "mcnemar_p": p,
-                         "fewer_failures": verdict})  # fmt: skip
+                         "baseline_only_fails": better, "mcnemar_p": p, "fewer_failures": verdict,
+                         "progress_diff_m": m.delta, "progress_ci": f"[{m.ci[0]:+.1f}, {m.ci[1]:+.1f}]",
+                         "more_progress": interval_verdict(m.ci)})  # fmt: skip
     return pd.DataFrame(rows)
 
 
