@@ -130,6 +130,29 @@ def git_commit() -> str:
         return "unknown"
 
 
+def provenance() -> dict[str, str]:
+    """What a member's numbers depend on besides its seed and config: the code, torch, and the
+    CPU's vector kernels. The same seed gives the same member on one machine; a CPU whose
+    kernels differ (AVX2 against AVX-512) rounds differently, and training drifts (README:
+    "Determinism"), so two runs that disagree can be told apart by these tags.
+    """
+    import platform
+
+    import torch
+
+    model = next((line.split(":", 1)[1].strip() for line in _cpuinfo() if line.startswith("model name")),
+                 platform.processor() or platform.machine())  # fmt: skip
+    return {"git_commit": git_commit(), "torch_version": torch.__version__,
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "cpu_model": model}  # fmt: skip
+
+
+def _cpuinfo() -> list[str]:
+    try:
+        return Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return []
+
+
 def save_member(model, folder: str | os.PathLike, split: dict | None = None) -> Path:
     """Write ``model.safetensors`` and ``config.json`` atomically into ``folder``; ``split``: the
     fingerprint of the split it was trained on (``SafetyDataModule.split_fingerprint``).

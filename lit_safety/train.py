@@ -35,8 +35,8 @@ from lit_safety.members import (
     check_reachable,
     create_version,
     experiment_id,
-    git_commit,
     log_member_artifacts,
+    provenance,
     registered_name,
     save_member,
     tracking_uri,
@@ -176,7 +176,7 @@ def mlflow_logger(cfg: TrainConfig, name: str, dm: SafetyDataModule):
     )
     config = {f"config.{k}": v for k, v in asdict(cfg).items() if k not in ("hparams", "tags")}
     logger.log_hyperparams({**config, "config.data": dm.hparams.data, "dataset_hash": dm.dataset_hash,
-                            "git_commit": git_commit()})  # fmt: skip
+                            **provenance()})  # fmt: skip
     return logger
 
 
@@ -242,7 +242,7 @@ def member_tags(cfg: TrainConfig, model, dm: SafetyDataModule, metrics: dict) ->
     """The version's tags: what it is, and the split it was trained on (``split_hash``)."""
     return {
         "method": cfg.method, "backbone": cfg.backbone, "seed": cfg.seed, "head": model.hparams.head,
-        "hparams": json.dumps(cfg.hparams, sort_keys=True), "git_commit": git_commit(),
+        "hparams": json.dumps(cfg.hparams, sort_keys=True), **provenance(),
         "dataset_hash": dm.dataset_hash, "split_hash": dm.split_hash,
         "split": json.dumps(dm.split_fingerprint(), sort_keys=True), **cfg.tags,
         **{k: f"{v:.6g}" for k, v in metrics.items()},

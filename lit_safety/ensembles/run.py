@@ -111,8 +111,12 @@ def build_ensembles(
     )
     import mlflow
 
+    from lit_safety.members import provenance
+
     with mlflow.start_run(experiment_id=experiment_id("ensembles"), run_name=spec.name):
-        mlflow.log_params({"spec": spec.source, "pool": spec.pool, "members": len(refs)})
+        mlflow.log_params(
+            {"spec": spec.source, "pool": spec.pool, "members": len(refs), **provenance()}
+        )
         mlflow.log_params(
             {
                 f"members.{label}"[:250]: ",".join(f"v{r.version}" for r in rs)

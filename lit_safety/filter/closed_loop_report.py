@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from lit_safety.filter.policies import BASELINES, ORACLES
-from lit_safety.members import experiment_id
+from lit_safety.members import experiment_id, provenance
 from lit_safety.stats import Resamples, mcnemar_p, paired_mean, wilson
 from lit_safety.stats import verdict as interval_verdict
 
@@ -141,6 +141,9 @@ def write_results(spec, rows: list[dict], log) -> Path:
     (folder / "closed_loop.md").write_text(md)
     plot(table, folder / "closed_loop.png")
     with mlflow.start_run(experiment_id=experiment_id("closed-loop"), run_name=spec.name):
+        mlflow.log_params(
+            {"spec": spec.source, "episodes": spec.episodes, "seed": spec.seed, **provenance()}
+        )
         for _, r in table.iterrows():
             p = re.sub(
                 r"[^\w\-. :/]", "_", f"{r['split']}.{r['filter']}"
