@@ -4,6 +4,8 @@ data: data/highway-demo
 ood_towns: [two-way, exit]
 pool: demo
 methods: [idbf, sablas, dh, dh-polytope]
+# the paper's method rows, and the polytope's own (its members vote and average as any member)
+method_combos: [[idbf], [sablas], [dh], [dh-polytope], [sablas, idbf, dh], [sablas, idbf]]
 backbones: [ae-conv, random-vit]
 large: {methods: [idbf, sablas], backbone: ae-conv, heads: [deeper, wider]}
 table2: {backbone: ae-conv, methods: [sablas, idbf]}

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import time
 from functools import partial
+from pathlib import Path
 
 import numpy as np
 
@@ -108,6 +109,27 @@ def one_step(flt, batch, u_ref):
     return flt.filter(h.a, h.b, u_ref)
 
 
+def ae_conv():
+    """The pre-trained ae-conv, or where none is (a fresh machine) the same encoder with random
+    weights: latency does not depend on what the weights are."""
+    import json
+    import tempfile
+
+    from safetensors.torch import save_file
+
+    from lit_safety.backbones import MissingWeights, create_backbone
+    from lit_safety.backbones.autoencoder import conv_encoder
+
+    try:
+        return create_backbone("ae-conv"), ""
+    except MissingWeights:
+        folder = Path(tempfile.mkdtemp())
+        save_file(conv_encoder(256).state_dict(), folder / "ae-conv.safetensors")
+        (folder / "ae-conv.json").write_text(json.dumps({"latent": 256, "image_size": 64}))
+        backbone = create_backbone("ae-conv", weights=str(folder / "ae-conv.safetensors"))
+        return backbone, " (random weights: no pre-trained ae-conv on this machine)"
+
+
 def step_latency() -> None:
     """One closed-loop step per component, for 1, 5 and 15 members (iDBF and SABLAS, the demo's
     shapes: 5 cameras x 256, a window of 5): the backbone on 5 views, the heads stacked against
@@ -115,7 +137,6 @@ def step_latency() -> None:
     import torch
     from PIL import Image
 
-    from lit_safety.backbones import create_backbone
     from lit_safety.filter.heads import MemberHeads
     from lit_safety.methods import create_method
 
@@ -123,13 +144,13 @@ def step_latency() -> None:
     print(
         "per-step latency, 1 thread, p50 / p99 in ms, quietest of 3 passes (window 5, 5 cameras x 256, batch 1):"
     )
-    backbone = create_backbone("ae-conv")
+    backbone, note = ae_conv()
     views = [Image.fromarray(np.full((64, 64, 3), 90 + 20 * i, np.uint8)) for i in range(5)]
     with torch.no_grad():
         p50, p99 = percentiles(
             lambda: backbone(torch.stack([backbone.preprocess(v) for v in views])), 100
         )
-    print(f"  backbone ae-conv, 5 views: {p50:.2f} / {p99:.2f}")
+    print(f"  backbone ae-conv, 5 views: {p50:.2f} / {p99:.2f}{note}")
     torch.manual_seed(0)
     batch = {"embeddings": {"ae-conv": torch.randn(1, 5, 5, 256)}, "controls": torch.randn(1, 5, 2)}
     u_ref = np.array([[2.0, 0.1]])
