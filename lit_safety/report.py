@@ -85,7 +85,11 @@ def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
     lines += ["## Closed loop: the reference driver behind each filter", "",
               "An episode fails by a collision, by leaving the road, or by a stall (less than half the unfiltered "
               "car's distance on the same seed). Failure intervals are Wilson's; the paired tests resample episodes "
-              "and give McNemar's exact p.", "",
+              "and give McNemar's exact p; `progress_diff_m` is the paired difference in distance travelled.", "",
+              "These episodes are few: they show the filters working, not which is better. What decides a filter "
+              "against random braking at its own rate is a pre-registered run on fresh seeds: `lit-safety "
+              "closed-loop --filter sweeps/closed-loop-confirm.yaml` (200 IND episodes; README: \"Where the "
+              "evidence stands\").", "",
               _section(folder, "closed_loop.md"), "![failures](closed_loop.png)", "",
               "## Stage times (seconds, when each stage last ran)", "",
               "| stage | seconds |", "| --- | --- |", *[f"| {k} | {v:.0f} |" for k, v in seconds.items()], "",
