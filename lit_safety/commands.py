@@ -77,6 +77,7 @@ class SweepRunConfig:
     accelerator: str | None = None  # overrides the file's (cpu, gpu, mps, auto)
     workers: int = 0  # processes on this machine, each taking whole pairs and its share of
     # cores; 0: one per core, at most one per pair
+    seed: int | None = None  # a replicate: the file's sweep with this seed, pool <name>-s<seed>
 
 
 @dataclass
@@ -181,6 +182,8 @@ def run_sweep(cfg: SweepRunConfig) -> None:
     from lit_safety.sweep import load_spec, run_sweep  # Optuna and the trial loop
 
     spec = load_spec(cfg.spec)
+    if cfg.seed is not None:
+        spec = spec.replicate(cfg.seed)
     spec.storage = cfg.storage or spec.storage
     spec.trials = cfg.trials or spec.trials
     spec.accelerator = cfg.accelerator or spec.accelerator

@@ -38,6 +38,20 @@ def mcnemar_p(b: int, c: int) -> float:
     return min(1.0, 2 * tail)
 
 
+def sign_flip_p(d, n: int = 20_000, seed: int = 0) -> float:
+    """Two-sided p of a paired mean difference: each sample's difference flips sign at random
+    under the null. For 0/±1 differences (one pair of filters over episodes) it is McNemar's
+    exact test, up to Monte Carlo error; it also takes differences averaged over replicas.
+    """
+    d = np.asarray(d, float)
+    d = d[d != 0]
+    if len(d) == 0:
+        return 1.0
+    signs = np.random.default_rng(seed).choice((-1.0, 1.0), size=(n, len(d)))
+    hits = int((np.abs(signs @ d) >= abs(d.sum()) - 1e-9).sum())
+    return min(1.0, (hits + 1) / (n + 1))
+
+
 def verdict(ci: tuple[float, float]) -> str:
     lo, hi = ci
     return HOLDS if lo > 0 else FAILS if hi < 0 else NOT_SIGNIFICANT

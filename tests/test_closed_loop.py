@@ -286,3 +286,51 @@ def test_oracle_brake_brakes_straight_exactly_where_the_simulator_calls_u_ref_un
     assert not kept.intervened and kept.u.tolist() == [2.0, 0.3]
     braked = policy.act(None, None, np.array([2.0, 0.3]), False)
     assert braked.intervened and braked.u.tolist() == [BOUNDS[0][0], 0.3]
+
+
+def test_pools_replicate_a_filter_and_its_matched_baseline(tmp_path):
+    from lit_safety.config import ConfigError
+    from lit_safety.filter.closed_loop import load_spec
+
+    spec = {"name": "pv", "data": str(tmp_path), "scenario_types": {"ind": ["highway"]},
+            "filters": [{"name": "f", "aggregation": "majority", "members": [{"model": "dh-x"}],
+                         "pools": ["a", "b"]},
+                        {"name": "rb", "aggregation": "random-brake", "rate": "match:f"},
+                        {"name": "no-accel", "aggregation": "no-accel"}]}  # fmt: skip
+    path = tmp_path / "pv.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    got = {f["name"]: f for f in load_spec(str(path)).filters}
+    assert list(got) == ["none", "f@a", "f@b", "rb@a", "rb@b", "no-accel"]
+    assert got["f@b"]["members"] == [{"model": "dh-x", "pool": "b"}] and "pools" not in got["f@b"]
+    assert got["rb@a"]["rate"] == "match:f@a" and got["rb@b"]["replica_of"] == "rb"
+    for bad, match in (({"pools": ["a"]}, "two or more distinct"),
+                       ({"pools": ["a", "a"]}, "two or more distinct"),
+                       ({"members": None}, "pools needs members")):  # fmt: skip
+        f = {**spec["filters"][0], **bad}
+        f = {k: v for k, v in f.items() if v is not None}
+        path.write_text(yaml.safe_dump({**spec, "filters": [f]}))
+        with pytest.raises(ConfigError, match=match):  # a SpecError is a ConfigError: exit 2
+            load_spec(str(path))
+
+
+def test_a_filter_over_pools_is_tested_pooled_against_each_baseline():
+    from lit_safety.filter.closed_loop_report import paired_tests
+    from lit_safety.filter.closed_loop_spec import ClosedLoopSpec, replicate_pools
+
+    filters = replicate_pools([{"name": "none", "aggregation": "none"},
+                               {"name": "f", "aggregation": "majority", "members": [{}], "pools": ["a", "b"]},
+                               {"name": "rb", "aggregation": "random-brake", "rate": "match:f"}])  # fmt: skip
+    spec = ClosedLoopSpec(filters=filters)
+    # 40 episodes: no filter fails on the first 20, rb@a on the first 10, rb@b on the first 20,
+    # both pools' filters on none. Pooled against rb, per episode: -1 (s < 10), -0.5 (s < 20), 0
+    fails = {"none": 20, "f@a": 0, "f@b": 0, "rb@a": 10, "rb@b": 20}
+    rows = [{"seed": s, "filter": n, "failed": s < k, "progress": 150.0 + (n == "f@a")}
+            for n, k in fails.items() for s in range(40)]  # fmt: skip
+    t = paired_tests(pd.DataFrame(rows), spec, n_boot=500).set_index(["filter", "against"])
+    pooled = t.loc[("f (2 pools)", "rb")]
+    assert pooled.failure_diff == pytest.approx(-0.375) and pooled.fewer_failures == "holds"
+    assert pooled.sign_flip_p < 0.001 and pooled.progress_diff_m == pytest.approx(0.5)
+    assert t.loc[("f (2 pools)", "none")].failure_diff == pytest.approx(-0.5)
+    # each pool is still tested on its own, against its own matched baseline only
+    assert t.loc[("f@a", "rb@a")].failure_diff == pytest.approx(-0.25)
+    assert ("f@a", "rb@b") not in t.index and ("f (2 pools)", "rb@a") not in t.index

@@ -17,6 +17,7 @@ from lit_safety.stats import (
     paired_balanced,
     paired_eir,
     paired_mean,
+    sign_flip_p,
     wilson,
 )
 
@@ -92,6 +93,18 @@ def test_against_mean_member_and_eir():
     # 0-1 EIR: members err on 0 and 1/2 of frames (mean 1/4); the ensemble on none -> EIR 1
     e = paired_eir(r, good, np.stack([good, bad]), safe)
     assert e.delta == pytest.approx(1.0) and e.verdict == "holds"
+
+
+def test_the_sign_flip_test_is_mcnemars_on_one_pair_of_filters():
+    # 10 episodes only A fails, 2 only B fails, 28 both or neither: McNemar's exact two-sided
+    # p = 2 (1 + 12 + 66) / 4096 = 0.0386; the sign-flip test of the same differences agrees
+    d = np.array([1.0] * 10 + [-1.0] * 2 + [0.0] * 28)
+    assert mcnemar_p(10, 2) == pytest.approx(2 * 79 / 4096)
+    assert sign_flip_p(d) == pytest.approx(2 * 79 / 4096, abs=0.005)
+    assert sign_flip_p(np.zeros(10)) == 1.0
+    assert sign_flip_p(np.array([0.5, -0.5] * 20)) == 1.0  # balanced: no evidence either way
+    # averaged over replicas the differences are fractions: 6 episodes of -0.5, none positive
+    assert sign_flip_p(np.array([-0.5] * 6 + [0.0] * 30)) == pytest.approx(2 / 64, abs=0.006)
 
 
 def test_paired_failure_rates_over_episodes():

@@ -76,6 +76,24 @@ def test_tiny_sweep_registers_exactly_the_pools(sweep_data, tracking, tmp_path):
     )
 
 
+def test_a_replicate_sweep_trains_its_own_pool_with_another_seed(sweep_data, tracking, tmp_path):
+    spec = load_spec(write_spec(tmp_path, sweep_data, trials=2, pool_size=1,
+                                pairs=[{"method": "dh", "backbone": "tiny"}]))  # fmt: skip
+    rep = spec.replicate(7)
+    assert (rep.name, rep.seed, spec.name, spec.seed) == ("t-s7", 7, "t", 0)
+    assert rep.study_name(rep.pairs[0]) == "t-s7:dh-tiny" and rep.storage_url == spec.storage_url
+    for s in (spec, rep):
+        run_sweep(s, log=lambda *a, **k: None)
+    assert set(client().get_registered_model("dh-tiny").aliases) == {"t-1", "t-s7-1"}
+    lrs = [{t.params["lr"] for t in optuna.load_study(study_name=s.study_name(s.pairs[0]),
+                                                        storage=s.storage_url).trials}
+           for s in (spec, rep)]  # fmt: skip
+    assert not lrs[0] & lrs[1]  # another sampler seed: other hyper-parameters
+    # one member per pool; the replicate's members train from seeds 7000 + trial number
+    seeds = sorted(int(v.tags["seed"]) for v in versions("dh-tiny"))
+    assert len(seeds) == 2 and seeds[0] in (0, 1) and seeds[1] in (7000, 7001)
+
+
 @pytest.mark.parametrize(
     "change, message",
     [

@@ -34,13 +34,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lit_safety.config import load_config, require, require_positive
 from lit_safety.data.collect_config import CollectConfig
 from lit_safety.data.driver import DriverStyle, ReferenceDriver
 from lit_safety.data.simulator import (
     BOUNDS,
-    IND_TYPES,
-    OOD_TYPES,
     Counterfactual,
     advance,
     failed,
@@ -48,91 +45,17 @@ from lit_safety.data.simulator import (
 )
 from lit_safety.data.views import observe, view_grid
 from lit_safety.filter.closed_loop_report import write_results
+from lit_safety.filter.closed_loop_spec import (  # noqa: F401 (the spec is read from here too)
+    FILTER_KEYS,
+    ClosedLoopSpec,
+    load_spec,
+    replicate_pools,
+)
 from lit_safety.filter.policies import (
-    ENSEMBLE,
     Policy,
-    SpecError,
     build_policies,
     control_risk_data,
-    ensemble_selector,
-    filter_kinds,
 )
-
-FILTER_KEYS = {"name", "aggregation", "members", "solver", "rate", "fallback", "metric", "weights",
-               "consensus", "ensemble", "margin"}  # fmt: skip
-
-
-@dataclass
-class ClosedLoopSpec:
-    """The episodes every filter drives and the filters; a filter's own keys are ``FILTER_KEYS``."""
-
-    name: str = "closed-loop"
-    data: str = "data/highway-demo"  # the collected dataset: its settings replay its scenarios
-    reports: str = "reports"
-    episodes: int = 5  # per scenario type
-    seconds: float | None = None  # per episode (default: the dataset's own)
-    seed: int = 10_000
-    scenario_types: dict = field(default_factory=dict)  # {ind: [...], ood: [...]}
-    filters: list[dict] = field(default_factory=list)
-    window: int = 5  # frames the members see
-    workers: int = 2
-    stall_fraction: float = 0.5  # stalled: less than this fraction of the unfiltered distance
-    fallback: str = "brake"  # an infeasible QP's control (qp.FALLBACKS); a filter may override
-    metric: str = "box"  # the QP's distance (README: measured); a filter may override
-    source: str = "spec"
-
-    def check(self, path: str) -> None:
-        require_positive(
-            path, {"episodes": self.episodes, "workers": self.workers, "window": self.window}
-        )
-        if self.seconds is not None:
-            require_positive(path, {"seconds": self.seconds}, 0.2)
-        v = self.stall_fraction
-        require(
-            isinstance(v, int | float) and 0 <= v <= 1,
-            path,
-            "stall_fraction",
-            "a fraction in [0, 1]",
-            v,
-        )
-        for split, types in self.scenario_types.items():
-            bad = [t for t in types if t not in (*IND_TYPES, *OOD_TYPES)]
-            if bad:
-                raise SpecError(
-                    f"{path}: scenario_types.{split}: unknown {bad}; known: {IND_TYPES + OOD_TYPES}"
-                )
-        names = [f.get("name") for f in self.filters]
-        for f in self.filters:
-            if "ensemble" in f:  # a registered ensemble brings its own aggregation
-                f.setdefault("aggregation", ENSEMBLE)
-                ensemble_selector(f)
-                if f["aggregation"] != ENSEMBLE or "members" in f:
-                    raise SpecError(f"{path}: filter {f.get('name')}: an ensemble filter takes its "
-                                    "members and aggregation from the registered ensemble")  # fmt: skip
-            margin = f.get("margin", 0.0)
-            require(isinstance(margin, int | float) and not isinstance(margin, bool), path,
-                    f"filter {f.get('name')}: margin", "a number (rows ask a·u + b >= margin)", margin)  # fmt: skip
-            bad = set(f) - FILTER_KEYS
-            if bad:
-                raise SpecError(f"{path}: filter {f.get('name')}: unknown key(s) {sorted(bad)}")
-            if f.get("aggregation", "none") not in filter_kinds():
-                raise SpecError(
-                    f"{path}: filter {f.get('name')}: aggregation {f.get('aggregation')!r} "
-                    f"is not one of {filter_kinds()}"
-                )
-            rate = str(f.get("rate", ""))
-            if rate.startswith("match:") and rate[6:] not in names:
-                raise SpecError(
-                    f"{path}: filter {f['name']}: rate {rate} names no filter of the spec"
-                )
-
-
-def load_spec(path: str) -> ClosedLoopSpec:
-    """Read and check a closed-loop spec; the unfiltered baseline ``none`` is always driven."""
-    spec = load_config(path, ClosedLoopSpec, SpecError)
-    if "none" not in [f.get("aggregation") for f in spec.filters]:
-        spec.filters.insert(0, {"name": "none", "aggregation": "none"})
-    return spec
 
 
 def at_corner(u: np.ndarray, tol: float = 1e-6) -> bool:

@@ -21,7 +21,7 @@ import pandas as pd
 
 from lit_safety.filter.policies import BASELINES, ORACLES
 from lit_safety.members import experiment_id, provenance
-from lit_safety.stats import Resamples, mcnemar_p, paired_mean, wilson
+from lit_safety.stats import Resamples, mcnemar_p, paired_mean, sign_flip_p, wilson
 from lit_safety.stats import verdict as interval_verdict
 
 
@@ -88,17 +88,57 @@ def paired_tests(df: pd.DataFrame, spec, n_boot: int = 2000) -> pd.DataFrame:
             worse, better = int((wide[a] & ~wide[b]).sum()), int((~wide[a] & wide[b]).sum())
             # fewer failures is better, so the claim "a beats b" holds when a - b is below 0
             p = mcnemar_p(worse, better)
-            verdict = ("not significant" if p >= 0.05 else "holds" if c.ci[1] < 0
-                       else "fails" if c.ci[0] > 0 else "not significant")  # fmt: skip
             # what the filter costs or saves in distance, on the same resamples: at an equal
             # failure rate, the filter that keeps the car moving is the better one
             m = paired_mean(r, progress[a].to_numpy(), progress[b].to_numpy())
             rows.append({"filter": a, "against": b, "episodes": c.n_samples, "failure_diff": c.delta,
                          "ci": f"[{c.ci[0]:+.3f}, {c.ci[1]:+.3f}]", "filter_only_fails": worse,
-                         "baseline_only_fails": better, "mcnemar_p": p, "fewer_failures": verdict,
+                         "baseline_only_fails": better, "mcnemar_p": p, "fewer_failures": failure_verdict(c.ci, p),
                          "progress_diff_m": m.delta, "progress_ci": f"[{m.ci[0]:+.1f}, {m.ci[1]:+.1f}]",
                          "more_progress": interval_verdict(m.ci)})  # fmt: skip
-    return pd.DataFrame(rows)
+    return pd.DataFrame(rows + pooled_tests(spec, wide, progress, r, against))
+
+
+def failure_verdict(ci: tuple[float, float], p: float) -> str:
+    """Fewer failures "holds" when the interval lies below 0 and p < 0.05; more "fails"."""
+    return ("not significant" if p >= 0.05 else "holds" if ci[1] < 0
+            else "fails" if ci[0] > 0 else "not significant")  # fmt: skip
+
+
+def pooled_tests(spec, wide, progress, r: Resamples, against: list[str]) -> list[dict]:
+    """A filter replicated over pools (``pools:``) against each baseline, pooled: per episode the
+    difference averaged over the pools (a matched baseline: each pool's own), resampled by
+    episode, with a sign-flip p in place of McNemar's, which takes one pair of filters.
+    """
+    families: dict[str, list[str]] = {}
+    for f in spec.filters:
+        if "replica_of" in f:
+            families.setdefault(f["replica_of"], []).append(f["name"])
+    base = baseline_names(spec)
+    rates = {f["name"]: f.get("rate", "") for f in spec.filters}
+    rows = []
+    for name, reps in families.items():
+        if reps[0] in base:
+            continue
+        pools = [n[len(name) + 1 :] for n in reps]
+        matched = {f["replica_of"] for f in spec.filters if "replica_of" in f
+                   and str(f.get("rate", "")).startswith(f"match:{name}@")}  # fmt: skip
+        # the unmatched baselines (a matched one is compared with its own filter only)
+        others = [b for b in against if not str(rates.get(b, "")).startswith("match:")]
+        for b in [*others, *sorted(matched)]:
+            pairs = [
+                (a, f"{b}@{p}" if b in matched else b) for a, p in zip(reps, pools, strict=True)
+            ]
+            d = np.mean([wide[a].to_numpy(float) - wide[o].to_numpy(float) for a, o in pairs], 0)
+            dp = np.mean([progress[a].to_numpy() - progress[o].to_numpy() for a, o in pairs], 0)
+            c, m = (paired_mean(r, x, np.zeros_like(x)) for x in (d, dp))
+            p = sign_flip_p(d)
+            rows.append({"filter": f"{name} ({len(reps)} pools)", "against": b, "episodes": c.n_samples,
+                         "failure_diff": c.delta, "ci": f"[{c.ci[0]:+.3f}, {c.ci[1]:+.3f}]",
+                         "sign_flip_p": p, "fewer_failures": failure_verdict(c.ci, p),
+                         "progress_diff_m": m.delta, "progress_ci": f"[{m.ci[0]:+.1f}, {m.ci[1]:+.1f}]",
+                         "more_progress": interval_verdict(m.ci)})  # fmt: skip
+    return rows
 
 
 def plot(table: pd.DataFrame, path: Path) -> None:

@@ -65,6 +65,15 @@ class SweepSpec(DataConfig):
     def study_name(self, pair: Pair) -> str:
         return f"{self.name}:{pair.label}"
 
+    def replicate(self, seed: int) -> SweepSpec:
+        """The same sweep trained again with another seed (sampler and members): its own studies
+        and its own pool, ``<name>-s<seed>``. Pools of replicates tell whether a result is the
+        recipe's or one training's (a closed-loop filter's ``pools:``).
+        """
+        from dataclasses import replace
+
+        return replace(self, seed=seed, name=f"{self.name}-s{seed}")
+
 
 def _check_range(src: str, key: str, rule) -> None:
     if isinstance(rule, dict):
