@@ -191,11 +191,12 @@ def run_sweep(cfg: SweepRunConfig) -> None:
     run_sweep(spec, register=cfg.register, workers=cfg.workers)
 
 
-def run_sweep_status(spec: str) -> None:
-    """Trials, best value and pool per pair of a sweep file."""
+def run_sweep_status(spec: str, seed: int | None = None) -> None:
+    """Trials, best value and pool per pair of a sweep file (``--seed K``: of its replicate K)."""
     from lit_safety.sweep import load_spec, sweep_status
 
     s = load_spec(spec)
+    s = s if seed is None else s.replicate(seed)
     print(f"sweep {s.name}: storage {s.storage_url}, {s.trials} trials and a pool of "
           f"{s.pool_size} per pair, objective {s.objective}")  # fmt: skip
     print(sweep_status(s).to_string(index=False))

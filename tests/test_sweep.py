@@ -76,9 +76,14 @@ def test_tiny_sweep_registers_exactly_the_pools(sweep_data, tracking, tmp_path):
     )
 
 
-def test_a_replicate_sweep_trains_its_own_pool_with_another_seed(sweep_data, tracking, tmp_path):
-    spec = load_spec(write_spec(tmp_path, sweep_data, trials=2, pool_size=1,
-                                pairs=[{"method": "dh", "backbone": "tiny"}]))  # fmt: skip
+def test_a_replicate_sweep_trains_its_own_pool_with_another_seed(
+    sweep_data, tracking, tmp_path, capsys
+):
+    from lit_safety.commands import run_sweep_status
+
+    path = write_spec(tmp_path, sweep_data, trials=2, pool_size=1,
+                      pairs=[{"method": "dh", "backbone": "tiny"}])  # fmt: skip
+    spec = load_spec(path)
     rep = spec.replicate(7)
     assert (rep.name, rep.seed, spec.name, spec.seed) == ("t-s7", 7, "t", 0)
     assert rep.study_name(rep.pairs[0]) == "t-s7:dh-tiny" and rep.storage_url == spec.storage_url
@@ -92,6 +97,10 @@ def test_a_replicate_sweep_trains_its_own_pool_with_another_seed(sweep_data, tra
     # one member per pool; the replicate's members train from seeds 7000 + trial number
     seeds = sorted(int(v.tags["seed"]) for v in versions("dh-tiny"))
     assert len(seeds) == 2 and seeds[0] in (0, 1) and seeds[1] in (7000, 7001)
+    run_sweep_status(str(path), seed=7)  # `lit-safety sweep status FILE --seed 7`
+    out = capsys.readouterr().out
+    mine = next(v.version for v in versions("dh-tiny") if int(v.tags["seed"]) >= 7000)
+    assert out.startswith("sweep t-s7:") and out.splitlines()[-1].split()[-1] == f"v{mine}"
 
 
 @pytest.mark.parametrize(
