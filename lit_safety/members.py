@@ -131,10 +131,11 @@ def git_commit() -> str:
 
 
 def provenance() -> dict[str, str]:
-    """What a member's numbers depend on besides its seed and config: the code, torch, and the
-    CPU's vector kernels. The same seed gives the same member on one machine; a CPU whose
-    kernels differ (AVX2 against AVX-512) rounds differently, and training drifts (README:
-    "Determinism"), so two runs that disagree can be told apart by these tags.
+    """What a member's numbers depend on besides its seed and config: the code, torch, the
+    CPU's vector kernels and torch's thread count. The same seed gives the same member on one
+    machine with the same threads; other kernels (AVX2 against AVX-512) or another thread count
+    round differently, and training drifts (README: "Determinism"), so two runs that disagree
+    can be told apart by these tags.
     """
     import platform
 
@@ -143,7 +144,8 @@ def provenance() -> dict[str, str]:
     model = next((line.split(":", 1)[1].strip() for line in _cpuinfo() if line.startswith("model name")),
                  platform.processor() or platform.machine())  # fmt: skip
     return {"git_commit": git_commit(), "torch_version": torch.__version__,
-            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "cpu_model": model}  # fmt: skip
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "cpu_model": model,
+            "torch_threads": str(torch.get_num_threads())}  # fmt: skip
 
 
 def _cpuinfo() -> list[str]:

@@ -240,6 +240,7 @@ def test_registry_round_trip_is_bit_identical_and_pickle_free(tracking, tmp_path
     # what else its numbers depend on: torch, and the CPU kernels it ran (README: Determinism)
     assert mv.tags["torch_version"] == torch.__version__
     assert mv.tags["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert mv.tags["torch_threads"] == str(torch.get_num_threads())
     run = client().get_run(r.run_id)
     assert run.data.params["cpu_capability"] == mv.tags["cpu_capability"] and mv.tags["cpu_model"]
     client().set_registered_model_alias("idbf-synthetic", "pool-a", "1")
