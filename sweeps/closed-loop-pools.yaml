@@ -1,7 +1,7 @@
 # Is a closed-loop result the recipe's, or one training's? The demo's polytope majority over four
 # pools of the same sweep, trained with different seeds, each against random braking at its own
 # rate, and pooled over the pools (a sign-flip test on the per-episode differences). Make the
-# three other pools first, each a replicate of the demo sweep (about 3.5 min each on 2 cores):
+# three other pools first, each a replicate of the demo sweep (about 4.5 min each on 2 cores):
 #   for s in 1 2 3; do lit-safety sweep run sweeps/demo.yaml --seed $s; done
 #   lit-safety closed-loop --filter sweeps/closed-loop-pools.yaml
 name: pools
