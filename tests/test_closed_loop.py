@@ -305,7 +305,8 @@ def test_pools_replicate_a_filter_and_its_matched_baseline(tmp_path):
     assert got["rb@a"]["rate"] == "match:f@a" and got["rb@b"]["replica_of"] == "rb"
     for bad, match in (({"pools": ["a"]}, "two or more distinct"),
                        ({"pools": ["a", "a"]}, "two or more distinct"),
-                       ({"members": None}, "pools needs members")):  # fmt: skip
+                       ({"members": None}, "pools needs members"),
+                       ({"members": [{"model": "dh-x", "pool": "c"}]}, "members name a model only")):  # fmt: skip
         f = {**spec["filters"][0], **bad}
         f = {k: v for k, v in f.items() if v is not None}
         path.write_text(yaml.safe_dump({**spec, "filters": [f]}))

@@ -82,6 +82,10 @@ class ClosedLoopSpec:
                 if "members" not in f or "ensemble" in f:
                     raise SpecError(f"{path}: filter {f.get('name')}: pools needs members "
                                     "(each member selector is re-pointed at each pool)")  # fmt: skip
+                chosen = [m for m in f["members"] if not isinstance(m, dict) or set(m) != {"model"}]
+                if chosen:
+                    raise SpecError(f"{path}: filter {f.get('name')}: with pools, members name a model "
+                                    f"only (the pool picks the versions), got {chosen}")  # fmt: skip
             rate = str(f.get("rate", ""))
             if rate.startswith("match:") and rate[6:] not in names:
                 raise SpecError(
