@@ -42,8 +42,11 @@ def versions(name):
     return client().search_model_versions(f"name = '{name}'")
 
 
-def test_tiny_sweep_registers_exactly_the_pools(sweep_data, tracking, tmp_path):
-    spec = load_spec(write_spec(tmp_path, sweep_data))
+def test_tiny_sweep_registers_exactly_the_pools(sweep_data, tracking, tmp_path, capsys):
+    from lit_safety.commands import run_sweep_status
+
+    path = write_spec(tmp_path, sweep_data)
+    spec = load_spec(path)
     run_sweep(spec, log=lambda *a, **k: None)
     for name in ("dh-tiny", "idbf-tiny2"):
         vs = versions(name)
@@ -74,33 +77,26 @@ def test_tiny_sweep_registers_exactly_the_pools(sweep_data, tracking, tmp_path):
         .trials[0]
         .params
     )
-
-
-def test_a_replicate_sweep_trains_its_own_pool_with_another_seed(
-    sweep_data, tracking, tmp_path, capsys
-):
-    from lit_safety.commands import run_sweep_status
-
-    path = write_spec(tmp_path, sweep_data, trials=2, pool_size=1,
-                      pairs=[{"method": "dh", "backbone": "tiny"}])  # fmt: skip
-    spec = load_spec(path)
+    # a replicate (`sweep run FILE --seed 7`): its own studies and pool, other trials and seeds,
+    # and the original pool untouched
     rep = spec.replicate(7)
     assert (rep.name, rep.seed, spec.name, spec.seed) == ("t-s7", 7, "t", 0)
-    assert rep.study_name(rep.pairs[0]) == "t-s7:dh-tiny" and rep.storage_url == spec.storage_url
-    for s in (spec, rep):
-        run_sweep(s, log=lambda *a, **k: None)
-    assert set(client().get_registered_model("dh-tiny").aliases) == {"t-1", "t-s7-1"}
-    lrs = [{t.params["lr"] for t in optuna.load_study(study_name=s.study_name(s.pairs[0]),
-                                                        storage=s.storage_url).trials}
-           for s in (spec, rep)]  # fmt: skip
-    assert not lrs[0] & lrs[1]  # another sampler seed: other hyper-parameters
-    # one member per pool; the replicate's members train from seeds 7000 + trial number
-    seeds = sorted(int(v.tags["seed"]) for v in versions("dh-tiny"))
-    assert len(seeds) == 2 and seeds[0] in (0, 1) and seeds[1] in (7000, 7001)
+    run_sweep(rep, log=lambda *a, **k: None)
+    assert set(client().get_registered_model("dh-tiny").aliases) == {
+        "t-1",
+        "t-2",
+        "t-s7-1",
+        "t-s7-2",
+    }
+    rep_study = optuna.load_study(study_name="t-s7:dh-tiny", storage=rep.storage_url)
+    assert not {t.params["lr"] for t in rep_study.trials} & {t.params["lr"] for t in study.trials}
+    seeds = {int(v.tags["seed"]): v.version for v in versions("dh-tiny")}
+    assert len(seeds) == 4 and sum(7000 <= k < 7003 for k in seeds) == 2
+    path = write_spec(tmp_path, sweep_data)  # the logged copy downloaded above overwrote it
     run_sweep_status(str(path), seed=7)  # `lit-safety sweep status FILE --seed 7`
     out = capsys.readouterr().out
-    mine = next(v.version for v in versions("dh-tiny") if int(v.tags["seed"]) >= 7000)
-    assert out.startswith("sweep t-s7:") and out.splitlines()[-1].split()[-1] == f"v{mine}"
+    mine = sorted(f"v{v}" for k, v in seeds.items() if k >= 7000)
+    assert out.startswith("sweep t-s7:") and all(v in out.splitlines()[-2] for v in mine)
 
 
 @pytest.mark.parametrize(
