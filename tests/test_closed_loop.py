@@ -9,6 +9,7 @@ from lit_safety.data.highway import CollectConfig, collect
 from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.synthetic import SyntheticDataModule
 from lit_safety.filter.closed_loop import evaluate, replay_settings
+from lit_safety.filter.policies import SpecError
 from lit_safety.members import client
 from lit_safety.train import TrainConfig, train_member
 
@@ -74,6 +75,30 @@ def test_short_closed_loop_run_writes_its_table(tmp_path, tracking):
     }
     assert set(tests.fewer_failures) <= {"holds", "fails", "not significant"}
     assert (folder / "closed_loop.png").exists()
+
+    # pools: the same member behind two pool names drives the same episodes; the tests gain the
+    # pooled rows. A pool not made yet is a one-line error that says how to make it
+    client().set_registered_model_alias("dh-random-vit", "cl2-1", client().get_model_version_by_alias(
+        "dh-random-vit", "cl-1").version)  # fmt: skip
+    pools = {**spec, "name": "clp", "scenario_types": {"ind": ["merge"]},
+             "filters": [{"name": "none", "aggregation": "none"},
+                         {"name": "p", "aggregation": "member", "members": [{"model": "dh-random-vit"}],
+                          "pools": ["cl", "cl2"]},
+                         {"name": "rb", "aggregation": "random-brake", "rate": "match:p"}]}  # fmt: skip
+    path.write_text(yaml.safe_dump(pools))
+    folder = evaluate(str(path), log=lambda *a, **k: None)
+    episodes = pd.read_csv(folder / "closed_loop_episodes.csv").set_index("filter")
+    assert episodes.loc["p@cl"].progress == episodes.loc["p@cl2"].progress
+    tests = pd.read_csv(folder / "closed_loop_tests.csv")
+    assert {("p (2 pools)", "none"), ("p (2 pools)", "rb"), ("p@cl", "rb@cl")} <= set(
+        zip(tests["filter"], tests["against"], strict=True)
+    )
+    pools["filters"][1]["pools"] = ["cl", "cl-s9"]
+    path.write_text(yaml.safe_dump(pools))
+    with pytest.raises(
+        SpecError, match=r"p@cl-s9 resolves to no registered members \(is pool cl-s9 made"
+    ):
+        evaluate(str(path), log=lambda *a, **k: None)
 
 
 def register_test_ensemble(tmp_path) -> None:

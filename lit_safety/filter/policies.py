@@ -265,7 +265,10 @@ def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[s
         else:
             refs = [r for sel in f["members"] for r in resolve(sel, client())]
             if not refs:
-                raise SpecError(f"filter {f['name']} resolves to no registered members")
+                pools = sorted({str(m.get("pool")) for m in f["members"] if "pool" in m})
+                hint = (f" (is pool {', '.join(pools)} made? a replicate pool <sweep>-s<K> comes from "
+                        "`lit-safety sweep run FILE --seed K`)" if pools else "")  # fmt: skip
+                raise SpecError(f"filter {f['name']} resolves to no registered members{hint}")
             refs = refs[:1] if kind == "member" else refs
             check_one_split(f["name"], refs)
             models = [load_member(r.name, version=r.version)[0] for r in refs]
