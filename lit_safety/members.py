@@ -9,6 +9,7 @@ points elsewhere (a tracking server, for several machines).
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import subprocess
@@ -137,22 +138,26 @@ def provenance() -> dict[str, str]:
     round differently, and training drifts (README: "Determinism"), so two runs that disagree
     can be told apart by these tags.
     """
+    import torch
+
+    return {**_machine(), "torch_threads": str(torch.get_num_threads())}  # threads may change
+
+
+@functools.cache
+def _machine() -> dict[str, str]:
+    """The parts of ``provenance`` fixed for a process: asked once (git runs a subprocess)."""
     import platform
 
     import torch
 
-    model = next((line.split(":", 1)[1].strip() for line in _cpuinfo() if line.startswith("model name")),
+    try:
+        cpuinfo = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        cpuinfo = []
+    model = next((line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith("model name")),
                  platform.processor() or platform.machine())  # fmt: skip
     return {"git_commit": git_commit(), "torch_version": torch.__version__,
-            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "cpu_model": model,
-            "torch_threads": str(torch.get_num_threads())}  # fmt: skip
-
-
-def _cpuinfo() -> list[str]:
-    try:
-        return Path("/proc/cpuinfo").read_text().splitlines()
-    except OSError:
-        return []
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "cpu_model": model}  # fmt: skip
 
 
 def save_member(model, folder: str | os.PathLike, split: dict | None = None) -> Path:

@@ -45,12 +45,7 @@ from lit_safety.data.simulator import (
 )
 from lit_safety.data.views import observe, view_grid
 from lit_safety.filter.closed_loop_report import write_results
-from lit_safety.filter.closed_loop_spec import (  # noqa: F401 (the spec is read from here too)
-    FILTER_KEYS,
-    ClosedLoopSpec,
-    load_spec,
-    replicate_pools,
-)
+from lit_safety.filter.closed_loop_spec import ClosedLoopSpec, load_spec  # noqa: F401 (read here too)
 from lit_safety.filter.policies import (
     Policy,
     build_policies,

@@ -96,7 +96,7 @@ def paired_tests(df: pd.DataFrame, spec, n_boot: int = 2000) -> pd.DataFrame:
                          "baseline_only_fails": better, "mcnemar_p": p, "fewer_failures": failure_verdict(c.ci, p),
                          "progress_diff_m": m.delta, "progress_ci": f"[{m.ci[0]:+.1f}, {m.ci[1]:+.1f}]",
                          "more_progress": interval_verdict(m.ci)})  # fmt: skip
-    return pd.DataFrame(rows + pooled_tests(spec, wide, progress, r, against))
+    return pd.DataFrame(rows + pooled_tests(spec, wide, progress, r, against, matched))
 
 
 def failure_verdict(ci: tuple[float, float], p: float) -> str:
@@ -105,32 +105,30 @@ def failure_verdict(ci: tuple[float, float], p: float) -> str:
             else "fails" if ci[0] > 0 else "not significant")  # fmt: skip
 
 
-def pooled_tests(spec, wide, progress, r: Resamples, against: list[str]) -> list[dict]:
+def pooled_tests(
+    spec, wide, progress, r: Resamples, against: list[str], matched: dict
+) -> list[dict]:
     """A filter replicated over pools (``pools:``) against each baseline, pooled: per episode the
     difference averaged over the pools (a matched baseline: each pool's own), resampled by
     episode, with a sign-flip p in place of McNemar's, which takes one pair of filters.
+    ``matched``: each matched baseline's target filter.
     """
     families: dict[str, list[str]] = {}
     for f in spec.filters:
         if "replica_of" in f:
             families.setdefault(f["replica_of"], []).append(f["name"])
-    base = baseline_names(spec)
-    rates = {f["name"]: f.get("rate", "") for f in spec.filters}
+    of = {n: fam for fam, names in families.items() for n in names}  # replica -> its family
+    unmatched = [b for b in against if b not in matched]  # a matched one meets its own target only
     rows = []
     for name, reps in families.items():
-        if reps[0] in base:
+        if reps[0] in matched:  # a matched baseline's replicas, not a filter's
             continue
-        pools = [n[len(name) + 1 :] for n in reps]
-        matched = {f["replica_of"] for f in spec.filters if "replica_of" in f
-                   and str(f.get("rate", "")).startswith(f"match:{name}@")}  # fmt: skip
-        # the unmatched baselines (a matched one is compared with its own filter only)
-        others = [b for b in against if not str(rates.get(b, "")).startswith("match:")]
-        for b in [*others, *sorted(matched)]:
-            pairs = [
-                (a, f"{b}@{p}" if b in matched else b) for a, p in zip(reps, pools, strict=True)
-            ]
-            d = np.mean([wide[a].to_numpy(float) - wide[o].to_numpy(float) for a, o in pairs], 0)
-            dp = np.mean([progress[a].to_numpy() - progress[o].to_numpy() for a, o in pairs], 0)
+        mine = sorted({of[b] for b, target in matched.items() if of.get(target) == name})
+        for b in [*unmatched, *mine]:
+            others = [f"{b}@{a[len(name) + 1 :]}" if b in mine else b for a in reps]
+            pairs = list(zip(reps, others, strict=True))
+            d, dp = (np.mean([t[a].to_numpy(float) - t[o].to_numpy(float) for a, o in pairs], 0)
+                     for t in (wide, progress))  # fmt: skip
             c, m = (paired_mean(r, x, np.zeros_like(x)) for x in (d, dp))
             p = sign_flip_p(d)
             rows.append({"filter": f"{name} ({len(reps)} pools)", "against": b, "episodes": c.n_samples,

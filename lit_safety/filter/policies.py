@@ -24,10 +24,8 @@ from lit_safety.filter.safety_filter import ALIASES, SafetyFilter
 from lit_safety.filter.wrapper import OnlineFilter
 from lit_safety.members import client, load_member
 
-ORACLES = (
-    "oracle",
-    "oracle-brake",
-)  # read the simulator's verdict: no filter is tested against them
+# the oracles read the simulator's verdict: no filter is tested against them
+ORACLES = ("oracle", "oracle-brake")
 BASELINES = ("none", "no-accel", "random-brake", "control-risk", *ORACLES)
 ENSEMBLE = "ensemble"  # a registered ensemble: {ensemble: {model: ensemble-<spec>, alias: A}}
 

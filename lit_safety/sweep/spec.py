@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from lit_safety.config import (
@@ -70,8 +70,6 @@ class SweepSpec(DataConfig):
         and its own pool, ``<name>-s<seed>``. Pools of replicates tell whether a result is the
         recipe's or one training's (a closed-loop filter's ``pools:``).
         """
-        from dataclasses import replace
-
         return replace(self, seed=seed, name=f"{self.name}-s{seed}")
 
 

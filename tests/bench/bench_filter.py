@@ -123,10 +123,11 @@ def ae_conv():
     try:
         return create_backbone("ae-conv"), ""
     except MissingWeights:
-        folder = Path(tempfile.mkdtemp())
-        save_file(conv_encoder(256).state_dict(), folder / "ae-conv.safetensors")
-        (folder / "ae-conv.json").write_text(json.dumps({"latent": 256, "image_size": 64}))
-        backbone = create_backbone("ae-conv", weights=str(folder / "ae-conv.safetensors"))
+        with tempfile.TemporaryDirectory() as tmp:  # loaded at construction: the files can go
+            folder = Path(tmp)
+            save_file(conv_encoder(256).state_dict(), folder / "ae-conv.safetensors")
+            (folder / "ae-conv.json").write_text(json.dumps({"latent": 256, "image_size": 64}))
+            backbone = create_backbone("ae-conv", weights=str(folder / "ae-conv.safetensors"))
         return backbone, " (random weights: no pre-trained ae-conv on this machine)"
 
 
