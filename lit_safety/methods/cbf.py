@@ -32,7 +32,9 @@ class ControlAffineCBF(SafetyTask):
         *args,
         alpha: float = 0.5,
         dt: float = 0.1,
-        dynamics_hidden: int = 256,
+        # f and g are most of a CBF member's arithmetic: at DeepAccident size 128 units train
+        # a step 1.2x faster than 256, with the same accuracy on the demo (README: "Members")
+        dynamics_hidden: int = 128,
         dynamics_weight: float = 1.0,
         derivative_weight: float = 1.0,
         eps_deriv: float = 0.1,

@@ -76,6 +76,23 @@ def main(segments: int = 11_400, cameras: int = 6, dim: int = 768) -> None:
             f"  {method:6s} {head:6s}: {lightning_s:5.2f} s/epoch with Lightning, {raw_s:5.2f} s as a plain "
             f"loop (Lightning/plain = {lightning_s / raw_s:.2f})"
         )
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # a sweep worker's policy
+    for method in ("idbf", "sablas"):
+        models = {}
+        for width in (256, 128):  # f and g's hidden units: the default before 2026-12-19 and now
+            torch.manual_seed(0)
+            hp = {"dynamics_hidden": width}
+            models[width] = build_model(
+                TrainConfig(method=method, backbone="synthetic", hparams=hp), dm
+            )
+        best = dict.fromkeys(models, float("inf"))
+        for _ in range(3):  # interleaved, the quickest of 3 each: the shared machine drifts
+            for w, model in models.items():
+                best[w] = min(best[w], raw_epoch(model, dm.train_dataloader()))
+        print(f"  {method:6s} dynamics nets of 256 / 128 hidden units, 1 thread: {best[256]:5.2f} / "
+              f"{best[128]:5.2f} s per plain epoch ({best[256] / best[128]:.2f}x)")  # fmt: skip
+    torch.set_num_threads(threads)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"  peak resident memory of this process: {peak:.0f} MB")
 

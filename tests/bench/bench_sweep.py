@@ -8,6 +8,7 @@ import tempfile
 import time
 import warnings
 
+import lightning as L
 import torch
 from torch.func import functional_call, stack_module_state, vmap
 
@@ -18,39 +19,73 @@ from lit_safety.train import TrainConfig, build_model, train_member
 PAPER_FILES = ("sweeps/paper.yaml", "sweeps/paper-large.yaml", "sweeps/paper-ood.yaml")
 
 
-def paper_grid() -> tuple[dict[tuple[str, str], int], int]:
-    """Trials per (method, head) over the paper's three sweep files, and their epochs."""
+def _latents(spec) -> list[int]:
+    """The state widths a file's trials draw: its ``latent`` choices (each equally likely under
+    random sampling), its fixed value, or the default. Width 32 trains slower than 16, so a grid
+    timed at 16 alone would flatter the files that search it.
+    """
+    rule = spec.search.get("latent")
+    if isinstance(rule, dict) and "choices" in rule:
+        return list(rule["choices"])
+    return [spec.fixed.get("latent", 16)]
+
+
+def paper_grid() -> tuple[dict[tuple[str, str, int], float], int]:
+    """Trials per (method, head, latent) over the paper's three sweep files, and their epochs."""
     from lit_safety.sweep import load_spec
 
-    counts: dict[tuple[str, str], int] = {}
+    counts: dict[tuple[str, str, int], float] = {}
     epochs = set()
     for path in PAPER_FILES:
         spec = load_spec(path)
         epochs.add(spec.max_epochs)
+        latents = _latents(spec)
         for pair in spec.pairs:
-            counts[(pair.method, pair.head)] = counts.get((pair.method, pair.head), 0) + spec.trials
+            for latent in latents:
+                key = (pair.method, pair.head, latent)
+                counts[key] = counts.get(key, 0) + spec.trials / len(latents)
     if len(epochs) != 1:
         raise ValueError(f"the paper's sweep files differ in max_epochs: {sorted(epochs)}")
     return counts, epochs.pop()
 
 
-def trial_breakdown(dm, kinds, epochs: int = 2) -> dict:
-    """Seconds per epoch and the fixed cost (MLflow run, test, saving) of one tracked trial."""
+class EpochClock(L.Callback):
+    """Each epoch's seconds, training and validation both (Lightning validates inside it)."""
+
+    def __init__(self):
+        self.times: list[float] = []
+
+    def on_train_epoch_start(self, trainer, module):
+        self.t = time.perf_counter()
+
+    def on_train_epoch_end(self, trainer, module):
+        self.times.append(time.perf_counter() - self.t)
+
+
+def trial_breakdown(dm, kinds, epochs: int = 3) -> dict:
+    """Seconds per epoch and the fixed cost (MLflow run, test, saving) of one tracked trial.
+
+    The epoch is the quickest of ``epochs`` timed ones, and the fixed cost what a one-epoch
+    trial took beyond its epoch: on a shared machine a difference of two whole runs was noise
+    (it gave negative fixed costs).
+    """
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{tmp}/mlflow.db"
-        for method, head in [next(iter(kinds)), *kinds]:  # the first: a warm-up, not counted
-            times = {}
-            for n in (1, epochs + 1):
+        for method, head, latent in [next(iter(kinds)), *kinds]:  # the first: a warm-up
+            clocks, totals = {}, {}
+            for n in (1, epochs):
                 cfg = TrainConfig(method=method, backbone="synthetic", max_epochs=n, progress=False,
-                                  hparams={"head": head}, register=False, out=tmp)  # fmt: skip
+                                  hparams={"head": head, "latent": latent}, register=False, out=tmp)  # fmt: skip
+                clocks[n] = EpochClock()
                 t = time.perf_counter()
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    train_member(cfg, datamodule=dm)
-                times[n] = time.perf_counter() - t
-            per_epoch = (times[epochs + 1] - times[1]) / epochs
-            out[(method, head)] = (per_epoch, times[1] - per_epoch)
+                    train_member(cfg, datamodule=dm, callbacks=[clocks[n]])
+                totals[n] = time.perf_counter() - t
+            times = sorted(clocks[epochs].times)
+            fixed = totals[1] - clocks[1].times[0]
+            out[(method, head, latent)] = (times[0], fixed, times[len(times) // 2])
     return out
 
 
@@ -113,8 +148,10 @@ def _concurrent_worker(args) -> dict:
     return trial_breakdown(dm, grid)
 
 
-def grid_minutes(parts: dict, grid: dict, max_epochs: int) -> float:
-    return sum(n * (max_epochs * parts[k][0] + parts[k][1]) for k, n in grid.items()) / 60
+def grid_minutes(parts: dict, grid: dict, max_epochs: int, median: bool = False) -> float:
+    """Minutes for every trial: epochs at the quickest (or the median) epoch, plus fixed."""
+    epoch = 2 if median else 0
+    return sum(n * (max_epochs * parts[k][epoch] + parts[k][1]) for k, n in grid.items()) / 60
 
 
 def main(segments: int = 11_400, cameras: int = 6, dim: int = 768) -> None:
@@ -136,15 +173,17 @@ def main(segments: int = 11_400, cameras: int = 6, dim: int = 768) -> None:
     print(f"one tracked trial at DeepAccident size ({segments * 5} frames x {cameras} x {dim}, "
           f"batch 48); seconds per epoch (train + val) and fixed per trial (MLflow run, test "
           f"pass, save), alone with {threads} threads | one of 2 processes at once, 1 thread each:")  # fmt: skip
-    for (method, head), n in grid.items():
-        (e1, f1), (e2, f2) = solo[(method, head)], both[(method, head)]
-        print(f"  {method:6s} {head:6s}: {e1:5.2f} s/epoch {f1:5.2f} s fixed | {e2:5.2f} s/epoch "
-              f"{f2:5.2f} s fixed; {n} trials x {max_epochs} epochs")  # fmt: skip
+    for (method, head, latent), n in grid.items():
+        (e1, f1, _), (e2, f2, _) = solo[(method, head, latent)], both[(method, head, latent)]
+        print(f"  {method:6s} {head:6s} latent {latent:2d}: {e1:5.2f} s/epoch {f1:5.2f} s fixed | "
+              f"{e2:5.2f} s/epoch {f2:5.2f} s fixed; {n:g} trials x {max_epochs} epochs")  # fmt: skip
     one, two = grid_minutes(solo, grid, max_epochs), grid_minutes(both, grid, max_epochs) / 2
-    print(f"  the paper's grid ({', '.join(PAPER_FILES)}: {sum(grid.values())} trials x {max_epochs} "
-          f"epochs), extrapolated from 1- and 3-epoch runs of each kind: one process "
+    two_median = grid_minutes(both, grid, max_epochs, median=True) / 2
+    print(f"  the paper's grid ({', '.join(PAPER_FILES)}: {sum(grid.values()):g} trials x {max_epochs} "
+          f"epochs; `latent` drawn from each file's choices), extrapolated from 1- and 3-epoch runs "
+          f"of each kind (the quickest epoch): one process "
           f"({threads} threads) {one:.1f} min; 2 processes x 1 thread (`--workers 2`, the default "
-          f"on 2 cores) {two:.1f} min ({one / two:.2f}x)")  # fmt: skip
+          f"on 2 cores) {two:.1f} min ({one / two:.2f}x); at the median epoch {two_median:.1f} min")  # fmt: skip
     dm = SyntheticDataModule(segments, cameras, dim, batch_size=48)
     dm.setup()
     seq, stk = stacked_speed(dm)
