@@ -24,17 +24,20 @@ def mixed_members():
 
 
 def test_stacked_heads_match_each_members_encode_and_constraint():
-    models = mixed_members()
+    # in float64, so that a difference is the arithmetic's, not float32 rounding: the perturbed
+    # weights make activations large, and in float32 both paths were 1e-2 off float64's answer
+    models = [m.double() for m in mixed_members()]
     torch.manual_seed(2)
-    batch = {"embeddings": {"a": torch.randn(7, 4, 3, 12), "b": torch.randn(7, 4, 3, 12)},
-             "controls": torch.randn(7, 4, 2)}  # fmt: skip
+    batch = {"embeddings": {"a": torch.randn(7, 4, 3, 12, dtype=torch.float64),
+                            "b": torch.randn(7, 4, 3, 12, dtype=torch.float64)},
+             "controls": torch.randn(7, 4, 2, dtype=torch.float64)}  # fmt: skip
     heads = MemberHeads(models)
     assert sorted(len(idx) for idx, _ in heads.groups) == [1, 1, 1, 1, 3, 3] and heads.single == [8]
     got = heads(batch)
     want = MemberHeads(models, stack=False)(batch)
-    np.testing.assert_allclose(got.a, want.a, rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(got.b, want.b, rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(got.barrier, want.barrier, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(got.a, want.a, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(got.b, want.b, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(got.barrier, want.barrier, rtol=1e-10, atol=1e-12)
     assert np.isnan(got.barrier[[4, 5, 7, 9, 10]]).all() and not np.isnan(got.barrier[[0, 6]]).any()
     # and the one-at-a-time values are the members' own: K = 3 rows, the most any member has;
     # a member with fewer repeats its last row (the same constraint)
