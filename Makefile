@@ -55,14 +55,14 @@ bench: setup ## Benchmarks, figures printed: backbones, DataModule, member epoch
 	HF_HUB_OFFLINE=1 $(BIN)/python -m tests.bench.run $(SUITES)
 
 ui: setup ## MLflow UI on 127.0.0.1:5000 over mlruns/ (one worker, low memory)
-	MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false $(BIN)/mlflow ui --host 127.0.0.1 --port 5000 --workers 1 \
+	MLFLOW_DISABLE_TELEMETRY=true MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false $(BIN)/mlflow ui --host 127.0.0.1 --port 5000 --workers 1 \
 		--backend-store-uri sqlite:///mlruns/mlflow.db --default-artifact-root mlruns/artifacts
 
 MODEL ?= models:/ensemble-demo@weighted-sablas_idbf-ae-conv
 PORT ?= 5001
 
 serve: setup ## Serve a registered member or ensemble on 127.0.0.1 (PORT=5001): make serve MODEL=models:/NAME@ALIAS
-	PATH="$(CURDIR)/$(BIN):$$PATH" MLFLOW_TRACKING_URI="$${MLFLOW_TRACKING_URI:-sqlite:///$(CURDIR)/mlruns/mlflow.db}" \
+	PATH="$(CURDIR)/$(BIN):$$PATH" MLFLOW_DISABLE_TELEMETRY=true MLFLOW_TRACKING_URI="$${MLFLOW_TRACKING_URI:-sqlite:///$(CURDIR)/mlruns/mlflow.db}" \
 		$(BIN)/mlflow models serve -m "$(MODEL)" --env-manager local --host 127.0.0.1 --port $(PORT) --workers 1
 
 clean: ## Remove the venv, caches and demo data (mlruns/ is kept)

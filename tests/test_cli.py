@@ -1,3 +1,4 @@
+import os
 import subprocess
 import sys
 
@@ -102,3 +103,17 @@ def test_help_does_not_load_every_command():
             "print(sorted(m for m in ('lightning', 'optuna', 'highway_env', 'lit_safety.demo') if m in sys.modules))")  # fmt: skip
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"  # only a command that trains pays for Lightning
+
+
+@pytest.mark.parametrize("setting, client", [(None, False), ("false", True)])
+def test_mlflow_telemetry_is_off_unless_the_user_turns_it_on(setting, client):
+    # a clean environment: MLflow itself turns telemetry off under pytest or CI
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("PYTEST_CURRENT_TEST", "CI", "MLFLOW_DISABLE_TELEMETRY")}  # fmt: skip
+    if setting is not None:
+        env["MLFLOW_DISABLE_TELEMETRY"] = setting
+    code = ("import lit_safety, mlflow; from mlflow.telemetry import get_telemetry_client; "
+            "print(get_telemetry_client() is not None)")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         check=True)  # fmt: skip
+    assert out.stdout.strip() == str(client)
