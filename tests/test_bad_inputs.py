@@ -104,6 +104,14 @@ CLOSED_LOOP = [
         {"filters": [{"name": "m", "aggregation": "average", "margin": "low", "members": []}]},
         "filter m: margin: expected a number",
     ),
+    (
+        {
+            "filters": [
+                {"name": "m", "aggregation": "average", "correction": "swerve", "members": []}
+            ]
+        },
+        "filter m: correction: expected one of ['qp', 'brake']",
+    ),
 ]
 
 

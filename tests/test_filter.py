@@ -233,3 +233,21 @@ def test_a_margin_moves_the_operating_point_of_every_row():
     # batched (one row per sample, closed form) agrees with the scalar path
     many = strict.filter(np.repeat(a, 20, 1), np.repeat(b, 20, 1), np.repeat(u_ref, 20, 0))
     np.testing.assert_allclose(many.u, np.repeat([[0.75, 0.1]], 20, 0), atol=1e-9)
+
+
+@pytest.mark.parametrize("copies", [1, 10])  # 2 samples: the scalar QP; 20: the batched one
+def test_a_braking_correction_keeps_the_qps_steering_and_brakes_fully(copies):
+    # one row on the steering, u1 + 0.1 >= 0: the QP moves u1 to -0.1 and leaves u0
+    a = np.zeros((1, 2 * copies, 2))
+    a[..., 1] = 1.0
+    b = np.full((1, 2 * copies), 0.1)
+    u_ref = np.array([[1.0, -0.3], [1.0, 0.2]] * copies)  # unsafe, then safe
+    qp = SafetyFilter([None], BOUNDS, "member", metric="box").filter(a, b, u_ref)
+    brake = SafetyFilter([None], BOUNDS, "member", metric="box", correction="brake").filter(
+        a, b, u_ref
+    )
+    np.testing.assert_allclose(qp.u, [[1.0, -0.1], [1.0, 0.2]] * copies, atol=1e-9)
+    np.testing.assert_allclose(brake.u, [[-5.0, -0.1], [1.0, 0.2]] * copies, atol=1e-9)
+    assert brake.intervened.tolist() == qp.intervened.tolist() == [True, False] * copies
+    with pytest.raises(ValueError, match="correction must be one of"):
+        SafetyFilter([None], BOUNDS, "member", correction="swerve")

@@ -10,10 +10,11 @@ from dataclasses import dataclass, field
 from lit_safety.config import load_config, require, require_positive
 from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
 from lit_safety.filter.policies import ENSEMBLE, SpecError, ensemble_selector, filter_kinds
+from lit_safety.filter.safety_filter import CORRECTIONS
 
 # a filter's keys; ``replica_of`` is set by ``pools:`` (replicate_pools), not by hand
 FILTER_KEYS = {"name", "aggregation", "members", "solver", "rate", "fallback", "metric", "weights",
-               "consensus", "ensemble", "margin", "pools", "replica_of"}  # fmt: skip
+               "consensus", "ensemble", "margin", "pools", "replica_of", "correction"}  # fmt: skip
 
 
 @dataclass
@@ -66,6 +67,8 @@ class ClosedLoopSpec:
             margin = f.get("margin", 0.0)
             require(isinstance(margin, int | float) and not isinstance(margin, bool), path,
                     f"filter {f.get('name')}: margin", "a number (rows ask a·u + b >= margin)", margin)  # fmt: skip
+            require(f.get("correction", "qp") in CORRECTIONS, path, f"filter {f.get('name')}: correction",
+                    f"one of {list(CORRECTIONS)}", f.get("correction"))  # fmt: skip
             bad = set(f) - FILTER_KEYS
             if bad:
                 raise SpecError(f"{path}: filter {f.get('name')}: unknown key(s) {sorted(bad)}")

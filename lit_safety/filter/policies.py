@@ -227,10 +227,12 @@ def check_one_split(name: str, refs) -> None:
 
 def qp_settings(f: dict, spec) -> dict:
     """A learned filter's QP: its own solver, fallback and metric, else the spec's; its margin
-    (the operating point: rows ask a·u + b >= margin), 0 unless it names one.
+    (the operating point: rows ask a·u + b >= margin), 0 unless it names one; its correction
+    (``qp`` unless it names ``brake``).
     """
     return {"solver": f.get("solver", "auto"), "fallback": f.get("fallback", spec.fallback),
-            "metric": f.get("metric", spec.metric), "margin": f.get("margin", 0.0)}  # fmt: skip
+            "metric": f.get("metric", spec.metric), "margin": f.get("margin", 0.0),
+            "correction": f.get("correction", "qp")}  # fmt: skip
 
 
 def braking_rate(f: dict, rates: dict[str, float]) -> float:

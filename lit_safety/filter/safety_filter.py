@@ -31,6 +31,11 @@ BATCHED_FROM = 16
 # steering stays the driver's, and the QP is 1-D)
 METRICS = ("box", "euclidean", "longitudinal")
 
+# what an intervention sends: the QP's answer, or its steering with full braking (the box's
+# lowest first control). The QP's control sits on a boundary learned from the logged controls,
+# which may stop short of what avoids the crash; a braking correction keeps the aim and acts fully
+CORRECTIONS = ("qp", "brake")
+
 
 @dataclass
 class FilterResult:
@@ -46,12 +51,13 @@ class FilterResult:
 class SafetyFilter:
     def __init__(self, members, bounds, aggregation: str | Aggregator = "average",
                  solver: str = "auto", keys: list[str] | None = None, fallback: str = "brake",
-                 metric: str = "box", margin: float = 0.0):  # fmt: skip
+                 metric: str = "box", margin: float = 0.0, correction: str = "qp"):  # fmt: skip
         """``aggregation``: an aggregator (fitted where it learns), or a registry name
         (``member`` and ``average`` are ``uniform``); ``keys``: the members' names, which
         consensus refers to (default "0", "1", ...); ``fallback``: what an infeasible QP returns
         (``qp.FALLBACKS``); ``margin``: each row asks a·u + b >= margin, the filter's operating
-        point (negative: it intervenes less often).
+        point (negative: it intervenes less often); ``correction``: what an intervention sends
+        (``CORRECTIONS``).
         """
         if fallback not in FALLBACKS:
             raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
@@ -74,6 +80,9 @@ class SafetyFilter:
         self.scale = (self.hi - self.lo) / 2 if metric == "box" else np.ones_like(self.lo)
         self.solver = solver
         self.margin = float(margin)
+        if correction not in CORRECTIONS:
+            raise ValueError(f"correction must be one of {CORRECTIONS}, got {correction!r}")
+        self.correction = correction
         self._heads = None  # built on first use: the QP-only callers (``filter``) pass no members
 
     @torch.no_grad()
@@ -109,9 +118,11 @@ class SafetyFilter:
             b1 = b + (a[..., 1:] * steer[None, :, None]).sum(-1)
             out = self._filter(a[..., :1], b1, u_ref[:, :1], self.lo[:1], self.hi[:1])
             out.u = np.concatenate([out.u, steer], 1)
-            return out
-        out = self._filter(a * s, b, u_ref / s, self.lo / s, self.hi / s)
-        out.u = out.u * s
+        else:
+            out = self._filter(a * s, b, u_ref / s, self.lo / s, self.hi / s)
+            out.u = out.u * s
+        if self.correction == "brake":
+            out.u[out.intervened, 0] = self.lo[0]
         return out
 
     def _filter(self, a, b, u_ref, lo, hi) -> FilterResult:
