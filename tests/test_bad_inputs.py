@@ -112,6 +112,10 @@ CLOSED_LOOP = [
         },
         "filter m: correction: expected one of ['qp', 'brake']",
     ),
+    (
+        {"filters": [{"name": "m", "aggregation": "random-brake", "horizon_s": 2.0}]},
+        "filter m: horizon_s: expected a positive number of seconds, on an oracle",
+    ),
 ]
 
 

@@ -360,3 +360,21 @@ def test_a_filter_over_pools_is_tested_pooled_against_each_baseline():
     # each pool is still tested on its own, against its own matched baseline only
     assert t.loc[("f@a", "rb@a")].failure_diff == pytest.approx(-0.25)
     assert ("f@a", "rb@b") not in t.index and ("f (2 pools)", "rb@a") not in t.index
+
+
+def test_an_oracle_with_its_own_horizon_checks_u_ref_itself(monkeypatch):
+    import lit_safety.filter.policies as policies
+    from lit_safety.data.simulator import Counterfactual
+
+    asked = []
+
+    def rollout(env, control, cf):  # the simulator says: u_ref, held cf.horizon_s, collides
+        asked.append(cf.horizon_s)
+        return "collision"
+
+    monkeypatch.setattr(policies, "rollout", rollout)
+    u_ref = np.array([1.0, 0.1])
+    spec_verdict = policies.OracleBrake(Counterfactual()).act(None, None, u_ref, ref_safe=True)
+    assert not spec_verdict.intervened and asked == []  # the spec's verdict: safe, so u_ref
+    own = policies.OracleBrake(Counterfactual(horizon_s=3.0), True).act(None, None, u_ref, True)
+    assert own.intervened and own.u.tolist() == [policies.BOUNDS[0][0], 0.1] and asked == [3.0]

@@ -9,12 +9,12 @@ from dataclasses import dataclass, field
 
 from lit_safety.config import load_config, require, require_positive
 from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
-from lit_safety.filter.policies import ENSEMBLE, SpecError, ensemble_selector, filter_kinds
+from lit_safety.filter.policies import ENSEMBLE, ORACLES, SpecError, ensemble_selector, filter_kinds
 from lit_safety.filter.safety_filter import CORRECTIONS
 
 # a filter's keys; ``replica_of`` is set by ``pools:`` (replicate_pools), not by hand
 FILTER_KEYS = {"name", "aggregation", "members", "solver", "rate", "fallback", "metric", "weights",
-               "consensus", "ensemble", "margin", "pools", "replica_of", "correction"}  # fmt: skip
+               "consensus", "ensemble", "margin", "pools", "replica_of", "correction", "horizon_s"}  # fmt: skip
 
 
 @dataclass
@@ -69,6 +69,11 @@ class ClosedLoopSpec:
                     f"filter {f.get('name')}: margin", "a number (rows ask a·u + b >= margin)", margin)  # fmt: skip
             require(f.get("correction", "qp") in CORRECTIONS, path, f"filter {f.get('name')}: correction",
                     f"one of {list(CORRECTIONS)}", f.get("correction"))  # fmt: skip
+            if "horizon_s" in f:  # an oracle's own check of u_ref, held this long
+                h = f["horizon_s"]
+                require(f.get("aggregation") in ORACLES and isinstance(h, int | float)
+                        and not isinstance(h, bool) and h > 0, path, f"filter {f.get('name')}: horizon_s",
+                        f"a positive number of seconds, on an oracle ({', '.join(ORACLES)})", h)  # fmt: skip
             bad = set(f) - FILTER_KEYS
             if bad:
                 raise SpecError(f"{path}: filter {f.get('name')}: unknown key(s) {sorted(bad)}")

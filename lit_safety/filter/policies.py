@@ -15,7 +15,7 @@ import numpy as np
 from lit_safety.aggregators import aggregator_names, create_aggregator
 from lit_safety.config import ConfigError
 from lit_safety.data.matching import HISTORY, control_history
-from lit_safety.data.simulator import BOUNDS, Counterfactual, safe_alternative
+from lit_safety.data.simulator import BOUNDS, Counterfactual, rollout, safe_alternative
 from lit_safety.ensembles.baselines import LEARNER, true_proba
 from lit_safety.ensembles.registered import load_ensemble
 from lit_safety.ensembles.spec import resolve
@@ -132,11 +132,19 @@ def fit_control_risk(data: Path, seed: int = 0):
 
 
 class Oracle(Policy):
-    def __init__(self, cf: Counterfactual):
-        self.cf = cf
+    """The simulator's check of u_ref (its own ``cf``'s horizon), and the closest safe candidate
+    where it fails: the best any perception could do.
+    """
+
+    def __init__(self, cf: Counterfactual, own_verdict: bool = False):
+        self.cf, self.own_verdict = cf, own_verdict
+
+    def safe(self, env, u_ref, ref_safe: bool) -> bool:
+        """The spec's verdict on u_ref, or this oracle's own at its horizon (``horizon_s``)."""
+        return rollout(env, u_ref, self.cf) is None if self.own_verdict else ref_safe
 
     def act(self, env, views, u_ref, ref_safe):
-        if ref_safe:
+        if self.safe(env, u_ref, ref_safe):
             return Step(u_ref)
         alt = safe_alternative(env, u_ref, self.cf)
         if alt is None:
@@ -144,13 +152,13 @@ class Oracle(Policy):
         return Step(alt, True, "optimal")
 
 
-class OracleBrake(Policy):
+class OracleBrake(Oracle):
     """Perfect perception that can only brake: full braking, the driver's steering, exactly
     where the simulator calls u_ref unsafe. What a brake-only filter could do at best.
     """
 
     def act(self, env, views, u_ref, ref_safe):
-        if ref_safe:
+        if self.safe(env, u_ref, ref_safe):
             return Step(np.asarray(u_ref, float))
         return brake(u_ref)
 
@@ -254,10 +262,10 @@ def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[s
             out[f["name"]] = RandomBrake(braking_rate(f, rates))
         elif kind == "control-risk":
             out[f["name"]] = ControlRisk(*fit_control_risk(data), braking_rate(f, rates))
-        elif kind == "oracle-brake":
-            out[f["name"]] = OracleBrake()
-        elif kind == "oracle":
-            out[f["name"]] = Oracle(Counterfactual())
+        elif kind in ORACLES:  # horizon_s: the oracle's own check, held that long
+            own = "horizon_s" in f
+            cf = Counterfactual(horizon_s=float(f["horizon_s"])) if own else Counterfactual()
+            out[f["name"]] = (Oracle if kind == "oracle" else OracleBrake)(cf, own)
         elif kind == ENSEMBLE:
             ensemble = load_ensemble(**ensemble_selector(f))[0]
             flt = ensemble.safety_filter(**qp_settings(f, spec), bounds=BOUNDS)
