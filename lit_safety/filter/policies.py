@@ -136,8 +136,8 @@ class Oracle(Policy):
     where it fails: the best any perception could do.
     """
 
-    def __init__(self, cf: Counterfactual, own_verdict: bool = False):
-        self.cf, self.own_verdict = cf, own_verdict
+    def __init__(self, cf: Counterfactual | None = None, own_verdict: bool = False):
+        self.cf, self.own_verdict = cf or Counterfactual(), own_verdict
 
     def safe(self, env, u_ref, ref_safe: bool) -> bool:
         """The spec's verdict on u_ref, or this oracle's own at its horizon (``horizon_s``)."""
