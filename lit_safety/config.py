@@ -25,10 +25,15 @@ def require(ok: bool, source: str, field: str, expected: str, got) -> None:
         raise ConfigError(f"{source}: {field}: expected {expected}, got {got!r}")
 
 
+def is_number(v) -> bool:
+    """An int or a float, not a bool (YAML's ``true`` is an int to Python)."""
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
 def require_positive(source: str, values: dict[str, object], minimum: float = 1) -> None:
     """Each value a number >= ``minimum`` (counts, sizes, epochs)."""
     for key, v in values.items():
-        ok = isinstance(v, int | float) and not isinstance(v, bool) and v >= minimum
+        ok = is_number(v) and v >= minimum
         require(ok, source, key, f"a number >= {minimum}", v)
 
 

@@ -364,7 +364,6 @@ def test_a_filter_over_pools_is_tested_pooled_against_each_baseline():
 
 def test_an_oracle_with_its_own_horizon_checks_u_ref_itself(monkeypatch):
     import lit_safety.filter.policies as policies
-    from lit_safety.data.simulator import Counterfactual
 
     asked = []
 
@@ -374,7 +373,7 @@ def test_an_oracle_with_its_own_horizon_checks_u_ref_itself(monkeypatch):
 
     monkeypatch.setattr(policies, "rollout", rollout)
     u_ref = np.array([1.0, 0.1])
-    spec_verdict = policies.OracleBrake(Counterfactual()).act(None, None, u_ref, ref_safe=True)
+    spec_verdict = policies.OracleBrake().act(None, None, u_ref, ref_safe=True)
     assert not spec_verdict.intervened and asked == []  # the spec's verdict: safe, so u_ref
-    own = policies.OracleBrake(Counterfactual(horizon_s=3.0), True).act(None, None, u_ref, True)
+    own = policies.OracleBrake(horizon_s=3.0).act(None, None, u_ref, True)
     assert own.intervened and own.u.tolist() == [policies.BOUNDS[0][0], 0.1] and asked == [3.0]

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from lit_safety.config import load_config, require, require_positive
+from lit_safety.config import is_number, load_config, require, require_positive
 from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
 from lit_safety.filter.policies import ENSEMBLE, ORACLES, SpecError, ensemble_selector, filter_kinds
 from lit_safety.filter.safety_filter import CORRECTIONS
@@ -65,14 +65,14 @@ class ClosedLoopSpec:
                     raise SpecError(f"{path}: filter {f.get('name')}: an ensemble filter takes its "
                                     "members and aggregation from the registered ensemble")  # fmt: skip
             margin = f.get("margin", 0.0)
-            require(isinstance(margin, int | float) and not isinstance(margin, bool), path,
+            require(is_number(margin), path,
                     f"filter {f.get('name')}: margin", "a number (rows ask a·u + b >= margin)", margin)  # fmt: skip
             require(f.get("correction", "qp") in CORRECTIONS, path, f"filter {f.get('name')}: correction",
                     f"one of {list(CORRECTIONS)}", f.get("correction"))  # fmt: skip
             if "horizon_s" in f:  # an oracle's own check of u_ref, held this long
                 h = f["horizon_s"]
-                require(f.get("aggregation") in ORACLES and isinstance(h, int | float)
-                        and not isinstance(h, bool) and h > 0, path, f"filter {f.get('name')}: horizon_s",
+                require(f.get("aggregation") in ORACLES and is_number(h) and h > 0, path,
+                        f"filter {f.get('name')}: horizon_s",
                         f"a positive number of seconds, on an oracle ({', '.join(ORACLES)})", h)  # fmt: skip
             bad = set(f) - FILTER_KEYS
             if bad:

@@ -132,15 +132,19 @@ def fit_control_risk(data: Path, seed: int = 0):
 
 
 class Oracle(Policy):
-    """The simulator's check of u_ref (its own ``cf``'s horizon), and the closest safe candidate
-    where it fails: the best any perception could do.
+    """The simulator's check of u_ref, and the closest safe candidate where it fails: the best
+    any perception could do. ``horizon_s``: check u_ref held that long itself (one more rollout
+    a step), not the spec's verdict at the labels' horizon.
     """
 
-    def __init__(self, cf: Counterfactual | None = None, own_verdict: bool = False):
-        self.cf, self.own_verdict = cf or Counterfactual(), own_verdict
+    def __init__(self, horizon_s: float | None = None):
+        self.own_verdict = horizon_s is not None
+        self.cf = (
+            Counterfactual(horizon_s=float(horizon_s)) if self.own_verdict else Counterfactual()
+        )
 
     def safe(self, env, u_ref, ref_safe: bool) -> bool:
-        """The spec's verdict on u_ref, or this oracle's own at its horizon (``horizon_s``)."""
+        """The spec's verdict on u_ref, or this oracle's own at its horizon."""
         return rollout(env, u_ref, self.cf) is None if self.own_verdict else ref_safe
 
     def act(self, env, views, u_ref, ref_safe):
@@ -262,10 +266,8 @@ def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[s
             out[f["name"]] = RandomBrake(braking_rate(f, rates))
         elif kind == "control-risk":
             out[f["name"]] = ControlRisk(*fit_control_risk(data), braking_rate(f, rates))
-        elif kind in ORACLES:  # horizon_s: the oracle's own check, held that long
-            own = "horizon_s" in f
-            cf = Counterfactual(horizon_s=float(f["horizon_s"])) if own else Counterfactual()
-            out[f["name"]] = (Oracle if kind == "oracle" else OracleBrake)(cf, own)
+        elif kind in ORACLES:
+            out[f["name"]] = (Oracle if kind == "oracle" else OracleBrake)(f.get("horizon_s"))
         elif kind == ENSEMBLE:
             ensemble = load_ensemble(**ensemble_selector(f))[0]
             flt = ensemble.safety_filter(**qp_settings(f, spec), bounds=BOUNDS)
