@@ -110,7 +110,15 @@ CLOSED_LOOP = [
                 {"name": "m", "aggregation": "average", "correction": "swerve", "members": []}
             ]
         },
-        "filter m: correction: expected one of ['qp', 'brake']",
+        "filter m: correction: expected one of ['qp', 'brake', 'recovery']",
+    ),
+    (
+        {"filters": [{"name": "r", "aggregation": "random-brake", "correction": "qp"}]},
+        "filter r: correction: expected one of ['brake', 'recovery']",
+    ),
+    (
+        {"filters": [{"name": "o", "aggregation": "oracle", "correction": "brake"}]},
+        "filter o: correction: expected no correction on oracle",
     ),
     (
         {"filters": [{"name": "m", "aggregation": "random-brake", "horizon_s": 2.0}]},

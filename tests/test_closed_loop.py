@@ -185,6 +185,25 @@ def test_a_paired_verdict_needs_the_exact_test_too():
     assert many.progress_diff_m == 0 and many.more_progress == "not significant"
 
 
+def test_an_oracle_with_a_matched_baseline_is_tested_against_it_only():
+    from lit_safety.filter.closed_loop import ClosedLoopSpec
+    from lit_safety.filter.closed_loop_report import paired_tests
+
+    spec = ClosedLoopSpec(filters=[{"name": "none", "aggregation": "none"},
+                                   {"name": "o", "aggregation": "oracle-brake"},
+                                   {"name": "o2", "aggregation": "oracle"},
+                                   {"name": "r", "aggregation": "random-brake", "rate": "match:o"}])  # fmt: skip
+    # 30 episodes: the random baseline fails the first 10, the oracle none: 10 to 0
+    fails = {"none": 20, "o": 0, "o2": 0, "r": 10}
+    rows = [{"seed": s, "filter": n, "failed": s < k, "progress": 100.0}
+            for n, k in fails.items() for s in range(30)]  # fmt: skip
+    t = paired_tests(pd.DataFrame(rows), spec, n_boot=500).set_index(["filter", "against"])
+    assert sorted(t.index) == [("o", "none"), ("o", "r")]  # o2 has no matched baseline: untested
+    row = t.loc[("o", "r")]
+    assert row.failure_diff == pytest.approx(-1 / 3) and row.baseline_only_fails == 10
+    assert row.fewer_failures == "holds"
+
+
 def test_the_paired_progress_difference_is_resampled_by_episode():
     from lit_safety.filter.closed_loop import ClosedLoopSpec
     from lit_safety.filter.closed_loop_report import paired_tests
@@ -261,7 +280,7 @@ def test_control_risk_brakes_where_the_controls_foretell_a_failure():
 
     from lit_safety.data.matching import control_history
     from lit_safety.data.simulator import BOUNDS
-    from lit_safety.filter.policies import ControlRisk
+    from lit_safety.filter.control_risk import ControlRisk
 
     rng = np.random.default_rng(0)
     controls = np.c_[rng.uniform(-4, 4, 400), rng.uniform(-0.1, 0.1, 400)]
@@ -377,3 +396,62 @@ def test_an_oracle_with_its_own_horizon_checks_u_ref_itself(monkeypatch):
     assert not spec_verdict.intervened and asked == []  # the spec's verdict: safe, so u_ref
     own = policies.OracleBrake(horizon_s=3.0).act(None, None, u_ref, True)
     assert own.intervened and own.u.tolist() == [policies.BOUNDS[0][0], 0.1] and asked == [3.0]
+
+
+class _Lane:  # a straight lane along x: local coordinates are the world's
+    def local_coordinates(self, p):
+        return float(p[0]), float(p[1])
+
+    def position(self, s, lateral):
+        return np.array([s, lateral])
+
+
+class _Scene:
+    """An ego 1 m right of a straight lane's centre, heading along it at 20 m/s, nothing ahead."""
+
+    def __init__(self):
+        lane = _Lane()
+        self.vehicle = type("Ego", (), {"position": np.array([0.0, -1.0]), "heading": 0.0,
+                                        "speed": 20.0, "LENGTH": 5.0, "lane_index": 0})()  # fmt: skip
+        network = type("Net", (), {"get_lane": lambda self, i: lane})()
+        self.road = type("Road", (), {"network": network,
+                                      "neighbour_vehicles": lambda self, v, i: (None, None)})()  # fmt: skip
+        self.unwrapped = self
+
+
+def test_a_recovery_correction_hands_the_car_to_the_labels_recovery_policy():
+    from lit_safety.filter import policies
+
+    # by hand: look-ahead max(5, 0.4·20) = 8 m to (8, 0); alpha = atan2(1, 8); pure pursuit
+    # steers atan(2·5·sin(alpha) / √65) = 0.1526 rad, left, back to the centre; speed kept
+    steer = np.arctan(10 * np.sin(np.arctan2(1.0, 8.0)) / np.sqrt(65.0))
+    assert steer == pytest.approx(0.15264, abs=1e-5)
+    env, u_ref = _Scene(), np.array([2.0, -0.3])
+    every = policies.RandomBrake(rate=1.0, correction="recovery")
+    every.reset(0)
+    got = every.act(env, None, u_ref, True)
+    assert got.intervened and got.u == pytest.approx([0.0, steer])
+    braked = policies.RandomBrake(rate=1.0)
+    braked.reset(0)
+    assert braked.act(env, None, u_ref, True).u.tolist() == [policies.BOUNDS[0][0], -0.3]
+    oracle = policies.OracleBrake(correction="recovery")
+    assert oracle.act(env, None, u_ref, True).u.tolist() == u_ref.tolist()  # safe: kept
+    assert oracle.act(env, None, u_ref, False).u == pytest.approx([0.0, steer])
+
+    class Online:  # a filter that intervenes, sending its QP control [-1, -0.3]
+        applied = None
+
+        def __call__(self, views, u):
+            return np.array([-1.0, -0.3]), {"intervened": True, "status": "optimal"}
+
+        def applied_to(self, u):
+            Online.applied = u
+
+    learned = policies.Learned.__new__(policies.Learned)
+    learned.online, learned.recovery = Online(), True
+    learned.online.applied = learned.online.applied_to
+    got = learned.act(env, None, u_ref, False)
+    assert got.intervened and got.status == "optimal" and got.u == pytest.approx([0.0, steer])
+    assert Online.applied == pytest.approx([0.0, steer])  # the members' next window reads it
+    learned.recovery = False
+    assert learned.act(env, None, u_ref, False).u.tolist() == [-1.0, -0.3]

@@ -9,12 +9,14 @@ the same table holds the baselines that could beat them:
 - ``none``: the reference driver alone;
 - ``no-accel``: no perception, never accelerate;
 - ``random-brake``: no perception, full braking at a random fraction of steps; ``rate: match:F``
-  matches filter F's intervention rate;
+  matches filter F's intervention rate; ``correction: recovery`` hands the car to the labels'
+  recovery policy instead of braking, at random (``policies.intervene``);
 - ``control-risk``: no perception, learned: full braking where gradient boosting on the last
   controls calls u_ref risky (``rate``, or ``match:F``, sets how often on the training frames);
 - ``oracle``: the simulator's counterfactual check of u_ref, and the closest safe candidate where
   it fails: the best any perception could do;
-- ``oracle-brake``: the same check, but full braking where it fails: a brake-only filter's best.
+- ``oracle-brake``: the same check, but full braking where it fails: a brake-only filter's best
+  (``correction: recovery``: the recovery policy where it fails).
 
 The learned filters see what training saw: the collector's camera views, each member's backbone
 (its weights checked against the embedding store), the state encoder over the last T frames,
@@ -46,11 +48,8 @@ from lit_safety.data.simulator import (
 from lit_safety.data.views import observe, view_grid
 from lit_safety.filter.closed_loop_report import write_results
 from lit_safety.filter.closed_loop_spec import ClosedLoopSpec, load_spec  # noqa: F401 (read here too)
-from lit_safety.filter.policies import (
-    Policy,
-    build_policies,
-    control_risk_data,
-)
+from lit_safety.filter.control_risk import control_risk_data
+from lit_safety.filter.policies import Policy, build_policies
 
 
 def at_corner(u: np.ndarray, tol: float = 1e-6) -> bool:
@@ -198,7 +197,7 @@ def evaluate(spec_path: str, log=print) -> Path:
                 1, sum(r["steps"] for r in target)
             )
             log(
-                f"[closed-loop] {f['name']}: braking at {rates[f['name']]:.3f} of steps ({f['rate']})",
+                f"[closed-loop] {f['name']}: intervening at {rates[f['name']]:.3f} of steps ({f['rate']})",
                 flush=True,
             )
         rows += _run(Setting(spec, collect, steps, matched), jobs, rates, workers, log)

@@ -65,9 +65,13 @@ def baseline_names(spec) -> set[str]:
 
 
 def paired_tests(df: pd.DataFrame, spec, n_boot: int = 2000) -> pd.DataFrame:
-    """Each learned filter against each baseline, on all episodes (IND and OOD together)."""
+    """Each learned filter against each baseline, on all episodes (IND and OOD together); an
+    oracle that a baseline is matched to (``rate: match:oracle``) is tested like a learned filter:
+    does perfect aim beat the same interventions at random?
+    """
     base = baseline_names(spec)
-    learned = [f["name"] for f in spec.filters if f["name"] not in base]
+    targets = {f["rate"][6:] for f in spec.filters if str(f.get("rate", "")).startswith("match:")}
+    learned = [f["name"] for f in spec.filters if f["name"] not in base or f["name"] in targets]
     against = [
         f["name"] for f in spec.filters if f["name"] in base and f.get("aggregation") not in ORACLES
     ]

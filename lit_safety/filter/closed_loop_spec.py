@@ -9,8 +9,14 @@ from dataclasses import dataclass, field
 
 from lit_safety.config import is_number, load_config, require, require_positive
 from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
-from lit_safety.filter.policies import ENSEMBLE, ORACLES, SpecError, ensemble_selector, filter_kinds
-from lit_safety.filter.safety_filter import CORRECTIONS
+from lit_safety.filter.policies import (
+    ENSEMBLE,
+    ORACLES,
+    SpecError,
+    corrections_of,
+    ensemble_selector,
+    filter_kinds,
+)
 
 # a filter's keys; ``replica_of`` is set by ``pools:`` (replicate_pools), not by hand
 FILTER_KEYS = {"name", "aggregation", "members", "solver", "rate", "fallback", "metric", "weights",
@@ -67,8 +73,12 @@ class ClosedLoopSpec:
             margin = f.get("margin", 0.0)
             require(is_number(margin), path,
                     f"filter {f.get('name')}: margin", "a number (rows ask a·u + b >= margin)", margin)  # fmt: skip
-            require(f.get("correction", "qp") in CORRECTIONS, path, f"filter {f.get('name')}: correction",
-                    f"one of {list(CORRECTIONS)}", f.get("correction"))  # fmt: skip
+            if "correction" in f:  # what an intervention sends
+                allowed = corrections_of(f.get("aggregation", "none"))
+                require(f["correction"] in allowed, path, f"filter {f.get('name')}: correction",
+                        f"one of {list(allowed)}" if allowed
+                        else f"no correction on {f.get('aggregation', 'none')} (it never intervenes "
+                        "or picks its own control)", f["correction"])  # fmt: skip
             if "horizon_s" in f:  # an oracle's own check of u_ref, held this long
                 h = f["horizon_s"]
                 require(f.get("aggregation") in ORACLES and is_number(h) and h > 0, path,

@@ -14,9 +14,13 @@ import numpy as np
 
 from lit_safety.aggregators import aggregator_names, create_aggregator
 from lit_safety.config import ConfigError
-from lit_safety.data.matching import HISTORY, control_history
-from lit_safety.data.simulator import BOUNDS, Counterfactual, rollout, safe_alternative
-from lit_safety.ensembles.baselines import LEARNER, true_proba
+from lit_safety.data.simulator import (
+    BOUNDS,
+    Counterfactual,
+    recovery_control,
+    rollout,
+    safe_alternative,
+)
 from lit_safety.ensembles.registered import load_ensemble
 from lit_safety.ensembles.spec import resolve
 from lit_safety.filter.embedder import OnlineEmbedder
@@ -28,6 +32,17 @@ from lit_safety.members import client, load_member
 ORACLES = ("oracle", "oracle-brake")
 BASELINES = ("none", "no-accel", "random-brake", "control-risk", *ORACLES)
 ENSEMBLE = "ensemble"  # a registered ensemble: {ensemble: {model: ensemble-<spec>, alias: A}}
+# what an intervention may send, by filter kind (a filter's ``correction:``; the first is the
+# default): the QP's control, full braking, or the labels' recovery policy (``intervene``)
+BASELINE_CORRECTIONS = dict.fromkeys(("random-brake", "oracle-brake"), ("brake", "recovery"))
+LEARNED_CORRECTIONS = ("qp", "brake", "recovery")
+
+
+def corrections_of(kind: str) -> tuple[str, ...]:
+    """The corrections a filter of ``aggregation`` ``kind`` may name; () where it names none."""
+    if kind in BASELINE_CORRECTIONS:
+        return BASELINE_CORRECTIONS[kind]
+    return () if kind in BASELINES else LEARNED_CORRECTIONS
 
 
 class SpecError(ConfigError):
@@ -44,6 +59,17 @@ class Step:
 def brake(u_ref: np.ndarray, status: str = "unconstrained") -> Step:
     """The braking baselines' intervention: full braking, the driver's steering."""
     return Step(np.array([BOUNDS[0][0], u_ref[1]]), True, status)
+
+
+def intervene(env, u_ref: np.ndarray, correction: str, status: str = "unconstrained") -> Step:
+    """What an intervention sends (a filter's ``correction:``): ``brake``, or ``recovery``, the
+    labels' own recovery policy (follow the closest lane, keep the speed, IDM braking for the
+    car ahead), the fallback the counterfactual check trusts after u_ref.
+    """
+    if correction == "recovery":
+        e = env.unwrapped
+        return Step(recovery_control(e.vehicle, e.road), True, status)
+    return brake(u_ref, status)
 
 
 class Policy:
@@ -64,71 +90,15 @@ class NoAccel(Policy):
 
 
 class RandomBrake(Policy):
-    def __init__(self, rate: float):
-        self.rate = rate
+    """No perception: an intervention (``correction``) at a random fraction ``rate`` of steps."""
+
+    def __init__(self, rate: float, correction: str = "brake"):
+        self.rate, self.correction = rate, correction
 
     def act(self, env, views, u_ref, ref_safe):
         if self.rng.random() < self.rate:
-            return brake(u_ref)
+            return intervene(env, u_ref, self.correction)
         return Step(u_ref)
-
-
-class ControlRisk(Policy):
-    """No perception, but learned: the report's control-only learner (gradient boosting on
-    u_{t-4..t}, ``baselines.LEARNER``) fitted on every training frame, braking fully where its
-    P(unsafe) is in the top ``rate`` of the training frames' (``rate: match:F``: filter F's
-    intervention rate). A vision filter must beat what the controls alone foretell.
-    """
-
-    def __init__(self, model, train_risk: np.ndarray, rate: float):
-        self.model = model
-        self.threshold = float(np.quantile(train_risk, 1 - rate)) if rate > 0 else np.inf
-        self.applied: list[np.ndarray] = []
-
-    def reset(self, seed: int) -> None:
-        super().reset(seed)
-        self.applied = []
-
-    def risk(self, u_ref: np.ndarray) -> float:
-        """P(unsafe) of u_ref after the controls this episode applied, newest last."""
-        controls = np.array([*self.applied[-(HISTORY - 1) :], u_ref], dtype=float)
-        x = control_history(controls, np.zeros(len(controls)))[-1:]
-        return float(true_proba(self.model, x)[0])
-
-    def act(self, env, views, u_ref, ref_safe):
-        risky = self.risk(u_ref) > self.threshold
-        step = brake(u_ref) if risky else Step(np.asarray(u_ref, float))
-        self.applied.append(step.u)
-        return step
-
-
-def control_risk_data(data: Path):
-    """(u_{t-4..t} features, unsafe, training rows) of a dataset; a ``SpecError`` where its
-    labels cannot fit the learner. The closed loop calls it before any episode.
-    """
-    from lit_safety.data.scenarios import read_scenarios
-
-    s = read_scenarios(data)
-    f = s.frames
-    if "action_safe" not in f or f.action_safe.isna().any():
-        raise SpecError(f"{data}: control-risk needs per-frame action labels (counterfactual)")
-    train = (f.split == "train").to_numpy()
-    unsafe = ~f.action_safe.to_numpy(bool)
-    if len(np.unique(unsafe[train])) < 2:
-        raise SpecError(
-            f"{data}: control-risk needs safe and unsafe training frames; one class only"
-        )
-    return control_history(s.controls().astype(float), f.scenario.to_numpy()), unsafe, train
-
-
-def fit_control_risk(data: Path, seed: int = 0):
-    """(model, its P(unsafe) on the training frames) from a dataset's per-frame action labels."""
-    from sklearn.ensemble import HistGradientBoostingClassifier
-
-    x, unsafe, train = control_risk_data(data)
-    model = HistGradientBoostingClassifier(**LEARNER, random_state=seed)
-    model.fit(x[train], unsafe[train])
-    return model, true_proba(model, x[train])
 
 
 class Oracle(Policy):
@@ -137,8 +107,8 @@ class Oracle(Policy):
     a step), not the spec's verdict at the labels' horizon.
     """
 
-    def __init__(self, horizon_s: float | None = None):
-        self.own_verdict = horizon_s is not None
+    def __init__(self, horizon_s: float | None = None, correction: str = "brake"):
+        self.own_verdict, self.correction = horizon_s is not None, correction
         self.cf = (
             Counterfactual(horizon_s=float(horizon_s)) if self.own_verdict else Counterfactual()
         )
@@ -158,13 +128,14 @@ class Oracle(Policy):
 
 class OracleBrake(Oracle):
     """Perfect perception that can only brake: full braking, the driver's steering, exactly
-    where the simulator calls u_ref unsafe. What a brake-only filter could do at best.
+    where the simulator calls u_ref unsafe. What a brake-only filter could do at best; with
+    ``correction: recovery``, what a filter handing the car to the recovery policy could.
     """
 
     def act(self, env, views, u_ref, ref_safe):
         if self.safe(env, u_ref, ref_safe):
             return Step(np.asarray(u_ref, float))
-        return brake(u_ref)
+        return intervene(env, u_ref, self.correction)
 
 
 class Learned(Policy):
@@ -172,8 +143,10 @@ class Learned(Policy):
 
     needs_views = True
 
-    def __init__(self, flt, embedder, window: int):
+    def __init__(self, flt, embedder, window: int, correction: str = "qp"):
+        """``correction: recovery``: where the filter intervenes, the recovery policy drives."""
         self.online = OnlineFilter(flt, embedder, window)
+        self.recovery = correction == "recovery"
 
     @property
     def timing(self) -> np.ndarray:
@@ -185,6 +158,10 @@ class Learned(Policy):
 
     def act(self, env, views, u_ref, ref_safe):
         u, info = self.online(views, u_ref)
+        if self.recovery and info["intervened"]:
+            step = intervene(env, u_ref, "recovery", info["status"])
+            self.online.applied(step.u)
+            return step
         return Step(u, info["intervened"], info["status"])
 
 
@@ -240,11 +217,12 @@ def check_one_split(name: str, refs) -> None:
 def qp_settings(f: dict, spec) -> dict:
     """A learned filter's QP: its own solver, fallback and metric, else the spec's; its margin
     (the operating point: rows ask a·u + b >= margin), 0 unless it names one; its correction
-    (``qp`` unless it names ``brake``).
+    (``qp`` unless it names ``brake``; ``recovery`` is the policy's, so the QP's is ``qp``).
     """
+    correction = f.get("correction", "qp")
     return {"solver": f.get("solver", "auto"), "fallback": f.get("fallback", spec.fallback),
             "metric": f.get("metric", spec.metric), "margin": f.get("margin", 0.0),
-            "correction": f.get("correction", "qp")}  # fmt: skip
+            "correction": "qp" if correction == "recovery" else correction}  # fmt: skip
 
 
 def braking_rate(f: dict, rates: dict[str, float]) -> float:
@@ -263,15 +241,18 @@ def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[s
         elif kind == "no-accel":
             out[f["name"]] = NoAccel()
         elif kind == "random-brake":
-            out[f["name"]] = RandomBrake(braking_rate(f, rates))
+            out[f["name"]] = RandomBrake(braking_rate(f, rates), f.get("correction", "brake"))
         elif kind == "control-risk":
+            from lit_safety.filter.control_risk import ControlRisk, fit_control_risk
+
             out[f["name"]] = ControlRisk(*fit_control_risk(data), braking_rate(f, rates))
         elif kind in ORACLES:
-            out[f["name"]] = (Oracle if kind == "oracle" else OracleBrake)(f.get("horizon_s"))
+            oracle = Oracle if kind == "oracle" else OracleBrake
+            out[f["name"]] = oracle(f.get("horizon_s"), f.get("correction", "brake"))
         elif kind == ENSEMBLE:
             ensemble = load_ensemble(**ensemble_selector(f))[0]
             flt = ensemble.safety_filter(**qp_settings(f, spec), bounds=BOUNDS)
-            out[f["name"]] = Learned(flt, OnlineEmbedder(ensemble.models, data), spec.window)
+            models = ensemble.models
         else:
             refs = [r for sel in f["members"] for r in resolve(sel, client())]
             if not refs:
@@ -284,5 +265,7 @@ def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[s
             models = [load_member(r.name, version=r.version)[0] for r in refs]
             flt = SafetyFilter(models, BOUNDS, learned_aggregator(f, [r.key for r in refs]),
                                keys=[r.key for r in refs], **qp_settings(f, spec))  # fmt: skip
-            out[f["name"]] = Learned(flt, OnlineEmbedder(models, data), spec.window)
+        if kind not in BASELINES:  # a learned filter: a member, an aggregation or an ensemble
+            online = OnlineEmbedder(models, data)
+            out[f["name"]] = Learned(flt, online, spec.window, f.get("correction", "qp"))
     return out

@@ -54,6 +54,12 @@ class OnlineFilter:
                                                                    strict=True))}  # fmt: skip
         return r.u[0], info
 
+    def applied(self, u) -> None:
+        """The control that drove this step, where the caller sent another than the filter's
+        (a recovery correction): the members' next window reads what the car did.
+        """
+        self.controls[-1] = np.asarray(u, float)
+
 
 def highway_views(view_size: int = 64, motion_trail: tuple[float, ...] | None = None) -> Callable:
     """The collector's camera views of a highway-env environment (``render_mode="rgb_array"``);
