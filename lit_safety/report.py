@@ -78,9 +78,10 @@ def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
     ]
     lines += [_section(folder, "vision.md"), "",
               "The control-only row is gradient boosting on the last five controls u_{t-4..t}, trained on the same "
-              "split: a strong learner on what the driver did, with no image. The ground-truth rows are the same "
-              "methods on the label files' object lines (positions and velocities of the nearby vehicles): what a "
-              "perfect perception of the traffic allows. The paired differences, with 95 % intervals resampled by "
+              "split: a strong learner on what the driver did, with no image. The ground-truth rows see the label "
+              "files' object lines (positions and velocities of the nearby vehicles) instead of images: the same "
+              "learner given them and u_{t-4..t} (what a strong learner does with perfect perception), and the "
+              "members' own methods on them (what the members' architecture does with it). The paired differences, with 95 % intervals resampled by "
               "scenario, are the `vision` claims above.", ""]  # fmt: skip
     lines += ["## Closed loop: the reference driver behind each filter", "",
               "An episode fails by a collision, by leaving the road, or by a stall (less than half the unfiltered "

@@ -102,7 +102,10 @@ def test_build_writes_every_table_from_the_registry(registry, monkeypatch):
             assert c["verdict"] == ("holds" if lo > 0 else "fails" if hi < 0 else "not significant")
     assert sum(c["family"] == "vs_best" for c in claims) == 3 * 5 * 3
     assert "Minimum detectable difference" in (folder / "claims.md").read_text()
-    assert (folder / "vision.md").exists()
+    vision = (folder / "vision.md").read_text()  # both baselines: the fake data has label files
+    assert "control only (gradient boosting)" in vision and "| objects-gbm " in vision
+    assert any(c["claim"].startswith("perfect perception beats vision: ground truth (gradient boosting")
+               for c in claims)  # fmt: skip
     assert (folder / "ensemble_vs_members.png").exists() and (folder / "eir.png").exists()
     runs = client().search_runs([client().get_experiment_by_name("ensembles").experiment_id])
     assert runs and runs[0].data.params["members.idbf-tiny"] == "v1,v2"

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from lit_safety.ensembles import baselines
-from lit_safety.ensembles.baselines import control_history, control_only_outputs, inputs_digest
+from lit_safety.ensembles.baselines import baseline_outputs, control_history, inputs_digest
 from lit_safety.stats import (
     Resamples,
     accuracy_intervals,
@@ -141,9 +141,28 @@ def test_control_only_baseline_learns_what_the_controls_say_and_no_more():
     told = fake_datamodule(
         lambda u, prev, rng: (u[:, 0] + prev[:, 1]) < 0.5
     )  # a function of the controls
-    assert balanced(control_only_outputs(told, ["test"])["test"]) > 0.9
+    assert balanced(baseline_outputs(told, ["test"])["test"]) > 0.9
     blind = fake_datamodule(lambda u, prev, rng: rng.random(len(u)) < 0.7)  # independent of them
-    assert abs(balanced(control_only_outputs(blind, ["test"])["test"]) - 0.5) < 0.06
+    assert abs(balanced(baseline_outputs(blind, ["test"])["test"]) - 0.5) < 0.06
+
+
+def test_the_objects_baseline_sees_what_the_controls_cannot():
+    """A label set by the car ahead's gap alone: perfect perception learns it, the controls do not."""
+    gap = np.random.default_rng(1).uniform(0, 1, 1800)
+    dm = fake_datamodule(lambda u, prev, rng: gap > 0.4)
+    objects = np.zeros((1800, 41))
+    objects[:, 1] = gap  # the nearest object's x, ego frame, scaled
+    dm.scenarios._object_lines = objects  # what _object_lines reads from the label files once
+
+    def balanced(out):
+        d, s = (out.action[0] >= 0).numpy(), out.action_safe.numpy()
+        return (d[s].mean() + (~d[~s]).mean()) / 2
+
+    assert balanced(baseline_outputs(dm, ["test"], name=baselines.OBJECTS_NAME)["test"]) > 0.95
+    assert abs(balanced(baseline_outputs(dm, ["test"])["test"]) - 0.5) < 0.06
+    assert inputs_digest(dm, name=baselines.OBJECTS_NAME) != inputs_digest(dm)
+    with pytest.raises(ValueError, match="unknown baseline 'nope'"):
+        baseline_outputs(dm, ["test"], name="nope")
 
 
 def test_the_baseline_is_fitted_again_only_when_what_it_learns_from_changes(tmp_path, monkeypatch):
@@ -155,8 +174,8 @@ def test_the_baseline_is_fitted_again_only_when_what_it_learns_from_changes(tmp_
         return fit_and_score(*args)
 
     monkeypatch.setattr(baselines, "_fit_and_score", counted)
-    first = control_only_outputs(dm, ["test"], cache_dir=tmp_path)["test"]
-    again = control_only_outputs(dm, ["test"], cache_dir=tmp_path)["test"]
+    first = baseline_outputs(dm, ["test"], cache_dir=tmp_path)["test"]
+    again = baseline_outputs(dm, ["test"], cache_dir=tmp_path)["test"]
     assert len(fits) == 1 and torch.equal(first.action, again.action)
     assert torch.equal(first.action_scored, again.action_scored)
     relabelled = fake_datamodule(lambda u, prev, rng: u[:, 0] < 0)  # the same controls

@@ -1,10 +1,13 @@
-"""The control-only baseline: what the controls alone say about safety, with no image.
+"""The learners that bracket the vision members: the controls alone, and perfect perception.
 
-Gradient boosting on the last ``history`` controls u_{t-k+1..t} of the same scenario, trained on
-the training split's frames with balanced class weights and scored on the same segments and
-frames as the members. It is a strong learner on purpose: the gap between it and the vision
-members is what the cameras add, and a weak baseline (a member with zeroed embeddings) would
-overstate that gap.
+``control-only`` is gradient boosting on the last ``history`` controls u_{t-k+1..t} of the same
+scenario, trained on the training split's frames with balanced class weights and scored on the
+same segments and frames as the members. It is a strong learner on purpose: the gap between it
+and the vision members is what the cameras add, and a weak baseline (a member with zeroed
+embeddings) would overstate that gap. ``objects-gbm`` is the same learner given the label
+files' object lines too (the ego speed, the 8 nearest objects' positions and velocities): what
+a strong learner does with perfect perception, where the ``reference`` members show what the
+members' own architecture does with it. Both train where the members' action loss looks.
 """
 
 from __future__ import annotations
@@ -20,6 +23,9 @@ from lit_safety.data.matching import control_history
 from lit_safety.ensembles.outputs import Outputs, cached
 
 NAME = "control-only"
+OBJECTS_NAME = "objects-gbm"
+BASELINES = {NAME: "gradient boosting on u_{t-4..t}",
+             OBJECTS_NAME: "gradient boosting on the label files' objects and u_{t-4..t}"}  # fmt: skip
 LEARNER = dict(max_iter=300, learning_rate=0.1, class_weight="balanced")  # gradient boosting
 
 
@@ -28,19 +34,42 @@ def true_proba(model, x: np.ndarray) -> np.ndarray:
     return model.predict_proba(x)[:, list(model.classes_).index(True)]
 
 
-def _features(dm, history: int) -> np.ndarray:
+def has_object_lines(scenarios) -> bool:
+    """Whether the label files that ``objects-gbm`` reads are there (DeepAccident and the
+    embedded collection have them).
+    """
+    from lit_safety.data.objects import label_path
+
+    first = next(scenarios.frames.itertuples(), None)
+    return first is not None and label_path(scenarios, first).exists()
+
+
+def _object_lines(scenarios) -> np.ndarray:
+    """Every frame's object features, read once per ScenarioSet (about 0.1 ms a frame)."""
+    if getattr(scenarios, "_object_lines", None) is None:
+        from lit_safety.data.objects import frames_objects
+
+        scenarios._object_lines = frames_objects(scenarios).astype(np.float64)
+    return scenarios._object_lines
+
+
+def _features(dm, history: int, name: str = NAME) -> np.ndarray:
     frames = dm.scenarios.frames
     controls = dm.scenarios.controls().astype(np.float64)
-    return control_history(controls, frames.scenario.to_numpy(), history)
+    X = control_history(controls, frames.scenario.to_numpy(), history)
+    return np.concatenate([X, _object_lines(dm.scenarios)], axis=1) if name == OBJECTS_NAME else X
 
 
-def inputs_digest(dm, history: int = 5, seed: int = 0) -> str:
-    """Everything the baseline's fit and scores on ``dm`` depend on: its controls, scenarios,
-    every split's segments and labels, and the learner's settings. It keys the outputs' cache:
-    one fit costs 2.5-4 s on 2 cores even on small data (scikit-learn's weighted binning).
+def inputs_digest(dm, history: int = 5, seed: int = 0, name: str = NAME) -> str:
+    """Everything the baseline's fit and scores on ``dm`` depend on: its controls (and object
+    lines), scenarios, every split's segments and labels, and the learner's settings. It keys the
+    outputs' cache: one fit costs 2.5-4 s on 2 cores even on small data (scikit-learn's weighted
+    binning).
     """
-    h = hashlib.sha256(f"{NAME}|{json.dumps(LEARNER, sort_keys=True)}|{history}|{seed}".encode())
+    h = hashlib.sha256(f"{name}|{json.dumps(LEARNER, sort_keys=True)}|{history}|{seed}".encode())
     h.update(np.ascontiguousarray(dm.scenarios.controls()).tobytes())
+    if name == OBJECTS_NAME:
+        h.update(np.ascontiguousarray(_object_lines(dm.scenarios)).tobytes())
     h.update("\0".join(map(str, dm.scenarios.frames.scenario)).encode())
     for name in sorted(dm.splits):
         ds = dm.splits[name]
@@ -50,26 +79,29 @@ def inputs_digest(dm, history: int = 5, seed: int = 0) -> str:
     return h.hexdigest()[:20]
 
 
-def control_only_outputs(
-    dm, splits, history: int = 5, seed: int = 0, score_on=None, cache_dir=None
+def baseline_outputs(
+    dm, splits, history: int = 5, seed: int = 0, score_on=None, cache_dir=None, name: str = NAME
 ) -> dict[str, Outputs]:
-    """Fit on ``dm``'s training split; outputs shaped like a member's on each split asked for,
-    of ``score_on`` (another datamodule, a score-only set) or of ``dm`` itself. With a
-    ``cache_dir``, kept there beside the members' outputs and fitted only if a split is missing.
+    """Fit baseline ``name`` on ``dm``'s training split; outputs shaped like a member's on each
+    split asked for, of ``score_on`` (another datamodule, a score-only set) or of ``dm`` itself.
+    With a ``cache_dir``, kept there beside the members' outputs and fitted only if a split is
+    missing.
     """
+    if name not in BASELINES:
+        raise ValueError(f"unknown baseline {name!r}; expected one of {sorted(BASELINES)}")
     if cache_dir is None:
-        return _fit_and_score(dm, splits, history, seed, score_on)
-    digest = inputs_digest(dm, history, seed)
+        return _fit_and_score(dm, splits, history, seed, score_on, name)
+    digest = inputs_digest(dm, history, seed, name)
     if score_on is not None:
-        digest += f"|score-only|{inputs_digest(score_on, history, seed)}"
-    fitted = functools.cache(lambda: _fit_and_score(dm, splits, history, seed, score_on))
-    return {s: cached(lambda s=s: fitted()[s], NAME, f"{digest}|{s}", cache_dir) for s in splits}
+        digest += f"|score-only|{inputs_digest(score_on, history, seed, name)}"
+    fitted = functools.cache(lambda: _fit_and_score(dm, splits, history, seed, score_on, name))
+    return {s: cached(lambda s=s: fitted()[s], name, f"{digest}|{s}", cache_dir) for s in splits}
 
 
-def _fit_and_score(dm, splits, history: int, seed: int, score_on) -> dict[str, Outputs]:
+def _fit_and_score(dm, splits, history: int, seed: int, score_on, name: str) -> dict[str, Outputs]:
     from sklearn.ensemble import HistGradientBoostingClassifier
 
-    X = _features(dm, history)
+    X = _features(dm, history, name)
     train = dm.splits["train"]
     rows = train.rows.numpy()
     models = {}
@@ -87,7 +119,7 @@ def _fit_and_score(dm, splits, history: int, seed: int, score_on) -> dict[str, O
     out = {}
     target = score_on or dm
     if score_on is not None:
-        X = _features(score_on, history)
+        X = _features(score_on, history, name)
     for split in splits:
         ds = target.splits[split]
         r = ds.rows.numpy()
@@ -100,7 +132,7 @@ def _fit_and_score(dm, splits, history: int, seed: int, score_on) -> dict[str, O
                 p = true_proba(model, X[r.ravel()])
             values[kind] = torch.tensor(p.reshape(r.shape) - 0.5, dtype=torch.float32)
         s = values["action"].shape
-        out[split] = Outputs([NAME], torch.tensor([True]), values["state"][None], torch.zeros(1, *s, dm.control_dim),
+        out[split] = Outputs([name], torch.tensor([True]), values["state"][None], torch.zeros(1, *s, dm.control_dim),
                              torch.zeros(1, *s), values["action"][None], ds.state_safe.bool(),
                              ds.action_safe.bool(), ds.ids, action_scored=ds.action_scored)  # fmt: skip
     return out

@@ -15,7 +15,7 @@ from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.data.labels import DataError
 from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.store import EmbeddingStore, store_path
-from lit_safety.ensembles.baselines import NAME, control_only_outputs
+from lit_safety.ensembles.baselines import BASELINES, NAME, baseline_outputs, has_object_lines
 from lit_safety.ensembles.outputs import Outputs, cached_outputs
 from lit_safety.ensembles.registered import row_alias
 from lit_safety.ensembles.scoring import Bank, ensemble_scores, labels, member_scores
@@ -33,8 +33,9 @@ AGGREGATIONS = {
 def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=print) -> Bank:
     """Load each member once, run it once per split, and stack the results.
 
-    The control-only baseline is fitted on the same training split and joins the bank as the
-    member ``control-only``; every segment's scenario is kept for the clustered resamples.
+    The baselines (``baselines.BASELINES``) are fitted on the same training split and join the
+    bank as the members ``control-only`` and, where the label files have object lines,
+    ``objects-gbm``; every segment's scenario is kept for the clustered resamples.
     """
     modules: dict[str, SafetyDataModule] = {}
     per_split: dict[str, list[Outputs]] = {}
@@ -59,15 +60,19 @@ def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=prin
             )
         log(f"[ensembles] scored {ref.key} ({backbone})", flush=True)
     dm = next(iter(modules.values()))
-    for split, out in control_only_outputs(dm, list(per_split), cache_dir=cache_dir).items():
-        per_split[split].append(out)
-    log(
-        "[ensembles] scored the control-only baseline (gradient boosting on u_{t-4..t})", flush=True
-    )
+    names = baselines_of(dm)
+    for name in names:
+        for split, out in baseline_outputs(
+            dm, list(per_split), cache_dir=cache_dir, name=name
+        ).items():
+            per_split[split].append(out)
+        log(f"[ensembles] scored the {name} baseline ({BASELINES[name]})", flush=True)
     splits = {
-        s: Outputs.stack(parts) for s, parts in per_split.items() if len(parts) == len(refs) + 1
+        s: Outputs.stack(parts)
+        for s, parts in per_split.items()
+        if len(parts) == len(refs) + len(names)
     }
-    keys = [r.key for r in refs] + [NAME]
+    keys = [r.key for r in refs] + names
     scenarios = {
         s: dm.segments.scenario.to_numpy()[out.segment.numpy()] for s, out in splits.items()
     }
@@ -113,13 +118,14 @@ def score_eval_set(
         context = f"{dm.dataset_hash}|score-only|{ref.run_id}"
         parts.append(cached_outputs(model, dm.loader("test"), ref.key, context, cache_dir))
     dm = next(iter(modules.values()))
-    parts.append(control_only_outputs(own, ["test"], score_on=dm, cache_dir=cache_dir)["test"])
+    names = [n for n in baselines_of(own) if n in baselines_of(dm)]
+    for name in names:
+        parts.append(
+            baseline_outputs(own, ["test"], score_on=dm, cache_dir=cache_dir, name=name)["test"]
+        )
     test = Outputs.stack(parts)
-    log(
-        f"[ensembles] scored {len(refs)} members and the control-only baseline on {data}",
-        flush=True,
-    )
-    keys = [r.key for r in refs] + [NAME]
+    log(f"[ensembles] scored {len(refs)} members and the baselines {names} on {data}", flush=True)
+    keys = [r.key for r in refs] + names
     scenarios = {
         "val": bank.scenarios["val"],
         "test": dm.segments.scenario.to_numpy()[test.segment.numpy()],
@@ -128,6 +134,13 @@ def score_eval_set(
                datamodule=own, bounds=bank.bounds, models=bank.models)  # fmt: skip
     out.draw(spec.bootstrap, seed=0)
     return out
+
+
+def baselines_of(dm) -> list[str]:
+    """The baselines that ``dm``'s data allows: the controls always, the objects where the label
+    files have them.
+    """
+    return [NAME] + [n for n in BASELINES if n != NAME and has_object_lines(dm.scenarios)]
 
 
 def mean_std(values: list[float]) -> tuple[float, float]:

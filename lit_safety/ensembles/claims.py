@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from lit_safety.ensembles.baselines import NAME as CONTROL_ONLY
+from lit_safety.ensembles.baselines import OBJECTS_NAME
 from lit_safety.ensembles.scoring import Bank, best_member, labels, member_decisions
 from lit_safety.stats import NOT_SIGNIFICANT, balanced_accuracy, paired_balanced
 
@@ -88,7 +89,8 @@ def consensus_claims(cons: list[dict]) -> list[dict]:
 
 def vision_rows(bank: Bank, pools: dict, split: str = "test") -> tuple[list[dict], list[dict]]:
     """What vision adds: the val-selected best vision member against the control-only baseline
-    and against the ground-truth references, paired on the same segments.
+    and against perfect perception (gradient boosting on the objects, and the ground-truth
+    reference members), paired on the same segments.
     """
     r = bank.resamples[split]
     vision_keys = [ref.key for label, refs in pools.items() if not label.startswith("reference:") for ref in refs
@@ -100,6 +102,8 @@ def vision_rows(bank: Bank, pools: dict, split: str = "test") -> tuple[list[dict
         "best vision member (chosen on val)": vision_best,
         "control only (gradient boosting)": CONTROL_ONLY,
     }
+    if OBJECTS_NAME in bank.index:
+        candidates["ground truth (gradient boosting on the objects and controls)"] = OBJECTS_NAME
     for label, refs in pools.items():
         if label.startswith("reference:"):
             keys = [x.key for x in refs]
