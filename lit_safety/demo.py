@@ -99,8 +99,9 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
         lambda: _reference(cfg, reference),
         reference.exists,
     )
-    # "registered": the stage also registers every fitted ensemble (the closed loop names one)
-    stage("ensembles", [file_digest(cfg.ensembles), "registered"], lambda: _ensembles(cfg),
+    # "registered": the stage also registers every fitted ensemble (the closed loop names one);
+    # "objects-gbm": the report scores the perfect-perception learner beside the control-only one
+    stage("ensembles", [file_digest(cfg.ensembles), "registered", "objects-gbm"], lambda: _ensembles(cfg),
           lambda: (Path(cfg.reports) / "demo" / "table1.md").exists())  # fmt: skip
     stage("closed-loop", file_digest(cfg.closed_loop), lambda: _closed_loop(cfg),
           lambda: (Path(cfg.reports) / "demo" / "closed_loop.md").exists())  # fmt: skip
