@@ -110,11 +110,11 @@ CLOSED_LOOP = [
                 {"name": "m", "aggregation": "average", "correction": "swerve", "members": []}
             ]
         },
-        "filter m: correction: expected one of ['qp', 'brake', 'recovery']",
+        "filter m: correction: expected one of ['qp', 'brake', 'recovery', 'recovery-brake']",
     ),
     (
         {"filters": [{"name": "r", "aggregation": "random-brake", "correction": "qp"}]},
-        "filter r: correction: expected one of ['brake', 'recovery']",
+        "filter r: correction: expected one of ['brake', 'recovery', 'recovery-brake']",
     ),
     (
         {"filters": [{"name": "o", "aggregation": "oracle", "correction": "brake"}]},

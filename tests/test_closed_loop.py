@@ -448,10 +448,15 @@ def test_a_recovery_correction_hands_the_car_to_the_labels_recovery_policy():
             Online.applied = u
 
     learned = policies.Learned.__new__(policies.Learned)
-    learned.online, learned.recovery = Online(), True
+    learned.online, learned.handover = Online(), "recovery"
     learned.online.applied = learned.online.applied_to
     got = learned.act(env, None, u_ref, False)
     assert got.intervened and got.status == "optimal" and got.u == pytest.approx([0.0, steer])
     assert Online.applied == pytest.approx([0.0, steer])  # the members' next window reads it
-    learned.recovery = False
+    learned.handover = "recovery-brake"  # the recovery policy's steering, full braking
+    assert learned.act(env, None, u_ref, False).u == pytest.approx([policies.BOUNDS[0][0], steer])
+    learned.handover = None
     assert learned.act(env, None, u_ref, False).u.tolist() == [-1.0, -0.3]
+    both = policies.RandomBrake(rate=1.0, correction="recovery-brake")
+    both.reset(0)
+    assert both.act(env, None, u_ref, True).u == pytest.approx([policies.BOUNDS[0][0], steer])

@@ -33,9 +33,13 @@ ORACLES = ("oracle", "oracle-brake")
 BASELINES = ("none", "no-accel", "random-brake", "control-risk", *ORACLES)
 ENSEMBLE = "ensemble"  # a registered ensemble: {ensemble: {model: ensemble-<spec>, alias: A}}
 # what an intervention may send, by filter kind (a filter's ``correction:``; the first is the
-# default): the QP's control, full braking, or the labels' recovery policy (``intervene``)
-BASELINE_CORRECTIONS = dict.fromkeys(("random-brake", "oracle-brake"), ("brake", "recovery"))
-LEARNED_CORRECTIONS = ("qp", "brake", "recovery")
+# default): the QP's control, full braking, or the labels' recovery policy, alone or with full
+# braking (``intervene``); the last two need the scene, so the policy sends them, not the QP
+SCENE_CORRECTIONS = ("recovery", "recovery-brake")
+BASELINE_CORRECTIONS = dict.fromkeys(
+    ("random-brake", "oracle-brake"), ("brake", *SCENE_CORRECTIONS)
+)
+LEARNED_CORRECTIONS = ("qp", "brake", *SCENE_CORRECTIONS)
 
 
 def corrections_of(kind: str) -> tuple[str, ...]:
@@ -62,13 +66,15 @@ def brake(u_ref: np.ndarray, status: str = "unconstrained") -> Step:
 
 
 def intervene(env, u_ref: np.ndarray, correction: str, status: str = "unconstrained") -> Step:
-    """What an intervention sends (a filter's ``correction:``): ``brake``, or ``recovery``, the
+    """What an intervention sends (a filter's ``correction:``): ``brake``; ``recovery``, the
     labels' own recovery policy (follow the closest lane, keep the speed, IDM braking for the
-    car ahead), the fallback the counterfactual check trusts after u_ref.
+    car ahead), the fallback the counterfactual check trusts after u_ref; or ``recovery-brake``,
+    that policy's steering back to the lane with full braking.
     """
-    if correction == "recovery":
+    if correction in SCENE_CORRECTIONS:
         e = env.unwrapped
-        return Step(recovery_control(e.vehicle, e.road), True, status)
+        u = recovery_control(e.vehicle, e.road)
+        return brake(u, status) if correction == "recovery-brake" else Step(u, True, status)
     return brake(u_ref, status)
 
 
@@ -144,9 +150,11 @@ class Learned(Policy):
     needs_views = True
 
     def __init__(self, flt, embedder, window: int, correction: str = "qp"):
-        """``correction: recovery``: where the filter intervenes, the recovery policy drives."""
+        """``correction: recovery`` (or ``recovery-brake``): where the filter intervenes, the
+        recovery policy drives (``intervene``).
+        """
         self.online = OnlineFilter(flt, embedder, window)
-        self.recovery = correction == "recovery"
+        self.handover = correction if correction in SCENE_CORRECTIONS else None
 
     @property
     def timing(self) -> np.ndarray:
@@ -158,8 +166,8 @@ class Learned(Policy):
 
     def act(self, env, views, u_ref, ref_safe):
         u, info = self.online(views, u_ref)
-        if self.recovery and info["intervened"]:
-            step = intervene(env, u_ref, "recovery", info["status"])
+        if self.handover and info["intervened"]:
+            step = intervene(env, u_ref, self.handover, info["status"])
             self.online.applied(step.u)
             return step
         return Step(u, info["intervened"], info["status"])
@@ -217,12 +225,12 @@ def check_one_split(name: str, refs) -> None:
 def qp_settings(f: dict, spec) -> dict:
     """A learned filter's QP: its own solver, fallback and metric, else the spec's; its margin
     (the operating point: rows ask a·u + b >= margin), 0 unless it names one; its correction
-    (``qp`` unless it names ``brake``; ``recovery`` is the policy's, so the QP's is ``qp``).
+    (``qp`` unless it names ``brake``; the scene's corrections are the policy's, so the QP's is ``qp``).
     """
     correction = f.get("correction", "qp")
     return {"solver": f.get("solver", "auto"), "fallback": f.get("fallback", spec.fallback),
             "metric": f.get("metric", spec.metric), "margin": f.get("margin", 0.0),
-            "correction": "qp" if correction == "recovery" else correction}  # fmt: skip
+            "correction": "qp" if correction in SCENE_CORRECTIONS else correction}  # fmt: skip
 
 
 def braking_rate(f: dict, rates: dict[str, float]) -> float:
