@@ -2,7 +2,7 @@
 # every-frame polytope majority at lower operating points (margin), and recovery-brake (the
 # recovery policy's steering with full braking) for it, the demo pool's majority and perfect
 # aim, each against random braking (and random recovery-brake) at its own rate. After
-# `make demo` and `lit-safety sweep run sweeps/polytope-every-frame.yaml` (about 9 min):
+# `make demo` and `lit-safety sweep run sweeps/polytope-every-frame.yaml` (about 10 min):
 #   lit-safety closed-loop --filter sweeps/closed-loop-recovery-variants.yaml
 name: recovery-variants
 data: data/highway-demo
