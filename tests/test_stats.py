@@ -152,7 +152,7 @@ def test_the_objects_baseline_sees_what_the_controls_cannot():
     dm = fake_datamodule(lambda u, prev, rng: gap > 0.4)
     objects = np.zeros((1800, 41))
     objects[:, 1] = gap  # the nearest object's x, ego frame, scaled
-    dm.scenarios._object_lines = objects  # what _object_lines reads from the label files once
+    dm.scenarios._object_lines = objects  # what _scene_features parses from the label files once
 
     def balanced(out):
         d, s = (out.action[0] >= 0).numpy(), out.action_safe.numpy()

@@ -34,18 +34,23 @@ def true_proba(model, x: np.ndarray) -> np.ndarray:
     return model.predict_proba(x)[:, list(model.classes_).index(True)]
 
 
-def has_object_lines(scenarios) -> bool:
-    """Whether the label files that ``objects-gbm`` reads are there (DeepAccident and the
-    embedded collection have them).
+def available(scenarios) -> list[str]:
+    """The baselines a dataset allows: the controls always, the objects where its label files
+    have them (DeepAccident's and the embedded collection's do).
     """
     from lit_safety.data.objects import label_path
 
     first = next(scenarios.frames.itertuples(), None)
-    return first is not None and label_path(scenarios, first).exists()
+    has_objects = first is not None and label_path(scenarios, first).exists()
+    return [NAME, OBJECTS_NAME] if has_objects else [NAME]
 
 
-def _object_lines(scenarios) -> np.ndarray:
-    """Every frame's object features, read once per ScenarioSet (about 0.1 ms a frame)."""
+def _scene_features(scenarios, name: str) -> np.ndarray | None:
+    """What baseline ``name`` reads beside the controls: every frame's object lines for
+    ``objects-gbm`` (parsed once per ScenarioSet, about 0.1 ms a frame), else None.
+    """
+    if name != OBJECTS_NAME:
+        return None
     if getattr(scenarios, "_object_lines", None) is None:
         from lit_safety.data.objects import frames_objects
 
@@ -57,7 +62,8 @@ def _features(dm, history: int, name: str = NAME) -> np.ndarray:
     frames = dm.scenarios.frames
     controls = dm.scenarios.controls().astype(np.float64)
     X = control_history(controls, frames.scenario.to_numpy(), history)
-    return np.concatenate([X, _object_lines(dm.scenarios)], axis=1) if name == OBJECTS_NAME else X
+    scene = _scene_features(dm.scenarios, name)
+    return X if scene is None else np.concatenate([X, scene], axis=1)
 
 
 def inputs_digest(dm, history: int = 5, seed: int = 0, name: str = NAME) -> str:
@@ -68,8 +74,8 @@ def inputs_digest(dm, history: int = 5, seed: int = 0, name: str = NAME) -> str:
     """
     h = hashlib.sha256(f"{name}|{json.dumps(LEARNER, sort_keys=True)}|{history}|{seed}".encode())
     h.update(np.ascontiguousarray(dm.scenarios.controls()).tobytes())
-    if name == OBJECTS_NAME:
-        h.update(np.ascontiguousarray(_object_lines(dm.scenarios)).tobytes())
+    if (scene := _scene_features(dm.scenarios, name)) is not None:
+        h.update(np.ascontiguousarray(scene).tobytes())
     h.update("\0".join(map(str, dm.scenarios.frames.scenario)).encode())
     for name in sorted(dm.splits):
         ds = dm.splits[name]

@@ -15,7 +15,7 @@ from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.data.labels import DataError
 from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.store import EmbeddingStore, store_path
-from lit_safety.ensembles.baselines import BASELINES, NAME, baseline_outputs, has_object_lines
+from lit_safety.ensembles.baselines import BASELINES, available, baseline_outputs
 from lit_safety.ensembles.outputs import Outputs, cached_outputs
 from lit_safety.ensembles.registered import row_alias
 from lit_safety.ensembles.scoring import Bank, ensemble_scores, labels, member_scores
@@ -60,7 +60,7 @@ def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=prin
             )
         log(f"[ensembles] scored {ref.key} ({backbone})", flush=True)
     dm = next(iter(modules.values()))
-    names = baselines_of(dm)
+    names = available(dm.scenarios)
     for name in names:
         for split, out in baseline_outputs(
             dm, list(per_split), cache_dir=cache_dir, name=name
@@ -118,7 +118,7 @@ def score_eval_set(
         context = f"{dm.dataset_hash}|score-only|{ref.run_id}"
         parts.append(cached_outputs(model, dm.loader("test"), ref.key, context, cache_dir))
     dm = next(iter(modules.values()))
-    names = [n for n in baselines_of(own) if n in baselines_of(dm)]
+    names = [n for n in available(own.scenarios) if n in available(dm.scenarios)]
     for name in names:
         parts.append(
             baseline_outputs(own, ["test"], score_on=dm, cache_dir=cache_dir, name=name)["test"]
@@ -134,13 +134,6 @@ def score_eval_set(
                datamodule=own, bounds=bank.bounds, models=bank.models)  # fmt: skip
     out.draw(spec.bootstrap, seed=0)
     return out
-
-
-def baselines_of(dm) -> list[str]:
-    """The baselines that ``dm``'s data allows: the controls always, the objects where the label
-    files have them.
-    """
-    return [NAME] + [n for n in BASELINES if n != NAME and has_object_lines(dm.scenarios)]
 
 
 def mean_std(values: list[float]) -> tuple[float, float]:

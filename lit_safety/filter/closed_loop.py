@@ -49,7 +49,7 @@ from lit_safety.data.views import observe, view_grid
 from lit_safety.filter.closed_loop_report import write_results
 from lit_safety.filter.closed_loop_spec import ClosedLoopSpec, load_spec  # noqa: F401 (read here too)
 from lit_safety.filter.control_risk import control_risk_data
-from lit_safety.filter.policies import Policy, build_policies
+from lit_safety.filter.policies import Policy, build_policies, match_target
 
 
 def at_corner(u: np.ndarray, tol: float = 1e-6) -> bool:
@@ -185,14 +185,14 @@ def evaluate(spec_path: str, log=print) -> Path:
     jobs = [(split, stype, ep, spec.seed + 1000 * sum(map(ord, stype)) + ep)
             for split, types in spec.scenario_types.items() for stype in types
             for ep in range(spec.episodes)]  # fmt: skip
-    matched = [f for f in spec.filters if str(f.get("rate", "")).startswith("match:")]
+    matched = [f for f in spec.filters if match_target(f)]
     first = [f for f in spec.filters if f not in matched]
     workers = spec.workers
     rows = _run(Setting(spec, collect, steps, first), jobs, {}, workers, log)
     if matched:  # the matched baselines need their targets' intervention rates
         rates = {}
         for f in matched:
-            target = [r for r in rows if r["filter"] == f["rate"][6:]]
+            target = [r for r in rows if r["filter"] == match_target(f)]
             rates[f["name"]] = sum(r["interventions"] for r in target) / max(
                 1, sum(r["steps"] for r in target)
             )

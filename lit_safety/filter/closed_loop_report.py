@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from lit_safety.filter.policies import BASELINES, ORACLES
+from lit_safety.filter.policies import BASELINES, ORACLES, match_target
 from lit_safety.members import experiment_id, provenance
 from lit_safety.stats import Resamples, mcnemar_p, paired_mean, sign_flip_p, wilson
 from lit_safety.stats import verdict as interval_verdict
@@ -70,7 +70,9 @@ def paired_tests(df: pd.DataFrame, spec, n_boot: int = 2000) -> pd.DataFrame:
     does perfect aim beat the same interventions at random?
     """
     base = baseline_names(spec)
-    targets = {f["rate"][6:] for f in spec.filters if str(f.get("rate", "")).startswith("match:")}
+    # a random-braking baseline matched to filter F is compared with F only
+    matched = {f["name"]: match_target(f) for f in spec.filters if match_target(f)}
+    targets = set(matched.values())
     learned = [f["name"] for f in spec.filters if f["name"] not in base or f["name"] in targets]
     against = [
         f["name"] for f in spec.filters if f["name"] in base and f.get("aggregation") not in ORACLES
@@ -79,9 +81,6 @@ def paired_tests(df: pd.DataFrame, spec, n_boot: int = 2000) -> pd.DataFrame:
         bool
     )
     progress = df.pivot_table(index="seed", columns="filter", values="progress", aggfunc="first")
-    # a random-braking baseline matched to filter F is compared with F only
-    matched = {f["name"]: str(f["rate"])[6:] for f in spec.filters
-               if str(f.get("rate", "")).startswith("match:")}  # fmt: skip
     r = Resamples.draw(wide.index.to_numpy(), n_boot, seed=0)
     rows = []
     for a in learned:

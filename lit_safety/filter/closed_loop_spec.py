@@ -16,6 +16,7 @@ from lit_safety.filter.policies import (
     corrections_of,
     ensemble_selector,
     filter_kinds,
+    match_target,
 )
 
 # a filter's keys; ``replica_of`` is set by ``pools:`` (replicate_pools), not by hand
@@ -104,10 +105,9 @@ class ClosedLoopSpec:
                 if chosen:
                     raise SpecError(f"{path}: filter {f.get('name')}: with pools, members name a model "
                                     f"only (the pool picks the versions), got {chosen}")  # fmt: skip
-            rate = str(f.get("rate", ""))
-            if rate.startswith("match:") and rate[6:] not in names:
+            if match_target(f) and match_target(f) not in names:
                 raise SpecError(
-                    f"{path}: filter {f['name']}: rate {rate} names no filter of the spec"
+                    f"{path}: filter {f['name']}: rate {f['rate']} names no filter of the spec"
                 )
 
 
@@ -129,15 +129,15 @@ def replicate_pools(filters: list[dict]) -> list[dict]:
     replicas = {f["name"]: f["pools"] for f in filters if "pools" in f}
     out = []
     for f in filters:
-        rate = str(f.get("rate", ""))
+        target = match_target(f)
         if f["name"] in replicas:
             base = {k: v for k, v in f.items() if k != "pools"}
             out += [{**base, "name": f"{f['name']}@{p}", "replica_of": f["name"],
                      "members": [{**m, "pool": p} for m in f["members"]]}
                     for p in f["pools"]]  # fmt: skip
-        elif rate.startswith("match:") and rate[6:] in replicas:
-            out += [{**f, "name": f"{f['name']}@{p}", "rate": f"{rate}@{p}", "replica_of": f["name"]}
-                    for p in replicas[rate[6:]]]  # fmt: skip
+        elif target in replicas:
+            out += [{**f, "name": f"{f['name']}@{p}", "rate": f"match:{target}@{p}", "replica_of": f["name"]}
+                    for p in replicas[target]]  # fmt: skip
         else:
             out.append(f)
     return out

@@ -49,6 +49,18 @@ def corrections_of(kind: str) -> tuple[str, ...]:
     return () if kind in BASELINES else LEARNED_CORRECTIONS
 
 
+def correction_of(f: dict) -> str | None:
+    """A filter's correction: its own, else its kind's default (the first it may name)."""
+    allowed = corrections_of(f.get("aggregation", "none"))
+    return f.get("correction", allowed[0] if allowed else None)
+
+
+def match_target(f: dict) -> str | None:
+    """The filter whose intervention rate ``f`` takes (``rate: match:F``), or None."""
+    rate = str(f.get("rate", ""))
+    return rate.removeprefix("match:") if rate.startswith("match:") else None
+
+
 class SpecError(ConfigError):
     """A closed-loop spec that cannot run; raised before any episode."""
 
@@ -113,8 +125,8 @@ class Oracle(Policy):
     a step), not the spec's verdict at the labels' horizon.
     """
 
-    def __init__(self, horizon_s: float | None = None, correction: str = "brake"):
-        self.own_verdict, self.correction = horizon_s is not None, correction
+    def __init__(self, horizon_s: float | None = None):
+        self.own_verdict = horizon_s is not None
         self.cf = (
             Counterfactual(horizon_s=float(horizon_s)) if self.own_verdict else Counterfactual()
         )
@@ -137,6 +149,10 @@ class OracleBrake(Oracle):
     where the simulator calls u_ref unsafe. What a brake-only filter could do at best; with
     ``correction: recovery``, what a filter handing the car to the recovery policy could.
     """
+
+    def __init__(self, horizon_s: float | None = None, correction: str = "brake"):
+        super().__init__(horizon_s)
+        self.correction = correction
 
     def act(self, env, views, u_ref, ref_safe):
         if self.safe(env, u_ref, ref_safe):
@@ -227,7 +243,7 @@ def qp_settings(f: dict, spec) -> dict:
     (the operating point: rows ask a·u + b >= margin), 0 unless it names one; its correction
     (``qp`` unless it names ``brake``; the scene's corrections are the policy's, so the QP's is ``qp``).
     """
-    correction = f.get("correction", "qp")
+    correction = correction_of(f)
     return {"solver": f.get("solver", "auto"), "fallback": f.get("fallback", spec.fallback),
             "metric": f.get("metric", spec.metric), "margin": f.get("margin", 0.0),
             "correction": "qp" if correction in SCENE_CORRECTIONS else correction}  # fmt: skip
@@ -249,14 +265,15 @@ def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[s
         elif kind == "no-accel":
             out[f["name"]] = NoAccel()
         elif kind == "random-brake":
-            out[f["name"]] = RandomBrake(braking_rate(f, rates), f.get("correction", "brake"))
+            out[f["name"]] = RandomBrake(braking_rate(f, rates), correction_of(f))
         elif kind == "control-risk":
             from lit_safety.filter.control_risk import ControlRisk, fit_control_risk
 
             out[f["name"]] = ControlRisk(*fit_control_risk(data), braking_rate(f, rates))
-        elif kind in ORACLES:
-            oracle = Oracle if kind == "oracle" else OracleBrake
-            out[f["name"]] = oracle(f.get("horizon_s"), f.get("correction", "brake"))
+        elif kind == "oracle":
+            out[f["name"]] = Oracle(f.get("horizon_s"))
+        elif kind == "oracle-brake":
+            out[f["name"]] = OracleBrake(f.get("horizon_s"), correction_of(f))
         elif kind == ENSEMBLE:
             ensemble = load_ensemble(**ensemble_selector(f))[0]
             flt = ensemble.safety_filter(**qp_settings(f, spec), bounds=BOUNDS)
@@ -275,5 +292,5 @@ def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[s
                                keys=[r.key for r in refs], **qp_settings(f, spec))  # fmt: skip
         if kind not in BASELINES:  # a learned filter: a member, an aggregation or an ensemble
             online = OnlineEmbedder(models, data)
-            out[f["name"]] = Learned(flt, online, spec.window, f.get("correction", "qp"))
+            out[f["name"]] = Learned(flt, online, spec.window, correction_of(f))
     return out
