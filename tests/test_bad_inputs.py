@@ -101,6 +101,15 @@ CLOSED_LOOP = [
         "names no filter",
     ),
     (
+        {"filters": [{"name": "c", "aggregation": "objects-risk", "rate": "match:r"},
+                     {"name": "r", "aggregation": "random-brake", "rate": "match:c"}]},  # fmt: skip
+        "filter c: rate match:r names a filter whose own rate is matched",
+    ),
+    (
+        {"filters": [{"name": "c", "aggregation": "control-risk", "correction": "qp"}]},
+        "filter c: correction: expected one of ['brake', 'recovery', 'recovery-brake']",
+    ),
+    (
         {"filters": [{"name": "m", "aggregation": "average", "margin": "low", "members": []}]},
         "filter m: margin: expected a number",
     ),

@@ -192,13 +192,17 @@ def test_an_oracle_with_a_matched_baseline_is_tested_against_it_only():
     spec = ClosedLoopSpec(filters=[{"name": "none", "aggregation": "none"},
                                    {"name": "o", "aggregation": "oracle-brake"},
                                    {"name": "o2", "aggregation": "oracle"},
-                                   {"name": "r", "aggregation": "random-brake", "rate": "match:o"}])  # fmt: skip
+                                   {"name": "r", "aggregation": "random-brake", "rate": "match:o"},
+                                   {"name": "c", "aggregation": "objects-risk", "rate": 0.1},
+                                   {"name": "rc", "aggregation": "random-brake", "rate": "match:c"}])  # fmt: skip
     # 30 episodes: the random baseline fails the first 10, the oracle none: 10 to 0
-    fails = {"none": 20, "o": 0, "o2": 0, "r": 10}
+    fails = {"none": 20, "o": 0, "o2": 0, "r": 10, "c": 5, "rc": 10}
     rows = [{"seed": s, "filter": n, "failed": s < k, "progress": 100.0}
             for n, k in fails.items() for s in range(30)]  # fmt: skip
     t = paired_tests(pd.DataFrame(rows), spec, n_boot=500).set_index(["filter", "against"])
-    assert sorted(t.index) == [("o", "none"), ("o", "r")]  # o2 has no matched baseline: untested
+    # o2 has no matched baseline: untested; the learned baseline c, a target too, meets neither o
+    # nor another target, but none and its own random twin
+    assert sorted(t.index) == [("c", "none"), ("c", "rc"), ("o", "none"), ("o", "r")]
     row = t.loc[("o", "r")]
     assert row.failure_diff == pytest.approx(-1 / 3) and row.baseline_only_fails == 10
     assert row.fewer_failures == "holds"
@@ -460,3 +464,49 @@ def test_a_recovery_correction_hands_the_car_to_the_labels_recovery_policy():
     both = policies.RandomBrake(rate=1.0, correction="recovery-brake")
     both.reset(0)
     assert both.act(env, None, u_ref, True).u == pytest.approx([policies.BOUNDS[0][0], steer])
+
+
+def _road_with_car_ahead(gap: float):
+    """An ego at 20 m/s heading +x, and one car ``gap`` m ahead at 10 m/s (object lines only)."""
+    from types import SimpleNamespace as Car
+
+    ego = Car(position=np.zeros(2), velocity=np.array([20.0, 0.0]), heading=0.0, speed=20.0,
+              LENGTH=5.0, WIDTH=2.0)  # fmt: skip
+    car = Car(position=np.array([gap, 0.0]), velocity=np.array([10.0, 0.0]), heading=0.0,
+              speed=10.0, LENGTH=5.0, WIDTH=2.0)  # fmt: skip
+    road = Car(vehicles=[ego, car])
+    return Car(vehicle=ego, road=road, unwrapped=Car(vehicle=ego, road=road))
+
+
+def test_objects_risk_reads_the_live_scene_as_a_label_file_holds_it(tmp_path):
+    """Known answer: unsafe iff the car ahead is closer than 15 m, whatever the controls. The
+    learner with the objects intervenes 8 m behind it and not 40 m behind; the live features are
+    those the collector's label file of the same scene gives."""
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    from lit_safety.data.matching import control_history
+    from lit_safety.data.objects import frame_objects
+    from lit_safety.data.views import object_lines
+    from lit_safety.filter.control_risk import ControlRisk, scene_objects
+
+    near, far = _road_with_car_ahead(8.0), _road_with_car_ahead(40.0)
+    label = tmp_path / "s_000.txt"  # as data.highway writes a frame: the control, then the objects
+    label.write_text("1.00000 0.00000\n" + "\n".join(object_lines(near.vehicle, near.road)) + "\n")
+    assert frame_objects(label, 8).tolist() == pytest.approx(scene_objects(near).tolist())
+    assert scene_objects(near)[1] == pytest.approx(8.0 / 50) and scene_objects(near)[3] == -0.5
+
+    rng = np.random.default_rng(0)
+    gaps = rng.uniform(3, 50, 600)
+    controls = np.c_[rng.uniform(-4, 4, 600), rng.uniform(-0.1, 0.1, 600)]
+    x = np.c_[control_history(controls, np.arange(600)),
+              np.stack([scene_objects(_road_with_car_ahead(g)) for g in gaps])]  # fmt: skip
+    model = HistGradientBoostingClassifier(random_state=0).fit(x, gaps < 15)
+    policy = ControlRisk(model, model.predict_proba(x)[:, 1], rate=0.5, objects=True)
+    policy.reset(0)
+    u_ref = np.array([1.0, 0.0])
+    assert policy.act(near, None, u_ref, True).intervened
+    assert not policy.act(far, None, u_ref, True).intervened
+    recover = ControlRisk(model, model.predict_proba(x)[:, 1], rate=0.5, correction="recovery",
+                          objects=True)  # fmt: skip
+    recover.reset(0)
+    assert recover.correction == "recovery" and not recover.act(far, None, u_ref, True).intervened

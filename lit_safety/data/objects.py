@@ -29,7 +29,15 @@ OBJECTS = "objects"
 
 
 def frame_objects(path, k: int) -> np.ndarray:
-    lines = path.read_text().splitlines()[1:]
+    """The features of one label file (its first line is the control)."""
+    return lines_objects(path.read_text().splitlines()[1:], k, path)
+
+
+def lines_objects(lines, k: int = 8, source="object lines") -> np.ndarray:
+    """[1 + 5k] float32 features of DeepAccident object lines: a label file's, or those the
+    closed loop writes of the live scene (``views.object_lines``), so both read the same numbers.
+    """
+    path = source
     ego_speed, others = 0.0, []
     for i, line in enumerate(lines, start=2):
         parts = line.split()

@@ -13,6 +13,7 @@ the same table holds the baselines that could beat them:
   recovery policy instead of braking, at random (``policies.intervene``);
 - ``control-risk``: no perception, learned: full braking where gradient boosting on the last
   controls calls u_ref risky (``rate``, or ``match:F``, sets how often on the training frames);
+- ``objects-risk``: perfect perception, learned: the same learner given the scene's objects too;
 - ``oracle``: the simulator's counterfactual check of u_ref, and the closest safe candidate where
   it fails: the best any perception could do;
 - ``oracle-brake``: the same check, but full braking where it fails: a brake-only filter's best
@@ -48,7 +49,7 @@ from lit_safety.data.simulator import (
 from lit_safety.data.views import observe, view_grid
 from lit_safety.filter.closed_loop_report import write_results
 from lit_safety.filter.closed_loop_spec import ClosedLoopSpec, load_spec  # noqa: F401 (read here too)
-from lit_safety.filter.control_risk import control_risk_data
+from lit_safety.filter.control_risk import RISK_KINDS, control_risk_data
 from lit_safety.filter.policies import Policy, build_policies, match_target
 
 
@@ -177,8 +178,8 @@ def evaluate(spec_path: str, log=print) -> Path:
     """Run every filter of a spec on the same seeded episodes; write the tables and tests."""
     spec = load_spec(spec_path)
     data = Path(spec.data)
-    if any(f.get("aggregation") == "control-risk" for f in spec.filters):
-        control_risk_data(data)  # its labels checked here, not in a worker
+    for kind in {f.get("aggregation") for f in spec.filters} & set(RISK_KINDS):
+        control_risk_data(data, kind)  # its labels checked here, not in a worker
     collect = replay_settings(json.loads((data / "dataset.json").read_text()), data)
     seconds = spec.seconds if spec.seconds is not None else collect.get("seconds", 8)
     steps = int(float(seconds) * collect.get("policy_hz", 5))

@@ -66,8 +66,8 @@ def baseline_names(spec) -> set[str]:
 
 def paired_tests(df: pd.DataFrame, spec, n_boot: int = 2000) -> pd.DataFrame:
     """Each learned filter against each baseline, on all episodes (IND and OOD together); an
-    oracle that a baseline is matched to (``rate: match:oracle``) is tested like a learned filter:
-    does perfect aim beat the same interventions at random?
+    oracle (or a learned baseline) that a baseline is matched to (``rate: match:oracle``) is
+    tested like a learned filter: does its aim beat the same interventions at random?
     """
     base = baseline_names(spec)
     # a random-braking baseline matched to filter F is compared with F only
@@ -85,8 +85,8 @@ def paired_tests(df: pd.DataFrame, spec, n_boot: int = 2000) -> pd.DataFrame:
     rows = []
     for a in learned:
         for b in against:
-            if matched.get(b, a) != a:
-                continue
+            if matched.get(b, a) != a or (a in base and b in targets):
+                continue  # a baseline that is a target (as an oracle) meets no other such one
             c = paired_mean(r, wide[a].to_numpy(), wide[b].to_numpy())
             worse, better = int((wide[a] & ~wide[b]).sum()), int((~wide[a] & wide[b]).sum())
             # fewer failures is better, so the claim "a beats b" holds when a - b is below 0

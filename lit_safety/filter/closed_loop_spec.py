@@ -109,6 +109,9 @@ class ClosedLoopSpec:
                 raise SpecError(
                     f"{path}: filter {f['name']}: rate {f['rate']} names no filter of the spec"
                 )
+            if match_target(f) and match_target(self.filters[names.index(match_target(f))]):
+                raise SpecError(f"{path}: filter {f['name']}: rate {f['rate']} names a filter whose "
+                                "own rate is matched; match a filter that sets its own rate")  # fmt: skip
 
 
 def load_spec(path: str) -> ClosedLoopSpec:

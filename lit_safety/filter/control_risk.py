@@ -1,5 +1,8 @@
-"""The no-perception learned baseline of the closed loop: braking where the controls alone
-foretell risk. A vision filter must beat what the report's control-only learner sees.
+"""The learned baselines of the closed loop: intervening where a strong learner foretells risk
+from the controls alone (``control-risk``), or from the controls and perfect perception
+(``objects-risk``: the simulator's objects, as the label files write them). A vision filter must
+beat the first; the second is what a learner does with ground truth in its place, so the gap
+between the two oracles' and the learners' rows is the learning's, not the cameras'.
 """
 
 from __future__ import annotations
@@ -10,18 +13,22 @@ import numpy as np
 
 from lit_safety.data.matching import HISTORY, control_history
 from lit_safety.ensembles.baselines import LEARNER, true_proba
-from lit_safety.filter.policies import Policy, SpecError, Step, brake
+from lit_safety.filter.policies import Policy, SpecError, Step, intervene
+
+# a closed-loop kind -> the report baseline whose learner and features it uses
+RISK_KINDS = {"control-risk": "control-only", "objects-risk": "objects-gbm"}
 
 
 class ControlRisk(Policy):
-    """No perception, but learned: the report's control-only learner (gradient boosting on
-    u_{t-4..t}, ``baselines.LEARNER``) fitted on every training frame, braking fully where its
-    P(unsafe) is in the top ``rate`` of the training frames' (``rate: match:F``: filter F's
-    intervention rate). A vision filter must beat what the controls alone foretell.
+    """A learned baseline: the report's gradient boosting (``baselines.LEARNER``) fitted on every
+    training frame, intervening (``correction``; full braking by default) where its P(unsafe)
+    is in the top ``rate`` of the training frames' (``rate: match:F``: filter F's intervention
+    rate). With ``objects``, the learner also reads the live scene's object lines.
     """
 
-    def __init__(self, model, train_risk: np.ndarray, rate: float):
-        self.model = model
+    def __init__(self, model, train_risk: np.ndarray, rate: float, correction: str = "brake",
+                 objects: bool = False):  # fmt: skip
+        self.model, self.correction, self.objects = model, correction, objects
         self.threshold = float(np.quantile(train_risk, 1 - rate)) if rate > 0 else np.inf
         self.applied: list[np.ndarray] = []
 
@@ -29,43 +36,60 @@ class ControlRisk(Policy):
         super().reset(seed)
         self.applied = []
 
-    def risk(self, u_ref: np.ndarray) -> float:
-        """P(unsafe) of u_ref after the controls this episode applied, newest last."""
+    def risk(self, u_ref: np.ndarray, env=None) -> float:
+        """P(unsafe) of u_ref after the controls this episode applied, newest last (and, with
+        ``objects``, in ``env``'s scene).
+        """
         controls = np.array([*self.applied[-(HISTORY - 1) :], u_ref], dtype=float)
         x = control_history(controls, np.zeros(len(controls)))[-1:]
+        if self.objects:
+            x = np.concatenate([x, scene_objects(env)[None]], axis=1)
         return float(true_proba(self.model, x)[0])
 
     def act(self, env, views, u_ref, ref_safe):
-        risky = self.risk(u_ref) > self.threshold
-        step = brake(u_ref) if risky else Step(np.asarray(u_ref, float))
+        risky = self.risk(u_ref, env) > self.threshold
+        step = intervene(env, u_ref, self.correction) if risky else Step(np.asarray(u_ref, float))
         self.applied.append(step.u)
         return step
 
 
-def control_risk_data(data: Path):
-    """(u_{t-4..t} features, unsafe, training rows) of a dataset; a ``SpecError`` where its
-    labels cannot fit the learner. The closed loop calls it before any episode.
+def scene_objects(env) -> np.ndarray:
+    """The object features of the live scene, read through the lines a label file would hold."""
+    from lit_safety.data.objects import lines_objects
+    from lit_safety.data.views import object_lines
+
+    e = env.unwrapped
+    return lines_objects(object_lines(e.vehicle, e.road)).astype(np.float64)
+
+
+def control_risk_data(data: Path, kind: str = "control-risk"):
+    """(features, unsafe, training rows) of a dataset for a learned baseline of ``kind``: u_{t-4..t},
+    and for ``objects-risk`` every frame's object lines too. A ``SpecError`` where its labels
+    cannot fit the learner; the closed loop calls it before any episode.
     """
     from lit_safety.data.scenarios import read_scenarios
 
     s = read_scenarios(data)
     f = s.frames
     if "action_safe" not in f or f.action_safe.isna().any():
-        raise SpecError(f"{data}: control-risk needs per-frame action labels (counterfactual)")
+        raise SpecError(f"{data}: {kind} needs per-frame action labels (counterfactual)")
     train = (f.split == "train").to_numpy()
     unsafe = ~f.action_safe.to_numpy(bool)
     if len(np.unique(unsafe[train])) < 2:
-        raise SpecError(
-            f"{data}: control-risk needs safe and unsafe training frames; one class only"
-        )
-    return control_history(s.controls().astype(float), f.scenario.to_numpy()), unsafe, train
+        raise SpecError(f"{data}: {kind} needs safe and unsafe training frames; one class only")
+    x = control_history(s.controls().astype(float), f.scenario.to_numpy())
+    if kind == "objects-risk":  # the label files' object lines, as the report's objects-gbm
+        from lit_safety.data.objects import frames_objects
+
+        x = np.concatenate([x, frames_objects(s).astype(np.float64)], axis=1)
+    return x, unsafe, train
 
 
-def fit_control_risk(data: Path, seed: int = 0):
+def fit_control_risk(data: Path, seed: int = 0, kind: str = "control-risk"):
     """(model, its P(unsafe) on the training frames) from a dataset's per-frame action labels."""
     from sklearn.ensemble import HistGradientBoostingClassifier
 
-    x, unsafe, train = control_risk_data(data)
+    x, unsafe, train = control_risk_data(data, kind)
     model = HistGradientBoostingClassifier(**LEARNER, random_state=seed)
     model.fit(x[train], unsafe[train])
     return model, true_proba(model, x[train])

@@ -30,14 +30,14 @@ from lit_safety.members import client, load_member
 
 # the oracles read the simulator's verdict: no filter is tested against them
 ORACLES = ("oracle", "oracle-brake")
-BASELINES = ("none", "no-accel", "random-brake", "control-risk", *ORACLES)
+BASELINES = ("none", "no-accel", "random-brake", "control-risk", "objects-risk", *ORACLES)
 ENSEMBLE = "ensemble"  # a registered ensemble: {ensemble: {model: ensemble-<spec>, alias: A}}
 # what an intervention may send, by filter kind (a filter's ``correction:``; the first is the
 # default): the QP's control, full braking, or the labels' recovery policy, alone or with full
 # braking (``intervene``); the last two need the scene, so the policy sends them, not the QP
 SCENE_CORRECTIONS = ("recovery", "recovery-brake")
 BASELINE_CORRECTIONS = dict.fromkeys(
-    ("random-brake", "oracle-brake"), ("brake", *SCENE_CORRECTIONS)
+    ("random-brake", "oracle-brake", "control-risk", "objects-risk"), ("brake", *SCENE_CORRECTIONS)
 )
 LEARNED_CORRECTIONS = ("qp", "brake", *SCENE_CORRECTIONS)
 
@@ -266,10 +266,11 @@ def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[s
             out[f["name"]] = NoAccel()
         elif kind == "random-brake":
             out[f["name"]] = RandomBrake(braking_rate(f, rates), correction_of(f))
-        elif kind == "control-risk":
+        elif kind in ("control-risk", "objects-risk"):
             from lit_safety.filter.control_risk import ControlRisk, fit_control_risk
 
-            out[f["name"]] = ControlRisk(*fit_control_risk(data), braking_rate(f, rates))
+            out[f["name"]] = ControlRisk(*fit_control_risk(data, kind=kind), braking_rate(f, rates),
+                                         correction_of(f), objects=kind == "objects-risk")  # fmt: skip
         elif kind == "oracle":
             out[f["name"]] = Oracle(f.get("horizon_s"))
         elif kind == "oracle-brake":
