@@ -101,8 +101,12 @@ CLOSED_LOOP = [
         "names no filter",
     ),
     (
-        {"filters": [{"name": "c", "aggregation": "objects-risk", "rate": "match:r"},
-                     {"name": "r", "aggregation": "random-brake", "rate": "match:c"}]},  # fmt: skip
+        {
+            "filters": [
+                {"name": "c", "aggregation": "objects-risk", "rate": "match:r"},
+                {"name": "r", "aggregation": "random-brake", "rate": "match:c"},
+            ]
+        },  # fmt: skip
         "filter c: rate match:r names a filter whose own rate is matched",
     ),
     (
