@@ -284,14 +284,14 @@ def test_control_risk_brakes_where_the_controls_foretell_a_failure():
 
     from lit_safety.data.matching import control_history
     from lit_safety.data.simulator import BOUNDS
-    from lit_safety.filter.control_risk import ControlRisk
+    from lit_safety.filter.risk_baselines import RiskBaseline
 
     rng = np.random.default_rng(0)
     controls = np.c_[rng.uniform(-4, 4, 400), rng.uniform(-0.1, 0.1, 400)]
     x = control_history(controls, np.repeat(np.arange(40), 10))
     model = HistGradientBoostingClassifier(random_state=0).fit(x, controls[:, 0] > 2)
     train_risk = model.predict_proba(x)[:, 1]
-    policy = ControlRisk(model, train_risk, rate=0.5)
+    policy = RiskBaseline(model, train_risk, rate=0.5)
     assert policy.threshold == pytest.approx(np.quantile(train_risk, 0.5))
     policy.reset(0)
     braked = policy.act(None, None, np.array([3.0, 0.1]), True)
@@ -299,7 +299,7 @@ def test_control_risk_brakes_where_the_controls_foretell_a_failure():
     passed = policy.act(None, None, np.array([-1.0, 0.1]), True)
     assert not passed.intervened and passed.u.tolist() == [-1.0, 0.1]
     assert [u.tolist() for u in policy.applied] == [[BOUNDS[0][0], 0.1], [-1.0, 0.1]]
-    never = ControlRisk(model, train_risk, rate=0.0)
+    never = RiskBaseline(model, train_risk, rate=0.0)
     never.reset(0)
     assert not never.act(None, None, np.array([3.0, 0.1]), True).intervened
 
@@ -487,7 +487,7 @@ def test_objects_risk_reads_the_live_scene_as_a_label_file_holds_it(tmp_path):
     from lit_safety.data.matching import control_history
     from lit_safety.data.objects import frame_objects
     from lit_safety.data.views import object_lines
-    from lit_safety.filter.control_risk import ControlRisk, scene_objects
+    from lit_safety.filter.risk_baselines import RiskBaseline, scene_objects
 
     near, far = _road_with_car_ahead(8.0), _road_with_car_ahead(40.0)
     label = tmp_path / "s_000.txt"  # as data.highway writes a frame: the control, then the objects
@@ -501,12 +501,12 @@ def test_objects_risk_reads_the_live_scene_as_a_label_file_holds_it(tmp_path):
     x = np.c_[control_history(controls, np.arange(600)),
               np.stack([scene_objects(_road_with_car_ahead(g)) for g in gaps])]  # fmt: skip
     model = HistGradientBoostingClassifier(random_state=0).fit(x, gaps < 15)
-    policy = ControlRisk(model, model.predict_proba(x)[:, 1], rate=0.5, objects=True)
+    policy = RiskBaseline(model, model.predict_proba(x)[:, 1], rate=0.5, objects=True)
     policy.reset(0)
     u_ref = np.array([1.0, 0.0])
     assert policy.act(near, None, u_ref, True).intervened
     assert not policy.act(far, None, u_ref, True).intervened
-    recover = ControlRisk(model, model.predict_proba(x)[:, 1], rate=0.5, correction="recovery",
+    recover = RiskBaseline(model, model.predict_proba(x)[:, 1], rate=0.5, correction="recovery",
                           objects=True)  # fmt: skip
     recover.reset(0)
     assert recover.correction == "recovery" and not recover.act(far, None, u_ref, True).intervened

@@ -49,8 +49,8 @@ from lit_safety.data.simulator import (
 from lit_safety.data.views import observe, view_grid
 from lit_safety.filter.closed_loop_report import write_results
 from lit_safety.filter.closed_loop_spec import ClosedLoopSpec, load_spec  # noqa: F401 (read here too)
-from lit_safety.filter.control_risk import RISK_KINDS, control_risk_data
 from lit_safety.filter.policies import Policy, build_policies, match_target
+from lit_safety.filter.risk_baselines import RISK_KINDS, risk_baseline_data
 
 
 def at_corner(u: np.ndarray, tol: float = 1e-6) -> bool:
@@ -179,7 +179,7 @@ def evaluate(spec_path: str, log=print) -> Path:
     spec = load_spec(spec_path)
     data = Path(spec.data)
     for kind in {f.get("aggregation") for f in spec.filters} & set(RISK_KINDS):
-        control_risk_data(data, kind)  # its labels checked here, not in a worker
+        risk_baseline_data(data, kind)  # its labels checked here, not in a worker
     collect = replay_settings(json.loads((data / "dataset.json").read_text()), data)
     seconds = spec.seconds if spec.seconds is not None else collect.get("seconds", 8)
     steps = int(float(seconds) * collect.get("policy_hz", 5))

@@ -267,9 +267,9 @@ def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[s
         elif kind == "random-brake":
             out[f["name"]] = RandomBrake(braking_rate(f, rates), correction_of(f))
         elif kind in ("control-risk", "objects-risk"):
-            from lit_safety.filter.control_risk import ControlRisk, fit_control_risk
+            from lit_safety.filter.risk_baselines import RiskBaseline, fit_risk_baseline
 
-            out[f["name"]] = ControlRisk(*fit_control_risk(data, kind=kind), braking_rate(f, rates),
+            out[f["name"]] = RiskBaseline(*fit_risk_baseline(data, kind=kind), braking_rate(f, rates),
                                          correction_of(f), objects=kind == "objects-risk")  # fmt: skip
         elif kind == "oracle":
             out[f["name"]] = Oracle(f.get("horizon_s"))

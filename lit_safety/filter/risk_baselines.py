@@ -19,7 +19,7 @@ from lit_safety.filter.policies import Policy, SpecError, Step, intervene
 RISK_KINDS = {"control-risk": "control-only", "objects-risk": "objects-gbm"}
 
 
-class ControlRisk(Policy):
+class RiskBaseline(Policy):
     """A learned baseline: the report's gradient boosting (``baselines.LEARNER``) fitted on every
     training frame, intervening (``correction``; full braking by default) where its P(unsafe)
     is in the top ``rate`` of the training frames' (``rate: match:F``: filter F's intervention
@@ -62,7 +62,7 @@ def scene_objects(env) -> np.ndarray:
     return lines_objects(object_lines(e.vehicle, e.road)).astype(np.float64)
 
 
-def control_risk_data(data: Path, kind: str = "control-risk"):
+def risk_baseline_data(data: Path, kind: str = "control-risk"):
     """(features, unsafe, training rows) of a dataset for a learned baseline of ``kind``: u_{t-4..t},
     and for ``objects-risk`` every frame's object lines too. A ``SpecError`` where its labels
     cannot fit the learner; the closed loop calls it before any episode.
@@ -85,11 +85,11 @@ def control_risk_data(data: Path, kind: str = "control-risk"):
     return x, unsafe, train
 
 
-def fit_control_risk(data: Path, seed: int = 0, kind: str = "control-risk"):
+def fit_risk_baseline(data: Path, seed: int = 0, kind: str = "control-risk"):
     """(model, its P(unsafe) on the training frames) from a dataset's per-frame action labels."""
     from sklearn.ensemble import HistGradientBoostingClassifier
 
-    x, unsafe, train = control_risk_data(data, kind)
+    x, unsafe, train = risk_baseline_data(data, kind)
     model = HistGradientBoostingClassifier(**LEARNER, random_state=seed)
     model.fit(x[train], unsafe[train])
     return model, true_proba(model, x[train])
