@@ -1,8 +1,8 @@
 """The learned baselines of the closed loop: intervening where a strong learner foretells risk
 from the controls alone (``control-risk``), or from the controls and perfect perception
 (``objects-risk``: the simulator's objects, as the label files write them). A vision filter must
-beat the first; the second is what a learner does with ground truth in its place, so the gap
-between the two oracles' and the learners' rows is the learning's, not the cameras'.
+beat the first. The second is what a learner makes of ground truth where the cameras would be:
+what separates it from the oracles is the learning (the labels, the learner), not perception.
 """
 
 from __future__ import annotations
