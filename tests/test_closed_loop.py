@@ -510,3 +510,38 @@ def test_objects_risk_reads_the_live_scene_as_a_label_file_holds_it(tmp_path):
                           objects=True)  # fmt: skip
     recover.reset(0)
     assert recover.correction == "recovery" and not recover.act(far, None, u_ref, True).intervened
+
+
+def test_objects_risk_fits_on_a_datasets_label_files_where_the_objects_decide(tmp_path):
+    """Known answer on disk: a dataset whose frames are unsafe iff the car in the label file is
+    closer than 6 m ahead, at random over the frames. objects-risk, fitted from the label files
+    as the closed loop fits it, tells them apart; the controls alone cannot."""
+    from tests.fake_deepaccident import FakeSpec, make_fake_deepaccident
+
+    from lit_safety.data.labels import COUNTERFACTUAL
+    from lit_safety.filter.risk_baselines import fit_risk_baseline, risk_baseline_data
+
+    spec = FakeSpec(frames=100)
+    root = make_fake_deepaccident(tmp_path / "da", spec)
+    for f in root.glob("*_revised.txt"):
+        f.unlink()  # per-frame counterfactual labels instead of the segment lists
+    rng = np.random.default_rng(0)
+    for stype, name, *_ in spec.scenarios():
+        ego = root / stype / "ego_vehicle"
+        rows = []
+        for i in range(spec.frames):
+            gap = float(rng.uniform(2, 12))
+            path = ego / "label" / name / f"{name}_{i:03d}.txt"
+            control, ego_line, _ = path.read_text().splitlines()
+            path.write_text(f"{control}\n{ego_line}\ncar {gap} 0 0 4.5 2.0 1.5 0 -3 0 7 120 1\n")
+            rows.append(f"{i} {int(gap >= 6)} {int(gap >= 6)} {'-' if gap >= 6 else 'collision'}\n")
+        (ego / COUNTERFACTUAL).mkdir(exist_ok=True)
+        (ego / COUNTERFACTUAL / f"{name}.txt").write_text("".join(rows))
+    x, unsafe, train = risk_baseline_data(root, "objects-risk")
+    assert x.shape[1] == 15 + 41 and unsafe[train].any() and not unsafe[train].all()
+    _, risk = fit_risk_baseline(root, kind="objects-risk")
+    assert risk[unsafe[train]].min() > risk[~unsafe[train]].max()  # every unsafe frame first
+    assert risk_baseline_data(root)[0].shape[1] == 15
+    _, control_risk = fit_risk_baseline(root, kind="control-risk")
+    gap = control_risk[unsafe[train]].mean() - control_risk[~unsafe[train]].mean()
+    assert gap < 0.5 * (risk[unsafe[train]].mean() - risk[~unsafe[train]].mean())
