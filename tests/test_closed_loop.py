@@ -516,10 +516,9 @@ def test_objects_risk_fits_on_a_datasets_label_files_where_the_objects_decide(tm
     """Known answer on disk: a dataset whose frames are unsafe iff the car in the label file is
     closer than 6 m ahead, at random over the frames. objects-risk, fitted from the label files
     as the closed loop fits it, tells them apart; the controls alone cannot."""
-    from tests.fake_deepaccident import FakeSpec, make_fake_deepaccident
-
     from lit_safety.data.labels import COUNTERFACTUAL
     from lit_safety.filter.risk_baselines import fit_risk_baseline, risk_baseline_data
+    from tests.fake_deepaccident import FakeSpec, make_fake_deepaccident
 
     spec = FakeSpec(frames=100)
     root = make_fake_deepaccident(tmp_path / "da", spec)
