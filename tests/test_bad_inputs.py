@@ -261,3 +261,13 @@ def test_control_risk_needs_per_frame_labels_and_says_so_before_any_episode(
     code, err = run(["closed-loop", "--filter", spec(tmp_path, "cl.yaml", body)], capsys)
     assert code == 2 and "control-risk needs per-frame action labels" in err and str(root) in err
     assert not (tmp_path / "r").exists()
+
+
+def test_a_short_object_line_names_the_label_file_and_its_line(tmp_path):
+    from lit_safety.data.labels import DataError
+    from lit_safety.data.objects import frame_objects
+
+    label = tmp_path / "s_000.txt"
+    label.write_text("1.0 0.0\ncar 0 0 0 4.5 2.0 1.5 0 3.0 0 -100 0 1\ncar 4.0 0.5 0\n")
+    with pytest.raises(DataError, match=rf"{label}:3: expected 'cls x y z l w h yaw vx vy id"):
+        frame_objects(label, 8)

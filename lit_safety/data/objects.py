@@ -36,8 +36,8 @@ def frame_objects(path, k: int) -> np.ndarray:
 def lines_objects(lines, k: int = 8, source="object lines") -> np.ndarray:
     """[1 + 5k] float32 features of DeepAccident object lines: a label file's, or those the
     closed loop writes of the live scene (``views.object_lines``), so both read the same numbers.
+    ``source`` names them in an error (a label file's lines are numbered from its second line).
     """
-    path = source
     ego_speed, others = 0.0, []
     for i, line in enumerate(lines, start=2):
         parts = line.split()
@@ -45,7 +45,7 @@ def lines_objects(lines, k: int = 8, source="object lines") -> np.ndarray:
             continue
         if len(parts) < 13:
             raise DataError(
-                f"{path}:{i}: expected 'cls x y z l w h yaw vx vy id n_lidar_pts visible', got {line!r}"
+                f"{source}:{i}: expected 'cls x y z l w h yaw vx vy id n_lidar_pts visible', got {line!r}"
             )
         x, y, vx, vy, oid = (
             float(parts[1]),
