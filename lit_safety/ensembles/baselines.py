@@ -45,7 +45,7 @@ def available(scenarios) -> list[str]:
     return [NAME, OBJECTS_NAME] if has_objects else [NAME]
 
 
-def _scene_features(scenarios, name: str) -> np.ndarray | None:
+def scene_features(scenarios, name: str) -> np.ndarray | None:
     """What baseline ``name`` reads beside the controls: every frame's object lines for
     ``objects-gbm`` (parsed once per ScenarioSet, about 0.1 ms a frame), else None.
     """
@@ -62,7 +62,7 @@ def _features(dm, history: int, name: str = NAME) -> np.ndarray:
     frames = dm.scenarios.frames
     controls = dm.scenarios.controls().astype(np.float64)
     X = control_history(controls, frames.scenario.to_numpy(), history)
-    scene = _scene_features(dm.scenarios, name)
+    scene = scene_features(dm.scenarios, name)
     return X if scene is None else np.concatenate([X, scene], axis=1)
 
 
@@ -74,7 +74,7 @@ def inputs_digest(dm, history: int = 5, seed: int = 0, name: str = NAME) -> str:
     """
     h = hashlib.sha256(f"{name}|{json.dumps(LEARNER, sort_keys=True)}|{history}|{seed}".encode())
     h.update(np.ascontiguousarray(dm.scenarios.controls()).tobytes())
-    if (scene := _scene_features(dm.scenarios, name)) is not None:
+    if (scene := scene_features(dm.scenarios, name)) is not None:
         h.update(np.ascontiguousarray(scene).tobytes())
     h.update("\0".join(map(str, dm.scenarios.frames.scenario)).encode())
     for name in sorted(dm.splits):

@@ -49,8 +49,8 @@ from lit_safety.data.simulator import (
 from lit_safety.data.views import observe, view_grid
 from lit_safety.filter.closed_loop_report import write_results
 from lit_safety.filter.closed_loop_spec import ClosedLoopSpec, load_spec  # noqa: F401 (read here too)
-from lit_safety.filter.policies import Policy, build_policies, match_target
-from lit_safety.filter.risk_baselines import RISK_KINDS, risk_baseline_data
+from lit_safety.filter.policies import RISK_KINDS, Policy, build_policies, match_target
+from lit_safety.filter.risk_baselines import risk_baseline_data
 
 
 def at_corner(u: np.ndarray, tol: float = 1e-6) -> bool:

@@ -30,14 +30,16 @@ from lit_safety.members import client, load_member
 
 # the oracles read the simulator's verdict: no filter is tested against them
 ORACLES = ("oracle", "oracle-brake")
-BASELINES = ("none", "no-accel", "random-brake", "control-risk", "objects-risk", *ORACLES)
+# the learned baselines: the report's control-only and objects-gbm learners (``risk_baselines``)
+RISK_KINDS = ("control-risk", "objects-risk")
+BASELINES = ("none", "no-accel", "random-brake", *RISK_KINDS, *ORACLES)
 ENSEMBLE = "ensemble"  # a registered ensemble: {ensemble: {model: ensemble-<spec>, alias: A}}
 # what an intervention may send, by filter kind (a filter's ``correction:``; the first is the
 # default): the QP's control, full braking, or the labels' recovery policy, alone or with full
 # braking (``intervene``); the last two need the scene, so the policy sends them, not the QP
 SCENE_CORRECTIONS = ("recovery", "recovery-brake")
 BASELINE_CORRECTIONS = dict.fromkeys(
-    ("random-brake", "oracle-brake", "control-risk", "objects-risk"), ("brake", *SCENE_CORRECTIONS)
+    ("random-brake", "oracle-brake", *RISK_KINDS), ("brake", *SCENE_CORRECTIONS)
 )
 LEARNED_CORRECTIONS = ("qp", "brake", *SCENE_CORRECTIONS)
 
@@ -266,7 +268,7 @@ def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[s
             out[f["name"]] = NoAccel()
         elif kind == "random-brake":
             out[f["name"]] = RandomBrake(braking_rate(f, rates), correction_of(f))
-        elif kind in ("control-risk", "objects-risk"):
+        elif kind in RISK_KINDS:
             from lit_safety.filter.risk_baselines import RiskBaseline, fit_risk_baseline
 
             out[f["name"]] = RiskBaseline(*fit_risk_baseline(data, kind=kind), braking_rate(f, rates),

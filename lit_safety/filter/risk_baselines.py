@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 
 from lit_safety.data.matching import HISTORY, control_history
-from lit_safety.ensembles.baselines import LEARNER, true_proba
-from lit_safety.filter.policies import Policy, SpecError, Step, intervene
+from lit_safety.ensembles.baselines import LEARNER, NAME, OBJECTS_NAME, scene_features, true_proba
+from lit_safety.filter.policies import RISK_KINDS, Policy, SpecError, Step, intervene
 
 # a closed-loop kind -> the report baseline whose learner and features it uses
-RISK_KINDS = {"control-risk": "control-only", "objects-risk": "objects-gbm"}
+BASELINE_OF = dict(zip(RISK_KINDS, (NAME, OBJECTS_NAME), strict=True))
 
 
 class RiskBaseline(Policy):
@@ -78,11 +78,8 @@ def risk_baseline_data(data: Path, kind: str = "control-risk"):
     if len(np.unique(unsafe[train])) < 2:
         raise SpecError(f"{data}: {kind} needs safe and unsafe training frames; one class only")
     x = control_history(s.controls().astype(float), f.scenario.to_numpy())
-    if kind == "objects-risk":  # the label files' object lines, as the report's objects-gbm
-        from lit_safety.data.objects import frames_objects
-
-        x = np.concatenate([x, frames_objects(s).astype(np.float64)], axis=1)
-    return x, unsafe, train
+    scene = scene_features(s, BASELINE_OF[kind])  # the objects' lines, as the report's objects-gbm
+    return (x if scene is None else np.concatenate([x, scene], axis=1)), unsafe, train
 
 
 def fit_risk_baseline(data: Path, seed: int = 0, kind: str = "control-risk"):
