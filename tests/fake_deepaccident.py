@@ -92,3 +92,29 @@ def make_fake_deepaccident(
     for split, lines in revised.items():
         (root / f"{split}_revised.txt").write_text("\n".join(lines) + "\n")
     return root
+
+
+def make_fake_with_gaps(root: Path, frames: int = 100, seed: int = 0) -> Path:
+    """A fake DeepAccident whose frames are unsafe iff the car in the label file is closer than
+    6 m ahead, the gap drawn at random per frame: per-frame counterfactual labels that the
+    objects decide and the controls do not.
+    """
+    from lit_safety.data.labels import COUNTERFACTUAL
+
+    spec = FakeSpec(frames=frames)
+    root = make_fake_deepaccident(root, spec)
+    for f in root.glob("*_revised.txt"):
+        f.unlink()  # per-frame counterfactual labels instead of the segment lists
+    rng = np.random.default_rng(seed)
+    for stype, name, *_ in spec.scenarios():
+        ego = root / stype / "ego_vehicle"
+        rows = []
+        for i in range(spec.frames):
+            gap = float(rng.uniform(2, 12))
+            path = ego / "label" / name / f"{name}_{i:03d}.txt"
+            control, ego_line, _ = path.read_text().splitlines()
+            path.write_text(f"{control}\n{ego_line}\ncar {gap} 0 0 4.5 2.0 1.5 0 -3 0 7 120 1\n")
+            rows.append(f"{i} {int(gap >= 6)} {int(gap >= 6)} {'-' if gap >= 6 else 'collision'}\n")
+        (ego / COUNTERFACTUAL).mkdir(exist_ok=True)
+        (ego / COUNTERFACTUAL / f"{name}.txt").write_text("".join(rows))
+    return root

@@ -120,6 +120,14 @@ CLOSED_LOOP = [
     (
         {
             "filters": [
+                {"name": "m", "aggregation": "majority", "margin": "rate:1.5", "members": []}
+            ]
+        },
+        "filter m: margin: expected a number (rows ask a·u + b >= margin), or rate:q with 0 < q < 1",
+    ),
+    (
+        {
+            "filters": [
                 {"name": "m", "aggregation": "average", "correction": "swerve", "members": []}
             ]
         },

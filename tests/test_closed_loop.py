@@ -236,7 +236,8 @@ def test_the_paired_progress_difference_is_resampled_by_episode():
 
 def test_a_filter_of_members_from_different_splits_is_refused():
     from lit_safety.ensembles.spec import MemberRef
-    from lit_safety.filter.policies import SpecError, check_one_split
+    from lit_safety.filter.operating_point import check_one_split
+    from lit_safety.filter.policies import SpecError
 
     ref = lambda v, h: MemberRef("idbf-x", v, "idbf", "x", "member", "", "", h)  # noqa: E731
     check_one_split("ok", [ref("1", "aaa"), ref("2", "aaa"), ref("3", "")])  # "": not recorded
@@ -516,26 +517,10 @@ def test_objects_risk_fits_on_a_datasets_label_files_where_the_objects_decide(tm
     """Known answer on disk: a dataset whose frames are unsafe iff the car in the label file is
     closer than 6 m ahead, at random over the frames. objects-risk, fitted from the label files
     as the closed loop fits it, tells them apart; the controls alone cannot."""
-    from lit_safety.data.labels import COUNTERFACTUAL
     from lit_safety.filter.risk_baselines import fit_risk_baseline, risk_baseline_data
-    from tests.fake_deepaccident import FakeSpec, make_fake_deepaccident
+    from tests.fake_deepaccident import make_fake_with_gaps
 
-    spec = FakeSpec(frames=100)
-    root = make_fake_deepaccident(tmp_path / "da", spec)
-    for f in root.glob("*_revised.txt"):
-        f.unlink()  # per-frame counterfactual labels instead of the segment lists
-    rng = np.random.default_rng(0)
-    for stype, name, *_ in spec.scenarios():
-        ego = root / stype / "ego_vehicle"
-        rows = []
-        for i in range(spec.frames):
-            gap = float(rng.uniform(2, 12))
-            path = ego / "label" / name / f"{name}_{i:03d}.txt"
-            control, ego_line, _ = path.read_text().splitlines()
-            path.write_text(f"{control}\n{ego_line}\ncar {gap} 0 0 4.5 2.0 1.5 0 -3 0 7 120 1\n")
-            rows.append(f"{i} {int(gap >= 6)} {int(gap >= 6)} {'-' if gap >= 6 else 'collision'}\n")
-        (ego / COUNTERFACTUAL).mkdir(exist_ok=True)
-        (ego / COUNTERFACTUAL / f"{name}.txt").write_text("".join(rows))
+    root = make_fake_with_gaps(tmp_path / "da", frames=100)
     x, unsafe, train = risk_baseline_data(root, "objects-risk")
     assert x.shape[1] == 15 + 41 and unsafe[train].any() and not unsafe[train].all()
     _, risk = fit_risk_baseline(root, kind="objects-risk")

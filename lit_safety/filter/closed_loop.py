@@ -49,6 +49,7 @@ from lit_safety.data.simulator import (
 from lit_safety.data.views import observe, view_grid
 from lit_safety.filter.closed_loop_report import write_results
 from lit_safety.filter.closed_loop_spec import ClosedLoopSpec, load_spec  # noqa: F401 (read here too)
+from lit_safety.filter.operating_point import set_operating_points
 from lit_safety.filter.policies import RISK_KINDS, Policy, build_policies, match_target
 from lit_safety.filter.risk_baselines import risk_baseline_data
 
@@ -180,6 +181,7 @@ def evaluate(spec_path: str, log=print) -> Path:
     data = Path(spec.data)
     for kind in {f.get("aggregation") for f in spec.filters} & set(RISK_KINDS):
         risk_baseline_data(data, kind)  # its labels checked here, not in a worker
+    set_operating_points(spec.filters, spec.data, log)  # margin: rate:q, once, before the workers
     collect = replay_settings(json.loads((data / "dataset.json").read_text()), data)
     seconds = spec.seconds if spec.seconds is not None else collect.get("seconds", 8)
     steps = int(float(seconds) * collect.get("policy_hz", 5))

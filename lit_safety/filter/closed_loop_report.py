@@ -166,6 +166,14 @@ def plot(table: pd.DataFrame, path: Path) -> None:
     plt.close(fig)
 
 
+def operating_points(spec) -> str:
+    """The margins that ``margin: rate:q`` set, and the share of training frames each flags."""
+    rows = [f"- {f['name']}: margin {c['margin']:+.4f}, intervening on {c['share']:.3f} of "
+            f"{c['frames']} training frames (rate:{c['rate']})"
+            for f in spec.filters if (c := f.get("calibration"))]  # fmt: skip
+    return "\n\nOperating points set by rate:\n\n" + "\n".join(rows) if rows else ""
+
+
 def write_results(spec, rows: list[dict], log) -> Path:
     import mlflow
 
@@ -177,7 +185,8 @@ def write_results(spec, rows: list[dict], log) -> Path:
     tests = paired_tests(df, spec)
     table.to_csv(folder / "closed_loop.csv", index=False)
     tests.to_csv(folder / "closed_loop_tests.csv", index=False)
-    md = (table.to_markdown(index=False, floatfmt=".3f") + "\n\nPaired tests (all episodes; failure = collision, off-road or stall):\n\n"
+    md = (table.to_markdown(index=False, floatfmt=".3f") + operating_points(spec)
+          + "\n\nPaired tests (all episodes; failure = collision, off-road or stall):\n\n"
           + (tests.to_markdown(index=False, floatfmt=".3f") if len(tests) else "_no learned filter_") + "\n")  # fmt: skip
     (folder / "closed_loop.md").write_text(md)
     plot(table, folder / "closed_loop.png")

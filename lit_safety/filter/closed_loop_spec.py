@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 
 from lit_safety.config import is_number, load_config, require, require_positive
 from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
+from lit_safety.filter.operating_point import check_margin
 from lit_safety.filter.policies import (
     ENSEMBLE,
     ORACLES,
@@ -72,8 +73,9 @@ class ClosedLoopSpec:
                     raise SpecError(f"{path}: filter {f.get('name')}: an ensemble filter takes its "
                                     "members and aggregation from the registered ensemble")  # fmt: skip
             margin = f.get("margin", 0.0)
-            require(is_number(margin), path,
-                    f"filter {f.get('name')}: margin", "a number (rows ask a·u + b >= margin)", margin)  # fmt: skip
+            require(check_margin(margin), path, f"filter {f.get('name')}: margin",
+                    "a number (rows ask a·u + b >= margin), or rate:q with 0 < q < 1 (the margin "
+                    "that intervenes on a share q of the training frames)", margin)  # fmt: skip
             if "correction" in f:  # what an intervention sends
                 allowed = corrections_of(f.get("aggregation", "none"))
                 require(f["correction"] in allowed, path, f"filter {f.get('name')}: correction",

@@ -22,11 +22,9 @@ from lit_safety.data.simulator import (
     safe_alternative,
 )
 from lit_safety.ensembles.registered import load_ensemble
-from lit_safety.ensembles.spec import resolve
 from lit_safety.filter.embedder import OnlineEmbedder
 from lit_safety.filter.safety_filter import ALIASES, SafetyFilter
 from lit_safety.filter.wrapper import OnlineFilter
-from lit_safety.members import client, load_member
 
 # the oracles read the simulator's verdict: no filter is tested against them
 ORACLES = ("oracle", "oracle-brake")
@@ -229,17 +227,6 @@ def learned_aggregator(f: dict, keys: list[str]):
     return create_aggregator(kind)
 
 
-def check_one_split(name: str, refs) -> None:
-    """The members of one filter were trained on one split (their ``split_hash`` tags agree)."""
-    by_split: dict[str, list[str]] = {}
-    for r in refs:
-        if r.split_hash:
-            by_split.setdefault(r.split_hash, []).append(r.key)
-    if len(by_split) > 1:
-        found = "; ".join(f"{h}: {', '.join(keys)}" for h, keys in by_split.items())
-        raise SpecError(f"filter {name}: its members were trained on different splits ({found})")
-
-
 def qp_settings(f: dict, spec) -> dict:
     """A learned filter's QP: its own solver, fallback and metric, else the spec's; its margin
     (the operating point: rows ask a·u + b >= margin), 0 unless it names one; its correction
@@ -282,15 +269,9 @@ def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[s
             flt = ensemble.safety_filter(**qp_settings(f, spec), bounds=BOUNDS)
             models = ensemble.models
         else:
-            refs = [r for sel in f["members"] for r in resolve(sel, client())]
-            if not refs:
-                pools = sorted({str(m.get("pool")) for m in f["members"] if "pool" in m})
-                hint = (f" (is pool {', '.join(pools)} made? a replicate pool <sweep>-s<K> comes from "
-                        "`lit-safety sweep run FILE --seed K`)" if pools else "")  # fmt: skip
-                raise SpecError(f"filter {f['name']} resolves to no registered members{hint}")
-            refs = refs[:1] if kind == "member" else refs
-            check_one_split(f["name"], refs)
-            models = [load_member(r.name, version=r.version)[0] for r in refs]
+            from lit_safety.filter.operating_point import filter_members
+
+            refs, models = filter_members(f)
             flt = SafetyFilter(models, BOUNDS, learned_aggregator(f, [r.key for r in refs]),
                                keys=[r.key for r in refs], **qp_settings(f, spec))  # fmt: skip
         if kind not in BASELINES:  # a learned filter: a member, an aggregation or an ensemble

@@ -1,0 +1,139 @@
+"""A learned filter's members, and its operating point set by how often it intervenes.
+
+``margin: rate:q`` is the margin at which the filter calls the logged control unsafe on a share
+q of its members' training frames. A margin means different things in different trainings: at
+-0.2, one pool of the every-frame recipe intervened at half the rate of three others (README:
+"Is it the recipe, or one training?"). A rate carries over, and it is read from the training
+split the members record, never from the episodes the closed loop then drives.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import torch
+
+from lit_safety.ensembles.outputs import Outputs, member_outputs
+from lit_safety.ensembles.spec import resolve
+from lit_safety.filter.policies import SpecError, learned_aggregator
+from lit_safety.members import client, load_member
+
+RATE = "rate:"
+
+
+def margin_rate(margin) -> float | None:
+    """Q of ``margin: rate:q``, or None for a numeric margin (the spec check parses it first)."""
+    s = str(margin)
+    return float(s.removeprefix(RATE)) if s.startswith(RATE) else None
+
+
+def check_margin(margin) -> bool:
+    """A margin is a number, or ``rate:q`` with 0 < q < 1."""
+    if isinstance(margin, int | float) and not isinstance(margin, bool):
+        return True
+    try:
+        q = margin_rate(margin)
+    except ValueError:
+        return False
+    return q is not None and 0 < q < 1
+
+
+def check_one_split(name: str, refs) -> None:
+    """The members of one filter were trained on one split (their ``split_hash`` tags agree)."""
+    by_split: dict[str, list[str]] = {}
+    for r in refs:
+        if r.split_hash:
+            by_split.setdefault(r.split_hash, []).append(r.key)
+    if len(by_split) > 1:
+        found = "; ".join(f"{h}: {', '.join(keys)}" for h, keys in by_split.items())
+        raise SpecError(f"filter {name}: its members were trained on different splits ({found})")
+
+
+def filter_members(f: dict):
+    """(refs, models) of a learned filter's ``members``, checked to share one split."""
+    refs = [r for sel in f["members"] for r in resolve(sel, client())]
+    if not refs:
+        pools = sorted({str(m.get("pool")) for m in f["members"] if "pool" in m})
+        hint = (f" (is pool {', '.join(pools)} made? a replicate pool <sweep>-s<K> comes from "
+                "`lit-safety sweep run FILE --seed K`)" if pools else "")  # fmt: skip
+        raise SpecError(f"filter {f['name']} resolves to no registered members{hint}")
+    refs = refs[:1] if f.get("aggregation") == "member" else refs
+    check_one_split(f["name"], refs)
+    return refs, [load_member(r.name, version=r.version)[0] for r in refs]
+
+
+def last_frames(out: Outputs) -> Outputs:
+    """Each segment's last frame: the one whose window the closed loop's members read."""
+    t = slice(-1, None)
+    return replace(out, state=out.state[:, :, t], a=out.a[:, :, t], b=out.b[:, :, t],
+                   action=out.action[:, :, t], state_safe=out.state_safe[:, t],
+                   action_safe=out.action_safe[:, t], action_scored=None)  # fmt: skip
+
+
+def intervention_share(aggregator, out: Outputs, margin: float) -> float:
+    """The share of ``out``'s frames where the filter, at ``margin``, calls the logged control
+    unsafe (every row asks a·u + b >= margin, as ``SafetyFilter``'s do).
+    """
+    shifted = replace(out, b=out.b - margin, action=out.action - margin)
+    return float((~aggregator.decide(shifted).action).float().mean())
+
+
+def margin_for_rate(aggregator, out: Outputs, rate: float, steps: int = 60) -> tuple[float, float]:
+    """(margin, share): the least margin at which the filter intervenes on at least ``rate`` of
+    ``out``'s frames, found by bisection (the share grows with the margin), and that share.
+    """
+    lo, hi = float(out.action.min()) - 1.0, float(out.action.max()) + 1.0
+    for _ in range(steps):  # share(lo) < rate <= share(hi)
+        mid = (lo + hi) / 2
+        if intervention_share(aggregator, out, mid) >= rate:
+            hi = mid
+        else:
+            lo = mid
+    return hi, intervention_share(aggregator, out, hi)
+
+
+def training_outputs(f: dict, data: str, refs, models) -> Outputs:
+    """The members' outputs on the last frames of their own training split in ``data``."""
+    from lit_safety.data.datamodule import SafetyDataModule
+
+    tags = client().get_model_version(refs[0].name, refs[0].version).tags
+    if "split" not in tags:
+        raise SpecError(f"filter {f['name']}: margin {f['margin']}: {refs[0].key} records no "
+                        "training split (trained before members kept it); give a number")  # fmt: skip
+    split = {k: v for k, v in json.loads(tags["split"]).items() if k != "dataset_hash"}
+    parts = []
+    for ref, model in zip(refs, models, strict=True):
+        dm = SafetyDataModule(data, backbones=[model.hparams.backbone], batch_size=512, **split)
+        dm.setup()
+        if ref.split_hash and dm.split_hash != ref.split_hash:
+            raise SpecError(f"filter {f['name']}: margin {f['margin']}: {ref.key} was trained on "
+                            f"another dataset or split than {data} gives")  # fmt: skip
+        parts.append(member_outputs(model, dm.loader("train"), ref.key))
+    return last_frames(Outputs.stack(parts))
+
+
+def set_operating_points(filters: list[dict], data: str, log=print) -> None:
+    """Each learned filter with ``margin: rate:q`` gets the margin that intervenes on a share q
+    of its training frames (in place; ``calibration`` records how it was found).
+    """
+    for f in filters:
+        q = margin_rate(f.get("margin", 0.0))
+        if q is None:
+            continue
+        if "members" not in f:
+            raise SpecError(f"filter {f['name']}: margin {f['margin']} needs members (an ensemble "
+                            "filter takes a numeric margin)")  # fmt: skip
+        refs, models = filter_members(f)
+        out = training_outputs(f, data, refs, models)
+        with torch.no_grad():
+            margin, share = margin_for_rate(learned_aggregator(f, [r.key for r in refs]), out, q)
+        f["calibration"] = {
+            "rate": q,
+            "margin": margin,
+            "share": share,
+            "frames": out.action.shape[1],
+        }
+        f["margin"] = margin
+        log(f"[closed-loop] {f['name']}: margin {margin:+.4f} intervenes on {share:.3f} of "
+            f"{out.action.shape[1]} training frames (rate:{q})", flush=True)  # fmt: skip
