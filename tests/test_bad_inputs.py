@@ -128,6 +128,18 @@ CLOSED_LOOP = [
     (
         {
             "filters": [
+                {
+                    "name": "e",
+                    "ensemble": {"model": "ensemble-x", "alias": "a"},
+                    "margin": "rate:0.1",
+                }
+            ]
+        },
+        "filter e: margin rate:0.1 is read from the members' training frames; it needs members",
+    ),
+    (
+        {
+            "filters": [
                 {"name": "m", "aggregation": "average", "correction": "swerve", "members": []}
             ]
         },

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 from lit_safety.config import is_number, load_config, require, require_positive
 from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
-from lit_safety.filter.operating_point import check_margin
+from lit_safety.filter.operating_point import check_margin, margin_rate
 from lit_safety.filter.policies import (
     ENSEMBLE,
     ORACLES,
@@ -76,6 +76,10 @@ class ClosedLoopSpec:
             require(check_margin(margin), path, f"filter {f.get('name')}: margin",
                     "a number (rows ask a·u + b >= margin), or rate:q with 0 < q < 1 (the margin "
                     "that intervenes on a share q of the training frames)", margin)  # fmt: skip
+            if margin_rate(margin) is not None and "members" not in f:
+                raise SpecError(f"{path}: filter {f.get('name')}: margin {margin} is read from the "
+                                "members' training frames; it needs members (an ensemble filter "
+                                "takes a number)")  # fmt: skip
             if "correction" in f:  # what an intervention sends
                 allowed = corrections_of(f.get("aggregation", "none"))
                 require(f["correction"] in allowed, path, f"filter {f.get('name')}: correction",

@@ -102,10 +102,15 @@ def training_outputs(f: dict, data: str, refs, models) -> Outputs:
         raise SpecError(f"filter {f['name']}: margin {f['margin']}: {refs[0].key} records no "
                         "training split (trained before members kept it); give a number")  # fmt: skip
     split = {k: v for k, v in json.loads(tags["split"]).items() if k != "dataset_hash"}
-    parts = []
+    parts, modules = [], {}
     for ref, model in zip(refs, models, strict=True):
-        dm = SafetyDataModule(data, backbones=[model.hparams.backbone], batch_size=512, **split)
-        dm.setup()
+        backbone = model.hparams.backbone
+        if backbone not in modules:  # one read of the dataset per backbone, not per member
+            modules[backbone] = SafetyDataModule(
+                data, backbones=[backbone], batch_size=512, **split
+            )
+            modules[backbone].setup()
+        dm = modules[backbone]
         if ref.split_hash and dm.split_hash != ref.split_hash:
             raise SpecError(f"filter {f['name']}: margin {f['margin']}: {ref.key} was trained on "
                             f"another dataset or split than {data} gives")  # fmt: skip
@@ -121,9 +126,6 @@ def set_operating_points(filters: list[dict], data: str, log=print) -> None:
         q = margin_rate(f.get("margin", 0.0))
         if q is None:
             continue
-        if "members" not in f:
-            raise SpecError(f"filter {f['name']}: margin {f['margin']} needs members (an ensemble "
-                            "filter takes a numeric margin)")  # fmt: skip
         refs, models = filter_members(f)
         out = training_outputs(f, data, refs, models)
         with torch.no_grad():
