@@ -1,5 +1,7 @@
 """A learned filter's operating point set by rate: ``margin: rate:q``."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -32,7 +34,7 @@ def test_the_margin_of_a_rate_flags_that_share_of_frames():
     assert intervention_share(uniform, out, 0.0) == 0.0
     assert intervention_share(uniform, out, 29.5) == pytest.approx(0.30)
     margin, share = margin_for_rate(uniform, out, 0.30)
-    assert 29 < margin <= 30 + 1e-9 and share == pytest.approx(0.30)
+    assert margin == pytest.approx(29.5) and share == pytest.approx(0.30)  # the middle of (29, 30]
 
 
 def test_a_majority_is_calibrated_on_its_votes_not_its_members_mean():
@@ -40,15 +42,17 @@ def test_a_majority_is_calibrated_on_its_votes_not_its_members_mean():
     the margin. Values per frame: (0, 0, 9), (1, 5, 5), (2, 2, -9), (3, 8, 8). At margin 2.5
     frames 0 and 2 are flagged (two votes each), frame 1 has one vote; the means (3, 3.7, -1.7,
     6.3) would flag frame 2 alone. By hand, the share is 0 for margins <= 0, 1/4 in (0, 2]
-    (frame 0), 1/2 in (2, 5] (frame 2 too)."""
+    (frame 0), 1/2 in (2, 5] (frame 2 too), 3/4 in (5, 8], and 1 above 8."""
     v = np.array([[0, 1, 2, 3], [0, 5, 2, 8], [9, 5, -9, 8]], float)[:, :, None]
     out, majority = outputs(v), create_aggregator("majority")
     assert intervention_share(majority, out, 2.5) == 0.5
     assert intervention_share(create_aggregator("uniform"), out, 2.5) == 0.25
     margin, share = margin_for_rate(majority, out, 0.25)
-    assert 0 < margin < 1e-6 and share == 0.25
-    margin, share = margin_for_rate(majority, out, 0.5)
-    assert 2 < margin < 2 + 1e-6 and share == 0.5
+    assert margin == pytest.approx(1.0) and share == 0.25  # the middle of (0, 2]
+    margin, share = margin_for_rate(majority, out, 0.4)  # no margin gives 0.4: the next share up
+    assert margin == pytest.approx(3.5) and share == 0.5  # the middle of (2, 5]
+    # 0.99: every frame, for any margin in (8, 10], where 10 is the largest value + 1
+    assert margin_for_rate(majority, out, 0.99) == (pytest.approx(9.0), 1.0)
 
 
 def test_a_margin_is_a_number_or_a_rate_strictly_between_0_and_1():
@@ -66,14 +70,18 @@ def test_a_closed_loop_filter_at_the_calibrated_margin_intervenes_on_that_share(
     from lit_safety.data.datamodule import SafetyDataModule
     from lit_safety.data.embedding import embed
     from lit_safety.data.scenarios import read_scenarios
-    from lit_safety.filter.operating_point import set_operating_points
+    from lit_safety.filter.operating_point import (
+        filter_members,
+        set_operating_points,
+        training_outputs,
+    )
     from lit_safety.filter.policies import SpecError
     from lit_safety.filter.safety_filter import SafetyFilter
     from lit_safety.members import client, load_member
     from lit_safety.train import TrainConfig, train_member
     from tests.fake_deepaccident import make_fake_with_gaps
 
-    root = make_fake_with_gaps(tmp_path / "da", frames=40)
+    root = make_fake_with_gaps(tmp_path / "da", frames=20)
     embed(read_scenarios(root), create_backbone("random-vit"), progress=False, workers=0)
     r = train_member(TrainConfig(data=str(root), method="dh", backbone="random-vit", max_epochs=1,
                                  progress=False, out=str(tmp_path / "m")))  # fmt: skip
@@ -95,8 +103,7 @@ def test_a_closed_loop_filter_at_the_calibrated_margin_intervenes_on_that_share(
                for b in dm.loader("train")]  # fmt: skip
     assert np.concatenate(flagged).mean() == pytest.approx(c["share"])
 
-    bad = {**f, "margin": "rate:0.25", "members": [{"model": "dh-random-vit", "pool": "op"}]}
-    other = make_fake_with_gaps(tmp_path / "other", 30, seed=1)
-    embed(read_scenarios(other), create_backbone("random-vit"), progress=False, workers=0)
+    refs, models = filter_members({**f, "margin": "rate:0.25"})
+    elsewhere = [replace(refs[0], split_hash="0123456789abcdef")]  # trained on another split
     with pytest.raises(SpecError, match="another dataset or split"):
-        set_operating_points([bad], str(other))
+        training_outputs(f, str(root), elsewhere, models)

@@ -79,18 +79,33 @@ def intervention_share(aggregator, out: Outputs, margin: float) -> float:
     return float((~aggregator.decide(shifted).action).float().mean())
 
 
-def margin_for_rate(aggregator, out: Outputs, rate: float, steps: int = 60) -> tuple[float, float]:
-    """(margin, share): the least margin at which the filter intervenes on at least ``rate`` of
-    ``out``'s frames, found by bisection (the share grows with the margin), and that share.
+def least_margin(
+    aggregator, out: Outputs, share: float, lo: float, hi: float, steps: int = 60
+) -> float:
+    """The least margin in (lo, hi] at which the filter flags at least ``share`` of the frames,
+    by bisection (the share grows with the margin; share(lo) < ``share`` <= share(hi)).
     """
-    lo, hi = float(out.action.min()) - 1.0, float(out.action.max()) + 1.0
-    for _ in range(steps):  # share(lo) < rate <= share(hi)
+    for _ in range(steps):
         mid = (lo + hi) / 2
-        if intervention_share(aggregator, out, mid) >= rate:
+        if intervention_share(aggregator, out, mid) >= share:
             hi = mid
         else:
             lo = mid
-    return hi, intervention_share(aggregator, out, hi)
+    return hi
+
+
+def margin_for_rate(aggregator, out: Outputs, rate: float) -> tuple[float, float]:
+    """(margin, share): the filter flags the least share of ``out``'s frames that is at least
+    ``rate``. The margin is the middle of the range that gives that share, so that no frame's
+    value sits on it and the closed loop's float64 arithmetic agrees with the float32 outputs.
+    """
+    lo, hi = float(out.action.min()) - 1.0, float(out.action.max()) + 1.0
+    first = least_margin(aggregator, out, rate, lo, hi)
+    share = intervention_share(aggregator, out, first)
+    n = out.action.shape[1] * out.action.shape[2]
+    nxt = least_margin(aggregator, out, share + 0.5 / n, first, hi) if share < 1 else hi
+    margin = (first + nxt) / 2
+    return margin, intervention_share(aggregator, out, margin)
 
 
 def training_outputs(f: dict, data: str, refs, models) -> Outputs:
