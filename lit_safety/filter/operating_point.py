@@ -23,7 +23,7 @@ RATE = "rate:"
 
 
 def margin_rate(margin) -> float | None:
-    """Q of ``margin: rate:q``, or None for a numeric margin (the spec check parses it first)."""
+    """The share in ``margin: rate:q``, or None for a numeric margin (checked by ``check_margin``)."""
     s = str(margin)
     return float(s.removeprefix(RATE)) if s.startswith(RATE) else None
 
