@@ -99,8 +99,10 @@ def test_a_closed_loop_filter_at_the_calibrated_margin_intervenes_on_that_share(
     box = ([-10.0, -10.0], [10.0, 10.0])  # the fake controls (vx, town) lie outside highway's box
     flt = SafetyFilter([load_member("dh-random-vit", version=r.version)[0]], box, "majority",
                        margin=f["margin"])  # fmt: skip
-    flagged = [flt.filter(*(lambda h: (h.a, h.b))(flt.heads(b)), b["controls"][:, -1].numpy()).intervened
-               for b in dm.loader("train")]  # fmt: skip
+    flagged = []
+    for batch in dm.loader("train"):
+        heads = flt.heads(batch)
+        flagged.append(flt.filter(heads.a, heads.b, batch["controls"][:, -1].numpy()).intervened)
     assert np.concatenate(flagged).mean() == pytest.approx(c["share"])
 
     refs, models = filter_members({**f, "margin": "rate:0.25"})

@@ -19,7 +19,7 @@ import json
 import numpy as np
 import torch
 
-from lit_safety.data.matching import control_history
+from lit_safety.data.matching import HISTORY, control_history
 from lit_safety.ensembles.outputs import Outputs, cached
 
 NAME = "control-only"
@@ -58,11 +58,13 @@ def scene_features(scenarios, name: str) -> np.ndarray | None:
     return scenarios._object_lines
 
 
-def _features(dm, history: int, name: str = NAME) -> np.ndarray:
-    frames = dm.scenarios.frames
-    controls = dm.scenarios.controls().astype(np.float64)
-    X = control_history(controls, frames.scenario.to_numpy(), history)
-    scene = scene_features(dm.scenarios, name)
+def features(scenarios, name: str = NAME, history: int = HISTORY) -> np.ndarray:
+    """Every frame's inputs to baseline ``name``: u_{t-history+1..t}, then what the scene adds
+    (``scene_features``); the closed loop's learned baselines fit on the same.
+    """
+    controls = scenarios.controls().astype(np.float64)
+    X = control_history(controls, scenarios.frames.scenario.to_numpy(), history)
+    scene = scene_features(scenarios, name)
     return X if scene is None else np.concatenate([X, scene], axis=1)
 
 
@@ -107,7 +109,7 @@ def baseline_outputs(
 def _fit_and_score(dm, splits, history: int, seed: int, score_on, name: str) -> dict[str, Outputs]:
     from sklearn.ensemble import HistGradientBoostingClassifier
 
-    X = _features(dm, history, name)
+    X = features(dm.scenarios, name, history)
     train = dm.splits["train"]
     rows = train.rows.numpy()
     models = {}
@@ -125,7 +127,7 @@ def _fit_and_score(dm, splits, history: int, seed: int, score_on, name: str) -> 
     out = {}
     target = score_on or dm
     if score_on is not None:
-        X = _features(score_on, history, name)
+        X = features(score_on.scenarios, name, history)
     for split in splits:
         ds = target.splits[split]
         r = ds.rows.numpy()

@@ -14,6 +14,7 @@ from dataclasses import replace
 
 import torch
 
+from lit_safety.config import is_number
 from lit_safety.ensembles.outputs import Outputs, member_outputs
 from lit_safety.ensembles.spec import resolve
 from lit_safety.filter.policies import SpecError, learned_aggregator
@@ -30,7 +31,7 @@ def margin_rate(margin) -> float | None:
 
 def check_margin(margin) -> bool:
     """A margin is a number, or ``rate:q`` with 0 < q < 1."""
-    if isinstance(margin, int | float) and not isinstance(margin, bool):
+    if is_number(margin):
         return True
     try:
         q = margin_rate(margin)
@@ -108,8 +109,11 @@ def margin_for_rate(aggregator, out: Outputs, rate: float) -> tuple[float, float
     return margin, intervention_share(aggregator, out, margin)
 
 
-def training_outputs(f: dict, data: str, refs, models) -> Outputs:
-    """The members' outputs on the last frames of their own training split in ``data``."""
+def training_outputs(f: dict, data: str, refs, models, modules: dict | None = None) -> Outputs:
+    """The members' outputs on the last frames of their own training split in ``data``;
+    ``modules`` keeps each (backbone, split) DataModule for the next filter (pool replicas share
+    one dataset read).
+    """
     from lit_safety.data.datamodule import SafetyDataModule
 
     tags = client().get_model_version(refs[0].name, refs[0].version).tags
@@ -117,15 +121,13 @@ def training_outputs(f: dict, data: str, refs, models) -> Outputs:
         raise SpecError(f"filter {f['name']}: margin {f['margin']}: {refs[0].key} records no "
                         "training split (trained before members kept it); give a number")  # fmt: skip
     split = {k: v for k, v in json.loads(tags["split"]).items() if k != "dataset_hash"}
-    parts, modules = [], {}
+    parts, modules = [], {} if modules is None else modules
     for ref, model in zip(refs, models, strict=True):
-        backbone = model.hparams.backbone
-        if backbone not in modules:  # one read of the dataset per backbone, not per member
-            modules[backbone] = SafetyDataModule(
-                data, backbones=[backbone], batch_size=512, **split
-            )
-            modules[backbone].setup()
-        dm = modules[backbone]
+        key = (model.hparams.backbone, json.dumps(split, sort_keys=True))
+        if key not in modules:  # one read of the dataset per backbone and split
+            modules[key] = SafetyDataModule(data, backbones=[key[0]], batch_size=512, **split)
+            modules[key].setup()
+        dm = modules[key]
         if ref.split_hash and dm.split_hash != ref.split_hash:
             raise SpecError(f"filter {f['name']}: margin {f['margin']}: {ref.key} was trained on "
                             f"another dataset or split than {data} gives")  # fmt: skip
@@ -137,12 +139,13 @@ def set_operating_points(filters: list[dict], data: str, log=print) -> None:
     """Each learned filter with ``margin: rate:q`` gets the margin that intervenes on a share q
     of its training frames (in place; ``calibration`` records how it was found).
     """
+    modules: dict = {}
     for f in filters:
         q = margin_rate(f.get("margin", 0.0))
         if q is None:
             continue
         refs, models = filter_members(f)
-        out = training_outputs(f, data, refs, models)
+        out = training_outputs(f, data, refs, models, modules)
         with torch.no_grad():
             margin, share = margin_for_rate(learned_aggregator(f, [r.key for r in refs]), out, q)
         f["calibration"] = {

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from lit_safety.data.matching import HISTORY, control_history
-from lit_safety.ensembles.baselines import LEARNER, NAME, OBJECTS_NAME, scene_features, true_proba
+from lit_safety.ensembles.baselines import LEARNER, NAME, OBJECTS_NAME, features, true_proba
 from lit_safety.filter.policies import RISK_KINDS, Policy, SpecError, Step, intervene
 
 # a closed-loop kind -> the report baseline whose learner and features it uses
@@ -77,9 +77,7 @@ def risk_baseline_data(data: Path, kind: str = "control-risk"):
     unsafe = ~f.action_safe.to_numpy(bool)
     if len(np.unique(unsafe[train])) < 2:
         raise SpecError(f"{data}: {kind} needs safe and unsafe training frames; one class only")
-    x = control_history(s.controls().astype(float), f.scenario.to_numpy())
-    scene = scene_features(s, BASELINE_OF[kind])  # the objects' lines, as the report's objects-gbm
-    return (x if scene is None else np.concatenate([x, scene], axis=1)), unsafe, train
+    return features(s, BASELINE_OF[kind]), unsafe, train  # the report baseline's own inputs
 
 
 def fit_risk_baseline(data: Path, seed: int = 0, kind: str = "control-risk"):
