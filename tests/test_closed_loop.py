@@ -4,11 +4,12 @@ import pytest
 import yaml
 
 from lit_safety.backbones import create_backbone
+from lit_safety.data.collect_config import replay_settings
 from lit_safety.data.embedding import embed
 from lit_safety.data.highway import CollectConfig, collect
 from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.synthetic import SyntheticDataModule
-from lit_safety.filter.closed_loop import evaluate, replay_settings
+from lit_safety.filter.closed_loop import evaluate
 from lit_safety.filter.policies import SpecError
 from lit_safety.members import client
 from lit_safety.train import TrainConfig, train_member

@@ -44,6 +44,29 @@ def run_notebook(report, tracking_uri):
     )
 
 
+def readme_snippet(name: str) -> str:
+    """The python block after ``<!-- snippet: NAME`` in the README."""
+    from pathlib import Path
+
+    text = (Path(__file__).parent.parent / "README.md").read_text()
+    after = text.split(f"<!-- snippet: {name}", 1)[1]
+    return after.split("```python\n", 1)[1].split("```", 1)[0]
+
+
+def run_wrapper_snippet(data, capsys):
+    """The README's gymnasium snippet, on this study's data: it runs, and prints 5 steps whose
+    controls lie in the filter's box and whose actions lie in highway-env's [-1, 1]."""
+    code = readme_snippet("wrapper")
+    assert 'data = "data/highway-demo"' in code
+    namespace = {}
+    exec(code.replace('data = "data/highway-demo"', f"data = {str(data)!r}"), namespace)
+    printed = [line for line in capsys.readouterr().out.splitlines() if line.strip()]
+    assert len(printed) >= 5
+    info = namespace["info"]
+    assert set(info) >= {"u_ref", "u", "intervened", "action", "status", "barrier"}
+    assert abs(info["action"]).max() <= 1.0 and abs(info["u"][0]) <= 5.0
+
+
 def tiny_demo(tmp_path):
     """The demo pipeline at toy size: 2 IND + 1 OOD scenario types, 2 methods x 2 backbones."""
     reports = str(tmp_path / "reports")
@@ -73,7 +96,7 @@ def tiny_demo(tmp_path):
                       closed_loop=str(tmp_path / "loop.yaml"), reference_epochs=2, reports=reports, workers=1)  # fmt: skip
 
 
-def test_tiny_demo_covers_every_stage_and_a_rerun_does_nothing(tmp_path, tracking):
+def test_tiny_demo_covers_every_stage_and_a_rerun_does_nothing(tmp_path, tracking, capsys):
     cfg = tiny_demo(tmp_path)
     first = run_demo(cfg, **QUIET)
     assert all(first[s] > 0 for s in first)
@@ -90,6 +113,7 @@ def test_tiny_demo_covers_every_stage_and_a_rerun_does_nothing(tmp_path, trackin
     second = run_demo(cfg, **QUIET)
     assert all(v == 0 for v in second.values())
     run_notebook(tmp_path / "reports" / "demo", tracking)
+    run_wrapper_snippet(tmp_path / "hw", capsys)
     # changing the closed-loop settings reruns that stage and the report only
     loop = yaml.safe_load((tmp_path / "loop.yaml").read_text())
     loop["episodes"] = 2

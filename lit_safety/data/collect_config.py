@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
-from lit_safety.config import require, require_positive
+from lit_safety.config import ConfigError, require, require_positive
 from lit_safety.data.simulator import (
     IND_TYPES,
     MOTION_TRAIL,
@@ -95,3 +97,27 @@ class CollectConfig:
 
     def env(self, scenario_type: str):
         return make_env(scenario_type, self.policy_hz, self.sim_hz, self.seconds, self.vehicles)
+
+    @classmethod
+    def of_dataset(cls, data) -> CollectConfig:
+        """The settings a collected dataset was made with (its ``dataset.json``): an env made
+        from them renders as the members' training data was rendered.
+        """
+        path = Path(data) / "dataset.json"
+        try:
+            info = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: no such file (collect the dataset first)") from None
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"{path}: not valid JSON ({e})") from None
+        if not isinstance(info, dict) or not isinstance(info.get("settings"), dict):
+            raise ConfigError(f"{path}: settings: expected a mapping of the collector's settings")
+        return cls(**replay_settings(info, Path(data)))
+
+
+def replay_settings(info: dict, data: Path) -> dict:
+    """The collector's settings of a dataset (``dataset.json``), to replay its scenarios as seen."""
+    collect = {k: v for k, v in info["settings"].items() if k in CollectConfig.__dataclass_fields__}
+    collect["out"] = str(data)
+    collect.setdefault("motion_trail", [])  # collected before the cameras showed motion
+    return collect

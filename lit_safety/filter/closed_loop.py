@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lit_safety.data.collect_config import CollectConfig
+from lit_safety.data.collect_config import CollectConfig, replay_settings
 from lit_safety.data.driver import DriverStyle, ReferenceDriver
 from lit_safety.data.simulator import (
     BOUNDS,
@@ -165,14 +165,6 @@ def _run(setting: Setting, jobs: list, rates: dict, workers: int, log) -> list[d
                     flush=True,
                 )
     return rows
-
-
-def replay_settings(info: dict, data: Path) -> dict:
-    """The collector's settings of a dataset (``dataset.json``), to replay its scenarios as seen."""
-    collect = {k: v for k, v in info["settings"].items() if k in CollectConfig.__dataclass_fields__}
-    collect["out"] = str(data)
-    collect.setdefault("motion_trail", [])  # collected before the cameras showed motion
-    return collect
 
 
 def evaluate(spec_path: str, log=print) -> Path:

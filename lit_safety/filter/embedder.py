@@ -32,6 +32,13 @@ class OnlineEmbedder:
                                  f"training embeddings ({manifest['weights_hash']})")  # fmt: skip
             self.backbones[name] = backbone
 
+    @classmethod
+    def from_ensemble(cls, ensemble, data_root) -> OnlineEmbedder:
+        """The backbones of a fitted ensemble's (or a ``SafetyFilter``'s) members, each checked
+        against the embedding store of ``data_root``, the dataset the members were trained on.
+        """
+        return cls(ensemble.models if hasattr(ensemble, "models") else ensemble.members, data_root)
+
     @torch.no_grad()
     def __call__(self, views: np.ndarray) -> dict[str, torch.Tensor]:
         images = [Image.fromarray(v) for v in views]

@@ -18,6 +18,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from lit_safety.filter.action_map import ActionMap
+
 
 class OnlineFilter:
     """Step by step: views and u_ref in, the filtered control and what the filter did out."""
@@ -41,17 +43,23 @@ class OnlineFilter:
         self.history.append(self.embedder(views))
         t1 = time.perf_counter()
         past = [*self.controls, u_ref][-len(self.history) :]  # the last entry is not read
-        batch = {"embeddings": {k: torch.stack([h[k] for h in self.history])[None] for k in self.history[0]},
-                 "controls": torch.tensor(np.array(past), dtype=torch.float32)[None]}  # fmt: skip
+        embeddings = {k: torch.stack([h[k] for h in self.history])[None] for k in self.history[0]}
+        controls = torch.tensor(np.array(past), dtype=torch.float32)[None]
+        batch = {"embeddings": embeddings, "controls": controls}
         h = self.flt.heads(batch)
         t2 = time.perf_counter()
         r = self.flt.filter(h.a, h.b, u_ref[None])
         spent = np.array([t1 - t0, t2 - t1, time.perf_counter() - t2])
         self.timing += spent
         self.controls.append(r.u[0])
-        info = {"u_ref": u_ref, "u": r.u[0], "intervened": bool(r.intervened[0]), "status": r.status[0],
-                "barrier": h.barrier[:, 0], "latency_ms": dict(zip(("backbone", "heads", "qp"), 1000 * spent,
-                                                                   strict=True))}  # fmt: skip
+        info = {
+            "u_ref": u_ref,
+            "u": r.u[0],
+            "intervened": bool(r.intervened[0]),
+            "status": r.status[0],
+            "barrier": h.barrier[:, 0],
+            "latency_ms": dict(zip(("backbone", "heads", "qp"), 1000 * spent, strict=True)),
+        }
         return r.u[0], info
 
     def applied(self, u) -> None:
@@ -74,14 +82,25 @@ def highway_views(view_size: int = 64, motion_trail: tuple[float, ...] | None = 
 
 
 class SafetyFilterWrapper(gym.ActionWrapper):
-    """Filters every action; ``info`` gains ``u_ref``, ``u``, ``intervened``, ``status``,
-    ``barrier`` (each member's B) and ``latency_ms`` (backbone, heads, QP).
+    """Filters every action of ``env``.
+
+    The agent acts in the env's own action space, as without the wrapper. Each action is read
+    into the filter's units (``ActionMap.from_env``: u_ref in m/s² and rad), filtered, and the
+    filtered control is sent back in the env's units (``ActionMap.to_env``). ``info`` gains, in the
+    filter's units, ``u_ref`` and ``u``, and ``action`` (what the env received), ``intervened``,
+    ``status``, ``barrier`` (each member's B) and ``latency_ms`` (backbone, heads, QP).
     """
 
-    def __init__(self, env, ensemble, embedder: Callable, views: Callable, window: int = 5):
-        """``views``: env -> the camera views the members' backbones embed."""
+    def __init__(self, env, ensemble, embedder: Callable, views: Callable, window: int = 5,
+                 action_map: ActionMap | None = None):  # fmt: skip
+        """``views``: env -> the camera views the members' backbones embed; ``action_map``:
+        between the filter's controls and the env's actions, read from highway-env's
+        ``ContinuousAction`` when not given (any other env must give one: ``UnitMismatch``).
+        """
         super().__init__(env)
         self.online, self.views = OnlineFilter(ensemble, embedder, window), views
+        self.action_map = ActionMap.for_env(env) if action_map is None else action_map
+        self.action_map.check_covers(self.online.flt.lo, self.online.flt.hi)
         self.last: dict = {}
 
     def reset(self, **kwargs):
@@ -89,8 +108,11 @@ class SafetyFilterWrapper(gym.ActionWrapper):
         return self.env.reset(**kwargs)
 
     def action(self, action):
-        u, self.last = self.online(self.views(self.env), action)
-        return u.astype(np.asarray(action).dtype, copy=False)
+        u_ref = self.action_map.from_env(action)
+        u, self.last = self.online(self.views(self.env), u_ref)
+        sent = np.asarray(self.action_map.to_env(u))
+        self.last["action"] = sent
+        return sent.astype(np.asarray(action).dtype, copy=False)
 
     def step(self, action):
         obs, reward, terminated, truncated, info = super().step(action)
