@@ -1,5 +1,6 @@
 """The demo's report: one Markdown page with the data, the paper's tables, plots, closed-loop
-results, the paper's claims checked on this data, and what vision adds over the control alone.
+results, the paper's claims checked on this data, and what vision adds over what a car knows
+without cameras.
 """
 
 from __future__ import annotations
@@ -76,13 +77,20 @@ def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
         "## What vision adds",
         "",
     ]
-    lines += [_section(folder, "vision.md"), "",
-              "The control-only row is gradient boosting on the last five controls u_{t-4..t}, trained on the same "
-              "split: a strong learner on what the driver did, with no image. The ground-truth rows see the label "
-              "files' object lines (positions and velocities of the nearby vehicles) instead of images: the same "
-              "learner given them and u_{t-4..t} (what a strong learner does with perfect perception), and the "
-              "members' own methods on them (what the members' architecture does with it). The paired differences, with 95 % intervals resampled by "
-              "scenario, are the `vision` claims above.", ""]  # fmt: skip
+    lines += [
+        _section(folder, "vision.md"),
+        "",
+        "Each row's `inputs` says what it reads; every learner is fitted on the same train split "
+        "and scored on the same control-matched frames. Three yardsticks bound a vision member: "
+        "what a car knows without cameras (its controls and its own speed: *proprioception*; the "
+        "row that also gets the scenario type and the time is a benchmark artefact, as no car "
+        "knows its scenario type, and a good member must beat it too), what the frozen embeddings "
+        "hold (the *probes*: a member below the linear probe has lost in training what its inputs "
+        "carry), and perfect perception (the label files' object lines, given to gradient boosting "
+        "and to the members' own methods). The paired differences, with 95 % intervals resampled "
+        "by scenario, are the `vision` claims above.",
+        "",
+    ]
     lines += ["## Closed loop: the reference driver behind each filter", "",
               "An episode fails by a collision, by leaving the road, or by a stall (less than half the unfiltered "
               "car's distance on the same seed). Failure intervals are Wilson's; the paired tests resample episodes "

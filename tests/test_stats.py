@@ -196,3 +196,45 @@ def test_unscored_frames_count_in_no_accuracy():
     assert balanced_accuracy(decision, labels) == 1.0
     assert balanced_accuracy(decision, np.array([[1, 0, 0, 1]], dtype=bool)) == 0.5
     assert auc(np.array([[0.9, 0.1, 0.0, 1.0]]), labels) == 1.0
+
+
+def test_proprioception_finds_an_answer_in_the_speed_that_the_controls_miss():
+    """A label set by the ego's speed alone (unsafe above 25 m/s): the learner given the speed
+    history finds it; the control-only learner, which lacks it, stays near chance."""
+    speed = np.random.default_rng(2).uniform(10, 35, 1800)
+    dm = fake_datamodule(lambda u, prev, rng: speed < 25)
+    objects = np.zeros((1800, 41))
+    objects[:, 0] = speed / 20  # the ego speed, as objects.lines_objects scales it
+    dm.scenarios._object_lines = objects
+    dm.scenarios.frames["town"] = "highway"
+    dm.scenarios.frames["frame"] = np.arange(1800) % 20
+
+    def balanced(out):
+        d, s = (out.action[0] >= 0).numpy(), out.action_safe.numpy()
+        return (d[s].mean() + (~d[~s]).mean()) / 2
+
+    assert balanced(baseline_outputs(dm, ["test"], name=baselines.PROPRIOCEPTION)["test"]) > 0.95
+    assert balanced(baseline_outputs(dm, ["test"], name=baselines.CONTEXT)["test"]) > 0.95
+    assert abs(balanced(baseline_outputs(dm, ["test"])["test"]) - 0.5) < 0.06
+    np.testing.assert_allclose(
+        baselines.speed_history(dm.scenarios)[21], [speed[21], speed[20], 0, 0, 0]
+    )
+
+
+def test_the_probes_read_what_the_embeddings_hold():
+    """Synthetic windows whose label lies in the embeddings (and the control in the band): both
+    probes, fitted on principal components of the training frames, find it."""
+    from lit_safety.data.synthetic import SyntheticDataModule
+
+    dm = SyntheticDataModule(segments=400, cameras=3, dim=16, seed=0, match_controls=False)
+    dm.setup()
+    dm.scenarios = SimpleNamespace(controls=lambda: dm.splits["train"].controls.numpy())
+
+    def balanced(out):
+        d, s = (out.action[0][:, :-1] >= 0).numpy(), out.action_safe[:, :-1].numpy()
+        return (d[s].mean() + (~d[~s]).mean()) / 2
+
+    for kind in baselines.PROBES:
+        name = baselines.probe_name(kind, "synthetic")
+        assert balanced(baseline_outputs(dm, ["test"], name=name)["test"]) > 0.9, name
+    assert "principal components" in baselines.describe("linear-probe:synthetic")

@@ -15,7 +15,13 @@ from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.data.labels import DataError
 from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.store import EmbeddingStore, store_path
-from lit_safety.ensembles.baselines import BASELINES, available, baseline_outputs
+from lit_safety.ensembles.baselines import (
+    PROBES,
+    available,
+    baseline_outputs,
+    describe,
+    probe_name,
+)
 from lit_safety.ensembles.outputs import Outputs, cached_outputs
 from lit_safety.ensembles.registered import row_alias
 from lit_safety.ensembles.scoring import Bank, ensemble_scores, labels, member_scores
@@ -33,9 +39,10 @@ AGGREGATIONS = {
 def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=print) -> Bank:
     """Load each member once, run it once per split, and stack the results.
 
-    The baselines (``baselines.BASELINES``) are fitted on the same training split and join the
-    bank as the members ``control-only`` and, where the label files have object lines,
-    ``objects-gbm``; every segment's scenario is kept for the clustered resamples.
+    The baselines (``baselines``) are fitted on the same training split and join the bank as
+    members: ``control-only``, and where the label files have object lines ``proprioception``,
+    ``proprioception+context`` and ``objects-gbm``; each backbone's two probes. Every
+    segment's scenario is kept for the clustered resamples.
     """
     modules: dict[str, SafetyDataModule] = {}
     per_split: dict[str, list[Outputs]] = {}
@@ -60,13 +67,17 @@ def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=prin
             )
         log(f"[ensembles] scored {ref.key} ({backbone})", flush=True)
     dm = next(iter(modules.values()))
-    names = available(dm.scenarios)
-    for name in names:
+    # the scene baselines on the first backbone's module (they read no embedding), the probes
+    # on each backbone's own
+    fits = [(dm, name) for name in available(dm.scenarios)]
+    fits += [(m, probe_name(kind, b)) for b, m in modules.items() for kind in PROBES]
+    names = [name for _, name in fits]
+    for module, name in fits:
         for split, out in baseline_outputs(
-            dm, list(per_split), cache_dir=cache_dir, name=name
+            module, list(per_split), cache_dir=cache_dir, name=name
         ).items():
             per_split[split].append(out)
-        log(f"[ensembles] scored the {name} baseline ({BASELINES[name]})", flush=True)
+        log(f"[ensembles] scored the {name} baseline ({describe(name)})", flush=True)
     splits = {
         s: Outputs.stack(parts)
         for s, parts in per_split.items()

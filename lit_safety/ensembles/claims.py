@@ -11,8 +11,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from lit_safety.ensembles.baselines import (
+    CONTEXT,
+    LINEAR_PROBE,
+    OBJECTS_NAME,
+    PROBES,
+    PROPRIOCEPTION,
+    describe,
+)
 from lit_safety.ensembles.baselines import NAME as CONTROL_ONLY
-from lit_safety.ensembles.baselines import OBJECTS_NAME
 from lit_safety.ensembles.scoring import Bank, best_member, labels, member_decisions
 from lit_safety.stats import NOT_SIGNIFICANT, balanced_accuracy, paired_balanced
 
@@ -87,55 +94,87 @@ def consensus_claims(cons: list[dict]) -> list[dict]:
              "n_segments": None, "n_scenarios": None}]  # fmt: skip
 
 
-def vision_rows(bank: Bank, pools: dict, split: str = "test") -> tuple[list[dict], list[dict]]:
-    """What vision adds: the val-selected best vision member against the control-only baseline
-    and against perfect perception (gradient boosting on the objects, and the ground-truth
-    reference members), paired on the same segments.
+VISION = "best vision member (chosen on val)"
+
+
+def vision_candidates(bank: Bank, pools: dict) -> dict[str, tuple[str, str, str]]:
+    """{row label: (bank key, what it reads, its claim against the best member)}.
+
+    The claim's text says which way the paired difference runs; "over" rows are the best
+    member minus the baseline, "reach" rows too (the member should be level with a probe), and
+    "perfect perception" rows are the baseline minus the member.
     """
-    r = bank.resamples[split]
-    vision_keys = [ref.key for label, refs in pools.items() if not label.startswith("reference:") for ref in refs
-                   if ref.head == "member"]  # fmt: skip
-    val, test = bank.splits["val"], bank.splits[split]
-    pick = lambda keys: val.select([bank.index[k] for k in keys])  # noqa: E731
-    vision_best = vision_keys[best_member(pick(vision_keys), "action")]
-    candidates = {
-        "best vision member (chosen on val)": vision_best,
-        "control only (gradient boosting)": CONTROL_ONLY,
-    }
+    vision_keys = [ref.key for label, refs in pools.items() if not label.startswith("reference:")
+                   for ref in refs if ref.head == "member"]  # fmt: skip
+    val = bank.splits["val"]
+
+    def best_of(keys):
+        return keys[best_member(val.select([bank.index[k] for k in keys]), "action")]
+
+    best = best_of(vision_keys)
+    rows = {VISION: (best, f"{bank.models[best].hparams.backbone} embeddings and u (the member's own)"
+                     if best in bank.models else "its embeddings and u", "")}  # fmt: skip
+    over = "vision adds over {what}: best vision member − {label}"
+    plain = [
+        (CONTROL_ONLY, "control only (gradient boosting)", over, "the controls alone"),
+        (PROPRIOCEPTION, "proprioception: controls and ego speed (gradient boosting)", over,
+         "what the car knows without cameras"),
+        (CONTEXT, "proprioception + scenario type and time (a benchmark artefact)", over,
+         "a no-camera learner told the scenario type and time"),
+    ]  # fmt: skip
+    for key, label, text, what in plain:
+        if key in bank.index:
+            rows[label] = (key, describe(key), text.format(what=what, label=label))
+    for key in bank.index:
+        kind, _, backbone = key.partition(":")
+        if kind in PROBES:
+            label = (
+                f"{'linear' if kind == LINEAR_PROBE else 'gradient-boosting'} probe ({backbone})"
+            )
+            text = f"the best member reaches what the {backbone} embeddings hold: best vision member − {label}"
+            rows[label] = (key, describe(key), text)
     if OBJECTS_NAME in bank.index:
-        candidates["ground truth (gradient boosting on the objects and controls)"] = OBJECTS_NAME
+        label = "ground truth (gradient boosting on the objects and controls)"
+        rows[label] = (OBJECTS_NAME, describe(OBJECTS_NAME),
+                       f"perfect perception beats vision: {label} − best vision member")  # fmt: skip
     for label, refs in pools.items():
         if label.startswith("reference:"):
-            keys = [x.key for x in refs]
-            candidates[f"{label[10:]} (best on val)"] = keys[best_member(pick(keys), "action")]
+            name = f"{label[10:]} (best on val)"
+            rows[name] = (best_of([x.key for x in refs]), "the label files' objects and u (a member)",
+                          f"perfect perception beats vision: {name} − best vision member")  # fmt: skip
+    return rows
+
+
+def vision_rows(bank: Bank, pools: dict, split: str = "test") -> tuple[list[dict], list[dict]]:
+    """What vision adds: the val-selected best vision member against what a car knows without
+    cameras, against what its embeddings hold (the probes) and against perfect perception
+    (gradient boosting on the objects, and the ground-truth reference members), paired on the
+    same segments.
+    """
+    r = bank.resamples[split]
+    test = bank.splits[split]
+    candidates = vision_candidates(bank, pools)
     safe = labels(test, "action").numpy()
     decision = {
-        k: member_decisions(test.select([bank.index[v]]), "action")[0][0].numpy()
-        for k, v in candidates.items()
+        label: member_decisions(test.select([bank.index[key]]), "action")[0][0].numpy()
+        for label, (key, _, _) in candidates.items()
     }
     rows = []
-    for label, key in candidates.items():
+    for label, (key, inputs, _) in candidates.items():
         one = test.select([bank.index[key]])
-        dec = decision[label]
-        row = {
-            "model": label,
-            "member": key,
-            "action_bal": balanced_accuracy(dec, safe),
-        }
+        row = {"model": label, "member": key, "inputs": inputs,
+               "action_bal": balanced_accuracy(decision[label], safe)}  # fmt: skip
         if one.is_cbf[0]:
             s_dec, _ = member_decisions(one, "state")
-            s_safe = labels(one, "state").numpy()
-            row["state_bal"] = balanced_accuracy(s_dec[0].numpy(), s_safe)
+            row["state_bal"] = balanced_accuracy(s_dec[0].numpy(), labels(one, "state").numpy())
         rows.append(row)
-    vision = "best vision member (chosen on val)"
     claims = []
-    for label in candidates:
-        if label == vision:
+    for label, (_, _, text) in candidates.items():
+        if label == VISION:
             continue
-        c = paired_balanced(r, decision[vision], decision[label], safe).as_dict()
-        text = (f"vision adds over the controls alone: best vision member − {label}" if label.startswith("control")
-                else f"perfect perception beats vision: {label} − best vision member")  # fmt: skip
-        if not label.startswith("control"):
-            c = paired_balanced(r, decision[label], decision[vision], safe).as_dict()
+        if text.startswith("perfect perception"):
+            c = paired_balanced(r, decision[label], decision[VISION], safe).as_dict()
+        else:
+            c = paired_balanced(r, decision[VISION], decision[label], safe).as_dict()
         claims.append(_claim("vision", text, c))
     return rows, claims

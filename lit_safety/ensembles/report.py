@@ -196,8 +196,18 @@ def plots(t1: list[dict], folder: Path) -> list[Path]:
 
 
 def vision_frame(rows: list[dict]) -> pd.DataFrame:
-    return pd.DataFrame([{"model": r["model"], "member": r["member"], "test action bal. acc.": pct(r["action_bal"]),
-                          "test state bal. acc.": pct(r.get("state_bal"))} for r in rows])  # fmt: skip
+    return pd.DataFrame(
+        [
+            {
+                "model": r["model"],
+                "member": r["member"],
+                "test action bal. acc.": pct(r["action_bal"]),
+                "test state bal. acc.": pct(r.get("state_bal")),
+                "inputs": r.get("inputs", ""),
+            }
+            for r in rows
+        ]
+    )
 
 
 def write_report(
