@@ -117,17 +117,23 @@ class DataConfig(DatasetConfig):
     """
 
     ood_towns: list[str] = field(default_factory=list)  # towns held out as ood_test
-    split_seed: int = 0
+    split_seed: int = 0  # the seeded split's draw, where the dataset has no split lists
     val_fraction: float = 0.2  # of the IND scenarios, where the dataset has no split lists
-    test_fraction: float = 0.2
-    batch_size: int = 48
+    test_fraction: float = 0.2  # of the IND scenarios, likewise
+    batch_size: int = 48  # segments per training step
     # per-frame labels: train and score actions on the control-matched frames only, where the
     # controls alone do not foretell the label (what vision adds). ``false``: every frame, for a
     # filter that should use what the controls tell too (README: "A filter that only brakes")
     match_controls: bool = True
+    # per-frame labels: training windows start every this many frames of each training
+    # scenario (1: every frame, five times the windows of a tiling); none: the dataset's tiling.
+    # Val and test keep their segments
+    train_stride: int | None = None
 
     def check_data(self, source: str) -> None:
         require_positive(source, {"window": self.window, "batch_size": self.batch_size})
+        if self.train_stride is not None:
+            require_positive(source, {"train_stride": self.train_stride})
         require(self.labels in LABELS, source, "labels", f"one of {', '.join(LABELS)}", self.labels)
         for key in ("val_fraction", "test_fraction"):
             v = getattr(self, key)

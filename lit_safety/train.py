@@ -55,8 +55,8 @@ class TrainConfig(DataConfig):
 
     method: str = "idbf"  # a registered method (lit-safety train --help lists them)
     backbone: str = "ae-conv"  # whose embedding store to train on
-    seed: int = 42
-    max_epochs: int = 15
+    seed: int = 42  # initial weights and batch order
+    max_epochs: int = 15  # the best epoch on val/bal_acc is kept
     hparams: dict = field(default_factory=dict)  # the method's hyper-parameters
     experiment: str = "members"  # the MLflow experiment
     track: bool = True  # an MLflow run with metrics and the member's files
@@ -64,7 +64,7 @@ class TrainConfig(DataConfig):
     parent_run_id: str | None = None
     run_name: str | None = None
     out: str = "mlruns/members"  # where member files are kept
-    progress: bool = True
+    progress: bool = True  # a progress bar
     tags: dict = field(default_factory=dict)
     accelerator: str = "cpu"  # cpu, gpu, mps or auto; one device (CUDA_VISIBLE_DEVICES picks it)
 
@@ -155,10 +155,19 @@ def build_model(cfg: TrainConfig, dm: SafetyDataModule):
         hparams.setdefault("dt", dm.dt)  # the data's own frame period
     if getattr(dm, "control_bounds", None) is not None:
         hparams.setdefault("control_bounds", dm.control_bounds)  # the box the filter's QP will use
-    return create_method(
-        cfg.method, backbone=cfg.backbone, embed_dim=dm.embed_dims[cfg.backbone], num_cameras=dm.camera_counts[cfg.backbone],
-        control_dim=dm.control_dim, control_scale=dm.control_scale.tolist(), **hparams,
-    )  # fmt: skip
+    model = create_method(
+        cfg.method,
+        backbone=cfg.backbone,
+        embed_dim=dm.embed_dims[cfg.backbone],
+        num_cameras=dm.camera_counts[cfg.backbone],
+        control_dim=dm.control_dim,
+        control_scale=dm.control_scale.tolist(),
+        **hparams,
+    )
+    # per-dimension statistics of the training frames, kept in the member's state dict
+    train = dm.splits["train"]
+    model.encoder.fit_input_stats(train.embeddings[cfg.backbone][train.rows.flatten().unique()])
+    return model
 
 
 def mlflow_logger(cfg: TrainConfig, name: str, dm: SafetyDataModule):
@@ -267,3 +276,34 @@ def hyperparameter_types() -> dict[str, object]:
 def hyperparameter_defaults() -> dict[str, object]:
     """Every method hyper-parameter with its default."""
     return {k: p.default for k, p in hyperparameters().items()}
+
+
+def hyperparameter_groups() -> list[tuple[str, dict[str, tuple[object, str]]]]:
+    """The method hyper-parameters grouped by the class that defines them, as
+    [(title, {name: (type, help)})]: the ones every member shares first, then each method
+    family's own; the help is the comment on the parameter's line (``help_text``).
+    """
+    from lit_safety.help_text import parameter_help
+
+    users: dict[type, list[str]] = {}
+    for name in method_names():
+        for klass in method_class(name).__mro__:
+            if "__init__" in vars(klass) and hasattr(klass, "init_parameters"):
+                users.setdefault(klass, []).append(name)
+    seen, groups = set(), []
+    for klass in sorted(users, key=lambda k: len(k.__mro__)):  # bases before subclasses
+        helps = parameter_help(klass.__init__)
+        params = {}
+        for p in inspect.signature(klass.__init__, eval_str=True).parameters.values():
+            if p.default is p.empty or p.name in DATA_KEYS or p.name in seen or p.name == "self":
+                continue
+            seen.add(p.name)
+            default = f" (unset: {p.default!r})"
+            params[p.name] = (
+                p.annotation,
+                helps.get(p.name, f"a {klass.__name__} setting") + default,
+            )
+        if params:
+            methods = ", ".join(sorted(users[klass]))
+            groups.append((f"{klass.__name__} hyper-parameters (methods: {methods})", params))
+    return groups

@@ -15,11 +15,16 @@ def mixed_members():
              ("idbf", "a", {"head": "deeper"}), ("dh", "a", {}), ("dh", "a", {}),  # two groups
              ("idbf", "b", {"latent": 8}), ("dh-logistic", "a", {}),  # stacked with the DHs
              ("idbf", "a", {"blind": True}),  # one at a time
-             ("dh-polytope", "a", {}), ("dh-polytope", "a", {"rows": 3})]  # two more groups  # fmt: skip
+             ("dh-polytope", "a", {}), ("dh-polytope", "a", {"rows": 3}),  # two more groups
+             ("idbf", "a", {"fusion": "concat", "input_norm": "standard"}),
+             ("idbf", "a", {"fusion": "concat", "input_norm": "standard"}),  # a group of two
+             ("dh", "a", {"fusion": "concat"}), ("dh", "a", {"input_norm": "standard"})]  # fmt: skip
     models = [create_method(m, backbone=bb, **dims, **hp).eval() for m, bb, hp in specs]
     for m in models:  # off the initialisation, so that every layer matters
         for p in m.parameters():
             p.data.add_(0.3 * torch.randn_like(p))
+        if m.encoder.input_norm == "standard":  # each its own training statistics
+            m.encoder.fit_input_stats(torch.randn(50, 3, 12) * 3 + torch.randn(3, 12))
     return models
 
 
@@ -32,7 +37,8 @@ def test_stacked_heads_match_each_members_encode_and_constraint():
                             "b": torch.randn(7, 4, 3, 12, dtype=torch.float64)},
              "controls": torch.randn(7, 4, 2, dtype=torch.float64)}  # fmt: skip
     heads = MemberHeads(models)
-    assert sorted(len(idx) for idx, _ in heads.groups) == [1, 1, 1, 1, 3, 3] and heads.single == [8]
+    assert sorted(len(idx) for idx, _ in heads.groups) == [1, 1, 1, 1, 1, 1, 2, 3, 3]
+    assert heads.single == [8]
     got = heads(batch)
     want = MemberHeads(models, stack=False)(batch)
     np.testing.assert_allclose(got.a, want.a, rtol=1e-10, atol=1e-12)
@@ -41,7 +47,7 @@ def test_stacked_heads_match_each_members_encode_and_constraint():
     assert np.isnan(got.barrier[[4, 5, 7, 9, 10]]).all() and not np.isnan(got.barrier[[0, 6]]).any()
     # and the one-at-a-time values are the members' own: K = 3 rows, the most any member has;
     # a member with fewer repeats its last row (the same constraint)
-    assert got.a.shape == (11, 7, 3, 2) and got.b.shape == (11, 7, 3)
+    assert got.a.shape == (15, 7, 3, 2) and got.b.shape == (15, 7, 3)
     x = models[0].encode(batch)[:, -1]
     a0, b0 = models[0].constraint(x)
     for k in range(3):

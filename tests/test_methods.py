@@ -1,5 +1,6 @@
 import pickle
 
+import numpy as np
 import pytest
 import torch
 
@@ -8,6 +9,7 @@ from lit_safety.data.synthetic import SyntheticDataModule
 from lit_safety.members import RegistryUnavailable, client, load_member, load_member_dir
 from lit_safety.methods import create_method, method_class, method_names
 from lit_safety.methods.base import hinge
+from lit_safety.methods.encoder import StateEncoder
 from lit_safety.methods.sablas import straight_through
 from lit_safety.train import TrainConfig, train_member
 from tests.conftest import DIMS
@@ -359,3 +361,35 @@ def test_camera_fusion_is_the_layer_over_the_embedding_and_its_one_hot_code():
     (g,) = torch.autograd.grad(h.sum(), emb)
     (g_ref,) = torch.autograd.grad((w_ref.unsqueeze(-1) * r).sum(-2).sum(), emb)
     torch.testing.assert_close(g, g_ref)
+
+
+def test_concat_fusion_keeps_every_camera_unweighted():
+    torch.manual_seed(0)
+    enc = StateEncoder(embed_dim=8, num_cameras=3, control_dim=2, camera_hidden=5, fusion="concat")
+    emb = torch.randn(4, 3, 8)
+    h, w = enc.fuse(emb)
+    assert h.shape == (4, 15) and w.shape == (4, 3)
+    # camera 1's block is its own projection, whatever the other cameras show
+    other = emb.clone()
+    other[:, [0, 2]] = torch.randn(4, 2, 8)
+    np.testing.assert_allclose(enc.fuse(other)[0][:, 5:10].detach(), h[:, 5:10].detach(), atol=1e-6)
+    assert not torch.allclose(enc.fuse(other)[0][:, :5], h[:, :5])
+    with pytest.raises(ValueError, match="fusion must be one of"):
+        StateEncoder(embed_dim=8, num_cameras=3, control_dim=2, fusion="sum")
+
+
+def test_standard_input_norm_is_invariant_to_each_dimensions_scale_and_shift():
+    """Standardised per (camera, dimension) on the training frames: an embedding whose every
+    dimension is scaled and shifted (positive scale) gives the same states once refitted."""
+    torch.manual_seed(0)
+    enc = StateEncoder(embed_dim=8, num_cameras=3, control_dim=2, input_norm="standard")
+    train = torch.randn(200, 3, 8)
+    enc.fit_input_stats(train)
+    scale, shift = torch.rand(3, 8) * 10 + 0.1, torch.randn(3, 8) * 50
+    h, _ = enc.fuse(train[:10])
+    enc.fit_input_stats(train * scale + shift)
+    h2, _ = enc.fuse(train[:10] * scale + shift)
+    np.testing.assert_allclose(h2.detach(), h.detach(), rtol=1e-4, atol=1e-5)
+    assert set(enc.state_dict()) >= {"input_mean", "input_rstd"}  # saved with the member
+    layer = StateEncoder(embed_dim=8, num_cameras=3, control_dim=2)
+    assert "input_mean" not in layer.state_dict()

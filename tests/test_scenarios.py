@@ -153,3 +153,34 @@ def test_content_hash_sees_an_image_changed_in_place_at_the_same_size(fake_root)
     img.write_bytes(bytes(data))
     assert img.stat().st_size == len(data)
     assert read_scenarios(root).content_hash() != h
+
+
+def test_strided_training_windows_by_hand():
+    """Two scenarios of 7 and 5 frames tiled by 5: stride 1 gives a window at every frame that
+    has 4 after it (3 + 1), stride 2 every other one; labels summarised as the tiling does."""
+    import pandas as pd
+
+    from lit_safety.data.segments import strided_segments
+
+    scenario = np.array(["a"] * 7 + ["b"] * 5)
+    state_safe = np.ones(12, bool)
+    action_safe = np.ones(12, bool)
+    action_safe[5] = False  # a's sixth frame: an unsafe action
+    state_safe[11] = False  # b's last frame: a crash
+    tiled = pd.DataFrame({"scenario": ["a", "b"], "town": ["t1", "t2"], "split": ["train"] * 2,
+                          "first": [0, 7], "label": [0, 1]}, index=[10, 11])  # fmt: skip
+    dense = strided_segments(tiled, scenario, (state_safe, action_safe), 5, 1)
+    assert dense["first"].tolist() == [0, 1, 2, 7]
+    # the window at 2 scores actions 2..5: frame 5 is unsafe; the one at 1 stops at frame 4
+    assert dense.label.tolist() == [0, 0, 2, 1]
+    assert dense.town.tolist() == ["t1", "t1", "t1", "t2"] and dense.index.tolist() == [
+        12,
+        13,
+        14,
+        15,
+    ]
+    assert strided_segments(tiled, scenario, (state_safe, action_safe), 5, 2)["first"].tolist() == [
+        0,
+        2,
+        7,
+    ]

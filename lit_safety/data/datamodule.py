@@ -23,6 +23,7 @@ from torch.utils.data import BatchSampler, DataLoader, RandomSampler, Sequential
 from lit_safety.data.labels import DataError, segment_counts
 from lit_safety.data.matching import cached_matched_frames
 from lit_safety.data.scenarios import ScenarioSet, read_scenarios
+from lit_safety.data.segments import strided_segments
 from lit_safety.data.store import EmbeddingStore, layer_norm_stats, store_path
 from lit_safety.data.windows import SegmentWindows
 
@@ -79,6 +80,7 @@ class SafetyDataModule(L.LightningDataModule):
         cameras: list[str] | None = None,
         score_only: bool = False,
         match_controls: bool = True,
+        train_stride: int | None = None,
     ):
         """``split``: ``files`` (the dataset's own train/val/test lists), ``seeded``, or ``auto``.
 
@@ -88,6 +90,10 @@ class SafetyDataModule(L.LightningDataModule):
         ``match_controls``: with per-frame (counterfactual) labels, score and train the action
         labels only on control-matched frames (``data/matching.py``), where the controls alone
         do not predict the label.
+
+        ``train_stride``: with per-frame labels, the training split's windows start every
+        ``train_stride`` frames of each training scenario (1: every frame) instead of tiling it;
+        val and test keep the dataset's segments, so scores and splits are unchanged.
         """
         super().__init__()
         self.save_hyperparameters()
@@ -183,6 +189,11 @@ class SafetyDataModule(L.LightningDataModule):
         stats = {b: layer_norm_stats(e) for b, e in embeddings.items()}
         for name in ("train", *EVAL_SPLITS):
             part = segments[segments.split == name]
+            if name == "train" and hp.train_stride and frame_labels is not None and len(part):
+                scenario_of_frame = self.scenarios.frames.scenario.to_numpy()
+                part = strided_segments(
+                    part, scenario_of_frame, frame_labels, hp.window, hp.train_stride
+                )
             if len(part):
                 self.splits[name] = SegmentWindows(
                     embeddings, controls, part, hp.window, frame_labels, stats

@@ -112,3 +112,31 @@ def segments_from_counterfactual(root: Path, frames: pd.DataFrame, window: int) 
             out.append((scenario, town_of(scenario), split, int(g.index[start]), label))
     frames["state_safe"], frames["action_safe"] = labels[:, 0], labels[:, 1]
     return pd.DataFrame(out, columns=["scenario", "town", "split", "first", "label"])
+
+
+def strided_segments(
+    segments: pd.DataFrame, scenario_of_frame: np.ndarray, frame_labels, window: int, stride: int
+) -> pd.DataFrame:
+    """The scenarios of ``segments`` tiled again into windows that start every ``stride`` frames
+    (1: every frame), for training on per-frame labels: a window is a view of its frames, and
+    the tiling of the label files is one choice of windows among ``window``.
+
+    Each new segment keeps its scenario's town and split; its summary label is computed as in
+    ``segments_from_counterfactual``. The index continues after the largest existing one, so
+    segment ids stay unique.
+    """
+    state_safe, action_safe = frame_labels[0], frame_labels[1]
+    out = []
+    for scenario, g in segments.groupby("scenario", sort=False):
+        rows = np.flatnonzero(scenario_of_frame == scenario)
+        lo, hi = rows.min(), rows.max() + 1
+        if hi - lo != len(rows):
+            raise ValueError(f"scenario {scenario}: its frames are not contiguous")
+        town, split = g.town.iloc[0], g.split.iloc[0]
+        for first in range(lo, hi - window + 1, stride):
+            s, a = state_safe[first : first + window], action_safe[first : first + window - 1]
+            label = 1 if not s.all() else 2 if not a.all() else 0
+            out.append((scenario, town, split, first, label))
+    dense = pd.DataFrame(out, columns=["scenario", "town", "split", "first", "label"])
+    dense.index = np.arange(len(dense)) + (int(segments.index.max()) + 1 if len(segments) else 0)
+    return dense

@@ -50,7 +50,8 @@ def group_key(model) -> tuple | None:
     if kind is None:
         return None
     shapes = tuple((k, tuple(v.shape)) for k, v in model.state_dict().items())
-    return kind, model.hparams.backbone, shapes
+    encoder = (model.encoder.fusion, model.encoder.input_norm)
+    return kind, model.hparams.backbone, encoder, shapes
 
 
 def stack_layers(modules: list[nn.Module]) -> Layers:
@@ -88,19 +89,24 @@ class StackedGroup:
         enc = [m.encoder for m in models]
         d, c = enc[0].norm.normalized_shape[0], enc[0].num_cameras
         self.eps, self.g = enc[0].norm.eps, len(models)
-        ln_w, ln_b = (
-            torch.stack([e.norm.weight for e in enc]),
-            torch.stack([e.norm.bias for e in enc]),
-        )
+        self.fusion, self.input_norm = enc[0].fusion, enc[0].input_norm
         (w1, _, b1), self.camera2 = stack_layers([e.camera for e in enc])
-        # the LayerNorm's affine folded into the first camera layer; the camera's one-hot code
-        # is a column of that layer's weight, added per camera
-        self.camera1 = linear(w1[:, :, :d] * ln_w[:, None, :],
-                              b1 + torch.einsum("ghd,gd->gh", w1[:, :, :d], ln_b)[:, None])  # fmt: skip
+        if self.input_norm == "standard":  # each member's own training statistics, [G, C, D]
+            self.input_mean = torch.stack([e.input_mean for e in enc])
+            self.input_rstd = torch.stack([e.input_rstd for e in enc])
+            self.camera1 = linear(w1[:, :, :d], b1)
+        else:
+            # the LayerNorm's affine folded into the first camera layer
+            ln_w = torch.stack([e.norm.weight for e in enc])
+            ln_b = torch.stack([e.norm.bias for e in enc])
+            folded = b1 + torch.einsum("ghd,gd->gh", w1[:, :, :d], ln_b)[:, None]
+            self.camera1 = linear(w1[:, :, :d] * ln_w[:, None, :], folded)
+        # the camera's one-hot code is a column of the first layer's weight, added per camera
         self.position = w1[:, :, d : d + c].transpose(1, 2)[:, None]  # [G, 1, C, H]
         self.score = stack_layers([e.score for e in enc])[0]
         (ws1, _, bs1), self.state2 = stack_layers([e.state for e in enc])
-        hdim, latent = w1.shape[1], enc[0].latent
+        latent = enc[0].latent
+        hdim = w1.shape[1] * (c if self.fusion == "concat" else 1)  # h*'s width
         self.state_h = linear(ws1[:, :, :hdim], bs1)
         # x_{t-1}'s and u_{t-1}'s parts of that layer: the bias is added once, with h*'s
         self.wx_t = ws1[:, :, hdim : hdim + latent].transpose(1, 2).contiguous()
@@ -120,11 +126,18 @@ class StackedGroup:
         """Embeddings [B, T, C, D], controls [B, T, m] -> the last frame's state [G, B, latent]."""
         b, t, c, d = emb.shape
         g = self.g
-        n = F.layer_norm(emb, (d,), eps=self.eps).reshape(1, b * t * c, d).expand(g, -1, -1)
+        if self.input_norm == "standard":
+            z = (emb.reshape(1, b * t, c, d) - self.input_mean[:, None]) * self.input_rstd[:, None]
+            n = z.reshape(g, b * t * c, d)
+        else:
+            n = F.layer_norm(emb, (d,), eps=self.eps).reshape(1, b * t * c, d).expand(g, -1, -1)
         r = run_mlp([self.camera1], n)[0].view(g, b * t, c, -1) + self.position
         r = torch.relu(run_mlp([self.camera2], torch.relu(r).view(g, b * t * c, -1))[0])
-        weights = run_mlp([self.score], r)[0].view(g, b * t, c).softmax(-1)
-        h = (weights.unsqueeze(-1) * r.view(g, b * t, c, -1)).sum(2)
+        if self.fusion == "concat":
+            h = r.view(g, b * t, -1)
+        else:
+            weights = run_mlp([self.score], r)[0].view(g, b * t, c).softmax(-1)
+            h = (weights.unsqueeze(-1) * r.view(g, b * t, c, -1)).sum(2)
         hp = run_mlp([self.state_h], h)[0].view(g, b, t, -1)
         # u_{t-1}'s term for every step at once (u_{-1} = 0): only x_{t-1}'s is left in the loop
         u = controls[:, :-1].reshape(1, -1, controls.shape[-1]) / self.scale[:, None]

@@ -72,20 +72,25 @@ class SafetyTask(L.LightningModule):
         num_cameras: int,
         control_dim: int = 2,
         control_scale: list[float] | None = None,
-        latent: int = 16,
-        camera_hidden: int = 16,
-        state_hidden: int = 64,
-        head: str = "member",
-        hidden: list[int] | None = None,
-        lr: float = 1e-3,
-        weight_decay: float = 1e-3,
-        eps: float = 0.1,
-        unsafe_weight: float = 1.0,
-        blind: bool = False,
-        feasibility_weight: float = 0.0,
-        control_bounds: list[list[float]] | None = None,
+        latent: int = 16,  # the state x's width
+        camera_hidden: int = 16,  # each camera's projection's width
+        state_hidden: int = 64,  # the recurrent state MLP's hidden width
+        fusion: str = "attention",  # attention (the paper's weighted sum) or concat
+        input_norm: str = "layer",  # layer (LayerNorm per embedding) or standard (per dimension)
+        head: str = "member",  # the head's size: member (64, 64), deeper (95 x 5), wider (220, 220)
+        hidden: list[int] | None = None,  # the head's hidden widths, in place of head's
+        lr: float = 1e-3,  # Adam's learning rate
+        weight_decay: float = 1e-3,  # Adam's weight decay
+        eps: float = 0.1,  # the hinges' margin
+        unsafe_weight: float = 1.0,  # the unsafe class's weight in each hinge
+        blind: bool = False,  # zero the embeddings: a control-only reference member
+        feasibility_weight: float = 0.0,  # > 0: penalise safe states that no control satisfies
+        control_bounds: list[list[float]] | None = None,  # the QP's box [lo, hi] (the data's)
     ):
-        """``blind`` zeroes the embeddings (a weak control-only reference, kept for comparison).
+        """``fusion`` and ``input_norm``: how the cameras are combined and their embeddings
+        scaled (``encoder.StateEncoder``).
+
+        ``blind`` zeroes the embeddings (a weak control-only reference, kept for comparison).
 
         ``feasibility_weight`` > 0 penalises safe states whose constraint no control of the box
         ``control_bounds`` ([lo, hi], data units; the dataset's own by default) satisfies: the
@@ -96,7 +101,14 @@ class SafetyTask(L.LightningModule):
         if head not in HEADS:
             raise ValueError(f"head must be one of {sorted(HEADS)}, got {head!r}")
         self.encoder = StateEncoder(
-            embed_dim, num_cameras, control_dim, latent, camera_hidden, state_hidden
+            embed_dim,
+            num_cameras,
+            control_dim,
+            latent,
+            camera_hidden,
+            state_hidden,
+            fusion,
+            input_norm,
         )
         scale = torch.tensor(control_scale or [1.0] * control_dim, dtype=torch.float32)
         self.register_buffer("control_scale", scale)
