@@ -13,6 +13,7 @@ is written ``'[a, b]'`` (or one item at a time with ``--ood_towns+ a``).
 
 from __future__ import annotations
 
+import argparse
 import functools
 import importlib
 import os
@@ -22,12 +23,32 @@ import typing
 import warnings
 from dataclasses import fields
 
-from jsonargparse import ArgumentParser
+from jsonargparse import ArgumentParser, DefaultHelpFormatter
 
-from lit_safety.commands import COLLECT, COMMANDS, TRAIN, TRAIN_ONLY, SweepRunConfig, run_sweep
+from lit_safety.commands import (
+    COLLECT,
+    COMMANDS,
+    EXAMPLES,
+    TRAIN,
+    TRAIN_ONLY,
+    SweepRunConfig,
+    run_sweep,
+)
 from lit_safety.config import ConfigError, read_mapping
+from lit_safety.help_text import field_help, parameter_help
 
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+TOP_EPILOG = (
+    "examples:\n"
+    + "\n".join(f"  {line}" for lines in EXAMPLES.values() for line in lines[:1])
+    + "\n\n`lit-safety COMMAND --help` lists a command's flags. Flags may be spelt with dashes or "
+    "underscores;\na list is written '[a, b]' or as separate words; a --config YAML file and "
+    "flags compose (later wins)."
+)
+
+
+class RawDescriptionHelpFormatter(DefaultHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """jsonargparse's help, with the examples below the flags kept one per line."""
 
 
 def config_class(spec):
@@ -51,29 +72,66 @@ def extra_flags(spec) -> dict[str, tuple[object, object]]:
     return {"progress": (bool, True)} if spec == COLLECT else {}
 
 
+def add_method_flags(p: ArgumentParser) -> None:
+    """Train's method hyper-parameters, one group per class that defines them: the ones every
+    member shares, then each method's own (unset: the method's default).
+    """
+    from lit_safety.train import hyperparameter_groups
+
+    for title, params in hyperparameter_groups():
+        group = p.add_argument_group(title)
+        for name, (kind, text) in params.items():
+            group.add_argument(f"--{name}", type=kind | None, default=None, help=text)
+
+
+def fill_help(p: ArgumentParser, helps: dict[str, str]) -> None:
+    """Each flag without a help of its own takes its field's comment (``help_text``)."""
+    for action in p._actions:
+        key = action.dest.split(".")[-1]
+        if key in helps and helps[key] and (not action.help or action.help.startswith("(")):
+            action.help = helps[key]
+
+
 def command_parser(name: str, spec, runner) -> ArgumentParser:
-    """One command's parser: its dataclass's fields (or its function's parameters) as flags."""
-    p = ArgumentParser(prog=f"lit-safety {name}", description=COMMANDS[name][0])
+    """One command's parser: its dataclass's fields (or its function's parameters) as flags,
+    each with its help, and the command's examples below.
+    """
+    p = ArgumentParser(
+        prog=f"lit-safety {name}",
+        description=COMMANDS[name][0],
+        epilog=examples_epilog(name),
+        formatter_class=RawDescriptionHelpFormatter,
+    )
     if spec is not None:
         p.add_argument("--config", action="config", help="a YAML file of these flags")
-        p.add_class_arguments(config_class(spec), skip=TRAIN_ONLY if spec == TRAIN else None)
+        cls = config_class(spec)
+        p.add_class_arguments(cls, skip=TRAIN_ONLY if spec == TRAIN else None, fail_untyped=False)
+        fill_help(p, field_help(cls))
     elif callable(runner):
         p.add_function_arguments(runner)
-    group = (
-        p.add_argument_group("method hyper-parameters (default: the method's own)")
-        if spec == TRAIN
-        else p
-    )
-    for key, (kind, default) in sorted(extra_flags(spec).items()):
-        group.add_argument(f"--{key}", type=kind, default=default)
+        fill_help(p, parameter_help(runner))
+    if spec == TRAIN:
+        add_method_flags(p)
+    elif spec == COLLECT:
+        p.add_argument("--progress", type=bool, default=True, help="a progress bar per episode")
     return p
+
+
+def examples_epilog(name: str) -> str | None:
+    lines = EXAMPLES.get(name)
+    return "examples:\n" + "\n".join(f"  {line}" for line in lines) if lines else None
 
 
 def build_parser(command: str | None = None) -> ArgumentParser:
     """The parser of ``command`` with all its flags; the others are listed by name and help only,
     so that no command pays for another's imports.
     """
-    parser = ArgumentParser(prog="lit-safety", description=__doc__)
+    parser = ArgumentParser(
+        prog="lit-safety",
+        description=__doc__.split("\n\n")[0],
+        epilog=TOP_EPILOG,
+        formatter_class=RawDescriptionHelpFormatter,
+    )
     sub = parser.add_subcommands(dest="command")
     for name, (text, spec, runner) in COMMANDS.items():
         if name != command:
@@ -90,11 +148,17 @@ def add_actions(sub, name: str, text: str, runner: dict) -> None:
     sub.add_subcommand(name, p, help=text)
     inner = p.add_subcommands(dest="action")
     for action, fn in runner.items():
-        q = ArgumentParser(prog=f"lit-safety {name} {action}")
+        q = ArgumentParser(
+            prog=f"lit-safety {name} {action}",
+            epilog=examples_epilog(f"{name} {action}"),
+            formatter_class=RawDescriptionHelpFormatter,
+        )
         if fn is run_sweep:
             q.add_class_arguments(SweepRunConfig, as_positional=True)
+            fill_help(q, field_help(SweepRunConfig))
         else:
             q.add_function_arguments(fn, as_positional=True)
+            fill_help(q, parameter_help(fn))
         inner.add_subcommand(action, q, help=(fn.__doc__ or "").split("\n")[0] or None)
 
 

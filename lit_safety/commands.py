@@ -22,13 +22,15 @@ from lit_safety.config import (
 
 @dataclass(kw_only=True)
 class PretrainConfig(DatasetConfig):
+    """Pre-training of the ae-conv backbone on a dataset's frames."""
+
     out: str | None = None  # weights file (default: $LIT_SAFETY_WEIGHTS/ae-conv.safetensors)
-    epochs: int = 6
+    epochs: int = 6  # passes over the sampled frames
     max_frames: int = 3000  # frames sampled for training
-    seed: int = 0
+    seed: int = 0  # the frames' sample and the initial weights
     objects_weight: float = 1.0  # also regress the label files' objects (0: reconstruction only)
     force: bool = False  # train again even if the weights exist
-    progress: bool = True
+    progress: bool = True  # a progress bar
 
     def check(self, source: str = "pretrain-backbone") -> None:
         require_positive(source, {"objects_weight": self.objects_weight}, 0)
@@ -36,11 +38,13 @@ class PretrainConfig(DatasetConfig):
 
 @dataclass(kw_only=True)
 class EmbedConfig(DatasetConfig):
+    """Embedding every frame and camera of a dataset with frozen backbones, once."""
+
     backbone: list[str]  # registered backbone names (lit-safety backbones lists them)
     weights: str | None = None  # local weights (file or folder) for the backbone
-    batch_frames: int = 32
+    batch_frames: int = 32  # frames per batch (each with all its cameras)
     workers: int = 2  # image decoding processes
-    progress: bool = True
+    progress: bool = True  # a progress bar
     device: str = "cpu"  # cpu, cuda, cuda:N, or auto (cuda where this machine has one)
     shard: str = "0/1"  # i/n: embed the i-th of n frame ranges (n processes or machines, one store)
     precision: str = "auto"  # 32, 16-mixed, bf16-mixed; auto: 16-mixed on CUDA, else 32
@@ -65,11 +69,15 @@ class EmbedConfig(DatasetConfig):
 
 @dataclass(kw_only=True)
 class SummaryConfig(DataConfig):
-    backbones: list[str] = field(default_factory=lambda: ["random-vit"])
+    """The data module's summary of a dataset."""
+
+    backbones: list[str] = field(default_factory=lambda: ["random-vit"])  # whose stores to read
 
 
 @dataclass
 class SweepRunConfig:
+    """One sweep file's run, on this machine."""
+
     spec: str  # the sweep file, e.g. sweeps/demo.yaml
     storage: str | None = None  # Optuna storage URL (sqlite:///…, postgresql://…, journal:PATH)
     trials: int | None = None  # overrides the file's trials per pair
@@ -82,6 +90,8 @@ class SweepRunConfig:
 
 @dataclass
 class EnsemblesConfig:
+    """Every ensemble of a spec, built from the registry and scored."""
+
     spec: str  # ensemble spec, e.g. sweeps/ensembles-demo.yaml
     dry_run: bool = False  # list the members the spec resolves to, score nothing
     eval_data: list[str] = field(default_factory=list)  # score-only datasets: a section each
@@ -160,7 +170,10 @@ def run_train(cfg: TrainConfig) -> None:  # noqa: F821
     print(f"[train] member saved at {r.folder}; {where}")
 
 
-def run_members(name: str | None = None, ensembles: bool = False) -> None:
+def run_members(
+    name: str | None = None,  # one registered model's versions only
+    ensembles: bool = False,  # the fitted ensembles instead, with their aliases and scores
+) -> None:
     """Print the registered members as a table (``--name``: one registered model;
     ``--ensembles true``: the fitted ensembles instead, with their aliases and scores).
     """
@@ -191,7 +204,10 @@ def run_sweep(cfg: SweepRunConfig) -> None:
     run_sweep(spec, register=cfg.register, workers=cfg.workers)
 
 
-def run_sweep_status(spec: str, seed: int | None = None) -> None:
+def run_sweep_status(
+    spec: str,  # the sweep file, e.g. sweeps/demo.yaml
+    seed: int | None = None,  # its replicate with this seed (pool <name>-s<seed>)
+) -> None:
     """Trials, best value and pool per pair of a sweep file (``--seed K``: of its replicate K)."""
     from lit_safety.sweep import load_spec, sweep_status
 
@@ -208,7 +224,9 @@ def run_ensembles(cfg: EnsemblesConfig) -> None:
     build_ensembles(cfg.spec, dry_run=cfg.dry_run, eval_data=cfg.eval_data)
 
 
-def run_closed_loop(filter: str) -> None:  # noqa: A002  (the flag's name: --filter FILE)
+def run_closed_loop(
+    filter: str,  # noqa: A002  a closed-loop spec, e.g. sweeps/closed-loop-demo.yaml
+) -> None:
     """highway-env episodes with and without the safety filters of a closed-loop spec."""
     from lit_safety.filter.closed_loop import evaluate  # the simulator
 
@@ -247,3 +265,31 @@ COMMANDS = {
     "backbones": ("list the registered backbones", None, run_backbones),
 }  # fmt: skip
 TRAIN_ONLY = {"hparams", "tags", "parent_run_id", "run_name", "track"}  # set by sweeps, not users
+# each command's examples, printed below its flags (the first of each in ``lit-safety --help``)
+EXAMPLES = {
+    "collect": ["lit-safety collect --out data/highway-demo --episodes-per-type 20"],
+    "pretrain-backbone": ["lit-safety pretrain-backbone --data data/highway-demo"],
+    "embed": [
+        "lit-safety embed --data data/highway-demo --backbone ae-conv random-vit",
+        "lit-safety embed --data /data/DeepAccident --backbone clip --weights ~/weights/clip-vit-b32",
+    ],
+    "data": ["lit-safety data --data data/highway-demo --backbones ae-conv"],
+    "train": [
+        "lit-safety train --method idbf --backbone ae-conv --seed 42 --data data/highway-demo",
+        "lit-safety train --config member.yaml --seed 3 --lr 0.003",
+        "lit-safety train --print_config    # the resolved config, as YAML",
+    ],
+    "members list": ["lit-safety members list", "lit-safety members list --ensembles true"],
+    "sweep run": [
+        "lit-safety sweep run sweeps/demo.yaml",
+        "lit-safety sweep run sweeps/demo.yaml --seed 1    # a replicate, pool demo-s1",
+    ],
+    "sweep status": ["lit-safety sweep status sweeps/demo.yaml"],
+    "ensembles": [
+        "lit-safety ensembles --spec sweeps/ensembles-demo.yaml",
+        "lit-safety ensembles --spec sweeps/ensembles-demo.yaml --eval-data data/other-set",
+    ],
+    "closed-loop": ["lit-safety closed-loop --filter sweeps/closed-loop-demo.yaml"],
+    "demo": ["lit-safety demo"],
+    "backbones": ["lit-safety backbones"],
+}

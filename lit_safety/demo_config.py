@@ -19,24 +19,33 @@ class DemoConfig(DataConfig):
     # 24 train episodes left the state accuracy 7 points short; with 8 val episodes, picking the
     # best of 50 members on val chose one 4.5 points below the best pool on test (README)
     train_episodes: int = 48
-    val_episodes: int = 16
-    test_episodes: int = 40
+    val_episodes: int = 16  # per IND scenario type
+    test_episodes: int = 40  # per IND scenario type
     ood_episodes: int = 20  # per OOD scenario type
-    seconds: float = 8.0
-    view_size: int = 64
-    scenario_types: list[str] = field(default_factory=lambda: ["highway", "merge", "roundabout", "intersection",
-                                                                "two-way", "exit"])  # fmt: skip
+    seconds: float = 8.0  # each episode's length
+    view_size: int = 64  # camera view, pixels a side
+    # highway-env scenario types to collect (the towns); ood_towns among them are held out
+    scenario_types: list[str] = field(
+        default_factory=lambda: [
+            "highway",
+            "merge",
+            "roundabout",
+            "intersection",
+            "two-way",
+            "exit",
+        ]
+    )
     ood_towns: list[str] = field(default_factory=lambda: ["two-way", "exit"])
-    pretrain_frames: int = 1200
-    pretrain_epochs: int = 5
+    pretrain_frames: int = 1200  # frames sampled to pre-train ae-conv
+    pretrain_epochs: int = 5  # its passes over them
     pretrain_objects_weight: float = 1.0  # ae-conv also regresses the label files' objects
-    backbones: list[str] = field(default_factory=lambda: ["ae-conv", "random-vit"])
-    sweep: str = "sweeps/demo.yaml"
-    ensembles: str = "sweeps/ensembles-demo.yaml"
-    closed_loop: str = "sweeps/closed-loop-demo.yaml"
-    reference_epochs: int = 40
-    reports: str = "reports"
-    workers: int = 2
+    backbones: list[str] = field(default_factory=lambda: ["ae-conv", "random-vit"])  # to embed
+    sweep: str = "sweeps/demo.yaml"  # the sweep that grows the pools
+    ensembles: str = "sweeps/ensembles-demo.yaml"  # the ensemble spec: Tables 1 and 2
+    closed_loop: str = "sweeps/closed-loop-demo.yaml"  # the closed-loop spec
+    reference_epochs: int = 40  # epochs of the ground-truth reference members (object lines)
+    reports: str = "reports"  # where the report is written (reports/<spec name>/)
+    workers: int = 2  # processes for collection, embedding and the closed loop
 
     def check(self, source: str = "demo") -> None:
         """Counts in range, scenario types known and held-out towns among them, spec files present."""

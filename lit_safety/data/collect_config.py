@@ -18,27 +18,28 @@ from lit_safety.data.simulator import (
 
 @dataclass
 class CollectConfig:
-    out: str
+    out: str  # the dataset folder to write (DeepAccident layout)
+    # highway-env scenario types to collect (the towns)
     scenario_types: list[str] = field(default_factory=lambda: [*IND_TYPES, "two-way", "exit"])
-    episodes_per_type: int = 20
-    seconds: float = 15.0
+    episodes_per_type: int = 20  # episodes of each scenario type
+    seconds: float = 15.0  # each episode's length
     after_crash_frames: int = 4  # frames kept after a crash (unsafe states)
-    policy_hz: int = 5
-    sim_hz: int = 15
-    view_size: int = 64
+    policy_hz: int = 5  # control steps (frames) a second
+    sim_hz: int = 15  # simulation steps a second
+    view_size: int = 64  # camera view, pixels a side
     # each camera frame also shows the renders 1 and 2 policy steps before, at these weights, so
     # that one frame shows how the ego and the traffic move (speeds decide safety); [] for none
     motion_trail: list[float] = field(default_factory=lambda: list(MOTION_TRAIL))
-    vehicles: int = 20
-    aggressive_fraction: float = 0.8
+    vehicles: int = 20  # other vehicles (highway, two-way, exit)
+    aggressive_fraction: float = 0.8  # episodes whose driver is aggressive (crashes more)
     explore_rate: float = 0.2  # per step: hold a random control for a few steps, any scene
     labels: str = "counterfactual"  # or "rule": the paper's pre-collision rule on the flags only
-    seed: int = 0
-    workers: int = 2
+    seed: int = 0  # every episode's seed derives from it
+    workers: int = 2  # collecting processes
     # each type's first train_episodes episodes are train, the next val_episodes val, the rest
     # test; written as train.txt / val.txt / test.txt (OOD types are held out by the reader)
     train_episodes: int = 24
-    val_episodes: int = 8
+    val_episodes: int = 8  # the next ones of each type are val
 
     def check(self) -> None:
         """Every value in range and every scenario type known, before anything is written."""

@@ -23,8 +23,14 @@ from lit_safety.registry import METHODS
 class DH(SafetyTask):
     has_barrier = False
 
-    def __init__(self, *args, gamma_pos: float = 1.0, gamma_neg: float = 1.0, rows: int = 1,
-                 **kwargs):  # fmt: skip
+    def __init__(
+        self,
+        *args,
+        gamma_pos: float = 1.0,  # the safe actions' hinge weight
+        gamma_neg: float = 1.0,  # the unsafe actions' hinge weight (times unsafe_weight)
+        rows: int = 1,  # hyperplanes: an action is safe iff it satisfies all
+        **kwargs,
+    ):
         """``rows`` > 1: the head outputs that many hyperplanes, and an action is safe iff it
         satisfies all of them (a polytope of controls; ``dh_polytope.py``).
         """

@@ -14,7 +14,12 @@ from lit_safety.registry import METHODS
 
 @METHODS.register("idbf")
 class IDBF(ControlAffineCBF):
-    def __init__(self, *args, create_graph: bool = True, **kwargs):
+    def __init__(
+        self,
+        *args,
+        create_graph: bool = True,  # the derivative term trains B (false: the authors' detached bug)
+        **kwargs,
+    ):
         super().__init__(*args, **kwargs)
 
     def derivative(self, x: torch.Tensor, batch: dict, step: Step | None = None) -> torch.Tensor:

@@ -1,0 +1,95 @@
+"""Every flag's help, read from the comment that documents its field in the source.
+
+The config dataclasses and the methods' ``__init__`` document each setting with a comment on
+its line (or a comment block just above it): that comment is the one source of the help text,
+so ``--help`` cannot drift from the code. A trailing comment continued on the comment lines
+right below it is read whole.
+"""
+
+from __future__ import annotations
+
+import ast
+import functools
+import inspect
+import io
+import textwrap
+import tokenize
+
+
+def _comments(source: str) -> dict[int, tuple[str, bool]]:
+    """{line: (comment text, whether the line holds code too)} of a source text."""
+    out, code_lines = {}, set()
+    for tok in tokenize.generate_tokens(io.StringIO(source).readline):
+        if tok.type == tokenize.COMMENT:
+            out[tok.start[0]] = tok.string.lstrip("#").strip()
+        elif tok.type not in (tokenize.NL, tokenize.NEWLINE, tokenize.INDENT, tokenize.DEDENT):
+            code_lines.update(range(tok.start[0], tok.end[0] + 1))
+    return {line: (text, line in code_lines) for line, text in out.items()}
+
+
+def _block_above(comments: dict[int, tuple[str, bool]], line: int) -> list[str]:
+    """The comment-only lines right above ``line``."""
+    out, prev = [], line - 1
+    while prev in comments and not comments[prev][1]:
+        out.insert(0, comments[prev][0])
+        prev -= 1
+    return out
+
+
+def _helps(comments: dict[int, tuple[str, bool]], names_and_lines) -> dict[str, str]:
+    """Each name's help: its line's trailing comment, else the comment block above it. A block
+    above a name that has a trailing comment of its own continues the previous name's.
+    """
+    out: dict[str, list[str]] = {}
+    previous = None
+    for name, line in names_and_lines:
+        above = _block_above(comments, line)
+        if line in comments and comments[line][1]:
+            if previous is not None and out.get(previous):
+                out[previous] += above
+            out[name] = [comments[line][0]]
+            previous = name
+        else:
+            out[name] = above
+            previous = None
+    return {k: " ".join(v) for k, v in out.items() if v}
+
+
+def _parsed(obj) -> tuple[str, ast.AST] | None:
+    """The dedented source of a class or function and its first statement's node."""
+    try:
+        source = textwrap.dedent(inspect.getsource(obj))
+    except (OSError, TypeError):
+        return None
+    return source, ast.parse(source).body[0]
+
+
+@functools.cache
+def _class_fields(cls) -> dict[str, str]:
+    if (parsed := _parsed(cls)) is None:
+        return {}
+    source, node = parsed
+    fields = [
+        (stmt.target.id, stmt.lineno)
+        for stmt in node.body
+        if isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name)
+    ]
+    return _helps(_comments(source), fields)
+
+
+def field_help(cls) -> dict[str, str]:
+    """{field: help} of a dataclass and its bases (a subclass's comment wins)."""
+    out: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        out.update({k: v for k, v in _class_fields(klass).items() if v})
+    return out
+
+
+@functools.cache
+def parameter_help(fn) -> dict[str, str]:
+    """{parameter: help} of a function whose signature has one parameter a line."""
+    if (parsed := _parsed(fn)) is None:
+        return {}
+    source, node = parsed
+    params = [(arg.arg, arg.lineno) for arg in [*node.args.args, *node.args.kwonlyargs]]
+    return _helps(_comments(source), params)

@@ -1,0 +1,45 @@
+"""Every flag of every command has a help text, and each command's examples are printed."""
+
+from lit_safety.cli import build_parser
+from lit_safety.commands import COMMANDS, EXAMPLES
+
+SKIP = {"help", "print_config", "config"}
+
+
+def flags_of(parser, name, out):
+    for action in parser._actions:
+        if isinstance(getattr(action, "choices", None), dict) and action.choices:
+            for sub_name, sub in action.choices.items():
+                flags_of(sub, f"{name} {sub_name}", out)
+        elif action.dest not in SKIP:
+            out.append((name, action.dest, action.help))
+
+
+def test_every_flag_of_every_command_has_a_help():
+    flags = []
+    for command in COMMANDS:
+        top = build_parser(command)
+        sub = next(a for a in top._actions if isinstance(getattr(a, "choices", None), dict))
+        flags_of(sub.choices[command], command, flags)
+    assert len(flags) > 100  # every command's parser was walked, train's method flags included
+    missing = [(c, f) for c, f, text in flags if not text or text.startswith("(")]
+    assert not missing, missing
+    by_flag = {(c, f): text for c, f, text in flags}
+    assert "camera's projection" in by_flag[("train", "camera_hidden")]
+    assert "Optuna storage" in by_flag[("sweep run", "storage")]
+
+
+def test_method_flags_are_grouped_by_the_methods_that_take_them(capsys):
+    parser = build_parser("train")
+    sub = next(a for a in parser._actions if isinstance(getattr(a, "choices", None), dict))
+    text = sub.choices["train"].format_help()
+    assert "ControlAffineCBF hyper-parameters (methods: idbf, sablas)" in text
+    assert "DH hyper-parameters (methods: dh, dh-logistic, dh-polytope)" in text
+    assert text.index("--alpha ALPHA  ") > text.index("ControlAffineCBF hyper-parameters")
+    assert "examples:\n  lit-safety train --method idbf" in text
+
+
+def test_the_top_level_help_lists_one_example_a_line():
+    text = build_parser().format_help()
+    for lines in EXAMPLES.values():
+        assert f"\n  {lines[0]}\n" in text
