@@ -14,6 +14,14 @@ fixed:
   # each camera's projection: 64 units, not the platform's 16. On this data, 16 lost 3-4.5
   # points of test action accuracy and 9 of state accuracy (README: measured)
   camera_hidden: 64
+  # the platform's recipe, not the paper's (experiments/member_recipe.md): the cameras side by
+  # side instead of their attention-weighted sum, each embedding dimension standardised on the
+  # training frames instead of a LayerNorm per embedding, and a state MLP of 128 units. Together
+  # +3 to +5 points of IND test action accuracy for every method, paired, which brings the
+  # members level with a linear probe of the same embeddings
+  fusion: concat
+  input_norm: standard
+  state_hidden: 128
   # the hinges are already averaged per class, so 1 is the balanced weight. Searched over
   # 0.5-1.5, 10 of 50 members collapsed to one answer (Table 1's one-class count); in a DH
   # random-vit sweep the two that did had 0.52 and 1.29. Fixed at 1: 1 of 50 (README)

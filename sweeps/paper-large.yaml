@@ -18,3 +18,8 @@ search:
   weight_decay: {low: 1.0e-4, high: 1.0e-2, log: true}
   eps: {low: 0.05, high: 0.2}
   unsafe_weight: {low: 0.5, high: 1.5}  # the hinges are already class-balanced
+  # the platform's encoder settings (sweeps/demo.yaml fixes them; experiments/member_recipe.md):
+  # measured on the embedded default only, so the sweep chooses between them and the paper's
+  # (attention, layer) on DeepAccident
+  fusion: {choices: [attention, concat]}
+  input_norm: {choices: [layer, standard]}

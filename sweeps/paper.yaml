@@ -20,3 +20,8 @@ search:
   unsafe_weight: {low: 0.5, high: 1.5}  # the hinges are already class-balanced
   latent: {choices: [16, 32]}
   alpha: {choices: [0.5, 1.0]}
+  # the platform's encoder settings (sweeps/demo.yaml fixes them; experiments/member_recipe.md):
+  # measured on the embedded default only, so the sweep chooses between them and the paper's
+  # (attention, layer) on DeepAccident
+  fusion: {choices: [attention, concat]}
+  input_norm: {choices: [layer, standard]}
