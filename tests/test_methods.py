@@ -393,3 +393,34 @@ def test_standard_input_norm_is_invariant_to_each_dimensions_scale_and_shift():
     assert set(enc.state_dict()) >= {"input_mean", "input_rstd"}  # saved with the member
     layer = StateEncoder(embed_dim=8, num_cameras=3, control_dim=2)
     assert "input_mean" not in layer.state_dict()
+
+
+def test_a_member_of_the_demo_recipe_reaches_the_linear_probe(tmp_path):
+    """Synthetic windows whose answer lies in the embeddings (a distance along one direction)
+    and, in a band, in the control: a DH member of the demo's recipe (concat, standard,
+    state_hidden 128) scores at least the linear probe of the same embeddings, less 3 points."""
+    from types import SimpleNamespace
+
+    from lit_safety.ensembles.baselines import baseline_outputs
+    from lit_safety.ensembles.outputs import member_outputs
+    from lit_safety.ensembles.scoring import labels, member_decisions
+    from lit_safety.stats import balanced_accuracy
+
+    dm = SyntheticDataModule(300, cameras=3, dim=16, seed=3, noise=1.0)
+    recipe = {
+        "fusion": "concat",
+        "input_norm": "standard",
+        "state_hidden": 128,
+        "camera_hidden": 64,
+    }
+    cfg = TrainConfig(method="dh", backbone="synthetic", max_epochs=10, progress=False,
+                      register=False, out=str(tmp_path), hparams=recipe)  # fmt: skip
+    model = train_member(cfg, datamodule=dm).model.eval()
+    out = member_outputs(model, dm.loader("test"), "m")
+    safe = labels(out, "action").numpy()
+    member = balanced_accuracy(member_decisions(out, "action")[0][0].numpy(), safe)
+    dm.scenarios = SimpleNamespace(controls=lambda: dm.splits["train"].controls.numpy())
+    probe_out = baseline_outputs(dm, ["test"], name="linear-probe:synthetic")["test"]
+    probe = balanced_accuracy(member_decisions(probe_out, "action")[0][0].numpy(), safe)
+    assert 0.6 < probe < 0.97, probe  # the noise leaves room either way
+    assert member >= probe - 0.03, (member, probe)

@@ -83,12 +83,14 @@ class SyntheticDataModule(SafetyDataModule):
         ood_towns=(),
         steer: bool = False,
         low: float = -1.0,
+        noise: float = 0.3,
         **kw,
     ):
-        """``steer`` and ``low``: as ``synthetic_windows``."""
+        """``steer``, ``low`` and ``noise``: as ``synthetic_windows``."""
         super().__init__(
             data=f"synthetic:{segments}x{cameras}x{dim}:{seed}"
-            + (f":steer:{low}" if steer else ""),
+            + (f":steer:{low}" if steer else "")
+            + (f":noise:{noise}" if noise != 0.3 else ""),
             backbones=[backbone],
             batch_size=batch_size,
             ood_towns=ood_towns,
@@ -96,7 +98,7 @@ class SyntheticDataModule(SafetyDataModule):
             **kw,
         )
         self.size = (segments, cameras, dim, seed)
-        self.rule = {"steer": steer, "low": low}
+        self.rule = {"steer": steer, "low": low, "noise": noise}
 
     def setup(self, stage: str | None = None) -> None:
         if self.splits:
@@ -111,5 +113,6 @@ class SyntheticDataModule(SafetyDataModule):
             seg, hp.val_fraction, hp.test_fraction, hp.split_seed, tuple(hp.ood_towns)
         )
         key = self.size if not self.rule["steer"] else (*self.size, self.rule["low"])
+        key = key if self.rule["noise"] == 0.3 else (*key, "noise", self.rule["noise"])
         self._dataset_hash = hashlib.sha256(repr(key).encode()).hexdigest()[:16]
         self.build({self.backbones[0]: emb}, controls, seg)

@@ -13,6 +13,7 @@ import numpy as np
 from lit_safety.aggregators import create_aggregator
 from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.data.labels import DataError
+from lit_safety.data.objects import OBJECTS
 from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.store import EmbeddingStore, store_path
 from lit_safety.ensembles.baselines import (
@@ -70,7 +71,10 @@ def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=prin
     # the scene baselines on the first backbone's module (they read no embedding), the probes
     # on each backbone's own
     fits = [(dm, name) for name in available(dm.scenarios)]
-    fits += [(m, probe_name(kind, b)) for b, m in modules.items() for kind in PROBES]
+    # (not of the references' object lines, whose learners are the perfect-perception rows)
+    fits += [
+        (m, probe_name(kind, b)) for b, m in modules.items() if b != OBJECTS for kind in PROBES
+    ]
     names = [name for _, name in fits]
     for module, name in fits:
         for split, out in baseline_outputs(
