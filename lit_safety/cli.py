@@ -236,6 +236,8 @@ def normalise_argv(argv: list[str]) -> list[str]:
             continue
         flag, eq, value = a[2:].partition("=")
         flag = flag.replace("-", "_")
+        if flag == "filter" and argv[:1] == ["closed-loop"]:
+            flag = "spec"  # closed-loop's flag before it was named for what it takes
         if flag == "quiet" and "progress" in bools:
             flag = "no_progress"
         if not eq and flag.startswith("no_") and flag[3:] in bools:

@@ -225,12 +225,12 @@ def run_ensembles(cfg: EnsemblesConfig) -> None:
 
 
 def run_closed_loop(
-    filter: str,  # noqa: A002  a closed-loop spec, e.g. sweeps/closed-loop-demo.yaml
+    spec: str,  # a closed-loop spec, e.g. sweeps/closed-loop-demo.yaml (--filter: its old name)
 ) -> None:
     """highway-env episodes with and without the safety filters of a closed-loop spec."""
     from lit_safety.filter.closed_loop import evaluate  # the simulator
 
-    evaluate(filter)
+    evaluate(spec)
 
 
 def run_demo(cfg: DemoConfig) -> None:  # noqa: F821
@@ -289,7 +289,7 @@ EXAMPLES = {
         "lit-safety ensembles --spec sweeps/ensembles-demo.yaml",
         "lit-safety ensembles --spec sweeps/ensembles-demo.yaml --eval-data data/other-set",
     ],
-    "closed-loop": ["lit-safety closed-loop --filter sweeps/closed-loop-demo.yaml"],
+    "closed-loop": ["lit-safety closed-loop --spec sweeps/closed-loop-demo.yaml"],
     "demo": ["lit-safety demo"],
     "backbones": ["lit-safety backbones"],
 }

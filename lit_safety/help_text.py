@@ -21,7 +21,10 @@ def _comments(source: str) -> dict[int, tuple[str, bool]]:
     out, code_lines = {}, set()
     for tok in tokenize.generate_tokens(io.StringIO(source).readline):
         if tok.type == tokenize.COMMENT:
-            out[tok.start[0]] = tok.string.lstrip("#").strip()
+            text = tok.string.lstrip("#").strip()
+            if text.startswith("noqa"):  # a linter's note is not the help
+                text = text.partition(" ")[2].strip() if " " in text else ""
+            out[tok.start[0]] = text
         elif tok.type not in (tokenize.NL, tokenize.NEWLINE, tokenize.INDENT, tokenize.DEDENT):
             code_lines.update(range(tok.start[0], tok.end[0] + 1))
     return {line: (text, line in code_lines) for line, text in out.items()}

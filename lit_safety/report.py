@@ -97,12 +97,12 @@ def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
               "and give McNemar's exact p; `progress_diff_m` is the paired difference in distance travelled.", "",
               "These episodes are few: they show the filters working, not which is better. What decides a filter "
               "against random interventions at its own rate is a pre-registered run on fresh seeds, 200 to 1,600 "
-              "IND episodes each: `lit-safety closed-loop --filter sweeps/closed-loop-confirm.yaml` (the QP's "
-              "correction), `sweeps/closed-loop-confirm-recovery.yaml` (the labels' recovery policy as the "
-              "correction), and `sweeps/closed-loop-confirm-low-rate.yaml` with its replication on 1,200 episodes, "
-              "`sweeps/closed-loop-replicate-low-rate.yaml` (braking only where the members are confident), and "
+              "IND episodes each: `lit-safety closed-loop --spec experiments/specs/closed-loop-confirm.yaml` (the QP's "
+              "correction), `experiments/specs/closed-loop-confirm-recovery.yaml` (the labels' recovery policy as the "
+              "correction), and `experiments/specs/closed-loop-confirm-low-rate.yaml` with its replication on 1,200 episodes, "
+              "`experiments/specs/closed-loop-replicate-low-rate.yaml` (braking only where the members are confident), and "
               "over four trainings of that recipe, each at the margin that flags 0.10 of its training frames, "
-              "`sweeps/closed-loop-confirm-rate-pools.yaml` (README: \"Where the evidence stands\").", "",
+              "`experiments/specs/closed-loop-confirm-rate-pools.yaml` (README: \"Where the evidence stands\").", "",
               _section(folder, "closed_loop.md"), "![failures](closed_loop.png)", "",
               "## Stage times (seconds, when each stage last ran)", "",
               "| stage | seconds |", "| --- | --- |", *[f"| {k} | {v:.0f} |" for k, v in seconds.items()], "",

@@ -164,7 +164,7 @@ CLOSED_LOOP = [
 def test_closed_loop_refuses_a_bad_spec_before_any_episode(tmp_path, capsys, change, message):
     body = {"name": "t", "data": str(tmp_path), "filters": [{"name": "none", "aggregation": "none"}],
             **change}  # fmt: skip
-    code, err = run(["closed-loop", "--filter", spec(tmp_path, "cl.yaml", body)], capsys)
+    code, err = run(["closed-loop", "--spec", spec(tmp_path, "cl.yaml", body)], capsys)
     assert code == 2 and message in err and "cl.yaml" in err
 
 
@@ -198,7 +198,13 @@ def test_an_unreachable_tracking_server_fails_fast(monkeypatch, capsys):
 
 
 @pytest.mark.parametrize(
-    "command", [["sweep", "run"], ["ensembles", "--spec"], ["closed-loop", "--filter"]]
+    "command",
+    [
+        ["sweep", "run"],
+        ["ensembles", "--spec"],
+        ["closed-loop", "--spec"],
+        ["closed-loop", "--filter"],
+    ],
 )
 def test_a_missing_or_broken_spec_file_is_named(tmp_path, capsys, command):
     code, err = run([*command, str(tmp_path / "missing.yaml")], capsys)

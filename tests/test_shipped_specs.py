@@ -11,7 +11,9 @@ from lit_safety.ensembles.spec import load_spec as load_ensemble_spec
 from lit_safety.filter.closed_loop import load_spec as load_closed_loop_spec
 from lit_safety.sweep import load_spec as load_sweep_spec
 
-SWEEPS = sorted(Path(__file__).resolve().parents[1].glob("sweeps/*.yaml"))
+ROOT = Path(__file__).resolve().parents[1]
+# the user's specs and the research records, each checked the same way
+SWEEPS = sorted([*ROOT.glob("sweeps/*.yaml"), *ROOT.glob("experiments/specs/*.yaml")])
 
 
 def kind(path: Path) -> str:

@@ -12,8 +12,8 @@
 # Each pool's own test (McNemar) is reported beside it, as context. If the true pooled gap is
 # 3 points, 1,000 episodes give about 90 % power; if it is 1.5, about 30 %.
 # Make the three other pools first (about 30 s each on 2 cores):
-#   for s in 1 2 3; do lit-safety sweep run sweeps/polytope-every-frame.yaml --seed $s; done
-#   lit-safety closed-loop --filter sweeps/closed-loop-confirm-low-rate-pools.yaml  (about 45 min)
+#   for s in 1 2 3; do lit-safety sweep run experiments/specs/polytope-every-frame.yaml --seed $s; done
+#   lit-safety closed-loop --filter experiments/specs/closed-loop-confirm-low-rate-pools.yaml  (about 45 min)
 name: confirm-low-rate-pools
 data: data/highway-demo
 reports: reports

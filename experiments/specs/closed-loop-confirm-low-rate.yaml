@@ -4,7 +4,7 @@
 # dh-polytope ae-conv pool (`every`), braking fully with the driver's steering where it
 # intervenes (`correction: brake`, `metric: longitudinal`), at margin -0.2 (rows ask
 # a·u + b >= -0.2: it intervenes only where the members are confident).
-#   chosen on seeds 20000 (100 IND episodes, sweeps/closed-loop-low-rate.yaml, 2026-12-20, the
+#   chosen on seeds 20000 (100 IND episodes, experiments/specs/closed-loop-low-rate.yaml, 2026-12-20, the
 #   best of margins -0.2, -0.35 and -0.5): 36 % against 45 % for random braking at its rate
 #   (0.067 of steps), -0.09 [-0.18, -0.02], 4 to 13 discordant, McNemar p = 0.049;
 #   decided here, on seeds never driven before (70000), by the platform's rule: the paired
@@ -16,9 +16,9 @@
 #      frames' risk, full braking) fails less often than random braking at its rate; and,
 #      context only, not a claim: the vision filter against objects-risk.
 #   Off-road and corner steps are reported; by construction (the driver's steering) none.
-# Run after `make demo` and `lit-safety sweep run sweeps/polytope-every-frame.yaml`
+# Run after `make demo` and `lit-safety sweep run experiments/specs/polytope-every-frame.yaml`
 # (about 12 min on 2 cores):
-#   lit-safety closed-loop --filter sweeps/closed-loop-confirm-low-rate.yaml
+#   lit-safety closed-loop --filter experiments/specs/closed-loop-confirm-low-rate.yaml
 name: confirm-low-rate
 data: data/highway-demo
 reports: reports

@@ -13,8 +13,8 @@
 # Each pool's own test (McNemar) is reported beside it, as context. If the true pooled gap is
 # 2 points, 1,600 episodes give about 75 % power; if it is 3, about 98 %.
 # Make the three other pools first (about 30 s each on 2 cores):
-#   for s in 1 2 3; do lit-safety sweep run sweeps/polytope-every-frame.yaml --seed $s; done
-#   lit-safety closed-loop --filter sweeps/closed-loop-confirm-rate-pools.yaml  (about 100 min)
+#   for s in 1 2 3; do lit-safety sweep run experiments/specs/polytope-every-frame.yaml --seed $s; done
+#   lit-safety closed-loop --filter experiments/specs/closed-loop-confirm-rate-pools.yaml  (about 100 min)
 name: confirm-rate-pools
 data: data/highway-demo
 reports: reports

@@ -6,7 +6,7 @@
 #   decided here, on seeds never driven before, by the platform's rule (the paired interval,
 #   resampled by episode, excludes 0 and McNemar's exact p < 0.05). Nothing below is tuned on it.
 # Run after `make demo` (about 20 min on 2 cores):
-#   lit-safety closed-loop --filter sweeps/closed-loop-confirm.yaml
+#   lit-safety closed-loop --filter experiments/specs/closed-loop-confirm.yaml
 name: confirm
 data: data/highway-demo
 reports: reports

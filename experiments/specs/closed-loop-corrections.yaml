@@ -1,10 +1,10 @@
 # Aim, or strength? The demo's polytope majority and the same majority of members trained on every
-# frame (sweeps/polytope-every-frame.yaml, pool `every`), each with the QP's control and with a
+# frame (experiments/specs/polytope-every-frame.yaml, pool `every`), each with the QP's control and with a
 # braking correction (the QP's steering, full braking), each against random braking at its own
 # rate; and the every-frame majority braking with the driver's steering (metric: longitudinal).
 # Exploratory (README: "Braking corrections"). After `make demo` and
-#   lit-safety sweep run sweeps/polytope-every-frame.yaml
-#   lit-safety closed-loop --filter sweeps/closed-loop-corrections.yaml
+#   lit-safety sweep run experiments/specs/polytope-every-frame.yaml
+#   lit-safety closed-loop --filter experiments/specs/closed-loop-corrections.yaml
 name: corrections
 data: data/highway-demo
 reports: reports

@@ -2,8 +2,8 @@
 # the every-frame polytope majority braking with the driver's steering at margin -0.2 on the
 # two-way road, and perfect perception with a strong learner (objects-risk) at its threshold of
 # the IND test, each against random braking at its own rate. After `make demo` and
-# `lit-safety sweep run sweeps/polytope-every-frame.yaml` (about 3 min):
-#   lit-safety closed-loop --filter sweeps/closed-loop-low-rate-ood.yaml
+# `lit-safety sweep run experiments/specs/polytope-every-frame.yaml` (about 3 min):
+#   lit-safety closed-loop --filter experiments/specs/closed-loop-low-rate-ood.yaml
 name: low-rate-ood
 data: data/highway-demo
 reports: reports

@@ -4,8 +4,8 @@
 # learner (objects-risk: the report's objects-gbm reading the live scene) at the top 0.17 and
 # 0.27 of the training frames' risk, and with the recovery correction.
 # Exploratory (README: "A low operating point"). After `make demo` and
-#   lit-safety sweep run sweeps/polytope-every-frame.yaml
-#   lit-safety closed-loop --filter sweeps/closed-loop-low-rate.yaml     (about 11 min)
+#   lit-safety sweep run experiments/specs/polytope-every-frame.yaml
+#   lit-safety closed-loop --filter experiments/specs/closed-loop-low-rate.yaml     (about 11 min)
 name: low-rate
 data: data/highway-demo
 reports: reports

@@ -2,7 +2,7 @@
 # its own? The average of the demo's iDBF pool at three operating points (``margin``: each row
 # asks a·u + b >= margin; positive: more interventions), each against random braking matched to
 # its rate, on the same seeded IND episodes. Run after `make demo` (README: "Operating points"):
-#   lit-safety closed-loop --filter sweeps/closed-loop-operating-points.yaml
+#   lit-safety closed-loop --filter experiments/specs/closed-loop-operating-points.yaml
 name: operating-points
 data: data/highway-demo
 reports: reports

@@ -1,7 +1,7 @@
 # What perfect perception that can only brake buys, with the labels' horizon (1 s) and with
 # longer ones: oracle-brake checks u_ref held horizon_s itself, each against random braking at its
 # own rate. Exploratory (README: "Braking corrections"). After `make demo`:
-#   lit-safety closed-loop --filter sweeps/closed-loop-oracle-horizons.yaml
+#   lit-safety closed-loop --filter experiments/specs/closed-loop-oracle-horizons.yaml
 name: oracle-horizons
 data: data/highway-demo
 reports: reports

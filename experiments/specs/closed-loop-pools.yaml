@@ -3,7 +3,7 @@
 # rate, and pooled over the pools (a sign-flip test on the per-episode differences). Make the
 # three other pools first, each a replicate of the demo sweep (about 4.5 min each on 2 cores):
 #   for s in 1 2 3; do lit-safety sweep run sweeps/demo.yaml --seed $s; done
-#   lit-safety closed-loop --filter sweeps/closed-loop-pools.yaml
+#   lit-safety closed-loop --filter experiments/specs/closed-loop-pools.yaml
 name: pools
 data: data/highway-demo
 reports: reports

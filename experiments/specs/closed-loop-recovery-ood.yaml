@@ -1,8 +1,8 @@
 # The recovery correction out of distribution (README: "Recovery corrections"), exploratory:
 # the every-frame polytope majority on the two-way road, against random recovery and random
 # braking at its rate, and perfect aim with the same correction. After `make demo` and
-# `lit-safety sweep run sweeps/polytope-every-frame.yaml` (about 2 min):
-#   lit-safety closed-loop --filter sweeps/closed-loop-recovery-ood.yaml
+# `lit-safety sweep run experiments/specs/polytope-every-frame.yaml` (about 2 min):
+#   lit-safety closed-loop --filter experiments/specs/closed-loop-recovery-ood.yaml
 name: recovery-ood
 data: data/highway-demo
 reports: reports

@@ -2,8 +2,8 @@
 # every-frame polytope majority at lower operating points (margin), and recovery-brake (the
 # recovery policy's steering with full braking) for it, the demo pool's majority and perfect
 # aim, each against random braking (and random recovery-brake) at its own rate. After
-# `make demo` and `lit-safety sweep run sweeps/polytope-every-frame.yaml` (about 10 min):
-#   lit-safety closed-loop --filter sweeps/closed-loop-recovery-variants.yaml
+# `make demo` and `lit-safety sweep run experiments/specs/polytope-every-frame.yaml` (about 10 min):
+#   lit-safety closed-loop --filter experiments/specs/closed-loop-recovery-variants.yaml
 name: recovery-variants
 data: data/highway-demo
 reports: reports

@@ -3,8 +3,8 @@
 # of braking? Perfect aim (oracle-brake) and the polytope majorities of the demo's pool and of
 # the every-frame pool, each against random interventions of the same kind at its own rate.
 # Exploratory (README: "Recovery corrections"). After `make demo` and
-#   lit-safety sweep run sweeps/polytope-every-frame.yaml
-#   lit-safety closed-loop --filter sweeps/closed-loop-recovery.yaml
+#   lit-safety sweep run experiments/specs/polytope-every-frame.yaml
+#   lit-safety closed-loop --filter experiments/specs/closed-loop-recovery.yaml
 name: recovery
 data: data/highway-demo
 reports: reports

@@ -12,9 +12,9 @@
 # McNemar's exact p < 0.05. The claims, in order:
 #   1. fewer failures than random braking at its rate (issue 10's matched baseline);
 #   2. fewer failures than no filter.
-# Run after `make demo` and `lit-safety sweep run sweeps/polytope-every-frame.yaml`
+# Run after `make demo` and `lit-safety sweep run experiments/specs/polytope-every-frame.yaml`
 # (about 25 min on 2 cores):
-#   lit-safety closed-loop --filter sweeps/closed-loop-replicate-low-rate.yaml
+#   lit-safety closed-loop --filter experiments/specs/closed-loop-replicate-low-rate.yaml
 name: replicate-low-rate
 data: data/highway-demo
 reports: reports

@@ -1,7 +1,7 @@
 # The demo's dh-polytope ae-conv pair, trained on every frame (match_controls: false) instead of
 # the control-matched ones: members that aim better in closed loop and correct less (README:
 # "Braking corrections"). Its pool is `every`; run after `make demo` (under a minute on 2 cores):
-#   lit-safety sweep run sweeps/polytope-every-frame.yaml
+#   lit-safety sweep run experiments/specs/polytope-every-frame.yaml
 name: every
 data: data/highway-demo
 ood_towns: [two-way, exit]

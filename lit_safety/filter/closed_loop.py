@@ -23,7 +23,7 @@ The learned filters see what training saw: the collector's camera views, each me
 (its weights checked against the embedding store), the state encoder over the last T frames,
 then the QP.
 
-    lit-safety closed-loop --filter sweeps/closed-loop-demo.yaml
+    lit-safety closed-loop --spec sweeps/closed-loop-demo.yaml
 """
 
 from __future__ import annotations
