@@ -54,9 +54,9 @@ bench: setup ## Benchmarks, figures printed: backbones, DataModule, member epoch
 		|| echo "cvxpy did not install: the filter benchmark runs without its baseline"
 	HF_HUB_OFFLINE=1 $(BIN)/python -m tests.bench.run $(SUITES)
 
-ui: setup ## MLflow UI on 127.0.0.1:5000 over mlruns/ (one worker, low memory)
+ui: setup ## MLflow UI on 127.0.0.1:5000 over MLFLOW_TRACKING_URI, else mlruns/ (one worker, low memory)
 	MLFLOW_DISABLE_TELEMETRY=true MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false $(BIN)/mlflow ui --host 127.0.0.1 --port 5000 --workers 1 \
-		--backend-store-uri sqlite:///mlruns/mlflow.db --default-artifact-root mlruns/artifacts
+		--backend-store-uri "$${MLFLOW_TRACKING_URI:-sqlite:///mlruns/mlflow.db}" --default-artifact-root mlruns/artifacts
 
 MODEL ?= models:/ensemble-demo@weighted-sablas_idbf-ae-conv
 PORT ?= 5001
@@ -74,9 +74,12 @@ BACKBONE ?= ae-conv
 SEED ?= 42
 EPOCHS ?= 40
 
-train: setup ## Train and register one member: make train METHOD=idbf|sablas|dh BACKBONE=ae-conv SEED=42
+# the demo's held-out towns only on the demo's data; elsewhere OOD=... names the dataset's own
+OOD ?= $(if $(filter data/highway-demo,$(DEMO_DATA)),$(DEMO_OOD),)
+
+train: setup ## Train and register one member: make train METHOD=idbf|sablas|dh BACKBONE=ae-conv SEED=42 [DEMO_DATA=DIR OOD='Town05 Town06']
 	$(CLI) train --method $(METHOD) --backbone $(BACKBONE) --seed $(SEED) --data $(DEMO_DATA) \
-		--max-epochs $(EPOCHS) --ood-towns $(DEMO_OOD)
+		--max-epochs $(EPOCHS) $(if $(strip $(OOD)),--ood-towns $(OOD),)
 
 members: setup ## List the registered members
 	$(CLI) members list

@@ -271,6 +271,10 @@ def list_members(name: str | None = None, kind: str = "member") -> pd.DataFrame:
             "name": mv.name, "version": int(mv.version), "aliases": ",".join(sorted(aliases)),
             "method": t.get("method"), "backbone": t.get("backbone"), "seed": t.get("seed"),
             "head": t.get("head"),
+            # the dataset folder it was trained on (members registered before it was tagged:
+            # its content hash), and the split's hash, which ensembles check
+            "dataset": t.get("data") or t.get("dataset_hash", "")[:12],
+            "split_hash": t.get("split_hash", ""),
             "val_bal_acc": float(t.get("val/bal_acc", "nan")),
             "val_action_bal_acc": float(t.get("val/action_bal_acc", "nan")),
             "val_state_bal_acc": float(t.get("val/state_bal_acc", "nan")),

@@ -252,7 +252,7 @@ def member_tags(cfg: TrainConfig, model, dm: SafetyDataModule, metrics: dict) ->
     return {
         "method": cfg.method, "backbone": cfg.backbone, "seed": cfg.seed, "head": model.hparams.head,
         "hparams": json.dumps(cfg.hparams, sort_keys=True), **provenance(),
-        "dataset_hash": dm.dataset_hash, "split_hash": dm.split_hash,
+        "data": str(dm.hparams.data), "dataset_hash": dm.dataset_hash, "split_hash": dm.split_hash,
         "split": json.dumps(dm.split_fingerprint(), sort_keys=True), **cfg.tags,
         **{k: f"{v:.6g}" for k, v in metrics.items()},
     }  # fmt: skip

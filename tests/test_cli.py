@@ -52,6 +52,7 @@ def test_train_then_list_members(fake_root, tracking, tmp_path, capsys):
     main(["members", "list"])
     out = capsys.readouterr().out
     assert "dh-tiny" in out and "tiny" in out
+    assert "dataset" in out and str(root) in out  # which data each member was trained on
 
 
 def test_yaml_config_with_an_unknown_key_fails_clearly(tmp_path, capsys):

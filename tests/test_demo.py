@@ -27,16 +27,19 @@ def run_notebook(report, tracking_uri):
     import nbformat
     from nbclient import NotebookClient
 
-    nb = nbformat.read(Path(__file__).parent.parent / "notebooks" / "analysis.ipynb", as_version=4)
+    folder = Path(__file__).parent.parent / "notebooks"
+    nb = nbformat.read(folder / "analysis.ipynb", as_version=4)
     os.environ["LIT_SAFETY_REPORT"] = str(report)
-    try:
+    try:  # started in notebooks/, Jupyter's default: the notebook finds the repository root
         NotebookClient(
-            nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": os.getcwd()}}
+            nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(folder)}}
         ).execute()
     finally:
         os.environ.pop("LIT_SAFETY_REPORT")
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]
     assert not [o for o in outputs if o.output_type == "error"]
+    assert sum("image/png" in o.get("data", {}) for o in outputs) >= 3  # the report's plots
+    assert not (folder / "mlruns").exists()
     assert any("Weighted averaging" in str(o.get("data", {})) for o in outputs)
     # a registered ensemble, loaded by alias through MLflow's pyfunc, filtered a batch
     assert any(

@@ -176,7 +176,7 @@ def forest(ens: list[dict], path: Path) -> Path:
         y, [f"{r['aggregation']} {r['methods']} {r['backbones']}" for r in ens], fontsize=7
     )
     ax.set_xlabel(
-        "Δ balanced action accuracy (points), 95 % CI by scenario: ○ vs mean member, □ vs best member (val)"
+        "Δ balanced action accuracy (points), 95 % CI by scenario:\n○ vs mean member, □ vs best member (chosen on val)"
     )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
