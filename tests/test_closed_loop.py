@@ -530,3 +530,29 @@ def test_objects_risk_fits_on_a_datasets_label_files_where_the_objects_decide(tm
     _, control_risk = fit_risk_baseline(root, kind="control-risk")
     gap = control_risk[unsafe[train]].mean() - control_risk[~unsafe[train]].mean()
     assert gap < 0.5 * (risk[unsafe[train]].mean() - risk[~unsafe[train]].mean())
+
+
+def test_matched_random_braking_hits_its_rate_exactly_on_each_split_with_its_own_stream():
+    from lit_safety.filter import policies
+    from lit_safety.filter.closed_loop import matched_rates
+
+    # the target's rate on each split: 6 of 40 IND steps, 1 of 10 OOD steps, 7 of 50 in all
+    rows = [{"split": "ind", "interventions": 4, "steps": 20}, {"split": "ind", "interventions": 2, "steps": 20},
+            {"split": "ood", "interventions": 1, "steps": 10}]  # fmt: skip
+    rates = matched_rates(rows)
+    assert rates == {"ind": 0.15, "ood": 0.1, "all": 0.14}
+    env, u_ref = _Scene(), np.array([1.0, 0.1])
+
+    def braked(policy, seed, split, steps=40):
+        policy.reset(seed, split=split, steps=steps)
+        return [policy.act(env, None, u_ref, True).intervened for _ in range(steps)]
+
+    a = policies.RandomBrake(rates, name="random-brake:a")
+    b = policies.RandomBrake(rates, name="random-brake:b")
+    for seed in range(5):  # exactly round(rate x steps), whatever the seed
+        assert sum(braked(a, seed, "ind")) == 6 and sum(braked(a, seed, "ood")) == 4
+    assert braked(a, 3, "ind") == braked(a, 3, "ind")  # the same seed, the same steps
+    assert braked(a, 3, "ind") != braked(b, 3, "ind")  # another baseline, its own stream
+    # a learned baseline's threshold takes the pooled rate; a plain number stays a number
+    assert policies.pooled_rate(rates) == 0.14 and policies.pooled_rate(0.2) == 0.2
+    assert sum(braked(policies.RandomBrake(0.25, name="r"), 0, "ind")) == 10

@@ -109,7 +109,7 @@ class Setting:
 _WORKER: dict = {}
 
 
-def _init_worker(setting: Setting, rates: dict[str, float]) -> None:
+def _init_worker(setting: Setting, rates: dict[str, dict[str, float]]) -> None:
     """A worker's filters. What fails here (a backbone without weights, a pool not found) is
     raised by its first episode instead: an initializer's error only breaks the pool, and the
     user would read a traceback where a one-line error is due.
@@ -137,7 +137,7 @@ def _episode_job(job: tuple) -> list[dict]:
         env.reset(seed=seed)
         style = DriverStyle.sample(rng, cfg.aggressive_fraction, cfg.explore_rate)
         driver = ReferenceDriver(style, rng, 1 / cfg.policy_hz)
-        policy.reset(seed)
+        policy.reset(seed, split=split, steps=setting.steps)
         stats = run_episode(env, driver, policy, setting.steps, cf, grid, cfg.motion_trail)
         env.close()
         rows.append({"filter": name, "scenario_type": stype, "split": split, "episode": ep, "seed": seed,
@@ -167,6 +167,19 @@ def _run(setting: Setting, jobs: list, rates: dict, workers: int, log) -> list[d
     return rows
 
 
+def matched_rates(target_rows: list[dict]) -> dict[str, float]:
+    """A target filter's intervention rate on each split and over all its steps."""
+
+    def rate(rows):
+        return sum(r["interventions"] for r in rows) / max(1, sum(r["steps"] for r in rows))
+
+    splits = sorted({r["split"] for r in target_rows})
+    return {
+        **{s: rate([r for r in target_rows if r["split"] == s]) for s in splits},
+        "all": rate(target_rows),
+    }
+
+
 def evaluate(spec_path: str, log=print) -> Path:
     """Run every filter of a spec on the same seeded episodes; write the tables and tests."""
     spec = load_spec(spec_path)
@@ -184,15 +197,14 @@ def evaluate(spec_path: str, log=print) -> Path:
     first = [f for f in spec.filters if f not in matched]
     workers = spec.workers
     rows = _run(Setting(spec, collect, steps, first), jobs, {}, workers, log)
-    if matched:  # the matched baselines need their targets' intervention rates
+    if matched:  # the matched baselines need their targets' intervention rates, per split
         rates = {}
         for f in matched:
             target = [r for r in rows if r["filter"] == match_target(f)]
-            rates[f["name"]] = sum(r["interventions"] for r in target) / max(
-                1, sum(r["steps"] for r in target)
-            )
+            rates[f["name"]] = matched_rates(target)
+            shown = ", ".join(f"{k} {v:.3f}" for k, v in rates[f["name"]].items())
             log(
-                f"[closed-loop] {f['name']}: intervening at {rates[f['name']]:.3f} of steps ({f['rate']})",
+                f"[closed-loop] {f['name']}: intervening at {shown} of steps ({f['rate']})",
                 flush=True,
             )
         rows += _run(Setting(spec, collect, steps, matched), jobs, rates, workers, log)

@@ -95,11 +95,23 @@ def paired_tests(df: pd.DataFrame, spec, n_boot: int = 2000) -> pd.DataFrame:
             # failure rate, the filter that keeps the car moving is the better one
             m = paired_mean(r, progress[a].to_numpy(), progress[b].to_numpy())
             rows.append({"filter": a, "against": b, "episodes": c.n_samples, "failure_diff": c.delta,
-                         "ci": f"[{c.ci[0]:+.3f}, {c.ci[1]:+.3f}]", "filter_only_fails": worse,
+                         "ci": f"[{c.ci[0]:+.3f}, {c.ci[1]:+.3f}]", "mdd": c.mdd, "filter_only_fails": worse,
                          "baseline_only_fails": better, "mcnemar_p": p, "fewer_failures": failure_verdict(c.ci, p),
                          "progress_diff_m": m.delta, "progress_ci": f"[{m.ci[0]:+.1f}, {m.ci[1]:+.1f}]",
                          "more_progress": interval_verdict(m.ci)})  # fmt: skip
     return pd.DataFrame(rows + pooled_tests(spec, wide, progress, r, against, matched))
+
+
+def multiplicity_note(tests: pd.DataFrame) -> str:
+    """How many verdicts the table prints, and what that means for one of them."""
+    n = len(tests)
+    if n < 2:
+        return ""
+    return (
+        f"The table prints {n} tests, each at α = 0.05 and none corrected for the others: "
+        f"about {0.05 * n:.1f} would hold by chance if no filter differed from its baseline, "
+        "so a claim is decided by a pre-registered test, not by a row here."
+    )
 
 
 def failure_verdict(ci: tuple[float, float], p: float) -> str:
@@ -185,9 +197,18 @@ def write_results(spec, rows: list[dict], log) -> Path:
     tests = paired_tests(df, spec)
     table.to_csv(folder / "closed_loop.csv", index=False)
     tests.to_csv(folder / "closed_loop_tests.csv", index=False)
-    md = (table.to_markdown(index=False, floatfmt=".3f") + operating_points(spec)
-          + "\n\nPaired tests (all episodes; failure = collision, off-road or stall):\n\n"
-          + (tests.to_markdown(index=False, floatfmt=".3f") if len(tests) else "_no learned filter_") + "\n")  # fmt: skip
+    md = (
+        table.to_markdown(index=False, floatfmt=".3f")
+        + operating_points(spec)
+        + "\n\nPaired tests (all episodes; failure = collision, off-road or stall). `mdd`: the "
+        "minimum detectable difference in failure rate (α = 0.05 two-sided, power 0.8) at the "
+        "variance these episodes show. A random-braking baseline matched to a filter brakes at "
+        "exactly that filter's rate on each split, on a stream of its own. "
+        + multiplicity_note(tests)
+        + "\n\n"
+        + (tests.to_markdown(index=False, floatfmt=".3f") if len(tests) else "_no learned filter_")
+        + "\n"
+    )
     (folder / "closed_loop.md").write_text(md)
     plot(table, folder / "closed_loop.png")
     with mlflow.start_run(experiment_id=experiment_id("closed-loop"), run_name=spec.name):

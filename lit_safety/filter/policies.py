@@ -7,6 +7,7 @@ control that drives.
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -95,7 +96,8 @@ class Policy:
 
     needs_views = False
 
-    def reset(self, seed: int) -> None:
+    def reset(self, seed: int, split: str | None = None, steps: int | None = None) -> None:
+        """Before an episode: its seed, its split (``ind``, ``ood``) and its planned steps."""
         self.rng = np.random.default_rng(seed + 7)
 
     def act(self, env, views, u_ref: np.ndarray, ref_safe: bool) -> Step:
@@ -108,13 +110,41 @@ class NoAccel(Policy):
 
 
 class RandomBrake(Policy):
-    """No perception: an intervention (``correction``) at a random fraction ``rate`` of steps."""
+    """No perception: an intervention (``correction``) at a random fraction ``rate`` of steps.
 
-    def __init__(self, rate: float, correction: str = "brake"):
-        self.rate, self.correction = rate, correction
+    ``rate``: one number, or one per split (``{"ind": .., "ood": ..}``, a matched filter's own
+    rate on each). Each episode intervenes at exactly round(rate × planned steps) of its steps,
+    drawn without replacement from a stream of this baseline's own (its ``name`` and the
+    episode's seed): a Bernoulli draw per step let the realised rate drift from the target by
+    up to a point of failures, the size of the effects under test, and baselines that shared
+    one stream drifted together.
+    """
+
+    def __init__(self, rate: float | dict[str, float], correction: str = "brake", name: str = ""):
+        self.rate, self.correction, self.name = rate, correction, name
+
+    def rate_for(self, split: str | None) -> float:
+        if isinstance(self.rate, dict):
+            return float(self.rate.get(split, self.rate.get("all", 0.0)))
+        return float(self.rate)
+
+    def reset(self, seed: int, split: str | None = None, steps: int | None = None) -> None:
+        super().reset(seed, split, steps)
+        self.rng = np.random.default_rng([seed, zlib.crc32(self.name.encode())])
+        self.t, rate = 0, self.rate_for(split)
+        planned = steps if steps is not None else 0
+        count = min(planned, int(round(rate * planned)))
+        self.braking_steps = set(self.rng.choice(planned, count, replace=False).tolist())
+        self.per_step = None if steps is not None else rate  # no plan: a draw per step
 
     def act(self, env, views, u_ref, ref_safe):
-        if self.rng.random() < self.rate:
+        t, self.t = self.t, self.t + 1
+        hit = (
+            self.rng.random() < self.per_step
+            if self.per_step is not None
+            else t in self.braking_steps
+        )
+        if hit:
             return intervene(env, u_ref, self.correction)
         return Step(u_ref)
 
@@ -176,8 +206,8 @@ class Learned(Policy):
     def timing(self) -> np.ndarray:
         return self.online.timing
 
-    def reset(self, seed: int) -> None:
-        super().reset(seed)
+    def reset(self, seed: int, split: str | None = None, steps: int | None = None) -> None:
+        super().reset(seed, split, steps)
         self.online.reset()
 
     def act(self, env, views, u_ref, ref_safe):
@@ -238,12 +268,23 @@ def qp_settings(f: dict, spec) -> dict:
             "correction": "qp" if correction in SCENE_CORRECTIONS else correction}  # fmt: skip
 
 
-def braking_rate(f: dict, rates: dict[str, float]) -> float:
-    """A braking baseline's rate: its matched target's (``rate: match:F``), else its own number."""
+def braking_rate(f: dict, rates: dict[str, dict[str, float]]) -> dict[str, float] | float:
+    """A braking baseline's rate: its matched target's on each split (``rate: match:F``:
+    {"ind": .., "ood": .., "all": ..}), else its own number.
+    """
     return rates[f["name"]] if f["name"] in rates else float(f.get("rate", 0.1))
 
 
-def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[str, Policy]:
+def pooled_rate(rate: dict[str, float] | float) -> float:
+    """One rate over every split: a learned baseline's threshold is set on training frames,
+    which are of one distribution, so it takes the target's rate over all its steps.
+    """
+    return float(rate["all"]) if isinstance(rate, dict) else float(rate)
+
+
+def build_policies(
+    spec, filters: list[dict], rates: dict[str, dict[str, float]]
+) -> dict[str, Policy]:
     """Every filter of ``filters`` by name; ``rates`` gives matched random-braking rates."""
     out: dict[str, Policy] = {}
     data = Path(spec.data)
@@ -254,11 +295,11 @@ def build_policies(spec, filters: list[dict], rates: dict[str, float]) -> dict[s
         elif kind == "no-accel":
             out[f["name"]] = NoAccel()
         elif kind == "random-brake":
-            out[f["name"]] = RandomBrake(braking_rate(f, rates), correction_of(f))
+            out[f["name"]] = RandomBrake(braking_rate(f, rates), correction_of(f), f["name"])
         elif kind in RISK_KINDS:
             from lit_safety.filter.risk_baselines import RiskBaseline, fit_risk_baseline
 
-            out[f["name"]] = RiskBaseline(*fit_risk_baseline(data, kind=kind), braking_rate(f, rates),
+            out[f["name"]] = RiskBaseline(*fit_risk_baseline(data, kind=kind), pooled_rate(braking_rate(f, rates)),
                                          correction_of(f), objects=kind == "objects-risk")  # fmt: skip
         elif kind == "oracle":
             out[f["name"]] = Oracle(f.get("horizon_s"))
