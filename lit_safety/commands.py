@@ -33,7 +33,8 @@ class PretrainConfig(DatasetConfig):
     progress: bool = True  # a progress bar
 
     def check(self, source: str = "pretrain-backbone") -> None:
-        require_positive(source, {"objects_weight": self.objects_weight}, 0)
+        require_positive(source, {"objects_weight": self.objects_weight, "seed": self.seed}, 0)
+        require_positive(source, {"epochs": self.epochs, "max_frames": self.max_frames})
 
 
 @dataclass(kw_only=True)
@@ -127,6 +128,10 @@ def run_pretrain(cfg: PretrainConfig) -> None:
 def run_embed(cfg: EmbedConfig) -> None:
     from lit_safety.backbones import create_backbone
     from lit_safety.data.embedding import PRECISIONS, embed  # torch's DataLoader, image readers
+
+    require(bool(cfg.backbone), "embed", "backbone", "at least one backbone name", cfg.backbone)
+    require_positive("embed", {"batch_frames": cfg.batch_frames})
+    require_positive("embed", {"workers": cfg.workers}, 0)
 
     shard, device = cfg.shard_of(), cfg.torch_device()
     require(cfg.precision in ("auto", *PRECISIONS), "embed", "precision",

@@ -297,3 +297,103 @@ def test_a_short_object_line_names_the_label_file_and_its_line(tmp_path):
     label.write_text("1.0 0.0\ncar 0 0 0 4.5 2.0 1.5 0 3.0 0 -100 0 1\ncar 4.0 0.5 0\n")
     with pytest.raises(DataError, match=rf"{label}:3: expected 'cls x y z l w h yaw vx vy id"):
         frame_objects(label, 8)
+
+
+def _embedded(fake_root, *names):
+    """The fake dataset with a tiny store per name (each made by a backbone of that name)."""
+    from lit_safety.data.embedding import embed
+    from lit_safety.data.scenarios import read_scenarios
+    from tests.conftest import TinyBackbone
+
+    root, _ = fake_root
+    for name in names:
+        embed(read_scenarios(root), TinyBackbone(name), progress=False, workers=0)
+    return root
+
+
+def _break_manifest(store, text):
+    (store / "manifest.json").write_text(text)
+
+
+def _truncate_array(store, _):
+    path = store / "embeddings.npy"
+    path.write_bytes(path.read_bytes()[:-64])
+
+
+def _object_array(store, _):
+    import numpy as np
+
+    np.save(store / "embeddings.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+
+
+STORE_DAMAGE = [
+    (_break_manifest, "{not json", "manifest.json: not valid JSON"),
+    (_break_manifest, "[1, 2]", "manifest.json: expected a JSON mapping, got a list"),
+    (_break_manifest, '{"format": 1}', "manifest.json: missing key(s)"),
+    (_truncate_array, None, "embeddings.npy: not a readable float16 array"),
+    (_object_array, None, "embeddings.npy: not a readable float16 array"),
+]
+
+
+@pytest.mark.parametrize("damage, arg, message", STORE_DAMAGE, ids=[m for _, _, m in STORE_DAMAGE])
+def test_a_damaged_store_is_named_not_a_traceback(fake_root, capsys, damage, arg, message):
+    root = _embedded(fake_root, "tiny")
+    damage(root / "embeddings" / "tiny", arg)
+    code, err = run(["data", "--data", str(root), "--backbones", "[tiny]"], capsys)
+    assert code == 2 and message in err, err
+
+
+def test_a_store_copied_into_another_backbones_folder_is_refused(fake_root, capsys):
+    import shutil
+
+    root = _embedded(fake_root, "tiny", "tiny2")
+    shutil.rmtree(root / "embeddings" / "tiny2")
+    shutil.copytree(root / "embeddings" / "tiny", root / "embeddings" / "tiny2")
+    code, err = run(["data", "--data", str(root), "--backbones", "[tiny2]"], capsys)
+    assert code == 2 and "backbone 'tiny', but it is read as the 'tiny2' store" in err, err
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [("{oops", "dataset.json: not valid JSON"), ("[1]", "dataset.json: expected a JSON mapping")],
+)
+def test_a_malformed_dataset_json_is_named(fake_root, capsys, text, message):
+    root, _ = fake_root
+    (root / "dataset.json").write_text(text)
+    code, err = run(["data", "--data", str(root), "--backbones", "[tiny]"], capsys)
+    assert code == 2 and message in err, err
+
+
+MORE = [
+    (["collect", "--out", "OUT", "--seed", "-1"], "seed: expected a number >= 0, got -1"),
+    (["collect", "--out", "AFILE"], "out: expected a folder to collect into (this path is a file)"),
+    (["embed", "--data", "DATA", "--backbone", "[]"], "backbone: expected at least one backbone name"),
+    (["embed", "--data", "DATA", "--backbone", "tiny", "--batch-frames", "0"], "batch_frames: expected a number >= 1"),
+    (["embed", "--data", "DATA", "--backbone", "tiny", "--workers", "-1"], "workers: expected a number >= 0"),
+    (["embed", "--data", "DATA", "--backbone", "random-vit", "--weights", "w.pt"], "random-vit: weights: expected none"),
+    (["pretrain-backbone", "--data", "DATA", "--epochs", "0", "--out", "OUT/w.safetensors"], "epochs: expected a number >= 1, got 0"),
+    (["pretrain-backbone", "--data", "DATA", "--max-frames", "0", "--out", "OUT/w.safetensors"], "max_frames: expected a number >= 1"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("argv, message", MORE, ids=[m[:40] for _, m in MORE])
+def test_values_that_would_do_nothing_or_crash_are_refused(fake_root, tmp_path, capsys, argv, message):
+    root, _ = fake_root
+    (tmp_path / "afile").write_text("not a folder")
+    where = {"OUT": str(tmp_path / "out"), "AFILE": str(tmp_path / "afile"), "DATA": str(root)}
+    argv = [a.replace("OUT", where["OUT"]) if a.startswith("OUT") else where.get(a, a) for a in argv]
+    code, err = run(argv, capsys)
+    assert code == 2 and message in err, err
+    assert not (tmp_path / "out").exists()  # nothing written
+
+
+def test_a_counterfactual_label_file_that_labels_a_frame_twice_is_refused(tmp_path):
+    from lit_safety.data.labels import DataError
+    from lit_safety.data.segments import _read_counterfactual
+
+    path = tmp_path / "s.txt"
+    path.write_text("0 1 1 none\n1 1 1 none\n0 0 1 collision\n")
+    with pytest.raises(DataError, match=r"s.txt:3: frame 0 is labelled again, differently"):
+        _read_counterfactual(path, [0, 1])
+    path.write_text("0 1 1 none\n0 1 1 none\n1 1 1 none\n")  # the same label twice: harmless
+    assert _read_counterfactual(path, [0, 1]).all()

@@ -184,3 +184,32 @@ def test_strided_training_windows_by_hand():
         2,
         7,
     ]
+
+
+def _split_lines(root, split):
+    return (root / f"{split}.txt").read_text().splitlines()
+
+
+def test_a_scenario_in_two_split_lists_is_a_leak_and_refused(fake_root):
+    root, _ = fake_root
+    leaked = _split_lines(root, "train")[0]
+    (root / "test.txt").write_text("\n".join([*_split_lines(root, "test"), leaked]) + "\n")
+    with pytest.raises(DataError, match=r"test.txt:\d+: scenario .* is already listed at train.txt:1"):
+        read_scenarios(root)
+
+
+def test_a_split_list_naming_a_scenario_that_does_not_exist_is_refused(fake_root):
+    root, _ = fake_root
+    ghost = "type001_subtype0001_accident Town09_type001_subtype0001_scenario09999"
+    (root / "val.txt").write_text("\n".join([*_split_lines(root, "val"), ghost]) + "\n")
+    with pytest.raises(DataError, match="does not have: Town09_type001_subtype0001_scenario09999"):
+        read_scenarios(root)
+
+
+def test_a_scenario_missing_from_the_split_lists_is_an_error_not_a_redraw(fake_root):
+    root, _ = fake_root
+    lines = _split_lines(root, "train")
+    dropped = lines[0].split()[1]
+    (root / "train.txt").write_text("\n".join(lines[1:]) + "\n")
+    with pytest.raises(DataError, match=f"in no split list .*{dropped}"):
+        read_scenarios(root)

@@ -18,6 +18,7 @@ from lit_safety.backbones.base import (
     Preprocess,
     weights_dir,
 )
+from lit_safety.config import ConfigError
 from lit_safety.registry import BACKBONES
 
 if TYPE_CHECKING:  # annotations only: transformers loads when a ViT is built
@@ -159,4 +160,6 @@ class RandomViT(ViTBackbone):
             torch.manual_seed(seed)
             super().__init__(config, "mean", Preprocess(image_size, (0.5,) * 3, (0.5,) * 3))
         if weights:
-            raise ValueError("random-vit has seeded random weights; it takes no --weights")
+            raise ConfigError(
+                f"random-vit: weights: expected none (its weights are seeded and random), got {weights!r}"
+            )

@@ -47,6 +47,14 @@ class CollectConfig:
         require_positive(src, {"episodes_per_type": self.episodes_per_type, "policy_hz": self.policy_hz,
                                "workers": self.workers, "view_size": self.view_size}, 1)  # fmt: skip
         require_positive(src, {"seconds": self.seconds}, 0.2)
+        require_positive(src, {"seed": self.seed}, 0)
+        require(
+            not Path(self.out).exists() or Path(self.out).is_dir(),
+            src,
+            "out",
+            "a folder to collect into (this path is a file)",
+            self.out,
+        )
         require_positive(src, {"vehicles": self.vehicles, "after_crash_frames": self.after_crash_frames,
                                "train_episodes": self.train_episodes, "val_episodes": self.val_episodes}, 0)  # fmt: skip
         require(self.view_size >= 16, src, "view_size", "at least 16 pixels", self.view_size)

@@ -108,7 +108,8 @@ class SafetyDataModule(L.LightningDataModule):
         hp = self.hparams
         scenarios = read_scenarios(hp.data, hp.cameras, hp.labels, hp.window)
         stores = {
-            b: EmbeddingStore(store_path(scenarios, b, hp.store_root)) for b in self.backbones
+            b: EmbeddingStore(store_path(scenarios, b, hp.store_root), backbone=b)
+            for b in self.backbones
         }
         if len({s.dataset_hash for s in stores.values()}) > 1:
             found = "; ".join(

@@ -12,6 +12,7 @@ rule below applied to per-frame collision flags (the highway-env collector write
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,6 +37,21 @@ def town_of(scenario: str) -> str:
 
 class DataError(ValueError):
     """Bad input on disk; the message names the file, the field and what was expected."""
+
+
+def read_json_mapping(path) -> dict:
+    """A JSON file that holds one mapping (``dataset.json``, a store's manifest); anything else
+    is a ``DataError`` naming the file.
+    """
+    try:
+        value = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise DataError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+    except UnicodeDecodeError:
+        raise DataError(f"{path}: not a text file") from None
+    if not isinstance(value, dict):
+        raise DataError(f"{path}: expected a JSON mapping, got a {type(value).__name__}")
+    return value
 
 
 def state_is_safe(label: np.ndarray) -> np.ndarray:

@@ -20,7 +20,7 @@ import pandas as pd
 from PIL import Image
 
 from lit_safety.data.digests import image_digests
-from lit_safety.data.labels import COUNTERFACTUAL, EGO, DataError, town_of
+from lit_safety.data.labels import COUNTERFACTUAL, EGO, DataError, read_json_mapping, town_of
 from lit_safety.data.segments import (
     read_collision_flags,
     segments_from_counterfactual,
@@ -163,7 +163,7 @@ def read_scenarios(
     if not root.is_dir():
         raise DataError(f"{root}: dataset folder does not exist")
     info_path = root / DATASET_INFO
-    info = json.loads(info_path.read_text()) if info_path.exists() else {}
+    info = read_json_mapping(info_path) if info_path.exists() else {}
     cameras = tuple(cameras or info.get("cameras") or DEEPACCIDENT_CAMERAS)
     image_ext = info.get("image_ext", "jpg")
     types = sorted(p.name for p in root.iterdir() if (p / EGO / "label").is_dir())
@@ -177,6 +177,7 @@ def read_scenarios(
     frames = pd.concat(
         [_read_type(root, t, cameras, image_ext, images) for t in types], ignore_index=True
     )
+    check_split_lists(root, split_of, frames.scenario.unique())
     frames["split"] = frames.scenario.map(split_of).astype(object)
 
     revised = sorted(root.glob("*_revised.txt"))
@@ -196,7 +197,11 @@ def read_scenarios(
 
 
 def _read_split_files(root: Path) -> dict[str, str]:
+    """{scenario: split} of the split lists; a scenario listed twice is refused, naming both
+    places (in two splits it would be a train/test leak).
+    """
     out: dict[str, str] = {}
+    where: dict[str, str] = {}
     for split in SPLITS:
         path = root / f"{split}.txt"
         if not path.exists():
@@ -209,8 +214,35 @@ def _read_split_files(root: Path) -> dict[str, str]:
                 raise DataError(
                     f"{path}:{i}: expected '<scenario_type> <scenario_name>', got {line!r}"
                 )
-            out[parts[1]] = split
+            if parts[1] in where:
+                raise DataError(
+                    f"{path}:{i}: scenario {parts[1]} is already listed at {where[parts[1]]}: "
+                    "a scenario belongs to one split"
+                )
+            out[parts[1]], where[parts[1]] = split, f"{path.name}:{i}"
     return out
+
+
+def check_split_lists(root: Path, split_of: dict[str, str], scenarios) -> None:
+    """Every listed scenario exists, and where lists exist every scenario is in one: a missing
+    one would otherwise send the split to a seeded redraw of all of them.
+    """
+    if not split_of:
+        return
+    known = set(scenarios)
+    ghosts = sorted(set(split_of) - known)
+    if ghosts:
+        raise DataError(
+            f"{root}: the split lists name {len(ghosts)} scenario(s) the dataset does not have: "
+            f"{', '.join(ghosts[:5])}{' …' if len(ghosts) > 5 else ''}"
+        )
+    unlisted = sorted(known - set(split_of))
+    if unlisted:
+        raise DataError(
+            f"{root}: {len(unlisted)} scenario(s) are in no split list (train.txt, val.txt, "
+            f"test.txt): {', '.join(unlisted[:5])}{' …' if len(unlisted) > 5 else ''}; list "
+            "them, or remove the lists to split by seed"
+        )
 
 
 def _read_type(root: Path, scenario_type: str, cameras: tuple[str, ...], ext: str,

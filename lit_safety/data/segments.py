@@ -86,7 +86,10 @@ def _read_counterfactual(path: Path, frames: list[int]) -> np.ndarray:
             raise DataError(
                 f"{path}:{i}: expected '<frame> <action safe 0|1> <state safe 0|1> <failure>', got {line!r}"
             )
-        out[int(parts[0])] = (parts[2] == "1", parts[1] == "1")
+        frame, labels = int(parts[0]), (parts[2] == "1", parts[1] == "1")
+        if frame in out and out[frame] != labels:
+            raise DataError(f"{path}:{i}: frame {frame} is labelled again, differently")
+        out[frame] = labels
     missing = [f for f in frames if f not in out]
     if missing:
         raise DataError(f"{path}: no counterfactual label for frames {missing[:5]}")

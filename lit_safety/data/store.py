@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lit_safety.data.labels import DataError
+from lit_safety.data.labels import DataError, read_json_mapping
 from lit_safety.data.scenarios import ScenarioSet
 
 MANIFEST, PROGRESS, ARRAY, INDEX, LAYOUT = (
@@ -42,10 +42,25 @@ def store_path(
     return Path(root or scenarios.root / "embeddings") / backbone
 
 
-class EmbeddingStore:
-    """A finished store; opening an unfinished or inconsistent one raises ``DataError``."""
+MANIFEST_KEYS = (
+    "format",
+    "backbone",
+    "dataset_hash",
+    "frames",
+    "cameras",
+    "embed_dim",
+    "weights_hash",
+)
 
-    def __init__(self, path: str | os.PathLike):
+
+class EmbeddingStore:
+    """A finished store; opening an unfinished or inconsistent one raises ``DataError``.
+
+    ``backbone``: the backbone the caller reads it as (its folder's name); a store whose
+    manifest names another (a store copied into the wrong folder) is refused.
+    """
+
+    def __init__(self, path: str | os.PathLike, backbone: str | None = None):
         self.path = Path(path)
         manifest = self.path / MANIFEST
         if not manifest.exists():
@@ -55,12 +70,25 @@ class EmbeddingStore:
                 else ""
             )
             raise DataError(f"{manifest}: no embedding store manifest{hint}")
-        self.manifest = json.loads(manifest.read_text())
+        self.manifest = read_json_mapping(manifest)
         if self.manifest.get("format") != FORMAT_VERSION:
             raise DataError(
                 f"{manifest}: format {self.manifest.get('format')}, expected {FORMAT_VERSION}"
             )
-        self.array = np.load(self.path / ARRAY, mmap_mode="r")
+        missing = [k for k in MANIFEST_KEYS if k not in self.manifest]
+        if missing:
+            raise DataError(f"{manifest}: missing key(s) {missing}")
+        if backbone is not None and self.manifest["backbone"] != backbone:
+            raise DataError(
+                f"{manifest}: backbone {self.manifest['backbone']!r}, but it is read as the "
+                f"{backbone!r} store; embed {backbone} into it again"
+            )
+        try:
+            self.array = np.load(self.path / ARRAY, mmap_mode="r")
+        except FileNotFoundError:
+            raise DataError(f"{self.path / ARRAY}: missing; run `lit-safety embed` again") from None
+        except ValueError as e:  # truncated, or an object array that cannot be memory-mapped
+            raise DataError(f"{self.path / ARRAY}: not a readable float16 array ({e})") from None
         want = (self.manifest["frames"], len(self.manifest["cameras"]), self.manifest["embed_dim"])
         if self.array.shape != want or self.array.dtype != np.float16:
             raise DataError(
