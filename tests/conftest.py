@@ -165,3 +165,15 @@ def fresh_tracking(tmp_path, monkeypatch):
     uri = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
     return uri
+
+
+@pytest.fixture
+def quick_learner(monkeypatch):
+    """The baselines' gradient boosting with fewer rounds and unweighted classes (scikit-learn
+    bins weighted samples by weighted percentiles: seconds a fit, even on small data): for
+    tests whose answers need neither, so the suite keeps its budget.
+    """
+    from lit_safety.ensembles import baselines
+
+    monkeypatch.setitem(baselines.LEARNER, "max_iter", 40)
+    monkeypatch.setitem(baselines.LEARNER, "class_weight", None)

@@ -377,11 +377,15 @@ MORE = [
 
 
 @pytest.mark.parametrize("argv, message", MORE, ids=[m[:40] for _, m in MORE])
-def test_values_that_would_do_nothing_or_crash_are_refused(fake_root, tmp_path, capsys, argv, message):
+def test_values_that_would_do_nothing_or_crash_are_refused(
+    fake_root, tmp_path, capsys, argv, message
+):
     root, _ = fake_root
     (tmp_path / "afile").write_text("not a folder")
     where = {"OUT": str(tmp_path / "out"), "AFILE": str(tmp_path / "afile"), "DATA": str(root)}
-    argv = [a.replace("OUT", where["OUT"]) if a.startswith("OUT") else where.get(a, a) for a in argv]
+    argv = [
+        a.replace("OUT", where["OUT"]) if a.startswith("OUT") else where.get(a, a) for a in argv
+    ]
     code, err = run(argv, capsys)
     assert code == 2 and message in err, err
     assert not (tmp_path / "out").exists()  # nothing written

@@ -17,8 +17,12 @@ from tests.conftest import TinyBackbone, private_tracking_store
 from tests.fake_deepaccident import FakeSpec, make_fake_deepaccident
 
 QUIET = dict(log=lambda *a, **k: None)
-# one xdist worker runs this module (make test: --dist loadgroup), so its registry is built once
-pytestmark = pytest.mark.xdist_group("ensemble-registry")
+# one xdist worker runs this module (make test: --dist loadgroup), so its registry is built once;
+# these tests check the tables and the registry, not how well a baseline learns
+pytestmark = [
+    pytest.mark.xdist_group("ensemble-registry"),
+    pytest.mark.usefixtures("quick_learner"),
+]
 
 
 @pytest.fixture(scope="module")

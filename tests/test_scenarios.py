@@ -194,7 +194,9 @@ def test_a_scenario_in_two_split_lists_is_a_leak_and_refused(fake_root):
     root, _ = fake_root
     leaked = _split_lines(root, "train")[0]
     (root / "test.txt").write_text("\n".join([*_split_lines(root, "test"), leaked]) + "\n")
-    with pytest.raises(DataError, match=r"test.txt:\d+: scenario .* is already listed at train.txt:1"):
+    with pytest.raises(
+        DataError, match=r"test.txt:\d+: scenario .* is already listed at train.txt:1"
+    ):
         read_scenarios(root)
 
 

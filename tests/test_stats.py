@@ -198,7 +198,7 @@ def test_unscored_frames_count_in_no_accuracy():
     assert auc(np.array([[0.9, 0.1, 0.0, 1.0]]), labels) == 1.0
 
 
-def test_proprioception_finds_an_answer_in_the_speed_that_the_controls_miss():
+def test_proprioception_finds_an_answer_in_the_speed_that_the_controls_miss(quick_learner):
     """A label set by the ego's speed alone (unsafe above 25 m/s): the learner given the speed
     history finds it; the control-only learner, which lacks it, stays near chance."""
     speed = np.random.default_rng(2).uniform(10, 35, 1800)
@@ -221,7 +221,7 @@ def test_proprioception_finds_an_answer_in_the_speed_that_the_controls_miss():
     )
 
 
-def test_the_probes_read_what_the_embeddings_hold():
+def test_the_probes_read_what_the_embeddings_hold(quick_learner):
     """Synthetic windows whose label lies in the embeddings (and the control in the band): both
     probes, fitted on principal components of the training frames, find it."""
     from lit_safety.data.synthetic import SyntheticDataModule
