@@ -194,3 +194,30 @@ def test_members_trained_on_another_split_are_refused(registry, monkeypatch):
     with pytest.raises(SpecError, match=r"idbf-tiny:\d+ was trained on another split"):
         build_ensembles(str(path), **QUIET)
     assert not (tmp / "reports" / "other-split").exists()
+
+
+def test_an_aggregator_plugin_reaches_table_1_its_claims_and_its_plots(registry, monkeypatch):
+    """The worked example ``unanimous`` (one file, registered) named in a spec's aggregations:
+    its rows, claims and plot colours come from the registry, with no table code to edit."""
+    tmp, root = registry
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp / 'mlruns' / 'mlflow.db'}")
+    path = ensemble_spec(tmp, root, name="plug", methods=["idbf", "dh"], backbones=["tiny"], large={},
+                         table2={}, consensus={}, register=False, aggregations=["unanimous", "majority"])  # fmt: skip
+    folder = build_ensembles(str(path), **QUIET)
+    t1 = pd.read_csv(folder / "table1.csv")
+    groups = list(dict.fromkeys(t1["Aggr. method"]))
+    assert groups[:2] == ["Unanimity", "Majority voting"] and "Weighted averaging" not in groups
+    claims = json.loads((folder / "claims.json").read_text())
+    assert any(c["claim"].startswith("Unanimity IDBF tiny") for c in claims)
+    from lit_safety.ensembles.report import colour_legend
+
+    rows = json.loads((folder / "results.json").read_text())["table1"]
+    assert (
+        colour_legend([r for r in rows if r["aggregation"] != "member"])
+        == "blue unanimous, orange majority"
+    )
+    bad = ensemble_spec(tmp, root, name="bad", aggregations=["consensus"])
+    with pytest.raises(
+        SpecError, match="aggregations: 'consensus' is not an aggregator Table 1 can build"
+    ):
+        build_ensembles(str(bad), **QUIET)

@@ -18,3 +18,8 @@ def create_aggregator(name: str, **kwargs):
 
 def aggregator_names() -> list[str]:
     return AGGREGATORS.names()
+
+
+def aggregator_title(name: str) -> str:
+    """A registered aggregator's name in the tables (its ``title``, else its registry name)."""
+    return AGGREGATORS.get(name).title or name

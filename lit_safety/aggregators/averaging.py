@@ -25,6 +25,8 @@ def weighted(values: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
 
 @AGGREGATORS.register("uniform")
 class UniformAverage(Aggregator):
+    title = "Averaging (w=1/N)"
+
     kind = "average"
 
     def weights(self, out: Outputs) -> torch.Tensor:
@@ -74,6 +76,8 @@ class UniformAverage(Aggregator):
 
 @AGGREGATORS.register("weighted")
 class WeightedAverage(UniformAverage):
+    title = "Weighted averaging"
+
     """Weights w = softmax(logits), trained on validation with L = L_safe + λ L_unsafe (ReLU
     losses, members frozen). λ defaults to the validation split's safe/unsafe ratio (> 1).
     """

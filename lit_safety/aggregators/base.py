@@ -57,6 +57,10 @@ def unsafe_votes(values: np.ndarray) -> np.ndarray | None:
 class Aggregator:
     #: "average" ensembles are scored with the ReLU-loss EIR, "vote" ones with the 0-1 EIR
     kind = "vote"
+    #: the row group's name in Table 1 (the registry name where empty)
+    title = ""
+    #: whether Table 1 can build it from a pool alone (consensus needs its roles: its own table)
+    from_pool = True
 
     def fit(self, val: Outputs) -> None:
         """Learn from the validation split (never the test split); most aggregators need nothing."""

@@ -21,6 +21,9 @@ from lit_safety.stats import class_accuracies
 
 @AGGREGATORS.register("consensus")
 class Consensus(Aggregator):
+    title = "Consensus"
+    from_pool = False  # M1, M2 and M3 are chosen by the spec's consensus set-ups
+
     def __init__(self, m1: str, m2: str, m3: list[str], unsafe_acc: dict[str, float] | None = None):
         self.m1, self.m2, self.m3 = m1, m2, list(m3)
         self.unsafe_acc = dict(unsafe_acc or {})

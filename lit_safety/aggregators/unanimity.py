@@ -15,6 +15,8 @@ from lit_safety.registry import AGGREGATORS
 
 @AGGREGATORS.register("unanimous")
 class Unanimity(Aggregator):
+    title = "Unanimity"
+
     def decide(self, out: Outputs) -> Decision:
         state = (out.state[out.is_cbf] >= 0).all(0) if out.is_cbf.any() else None
         return Decision(action=(out.action >= 0).all(0), state=state)

@@ -19,6 +19,8 @@ def majority(votes: torch.Tensor) -> torch.Tensor:
 
 @AGGREGATORS.register("majority")
 class MajorityVote(Aggregator):
+    title = "Majority voting"
+
     def decide(self, out: Outputs) -> Decision:
         action_votes = out.action >= 0
         extra = {"action_votes": action_votes}

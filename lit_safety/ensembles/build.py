@@ -10,7 +10,7 @@ import itertools
 
 import numpy as np
 
-from lit_safety.aggregators import create_aggregator
+from lit_safety.aggregators import aggregator_title, create_aggregator
 from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.data.labels import DataError
 from lit_safety.data.objects import OBJECTS
@@ -29,12 +29,6 @@ from lit_safety.ensembles.scoring import Bank, ensemble_scores, labels, member_s
 from lit_safety.ensembles.spec import EnsembleSpec, MemberRef, SpecError
 from lit_safety.members import load_member, registered_name
 from lit_safety.stats import balanced_accuracy, paired_balanced
-
-AGGREGATIONS = {
-    "majority": "Majority voting",
-    "uniform": "Averaging (w=1/N)",
-    "weighted": "Weighted averaging",
-}
 
 
 def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=print) -> Bank:
@@ -174,7 +168,8 @@ def table1(spec: EnsembleSpec, pools: dict[str, list[MemberRef]], bank: Bank, sp
     )
     rs = bank.resamples.get(split)
     decisions = {}  # (aggregation, methods, backbones) -> test action decisions, for paired claims
-    for agg_name, label in AGGREGATIONS.items():
+    for agg_name in spec.aggregations:
+        label = aggregator_title(agg_name)
         for methods in spec.combos():
             for backbones in backbone_combos:
                 refs = [r for m in methods for b in backbones for r in pools[registered_name(m, b)]]

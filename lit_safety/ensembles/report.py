@@ -123,7 +123,18 @@ def write_table(df: pd.DataFrame, folder: Path, stem: str) -> None:
         os.replace(tmp, folder / f"{stem}.{ext}")
 
 
-AGGREGATION_COLOURS = {"majority": "C0", "uniform": "C1", "weighted": "C2"}
+COLOUR_NAMES = ("blue", "orange", "green", "red", "purple", "brown", "pink", "grey")
+
+
+def colours(rows: list[dict]) -> dict[str, str]:
+    """Each aggregation's colour, in the order the rows give them (the spec's ``aggregations``)."""
+    order = list(dict.fromkeys(r["aggregation"] for r in rows))
+    return {name: f"C{i % len(COLOUR_NAMES)}" for i, name in enumerate(order)}
+
+
+def colour_legend(rows: list[dict]) -> str:
+    """The plots' colours in words: "blue majority, orange uniform, ..."."""
+    return ", ".join(f"{COLOUR_NAMES[int(c[1:])]} {name}" for name, c in colours(rows).items())
 
 
 def _bars(
@@ -138,7 +149,7 @@ def _bars(
     ax.bar(
         range(len(ens)),
         values,
-        color=[AGGREGATION_COLOURS.get(r["aggregation"], "C3") for r in ens],
+        color=[colours(ens)[r["aggregation"]] for r in ens],
     )
     ax.axhline(0, color="k", lw=0.8)
     if overlay:
@@ -168,7 +179,7 @@ def forest(ens: list[dict], path: Path) -> Path:
             c = r.get(key)
             if not c:
                 continue
-            colour = AGGREGATION_COLOURS.get(r["aggregation"], "C3")
+            colour = colours(ens)[r["aggregation"]]
             ax.errorbar(100 * c["delta"], yi + offset, xerr=[[100 * (c["delta"] - c["ci"][0])], [100 * (c["ci"][1] - c["delta"])]],
                         fmt=marker, color=colour, ms=4, capsize=2)  # fmt: skip
     ax.axvline(0, color="k", lw=0.8)
@@ -189,10 +200,15 @@ def plots(t1: list[dict], folder: Path) -> list[Path]:
     eir = [100 * (r.get("action_eir") or 0) for r in ens]
     return [
         forest(ens, folder / "ensemble_vs_members.png"),
-        _bars(ens, eir, "action EIR (%)",
-              "Action EIR per ensemble; blue majority (0-1 loss, empirical), orange uniform and green weighted "
-              "(ReLU loss, >= 0 by convexity)", folder / "eir.png"),
-    ]  # fmt: skip
+        _bars(
+            ens,
+            eir,
+            "action EIR (%)",
+            f"Action EIR per ensemble ({colour_legend(ens)}); votes by the 0-1 loss (empirical), "
+            "averages by the ReLU loss (>= 0 by convexity)",
+            folder / "eir.png",
+        ),
+    ]
 
 
 def vision_frame(rows: list[dict]) -> pd.DataFrame:

@@ -14,6 +14,7 @@ from lit_safety.config import ConfigError, DataConfig, load_config
 from lit_safety.members import pool_versions, registered_name
 
 # Table 1's rows: each method alone, all three, and the two CBFs (those the spec's methods allow)
+PAPER_AGGREGATIONS = ("majority", "uniform", "weighted")
 PAPER_COMBOS = (("idbf",), ("sablas",), ("dh",), ("sablas", "idbf", "dh"), ("sablas", "idbf"))
 
 
@@ -56,9 +57,21 @@ class EnsembleSpec(DataConfig):
     source: str = "spec"
     method_combos: list[list[str]] | None = None  # Table 1's method rows; None: PAPER_COMBOS
     register: bool = True  # each Table 1 ensemble as a version of ensemble-<name> (registered.py)
+    # Table 1's aggregations, in its order (the plots' colours follow it): registry names
+    aggregations: list[str] = field(default_factory=lambda: list(PAPER_AGGREGATIONS))
 
     def check(self, source: str) -> None:
         self.check_data(source)
+        from lit_safety.aggregators import AGGREGATORS
+
+        for name in self.aggregations:
+            known = name in AGGREGATORS and AGGREGATORS.get(name).from_pool
+            if not known:
+                usable = [n for n in AGGREGATORS.names() if AGGREGATORS.get(n).from_pool]
+                raise SpecError(f"{source}: aggregations: {name!r} is not an aggregator Table 1 can "
+                                f"build from a pool; expected among {usable}")  # fmt: skip
+        if not self.aggregations:
+            raise SpecError(f"{source}: aggregations: expected at least one")
         for combo in self.method_combos or []:
             if not isinstance(combo, list) or not combo or set(combo) - set(self.methods):
                 raise SpecError(f"{source}: method_combos: {combo!r} must be a non-empty list of "

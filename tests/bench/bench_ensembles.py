@@ -75,17 +75,11 @@ def main(segments: int = 8000) -> None:
         ("without weighted rows", None),
         ("all rows", {"steps": 300, "lr": 0.05}),
     ):
-        import lit_safety.ensembles.build as build
-
-        saved = dict(build.AGGREGATIONS)
-        if weights is None:
-            build.AGGREGATIONS.pop("weighted")
+        spec.aggregations = ["majority", "uniform", *(["weighted"] if weights else [])]
         spec.weights = weights or {}
         t = time.perf_counter()
         rows = table1(spec, pools, bank)
         elapsed = time.perf_counter() - t
-        build.AGGREGATIONS.clear()
-        build.AGGREGATIONS.update(saved)
         print(
             f"Table 1 from cached outputs, {segments} segments ({len(bank.resamples['test'].names)} scenarios) x 30 "
             f"members, {len(rows)} rows ({label}), {RESAMPLES} scenario-level resamples, each ensemble row with "
