@@ -201,16 +201,6 @@ def load_member_dir(folder: str | os.PathLike):
     return model.eval()
 
 
-def log_member_artifacts(folder: Path, run_id: str, model=None) -> None:
-    """The run's ``member`` artifact: an MLflow model (``filter/pyfunc.py``) holding the files."""
-    from lit_safety.ensembles.artifact import FittedEnsemble
-    from lit_safety.filter import pyfunc
-
-    client()
-    model = load_member_dir(folder) if model is None else model
-    pyfunc.log_model(run_id, "member", {"member": str(folder)}, FittedEnsemble.of_member(model))
-
-
 def create_version(run_id: str, name: str, tags: dict, artifact: str = "member",
                    model_tags: dict | None = None) -> str:  # fmt: skip
     """A new version of ``name`` whose files are the run's ``artifact`` (an MLflow model)."""

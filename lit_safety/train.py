@@ -35,7 +35,6 @@ from lit_safety.members import (
     check_reachable,
     create_version,
     experiment_id,
-    log_member_artifacts,
     provenance,
     registered_name,
     save_member,
@@ -234,6 +233,8 @@ def train_member(
     version = None
     if logger is not None:
         try:
+            from lit_safety.filter.pyfunc import log_member_artifacts  # mlflow.pyfunc: only here
+
             log_member_artifacts(folder, run_id)
             if cfg.register:
                 version = create_version(run_id, name, member_tags(cfg, model, dm, metrics))

@@ -143,13 +143,8 @@ def test_an_ensemble_from_registry_references(tracking, tmp_path):
     import mlflow
 
     from lit_safety.ensembles.registered import ensemble_from_registry
-    from lit_safety.members import (
-        client,
-        create_version,
-        experiment_id,
-        log_member_artifacts,
-        save_member,
-    )
+    from lit_safety.filter.pyfunc import log_member_artifacts
+    from lit_safety.members import client, create_version, experiment_id, save_member
 
     client()
     for i, model in enumerate(members(2)):  # an iDBF and a SABLAS member, each in its own run

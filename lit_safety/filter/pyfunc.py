@@ -24,15 +24,15 @@ import numpy as np
 import torch
 from mlflow.pyfunc import PythonModel
 
+from lit_safety.ensembles.artifact import FittedEnsemble, load_bundle
+from lit_safety.members import client, load_member_dir
+
 PREFIX = "embeddings/"
 ENTRY = Path(__file__).with_name("pyfunc_entry.py")
 
 
 def load_artifact(artifacts: dict):
     """The FittedEnsemble of a model's artifacts: an ensemble folder, or one member's."""
-    from lit_safety.ensembles.artifact import FittedEnsemble, load_bundle
-    from lit_safety.members import load_member_dir
-
     if "ensemble" in artifacts:
         return load_bundle(artifacts["ensemble"])
     return FittedEnsemble.of_member(load_member_dir(artifacts["member"]))
@@ -123,3 +123,12 @@ def log_model(run_id: str, artifact_path: str, artifacts: dict[str, str], ensemb
             mlflow.log_artifacts(str(tmp / "model"), artifact_path=artifact_path)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def log_member_artifacts(folder: Path, run_id: str, model=None) -> None:
+    """The run's ``member`` artifact: an MLflow model holding the member's files, served as an
+    ensemble of one. Here, above the member registry, so that ``members`` imports no filter.
+    """
+    client()
+    model = load_member_dir(folder) if model is None else model
+    log_model(run_id, "member", {"member": str(folder)}, FittedEnsemble.of_member(model))
