@@ -10,7 +10,7 @@ from lit_safety.data.highway import CollectConfig, collect
 from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.synthetic import SyntheticDataModule
 from lit_safety.filter.closed_loop import evaluate
-from lit_safety.filter.policies import SpecError
+from lit_safety.filter.policy import SpecError
 from lit_safety.members import client
 from lit_safety.train import TrainConfig, train_member
 
@@ -128,7 +128,8 @@ def spec_file(tmp_path, filters) -> str:
 
 def test_every_registry_aggregation_is_a_closed_loop_filter_and_others_are_named(tmp_path):
     from lit_safety.filter.closed_loop import load_spec
-    from lit_safety.filter.policies import SpecError, filter_kinds
+    from lit_safety.filter.policies import filter_kinds
+    from lit_safety.filter.policy import SpecError
 
     assert {"uniform", "weighted", "majority", "consensus", "member", "average"} <= set(
         filter_kinds()
@@ -147,7 +148,7 @@ def test_every_registry_aggregation_is_a_closed_loop_filter_and_others_are_named
 
 
 def test_weighted_and_consensus_filters_check_their_members():
-    from lit_safety.filter.policies import SpecError, learned_aggregator
+    from lit_safety.filter.policy import SpecError, learned_aggregator
 
     keys = ["idbf:1", "idbf:2"]
     agg = learned_aggregator({"name": "w", "aggregation": "weighted", "weights": [0.3, 0.7]}, keys)
@@ -238,7 +239,7 @@ def test_the_paired_progress_difference_is_resampled_by_episode():
 def test_a_filter_of_members_from_different_splits_is_refused():
     from lit_safety.ensembles.spec import MemberRef
     from lit_safety.filter.operating_point import check_one_split
-    from lit_safety.filter.policies import SpecError
+    from lit_safety.filter.policy import SpecError
 
     ref = lambda v, h: MemberRef("idbf-x", v, "idbf", "x", "member", "", "", h)  # noqa: E731
     check_one_split("ok", [ref("1", "aaa"), ref("2", "aaa"), ref("3", "")])  # "": not recorded

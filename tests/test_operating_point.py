@@ -75,7 +75,7 @@ def test_a_closed_loop_filter_at_the_calibrated_margin_intervenes_on_that_share(
         set_operating_points,
         training_outputs,
     )
-    from lit_safety.filter.policies import SpecError
+    from lit_safety.filter.policy import SpecError
     from lit_safety.filter.safety_filter import SafetyFilter
     from lit_safety.members import client, load_member
     from lit_safety.train import TrainConfig, train_member

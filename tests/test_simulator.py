@@ -15,7 +15,7 @@ from lit_safety.data.simulator import (
 )
 from lit_safety.filter.closed_loop import run_episode
 from lit_safety.filter.closed_loop_report import mark_failures
-from lit_safety.filter.policies import Policy, Step
+from lit_safety.filter.policy import Policy, Step
 
 CF = Counterfactual()
 

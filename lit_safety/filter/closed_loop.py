@@ -50,7 +50,8 @@ from lit_safety.data.views import observe, view_grid
 from lit_safety.filter.closed_loop_report import write_results
 from lit_safety.filter.closed_loop_spec import ClosedLoopSpec, load_spec  # noqa: F401 (read here too)
 from lit_safety.filter.operating_point import set_operating_points
-from lit_safety.filter.policies import RISK_KINDS, Policy, build_policies, match_target
+from lit_safety.filter.policies import build_policies
+from lit_safety.filter.policy import RISK_KINDS, Policy, match_target
 from lit_safety.filter.risk_baselines import risk_baseline_data
 
 

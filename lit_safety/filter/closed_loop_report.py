@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from lit_safety.filter.policies import BASELINES, ORACLES, match_target
+from lit_safety.filter.policy import BASELINES, ORACLES, match_target
 from lit_safety.members import experiment_id, provenance
 from lit_safety.stats import Resamples, mcnemar_p, paired_mean, sign_flip_p, wilson
 from lit_safety.stats import verdict as interval_verdict

@@ -10,15 +10,8 @@ from dataclasses import dataclass, field
 from lit_safety.config import is_number, load_config, require, require_positive
 from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
 from lit_safety.filter.operating_point import check_margin, margin_rate
-from lit_safety.filter.policies import (
-    ENSEMBLE,
-    ORACLES,
-    SpecError,
-    corrections_of,
-    ensemble_selector,
-    filter_kinds,
-    match_target,
-)
+from lit_safety.filter.policies import ensemble_selector, filter_kinds
+from lit_safety.filter.policy import ENSEMBLE, ORACLES, SpecError, corrections_of, match_target
 
 # a filter's keys; ``replica_of`` is set by ``pools:`` (replicate_pools), not by hand
 FILTER_KEYS = {"name", "aggregation", "members", "solver", "rate", "fallback", "metric", "weights",

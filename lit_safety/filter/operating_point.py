@@ -17,7 +17,7 @@ import torch
 from lit_safety.config import is_number
 from lit_safety.ensembles.outputs import Outputs, member_outputs
 from lit_safety.ensembles.spec import resolve
-from lit_safety.filter.policies import SpecError, learned_aggregator
+from lit_safety.filter.policy import SpecError, learned_aggregator
 from lit_safety.members import client, load_member
 
 RATE = "rate:"

@@ -13,7 +13,7 @@ import numpy as np
 
 from lit_safety.data.matching import HISTORY, control_history
 from lit_safety.ensembles.baselines import LEARNER, NAME, OBJECTS_NAME, features, true_proba
-from lit_safety.filter.policies import RISK_KINDS, Policy, SpecError, Step, intervene
+from lit_safety.filter.policy import RISK_KINDS, Policy, SpecError, Step, intervene
 
 # a closed-loop kind -> the report baseline whose learner and features it uses
 BASELINE_OF = dict(zip(RISK_KINDS, (NAME, OBJECTS_NAME), strict=True))

@@ -1,0 +1,117 @@
+"""The interface of a closed-loop filter: what a ``Policy`` returns each step, the kinds of
+filter a spec may name, and the errors a spec raises.
+
+Below ``policies`` (the filters themselves), ``operating_point`` and ``risk_baselines``, which
+all build on it: imports run one way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lit_safety.aggregators import create_aggregator
+from lit_safety.config import ConfigError
+from lit_safety.data.simulator import BOUNDS, recovery_control
+from lit_safety.filter.safety_filter import ALIASES
+
+# the oracles read the simulator's verdict: no filter is tested against them
+ORACLES = ("oracle", "oracle-brake")
+# the learned baselines: the report's control-only and objects-gbm learners (``risk_baselines``)
+RISK_KINDS = ("control-risk", "objects-risk")
+BASELINES = ("none", "no-accel", "random-brake", *RISK_KINDS, *ORACLES)
+ENSEMBLE = "ensemble"  # a registered ensemble: {ensemble: {model: ensemble-<spec>, alias: A}}
+# what an intervention may send, by filter kind (a filter's ``correction:``; the first is the
+# default): the QP's control, full braking, or the labels' recovery policy, alone or with full
+# braking (``intervene``); the last two need the scene, so the policy sends them, not the QP
+SCENE_CORRECTIONS = ("recovery", "recovery-brake")
+BASELINE_CORRECTIONS = dict.fromkeys(
+    ("random-brake", "oracle-brake", *RISK_KINDS), ("brake", *SCENE_CORRECTIONS)
+)
+LEARNED_CORRECTIONS = ("qp", "brake", *SCENE_CORRECTIONS)
+
+
+def corrections_of(kind: str) -> tuple[str, ...]:
+    """The corrections a filter of ``aggregation`` ``kind`` may name; () where it names none."""
+    if kind in BASELINE_CORRECTIONS:
+        return BASELINE_CORRECTIONS[kind]
+    return () if kind in BASELINES else LEARNED_CORRECTIONS
+
+
+def correction_of(f: dict) -> str | None:
+    """A filter's correction: its own, else its kind's default (the first it may name)."""
+    allowed = corrections_of(f.get("aggregation", "none"))
+    return f.get("correction", allowed[0] if allowed else None)
+
+
+def match_target(f: dict) -> str | None:
+    """The filter whose intervention rate ``f`` takes (``rate: match:F``), or None."""
+    rate = str(f.get("rate", ""))
+    return rate.removeprefix("match:") if rate.startswith("match:") else None
+
+
+class SpecError(ConfigError):
+    """A closed-loop spec that cannot run; raised before any episode."""
+
+
+@dataclass
+class Step:
+    u: np.ndarray
+    intervened: bool = False
+    status: str = "unconstrained"
+
+
+def brake(u_ref: np.ndarray, status: str = "unconstrained") -> Step:
+    """The braking baselines' intervention: full braking, the driver's steering."""
+    return Step(np.array([BOUNDS[0][0], u_ref[1]]), True, status)
+
+
+def intervene(env, u_ref: np.ndarray, correction: str, status: str = "unconstrained") -> Step:
+    """What an intervention sends (a filter's ``correction:``): ``brake``; ``recovery``, the
+    labels' own recovery policy (follow the closest lane, keep the speed, IDM braking for the
+    car ahead), the fallback the counterfactual check trusts after u_ref; or ``recovery-brake``,
+    that policy's steering back to the lane with full braking.
+    """
+    if correction in SCENE_CORRECTIONS:
+        e = env.unwrapped
+        u = recovery_control(e.vehicle, e.road)
+        return brake(u, status) if correction == "recovery-brake" else Step(u, True, status)
+    return brake(u_ref, status)
+
+
+class Policy:
+    """A filter between the reference driver and the car."""
+
+    needs_views = False
+
+    def reset(self, seed: int, split: str | None = None, steps: int | None = None) -> None:
+        """Before an episode: its seed, its split (``ind``, ``ood``) and its planned steps."""
+        self.rng = np.random.default_rng(seed + 7)
+
+    def act(self, env, views, u_ref: np.ndarray, ref_safe: bool) -> Step:
+        return Step(u_ref)
+
+
+def learned_aggregator(f: dict, keys: list[str]):
+    """The registry's aggregator for a learned filter of the spec.
+
+    ``weighted`` takes ``weights`` (one per member, for example a fitted ensemble's);
+    ``consensus`` takes ``consensus: {m1: key, m2: key[, unsafe_acc: {key: accuracy}]}`` with
+    member keys ``name:version``, and M3 is the majority of every member of the filter.
+    """
+    kind = ALIASES.get(f["aggregation"], f["aggregation"])
+    if kind == "weighted":
+        if len(f.get("weights") or []) != len(keys):
+            raise SpecError(f"filter {f['name']}: weighted needs {len(keys)} weights (one per member "
+                            f"{keys}), got {f.get('weights')}")  # fmt: skip
+        return create_aggregator("weighted", weights=f["weights"])
+    if kind == "consensus":
+        c = f.get("consensus") or {}
+        missing = [k for k in (c.get("m1"), c.get("m2")) if k not in keys]
+        if missing:
+            raise SpecError(f"filter {f['name']}: consensus m1 and m2 must be member keys of the "
+                            f"filter ({keys}); not found: {missing}")  # fmt: skip
+        return create_aggregator("consensus", m1=c["m1"], m2=c["m2"], m3=keys,
+                                 unsafe_acc=c.get("unsafe_acc"))  # fmt: skip
+    return create_aggregator(kind)
