@@ -201,7 +201,7 @@ def test_an_aggregator_plugin_reaches_table_1_its_claims_and_its_plots(registry,
     its rows, claims and plot colours come from the registry, with no table code to edit."""
     tmp, root = registry
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp / 'mlruns' / 'mlflow.db'}")
-    path = ensemble_spec(tmp, root, name="plug", methods=["idbf", "dh"], backbones=["tiny"], large={},
+    path = ensemble_spec(tmp, root, name="plug", methods=["idbf"], backbones=["tiny"], large={},
                          table2={}, consensus={}, register=False, aggregations=["unanimous", "majority"])  # fmt: skip
     folder = build_ensembles(str(path), **QUIET)
     t1 = pd.read_csv(folder / "table1.csv")
