@@ -36,6 +36,7 @@ from lit_safety.commands import (
 )
 from lit_safety.config import ConfigError, read_mapping
 from lit_safety.help_text import field_help, parameter_help
+from lit_safety.method_flags import method_flag_groups
 
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 TOP_EPILOG = (
@@ -64,11 +65,9 @@ def extra_flags(spec) -> dict[str, tuple[object, object]]:
     """Flags beside the config's fields, as (type, default): train's method hyper-parameters
     (unset: the method's own default) and collect's ``progress`` (not a setting of the data).
     """
-    if spec == TRAIN:
-        # the methods' classes load Lightning: only for the train command
-        from lit_safety.train import hyperparameter_types
-
-        return {k: (kind | None, None) for k, kind in hyperparameter_types().items()}
+    if spec == TRAIN:  # read without Lightning where the cache is current (method_flags.py)
+        groups = method_flag_groups()
+        return {k: (kind | None, None) for _, params in groups for k, (kind, _) in params.items()}
     return {"progress": (bool, True)} if spec == COLLECT else {}
 
 
@@ -76,9 +75,7 @@ def add_method_flags(p: ArgumentParser) -> None:
     """Train's method hyper-parameters, one group per class that defines them: the ones every
     member shares, then each method's own (unset: the method's default).
     """
-    from lit_safety.train import hyperparameter_groups
-
-    for title, params in hyperparameter_groups():
+    for title, params in method_flag_groups():
         group = p.add_argument_group(title)
         for name, (kind, text) in params.items():
             group.add_argument(f"--{name}", type=kind | None, default=None, help=text)

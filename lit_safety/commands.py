@@ -253,7 +253,10 @@ def run_backbones() -> None:
     print("\n".join(backbone_names()))
 
 
-TRAIN, COLLECT = "lit_safety.train:TrainConfig", "lit_safety.data.collect_config:CollectConfig"
+TRAIN, COLLECT = (
+    "lit_safety.train_config:TrainConfig",
+    "lit_safety.data.collect_config:CollectConfig",
+)
 # command -> (help, config dataclass or "module:Class" (imported only when that command runs, as
 # the heavy ones load Lightning), or None for a runner whose parameters are the flags, runner)
 COMMANDS = {

@@ -114,8 +114,9 @@ def outputs(action, state=None, is_cbf=None, safe=None):
 
 @pytest.fixture(autouse=True)
 def _weights_in_tmp(tmp_path_factory, monkeypatch):
-    """Backbone weights never land in the user's cache during tests."""
+    """Backbone weights and the CLI's flag cache never land in the user's cache during tests."""
     monkeypatch.setenv("LIT_SAFETY_WEIGHTS", str(tmp_path_factory.getbasetemp() / "weights"))
+    monkeypatch.setenv("LIT_SAFETY_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
 
 
 @pytest.fixture

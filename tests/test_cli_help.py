@@ -43,3 +43,34 @@ def test_the_top_level_help_lists_one_example_a_line():
     text = build_parser().format_help()
     for lines in EXAMPLES.values():
         assert f"\n  {lines[0]}\n" in text
+
+
+def test_train_flags_come_from_a_cache_without_lightning_and_match_the_classes(
+    tmp_path, monkeypatch
+):
+    import json
+    import subprocess
+    import sys
+
+    from lit_safety import method_flags
+    from lit_safety.train import hyperparameter_groups
+
+    monkeypatch.setenv("LIT_SAFETY_CACHE", str(tmp_path))
+    first = method_flags.method_flag_groups()  # a miss: read from the classes, then cached
+    assert first == hyperparameter_groups()
+    (cached,) = tmp_path.glob("method-flags-*.json")
+    assert method_flags.method_flag_groups() == first  # a hit: the same flags, types included
+    # a hit imports no Lightning: `train --help` answers in well under a second
+    code = ("import sys; from lit_safety.cli import build_parser; build_parser('train'); "
+            "assert 'lightning' not in sys.modules, 'lightning imported'")  # fmt: skip
+    env = {**__import__("os").environ, "LIT_SAFETY_CACHE": str(tmp_path)}
+    subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=60)
+    # a cache that names a type it cannot spell is not trusted: the classes are read again
+    raw = json.loads(cached.read_text())
+    raw[0][1]["lr"][0] = "__import__('os')"
+    cached.write_text(json.dumps(raw))
+    assert method_flags.method_flag_groups() == first
+    # another input (a method file changed) is another cache file
+    monkeypatch.setattr(method_flags, "inputs_digest", lambda: "other")
+    method_flags.method_flag_groups()
+    assert (tmp_path / "method-flags-other.json").exists()
