@@ -557,3 +557,16 @@ def test_matched_random_braking_hits_its_rate_exactly_on_each_split_with_its_own
     # a learned baseline's threshold takes the pooled rate; a plain number stays a number
     assert policies.pooled_rate(rates) == 0.14 and policies.pooled_rate(0.2) == 0.2
     assert sum(braked(policies.RandomBrake(0.25, name="r"), 0, "ind")) == 10
+
+
+def test_the_plot_puts_each_matched_baseline_right_after_its_filter():
+    from types import SimpleNamespace
+
+    from lit_safety.filter.closed_loop_report import plot_order
+
+    spec = SimpleNamespace(filters=[
+        {"name": "none"}, {"name": "rb:a", "rate": "match:a"}, {"name": "a"}, {"name": "b"},
+        {"name": "rb:b", "rate": "match:b"}, {"name": "cr:a", "rate": "match:a"},
+        {"name": "lone", "rate": "match:gone"},  # its target is not in the spec: kept in place
+    ])  # fmt: skip
+    assert plot_order(spec) == ["none", "a", "rb:a", "cr:a", "b", "rb:b", "lone"]

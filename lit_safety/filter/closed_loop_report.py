@@ -154,26 +154,64 @@ def pooled_tests(
     return rows
 
 
-def plot(table: pd.DataFrame, path: Path) -> None:
+def plot_order(spec) -> list[str]:
+    """The filters in the spec's order, each matched baseline right after the filter it is
+    matched to, so that every comparison the tests make stands side by side.
+    """
+    names = [f["name"] for f in spec.filters]
+    matched = {f["name"]: match_target(f) for f in spec.filters if match_target(f)}
+    order = []
+    for name in names:
+        if name in matched and matched[name] in names:
+            continue
+        order.append(name)
+        order += [m for m, target in matched.items() if target == name]
+    return order
+
+
+def plot(table: pd.DataFrame, path: Path, order: list[str] | None = None) -> None:
+    """One panel per split: each filter's failures by kind, stacked, with the Wilson interval of
+    the failure rate; a matched baseline sits just below its filter, on a paler bar.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.colors import to_rgba
 
-    fig, ax = plt.subplots(figsize=(10, 4))
     splits = list(dict.fromkeys(table.split))
-    for i, split in enumerate(splits):
-        part = table[table.split == split]
-        x = np.arange(len(part)) + 0.8 / len(splits) * i
-        bottom = np.zeros(len(part))
-        for kind, colour in (("collision", "C3"), ("off_road", "C1"), ("stall", "C7")):
-            ax.bar(x, 100 * part[kind], 0.8 / len(splits), bottom=bottom, color=colour,
-                   label=f"{kind}" if i == 0 else None, edgecolor="k" if split != "ind" else None)  # fmt: skip
-            bottom += 100 * part[kind].to_numpy()
-        ax.set_xticks(np.arange(len(part)) + 0.2, part["filter"], fontsize=8, rotation=20)
-    ax.set_ylabel("episodes failed (%): IND left, OOD right")
-    ax.legend()
-    fig.tight_layout()
+    order = order or list(dict.fromkeys(table["filter"]))
+    fig, axes = plt.subplots(1, len(splits), figsize=(5.5 * len(splits), 0.38 * len(order) + 1.6),
+                             sharey=True, squeeze=False)  # fmt: skip
+    kinds = (("collision", "C3"), ("off_road", "C1"), ("stall", "C7"))
+    for ax, split in zip(axes[0], splits, strict=True):
+        part = table[table.split == split].set_index("filter").reindex(order)
+        y = np.arange(len(order))[::-1]
+        left = np.zeros(len(order))
+        baseline = np.array([":" in name for name in order])
+        for kind, colour in kinds:
+            values = 100 * part[kind].fillna(0).to_numpy()
+            shades = [to_rgba(colour, 0.45 if b else 0.9) for b in baseline]
+            ax.barh(y, values, 0.7, left=left, color=shades, label=kind.replace("_", " "))
+            left += values
+        n = part["episodes"].fillna(0).to_numpy().astype(int)
+        k = np.round(part["failure_rate"].fillna(0).to_numpy() * n).astype(int)
+        bounds = np.array(
+            [wilson(int(ki), int(ni)) if ni else (0.0, 0.0) for ki, ni in zip(k, n, strict=True)]
+        )
+        rate = 100 * k / np.maximum(n, 1)
+        ax.errorbar(rate, y, xerr=[rate - 100 * bounds[:, 0], 100 * bounds[:, 1] - rate], fmt="none",
+                    ecolor="k", capsize=3, lw=1)  # fmt: skip
+        ax.set_xlim(0, 100)
+        ax.set_title(
+            f"{split.upper()}: episodes failed (%), {int(n.max()) if len(n) else 0} a filter"
+        )
+        ax.set_yticks(y, order, fontsize=8)
+        ax.grid(axis="x", alpha=0.3)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8,
+               title="failures by kind; whiskers: 95 % Wilson interval; paler: a matched baseline")  # fmt: skip
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
@@ -210,7 +248,7 @@ def write_results(spec, rows: list[dict], log) -> Path:
         + "\n"
     )
     (folder / "closed_loop.md").write_text(md)
-    plot(table, folder / "closed_loop.png")
+    plot(table, folder / "closed_loop.png", plot_order(spec))
     with mlflow.start_run(experiment_id=experiment_id("closed-loop"), run_name=spec.name):
         mlflow.log_params(
             {"spec": spec.source, "episodes": spec.episodes, "seed": spec.seed, **provenance()}
