@@ -401,3 +401,21 @@ def test_a_counterfactual_label_file_that_labels_a_frame_twice_is_refused(tmp_pa
         _read_counterfactual(path, [0, 1])
     path.write_text("0 1 1 none\n0 1 1 none\n1 1 1 none\n")  # the same label twice: harmless
     assert _read_counterfactual(path, [0, 1]).all()
+
+
+NAMED = [
+    (["sweep", "run"], {"name": "../escape", "data": "d", "trials": 1, "pool_size": 1,
+                        "pairs": [{"method": "idbf", "backbone": "tiny"}]}),
+    (["ensembles", "--spec"], {"name": "a/b", "data": "d", "pool": "p", "methods": ["idbf"],
+                               "backbones": ["tiny"]}),
+    (["closed-loop", "--spec"], {"name": "..", "data": "d", "filters": [{"name": "none"}]}),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("command, body", NAMED, ids=[c[0] for c, _ in NAMED])
+def test_a_spec_name_that_would_become_a_path_outside_its_folder_is_refused(
+    tmp_path, capsys, command, body
+):
+    code, err = run([*command, spec(tmp_path, "s.yaml", body)], capsys)
+    assert code == 2 and "name: expected a name of letters, digits" in err and "s.yaml" in err, err
+    assert not (tmp_path.parent / "escape.db").exists()

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from lit_safety.config import ConfigError, DataConfig, load_config
+from lit_safety.config import ConfigError, DataConfig, load_config, require_name
 from lit_safety.members import pool_versions, registered_name
 
 # Table 1's rows: each method alone, all three, and the two CBFs (those the spec's methods allow)
@@ -62,6 +62,7 @@ class EnsembleSpec(DataConfig):
 
     def check(self, source: str) -> None:
         self.check_data(source)
+        require_name(source, "name", self.name)  # it names reports/<name>/ and ensemble-<name>
         from lit_safety.aggregators import AGGREGATORS
 
         for name in self.aggregations:

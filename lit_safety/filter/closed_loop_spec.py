@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from lit_safety.config import is_number, load_config, require, require_positive
+from lit_safety.config import is_number, load_config, require, require_name, require_positive
 from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
 from lit_safety.filter.operating_point import check_margin, margin_rate
 from lit_safety.filter.policies import ensemble_selector, filter_kinds
@@ -38,6 +38,7 @@ class ClosedLoopSpec:
     source: str = "spec"
 
     def check(self, path: str) -> None:
+        require_name(path, "name", self.name)  # it names reports/<name>/
         require_positive(
             path, {"episodes": self.episodes, "workers": self.workers, "window": self.window}
         )

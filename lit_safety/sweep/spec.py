@@ -142,6 +142,7 @@ def load_spec(path: str | os.PathLike) -> SweepSpec:
         **{k: v for k, v in raw.items() if k not in ("pairs", "grid") and v is not None},
     )
     spec.check_data(src)
+    require_name(src, "name", spec.name)  # it names the studies, the pool and sweeps/<name>.db
     require_accelerator(src, spec.accelerator)
     require_positive(src, {"trials": spec.trials, "pool_size": spec.pool_size,
                            "max_epochs": spec.max_epochs})  # fmt: skip
