@@ -91,7 +91,9 @@ def build_model(cfg: TrainConfig, dm: SafetyDataModule):
     )
     # per-dimension statistics of the training frames, kept in the member's state dict
     train = dm.splits["train"]
-    model.encoder.fit_input_stats(train.embeddings[cfg.backbone][train.rows.flatten().unique()])
+    if model.encoder.input_norm == "standard":  # gathered only where it is read
+        frames = train.rows.flatten().unique()
+        model.encoder.fit_input_stats(train.embeddings[cfg.backbone][frames])
     return model
 
 

@@ -67,8 +67,6 @@ class StateEncoder(nn.Module):
     @torch.no_grad()
     def fit_input_stats(self, embeddings: torch.Tensor) -> None:
         """The per-camera, per-dimension mean and 1/std of training embeddings [frames, M, D]."""
-        if self.input_norm != "standard":
-            return
         e = embeddings.float()
         self.input_mean.copy_(e.mean(0))
         self.input_rstd.copy_(1.0 / e.std(0).clamp_min(1e-4))
