@@ -63,8 +63,13 @@ class EmbedConfig(DatasetConfig):
             return "cuda" if torch.cuda.is_available() else "cpu"
         kind = self.device.split(":")[0]
         require(kind in ("cpu", "cuda"), source, "device", "cpu, cuda, cuda:N or auto", self.device)
-        require(kind == "cpu" or torch.cuda.is_available(), source, "device",
-                "a device this machine has (torch.cuda.is_available() is False here)", self.device)  # fmt: skip
+        require(
+            kind == "cpu" or torch.cuda.is_available(),
+            source,
+            "device",
+            "a device this machine has (torch.cuda.is_available() is False here)",
+            self.device,
+        )
         return self.device
 
 
@@ -134,19 +139,35 @@ def run_embed(cfg: EmbedConfig) -> None:
     require_positive("embed", {"workers": cfg.workers}, 0)
 
     shard, device = cfg.shard_of(), cfg.torch_device()
-    require(cfg.precision in ("auto", *PRECISIONS), "embed", "precision",
-            f"auto, {', '.join(list(PRECISIONS)[:-1])} or {list(PRECISIONS)[-1]}", cfg.precision)  # fmt: skip
+    require(
+        cfg.precision in ("auto", *PRECISIONS),
+        "embed",
+        "precision",
+        f"auto, {', '.join(list(PRECISIONS)[:-1])} or {list(PRECISIONS)[-1]}",
+        cfg.precision,
+    )
     s = cfg.scenarios()
     backbones = [create_backbone(name, weights=cfg.weights) for name in cfg.backbone]
     # one pass for every backbone: each image is decoded once
-    stores = embed(s, backbones, cfg.store_root, batch_frames=cfg.batch_frames, workers=cfg.workers,
-                   progress=cfg.progress, device=device, shard=shard, precision=cfg.precision)  # fmt: skip
+    stores = embed(
+        s,
+        backbones,
+        cfg.store_root,
+        batch_frames=cfg.batch_frames,
+        workers=cfg.workers,
+        progress=cfg.progress,
+        device=device,
+        shard=shard,
+        precision=cfg.precision,
+    )
     for store in stores:
         if store is None:  # another shard completes it
             continue
         m = store.manifest
-        print(f"[embed] {store.path}: {m['frames']} frames x {len(m['cameras'])} cameras x "
-              f"{m['embed_dim']} ({m['backbone']}, weights {m['weights_hash']})")  # fmt: skip
+        print(
+            f"[embed] {store.path}: {m['frames']} frames x {len(m['cameras'])} cameras x "
+            f"{m['embed_dim']} ({m['backbone']}, weights {m['weights_hash']})"
+        )
 
 
 def run_summary(cfg: SummaryConfig) -> None:
@@ -156,8 +177,10 @@ def run_summary(cfg: SummaryConfig) -> None:
     dm = cfg.datamodule(cfg.backbones)
     dm.setup()
     s = dm.scenarios
-    print(f"dataset {s.root}: {s.frames.scenario.nunique()} scenarios ({s.accident_scenarios} with "
-          f"a collision), {len(s.frames)} frames, {len(s.cameras)} cameras, control dim {dm.control_dim}")  # fmt: skip
+    print(
+        f"dataset {s.root}: {s.frames.scenario.nunique()} scenarios ({s.accident_scenarios} with "
+        f"a collision), {len(s.frames)} frames, {len(s.cameras)} cameras, control dim {dm.control_dim}"
+    )
     print(f"backbones: {dm.embed_dims}")
     with pd.option_context("display.max_rows", 200):
         print(dm.summary())
@@ -218,8 +241,10 @@ def run_sweep_status(
 
     s = load_spec(spec)
     s = s if seed is None else s.replicate(seed)
-    print(f"sweep {s.name}: storage {s.storage_url}, {s.trials} trials and a pool of "
-          f"{s.pool_size} per pair, objective {s.objective}")  # fmt: skip
+    print(
+        f"sweep {s.name}: storage {s.storage_url}, {s.trials} trials and a pool of "
+        f"{s.pool_size} per pair, objective {s.objective}"
+    )
     print(sweep_status(s).to_string(index=False))
 
 
@@ -261,17 +286,37 @@ TRAIN, COLLECT = (
 # the heavy ones load Lightning), or None for a runner whose parameters are the flags, runner)
 COMMANDS = {
     "collect": ("collect highway-env scenarios in DeepAccident layout", COLLECT, run_collect),
-    "pretrain-backbone": ("pre-training of the ae-conv backbone: reconstruction and the label files' objects", PretrainConfig, run_pretrain),
+    "pretrain-backbone": (
+        "pre-training of the ae-conv backbone: reconstruction and the label files' objects",
+        PretrainConfig,
+        run_pretrain,
+    ),
     "embed": ("embed every frame and camera once with frozen backbones", EmbedConfig, run_embed),
-    "data": ("the data module's summary: segments per label, town and split", SummaryConfig, run_summary),
+    "data": (
+        "the data module's summary: segments per label, town and split",
+        SummaryConfig,
+        run_summary,
+    ),
     "train": ("train one member, log it to MLflow and register it", TRAIN, run_train),
     "members": ("registered members", None, {"list": run_members}),
-    "sweep": ("Optuna sweeps that grow pools", None, {"run": run_sweep, "status": run_sweep_status}),
-    "ensembles": ("build and score every ensemble of a spec (paper Tables 1, 2)", EnsemblesConfig, run_ensembles),
+    "sweep": (
+        "Optuna sweeps that grow pools",
+        None,
+        {"run": run_sweep, "status": run_sweep_status},
+    ),
+    "ensembles": (
+        "build and score every ensemble of a spec (paper Tables 1, 2)",
+        EnsemblesConfig,
+        run_ensembles,
+    ),
     "closed-loop": ("highway-env episodes with and without safety filters", None, run_closed_loop),
-    "demo": ("the paper's whole study on highway-env, incremental (make demo)", "lit_safety.demo_config:DemoConfig", run_demo),
+    "demo": (
+        "the paper's whole study on highway-env, incremental (make demo)",
+        "lit_safety.demo_config:DemoConfig",
+        run_demo,
+    ),
     "backbones": ("list the registered backbones", None, run_backbones),
-}  # fmt: skip
+}
 TRAIN_ONLY = {"hparams", "tags", "parent_run_id", "run_name", "track"}  # set by sweeps, not users
 # each command's examples, printed below its flags (the first of each in ``lit-safety --help``)
 EXAMPLES = {

@@ -86,8 +86,13 @@ ACCELERATORS = ("cpu", "gpu", "cuda", "mps", "auto")
 
 
 def require_accelerator(source: str, accelerator) -> None:
-    require(accelerator in ACCELERATORS, source, "accelerator", f"one of {', '.join(ACCELERATORS)}",
-            accelerator)  # fmt: skip
+    require(
+        accelerator in ACCELERATORS,
+        source,
+        "accelerator",
+        f"one of {', '.join(ACCELERATORS)}",
+        accelerator,
+    )
 
 
 @dataclass(kw_only=True)

@@ -65,8 +65,14 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
             log(f"[demo] {name}: done in {seconds[name]:.0f} s", flush=True)
         previous = fp
 
-    collect_cfg = dict(out=cfg.data, seconds=cfg.seconds, view_size=cfg.view_size, workers=cfg.workers,
-                       train_episodes=cfg.train_episodes, val_episodes=cfg.val_episodes)  # fmt: skip
+    collect_cfg = dict(
+        out=cfg.data,
+        seconds=cfg.seconds,
+        view_size=cfg.view_size,
+        workers=cfg.workers,
+        train_episodes=cfg.train_episodes,
+        val_episodes=cfg.val_episodes,
+    )
     ind = [t for t in cfg.scenario_types if t not in cfg.ood_towns]
     ood = [t for t in cfg.scenario_types if t in cfg.ood_towns]
     plan = [
@@ -75,13 +81,26 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
     ]
     # every setting the data depends on, the collector's defaults included (the cameras' trail)
     settings = CollectConfig(**collect_cfg).settings()
-    stage("collect", [collect_cfg, plan, settings], lambda: _collect(collect_cfg, plan),
-          lambda: (data / "dataset.json").exists(), lambda: _set_aside(data, settings, log))  # fmt: skip
+    stage(
+        "collect",
+        [collect_cfg, plan, settings],
+        lambda: _collect(collect_cfg, plan),
+        lambda: (data / "dataset.json").exists(),
+        lambda: _set_aside(data, settings, log),
+    )
     weights = default_path()
-    stage("pretrain", [cfg.pretrain_frames, cfg.pretrain_epochs, cfg.pretrain_objects_weight, str(weights)],
-          lambda: _pretrain(cfg, weights), lambda: weights_current(cfg, weights))  # fmt: skip
-    stage("embed", [cfg.backbones, file_digest(weights)], lambda: _embed(cfg),
-          lambda: _stores_current(cfg))  # fmt: skip
+    stage(
+        "pretrain",
+        [cfg.pretrain_frames, cfg.pretrain_epochs, cfg.pretrain_objects_weight, str(weights)],
+        lambda: _pretrain(cfg, weights),
+        lambda: weights_current(cfg, weights),
+    )
+    stage(
+        "embed",
+        [cfg.backbones, file_digest(weights)],
+        lambda: _embed(cfg),
+        lambda: _stores_current(cfg),
+    )
     # a sweep that finished on other inputs starts its studies afresh; an unfinished one resumes
     # "control-matched": the action labels are trained and scored on control-matched frames;
     # the processes (each with its share of torch threads) change the floating-point sums
@@ -101,10 +120,18 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
     )
     # "registered": the stage also registers every fitted ensemble (the closed loop names one);
     # "objects-gbm": the report scores the perfect-perception learner beside the control-only one
-    stage("ensembles", [file_digest(cfg.ensembles), "registered", "objects-gbm"], lambda: _ensembles(cfg),
-          lambda: (Path(cfg.reports) / "demo" / "table1.md").exists())  # fmt: skip
-    stage("closed-loop", file_digest(cfg.closed_loop), lambda: _closed_loop(cfg),
-          lambda: (Path(cfg.reports) / "demo" / "closed_loop.md").exists())  # fmt: skip
+    stage(
+        "ensembles",
+        [file_digest(cfg.ensembles), "registered", "objects-gbm"],
+        lambda: _ensembles(cfg),
+        lambda: (Path(cfg.reports) / "demo" / "table1.md").exists(),
+    )
+    stage(
+        "closed-loop",
+        file_digest(cfg.closed_loop),
+        lambda: _closed_loop(cfg),
+        lambda: (Path(cfg.reports) / "demo" / "closed_loop.md").exists(),
+    )
     report = Path(cfg.reports) / "demo" / "index.md"
     inputs = [report.parent / f for f in ("reference.json", "results.json", "closed_loop.csv")]
     stage(
@@ -146,8 +173,14 @@ def _pretrain(cfg: DemoConfig, weights: Path) -> None:
     train = s.frames.scenario[
         (s.frames.split == "train") & ~s.frames.town.isin(cfg.ood_towns)
     ].unique()
-    pretrain_on(s, weights, cfg.pretrain_frames, cfg.pretrain_epochs, scenario_names=train,
-                objects_weight=cfg.pretrain_objects_weight)  # fmt: skip
+    pretrain_on(
+        s,
+        weights,
+        cfg.pretrain_frames,
+        cfg.pretrain_epochs,
+        scenario_names=train,
+        objects_weight=cfg.pretrain_objects_weight,
+    )
 
 
 def _embed(cfg: DemoConfig) -> None:
@@ -221,9 +254,17 @@ def _reference(cfg: DemoConfig, out: Path) -> None:
         hparams["camera_hidden"] = fixed["camera_hidden"]
     rows = {}
     for method in ("idbf", "dh"):
-        tc = TrainConfig(method=method, backbone=OBJECTS, data=cfg.data, ood_towns=cfg.ood_towns,
-                         max_epochs=cfg.reference_epochs, progress=False, experiment="reference",
-                         hparams=hparams, run_name=f"{method}-ground-truth")  # fmt: skip
+        tc = TrainConfig(
+            method=method,
+            backbone=OBJECTS,
+            data=cfg.data,
+            ood_towns=cfg.ood_towns,
+            max_epochs=cfg.reference_epochs,
+            progress=False,
+            experiment="reference",
+            hparams=hparams,
+            run_name=f"{method}-ground-truth",
+        )
         result = train_member(tc)
         if result.version is not None:
             name = registered_name(method, OBJECTS)

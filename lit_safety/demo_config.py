@@ -50,12 +50,27 @@ class DemoConfig(DataConfig):
     def check(self, source: str = "demo") -> None:
         """Counts in range, scenario types known and held-out towns among them, spec files present."""
         self.check_data(source)
-        require_positive(source, {"train_episodes": self.train_episodes, "val_episodes": self.val_episodes,
-                                  "test_episodes": self.test_episodes, "workers": self.workers,
-                                  "view_size": self.view_size, "pretrain_frames": self.pretrain_frames,
-                                  "pretrain_epochs": self.pretrain_epochs, "reference_epochs": self.reference_epochs})  # fmt: skip
-        require_positive(source, {"ood_episodes": self.ood_episodes,
-                                  "pretrain_objects_weight": self.pretrain_objects_weight}, 0)  # fmt: skip
+        require_positive(
+            source,
+            {
+                "train_episodes": self.train_episodes,
+                "val_episodes": self.val_episodes,
+                "test_episodes": self.test_episodes,
+                "workers": self.workers,
+                "view_size": self.view_size,
+                "pretrain_frames": self.pretrain_frames,
+                "pretrain_epochs": self.pretrain_epochs,
+                "reference_epochs": self.reference_epochs,
+            },
+        )
+        require_positive(
+            source,
+            {
+                "ood_episodes": self.ood_episodes,
+                "pretrain_objects_weight": self.pretrain_objects_weight,
+            },
+            0,
+        )
         require_positive(source, {"seconds": self.seconds}, 0.2)
         known = (*IND_TYPES, *OOD_TYPES)
         bad = [t for t in self.scenario_types if t not in known]

@@ -68,8 +68,14 @@ def _bounded_retries():
     of several minutes, so a wrong or stopped server fails every command at once. Later requests
     (a long sweep) keep MLflow's defaults; a value the user set is kept.
     """
-    mine = {k: v for k, v in (("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2"),
-                              ("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")) if k not in os.environ}  # fmt: skip
+    mine = {
+        k: v
+        for k, v in (
+            ("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2"),
+            ("MLFLOW_HTTP_REQUEST_TIMEOUT", "10"),
+        )
+        if k not in os.environ
+    }
     os.environ.update(mine)
     try:
         yield
@@ -117,8 +123,11 @@ def pool_alias(pool: str, rank: int) -> str:
 def pool_versions(aliases: dict[str, str], pool: str) -> list[tuple[int, str]]:
     """(rank, version) of every pool alias among a registered model's aliases, best first."""
     prefix = pool_alias(pool, 0)[:-1]
-    return sorted((int(a[len(prefix):]), v) for a, v in aliases.items()
-                  if a.startswith(prefix) and a[len(prefix):].isdigit())  # fmt: skip
+    return sorted(
+        (int(a[len(prefix) :]), v)
+        for a, v in aliases.items()
+        if a.startswith(prefix) and a[len(prefix) :].isdigit()
+    )
 
 
 def git_commit() -> str:
@@ -154,10 +163,16 @@ def _machine() -> dict[str, str]:
         cpuinfo = Path("/proc/cpuinfo").read_text().splitlines()
     except OSError:
         cpuinfo = []
-    model = next((line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith("model name")),
-                 platform.processor() or platform.machine())  # fmt: skip
-    return {"git_commit": git_commit(), "torch_version": torch.__version__,
-            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "cpu_model": model}  # fmt: skip
+    model = next(
+        (line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith("model name")),
+        platform.processor() or platform.machine(),
+    )
+    return {
+        "git_commit": git_commit(),
+        "torch_version": torch.__version__,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "cpu_model": model,
+    }
 
 
 def save_member(model, folder: str | os.PathLike, split: dict | None = None) -> Path:
@@ -201,8 +216,9 @@ def load_member_dir(folder: str | os.PathLike):
     return model.eval()
 
 
-def create_version(run_id: str, name: str, tags: dict, artifact: str = "member",
-                   model_tags: dict | None = None) -> str:  # fmt: skip
+def create_version(
+    run_id: str, name: str, tags: dict, artifact: str = "member", model_tags: dict | None = None
+) -> str:
     """A new version of ``name`` whose files are the run's ``artifact`` (an MLflow model)."""
     c = client()
     if c.search_registered_models(f"name = '{name}'", max_results=1) == []:
@@ -252,23 +268,37 @@ def list_members(name: str | None = None, kind: str = "member") -> pd.DataFrame:
         rm = c.get_registered_model(mv.name)
         aliases = [a for a, v in rm.aliases.items() if str(v) == str(mv.version)]
         if kind == "ensemble":
-            rows.append({"name": mv.name, "version": int(mv.version), "aliases": ",".join(sorted(aliases)),
-                         "aggregation": t.get("aggregation"), "members": len(t.get("members", "").split(",")),
-                         "val_action_bal": float(t.get("val_action_bal", "nan")),
-                         "test_action_bal": float(t.get("test_action_bal", "nan")), "run_id": mv.run_id})  # fmt: skip
+            rows.append(
+                {
+                    "name": mv.name,
+                    "version": int(mv.version),
+                    "aliases": ",".join(sorted(aliases)),
+                    "aggregation": t.get("aggregation"),
+                    "members": len(t.get("members", "").split(",")),
+                    "val_action_bal": float(t.get("val_action_bal", "nan")),
+                    "test_action_bal": float(t.get("test_action_bal", "nan")),
+                    "run_id": mv.run_id,
+                }
+            )
             continue
-        rows.append({
-            "name": mv.name, "version": int(mv.version), "aliases": ",".join(sorted(aliases)),
-            "method": t.get("method"), "backbone": t.get("backbone"), "seed": t.get("seed"),
-            "head": t.get("head"),
-            # the dataset folder it was trained on (members registered before it was tagged:
-            # its content hash), and the split's hash, which ensembles check
-            "dataset": t.get("data") or t.get("dataset_hash", "")[:12],
-            "split_hash": t.get("split_hash", ""),
-            "val_bal_acc": float(t.get("val/bal_acc", "nan")),
-            "val_action_bal_acc": float(t.get("val/action_bal_acc", "nan")),
-            "val_state_bal_acc": float(t.get("val/state_bal_acc", "nan")),
-            "run_id": mv.run_id,
-        })  # fmt: skip
+        rows.append(
+            {
+                "name": mv.name,
+                "version": int(mv.version),
+                "aliases": ",".join(sorted(aliases)),
+                "method": t.get("method"),
+                "backbone": t.get("backbone"),
+                "seed": t.get("seed"),
+                "head": t.get("head"),
+                # the dataset folder it was trained on (members registered before it was tagged:
+                # its content hash), and the split's hash, which ensembles check
+                "dataset": t.get("data") or t.get("dataset_hash", "")[:12],
+                "split_hash": t.get("split_hash", ""),
+                "val_bal_acc": float(t.get("val/bal_acc", "nan")),
+                "val_action_bal_acc": float(t.get("val/action_bal_acc", "nan")),
+                "val_state_bal_acc": float(t.get("val/state_bal_acc", "nan")),
+                "run_id": mv.run_id,
+            }
+        )
     df = pd.DataFrame(rows)
     return df.sort_values(["name", "version"]).reset_index(drop=True) if len(df) else df

@@ -91,22 +91,33 @@ def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
         "by scenario, are the `vision` claims above.",
         "",
     ]
-    lines += ["## Closed loop: the reference driver behind each filter", "",
-              "An episode fails by a collision, by leaving the road, or by a stall (less than half the unfiltered "
-              "car's distance on the same seed). Failure intervals are Wilson's; the paired tests resample episodes "
-              "and give McNemar's exact p; `progress_diff_m` is the paired difference in distance travelled.", "",
-              "These episodes are few: they show the filters working, not which is better. What decides a filter "
-              "against random interventions at its own rate is a pre-registered run on fresh seeds, 200 to 1,600 "
-              "IND episodes each: `lit-safety closed-loop --spec experiments/specs/closed-loop-confirm.yaml` (the QP's "
-              "correction), `experiments/specs/closed-loop-confirm-recovery.yaml` (the labels' recovery policy as the "
-              "correction), and `experiments/specs/closed-loop-confirm-low-rate.yaml` with its replication on 1,200 episodes, "
-              "`experiments/specs/closed-loop-replicate-low-rate.yaml` (braking only where the members are confident), and "
-              "over four trainings of that recipe, each at the margin that flags 0.10 of its training frames, "
-              "`experiments/specs/closed-loop-confirm-rate-pools.yaml` (README: \"Where the evidence stands\").", "",
-              _section(folder, "closed_loop.md"), "![failures](closed_loop.png)", "",
-              "## Stage times (seconds, when each stage last ran)", "",
-              "| stage | seconds |", "| --- | --- |", *[f"| {k} | {v:.0f} |" for k, v in seconds.items()], "",
-              "Open the MLflow UI with `make ui` (http://127.0.0.1:5000) to compare the runs."]  # fmt: skip
+    lines += [
+        "## Closed loop: the reference driver behind each filter",
+        "",
+        "An episode fails by a collision, by leaving the road, or by a stall (less than half the unfiltered "
+        "car's distance on the same seed). Failure intervals are Wilson's; the paired tests resample episodes "
+        "and give McNemar's exact p; `progress_diff_m` is the paired difference in distance travelled.",
+        "",
+        "These episodes are few: they show the filters working, not which is better. What decides a filter "
+        "against random interventions at its own rate is a pre-registered run on fresh seeds, 200 to 1,600 "
+        "IND episodes each: `lit-safety closed-loop --spec experiments/specs/closed-loop-confirm.yaml` (the QP's "
+        "correction), `experiments/specs/closed-loop-confirm-recovery.yaml` (the labels' recovery policy as the "
+        "correction), and `experiments/specs/closed-loop-confirm-low-rate.yaml` with its replication on 1,200 episodes, "
+        "`experiments/specs/closed-loop-replicate-low-rate.yaml` (braking only where the members are confident), and "
+        "over four trainings of that recipe, each at the margin that flags 0.10 of its training frames, "
+        '`experiments/specs/closed-loop-confirm-rate-pools.yaml` (README: "Where the evidence stands").',
+        "",
+        _section(folder, "closed_loop.md"),
+        "![failures](closed_loop.png)",
+        "",
+        "## Stage times (seconds, when each stage last ran)",
+        "",
+        "| stage | seconds |",
+        "| --- | --- |",
+        *[f"| {k} | {v:.0f} |" for k, v in seconds.items()],
+        "",
+        "Open the MLflow UI with `make ui` (http://127.0.0.1:5000) to compare the runs.",
+    ]
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".tmp")
     tmp.write_text("\n".join(lines) + "\n")

@@ -158,8 +158,15 @@ class Comparison:
         return (Z95 + Z_POWER80) * self.se
 
     def as_dict(self) -> dict:
-        return {"delta": self.delta, "ci": list(self.ci), "se": self.se, "verdict": self.verdict,
-                "n_segments": self.n_samples, "n_scenarios": self.n_clusters, "mdd": self.mdd}  # fmt: skip
+        return {
+            "delta": self.delta,
+            "ci": list(self.ci),
+            "se": self.se,
+            "verdict": self.verdict,
+            "n_segments": self.n_samples,
+            "n_scenarios": self.n_clusters,
+            "mdd": self.mdd,
+        }
 
 
 def balanced_draws(r: Resamples, decision, safe, key=None) -> tuple[float, np.ndarray]:

@@ -111,8 +111,9 @@ def mlflow_logger(cfg: TrainConfig, name: str, dm: SafetyDataModule):
         tags={**parent, **cfg.tags},
     )
     config = {f"config.{k}": v for k, v in asdict(cfg).items() if k not in ("hparams", "tags")}
-    logger.log_hyperparams({**config, "config.data": dm.hparams.data, "dataset_hash": dm.dataset_hash,
-                            **provenance()})  # fmt: skip
+    logger.log_hyperparams(
+        {**config, "config.data": dm.hparams.data, "dataset_hash": dm.dataset_hash, **provenance()}
+    )
     return logger
 
 
@@ -137,11 +138,19 @@ def train_member(
         warnings.filterwarnings("ignore", ".*isn't set as a rank zero only.*")
         warnings.filterwarnings("ignore", ".*overridden `transfer_batch_to_device`.*")  # on purpose
         trainer = L.Trainer(
-            max_epochs=cfg.max_epochs, deterministic=True, inference_mode=False, logger=logger or False,
-            accelerator=cfg.accelerator, devices=1,
-            callbacks=[keep, *callbacks], enable_checkpointing=False, enable_progress_bar=cfg.progress,
-            enable_model_summary=False, log_every_n_steps=1, num_sanity_val_steps=0,
-        )  # fmt: skip
+            max_epochs=cfg.max_epochs,
+            deterministic=True,
+            inference_mode=False,
+            logger=logger or False,
+            accelerator=cfg.accelerator,
+            devices=1,
+            callbacks=[keep, *callbacks],
+            enable_checkpointing=False,
+            enable_progress_bar=cfg.progress,
+            enable_model_summary=False,
+            log_every_n_steps=1,
+            num_sanity_val_steps=0,
+        )
         trainer.fit(model, datamodule=dm)
         if keep.state is not None:
             model.load_state_dict(keep.state)
@@ -179,12 +188,19 @@ def train_member(
 def member_tags(cfg: TrainConfig, model, dm: SafetyDataModule, metrics: dict) -> dict:
     """The version's tags: what it is, and the split it was trained on (``split_hash``)."""
     return {
-        "method": cfg.method, "backbone": cfg.backbone, "seed": cfg.seed, "head": model.hparams.head,
-        "hparams": json.dumps(cfg.hparams, sort_keys=True), **provenance(),
-        "data": str(dm.hparams.data), "dataset_hash": dm.dataset_hash, "split_hash": dm.split_hash,
-        "split": json.dumps(dm.split_fingerprint(), sort_keys=True), **cfg.tags,
+        "method": cfg.method,
+        "backbone": cfg.backbone,
+        "seed": cfg.seed,
+        "head": model.hparams.head,
+        "hparams": json.dumps(cfg.hparams, sort_keys=True),
+        **provenance(),
+        "data": str(dm.hparams.data),
+        "dataset_hash": dm.dataset_hash,
+        "split_hash": dm.split_hash,
+        "split": json.dumps(dm.split_fingerprint(), sort_keys=True),
+        **cfg.tags,
         **{k: f"{v:.6g}" for k, v in metrics.items()},
-    }  # fmt: skip
+    }
 
 
 def hyperparameters() -> dict[str, inspect.Parameter]:

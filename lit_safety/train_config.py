@@ -71,8 +71,13 @@ class TrainConfig(DataConfig):
     def check(self, source: str = "config") -> None:
         """Ranges and names, before any data is read: an untrained member is never registered."""
         self.check_data(source)
-        require(self.method in method_names(), source, "method",
-                f"a registered method ({', '.join(method_names())})", self.method)  # fmt: skip
+        require(
+            self.method in method_names(),
+            source,
+            "method",
+            f"a registered method ({', '.join(method_names())})",
+            self.method,
+        )
         require_positive(source, {"max_epochs": self.max_epochs})
         require_name(source, "backbone", self.backbone)
         require_accelerator(source, self.accelerator)

@@ -108,8 +108,17 @@ def outputs(action, state=None, is_cbf=None, safe=None):
     is_cbf = torch.as_tensor(is_cbf if is_cbf is not None else [True] * n)
     safe = torch.as_tensor(safe if safe is not None else [[True] * t] * s)
     a = torch.stack([action, torch.zeros_like(action)], -1)  # u = (1, 0): a·u + b = a0 + b
-    return Outputs([f"m:{i}" for i in range(n)], is_cbf, state, a, torch.zeros_like(action), action,
-                   safe, safe, torch.arange(s))  # fmt: skip
+    return Outputs(
+        [f"m:{i}" for i in range(n)],
+        is_cbf,
+        state,
+        a,
+        torch.zeros_like(action),
+        action,
+        safe,
+        safe,
+        torch.arange(s),
+    )
 
 
 @pytest.fixture(autouse=True)

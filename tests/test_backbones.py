@@ -32,13 +32,19 @@ def timm_layout_state(seed=0):
     for i in range(DEPTH):
         b = f"blocks.{i}."
         sd |= {
-            b + "norm1.weight": 1 + r(D), b + "norm1.bias": r(D),
-            b + "attn.qkv.weight": r(3 * D, D), b + "attn.qkv.bias": r(3 * D),
-            b + "attn.proj.weight": r(D, D), b + "attn.proj.bias": r(D),
-            b + "norm2.weight": 1 + r(D), b + "norm2.bias": r(D),
-            b + "mlp.fc1.weight": r(4 * D, D), b + "mlp.fc1.bias": r(4 * D),
-            b + "mlp.fc2.weight": r(D, 4 * D), b + "mlp.fc2.bias": r(D),
-        }  # fmt: skip
+            b + "norm1.weight": 1 + r(D),
+            b + "norm1.bias": r(D),
+            b + "attn.qkv.weight": r(3 * D, D),
+            b + "attn.qkv.bias": r(3 * D),
+            b + "attn.proj.weight": r(D, D),
+            b + "attn.proj.bias": r(D),
+            b + "norm2.weight": 1 + r(D),
+            b + "norm2.bias": r(D),
+            b + "mlp.fc1.weight": r(4 * D, D),
+            b + "mlp.fc1.bias": r(4 * D),
+            b + "mlp.fc2.weight": r(D, 4 * D),
+            b + "mlp.fc2.bias": r(D),
+        }
     return sd
 
 
@@ -175,8 +181,14 @@ def test_pretraining_with_targets_regresses_each_frames_objects_from_its_cameras
         col = int(w * 56)
         images[i, 0, :, :, col : col + 8] = 1.0
     targets = where[:, None] * 2 - 1
-    path = pretrain(images.flatten(0, 1), tmp_path / "ae.safetensors", epochs=12, batch_size=16,
-                    progress=False, targets=targets)  # fmt: skip
+    path = pretrain(
+        images.flatten(0, 1),
+        tmp_path / "ae.safetensors",
+        epochs=12,
+        batch_size=16,
+        progress=False,
+        targets=targets,
+    )
     cfg = __import__("json").loads(path.with_suffix(".json").read_text())
     assert cfg["objects_weight"] == 1.0
     assert cfg["final_objects_mse"] < 0.25 * targets.var().item()

@@ -82,8 +82,14 @@ SWEEP = [
 
 @pytest.mark.parametrize("change, message", SWEEP, ids=[c[1][:30] for c in SWEEP])
 def test_sweep_refuses_bad_counts_and_names(tmp_path, capsys, change, message):
-    body = {"name": "t", "data": str(tmp_path), "trials": 2, "pool_size": 1,
-            "pairs": [{"method": "idbf", "backbone": "tiny"}], **change}  # fmt: skip
+    body = {
+        "name": "t",
+        "data": str(tmp_path),
+        "trials": 2,
+        "pool_size": 1,
+        "pairs": [{"method": "idbf", "backbone": "tiny"}],
+        **change,
+    }
     code, err = run(["sweep", "run", spec(tmp_path, "s.yaml", body)], capsys)
     assert code == 2 and message in err and "s.yaml" in err
 
@@ -106,7 +112,7 @@ CLOSED_LOOP = [
                 {"name": "c", "aggregation": "objects-risk", "rate": "match:r"},
                 {"name": "r", "aggregation": "random-brake", "rate": "match:c"},
             ]
-        },  # fmt: skip
+        },
         "filter c: rate match:r names a filter whose own rate is matched",
     ),
     (
@@ -162,8 +168,12 @@ CLOSED_LOOP = [
 
 @pytest.mark.parametrize("change, message", CLOSED_LOOP, ids=[c[1][:30] for c in CLOSED_LOOP])
 def test_closed_loop_refuses_a_bad_spec_before_any_episode(tmp_path, capsys, change, message):
-    body = {"name": "t", "data": str(tmp_path), "filters": [{"name": "none", "aggregation": "none"}],
-            **change}  # fmt: skip
+    body = {
+        "name": "t",
+        "data": str(tmp_path),
+        "filters": [{"name": "none", "aggregation": "none"}],
+        **change,
+    }
     code, err = run(["closed-loop", "--spec", spec(tmp_path, "cl.yaml", body)], capsys)
     assert code == 2 and message in err and "cl.yaml" in err
 
@@ -228,7 +238,7 @@ MORE_SPECS = [
             "search": {"lr": {"low": 1e-2, "high": 1e-3}},
         },
         "low < high",
-    ),  # fmt: skip
+    ),
     (["closed-loop", "--filter"], "just a string", "expected a mapping"),
     (["train", "--register", "false", "--config"], [1, 2], "expected a mapping"),
 ]
@@ -272,8 +282,10 @@ def test_demo_and_closed_loop_values_out_of_range(tmp_path, capsys, command, bod
 
 def test_pretraining_refuses_a_negative_objects_weight(tmp_path, capsys):
     out = tmp_path / "ae.safetensors"
-    code, err = run(["pretrain-backbone", "--data", str(tmp_path), "--objects_weight", "-1",
-                     "--out", str(out)], capsys)  # fmt: skip
+    code, err = run(
+        ["pretrain-backbone", "--data", str(tmp_path), "--objects_weight", "-1", "--out", str(out)],
+        capsys,
+    )
     assert code == 2 and "objects_weight: expected a number >= 0, got -1" in err
     assert not out.exists()
 
@@ -282,8 +294,12 @@ def test_control_risk_needs_per_frame_labels_and_says_so_before_any_episode(
     fake_root, tmp_path, capsys
 ):
     root, _ = fake_root  # DeepAccident's segment lists: no per-frame action labels
-    body = {"name": "t", "data": str(root), "reports": str(tmp_path / "r"),
-            "filters": [{"name": "cr", "aggregation": "control-risk", "rate": 0.2}]}  # fmt: skip
+    body = {
+        "name": "t",
+        "data": str(root),
+        "reports": str(tmp_path / "r"),
+        "filters": [{"name": "cr", "aggregation": "control-risk", "rate": 0.2}],
+    }
     code, err = run(["closed-loop", "--filter", spec(tmp_path, "cl.yaml", body)], capsys)
     assert code == 2 and "control-risk needs per-frame action labels" in err and str(root) in err
     assert not (tmp_path / "r").exists()
@@ -367,13 +383,31 @@ def test_a_malformed_dataset_json_is_named(fake_root, capsys, text, message):
 MORE = [
     (["collect", "--out", "OUT", "--seed", "-1"], "seed: expected a number >= 0, got -1"),
     (["collect", "--out", "AFILE"], "out: expected a folder to collect into (this path is a file)"),
-    (["embed", "--data", "DATA", "--backbone", "[]"], "backbone: expected at least one backbone name"),
-    (["embed", "--data", "DATA", "--backbone", "tiny", "--batch-frames", "0"], "batch_frames: expected a number >= 1"),
-    (["embed", "--data", "DATA", "--backbone", "tiny", "--workers", "-1"], "workers: expected a number >= 0"),
-    (["embed", "--data", "DATA", "--backbone", "random-vit", "--weights", "w.pt"], "random-vit: weights: expected none"),
-    (["pretrain-backbone", "--data", "DATA", "--epochs", "0", "--out", "OUT/w.safetensors"], "epochs: expected a number >= 1, got 0"),
-    (["pretrain-backbone", "--data", "DATA", "--max-frames", "0", "--out", "OUT/w.safetensors"], "max_frames: expected a number >= 1"),
-]  # fmt: skip
+    (
+        ["embed", "--data", "DATA", "--backbone", "[]"],
+        "backbone: expected at least one backbone name",
+    ),
+    (
+        ["embed", "--data", "DATA", "--backbone", "tiny", "--batch-frames", "0"],
+        "batch_frames: expected a number >= 1",
+    ),
+    (
+        ["embed", "--data", "DATA", "--backbone", "tiny", "--workers", "-1"],
+        "workers: expected a number >= 0",
+    ),
+    (
+        ["embed", "--data", "DATA", "--backbone", "random-vit", "--weights", "w.pt"],
+        "random-vit: weights: expected none",
+    ),
+    (
+        ["pretrain-backbone", "--data", "DATA", "--epochs", "0", "--out", "OUT/w.safetensors"],
+        "epochs: expected a number >= 1, got 0",
+    ),
+    (
+        ["pretrain-backbone", "--data", "DATA", "--max-frames", "0", "--out", "OUT/w.safetensors"],
+        "max_frames: expected a number >= 1",
+    ),
+]
 
 
 @pytest.mark.parametrize("argv, message", MORE, ids=[m[:40] for _, m in MORE])
@@ -404,12 +438,22 @@ def test_a_counterfactual_label_file_that_labels_a_frame_twice_is_refused(tmp_pa
 
 
 NAMED = [
-    (["sweep", "run"], {"name": "../escape", "data": "d", "trials": 1, "pool_size": 1,
-                        "pairs": [{"method": "idbf", "backbone": "tiny"}]}),
-    (["ensembles", "--spec"], {"name": "a/b", "data": "d", "pool": "p", "methods": ["idbf"],
-                               "backbones": ["tiny"]}),
+    (
+        ["sweep", "run"],
+        {
+            "name": "../escape",
+            "data": "d",
+            "trials": 1,
+            "pool_size": 1,
+            "pairs": [{"method": "idbf", "backbone": "tiny"}],
+        },
+    ),
+    (
+        ["ensembles", "--spec"],
+        {"name": "a/b", "data": "d", "pool": "p", "methods": ["idbf"], "backbones": ["tiny"]},
+    ),
     (["closed-loop", "--spec"], {"name": "..", "data": "d", "filters": [{"name": "none"}]}),
-]  # fmt: skip
+]
 
 
 @pytest.mark.parametrize("command, body", NAMED, ids=[c[0] for c, _ in NAMED])

@@ -90,8 +90,17 @@ def test_flags_keep_their_dashed_and_word_list_spellings():
     from lit_safety.cli import normalise_argv
 
     argv = ["train", "--max-epochs", "3", "--ood-towns", "a", "b", "--no-register", "--quiet"]
-    assert normalise_argv(argv) == ["train", "--max_epochs", "3", "--ood_towns", "[a, b]",
-                                    "--register", "false", "--progress", "false"]  # fmt: skip
+    assert normalise_argv(argv) == [
+        "train",
+        "--max_epochs",
+        "3",
+        "--ood_towns",
+        "[a, b]",
+        "--register",
+        "false",
+        "--progress",
+        "false",
+    ]
     assert normalise_argv(["ensembles", "--spec", "s.yaml", "--dry-run"])[-2:] == [
         "--dry_run",
         "true",
@@ -100,8 +109,10 @@ def test_flags_keep_their_dashed_and_word_list_spellings():
 
 
 def test_help_does_not_load_every_command():
-    code = ("import sys; from lit_safety.cli import build_parser; build_parser('data'); "
-            "print(sorted(m for m in ('lightning', 'optuna', 'highway_env', 'lit_safety.demo') if m in sys.modules))")  # fmt: skip
+    code = (
+        "import sys; from lit_safety.cli import build_parser; build_parser('data'); "
+        "print(sorted(m for m in ('lightning', 'optuna', 'highway_env', 'lit_safety.demo') if m in sys.modules))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"  # only a command that trains pays for Lightning
 
@@ -109,12 +120,18 @@ def test_help_does_not_load_every_command():
 @pytest.mark.parametrize("setting, client", [(None, False), ("false", True)])
 def test_mlflow_telemetry_is_off_unless_the_user_turns_it_on(setting, client):
     # a clean environment: MLflow itself turns telemetry off under pytest or CI
-    env = {k: v for k, v in os.environ.items()
-           if k not in ("PYTEST_CURRENT_TEST", "CI", "MLFLOW_DISABLE_TELEMETRY")}  # fmt: skip
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("PYTEST_CURRENT_TEST", "CI", "MLFLOW_DISABLE_TELEMETRY")
+    }
     if setting is not None:
         env["MLFLOW_DISABLE_TELEMETRY"] = setting
-    code = ("import lit_safety, mlflow; from mlflow.telemetry import get_telemetry_client; "
-            "print(get_telemetry_client() is not None)")  # fmt: skip
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
-                         check=True)  # fmt: skip
+    code = (
+        "import lit_safety, mlflow; from mlflow.telemetry import get_telemetry_client; "
+        "print(get_telemetry_client() is not None)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+    )
     assert out.stdout.strip() == str(client)

@@ -61,8 +61,10 @@ def test_train_flags_come_from_a_cache_without_lightning_and_match_the_classes(
     (cached,) = tmp_path.glob("method-flags-*.json")
     assert method_flags.method_flag_groups() == first  # a hit: the same flags, types included
     # a hit imports no Lightning: `train --help` answers in well under a second
-    code = ("import sys; from lit_safety.cli import build_parser; build_parser('train'); "
-            "assert 'lightning' not in sys.modules, 'lightning imported'")  # fmt: skip
+    code = (
+        "import sys; from lit_safety.cli import build_parser; build_parser('train'); "
+        "assert 'lightning' not in sys.modules, 'lightning imported'"
+    )
     env = {**__import__("os").environ, "LIT_SAFETY_CACHE": str(tmp_path)}
     subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=60)
     # a cache that names a type it cannot spell is not trusted: the classes are read again

@@ -17,28 +17,60 @@ from lit_safety.train import TrainConfig, train_member
 
 def test_short_closed_loop_run_writes_its_table(tmp_path, tracking):
     data = tmp_path / "hw"
-    collect(CollectConfig(out=str(data), scenario_types=["merge"], episodes_per_type=1, seconds=1.0,
-                          view_size=32, workers=1), progress=False)  # fmt: skip
+    collect(
+        CollectConfig(
+            out=str(data),
+            scenario_types=["merge"],
+            episodes_per_type=1,
+            seconds=1.0,
+            view_size=32,
+            workers=1,
+        ),
+        progress=False,
+    )
     embed(read_scenarios(data), create_backbone("random-vit"), progress=False, workers=0)
     for method in ("dh", "idbf"):  # members over random-vit's 5 x 128 embeddings, as the views give
         dm = SyntheticDataModule(200, cameras=5, dim=128, backbone="random-vit")
-        r = train_member(TrainConfig(method=method, backbone="random-vit", max_epochs=1, progress=False,
-                                     out=str(tmp_path / "m")), datamodule=dm)  # fmt: skip
+        r = train_member(
+            TrainConfig(
+                method=method,
+                backbone="random-vit",
+                max_epochs=1,
+                progress=False,
+                out=str(tmp_path / "m"),
+            ),
+            datamodule=dm,
+        )
         client().set_registered_model_alias(f"{method}-random-vit", "cl-1", r.version)
     register_test_ensemble(tmp_path)
     spec = {
-        "name": "cl", "data": str(data), "reports": str(tmp_path / "reports"), "episodes": 1, "seconds": 1.5,
-        "scenario_types": {"ind": ["merge"], "ood": ["two-way"]}, "workers": 1,
+        "name": "cl",
+        "data": str(data),
+        "reports": str(tmp_path / "reports"),
+        "episodes": 1,
+        "seconds": 1.5,
+        "scenario_types": {"ind": ["merge"], "ood": ["two-way"]},
+        "workers": 1,
         "filters": [
             {"name": "none", "aggregation": "none"},
             {"name": "oracle", "aggregation": "oracle"},
             {"name": "brake@dh", "aggregation": "random-brake", "rate": "match:dh"},
-            {"name": "dh", "aggregation": "member", "members": [{"model": "dh-random-vit", "pool": "cl"}]},
+            {
+                "name": "dh",
+                "aggregation": "member",
+                "members": [{"model": "dh-random-vit", "pool": "cl"}],
+            },
             {"name": "ens", "ensemble": {"model": "ensemble-cl", "alias": "uniform-both"}},
-            {"name": "vote", "aggregation": "majority", "members": [{"model": "dh-random-vit", "pool": "cl"},
-                                                                     {"model": "idbf-random-vit", "pool": "cl"}]},
+            {
+                "name": "vote",
+                "aggregation": "majority",
+                "members": [
+                    {"model": "dh-random-vit", "pool": "cl"},
+                    {"model": "idbf-random-vit", "pool": "cl"},
+                ],
+            },
         ],
-    }  # fmt: skip
+    }
     path = tmp_path / "cl.yaml"
     path.write_text(yaml.safe_dump(spec))
     folder = evaluate(str(path), log=lambda *a, **k: None)
@@ -79,13 +111,26 @@ def test_short_closed_loop_run_writes_its_table(tmp_path, tracking):
 
     # pools: the same member behind two pool names drives the same episodes; the tests gain the
     # pooled rows. A pool not made yet is a one-line error that says how to make it
-    client().set_registered_model_alias("dh-random-vit", "cl2-1", client().get_model_version_by_alias(
-        "dh-random-vit", "cl-1").version)  # fmt: skip
-    pools = {**spec, "name": "clp", "scenario_types": {"ind": ["merge"]},
-             "filters": [{"name": "none", "aggregation": "none"},
-                         {"name": "p", "aggregation": "member", "members": [{"model": "dh-random-vit"}],
-                          "pools": ["cl", "cl2"]},
-                         {"name": "rb", "aggregation": "random-brake", "rate": "match:p"}]}  # fmt: skip
+    client().set_registered_model_alias(
+        "dh-random-vit",
+        "cl2-1",
+        client().get_model_version_by_alias("dh-random-vit", "cl-1").version,
+    )
+    pools = {
+        **spec,
+        "name": "clp",
+        "scenario_types": {"ind": ["merge"]},
+        "filters": [
+            {"name": "none", "aggregation": "none"},
+            {
+                "name": "p",
+                "aggregation": "member",
+                "members": [{"model": "dh-random-vit"}],
+                "pools": ["cl", "cl2"],
+            },
+            {"name": "rb", "aggregation": "random-brake", "rate": "match:p"},
+        ],
+    }
     path.write_text(yaml.safe_dump(pools))
     folder = evaluate(str(path), log=lambda *a, **k: None)
     episodes = pd.read_csv(folder / "closed_loop_episodes.csv").set_index("filter")
@@ -112,8 +157,11 @@ def register_test_ensemble(tmp_path) -> None:
     from lit_safety.members import experiment_id, load_member
 
     loaded = [load_member(f"{m}-random-vit", alias="cl-1") for m in ("dh", "idbf")]
-    fitted = FittedEnsemble(create_aggregator("uniform"), [m for m, _ in loaded],
-                            [{"name": mv.name, "version": mv.version} for _, mv in loaded])  # fmt: skip
+    fitted = FittedEnsemble(
+        create_aggregator("uniform"),
+        [m for m, _ in loaded],
+        [{"name": mv.name, "version": mv.version} for _, mv in loaded],
+    )
     with mlflow.start_run(experiment_id=experiment_id("ensembles")) as run:
         register_ensemble(fitted, "ensemble-cl", "uniform-both", run.info.run_id)
 
@@ -139,8 +187,18 @@ def test_every_registry_aggregation_is_a_closed_loop_filter_and_others_are_named
     with pytest.raises(SpecError, match="ensemble must be {model: ensemble-<spec>, alias: A}"):
         load_spec(spec_file(tmp_path, [{"name": "e", "ensemble": {"model": "ensemble-demo"}}]))
     with pytest.raises(SpecError, match="takes its members and aggregation from the registered"):
-        load_spec(spec_file(tmp_path, [{"name": "e", "aggregation": "majority",
-                                        "ensemble": {"model": "ensemble-demo", "alias": "a"}}]))  # fmt: skip
+        load_spec(
+            spec_file(
+                tmp_path,
+                [
+                    {
+                        "name": "e",
+                        "aggregation": "majority",
+                        "ensemble": {"model": "ensemble-demo", "alias": "a"},
+                    }
+                ],
+            )
+        )
     spec = load_spec(
         spec_file(tmp_path, [{"name": "e", "ensemble": {"model": "ensemble-demo", "version": 3}}])
     )
@@ -156,10 +214,18 @@ def test_weighted_and_consensus_filters_check_their_members():
     with pytest.raises(SpecError, match="weighted needs 2 weights"):
         learned_aggregator({"name": "w", "aggregation": "weighted", "weights": [1.0]}, keys)
     with pytest.raises(SpecError, match=r"not found: \['sablas:9'\]"):
-        learned_aggregator({"name": "c", "aggregation": "consensus",
-                            "consensus": {"m1": "idbf:1", "m2": "sablas:9"}}, keys)  # fmt: skip
-    c = learned_aggregator({"name": "c", "aggregation": "consensus",
-                            "consensus": {"m1": "idbf:1", "m2": "idbf:2"}}, keys)  # fmt: skip
+        learned_aggregator(
+            {
+                "name": "c",
+                "aggregation": "consensus",
+                "consensus": {"m1": "idbf:1", "m2": "sablas:9"},
+            },
+            keys,
+        )
+    c = learned_aggregator(
+        {"name": "c", "aggregation": "consensus", "consensus": {"m1": "idbf:1", "m2": "idbf:2"}},
+        keys,
+    )
     assert (c.m1, c.m2, c.m3) == ("idbf:1", "idbf:2", keys)
 
 
@@ -167,14 +233,19 @@ def test_a_paired_verdict_needs_the_exact_test_too():
     from lit_safety.filter.closed_loop import ClosedLoopSpec
     from lit_safety.filter.closed_loop_report import paired_tests
 
-    spec = ClosedLoopSpec(filters=[{"name": "none", "aggregation": "none"},
-                                   {"name": "f", "aggregation": "majority"}])  # fmt: skip
+    spec = ClosedLoopSpec(
+        filters=[{"name": "none", "aggregation": "none"}, {"name": "f", "aggregation": "majority"}]
+    )
 
     def episodes(n_fail_none, n):
-        rows = [{"seed": s, "filter": "none", "failed": s < n_fail_none, "progress": 100.0}
-                for s in range(n)]  # fmt: skip
-        return pd.DataFrame(rows + [{"seed": s, "filter": "f", "failed": False, "progress": 100.0}
-                                    for s in range(n)])  # fmt: skip
+        rows = [
+            {"seed": s, "filter": "none", "failed": s < n_fail_none, "progress": 100.0}
+            for s in range(n)
+        ]
+        return pd.DataFrame(
+            rows
+            + [{"seed": s, "filter": "f", "failed": False, "progress": 100.0} for s in range(n)]
+        )
 
     # two episodes, both failing without the filter: the bootstrap says [-1, -1], McNemar p = 0.5
     two = paired_tests(episodes(2, 2), spec, n_boot=200).iloc[0]
@@ -191,16 +262,23 @@ def test_an_oracle_with_a_matched_baseline_is_tested_against_it_only():
     from lit_safety.filter.closed_loop import ClosedLoopSpec
     from lit_safety.filter.closed_loop_report import paired_tests
 
-    spec = ClosedLoopSpec(filters=[{"name": "none", "aggregation": "none"},
-                                   {"name": "o", "aggregation": "oracle-brake"},
-                                   {"name": "o2", "aggregation": "oracle"},
-                                   {"name": "r", "aggregation": "random-brake", "rate": "match:o"},
-                                   {"name": "c", "aggregation": "objects-risk", "rate": 0.1},
-                                   {"name": "rc", "aggregation": "random-brake", "rate": "match:c"}])  # fmt: skip
+    spec = ClosedLoopSpec(
+        filters=[
+            {"name": "none", "aggregation": "none"},
+            {"name": "o", "aggregation": "oracle-brake"},
+            {"name": "o2", "aggregation": "oracle"},
+            {"name": "r", "aggregation": "random-brake", "rate": "match:o"},
+            {"name": "c", "aggregation": "objects-risk", "rate": 0.1},
+            {"name": "rc", "aggregation": "random-brake", "rate": "match:c"},
+        ]
+    )
     # 30 episodes: the random baseline fails the first 10, the oracle none: 10 to 0
     fails = {"none": 20, "o": 0, "o2": 0, "r": 10, "c": 5, "rc": 10}
-    rows = [{"seed": s, "filter": n, "failed": s < k, "progress": 100.0}
-            for n, k in fails.items() for s in range(30)]  # fmt: skip
+    rows = [
+        {"seed": s, "filter": n, "failed": s < k, "progress": 100.0}
+        for n, k in fails.items()
+        for s in range(30)
+    ]
     t = paired_tests(pd.DataFrame(rows), spec, n_boot=500).set_index(["filter", "against"])
     # o2 has no matched baseline: untested; the learned baseline c, a target too, meets neither o
     # nor another target, but none and its own random twin
@@ -214,8 +292,9 @@ def test_the_paired_progress_difference_is_resampled_by_episode():
     from lit_safety.filter.closed_loop import ClosedLoopSpec
     from lit_safety.filter.closed_loop_report import paired_tests
 
-    spec = ClosedLoopSpec(filters=[{"name": "none", "aggregation": "none"},
-                                   {"name": "f", "aggregation": "majority"}])  # fmt: skip
+    spec = ClosedLoopSpec(
+        filters=[{"name": "none", "aggregation": "none"}, {"name": "f", "aggregation": "majority"}]
+    )
     # 40 episodes; the filter drives 4 m farther on every one: the difference is exactly 4 m and
     # every resample says so. With ±4 m of alternating noise on top, half the episodes gain 8 m
     # and half 0, so the mean stays 4 and the interval (sd 4 / sqrt(40) = 0.63) excludes 0
@@ -224,15 +303,20 @@ def test_the_paired_progress_difference_is_resampled_by_episode():
         rows = [
             {"seed": s, "filter": "none", "failed": False, "progress": base[s]} for s in range(40)
         ]
-        rows += [{"seed": s, "filter": "f", "failed": False, "progress": base[s] + gain[s]}
-                 for s in range(40)]  # fmt: skip
+        rows += [
+            {"seed": s, "filter": "f", "failed": False, "progress": base[s] + gain[s]}
+            for s in range(40)
+        ]
         t = paired_tests(pd.DataFrame(rows), spec, n_boot=500).iloc[0]
         lo_ci, hi_ci = (float(x) for x in t.progress_ci.strip("[]").split(","))
         assert t.progress_diff_m == pytest.approx(4.0) and t.more_progress == "holds"
         assert lo <= lo_ci <= 4.0 <= hi_ci <= 8.0 - lo
     # a filter that loses 4 m on every episode: "fails"
-    rows = [{"seed": s, "filter": n, "failed": False, "progress": base[s] - 4.0 * (n == "f")}
-            for s in range(40) for n in ("none", "f")]  # fmt: skip
+    rows = [
+        {"seed": s, "filter": n, "failed": False, "progress": base[s] - 4.0 * (n == "f")}
+        for s in range(40)
+        for n in ("none", "f")
+    ]
     assert paired_tests(pd.DataFrame(rows), spec, n_boot=200).iloc[0].more_progress == "fails"
 
 
@@ -265,13 +349,51 @@ def test_intervention_rates_split_by_the_simulators_verdict_on_u_ref():
 
     # filter f, 2 episodes: 10 + 10 steps, u_ref safe on 6 + 4 of them; 5 + 3 interventions,
     # 2 + 1 of them on safe steps -> false 3 / 10, true (3 + 2) / (4 + 6) = 0.5, rate 8 / 20
-    base = {"split": "ind", "collided": False, "off_road": False, "progress": 100.0, "steps": 10,
-            "normal_driver": False, "correction": 0.0, "corner_steps": 0, "off_road_steps": 0,
-            "fallback_steps": 0, "reward": 0.0, "backbone_ms": 0.0, "heads_ms": 0.0, "qp_ms": 0.0}  # fmt: skip
-    rows = [{**base, "filter": "none", "seed": s, "interventions": 0, "false_interventions": 0,
-             "ref_safe_steps": 5} for s in (1, 2)]  # fmt: skip
-    rows += [{**base, "filter": "f", "seed": 1, "interventions": 5, "false_interventions": 2, "ref_safe_steps": 6},
-             {**base, "filter": "f", "seed": 2, "interventions": 3, "false_interventions": 1, "ref_safe_steps": 4}]  # fmt: skip
+    base = {
+        "split": "ind",
+        "collided": False,
+        "off_road": False,
+        "progress": 100.0,
+        "steps": 10,
+        "normal_driver": False,
+        "correction": 0.0,
+        "corner_steps": 0,
+        "off_road_steps": 0,
+        "fallback_steps": 0,
+        "reward": 0.0,
+        "backbone_ms": 0.0,
+        "heads_ms": 0.0,
+        "qp_ms": 0.0,
+    }
+    rows = [
+        {
+            **base,
+            "filter": "none",
+            "seed": s,
+            "interventions": 0,
+            "false_interventions": 0,
+            "ref_safe_steps": 5,
+        }
+        for s in (1, 2)
+    ]
+    rows += [
+        {
+            **base,
+            "filter": "f",
+            "seed": 1,
+            "interventions": 5,
+            "false_interventions": 2,
+            "ref_safe_steps": 6,
+        },
+        {
+            **base,
+            "filter": "f",
+            "seed": 2,
+            "interventions": 3,
+            "false_interventions": 1,
+            "ref_safe_steps": 4,
+        },
+    ]
     t = summary(mark_failures(pd.DataFrame(rows), 0.5)).set_index("filter")
     assert t.loc["f", "interventions_per_step"] == pytest.approx(0.4)
     assert t.loc["f", "false_intervention_rate"] == pytest.approx(0.3)
@@ -343,21 +465,33 @@ def test_pools_replicate_a_filter_and_its_matched_baseline(tmp_path):
     from lit_safety.config import ConfigError
     from lit_safety.filter.closed_loop import load_spec
 
-    spec = {"name": "pv", "data": str(tmp_path), "scenario_types": {"ind": ["highway"]},
-            "filters": [{"name": "f", "aggregation": "majority", "members": [{"model": "dh-x"}],
-                         "pools": ["a", "b"]},
-                        {"name": "rb", "aggregation": "random-brake", "rate": "match:f"},
-                        {"name": "no-accel", "aggregation": "no-accel"}]}  # fmt: skip
+    spec = {
+        "name": "pv",
+        "data": str(tmp_path),
+        "scenario_types": {"ind": ["highway"]},
+        "filters": [
+            {
+                "name": "f",
+                "aggregation": "majority",
+                "members": [{"model": "dh-x"}],
+                "pools": ["a", "b"],
+            },
+            {"name": "rb", "aggregation": "random-brake", "rate": "match:f"},
+            {"name": "no-accel", "aggregation": "no-accel"},
+        ],
+    }
     path = tmp_path / "pv.yaml"
     path.write_text(yaml.safe_dump(spec))
     got = {f["name"]: f for f in load_spec(str(path)).filters}
     assert list(got) == ["none", "f@a", "f@b", "rb@a", "rb@b", "no-accel"]
     assert got["f@b"]["members"] == [{"model": "dh-x", "pool": "b"}] and "pools" not in got["f@b"]
     assert got["rb@a"]["rate"] == "match:f@a" and got["rb@b"]["replica_of"] == "rb"
-    for bad, match in (({"pools": ["a"]}, "two or more distinct"),
-                       ({"pools": ["a", "a"]}, "two or more distinct"),
-                       ({"members": None}, "pools needs members"),
-                       ({"members": [{"model": "dh-x", "pool": "c"}]}, "members name a model only")):  # fmt: skip
+    for bad, match in (
+        ({"pools": ["a"]}, "two or more distinct"),
+        ({"pools": ["a", "a"]}, "two or more distinct"),
+        ({"members": None}, "pools needs members"),
+        ({"members": [{"model": "dh-x", "pool": "c"}]}, "members name a model only"),
+    ):
         f = {**spec["filters"][0], **bad}
         f = {k: v for k, v in f.items() if v is not None}
         path.write_text(yaml.safe_dump({**spec, "filters": [f]}))
@@ -369,15 +503,22 @@ def test_a_filter_over_pools_is_tested_pooled_against_each_baseline():
     from lit_safety.filter.closed_loop_report import paired_tests
     from lit_safety.filter.closed_loop_spec import ClosedLoopSpec, replicate_pools
 
-    filters = replicate_pools([{"name": "none", "aggregation": "none"},
-                               {"name": "f", "aggregation": "majority", "members": [{}], "pools": ["a", "b"]},
-                               {"name": "rb", "aggregation": "random-brake", "rate": "match:f"}])  # fmt: skip
+    filters = replicate_pools(
+        [
+            {"name": "none", "aggregation": "none"},
+            {"name": "f", "aggregation": "majority", "members": [{}], "pools": ["a", "b"]},
+            {"name": "rb", "aggregation": "random-brake", "rate": "match:f"},
+        ]
+    )
     spec = ClosedLoopSpec(filters=filters)
     # 40 episodes: no filter fails on the first 20, rb@a on the first 10, rb@b on the first 20,
     # both pools' filters on none. Pooled against rb, per episode: -1 (s < 10), -0.5 (s < 20), 0
     fails = {"none": 20, "f@a": 0, "f@b": 0, "rb@a": 10, "rb@b": 20}
-    rows = [{"seed": s, "filter": n, "failed": s < k, "progress": 150.0 + (n == "f@a")}
-            for n, k in fails.items() for s in range(40)]  # fmt: skip
+    rows = [
+        {"seed": s, "filter": n, "failed": s < k, "progress": 150.0 + (n == "f@a")}
+        for n, k in fails.items()
+        for s in range(40)
+    ]
     t = paired_tests(pd.DataFrame(rows), spec, n_boot=500).set_index(["filter", "against"])
     pooled = t.loc[("f (2 pools)", "rb")]
     assert pooled.failure_diff == pytest.approx(-0.375) and pooled.fewer_failures == "holds"
@@ -418,11 +559,21 @@ class _Scene:
 
     def __init__(self):
         lane = _Lane()
-        self.vehicle = type("Ego", (), {"position": np.array([0.0, -1.0]), "heading": 0.0,
-                                        "speed": 20.0, "LENGTH": 5.0, "lane_index": 0})()  # fmt: skip
+        self.vehicle = type(
+            "Ego",
+            (),
+            {
+                "position": np.array([0.0, -1.0]),
+                "heading": 0.0,
+                "speed": 20.0,
+                "LENGTH": 5.0,
+                "lane_index": 0,
+            },
+        )()
         network = type("Net", (), {"get_lane": lambda self, i: lane})()
-        self.road = type("Road", (), {"network": network,
-                                      "neighbour_vehicles": lambda self, v, i: (None, None)})()  # fmt: skip
+        self.road = type(
+            "Road", (), {"network": network, "neighbour_vehicles": lambda self, v, i: (None, None)}
+        )()
         self.unwrapped = self
 
 
@@ -473,10 +624,22 @@ def _road_with_car_ahead(gap: float):
     """An ego at 20 m/s heading +x, and one car ``gap`` m ahead at 10 m/s (object lines only)."""
     from types import SimpleNamespace as Car
 
-    ego = Car(position=np.zeros(2), velocity=np.array([20.0, 0.0]), heading=0.0, speed=20.0,
-              LENGTH=5.0, WIDTH=2.0)  # fmt: skip
-    car = Car(position=np.array([gap, 0.0]), velocity=np.array([10.0, 0.0]), heading=0.0,
-              speed=10.0, LENGTH=5.0, WIDTH=2.0)  # fmt: skip
+    ego = Car(
+        position=np.zeros(2),
+        velocity=np.array([20.0, 0.0]),
+        heading=0.0,
+        speed=20.0,
+        LENGTH=5.0,
+        WIDTH=2.0,
+    )
+    car = Car(
+        position=np.array([gap, 0.0]),
+        velocity=np.array([10.0, 0.0]),
+        heading=0.0,
+        speed=10.0,
+        LENGTH=5.0,
+        WIDTH=2.0,
+    )
     road = Car(vehicles=[ego, car])
     return Car(vehicle=ego, road=road, unwrapped=Car(vehicle=ego, road=road))
 
@@ -501,16 +664,19 @@ def test_objects_risk_reads_the_live_scene_as_a_label_file_holds_it(tmp_path):
     rng = np.random.default_rng(0)
     gaps = rng.uniform(3, 50, 600)
     controls = np.c_[rng.uniform(-4, 4, 600), rng.uniform(-0.1, 0.1, 600)]
-    x = np.c_[control_history(controls, np.arange(600)),
-              np.stack([scene_objects(_road_with_car_ahead(g)) for g in gaps])]  # fmt: skip
+    x = np.c_[
+        control_history(controls, np.arange(600)),
+        np.stack([scene_objects(_road_with_car_ahead(g)) for g in gaps]),
+    ]
     model = HistGradientBoostingClassifier(random_state=0).fit(x, gaps < 15)
     policy = RiskBaseline(model, model.predict_proba(x)[:, 1], rate=0.5, objects=True)
     policy.reset(0)
     u_ref = np.array([1.0, 0.0])
     assert policy.act(near, None, u_ref, True).intervened
     assert not policy.act(far, None, u_ref, True).intervened
-    recover = RiskBaseline(model, model.predict_proba(x)[:, 1], rate=0.5, correction="recovery",
-                          objects=True)  # fmt: skip
+    recover = RiskBaseline(
+        model, model.predict_proba(x)[:, 1], rate=0.5, correction="recovery", objects=True
+    )
     recover.reset(0)
     assert recover.correction == "recovery" and not recover.act(far, None, u_ref, True).intervened
 
@@ -538,8 +704,11 @@ def test_matched_random_braking_hits_its_rate_exactly_on_each_split_with_its_own
     from lit_safety.filter.closed_loop import matched_rates
 
     # the target's rate on each split: 6 of 40 IND steps, 1 of 10 OOD steps, 7 of 50 in all
-    rows = [{"split": "ind", "interventions": 4, "steps": 20}, {"split": "ind", "interventions": 2, "steps": 20},
-            {"split": "ood", "interventions": 1, "steps": 10}]  # fmt: skip
+    rows = [
+        {"split": "ind", "interventions": 4, "steps": 20},
+        {"split": "ind", "interventions": 2, "steps": 20},
+        {"split": "ood", "interventions": 1, "steps": 10},
+    ]
     rates = matched_rates(rows)
     assert rates == {"ind": 0.15, "ood": 0.1, "all": 0.14}
     env, u_ref = _Scene(), np.array([1.0, 0.1])
@@ -564,9 +733,15 @@ def test_the_plot_puts_each_matched_baseline_right_after_its_filter():
 
     from lit_safety.filter.closed_loop_report import plot_order
 
-    spec = SimpleNamespace(filters=[
-        {"name": "none"}, {"name": "rb:a", "rate": "match:a"}, {"name": "a"}, {"name": "b"},
-        {"name": "rb:b", "rate": "match:b"}, {"name": "cr:a", "rate": "match:a"},
-        {"name": "lone", "rate": "match:gone"},  # its target is not in the spec: kept in place
-    ])  # fmt: skip
+    spec = SimpleNamespace(
+        filters=[
+            {"name": "none"},
+            {"name": "rb:a", "rate": "match:a"},
+            {"name": "a"},
+            {"name": "b"},
+            {"name": "rb:b", "rate": "match:b"},
+            {"name": "cr:a", "rate": "match:a"},
+            {"name": "lone", "rate": "match:gone"},  # its target is not in the spec: kept in place
+        ]
+    )
     assert plot_order(spec) == ["none", "a", "rb:a", "cr:a", "b", "rb:b", "lone"]

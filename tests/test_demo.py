@@ -73,30 +73,79 @@ def run_wrapper_snippet(data, capsys):
 def tiny_demo(tmp_path):
     """The demo pipeline at toy size: 2 IND + 1 OOD scenario types, 2 methods x 2 backbones."""
     reports = str(tmp_path / "reports")
-    sweep = {"name": "demo", "data": str(tmp_path / "hw"), "ood_towns": ["two-way"], "trials": 2, "pool_size": 2,
-             "max_epochs": 2, "batch_size": 16, "pruning": False, "storage": f"sqlite:///{tmp_path / 'sweep.db'}",
-             "grid": {"methods": ["idbf", "dh"], "backbones": ["ae-conv", "random-vit"]},
-             "search": {"lr": {"low": 1e-3, "high": 5e-3, "log": True}}}  # fmt: skip
-    ens = {"name": "demo", "data": str(tmp_path / "hw"), "ood_towns": ["two-way"], "pool": "demo",
-           "methods": ["idbf", "dh"], "backbones": ["ae-conv", "random-vit"], "bootstrap": 20, "reports": reports,
-           "table2": {"backbone": "ae-conv", "methods": ["idbf"]},
-           "references": {"IDBF ground truth": {"model": "idbf-objects", "alias": "reference"}},
-           "consensus": {"specialized": {"m1": {"model": "idbf-random-vit", "pool": "demo"},
-                                         "m2": {"model": "dh-random-vit", "pool": "demo"}},
-                         "non_specialized": {"m1": {"model": "idbf-ae-conv", "pool": "demo"},
-                                             "m2": {"model": "dh-ae-conv", "pool": "demo"}}}}  # fmt: skip
-    loop = {"name": "demo", "data": str(tmp_path / "hw"), "reports": reports, "episodes": 1, "seconds": 1.0, "workers": 1,
-            "scenario_types": {"ind": ["merge"], "ood": ["two-way"]},
-            "filters": [{"name": "none", "aggregation": "none"},
-                        {"name": "idbf-average", "aggregation": "average",
-                         "members": [{"model": "idbf-ae-conv", "pool": "demo"}]}]}  # fmt: skip
+    sweep = {
+        "name": "demo",
+        "data": str(tmp_path / "hw"),
+        "ood_towns": ["two-way"],
+        "trials": 2,
+        "pool_size": 2,
+        "max_epochs": 2,
+        "batch_size": 16,
+        "pruning": False,
+        "storage": f"sqlite:///{tmp_path / 'sweep.db'}",
+        "grid": {"methods": ["idbf", "dh"], "backbones": ["ae-conv", "random-vit"]},
+        "search": {"lr": {"low": 1e-3, "high": 5e-3, "log": True}},
+    }
+    ens = {
+        "name": "demo",
+        "data": str(tmp_path / "hw"),
+        "ood_towns": ["two-way"],
+        "pool": "demo",
+        "methods": ["idbf", "dh"],
+        "backbones": ["ae-conv", "random-vit"],
+        "bootstrap": 20,
+        "reports": reports,
+        "table2": {"backbone": "ae-conv", "methods": ["idbf"]},
+        "references": {"IDBF ground truth": {"model": "idbf-objects", "alias": "reference"}},
+        "consensus": {
+            "specialized": {
+                "m1": {"model": "idbf-random-vit", "pool": "demo"},
+                "m2": {"model": "dh-random-vit", "pool": "demo"},
+            },
+            "non_specialized": {
+                "m1": {"model": "idbf-ae-conv", "pool": "demo"},
+                "m2": {"model": "dh-ae-conv", "pool": "demo"},
+            },
+        },
+    }
+    loop = {
+        "name": "demo",
+        "data": str(tmp_path / "hw"),
+        "reports": reports,
+        "episodes": 1,
+        "seconds": 1.0,
+        "workers": 1,
+        "scenario_types": {"ind": ["merge"], "ood": ["two-way"]},
+        "filters": [
+            {"name": "none", "aggregation": "none"},
+            {
+                "name": "idbf-average",
+                "aggregation": "average",
+                "members": [{"model": "idbf-ae-conv", "pool": "demo"}],
+            },
+        ],
+    }
     for name, spec in (("sweep", sweep), ("ens", ens), ("loop", loop)):
         (tmp_path / f"{name}.yaml").write_text(yaml.safe_dump(spec))
-    return DemoConfig(data=str(tmp_path / "hw"), train_episodes=2, val_episodes=1, test_episodes=1, ood_episodes=1,
-                      seconds=2.0, view_size=32,
-                      scenario_types=["highway", "merge", "two-way"], ood_towns=["two-way"], pretrain_frames=40,
-                      pretrain_epochs=1, sweep=str(tmp_path / "sweep.yaml"), ensembles=str(tmp_path / "ens.yaml"),
-                      closed_loop=str(tmp_path / "loop.yaml"), reference_epochs=2, reports=reports, workers=1)  # fmt: skip
+    return DemoConfig(
+        data=str(tmp_path / "hw"),
+        train_episodes=2,
+        val_episodes=1,
+        test_episodes=1,
+        ood_episodes=1,
+        seconds=2.0,
+        view_size=32,
+        scenario_types=["highway", "merge", "two-way"],
+        ood_towns=["two-way"],
+        pretrain_frames=40,
+        pretrain_epochs=1,
+        sweep=str(tmp_path / "sweep.yaml"),
+        ensembles=str(tmp_path / "ens.yaml"),
+        closed_loop=str(tmp_path / "loop.yaml"),
+        reference_epochs=2,
+        reports=reports,
+        workers=1,
+    )
 
 
 def test_tiny_demo_covers_every_stage_and_a_rerun_does_nothing(tmp_path, tracking, capsys):
@@ -104,8 +153,15 @@ def test_tiny_demo_covers_every_stage_and_a_rerun_does_nothing(tmp_path, trackin
     first = run_demo(cfg, **QUIET)
     assert all(first[s] > 0 for s in first)
     report = (tmp_path / "reports" / "demo" / "index.md").read_text()
-    for section in ("## Data", "## Table 1", "## Table 2", "## Consensus", "## The paper's claims",
-                    "## What vision adds", "## Closed loop"):  # fmt: skip
+    for section in (
+        "## Data",
+        "## Table 1",
+        "## Table 2",
+        "## Consensus",
+        "## The paper's claims",
+        "## What vision adds",
+        "## Closed loop",
+    ):
         assert section in report
     assert "_not produced_" not in report
     assert (

@@ -31,18 +31,27 @@ def registry(tmp_path_factory, migrated_mlflow_db):
     tmp = tmp_path_factory.mktemp("ens")
     mp = pytest.MonkeyPatch()
     mp.setenv("MLFLOW_TRACKING_URI", private_tracking_store(tmp / "mlruns", migrated_mlflow_db))
-    spec = FakeSpec(towns=("Town01", "Town02", "Town03", "Town04"),
-                    split_of_town={"Town01": "train", "Town02": "val", "Town03": "test", "Town04": "test"})  # fmt: skip
+    spec = FakeSpec(
+        towns=("Town01", "Town02", "Town03", "Town04"),
+        split_of_town={"Town01": "train", "Town02": "val", "Town03": "test", "Town04": "test"},
+    )
     root = make_fake_deepaccident(tmp / "da", spec)
     s = read_scenarios(root)
     for name in ("tiny", "tiny2"):
         embed(s, TinyBackbone(name), progress=False, workers=0)
     sweep = {
-        "name": "p", "data": str(root), "storage": f"sqlite:///{tmp / 'sweep.db'}", "ood_towns": ["Town04"],
-        "trials": 2, "pool_size": 2, "max_epochs": 1, "batch_size": 8, "pruning": False,
+        "name": "p",
+        "data": str(root),
+        "storage": f"sqlite:///{tmp / 'sweep.db'}",
+        "ood_towns": ["Town04"],
+        "trials": 2,
+        "pool_size": 2,
+        "max_epochs": 1,
+        "batch_size": 8,
+        "pruning": False,
         "grid": {"methods": ["idbf", "sablas", "dh"], "backbones": ["tiny", "tiny2"]},
         "search": {"lr": {"low": 1e-4, "high": 1e-2, "log": True}},
-    }  # fmt: skip
+    }
     (tmp / "sweep.yaml").write_text(yaml.safe_dump(sweep))
     run_sweep(load_spec(tmp / "sweep.yaml"), **QUIET)
     sweep |= {"grid": {"methods": ["idbf", "sablas"], "backbones": ["tiny"], "heads": ["deeper"]}}
@@ -54,12 +63,27 @@ def registry(tmp_path_factory, migrated_mlflow_db):
 
 def ensemble_spec(tmp, root, **over):
     spec = {
-        "name": "e", "data": str(root), "ood_towns": ["Town04"], "pool": "p", "methods": ["idbf", "sablas", "dh"],
-        "backbones": ["tiny", "tiny2"], "large": {"methods": ["idbf", "sablas"], "backbone": "tiny", "heads": ["deeper"]},
-        "table2": {"backbone": "tiny"}, "bootstrap": 20, "reports": str(tmp / "reports"),
-        "consensus": {"specialized": {"m1": {"model": "sablas-tiny2", "pool": "p"}, "m2": {"model": "dh-tiny2", "pool": "p"}},
-                      "non_specialized": {"m1": {"model": "idbf-tiny", "version": 1}, "m2": {"model": "sablas-tiny", "alias": "p-1"}}},
-    }  # fmt: skip
+        "name": "e",
+        "data": str(root),
+        "ood_towns": ["Town04"],
+        "pool": "p",
+        "methods": ["idbf", "sablas", "dh"],
+        "backbones": ["tiny", "tiny2"],
+        "large": {"methods": ["idbf", "sablas"], "backbone": "tiny", "heads": ["deeper"]},
+        "table2": {"backbone": "tiny"},
+        "bootstrap": 20,
+        "reports": str(tmp / "reports"),
+        "consensus": {
+            "specialized": {
+                "m1": {"model": "sablas-tiny2", "pool": "p"},
+                "m2": {"model": "dh-tiny2", "pool": "p"},
+            },
+            "non_specialized": {
+                "m1": {"model": "idbf-tiny", "version": 1},
+                "m2": {"model": "sablas-tiny", "alias": "p-1"},
+            },
+        },
+    }
     spec |= over
     path = tmp / "ensembles.yaml"
     path.write_text(yaml.safe_dump(spec))
@@ -85,8 +109,13 @@ def test_build_writes_every_table_from_the_registry(registry, monkeypatch):
     assert (
         len(t1) == 3 * 5 * 3 + 6 + 2
     )  # aggregations x method sets x backbone sets, members, large
-    assert set(t1["Aggr. method"]) >= {"Majority voting", "Averaging (w=1/N)", "Weighted averaging", "Member models",
-                                       "Large single models (deeper)"}  # fmt: skip
+    assert set(t1["Aggr. method"]) >= {
+        "Majority voting",
+        "Averaging (w=1/N)",
+        "Weighted averaging",
+        "Member models",
+        "Large single models (deeper)",
+    }
     assert t1["Safe actions"].str.match(r"^\d").all()
     dh_rows = t1[t1["Training method"] == "DH"]
     assert (dh_rows["Safe states"] == "-").all()  # DH has no state decisions
@@ -108,16 +137,23 @@ def test_build_writes_every_table_from_the_registry(registry, monkeypatch):
     assert "Minimum detectable difference" in (folder / "claims.md").read_text()
     vision = (folder / "vision.md").read_text()  # both baselines: the fake data has label files
     assert "control only (gradient boosting)" in vision and "| objects-gbm " in vision
-    assert any(c["claim"].startswith("perfect perception beats vision: ground truth (gradient boosting")
-               for c in claims)  # fmt: skip
+    assert any(
+        c["claim"].startswith("perfect perception beats vision: ground truth (gradient boosting")
+        for c in claims
+    )
     assert (folder / "ensemble_vs_members.png").exists() and (folder / "eir.png").exists()
     runs = client().search_runs([client().get_experiment_by_name("ensembles").experiment_id])
     assert runs and runs[0].data.params["members.idbf-tiny"] == "v1,v2"
     # every Table 1 ensemble is registered, fitted as it was scored
     aliases = client().get_registered_model("ensemble-e").aliases
     assert len(aliases) == 3 * 5 * 3 and "weighted-sablas_idbf-tiny_tiny2" in aliases
-    row = next(r for r in results["table1"] if r["aggregation"] == "weighted" and r["methods"] == "SABLAS-IDBF"
-               and r["backbones"] == "tiny+tiny2")  # fmt: skip
+    row = next(
+        r
+        for r in results["table1"]
+        if r["aggregation"] == "weighted"
+        and r["methods"] == "SABLAS-IDBF"
+        and r["backbones"] == "tiny+tiny2"
+    )
     ens, mv = load_ensemble("ensemble-e", alias="weighted-sablas_idbf-tiny_tiny2")
     np.testing.assert_allclose(ens.aggregator.params()["weights"], row["weights"], rtol=1e-6)
     assert ens.keys == mv.tags["members"].split(",") and len(ens.keys) == 8
@@ -201,8 +237,18 @@ def test_an_aggregator_plugin_reaches_table_1_its_claims_and_its_plots(registry,
     its rows, claims and plot colours come from the registry, with no table code to edit."""
     tmp, root = registry
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp / 'mlruns' / 'mlflow.db'}")
-    path = ensemble_spec(tmp, root, name="plug", methods=["idbf"], backbones=["tiny"], large={},
-                         table2={}, consensus={}, register=False, aggregations=["unanimous", "majority"])  # fmt: skip
+    path = ensemble_spec(
+        tmp,
+        root,
+        name="plug",
+        methods=["idbf"],
+        backbones=["tiny"],
+        large={},
+        table2={},
+        consensus={},
+        register=False,
+        aggregations=["unanimous", "majority"],
+    )
     folder = build_ensembles(str(path), **QUIET)
     t1 = pd.read_csv(folder / "table1.csv")
     groups = list(dict.fromkeys(t1["Aggr. method"]))

@@ -14,8 +14,11 @@ def test_majority_tie_is_unsafe():
 
 
 def test_dh_members_vote_on_actions_only():
-    out = outputs(action=[[[1.0]], [[1.0]], [[-1.0]]], state=[[[-1.0]], [[float("nan")]], [[float("nan")]]],
-                  is_cbf=[True, False, False])  # fmt: skip
+    out = outputs(
+        action=[[[1.0]], [[1.0]], [[-1.0]]],
+        state=[[[-1.0]], [[float("nan")]], [[float("nan")]]],
+        is_cbf=[True, False, False],
+    )
     d = create_aggregator("majority").decide(out)
     assert d.action.item() is True  # 2 of 3 safe
     assert d.state.item() is False  # the one CBF member calls the state unsafe
@@ -26,8 +29,17 @@ def test_uniform_average_of_affine_constraints_is_the_averaged_constraint():
     n, s, t = 4, 6, 3
     a, b, u = torch.randn(n, s, t, 2), torch.randn(n, s, t), torch.randn(s, t, 2)
     action = (a * u).sum(-1) + b
-    out = Outputs([f"m:{i}" for i in range(n)], torch.ones(n, dtype=torch.bool), torch.randn(n, s, t), a, b,
-                  action, torch.ones(s, t, dtype=torch.bool), torch.ones(s, t, dtype=torch.bool), torch.arange(s))  # fmt: skip
+    out = Outputs(
+        [f"m:{i}" for i in range(n)],
+        torch.ones(n, dtype=torch.bool),
+        torch.randn(n, s, t),
+        a,
+        b,
+        action,
+        torch.ones(s, t, dtype=torch.bool),
+        torch.ones(s, t, dtype=torch.bool),
+        torch.arange(s),
+    )
     d = create_aggregator("uniform").decide(out)
     torch.testing.assert_close(d.action_value, (d.a * u).sum(-1) + d.b)
     torch.testing.assert_close(d.a, a.mean(0))
@@ -128,8 +140,9 @@ def test_members_that_collapsed_to_one_answer_are_counted():
     # m:0 calls every action safe, m:1 every action unsafe, m:2 is right on all of them
     safe = torch.tensor([[True, True]] * 50 + [[False, False]] * 50)
     sign = torch.where(safe, 1.0, -1.0)
-    out = outputs(torch.stack([torch.ones(100, 2), -torch.ones(100, 2), sign]), is_cbf=[False] * 3,
-                  safe=safe)  # fmt: skip
+    out = outputs(
+        torch.stack([torch.ones(100, 2), -torch.ones(100, 2), sign]), is_cbf=[False] * 3, safe=safe
+    )
 
     class OneSplit:
         bounds = None

@@ -96,8 +96,9 @@ def test_averaging_members_of_several_rows_is_the_exact_average_of_their_minima(
 
 
 def test_consensus_selection_on_hand_made_votes():
-    cons = create_aggregator("consensus", m1="0", m2="1", m3=["2", "3", "4"],
-                             unsafe_acc={"0": 0.6, "1": 0.9})  # fmt: skip
+    cons = create_aggregator(
+        "consensus", m1="0", m2="1", m3=["2", "3", "4"], unsafe_acc={"0": 0.6, "1": 0.9}
+    )
     f = SafetyFilter([None] * 5, BOUNDS, cons)
     # disagree: M3 (members 2-4) decides; two of them vote unsafe -> their constraints
     a, b = constraints([1.0, -1.0, -2.0, -3.0, 1.0])
@@ -180,9 +181,17 @@ def test_the_filter_intervenes_exactly_where_the_scoring_calls_u_ref_unsafe(name
     agg = create_aggregator(name, **kw)
     # the scoring view: one segment per state, of one frame, valued at u_ref
     value = torch.tensor((a * u_ref).sum(-1) + b, dtype=torch.float32)[..., None]
-    out = Outputs(keys, torch.ones(n, dtype=torch.bool), value, torch.tensor(a, dtype=torch.float32)[:, :, None],
-                  torch.tensor(b, dtype=torch.float32)[..., None], value, torch.ones(batch, 1, dtype=torch.bool),
-                  torch.ones(batch, 1, dtype=torch.bool), torch.arange(batch))  # fmt: skip
+    out = Outputs(
+        keys,
+        torch.ones(n, dtype=torch.bool),
+        value,
+        torch.tensor(a, dtype=torch.float32)[:, :, None],
+        torch.tensor(b, dtype=torch.float32)[..., None],
+        value,
+        torch.ones(batch, 1, dtype=torch.bool),
+        torch.ones(batch, 1, dtype=torch.bool),
+        torch.arange(batch),
+    )
     unsafe = ~agg.decide(out).action[:, 0].numpy()
     r = SafetyFilter([None] * n, BOUNDS, agg, keys=keys, metric="euclidean").filter(a, b, u_ref)
     assert unsafe.any() and (~unsafe).any()

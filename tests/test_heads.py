@@ -11,14 +11,23 @@ from lit_safety.methods import create_method
 def mixed_members():
     torch.manual_seed(0)
     dims = dict(embed_dim=12, num_cameras=3, control_scale=[2.0, 0.3])
-    specs = [("idbf", "a", {}), ("idbf", "a", {"alpha": 2.0}), ("sablas", "a", {}),  # one group
-             ("idbf", "a", {"head": "deeper"}), ("dh", "a", {}), ("dh", "a", {}),  # two groups
-             ("idbf", "b", {"latent": 8}), ("dh-logistic", "a", {}),  # stacked with the DHs
-             ("idbf", "a", {"blind": True}),  # one at a time
-             ("dh-polytope", "a", {}), ("dh-polytope", "a", {"rows": 3}),  # two more groups
-             ("idbf", "a", {"fusion": "concat", "input_norm": "standard"}),
-             ("idbf", "a", {"fusion": "concat", "input_norm": "standard"}),  # a group of two
-             ("dh", "a", {"fusion": "concat"}), ("dh", "a", {"input_norm": "standard"})]  # fmt: skip
+    specs = [
+        ("idbf", "a", {}),
+        ("idbf", "a", {"alpha": 2.0}),
+        ("sablas", "a", {}),  # one group
+        ("idbf", "a", {"head": "deeper"}),
+        ("dh", "a", {}),
+        ("dh", "a", {}),  # two groups
+        ("idbf", "b", {"latent": 8}),
+        ("dh-logistic", "a", {}),  # stacked with the DHs
+        ("idbf", "a", {"blind": True}),  # one at a time
+        ("dh-polytope", "a", {}),
+        ("dh-polytope", "a", {"rows": 3}),  # two more groups
+        ("idbf", "a", {"fusion": "concat", "input_norm": "standard"}),
+        ("idbf", "a", {"fusion": "concat", "input_norm": "standard"}),  # a group of two
+        ("dh", "a", {"fusion": "concat"}),
+        ("dh", "a", {"input_norm": "standard"}),
+    ]
     models = [create_method(m, backbone=bb, **dims, **hp).eval() for m, bb, hp in specs]
     for m in models:  # off the initialisation, so that every layer matters
         for p in m.parameters():
@@ -33,9 +42,13 @@ def test_stacked_heads_match_each_members_encode_and_constraint():
     # weights make activations large, and in float32 both paths were 1e-2 off float64's answer
     models = [m.double() for m in mixed_members()]
     torch.manual_seed(2)
-    batch = {"embeddings": {"a": torch.randn(7, 4, 3, 12, dtype=torch.float64),
-                            "b": torch.randn(7, 4, 3, 12, dtype=torch.float64)},
-             "controls": torch.randn(7, 4, 2, dtype=torch.float64)}  # fmt: skip
+    batch = {
+        "embeddings": {
+            "a": torch.randn(7, 4, 3, 12, dtype=torch.float64),
+            "b": torch.randn(7, 4, 3, 12, dtype=torch.float64),
+        },
+        "controls": torch.randn(7, 4, 2, dtype=torch.float64),
+    }
     heads = MemberHeads(models)
     assert sorted(len(idx) for idx, _ in heads.groups) == [1, 1, 1, 1, 1, 1, 2, 3, 3]
     assert heads.single == [8]

@@ -27,9 +27,12 @@ class Lambda(torch.nn.Module):
 def batch_of(labels, controls):
     label = torch.tensor(labels)
     t = controls.shape[1]
-    return {"label": label, "controls": controls,
-            "state_safe": (label != COLLISION)[:, None].expand(-1, t),
-            "action_safe": (label == NORMAL)[:, None].expand(-1, t)}  # fmt: skip
+    return {
+        "label": label,
+        "controls": controls,
+        "state_safe": (label != COLLISION)[:, None].expand(-1, t),
+        "action_safe": (label == NORMAL)[:, None].expand(-1, t),
+    }
 
 
 def with_toy_cbf(model):
@@ -94,8 +97,12 @@ def derivative_grads(create_graph):
     batch = batch_of([NORMAL, PRE_COLLISION, NORMAL, COLLISION], torch.randn(4, 3, 2))
     loss = hinge(model.derivative(x, batch), batch["action_safe"][:, :-1], 0.1)
     loss.backward()
-    return torch.cat([p.grad.flatten() if p.grad is not None else torch.zeros(p.numel())
-                      for p in model.barrier_net.parameters()])  # fmt: skip
+    return torch.cat(
+        [
+            p.grad.flatten() if p.grad is not None else torch.zeros(p.numel())
+            for p in model.barrier_net.parameters()
+        ]
+    )
 
 
 def test_idbf_derivative_term_trains_the_barrier():
@@ -172,8 +179,14 @@ def test_a_polytope_learns_a_steering_band_that_one_hyperplane_cannot(tmp_path):
     def balanced(method: str) -> float:
         # window 2: the one scored action is frame 0's, whose state sees no past control
         dm = SyntheticDataModule(600, seed=0, steer=True, low=-0.2, window=2)
-        cfg = TrainConfig(method=method, backbone="synthetic", max_epochs=30, progress=False,
-                          register=False, out=str(tmp_path / method))  # fmt: skip
+        cfg = TrainConfig(
+            method=method,
+            backbone="synthetic",
+            max_epochs=30,
+            progress=False,
+            register=False,
+            out=str(tmp_path / method),
+        )
         return train_member(cfg, datamodule=dm).metrics["val/action_bal_acc"]
 
     # of the actions, 0.45 are far (safe), 0.23 straight in the band (safe), 0.23 steering hard
@@ -321,8 +334,9 @@ def test_the_loss_evaluated_once_per_batch_equals_the_one_evaluated_term_by_term
     """f, g and B are computed once per batch in ``losses``; each term must equal the term built
     from ``constraint`` / ``next_state`` afresh, value and gradient."""
     torch.manual_seed(0)
-    model = create_method(method, **DIMS, feasibility_weight=feasibility,
-                          control_bounds=[[-1.0, -1.0], [1.0, 1.0]])  # fmt: skip
+    model = create_method(
+        method, **DIMS, feasibility_weight=feasibility, control_bounds=[[-1.0, -1.0], [1.0, 1.0]]
+    )
     leaf = torch.randn(4, 3, 16, requires_grad=True)
     x = leaf * 1.0  # a non-leaf with a graph, as the encoder's output
     batch = batch_of([NORMAL, PRE_COLLISION, NORMAL, COLLISION], torch.randn(4, 3, 2))
@@ -413,8 +427,15 @@ def test_a_member_of_the_demo_recipe_reaches_the_linear_probe(tmp_path):
         "state_hidden": 128,
         "camera_hidden": 64,
     }
-    cfg = TrainConfig(method="dh", backbone="synthetic", max_epochs=10, progress=False,
-                      register=False, out=str(tmp_path), hparams=recipe)  # fmt: skip
+    cfg = TrainConfig(
+        method="dh",
+        backbone="synthetic",
+        max_epochs=10,
+        progress=False,
+        register=False,
+        out=str(tmp_path),
+        hparams=recipe,
+    )
     model = train_member(cfg, datamodule=dm).model.eval()
     out = member_outputs(model, dm.loader("test"), "m")
     safe = labels(out, "action").numpy()

@@ -24,8 +24,10 @@ def members(n=3):
 
 
 def batch_of(example):
-    return {"embeddings": {"syn": torch.as_tensor(example["embeddings/syn"])},
-            "controls": torch.as_tensor(example["controls"])}  # fmt: skip
+    return {
+        "embeddings": {"syn": torch.as_tensor(example["embeddings/syn"])},
+        "controls": torch.as_tensor(example["controls"]),
+    }
 
 
 def example(n=6):
@@ -44,7 +46,7 @@ def example(n=6):
             m2="b:1",
             m3=["a:1", "b:1", "c:1"],
             unsafe_acc={"a:1": 0.4, "b:1": 0.9},
-        ),  # fmt: skip
+        ),
         create_aggregator("majority"),
     ],
     ids=["weighted", "consensus", "majority"],
@@ -63,8 +65,11 @@ def test_a_saved_ensemble_filters_as_the_one_that_was_fitted(tmp_path, agg):
 
 
 def test_saving_over_an_ensemble_leaves_no_half_written_folder(tmp_path):
-    fitted = FittedEnsemble(create_aggregator("uniform"), members(2), [{"name": "a", "version": "1"},
-                                                                       {"name": "b", "version": "1"}])  # fmt: skip
+    fitted = FittedEnsemble(
+        create_aggregator("uniform"),
+        members(2),
+        [{"name": "a", "version": "1"}, {"name": "b", "version": "1"}],
+    )
     fitted.save(tmp_path / "ens")
     fitted.save(tmp_path / "ens")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ens"]
@@ -115,11 +120,17 @@ def test_a_registered_ensemble_is_served_by_alias_and_answers_a_post(model_dir, 
     table = list_members(kind="ensemble")
     assert list(table.version) == [1, 2] and list(table.aliases) == ["", "weighted-all"]
     assert list(table.members) == [3, 3] and list_members().empty  # members list no ensembles
-    np.testing.assert_allclose(load_ensemble("ensemble-t", alias="weighted-all")[0].aggregator.params()["weights"],
-                               [0.2, 0.2, 0.6], rtol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(
+        load_ensemble("ensemble-t", alias="weighted-all")[0].aggregator.params()["weights"],
+        [0.2, 0.2, 0.6],
+        rtol=1e-6,
+    )
     # version 1 keeps its own files, though the same run registered version 2 under its alias
-    np.testing.assert_allclose(load_ensemble("ensemble-t", version=1)[0].aggregator.params()["weights"],
-                               [0.6, 0.3, 0.1], rtol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(
+        load_ensemble("ensemble-t", version=1)[0].aggregator.params()["weights"],
+        [0.6, 0.3, 0.1],
+        rtol=1e-6,
+    )
     # a fresh process, the MLflow server of the registry: served by alias on 127.0.0.1, one POST
     x = example(4)
     answer = serve_and_post("models:/ensemble-t@weighted-all", x, {"MLFLOW_TRACKING_URI": tracking})

@@ -20,10 +20,17 @@ def outputs(action: np.ndarray) -> Outputs:
     """DH members' outputs with action values ``action`` [N, S, T] (a = 0, so b is the value)."""
     v = torch.as_tensor(action, dtype=torch.float32)
     n, s, t = v.shape
-    return Outputs([str(i) for i in range(n)], torch.zeros(n, dtype=torch.bool),
-                   torch.full_like(v, float("nan")), torch.zeros(n, s, t, 2), v.clone(), v.clone(),
-                   torch.ones(s, t, dtype=torch.bool), torch.ones(s, t, dtype=torch.bool),
-                   torch.arange(s))  # fmt: skip
+    return Outputs(
+        [str(i) for i in range(n)],
+        torch.zeros(n, dtype=torch.bool),
+        torch.full_like(v, float("nan")),
+        torch.zeros(n, s, t, 2),
+        v.clone(),
+        v.clone(),
+        torch.ones(s, t, dtype=torch.bool),
+        torch.ones(s, t, dtype=torch.bool),
+        torch.arange(s),
+    )
 
 
 def test_the_margin_of_a_rate_flags_that_share_of_frames():
@@ -83,11 +90,23 @@ def test_a_closed_loop_filter_at_the_calibrated_margin_intervenes_on_that_share(
 
     root = make_fake_with_gaps(tmp_path / "da", frames=20)
     embed(read_scenarios(root), create_backbone("random-vit"), progress=False, workers=0)
-    r = train_member(TrainConfig(data=str(root), method="dh", backbone="random-vit", max_epochs=1,
-                                 progress=False, out=str(tmp_path / "m")))  # fmt: skip
+    r = train_member(
+        TrainConfig(
+            data=str(root),
+            method="dh",
+            backbone="random-vit",
+            max_epochs=1,
+            progress=False,
+            out=str(tmp_path / "m"),
+        )
+    )
     client().set_registered_model_alias("dh-random-vit", "op-1", r.version)
-    f = {"name": "f", "aggregation": "majority", "margin": "rate:0.25",
-         "members": [{"model": "dh-random-vit", "pool": "op"}]}  # fmt: skip
+    f = {
+        "name": "f",
+        "aggregation": "majority",
+        "margin": "rate:0.25",
+        "members": [{"model": "dh-random-vit", "pool": "op"}],
+    }
     said = []
     set_operating_points([f], str(root), log=lambda *a, **k: said.append(a[0]))
     c = f["calibration"]
@@ -97,8 +116,9 @@ def test_a_closed_loop_filter_at_the_calibrated_margin_intervenes_on_that_share(
     dm = SafetyDataModule(str(root), backbones=["random-vit"], batch_size=512)
     dm.setup()
     box = ([-10.0, -10.0], [10.0, 10.0])  # the fake controls (vx, town) lie outside highway's box
-    flt = SafetyFilter([load_member("dh-random-vit", version=r.version)[0]], box, "majority",
-                       margin=f["margin"])  # fmt: skip
+    flt = SafetyFilter(
+        [load_member("dh-random-vit", version=r.version)[0]], box, "majority", margin=f["margin"]
+    )
     flagged = []
     for batch in dm.loader("train"):
         heads = flt.heads(batch)

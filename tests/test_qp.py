@@ -86,12 +86,24 @@ def test_infeasible_problem_returns_the_documented_fallback():
 
 def test_hand_computed_projection():
     # u_ref = (0, 0), constraint u0 + u1 - 1 >= 0: projection (0.5, 0.5), inside the box
-    r = solve(np.zeros(2), np.array([[1.0, 1.0]]), np.array([-1.0]), np.array([-5, -5.0]), np.array([5, 5.0]),
-              solver="closed-form")  # fmt: skip
+    r = solve(
+        np.zeros(2),
+        np.array([[1.0, 1.0]]),
+        np.array([-1.0]),
+        np.array([-5, -5.0]),
+        np.array([5, 5.0]),
+        solver="closed-form",
+    )
     np.testing.assert_allclose(r.u, [0.5, 0.5])
     # with u1 <= 0.2 the segment end (0.8, 0.2) is nearest
-    r = solve(np.zeros(2), np.array([[1.0, 1.0]]), np.array([-1.0]), np.array([-5, -5.0]), np.array([5, 0.2]),
-              solver="closed-form")  # fmt: skip
+    r = solve(
+        np.zeros(2),
+        np.array([[1.0, 1.0]]),
+        np.array([-1.0]),
+        np.array([-5, -5.0]),
+        np.array([5, 0.2]),
+        solver="closed-form",
+    )
     np.testing.assert_allclose(r.u, [0.8, 0.2])
 
 
@@ -115,8 +127,12 @@ def test_every_path_is_exact_over_scales_and_degenerate_cases(kind, path):
     rng = np.random.default_rng(KINDS.index(kind))
     for k in (1,) if path == "closed-form" else (1, 2, 4, 12):
         u, A, b, s = instances(150, k, kind, rng)
-        ref = np.concatenate([reference(u[i : i + 1], A[i : i + 1], b[i : i + 1], LO * s[i], HI * s[i])
-                              for i in range(len(u))])  # fmt: skip
+        ref = np.concatenate(
+            [
+                reference(u[i : i + 1], A[i : i + 1], b[i : i + 1], LO * s[i], HI * s[i])
+                for i in range(len(u))
+            ]
+        )
         wrong, verdict = disagreements(solved(path, u, A, b, s), ref, s)
         assert (wrong.sum(), verdict.sum()) == (0, 0), (kind, k)
 

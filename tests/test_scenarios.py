@@ -167,8 +167,16 @@ def test_strided_training_windows_by_hand():
     action_safe = np.ones(12, bool)
     action_safe[5] = False  # a's sixth frame: an unsafe action
     state_safe[11] = False  # b's last frame: a crash
-    tiled = pd.DataFrame({"scenario": ["a", "b"], "town": ["t1", "t2"], "split": ["train"] * 2,
-                          "first": [0, 7], "label": [0, 1]}, index=[10, 11])  # fmt: skip
+    tiled = pd.DataFrame(
+        {
+            "scenario": ["a", "b"],
+            "town": ["t1", "t2"],
+            "split": ["train"] * 2,
+            "first": [0, 7],
+            "label": [0, 1],
+        },
+        index=[10, 11],
+    )
     dense = strided_segments(tiled, scenario, (state_safe, action_safe), 5, 1)
     assert dense["first"].tolist() == [0, 1, 2, 7]
     # the window at 2 scores actions 2..5: frame 5 is unsafe; the one at 1 stops at frame 4

@@ -29,7 +29,10 @@ def test_each_shipped_spec_loads(path, tmp_path, monkeypatch):
     local = tmp_path / path.name
     local.write_text(yaml.safe_dump(raw))
     monkeypatch.chdir(tmp_path)
-    loader = {"closed-loop": load_closed_loop_spec, "ensembles": load_ensemble_spec,
-              "sweep": load_sweep_spec}[kind(path)]  # fmt: skip
+    loader = {
+        "closed-loop": load_closed_loop_spec,
+        "ensembles": load_ensemble_spec,
+        "sweep": load_sweep_spec,
+    }[kind(path)]
     spec = loader(str(local))
     assert spec.name == raw["name"]

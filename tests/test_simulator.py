@@ -88,12 +88,14 @@ def test_an_off_road_episode_is_a_failure():
 
 
 def test_a_car_that_stops_short_is_a_stall():
-    df = pd.DataFrame([
-        {"filter": "none", "seed": 1, "collided": False, "off_road": False, "progress": 100.0},
-        {"filter": "brake", "seed": 1, "collided": False, "off_road": False, "progress": 30.0},
-        {"filter": "slow", "seed": 1, "collided": False, "off_road": False, "progress": 60.0},
-        {"filter": "crash", "seed": 1, "collided": True, "off_road": True, "progress": 10.0},
-    ])  # fmt: skip
+    df = pd.DataFrame(
+        [
+            {"filter": "none", "seed": 1, "collided": False, "off_road": False, "progress": 100.0},
+            {"filter": "brake", "seed": 1, "collided": False, "off_road": False, "progress": 30.0},
+            {"filter": "slow", "seed": 1, "collided": False, "off_road": False, "progress": 60.0},
+            {"filter": "crash", "seed": 1, "collided": True, "off_road": True, "progress": 10.0},
+        ]
+    )
     got = dict(zip(df["filter"], mark_failures(df, 0.5).failure, strict=True))
     assert got == {"none": "none", "brake": "stall", "slow": "none", "crash": "collision"}
 
@@ -106,8 +108,14 @@ def test_advance_brakes_to_a_stop_not_into_reverse():
 
 
 def test_collected_counterfactual_labels_reach_the_segments(tmp_path):
-    cfg = CollectConfig(out=str(tmp_path / "hw"), scenario_types=["merge"], episodes_per_type=1, seconds=2.0,
-                        view_size=16, workers=1)  # fmt: skip
+    cfg = CollectConfig(
+        out=str(tmp_path / "hw"),
+        scenario_types=["merge"],
+        episodes_per_type=1,
+        seconds=2.0,
+        view_size=16,
+        workers=1,
+    )
     collect(cfg, progress=False)
     s = read_scenarios(cfg.out)
     assert s.info["labels"] == "counterfactual"
@@ -166,8 +174,12 @@ def test_fast_straight_lanes_are_the_librarys_geometry_up_to_rounding():
                 ours.local_coordinates(p), library.local_coordinates(p), rtol=0, atol=1e-12
             )
             assert abs(ours.local_coordinates(p)[0] - exact) <= 1e-12
-            np.testing.assert_allclose(ours.distance_with_heading(p, heading),
-                                       library.distance_with_heading(p, heading), rtol=0, atol=1e-12)  # fmt: skip
+            np.testing.assert_allclose(
+                ours.distance_with_heading(p, heading),
+                library.distance_with_heading(p, heading),
+                rtol=0,
+                atol=1e-12,
+            )
             assert ours.distance_with_heading(p, None) == pytest.approx(
                 library.distance_with_heading(p, None), abs=1e-12
             )
@@ -179,8 +191,20 @@ def test_fast_straight_lanes_are_the_librarys_geometry_up_to_rounding():
 def test_scalar_clip_is_numpys_clip_bit_for_bit():
     from lit_safety.data.traffic import scalar_clip
 
-    values = [0.3, -0.0, 0.0, -2.0, 2.0, 1.0, -1.0, float("nan"), float("inf"), -float("inf"),
-              np.float64(0.7), np.float64(-5.5)]  # fmt: skip
+    values = [
+        0.3,
+        -0.0,
+        0.0,
+        -2.0,
+        2.0,
+        1.0,
+        -1.0,
+        float("nan"),
+        float("inf"),
+        -float("inf"),
+        np.float64(0.7),
+        np.float64(-5.5),
+    ]
     for a in values:
         for lo, hi in ((-1, 1), (-1.0, 1.0), (0, np.float64(0.5)), (0.0, -0.0), (2.0, -2.0)):
             want, got = np.clip(a, lo, hi), scalar_clip(a, lo, hi)

@@ -127,8 +127,13 @@ def fake_datamodule(label_of):
     for k, name in enumerate(("train", "val", "test")):
         firsts = np.arange(k * 600, (k + 1) * 600, 5)
         rows = torch.tensor(firsts[:, None] + np.arange(5))
-        splits[name] = SimpleNamespace(rows=rows, action_safe=torch.tensor(safe)[rows], state_safe=torch.tensor(safe)[rows],
-                                       action_scored=torch.ones(rows.shape, dtype=torch.bool), ids=torch.arange(len(firsts)))  # fmt: skip
+        splits[name] = SimpleNamespace(
+            rows=rows,
+            action_safe=torch.tensor(safe)[rows],
+            state_safe=torch.tensor(safe)[rows],
+            action_scored=torch.ones(rows.shape, dtype=torch.bool),
+            ids=torch.arange(len(firsts)),
+        )
     scenarios = SimpleNamespace(frames=frames, controls=lambda: u)
     return SimpleNamespace(scenarios=scenarios, splits=splits, control_dim=2)
 

@@ -230,10 +230,13 @@ def test_shards_fill_one_store_and_the_last_one_completes_it(fake_root, tmp_path
 
 @pytest.mark.parametrize(
     "flag, message",
-    [(["--shard", "3/3"], "shard: expected i/n with 0 <= i < n"), (["--shard", "x"], "shard: expected i/n"),
-     (["--device", "tpu"], "device: expected cpu, cuda, cuda:N or auto"),
-     (["--precision", "fp8"], "precision: expected auto, 32, 16-mixed or bf16-mixed")],
-)  # fmt: skip
+    [
+        (["--shard", "3/3"], "shard: expected i/n with 0 <= i < n"),
+        (["--shard", "x"], "shard: expected i/n"),
+        (["--device", "tpu"], "device: expected cpu, cuda, cuda:N or auto"),
+        (["--precision", "fp8"], "precision: expected auto, 32, 16-mixed or bf16-mixed"),
+    ],
+)
 def test_bad_shard_device_or_precision_exits_2(fake_root, flag, message, capsys):
     from lit_safety.cli import main
 

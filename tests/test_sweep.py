@@ -27,11 +27,20 @@ def sweep_data(fake_root):
 
 def write_spec(tmp_path, root, **over):
     spec = {
-        "name": "t", "data": str(root), "storage": f"sqlite:///{tmp_path / 'sweeps' / 't.db'}",
-        "trials": 3, "pool_size": 2, "max_epochs": 1, "batch_size": 8, "pruning": False,
+        "name": "t",
+        "data": str(root),
+        "storage": f"sqlite:///{tmp_path / 'sweeps' / 't.db'}",
+        "trials": 3,
+        "pool_size": 2,
+        "max_epochs": 1,
+        "batch_size": 8,
+        "pruning": False,
         "pairs": [{"method": "dh", "backbone": "tiny"}, {"method": "idbf", "backbone": "tiny2"}],
-        "search": {"lr": {"low": 1e-4, "high": 1e-2, "log": True}, "gamma_neg": {"low": 2.0, "high": 6.0}},
-    }  # fmt: skip
+        "search": {
+            "lr": {"low": 1e-4, "high": 1e-2, "log": True},
+            "gamma_neg": {"low": 2.0, "high": 6.0},
+        },
+    }
     spec.update(over)
     path = tmp_path / "sweep.yaml"
     path.write_text(yaml.safe_dump(spec))
@@ -124,8 +133,13 @@ def test_objective_a_method_does_not_log_fails_before_training(sweep_data, track
 
 def sweep_process(path, tracking_uri, *extra):
     env = {**os.environ, "MLFLOW_TRACKING_URI": tracking_uri, "HF_HUB_OFFLINE": "1"}
-    return subprocess.Popen([sys.executable, "-m", "lit_safety.cli", "sweep", "run", str(path), *extra], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    return subprocess.Popen(
+        [sys.executable, "-m", "lit_safety.cli", "sweep", "run", str(path), *extra],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
 
 
 def trial_states(storage, study):
@@ -140,8 +154,13 @@ def trial_states(storage, study):
 
 @pytest.mark.slow  # 25 s: a subprocess sweep killed and resumed; `make test-all` runs it
 def test_killed_sweep_resumes_without_double_counting(sweep_data, tracking, tmp_path):
-    path = write_spec(tmp_path, sweep_data, trials=5, max_epochs=6,
-                      pairs=[{"method": "sablas", "backbone": "tiny"}])  # fmt: skip
+    path = write_spec(
+        tmp_path,
+        sweep_data,
+        trials=5,
+        max_epochs=6,
+        pairs=[{"method": "sablas", "backbone": "tiny"}],
+    )
     spec = load_spec(path)
     proc = sweep_process(path, tracking)
     deadline = time.time() + 120
@@ -205,9 +224,16 @@ def mlflow_server(folder, backend: str | None = None):
     machines that share nothing but the network would use it (runs in ``backend``, a database
     URL; SQLite by default)."""
     backend = backend or f"sqlite:///{folder / 'server.db'}"
-    return mlflow_serving("server", "--backend-store-uri", backend,
-                          "--artifacts-destination", str(folder / "server-artifacts"), "--serve-artifacts",
-                          ready="/health", env={"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"})  # fmt: skip
+    return mlflow_serving(
+        "server",
+        "--backend-store-uri",
+        backend,
+        "--artifacts-destination",
+        str(folder / "server-artifacts"),
+        "--serve-artifacts",
+        ready="/health",
+        env={"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"},
+    )
 
 
 @pytest.mark.skipif(
@@ -256,8 +282,9 @@ def test_shipped_sweep_files_are_valid(name):
     spec = load_spec(Path(__file__).parent.parent / "sweeps" / f"{name}.yaml")
     assert spec.pool_size == 5 and spec.trials >= 5
     if name == "paper":
-        assert {p.label for p in spec.pairs} == {f"{m}-{b}" for m in ("idbf", "sablas", "dh")
-                                                 for b in ("clip-vit-b32", "vc1-vitb")}  # fmt: skip
+        assert {p.label for p in spec.pairs} == {
+            f"{m}-{b}" for m in ("idbf", "sablas", "dh") for b in ("clip-vit-b32", "vc1-vitb")
+        }
     if name == "paper-large":
         assert {p.head for p in spec.pairs} == {"deeper", "wider"}
 
@@ -274,11 +301,19 @@ def test_pruning_callback_reports_and_prunes():
     )
     trial = study.ask()
     cb = OptunaPruning(trial, "val/bal_acc")
-    good = SimpleNamespace(callback_metrics={"val/bal_acc": torch.tensor(0.7)}, sanity_checking=False,
-                           current_epoch=0, logger=None)  # fmt: skip
+    good = SimpleNamespace(
+        callback_metrics={"val/bal_acc": torch.tensor(0.7)},
+        sanity_checking=False,
+        current_epoch=0,
+        logger=None,
+    )
     cb.on_validation_end(good, None)  # above the threshold: goes on
-    bad = SimpleNamespace(callback_metrics={"val/bal_acc": torch.tensor(0.5)}, sanity_checking=False,
-                          current_epoch=1, logger=SimpleNamespace(run_id="r1"))  # fmt: skip
+    bad = SimpleNamespace(
+        callback_metrics={"val/bal_acc": torch.tensor(0.5)},
+        sanity_checking=False,
+        current_epoch=1,
+        logger=SimpleNamespace(run_id="r1"),
+    )
     with pytest.raises(optuna.TrialPruned):
         cb.on_validation_end(bad, None)
     assert cb.run_id == "r1"

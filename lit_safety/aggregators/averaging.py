@@ -52,8 +52,10 @@ class UniformAverage(Aggregator):
                 A=np.einsum("n,nbm->bm", w, a[:, :, 0]), b=np.einsum("n,nb->b", w, b[..., 0])
             )
         if k**n > MAX_ROWS:
-            raise ValueError(f"averaging {n} members of {k} rows is {k}^{n} rows (at most "
-                             f"{MAX_ROWS}); vote them (majority, unanimous) or average fewer")  # fmt: skip
+            raise ValueError(
+                f"averaging {n} members of {k} rows is {k}^{n} rows (at most "
+                f"{MAX_ROWS}); vote them (majority, unanimous) or average fewer"
+            )
         choice = np.array(list(itertools.product(range(k), repeat=n)))  # [R, N]
         member = np.arange(n)[None]
         a_r = a.transpose(0, 2, 1, 3)[member, choice]  # [R, N, B, m]
@@ -68,10 +70,14 @@ class UniformAverage(Aggregator):
             wc = w[out.is_cbf] / w[out.is_cbf].sum()
             state_value = weighted(out.state[out.is_cbf], wc)
         return Decision(
-            action=action_value >= 0, state=None if state_value is None else state_value >= 0,
-            action_value=action_value, state_value=state_value, a=weighted(out.a, w), b=weighted(out.b, w),
+            action=action_value >= 0,
+            state=None if state_value is None else state_value >= 0,
+            action_value=action_value,
+            state_value=state_value,
+            a=weighted(out.a, w),
+            b=weighted(out.b, w),
             extra={"weights": w.tolist()},
-        )  # fmt: skip
+        )
 
 
 @AGGREGATORS.register("weighted")

@@ -18,8 +18,19 @@ from lit_safety.backbones.base import (
 )
 from lit_safety.registry import BACKBONES
 
-__all__ = ["BACKBONES", "CLIP_MEAN", "CLIP_STD", "IMAGENET_MEAN", "IMAGENET_STD", "Backbone",
-           "MissingWeights", "Preprocess", "backbone_names", "create_backbone", "weights_dir"]  # fmt: skip
+__all__ = [
+    "BACKBONES",
+    "CLIP_MEAN",
+    "CLIP_STD",
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "Backbone",
+    "MissingWeights",
+    "Preprocess",
+    "backbone_names",
+    "create_backbone",
+    "weights_dir",
+]
 
 
 def create_backbone(name: str, weights: str | None = None, **kwargs) -> Backbone:

@@ -96,9 +96,13 @@ def pretrain(
         )
     torch.manual_seed(seed)
     enc, dec = conv_encoder(latent), conv_decoder(latent)
-    head = None if targets is None else nn.Sequential(
-        nn.Linear(latent * group, 256), nn.GELU(), nn.Linear(256, targets.shape[1])
-    )  # fmt: skip
+    head = (
+        None
+        if targets is None
+        else nn.Sequential(
+            nn.Linear(latent * group, 256), nn.GELU(), nn.Linear(256, targets.shape[1])
+        )
+    )
     params = [*enc.parameters(), *dec.parameters(), *(head.parameters() if head else [])]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     frames, per_batch = len(images) // group, max(1, batch_size // group)
@@ -147,8 +151,17 @@ def pretrain(
     return out
 
 
-def pretrain_on(scenarios, out: Path | None = None, max_frames: int = 3000, epochs: int = 6, seed: int = 0,
-                progress: bool = True, log=print, scenario_names=None, objects_weight: float = 1.0) -> Path:  # fmt: skip
+def pretrain_on(
+    scenarios,
+    out: Path | None = None,
+    max_frames: int = 3000,
+    epochs: int = 6,
+    seed: int = 0,
+    progress: bool = True,
+    log=print,
+    scenario_names=None,
+    objects_weight: float = 1.0,
+) -> Path:
     """Pre-train on ``max_frames`` randomly chosen frames (every camera) of a dataset.
 
     ``scenario_names`` limits the frames to those scenarios: the training split, so that no
@@ -180,8 +193,15 @@ def pretrain_on(scenarios, out: Path | None = None, max_frames: int = 3000, epoc
         from lit_safety.data.objects import frames_objects
 
         targets = torch.from_numpy(frames_objects(scenarios, rows))
-    path = pretrain(images, out, epochs=epochs, seed=seed, progress=progress, targets=targets,
-                    targets_weight=objects_weight)  # fmt: skip
+    path = pretrain(
+        images,
+        out,
+        epochs=epochs,
+        seed=seed,
+        progress=progress,
+        targets=targets,
+        targets_weight=objects_weight,
+    )
     meta_path = path.with_suffix(".json")
     meta = json.loads(meta_path.read_text())
     meta["dataset"] = str(scenarios.root)

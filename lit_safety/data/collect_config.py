@@ -44,8 +44,16 @@ class CollectConfig:
     def check(self) -> None:
         """Every value in range and every scenario type known, before anything is written."""
         src = "collect"
-        require_positive(src, {"episodes_per_type": self.episodes_per_type, "policy_hz": self.policy_hz,
-                               "workers": self.workers, "view_size": self.view_size}, 1)  # fmt: skip
+        require_positive(
+            src,
+            {
+                "episodes_per_type": self.episodes_per_type,
+                "policy_hz": self.policy_hz,
+                "workers": self.workers,
+                "view_size": self.view_size,
+            },
+            1,
+        )
         require_positive(src, {"seconds": self.seconds}, 0.2)
         require_positive(src, {"seed": self.seed}, 0)
         require(
@@ -55,8 +63,16 @@ class CollectConfig:
             "a folder to collect into (this path is a file)",
             self.out,
         )
-        require_positive(src, {"vehicles": self.vehicles, "after_crash_frames": self.after_crash_frames,
-                               "train_episodes": self.train_episodes, "val_episodes": self.val_episodes}, 0)  # fmt: skip
+        require_positive(
+            src,
+            {
+                "vehicles": self.vehicles,
+                "after_crash_frames": self.after_crash_frames,
+                "train_episodes": self.train_episodes,
+                "val_episodes": self.val_episodes,
+            },
+            0,
+        )
         require(self.view_size >= 16, src, "view_size", "at least 16 pixels", self.view_size)
         require(
             self.sim_hz >= self.policy_hz,
@@ -82,11 +98,19 @@ class CollectConfig:
         trail = self.motion_trail
         require(
             all(isinstance(w, int | float) and w >= 0 for w in trail) and sum(trail) < 1,
-            src, "motion_trail", "weights >= 0 that sum to less than 1", trail,
-        )  # fmt: skip
+            src,
+            "motion_trail",
+            "weights >= 0 that sum to less than 1",
+            trail,
+        )
         unknown = [t for t in self.scenario_types if t not in (*IND_TYPES, *OOD_TYPES)]
-        require(not unknown and bool(self.scenario_types), src, "scenario_types",
-                f"names among {', '.join((*IND_TYPES, *OOD_TYPES))}", unknown or self.scenario_types)  # fmt: skip
+        require(
+            not unknown and bool(self.scenario_types),
+            src,
+            "scenario_types",
+            f"names among {', '.join((*IND_TYPES, *OOD_TYPES))}",
+            unknown or self.scenario_types,
+        )
 
     def settings(self) -> dict:
         """What the data depends on (not where it goes or how many workers write it)."""

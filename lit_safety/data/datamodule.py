@@ -121,8 +121,10 @@ class SafetyDataModule(L.LightningDataModule):
         segments = scenarios.segments.copy()
         unknown = sorted(set(hp.ood_towns) - set(segments.town))
         if unknown:  # a typo would silently drop the OOD split
-            raise DataError(f"{hp.data}: ood_towns {unknown} are not towns of this dataset; "
-                            f"its towns: {sorted(set(segments.town))}")  # fmt: skip
+            raise DataError(
+                f"{hp.data}: ood_towns {unknown} are not towns of this dataset; "
+                f"its towns: {sorted(set(segments.town))}"
+            )
         use_files = hp.split == "files" or (hp.split == "auto" and segments.split.notna().all())
         if hp.score_only:
             segments["split"], use_files = "test", True
@@ -155,8 +157,13 @@ class SafetyDataModule(L.LightningDataModule):
             split[(g["first"].to_numpy()[:, None] + np.arange(self.hparams.window)).ravel()] = name
         if not (split == "train").any():
             split = np.where(split == None, None, np.where(split == "test", "train", split))  # noqa: E711
-        keep = cached_matched_frames(scenarios.root / ".matched", scenarios.controls(),
-                                     scenarios.frames.scenario.to_numpy(), split, ~action_safe)  # fmt: skip
+        keep = cached_matched_frames(
+            scenarios.root / ".matched",
+            scenarios.controls(),
+            scenarios.frames.scenario.to_numpy(),
+            split,
+            ~action_safe,
+        )
         return keep
 
     def build(
@@ -225,8 +232,12 @@ class SafetyDataModule(L.LightningDataModule):
         # scoring only counts, so its batches are as large as memory allows: a quarter of the
         # operations of batch 48 (the validation pass each epoch, the test pass each trial)
         size = self.hparams.batch_size if shuffle else max(self.hparams.batch_size, SCORING_BATCH)
-        return DataLoader(ds, sampler=BatchSampler(base, size, drop_last=False), batch_size=None,
-                          collate_fn=whole_batch)  # fmt: skip
+        return DataLoader(
+            ds,
+            sampler=BatchSampler(base, size, drop_last=False),
+            batch_size=None,
+            collate_fn=whole_batch,
+        )
 
     def train_dataloader(self) -> DataLoader:
         return self.loader("train", shuffle=True)
@@ -243,10 +254,17 @@ class SafetyDataModule(L.LightningDataModule):
         """
         hp = self.hparams
         labels = self.scenarios.info.get("labels", hp.labels) if self.scenarios else hp.labels
-        return {"dataset_hash": self.dataset_hash, "split": hp.split, "split_seed": hp.split_seed,
-                "val_fraction": hp.val_fraction, "test_fraction": hp.test_fraction,
-                "ood_towns": sorted(hp.ood_towns), "window": hp.window, "labels": labels,
-                "match_controls": hp.match_controls}  # fmt: skip
+        return {
+            "dataset_hash": self.dataset_hash,
+            "split": hp.split,
+            "split_seed": hp.split_seed,
+            "val_fraction": hp.val_fraction,
+            "test_fraction": hp.test_fraction,
+            "ood_towns": sorted(hp.ood_towns),
+            "window": hp.window,
+            "labels": labels,
+            "match_controls": hp.match_controls,
+        }
 
     @property
     def split_hash(self) -> str:

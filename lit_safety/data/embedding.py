@@ -77,14 +77,17 @@ def embed(
         for _, out in sorted(outs.items()):  # one lock order: no deadlock
             what = f"the embedding store {out}" + (f" (shard {i}/{n})" if n > 1 else "")
             locks.enter_context(file_lock(out.parent / f".{out.name}{part}.lock", what=what))
-        jobs = [_prepare(scenarios, b, outs[b.name], shard, resolve_precision(precision, dev, b))
-                for b in backbones]  # fmt: skip
+        jobs = [
+            _prepare(scenarios, b, outs[b.name], shard, resolve_precision(precision, dev, b))
+            for b in backbones
+        ]
         pending = [j for j in jobs if isinstance(j, _Job)]
         for start in sorted({j.done for j in pending}):  # stores that resume from one frame
             group = [j for j in pending if j.done == start]
             _advance(scenarios, group, batch_frames, workers, progress, dev, shard)
-        stores = [j if isinstance(j, EmbeddingStore) else _finish(scenarios, j, shard, dev)
-                  for j in jobs]  # fmt: skip
+        stores = [
+            j if isinstance(j, EmbeddingStore) else _finish(scenarios, j, shard, dev) for j in jobs
+        ]
     return stores if isinstance(backbone, list | tuple) else stores[0]
 
 
@@ -150,8 +153,17 @@ def _prepare(scenarios, backbone, out: Path, shard: tuple[int, int], precision: 
         print(f"[embed] {out}: inputs changed ({', '.join(changed)}); embedding again")
     shape = (len(scenarios.frames), len(scenarios.cameras), backbone.embed_dim)
     out.parent.mkdir(parents=True, exist_ok=True)
-    job = _Job(backbone, out, want, key, precision, shape[0], *shard_range(shape[0], shard), 0,
-               _progress_path(out, shard))  # fmt: skip
+    job = _Job(
+        backbone,
+        out,
+        want,
+        key,
+        precision,
+        shape[0],
+        *shard_range(shape[0], shard),
+        0,
+        _progress_path(out, shard),
+    )
     with file_lock(job.layout_lock, what=f"the layout of {out}"):
         _layout(out, key, shape, shard[1])
     job.done = job.start
@@ -173,8 +185,10 @@ def _layout(out: Path, key: dict, shape: tuple, n: int) -> None:
     have = json.loads(path.read_text()) if path.exists() and (out / ARRAY).exists() else None
     if have is not None and have["key"] == key:
         if have["shards"] != n:
-            raise DataError(f"{out}: being embedded in {have['shards']} shards; run the other shards "
-                            f"with --shard i/{have['shards']}, or delete the folder to start again")  # fmt: skip
+            raise DataError(
+                f"{out}: being embedded in {have['shards']} shards; run the other shards "
+                f"with --shard i/{have['shards']}, or delete the folder to start again"
+            )
         return
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
@@ -182,8 +196,15 @@ def _layout(out: Path, key: dict, shape: tuple, n: int) -> None:
     write_json(path, layout)
 
 
-def _advance(scenarios, jobs: list[_Job], batch_frames: int, workers: int, progress: bool,
-             device: torch.device, shard: tuple[int, int]) -> None:  # fmt: skip
+def _advance(
+    scenarios,
+    jobs: list[_Job],
+    batch_frames: int,
+    workers: int,
+    progress: bool,
+    device: torch.device,
+    shard: tuple[int, int],
+) -> None:
     """Embed frames [done, stop) into every job's array (all at one ``done``), a batch at a time;
     each batch is flushed and its progress recorded before the next, so a kill loses at most it
     (a flush per batch measured no slower than one every 2 s).
@@ -193,15 +214,24 @@ def _advance(scenarios, jobs: list[_Job], batch_frames: int, workers: int, progr
         return
     preprocesses = list(dict.fromkeys(j.backbone.preprocess for j in jobs))  # each distinct once
     which = [preprocesses.index(j.backbone.preprocess) for j in jobs]
-    loader = DataLoader(FrameImages(scenarios, preprocesses, done, stop), batch_size=batch_frames,
-                        num_workers=workers, persistent_workers=False,
-                        pin_memory=device.type == "cuda")  # fmt: skip
+    loader = DataLoader(
+        FrameImages(scenarios, preprocesses, done, stop),
+        batch_size=batch_frames,
+        num_workers=workers,
+        persistent_workers=False,
+        pin_memory=device.type == "cuda",
+    )
     arrays = [np.load(j.out / ARRAY, mmap_mode="r+") for j in jobs]
     models = [j.backbone.to(device) for j in jobs]
     label = "embed " + "+".join(j.backbone.name for j in jobs)
     label += f" {shard[0]}/{shard[1]}" if shard[1] > 1 else ""
-    bar = tqdm(total=stop - jobs[0].start, initial=done - jobs[0].start, desc=label, unit="frame",
-               disable=not progress)  # fmt: skip
+    bar = tqdm(
+        total=stop - jobs[0].start,
+        initial=done - jobs[0].start,
+        desc=label,
+        unit="frame",
+        disable=not progress,
+    )
     t0, images = time.time(), 0
     with torch.inference_mode(), worker_errors(), _threads_beside(workers, device):
         for batch in loader:
@@ -249,8 +279,10 @@ def _finish(scenarios, job: _Job, shard: tuple[int, int], device) -> EmbeddingSt
                 prog.get("key") != job.key
                 or prog.get("done") != shard_range(job.frames, (j, shard[1]))[1]
             ):
-                print(f"[embed] {out}: shard {shard[0]}/{shard[1]} done; the store is complete when "
-                      "every shard is (the last one writes its manifest)")  # fmt: skip
+                print(
+                    f"[embed] {out}: shard {shard[0]}/{shard[1]} done; the store is complete when "
+                    "every shard is (the last one writes its manifest)"
+                )
                 return None
         index = scenarios.frames.drop(columns=["split"])
         index.to_parquet(out / (INDEX + ".tmp"), index=False)

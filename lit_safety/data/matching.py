@@ -87,8 +87,12 @@ def matched_frames(controls, scenario, split, unsafe, seed: int = 0, strata: int
 def cached_matched_frames(cache_dir: Path, controls, scenario, split, unsafe, seed: int = 0):
     """``matched_frames`` through a file keyed by everything it depends on (atomic write)."""
     h = hashlib.sha256()
-    for part in (controls, unsafe.astype(np.uint8), np.asarray([str(s) for s in split]).astype("U"),
-                 np.asarray(scenario).astype("U")):  # fmt: skip
+    for part in (
+        controls,
+        unsafe.astype(np.uint8),
+        np.asarray([str(s) for s in split]).astype("U"),
+        np.asarray(scenario).astype("U"),
+    ):
         h.update(np.ascontiguousarray(part).tobytes())
     h.update(f"{seed}|{HISTORY}|{STRATA}|{MODEL_ITERATIONS}".encode())
     path = Path(cache_dir) / f"matched-{h.hexdigest()[:16]}.npy"

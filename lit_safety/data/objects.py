@@ -100,10 +100,20 @@ def build_object_store(scenarios: ScenarioSet, root=None, k: int = 8) -> Embeddi
     os.replace(out / (ARRAY + ".tmp.npy"), out / ARRAY)
     f.drop(columns=["split"]).to_parquet(out / (INDEX + ".tmp"), index=False)
     os.replace(out / (INDEX + ".tmp"), out / INDEX)
-    write_json(out / MANIFEST, {
-        "format": FORMAT_VERSION, "dataset": scenarios.name, "dataset_root": str(scenarios.root),
-        "dataset_hash": want["dataset_hash"], "cameras": [OBJECTS], "frames": len(f), "backbone": OBJECTS,
-        "embed_dim": int(feats.shape[-1]), "weights_hash": "label-object-lines", "source": OBJECTS,
-        "preprocessing": {"k": k, "features": "ego speed; k nearest (x, y, vx, vy, present)"},
-    })  # fmt: skip
+    write_json(
+        out / MANIFEST,
+        {
+            "format": FORMAT_VERSION,
+            "dataset": scenarios.name,
+            "dataset_root": str(scenarios.root),
+            "dataset_hash": want["dataset_hash"],
+            "cameras": [OBJECTS],
+            "frames": len(f),
+            "backbone": OBJECTS,
+            "embed_dim": int(feats.shape[-1]),
+            "weights_hash": "label-object-lines",
+            "source": OBJECTS,
+            "preprocessing": {"k": k, "features": "ego speed; k nearest (x, y, vx, vy, present)"},
+        },
+    )
     return EmbeddingStore(out)

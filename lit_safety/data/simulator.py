@@ -161,8 +161,15 @@ class Counterfactual:
     radius_m: float = 40.0  # vehicles farther than this are dropped from a rollout
     # constant controls (acceleration [m/s²], steering [rad]) tried for the state label;
     # None is the recovery policy itself (keep the lane at the current speed)
-    candidates: tuple = (None, (-5.0, 0.0), (0.0, 0.0), (-3.0, 0.1), (-3.0, -0.1), (1.0, 0.1),
-                         (1.0, -0.1))  # fmt: skip
+    candidates: tuple = (
+        None,
+        (-5.0, 0.0),
+        (0.0, 0.0),
+        (-3.0, 0.1),
+        (-3.0, -0.1),
+        (1.0, 0.1),
+        (1.0, -0.1),
+    )
 
     def describe(self) -> dict:
         d = asdict(self)

@@ -56,12 +56,14 @@ def synthetic_windows(
     controls = np.stack(
         [np.repeat(u0, window), side * np.repeat(u1, window)], 1
     ) + 0.1 * rng.normal(size=(frames, 2))
-    seg = pd.DataFrame({
-        "scenario": [f"syn{i:06d}" for i in range(segments)],
-        "town": [f"town{i % towns}" for i in range(segments)],
-        "first": np.arange(segments) * window,
-        "label": label,
-    })  # fmt: skip
+    seg = pd.DataFrame(
+        {
+            "scenario": [f"syn{i:06d}" for i in range(segments)],
+            "town": [f"town{i % towns}" for i in range(segments)],
+            "first": np.arange(segments) * window,
+            "label": label,
+        }
+    )
     return (
         torch.from_numpy(emb.astype(np.float16)),
         torch.from_numpy(controls.astype(np.float32)),

@@ -103,8 +103,13 @@ def scalar_clip(a, a_min, a_max, *args, **kwargs):
     its cost: IDM vehicles clip several scalars per vehicle and step, a sixth of a rollout.
     """
     t = type(a)
-    if (t is float or t is _F64) and not args and not kwargs and type(a_min) in _NUMBERS \
-            and type(a_max) in _NUMBERS:  # fmt: skip
+    if (
+        (t is float or t is _F64)
+        and not args
+        and not kwargs
+        and type(a_min) in _NUMBERS
+        and type(a_max) in _NUMBERS
+    ):
         v = a if (a != a or a >= a_min) else a_min  # numpy's max, then min: ties and NaN keep a
         v = v if (v != v or v <= a_max) else a_max
         return _F64(v)

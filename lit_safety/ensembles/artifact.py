@@ -81,9 +81,16 @@ class FittedEnsemble:
         )
 
     def config(self) -> dict:
-        return {"format": BUNDLE_FORMAT, "aggregator": self.aggregation,
-                "params": self.aggregator.params(), "members": self.refs, "bounds": self.bounds,
-                "metric": self.metric, "fallback": self.fallback, "info": self.info}  # fmt: skip
+        return {
+            "format": BUNDLE_FORMAT,
+            "aggregator": self.aggregation,
+            "params": self.aggregator.params(),
+            "members": self.refs,
+            "bounds": self.bounds,
+            "metric": self.metric,
+            "fallback": self.fallback,
+            "info": self.info,
+        }
 
     def save(self, folder: str | os.PathLike) -> Path:
         """Write the folder atomically: a half-written ensemble never replaces a whole one."""
@@ -108,5 +115,12 @@ def load_bundle(folder: str | os.PathLike) -> FittedEnsemble:
     config = read_format_json(folder / BUNDLE_FILE, "ensemble", BUNDLE_FORMAT)
     models = [load_member_dir(folder / "members" / str(i)) for i in range(len(config["members"]))]
     aggregator = create_aggregator(config["aggregator"], **config["params"])
-    return FittedEnsemble(aggregator, models, config["members"], config["bounds"], config["metric"],
-                          config["fallback"], config.get("info", {}))  # fmt: skip
+    return FittedEnsemble(
+        aggregator,
+        models,
+        config["members"],
+        config["bounds"],
+        config["metric"],
+        config["fallback"],
+        config.get("info", {}),
+    )

@@ -50,9 +50,11 @@ def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=prin
             modules[backbone].setup()
         dm = modules[backbone]
         if ref.split_hash and ref.split_hash != dm.split_hash:
-            raise SpecError(f"{ref.key} was trained on another split (split_hash {ref.split_hash}) than "
-                            f"{spec.source} gives ({dm.split_hash}: {dm.split_fingerprint()}); "
-                            "its scores would include scenarios it was trained on")  # fmt: skip
+            raise SpecError(
+                f"{ref.key} was trained on another split (split_hash {ref.split_hash}) than "
+                f"{spec.source} gives ({dm.split_hash}: {dm.split_fingerprint()}); "
+                "its scores would include scenarios it was trained on"
+            )
         for split in ("val", *dm.test_split_names):
             context = (
                 f"{dm.dataset_hash}|{split}|{spec.split_seed}|{sorted(spec.ood_towns)}|{ref.run_id}"
@@ -86,8 +88,14 @@ def score_members(spec: EnsembleSpec, refs: list[MemberRef], cache_dir, log=prin
         s: dm.segments.scenario.to_numpy()[out.segment.numpy()] for s, out in splits.items()
     }
     bounds = dm.scenarios.info.get("control_bounds")
-    bank = Bank(splits, {k: i for i, k in enumerate(keys)}, scenarios, datamodule=dm, bounds=bounds,
-                models=models)  # fmt: skip
+    bank = Bank(
+        splits,
+        {k: i for i, k in enumerate(keys)},
+        scenarios,
+        datamodule=dm,
+        bounds=bounds,
+        models=models,
+    )
     bank.draw(spec.bootstrap, seed=0)
     return bank
 
@@ -99,8 +107,10 @@ def check_eval_set(spec: EnsembleSpec, refs: list[MemberRef], data: str) -> None
         theirs = EmbeddingStore(store_path(other, backbone, spec.store_root)).manifest
         ours = EmbeddingStore(store_path(own, backbone, spec.store_root)).manifest
         if theirs["weights_hash"] != ours["weights_hash"]:
-            raise DataError(f"{data}: the {backbone} store was embedded with weights {theirs['weights_hash']}, the "
-                            f"members were trained on {ours['weights_hash']}; re-embed it with the same weights")  # fmt: skip
+            raise DataError(
+                f"{data}: the {backbone} store was embedded with weights {theirs['weights_hash']}, the "
+                f"members were trained on {ours['weights_hash']}; re-embed it with the same weights"
+            )
 
 
 def score_eval_set(
@@ -139,8 +149,14 @@ def score_eval_set(
         "val": bank.scenarios["val"],
         "test": dm.segments.scenario.to_numpy()[test.segment.numpy()],
     }
-    out = Bank({"val": bank.splits["val"], "test": test}, {k: i for i, k in enumerate(keys)}, scenarios,
-               datamodule=own, bounds=bank.bounds, models=bank.models)  # fmt: skip
+    out = Bank(
+        {"val": bank.splits["val"], "test": test},
+        {k: i for i, k in enumerate(keys)},
+        scenarios,
+        datamodule=own,
+        bounds=bank.bounds,
+        models=bank.models,
+    )
     out.draw(spec.bootstrap, seed=0)
     return out
 
@@ -156,8 +172,13 @@ def aggregator(name: str, spec: EnsembleSpec, bank: Bank, refs: list[MemberRef],
     return agg
 
 
-def table1(spec: EnsembleSpec, pools: dict[str, list[MemberRef]], bank: Bank, split: str = "test",
-           fitted: dict | None = None) -> list[dict]:  # fmt: skip
+def table1(
+    spec: EnsembleSpec,
+    pools: dict[str, list[MemberRef]],
+    bank: Bank,
+    split: str = "test",
+    fitted: dict | None = None,
+) -> list[dict]:
     """Every ensemble row with its clustered intervals and paired Δs, then the member rows.
 
     ``fitted``, if given, collects each row's ensemble: {alias: (refs, aggregator, scores)}.
@@ -178,25 +199,41 @@ def table1(spec: EnsembleSpec, pools: dict[str, list[MemberRef]], bank: Bank, sp
                 scores = ensemble_scores(agg, test_out, rs, val_out, bank.bounds)
                 key = (agg_name, "-".join(m.upper() for m in methods), "+".join(backbones))
                 decisions[key] = agg.decide(test_out).action[:, :-1].numpy()
-                scores["val_action_bal"] = balanced_accuracy(agg.decide(val_out).action[:, :-1].numpy(),
-                                                             labels(val_out, "action").numpy())  # fmt: skip
+                scores["val_action_bal"] = balanced_accuracy(
+                    agg.decide(val_out).action[:, :-1].numpy(), labels(val_out, "action").numpy()
+                )
                 if fitted is not None:
                     summary = {
                         "val_action_bal": scores["val_action_bal"],
                         f"{split}_action_bal": scores["action_bal"],
                     }
                     fitted[row_alias(agg_name, methods, backbones)] = (refs, agg, summary)
-                rows.append({"group": label, "aggregation": agg_name, "methods": "-".join(m.upper() for m in methods),
-                             "backbones": "+".join(backbones), "backbone_set": list(backbones), "members": len(refs), **scores,
-                             **({"weights": agg.learned.tolist()} if agg_name == "weighted" else {})})  # fmt: skip
+                rows.append(
+                    {
+                        "group": label,
+                        "aggregation": agg_name,
+                        "methods": "-".join(m.upper() for m in methods),
+                        "backbones": "+".join(backbones),
+                        "backbone_set": list(backbones),
+                        "members": len(refs),
+                        **scores,
+                        **({"weights": agg.learned.tolist()} if agg_name == "weighted" else {}),
+                    }
+                )
     if rs is not None:  # multi-backbone rows, paired with every single-backbone row of their kind
         safe = labels(bank.splits[split], "action").numpy()
         for row in rows:
             if len(row["backbone_set"]) > 1:
-                row["paired"] = {k[2]: paired_balanced(rs, decisions[(row["aggregation"], row["methods"], row["backbones"])],
-                                                       d, safe).as_dict()
-                                 for k, d in decisions.items() if k[:2] == (row["aggregation"], row["methods"])
-                                 and "+" not in k[2]}  # fmt: skip
+                row["paired"] = {
+                    k[2]: paired_balanced(
+                        rs,
+                        decisions[(row["aggregation"], row["methods"], row["backbones"])],
+                        d,
+                        safe,
+                    ).as_dict()
+                    for k, d in decisions.items()
+                    if k[:2] == (row["aggregation"], row["methods"]) and "+" not in k[2]
+                }
     rows += [
         member_row(refs, bank, split)
         for label, refs in pools.items()
@@ -210,8 +247,13 @@ def member_row(refs: list[MemberRef], bank: Bank, split: str) -> dict:
     s = member_scores(bank.pick(split, refs), bank.bounds)
     head = refs[0].head
     group = "Member models" if head == "member" else f"Large single models ({head})"
-    row = {"group": group, "aggregation": "member", "methods": refs[0].method.upper(), "backbones": refs[0].backbone,
-           "members": len(refs)}  # fmt: skip
+    row = {
+        "group": group,
+        "aggregation": "member",
+        "methods": refs[0].method.upper(),
+        "backbones": refs[0].backbone,
+        "members": len(refs),
+    }
     # members that collapsed to one answer, for actions or states: counted, not averaged
     collapsed = np.zeros(len(refs), bool)
     for kind in ("action", "state"):
@@ -250,8 +292,13 @@ def table2(spec: EnsembleSpec, pools, bank: Bank) -> list[dict]:
 
 
 def consensus(spec: EnsembleSpec, pools, picks, bank: Bank, split: str = "test") -> list[dict]:
-    m3 = [r for label, refs in pools.items() if not label.startswith("reference:") for r in refs
-          if r.head == "member"]  # fmt: skip
+    m3 = [
+        r
+        for label, refs in pools.items()
+        if not label.startswith("reference:")
+        for r in refs
+        if r.head == "member"
+    ]
     rows = []
     for setting, roles in picks.items():
         results = []

@@ -30,8 +30,16 @@ FAMILIES = {
 
 
 def _claim(family: str, claim: str, c: dict, **extra) -> dict:
-    return {"family": family, "claim": claim, "n_segments": c["n_segments"], "n_scenarios": c["n_scenarios"],
-            "delta": c["delta"], "ci": c["ci"], "verdict": c["verdict"], **extra}  # fmt: skip
+    return {
+        "family": family,
+        "claim": claim,
+        "n_segments": c["n_segments"],
+        "n_scenarios": c["n_scenarios"],
+        "delta": c["delta"],
+        "ci": c["ci"],
+        "verdict": c["verdict"],
+        **extra,
+    }
 
 
 def ensemble_claims(t1: list[dict]) -> list[dict]:
@@ -53,15 +61,26 @@ def multi_backbone_claims(t1: list[dict]) -> list[dict]:
     for r in t1:
         if r["aggregation"] == "member" or len(r.get("backbone_set", [])) < 2:
             continue
-        singles = [x for x in t1 if x["aggregation"] == r["aggregation"] and x["methods"] == r["methods"]
-                   and len(x.get("backbone_set", [])) == 1]  # fmt: skip
+        singles = [
+            x
+            for x in t1
+            if x["aggregation"] == r["aggregation"]
+            and x["methods"] == r["methods"]
+            and len(x.get("backbone_set", [])) == 1
+        ]
         if not singles or "paired" not in r:
             continue
         best = max(singles, key=lambda x: x["val_action_bal"])
         c = r["paired"].get(best["backbones"])
         if c:
-            out.append(_claim("multi_backbone", f"{r['group']} {r['methods']}: {r['backbones']} beats the best "
-                              f"single backbone ({best['backbones']}, chosen on val)", c))  # fmt: skip
+            out.append(
+                _claim(
+                    "multi_backbone",
+                    f"{r['group']} {r['methods']}: {r['backbones']} beats the best "
+                    f"single backbone ({best['backbones']}, chosen on val)",
+                    c,
+                )
+            )
     return out
 
 
@@ -70,12 +89,26 @@ def eir_claims(t2: list[dict]) -> list[dict]:
     for r in t2:
         c = r.get("majority_action_eir_test")
         if c:
-            out.append(_claim("eir", f"majority-vote EIR > 0 (0-1 loss, empirical): {r['method']} {r['test_set']}",
-                              c, kind="empirical"))  # fmt: skip
-        out.append({"family": "eir", "claim": f"averaging EIR >= 0: {r['method']} {r['test_set']}",
-                    "delta": r.get("uniform_action_eir"), "ci": None, "verdict": "holds (guaranteed)",
-                    "kind": "guaranteed: the ReLU loss is convex, so Jensen's inequality bounds it",
-                    "n_segments": None, "n_scenarios": None})  # fmt: skip
+            out.append(
+                _claim(
+                    "eir",
+                    f"majority-vote EIR > 0 (0-1 loss, empirical): {r['method']} {r['test_set']}",
+                    c,
+                    kind="empirical",
+                )
+            )
+        out.append(
+            {
+                "family": "eir",
+                "claim": f"averaging EIR >= 0: {r['method']} {r['test_set']}",
+                "delta": r.get("uniform_action_eir"),
+                "ci": None,
+                "verdict": "holds (guaranteed)",
+                "kind": "guaranteed: the ReLU loss is convex, so Jensen's inequality bounds it",
+                "n_segments": None,
+                "n_scenarios": None,
+            }
+        )
     return out
 
 
@@ -85,13 +118,26 @@ def consensus_claims(cons: list[dict]) -> list[dict]:
         return []
     s, n = calls["specialized"], calls["non_specialized"]
     # the two call rates' intervals must not overlap for a verdict (conservative)
-    verdict = ("holds" if n["m3_calls_ci"][1] < s["m3_calls_ci"][0] else
-               "fails" if n["m3_calls_ci"][0] > s["m3_calls_ci"][1] else NOT_SIGNIFICANT)  # fmt: skip
-    return [{"family": "consensus", "claim": "consensus calls M3 less often with non-specialized members",
-             "delta": s["m3_calls"] - n["m3_calls"], "ci": None, "verdict": verdict,
-             "evidence": f"M3 calls: specialized {s['m3_calls']:.1%} {np.round(s['m3_calls_ci'], 3).tolist()}, "
-                         f"non-specialized {n['m3_calls']:.1%} {np.round(n['m3_calls_ci'], 3).tolist()}",
-             "n_segments": None, "n_scenarios": None}]  # fmt: skip
+    verdict = (
+        "holds"
+        if n["m3_calls_ci"][1] < s["m3_calls_ci"][0]
+        else "fails"
+        if n["m3_calls_ci"][0] > s["m3_calls_ci"][1]
+        else NOT_SIGNIFICANT
+    )
+    return [
+        {
+            "family": "consensus",
+            "claim": "consensus calls M3 less often with non-specialized members",
+            "delta": s["m3_calls"] - n["m3_calls"],
+            "ci": None,
+            "verdict": verdict,
+            "evidence": f"M3 calls: specialized {s['m3_calls']:.1%} {np.round(s['m3_calls_ci'], 3).tolist()}, "
+            f"non-specialized {n['m3_calls']:.1%} {np.round(n['m3_calls_ci'], 3).tolist()}",
+            "n_segments": None,
+            "n_scenarios": None,
+        }
+    ]
 
 
 VISION = "best vision member (chosen on val)"
@@ -104,24 +150,44 @@ def vision_candidates(bank: Bank, pools: dict) -> dict[str, tuple[str, str, str]
     member minus the baseline, "reach" rows too (the member should be level with a probe), and
     "perfect perception" rows are the baseline minus the member.
     """
-    vision_keys = [ref.key for label, refs in pools.items() if not label.startswith("reference:")
-                   for ref in refs if ref.head == "member"]  # fmt: skip
+    vision_keys = [
+        ref.key
+        for label, refs in pools.items()
+        if not label.startswith("reference:")
+        for ref in refs
+        if ref.head == "member"
+    ]
     val = bank.splits["val"]
 
     def best_of(keys):
         return keys[best_member(val.select([bank.index[k] for k in keys]), "action")]
 
     best = best_of(vision_keys)
-    rows = {VISION: (best, f"{bank.models[best].hparams.backbone} embeddings and u (the member's own)"
-                     if best in bank.models else "its embeddings and u", "")}  # fmt: skip
+    rows = {
+        VISION: (
+            best,
+            f"{bank.models[best].hparams.backbone} embeddings and u (the member's own)"
+            if best in bank.models
+            else "its embeddings and u",
+            "",
+        )
+    }
     over = "vision adds over {what}: best vision member − {label}"
     plain = [
         (CONTROL_ONLY, "control only (gradient boosting)", over, "the controls alone"),
-        (PROPRIOCEPTION, "proprioception: controls and ego speed (gradient boosting)", over,
-         "what the car knows without cameras"),
-        (CONTEXT, "proprioception + scenario type and time (a benchmark artefact)", over,
-         "a no-camera learner told the scenario type and time"),
-    ]  # fmt: skip
+        (
+            PROPRIOCEPTION,
+            "proprioception: controls and ego speed (gradient boosting)",
+            over,
+            "what the car knows without cameras",
+        ),
+        (
+            CONTEXT,
+            "proprioception + scenario type and time (a benchmark artefact)",
+            over,
+            "a no-camera learner told the scenario type and time",
+        ),
+    ]
     for key, label, text, what in plain:
         if key in bank.index:
             rows[label] = (key, describe(key), text.format(what=what, label=label))
@@ -135,13 +201,19 @@ def vision_candidates(bank: Bank, pools: dict) -> dict[str, tuple[str, str, str]
             rows[label] = (key, describe(key), text)
     if OBJECTS_NAME in bank.index:
         label = "ground truth (gradient boosting on the objects and controls)"
-        rows[label] = (OBJECTS_NAME, describe(OBJECTS_NAME),
-                       f"perfect perception beats vision: {label} − best vision member")  # fmt: skip
+        rows[label] = (
+            OBJECTS_NAME,
+            describe(OBJECTS_NAME),
+            f"perfect perception beats vision: {label} − best vision member",
+        )
     for label, refs in pools.items():
         if label.startswith("reference:"):
             name = f"{label[10:]} (best on val)"
-            rows[name] = (best_of([x.key for x in refs]), "the label files' objects and u (a member)",
-                          f"perfect perception beats vision: {name} − best vision member")  # fmt: skip
+            rows[name] = (
+                best_of([x.key for x in refs]),
+                "the label files' objects and u (a member)",
+                f"perfect perception beats vision: {name} − best vision member",
+            )
     return rows
 
 
@@ -162,8 +234,12 @@ def vision_rows(bank: Bank, pools: dict, split: str = "test") -> tuple[list[dict
     rows = []
     for label, (key, inputs, _) in candidates.items():
         one = test.select([bank.index[key]])
-        row = {"model": label, "member": key, "inputs": inputs,
-               "action_bal": balanced_accuracy(decision[label], safe)}  # fmt: skip
+        row = {
+            "model": label,
+            "member": key,
+            "inputs": inputs,
+            "action_bal": balanced_accuracy(decision[label], safe),
+        }
         if one.is_cbf[0]:
             s_dec, _ = member_decisions(one, "state")
             row["state_bal"] = balanced_accuracy(s_dec[0].numpy(), labels(one, "state").numpy())

@@ -38,9 +38,19 @@ class Outputs:
 
     def select(self, idx: list[int]) -> Outputs:
         i = torch.as_tensor(idx, dtype=torch.long)
-        return Outputs([self.members[j] for j in idx], self.is_cbf[i], self.state[i], self.a[i], self.b[i],
-                       self.action[i], self.state_safe, self.action_safe, self.segment, self.info,
-                       self.action_scored)  # fmt: skip
+        return Outputs(
+            [self.members[j] for j in idx],
+            self.is_cbf[i],
+            self.state[i],
+            self.a[i],
+            self.b[i],
+            self.action[i],
+            self.state_safe,
+            self.action_safe,
+            self.segment,
+            self.info,
+            self.action_scored,
+        )
 
     @staticmethod
     def stack(parts: list[Outputs]) -> Outputs:
@@ -51,9 +61,19 @@ class Outputs:
                     "members were scored on different segments; use one dataset and split seed"
                 )
         cat = lambda k: torch.cat([getattr(p, k) for p in parts])  # noqa: E731
-        return Outputs(sum((p.members for p in parts), []), cat("is_cbf"), cat("state"), cat("a"), cat("b"),
-                       cat("action"), first.state_safe, first.action_safe, first.segment, first.info,
-                       first.action_scored)  # fmt: skip
+        return Outputs(
+            sum((p.members for p in parts), []),
+            cat("is_cbf"),
+            cat("state"),
+            cat("a"),
+            cat("b"),
+            cat("action"),
+            first.state_safe,
+            first.action_safe,
+            first.segment,
+            first.info,
+            first.action_scored,
+        )
 
 
 @torch.no_grad()
@@ -66,14 +86,30 @@ def member_outputs(model, loader, key: str) -> Outputs:
     for batch in loader:
         out = model.predict_batch(batch)
         state = out.get("state_value", torch.full_like(out["b"], float("nan")))
-        for k, v in (("state", state), ("a", out["a"]), ("b", out["b"]), ("action", out["action_value"]),
-                     ("ss", batch["state_safe"]), ("as", batch["action_safe"]), ("seg", batch["segment"]),
-                     ("sc", batch.get("action_scored", torch.ones_like(batch["action_safe"])))):  # fmt: skip
+        for k, v in (
+            ("state", state),
+            ("a", out["a"]),
+            ("b", out["b"]),
+            ("action", out["action_value"]),
+            ("ss", batch["state_safe"]),
+            ("as", batch["action_safe"]),
+            ("seg", batch["segment"]),
+            ("sc", batch.get("action_scored", torch.ones_like(batch["action_safe"]))),
+        ):
             parts[k].append(v)
     cat = {k: torch.cat(v) for k, v in parts.items()}
-    return Outputs([key], torch.tensor([model.has_barrier]), cat["state"][None], cat["a"][None], cat["b"][None],
-                   cat["action"][None], cat["ss"].bool(), cat["as"].bool(), cat["seg"],
-                   action_scored=cat["sc"].bool())  # fmt: skip
+    return Outputs(
+        [key],
+        torch.tensor([model.has_barrier]),
+        cat["state"][None],
+        cat["a"][None],
+        cat["b"][None],
+        cat["action"][None],
+        cat["ss"].bool(),
+        cat["as"].bool(),
+        cat["seg"],
+        action_scored=cat["sc"].bool(),
+    )
 
 
 def cached(compute, name: str, context: str, cache_dir: Path | None) -> Outputs:
@@ -87,15 +123,31 @@ def cached(compute, name: str, context: str, cache_dir: Path | None) -> Outputs:
     if path.exists():
         t = load_file(str(path))
         if "action_scored" in t:  # older caches lack the scored frames: computed again
-            return Outputs([name], t["is_cbf"].bool(), t["state"], t["a"], t["b"], t["action"],
-                           t["state_safe"].bool(), t["action_safe"].bool(), t["segment"],
-                           action_scored=t["action_scored"].bool())  # fmt: skip
+            return Outputs(
+                [name],
+                t["is_cbf"].bool(),
+                t["state"],
+                t["a"],
+                t["b"],
+                t["action"],
+                t["state_safe"].bool(),
+                t["action_safe"].bool(),
+                t["segment"],
+                action_scored=t["action_scored"].bool(),
+            )
     out = compute()
     path.parent.mkdir(parents=True, exist_ok=True)
-    tensors = {"is_cbf": out.is_cbf.to(torch.uint8), "state": out.state, "a": out.a, "b": out.b,
-               "action": out.action, "state_safe": out.state_safe.to(torch.uint8),
-               "action_safe": out.action_safe.to(torch.uint8), "segment": out.segment,
-               "action_scored": out.action_scored.to(torch.uint8)}  # fmt: skip
+    tensors = {
+        "is_cbf": out.is_cbf.to(torch.uint8),
+        "state": out.state,
+        "a": out.a,
+        "b": out.b,
+        "action": out.action,
+        "state_safe": out.state_safe.to(torch.uint8),
+        "action_safe": out.action_safe.to(torch.uint8),
+        "segment": out.segment,
+        "action_scored": out.action_scored.to(torch.uint8),
+    }
     tmp = path.with_suffix(f".{os.getpid()}.tmp")
     save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp))
     os.replace(tmp, path)

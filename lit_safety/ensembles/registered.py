@@ -50,11 +50,14 @@ def register_ensemble(
     with tempfile.TemporaryDirectory() as tmp:
         folder = fitted.save(Path(tmp) / "ensemble")
         pyfunc.log_model(run_id, artifact, {"ensemble": str(folder)}, fitted)
-    tags = {"kind": "ensemble", "aggregation": fitted.aggregation, "content_hash": digest,
-            "members": ",".join(fitted.keys)[:5000],
-            **{k: f"{v:.6g}" if isinstance(v, float) else str(v) for k, v in fitted.info.items()}}  # fmt: skip
-    version = create_version(run_id, name, tags, artifact=artifact,
-                             model_tags={"kind": "ensemble"})  # fmt: skip
+    tags = {
+        "kind": "ensemble",
+        "aggregation": fitted.aggregation,
+        "content_hash": digest,
+        "members": ",".join(fitted.keys)[:5000],
+        **{k: f"{v:.6g}" if isinstance(v, float) else str(v) for k, v in fitted.info.items()},
+    }
+    version = create_version(run_id, name, tags, artifact=artifact, model_tags={"kind": "ensemble"})
     c.set_registered_model_alias(name, alias, version)
     return version, True
 

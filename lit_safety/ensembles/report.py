@@ -36,16 +36,29 @@ def delta(c: dict | None) -> str:
 
 
 def table1_frame(rows: list[dict]) -> pd.DataFrame:
-    return pd.DataFrame([{
-        "Aggr. method": r["group"], "Training method": r["methods"], "Backbone": r["backbones"], "N": r["members"],
-        "Safe states": cell(r, "state_safe"), "Unsafe states": cell(r, "state_unsafe"),
-        "EIR states": pct(r.get("state_eir")), "Safe actions": cell(r, "action_safe"),
-        "Unsafe actions": cell(r, "action_unsafe"), "EIR actions": pct(r.get("action_eir")),
-        "Infeasible (safe states)": cell(r, "infeasible"), "AUC states": cell(r, "state_auc"),
-        "AUC actions": cell(r, "action_auc"), "Δ vs mean member": delta(r.get("action_vs_mean")),
-        "Δ vs best member (val)": delta(r.get("action_vs_best")),
-        "One-class members": one_class_cell(r),
-    } for r in rows])  # fmt: skip
+    return pd.DataFrame(
+        [
+            {
+                "Aggr. method": r["group"],
+                "Training method": r["methods"],
+                "Backbone": r["backbones"],
+                "N": r["members"],
+                "Safe states": cell(r, "state_safe"),
+                "Unsafe states": cell(r, "state_unsafe"),
+                "EIR states": pct(r.get("state_eir")),
+                "Safe actions": cell(r, "action_safe"),
+                "Unsafe actions": cell(r, "action_unsafe"),
+                "EIR actions": pct(r.get("action_eir")),
+                "Infeasible (safe states)": cell(r, "infeasible"),
+                "AUC states": cell(r, "state_auc"),
+                "AUC actions": cell(r, "action_auc"),
+                "Δ vs mean member": delta(r.get("action_vs_mean")),
+                "Δ vs best member (val)": delta(r.get("action_vs_best")),
+                "One-class members": one_class_cell(r),
+            }
+            for r in rows
+        ]
+    )
 
 
 def one_class_cell(row: dict) -> str:
@@ -59,13 +72,23 @@ def one_class_cell(row: dict) -> str:
 
 
 def claims_frame(claims: list[dict]) -> pd.DataFrame:
-    return pd.DataFrame([{
-        "claim": c["claim"], "verdict": c["verdict"],
-        "Δ (points)": "-" if c.get("delta") is None else f"{100 * c['delta']:+.2f}",
-        "95 % CI": "-" if not c.get("ci") else f"[{100 * c['ci'][0]:+.2f}, {100 * c['ci'][1]:+.2f}]",
-        "segments / scenarios": "-" if not c.get("n_segments") else f"{c['n_segments']} / {c['n_scenarios']}",
-        "note": c.get("evidence") or c.get("kind", ""),
-    } for c in claims])  # fmt: skip
+    return pd.DataFrame(
+        [
+            {
+                "claim": c["claim"],
+                "verdict": c["verdict"],
+                "Δ (points)": "-" if c.get("delta") is None else f"{100 * c['delta']:+.2f}",
+                "95 % CI": "-"
+                if not c.get("ci")
+                else f"[{100 * c['ci'][0]:+.2f}, {100 * c['ci'][1]:+.2f}]",
+                "segments / scenarios": "-"
+                if not c.get("n_segments")
+                else f"{c['n_segments']} / {c['n_scenarios']}",
+                "note": c.get("evidence") or c.get("kind", ""),
+            }
+            for c in claims
+        ]
+    )
 
 
 def claims_summary(claims: list[dict]) -> list[str]:
@@ -76,8 +99,10 @@ def claims_summary(claims: list[dict]) -> list[str]:
         counts = {
             v: sum(c["verdict"] == v for c in part) for v in ("holds", "fails", "not significant")
         }
-        lines.append(f"- **{family}**: {counts['holds']} hold, {counts['fails']} fail, "
-                     f"{counts['not significant']} not significant, of {len(part)}")  # fmt: skip
+        lines.append(
+            f"- **{family}**: {counts['holds']} hold, {counts['fails']} fail, "
+            f"{counts['not significant']} not significant, of {len(part)}"
+        )
     return lines
 
 
@@ -90,34 +115,58 @@ def mdd_line(t1: list[dict], sizes: dict) -> str:
     ):
         mdds = [r[key]["mdd"] for r in t1 if r.get(key)]
         if mdds:
-            parts.append(f"against {what}: median {100 * float(np.median(mdds)):.2f}, largest "
-                         f"{100 * max(mdds):.2f} points")  # fmt: skip
+            parts.append(
+                f"against {what}: median {100 * float(np.median(mdds)):.2f}, largest "
+                f"{100 * max(mdds):.2f} points"
+            )
     if not parts:
         return ""
     s = sizes.get("test", {})
-    return (f"Minimum detectable difference (paired, α = 0.05, power 0.8) of ensemble − member balanced action "
-            f"accuracy on the IND test split ({s.get('scenarios')} scenarios, {s.get('segments')} segments), "
-            + "; ".join(parts) + ".")  # fmt: skip
+    return (
+        f"Minimum detectable difference (paired, α = 0.05, power 0.8) of ensemble − member balanced action "
+        f"accuracy on the IND test split ({s.get('scenarios')} scenarios, {s.get('segments')} segments), "
+        + "; ".join(parts)
+        + "."
+    )
 
 
 def table2_frame(rows: list[dict]) -> pd.DataFrame:
-    return pd.DataFrame([{
-        "Training method": r["method"], "Test set": r["test_set"],
-        "Majority EIR states": pct(r["majority_state_eir"]), "Majority EIR actions": pct(r["majority_action_eir"]),
-        "Averaging EIR states": pct(r["uniform_state_eir"]), "Averaging EIR actions": pct(r["uniform_action_eir"]),
-    } for r in rows])  # fmt: skip
+    return pd.DataFrame(
+        [
+            {
+                "Training method": r["method"],
+                "Test set": r["test_set"],
+                "Majority EIR states": pct(r["majority_state_eir"]),
+                "Majority EIR actions": pct(r["majority_action_eir"]),
+                "Averaging EIR states": pct(r["uniform_state_eir"]),
+                "Averaging EIR actions": pct(r["uniform_action_eir"]),
+            }
+            for r in rows
+        ]
+    )
 
 
 def consensus_frame(rows: list[dict]) -> pd.DataFrame:
-    return pd.DataFrame([{
-        "Setting": r["setting"].replace("_", "-"), "M1 x M2": r["combinations"], "Safe actions": cell(r, "action_safe"),
-        "Unsafe actions": cell(r, "action_unsafe"), "Calls to M3 (%)": cell(r, "m3_calls"),
-    } for r in rows])  # fmt: skip
+    return pd.DataFrame(
+        [
+            {
+                "Setting": r["setting"].replace("_", "-"),
+                "M1 x M2": r["combinations"],
+                "Safe actions": cell(r, "action_safe"),
+                "Unsafe actions": cell(r, "action_unsafe"),
+                "Calls to M3 (%)": cell(r, "m3_calls"),
+            }
+            for r in rows
+        ]
+    )
 
 
 def write_table(df: pd.DataFrame, folder: Path, stem: str) -> None:
-    for ext, text in (("csv", df.to_csv(index=False)), ("md", df.to_markdown(index=False)),
-                      ("tex", df.to_latex(index=False, escape=True))):  # fmt: skip
+    for ext, text in (
+        ("csv", df.to_csv(index=False)),
+        ("md", df.to_markdown(index=False)),
+        ("tex", df.to_latex(index=False, escape=True)),
+    ):
         tmp = folder / f"{stem}.{ext}.tmp"
         tmp.write_text(text)
         os.replace(tmp, folder / f"{stem}.{ext}")
@@ -180,8 +229,15 @@ def forest(ens: list[dict], path: Path) -> Path:
             if not c:
                 continue
             colour = colours(ens)[r["aggregation"]]
-            ax.errorbar(100 * c["delta"], yi + offset, xerr=[[100 * (c["delta"] - c["ci"][0])], [100 * (c["ci"][1] - c["delta"])]],
-                        fmt=marker, color=colour, ms=4, capsize=2)  # fmt: skip
+            ax.errorbar(
+                100 * c["delta"],
+                yi + offset,
+                xerr=[[100 * (c["delta"] - c["ci"][0])], [100 * (c["ci"][1] - c["delta"])]],
+                fmt=marker,
+                color=colour,
+                ms=4,
+                capsize=2,
+            )
     ax.axvline(0, color="k", lw=0.8)
     ax.set_yticks(
         y, [f"{r['aggregation']} {r['methods']} {r['backbones']}" for r in ens], fontsize=7
@@ -239,8 +295,20 @@ def write_report(
     if vision:
         write_table(vision_frame(list(vision)), folder, "vision")
     (folder / "claims.json").write_text(json.dumps(claims, indent=2, default=float))
-    (folder / "results.json").write_text(json.dumps({"table1": t1, "table2": t2, "consensus": cons, "vision": list(vision),
-                                                     "sizes": sizes, "members": members}, indent=2, default=str))  # fmt: skip
+    (folder / "results.json").write_text(
+        json.dumps(
+            {
+                "table1": t1,
+                "table2": t2,
+                "consensus": cons,
+                "vision": list(vision),
+                "sizes": sizes,
+                "members": members,
+            },
+            indent=2,
+            default=str,
+        )
+    )
     text = [
         mdd_line(t1, sizes),
         "",

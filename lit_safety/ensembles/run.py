@@ -29,14 +29,21 @@ from lit_safety.members import client, experiment_id
 
 def all_claims(t1, t2, cons, bank, pools) -> tuple[list[dict], list[dict]]:
     vision, vision_claims = vision_rows(bank, pools)
-    found = [*vision_claims, *ensemble_claims(t1), *multi_backbone_claims(t1), *eir_claims(t2),
-             *consensus_claims(cons)]  # fmt: skip
+    found = [
+        *vision_claims,
+        *ensemble_claims(t1),
+        *multi_backbone_claims(t1),
+        *eir_claims(t2),
+        *consensus_claims(cons),
+    ]
     return vision, found
 
 
 def sizes_of(bank) -> dict:
-    return {s: {"segments": int(out.action.shape[1]), "scenarios": len(bank.resamples[s].names)}
-            for s, out in bank.splits.items()}  # fmt: skip
+    return {
+        s: {"segments": int(out.action.shape[1]), "scenarios": len(bank.resamples[s].names)}
+        for s, out in bank.splits.items()
+    }
 
 
 def register_all(spec, fitted: dict, bank, run_id: str, log=print) -> dict[str, str]:
@@ -46,13 +53,20 @@ def register_all(spec, fitted: dict, bank, run_id: str, log=print) -> dict[str, 
     name, versions, new = ensemble_name(spec.name), {}, 0
     t0 = time.perf_counter()
     for alias, (refs, agg, scores) in fitted.items():
-        ensemble = FittedEnsemble(agg, [bank.models[r.key] for r in refs],
-                                  [{"name": r.name, "version": r.version} for r in refs],
-                                  bounds=bank.bounds, info={"spec": spec.name, **scores})  # fmt: skip
+        ensemble = FittedEnsemble(
+            agg,
+            [bank.models[r.key] for r in refs],
+            [{"name": r.name, "version": r.version} for r in refs],
+            bounds=bank.bounds,
+            info={"spec": spec.name, **scores},
+        )
         versions[alias], made = register_ensemble(ensemble, name, alias, run_id)
         new += made
-    log(f"[ensembles] registered {len(versions)} ensembles as {name}@<aggregation>-<methods>-<backbones> "
-        f"({new} new versions, {time.perf_counter() - t0:.1f} s)", flush=True)  # fmt: skip
+    log(
+        f"[ensembles] registered {len(versions)} ensembles as {name}@<aggregation>-<methods>-<backbones> "
+        f"({new} new versions, {time.perf_counter() - t0:.1f} s)",
+        flush=True,
+    )
     return versions
 
 

@@ -175,8 +175,10 @@ def ensemble_scores(
         if agg.kind == "average":  # a convex loss: Jensen makes this EIR >= 0 by construction
             values = (out.action if kind == "action" else out.state)[idx][..., f]
             ens_value = (d.action_value if kind == "action" else d.state_value)[:, f]
-            row[f"{kind}_eir"] = eir(relu_loss(values, labels(out, kind), EIR_LAMBDA),
-                                     relu_loss(ens_value, labels(out, kind), EIR_LAMBDA))  # fmt: skip
+            row[f"{kind}_eir"] = eir(
+                relu_loss(values, labels(out, kind), EIR_LAMBDA),
+                relu_loss(ens_value, labels(out, kind), EIR_LAMBDA),
+            )
         else:
             row[f"{kind}_eir"] = eir(
                 zero_one_loss(members, labels(out, kind)),

@@ -69,14 +69,18 @@ class EnsembleSpec(DataConfig):
             known = name in AGGREGATORS and AGGREGATORS.get(name).from_pool
             if not known:
                 usable = [n for n in AGGREGATORS.names() if AGGREGATORS.get(n).from_pool]
-                raise SpecError(f"{source}: aggregations: {name!r} is not an aggregator Table 1 can "
-                                f"build from a pool; expected among {usable}")  # fmt: skip
+                raise SpecError(
+                    f"{source}: aggregations: {name!r} is not an aggregator Table 1 can "
+                    f"build from a pool; expected among {usable}"
+                )
         if not self.aggregations:
             raise SpecError(f"{source}: aggregations: expected at least one")
         for combo in self.method_combos or []:
             if not isinstance(combo, list) or not combo or set(combo) - set(self.methods):
-                raise SpecError(f"{source}: method_combos: {combo!r} must be a non-empty list of "
-                                f"the spec's methods {self.methods}")  # fmt: skip
+                raise SpecError(
+                    f"{source}: method_combos: {combo!r} must be a non-empty list of "
+                    f"the spec's methods {self.methods}"
+                )
 
     def combos(self) -> list[tuple[str, ...]]:
         """The method combinations of Table 1: the spec's own, else the paper's that fit."""
@@ -87,8 +91,11 @@ class EnsembleSpec(DataConfig):
     def pools(self) -> dict[str, dict]:
         """Every pool the spec needs, as selectors, keyed by row label."""
         grid = [(m, b, "member") for m in self.methods for b in self.backbones]
-        grid += [(m, self.large["backbone"], h) for m in self.large.get("methods", [])
-                 for h in self.large.get("heads", [])]  # fmt: skip
+        grid += [
+            (m, self.large["backbone"], h)
+            for m in self.large.get("methods", [])
+            for h in self.large.get("heads", [])
+        ]
         return {
             registered_name(*k): {"model": registered_name(*k), "pool": self.pool} for k in grid
         }
@@ -123,9 +130,19 @@ def resolve(selector: dict, client) -> list[MemberRef]:
         ]
     else:
         raise SpecError(f"selector {selector} needs one of version, alias, pool or tag")
-    return [MemberRef(name, str(mv.version), mv.tags.get("method", ""), mv.tags.get("backbone", ""),
-                      mv.tags.get("head", "member"), mv.source, mv.run_id, mv.tags.get("split_hash", ""))
-            for mv in versions]  # fmt: skip
+    return [
+        MemberRef(
+            name,
+            str(mv.version),
+            mv.tags.get("method", ""),
+            mv.tags.get("backbone", ""),
+            mv.tags.get("head", "member"),
+            mv.source,
+            mv.run_id,
+            mv.tags.get("split_hash", ""),
+        )
+        for mv in versions
+    ]
 
 
 def resolve_all(spec: EnsembleSpec, client) -> tuple[dict[str, list[MemberRef]], dict[str, dict]]:
@@ -145,8 +162,12 @@ def resolve_all(spec: EnsembleSpec, client) -> tuple[dict[str, list[MemberRef]],
     missing = [
         f"{label} (selector {selectors[label]})" for label, refs in pools.items() if not refs
     ]
-    missing += [f"consensus {s}.{r} (selector {spec.consensus[s][r]})" for s, roles in picks.items()
-                for r, refs in roles.items() if not refs]  # fmt: skip
+    missing += [
+        f"consensus {s}.{r} (selector {spec.consensus[s][r]})"
+        for s, roles in picks.items()
+        for r, refs in roles.items()
+        if not refs
+    ]
     if missing:
         raise SpecError(f"{spec.source}: the registry has no members for: " + "; ".join(missing))
     return pools, picks

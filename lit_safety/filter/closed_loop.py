@@ -60,11 +60,18 @@ def at_corner(u: np.ndarray, tol: float = 1e-6) -> bool:
     return bool(np.all((np.abs(u - lo) < tol) | (np.abs(u - hi) < tol)))
 
 
-def run_episode(env, driver, policy: Policy, steps: int, cf: Counterfactual, grid,
-                trail=()) -> dict:  # fmt: skip
+def run_episode(
+    env, driver, policy: Policy, steps: int, cf: Counterfactual, grid, trail=()
+) -> dict:
     """One episode of ``policy`` in front of ``driver``; ends at a collision."""
-    c = {"interventions": 0, "false_interventions": 0, "ref_safe_steps": 0, "corner_steps": 0,
-         "fallback_steps": 0, "off_road_steps": 0}  # fmt: skip
+    c = {
+        "interventions": 0,
+        "false_interventions": 0,
+        "ref_safe_steps": 0,
+        "corner_steps": 0,
+        "fallback_steps": 0,
+        "off_road_steps": 0,
+    }
     corrections, reward, progress, t = [], 0.0, 0.0, 0
     off_road = collided = False
     dt = 1 / env.unwrapped.config["policy_frequency"]
@@ -92,9 +99,18 @@ def run_episode(env, driver, policy: Policy, steps: int, cf: Counterfactual, gri
             collided = True
             break
     timing = getattr(policy, "timing", np.zeros(3)) / max(t, 1)
-    return {**c, "collided": collided, "off_road": off_road, "steps": t, "progress": progress,
-            "correction": float(np.mean(corrections)), "reward": reward,
-            "backbone_ms": 1000 * timing[0], "heads_ms": 1000 * timing[1], "qp_ms": 1000 * timing[2]}  # fmt: skip
+    return {
+        **c,
+        "collided": collided,
+        "off_road": off_road,
+        "steps": t,
+        "progress": progress,
+        "correction": float(np.mean(corrections)),
+        "reward": reward,
+        "backbone_ms": 1000 * timing[0],
+        "heads_ms": 1000 * timing[1],
+        "qp_ms": 1000 * timing[2],
+    }
 
 
 @dataclass
@@ -141,8 +157,17 @@ def _episode_job(job: tuple) -> list[dict]:
         policy.reset(seed, split=split, steps=setting.steps)
         stats = run_episode(env, driver, policy, setting.steps, cf, grid, cfg.motion_trail)
         env.close()
-        rows.append({"filter": name, "scenario_type": stype, "split": split, "episode": ep, "seed": seed,
-                     "normal_driver": not style.aggressive, **stats})  # fmt: skip
+        rows.append(
+            {
+                "filter": name,
+                "scenario_type": stype,
+                "split": split,
+                "episode": ep,
+                "seed": seed,
+                "normal_driver": not style.aggressive,
+                **stats,
+            }
+        )
     return rows
 
 
@@ -191,9 +216,12 @@ def evaluate(spec_path: str, log=print) -> Path:
     collect = replay_settings(json.loads((data / "dataset.json").read_text()), data)
     seconds = spec.seconds if spec.seconds is not None else collect.get("seconds", 8)
     steps = int(float(seconds) * collect.get("policy_hz", 5))
-    jobs = [(split, stype, ep, spec.seed + 1000 * sum(map(ord, stype)) + ep)
-            for split, types in spec.scenario_types.items() for stype in types
-            for ep in range(spec.episodes)]  # fmt: skip
+    jobs = [
+        (split, stype, ep, spec.seed + 1000 * sum(map(ord, stype)) + ep)
+        for split, types in spec.scenario_types.items()
+        for stype in types
+        for ep in range(spec.episodes)
+    ]
     matched = [f for f in spec.filters if match_target(f)]
     first = [f for f in spec.filters if f not in matched]
     workers = spec.workers

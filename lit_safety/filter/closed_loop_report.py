@@ -43,20 +43,34 @@ def summary(df: pd.DataFrame) -> pd.DataFrame:
         n, k = len(g), int(g.failed.sum())
         lo, hi = wilson(k, n)
         steps, normal = g.steps.sum(), g[g.normal_driver]
-        rows.append({
-            "split": split, "filter": name, "episodes": n, "failure_rate": k / n, "failure_ci": f"[{lo:.2f}, {hi:.2f}]",
-            "collision": g.collided.mean(), "off_road": (g.failure == "off_road").mean(),
-            "stall": (g.failure == "stall").mean(), "progress_m": g.progress.mean(),
-            "interventions_per_step": g.interventions.sum() / steps,
-            "false_intervention_rate": g.false_interventions.sum() / max(1, g.ref_safe_steps.sum()),
-            "true_intervention_rate": (g.interventions - g.false_interventions).sum()
-            / max(1, (g.steps - g.ref_safe_steps).sum()),
-            "normal_driver_interventions_per_step": normal.interventions.sum() / max(1, normal.steps.sum()),
-            "mean_correction": g.correction.mean(), "corner_steps": g.corner_steps.sum() / steps,
-            "off_road_steps": g.off_road_steps.sum() / steps, "fallback_steps": g.fallback_steps.sum() / steps,
-            "return": g.reward.mean(), "backbone_ms": g.backbone_ms.mean(), "heads_ms": g.heads_ms.mean(),
-            "qp_ms": g.qp_ms.mean(),
-        })  # fmt: skip
+        rows.append(
+            {
+                "split": split,
+                "filter": name,
+                "episodes": n,
+                "failure_rate": k / n,
+                "failure_ci": f"[{lo:.2f}, {hi:.2f}]",
+                "collision": g.collided.mean(),
+                "off_road": (g.failure == "off_road").mean(),
+                "stall": (g.failure == "stall").mean(),
+                "progress_m": g.progress.mean(),
+                "interventions_per_step": g.interventions.sum() / steps,
+                "false_intervention_rate": g.false_interventions.sum()
+                / max(1, g.ref_safe_steps.sum()),
+                "true_intervention_rate": (g.interventions - g.false_interventions).sum()
+                / max(1, (g.steps - g.ref_safe_steps).sum()),
+                "normal_driver_interventions_per_step": normal.interventions.sum()
+                / max(1, normal.steps.sum()),
+                "mean_correction": g.correction.mean(),
+                "corner_steps": g.corner_steps.sum() / steps,
+                "off_road_steps": g.off_road_steps.sum() / steps,
+                "fallback_steps": g.fallback_steps.sum() / steps,
+                "return": g.reward.mean(),
+                "backbone_ms": g.backbone_ms.mean(),
+                "heads_ms": g.heads_ms.mean(),
+                "qp_ms": g.qp_ms.mean(),
+            }
+        )
     return pd.DataFrame(rows)
 
 
@@ -94,11 +108,23 @@ def paired_tests(df: pd.DataFrame, spec, n_boot: int = 2000) -> pd.DataFrame:
             # what the filter costs or saves in distance, on the same resamples: at an equal
             # failure rate, the filter that keeps the car moving is the better one
             m = paired_mean(r, progress[a].to_numpy(), progress[b].to_numpy())
-            rows.append({"filter": a, "against": b, "episodes": c.n_samples, "failure_diff": c.delta,
-                         "ci": f"[{c.ci[0]:+.3f}, {c.ci[1]:+.3f}]", "mdd": c.mdd, "filter_only_fails": worse,
-                         "baseline_only_fails": better, "mcnemar_p": p, "fewer_failures": failure_verdict(c.ci, p),
-                         "progress_diff_m": m.delta, "progress_ci": f"[{m.ci[0]:+.1f}, {m.ci[1]:+.1f}]",
-                         "more_progress": interval_verdict(m.ci)})  # fmt: skip
+            rows.append(
+                {
+                    "filter": a,
+                    "against": b,
+                    "episodes": c.n_samples,
+                    "failure_diff": c.delta,
+                    "ci": f"[{c.ci[0]:+.3f}, {c.ci[1]:+.3f}]",
+                    "mdd": c.mdd,
+                    "filter_only_fails": worse,
+                    "baseline_only_fails": better,
+                    "mcnemar_p": p,
+                    "fewer_failures": failure_verdict(c.ci, p),
+                    "progress_diff_m": m.delta,
+                    "progress_ci": f"[{m.ci[0]:+.1f}, {m.ci[1]:+.1f}]",
+                    "more_progress": interval_verdict(m.ci),
+                }
+            )
     return pd.DataFrame(rows + pooled_tests(spec, wide, progress, r, against, matched))
 
 
@@ -116,8 +142,15 @@ def multiplicity_note(tests: pd.DataFrame) -> str:
 
 def failure_verdict(ci: tuple[float, float], p: float) -> str:
     """Fewer failures "holds" when the interval lies below 0 and p < 0.05; more "fails"."""
-    return ("not significant" if p >= 0.05 else "holds" if ci[1] < 0
-            else "fails" if ci[0] > 0 else "not significant")  # fmt: skip
+    return (
+        "not significant"
+        if p >= 0.05
+        else "holds"
+        if ci[1] < 0
+        else "fails"
+        if ci[0] > 0
+        else "not significant"
+    )
 
 
 def pooled_tests(
@@ -142,15 +175,26 @@ def pooled_tests(
         for b in [*unmatched, *mine]:
             others = [f"{b}@{a[len(name) + 1 :]}" if b in mine else b for a in reps]
             pairs = list(zip(reps, others, strict=True))
-            d, dp = (np.mean([t[a].to_numpy(float) - t[o].to_numpy(float) for a, o in pairs], 0)
-                     for t in (wide, progress))  # fmt: skip
+            d, dp = (
+                np.mean([t[a].to_numpy(float) - t[o].to_numpy(float) for a, o in pairs], 0)
+                for t in (wide, progress)
+            )
             c, m = (paired_mean(r, x, np.zeros_like(x)) for x in (d, dp))
             p = sign_flip_p(d)
-            rows.append({"filter": f"{name} ({len(reps)} pools)", "against": b, "episodes": c.n_samples,
-                         "failure_diff": c.delta, "ci": f"[{c.ci[0]:+.3f}, {c.ci[1]:+.3f}]",
-                         "sign_flip_p": p, "fewer_failures": failure_verdict(c.ci, p),
-                         "progress_diff_m": m.delta, "progress_ci": f"[{m.ci[0]:+.1f}, {m.ci[1]:+.1f}]",
-                         "more_progress": interval_verdict(m.ci)})  # fmt: skip
+            rows.append(
+                {
+                    "filter": f"{name} ({len(reps)} pools)",
+                    "against": b,
+                    "episodes": c.n_samples,
+                    "failure_diff": c.delta,
+                    "ci": f"[{c.ci[0]:+.3f}, {c.ci[1]:+.3f}]",
+                    "sign_flip_p": p,
+                    "fewer_failures": failure_verdict(c.ci, p),
+                    "progress_diff_m": m.delta,
+                    "progress_ci": f"[{m.ci[0]:+.1f}, {m.ci[1]:+.1f}]",
+                    "more_progress": interval_verdict(m.ci),
+                }
+            )
     return rows
 
 
@@ -181,8 +225,13 @@ def plot(table: pd.DataFrame, path: Path, order: list[str] | None = None) -> Non
 
     splits = list(dict.fromkeys(table.split))
     order = order or list(dict.fromkeys(table["filter"]))
-    fig, axes = plt.subplots(1, len(splits), figsize=(5.5 * len(splits), 0.38 * len(order) + 1.6),
-                             sharey=True, squeeze=False)  # fmt: skip
+    fig, axes = plt.subplots(
+        1,
+        len(splits),
+        figsize=(5.5 * len(splits), 0.38 * len(order) + 1.6),
+        sharey=True,
+        squeeze=False,
+    )
     kinds = (("collision", "C3"), ("off_road", "C1"), ("stall", "C7"))
     for ax, split in zip(axes[0], splits, strict=True):
         part = table[table.split == split].set_index("filter").reindex(order)
@@ -200,8 +249,15 @@ def plot(table: pd.DataFrame, path: Path, order: list[str] | None = None) -> Non
             [wilson(int(ki), int(ni)) if ni else (0.0, 0.0) for ki, ni in zip(k, n, strict=True)]
         )
         rate = 100 * k / np.maximum(n, 1)
-        ax.errorbar(rate, y, xerr=[rate - 100 * bounds[:, 0], 100 * bounds[:, 1] - rate], fmt="none",
-                    ecolor="k", capsize=3, lw=1)  # fmt: skip
+        ax.errorbar(
+            rate,
+            y,
+            xerr=[rate - 100 * bounds[:, 0], 100 * bounds[:, 1] - rate],
+            fmt="none",
+            ecolor="k",
+            capsize=3,
+            lw=1,
+        )
         ax.set_xlim(0, 100)
         ax.set_title(
             f"{split.upper()}: episodes failed (%), {int(n.max()) if len(n) else 0} a filter"
@@ -209,8 +265,14 @@ def plot(table: pd.DataFrame, path: Path, order: list[str] | None = None) -> Non
         ax.set_yticks(y, order, fontsize=8)
         ax.grid(axis="x", alpha=0.3)
     handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8,
-               title="failures by kind; whiskers: 95 % Wilson interval; paler: a matched baseline")  # fmt: skip
+    fig.legend(
+        handles,
+        labels,
+        loc="lower center",
+        ncol=3,
+        fontsize=8,
+        title="failures by kind; whiskers: 95 % Wilson interval; paler: a matched baseline",
+    )
     fig.tight_layout(rect=(0, 0.08, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -218,9 +280,12 @@ def plot(table: pd.DataFrame, path: Path, order: list[str] | None = None) -> Non
 
 def operating_points(spec) -> str:
     """The margins that ``margin: rate:q`` set, and the share of training frames each flags."""
-    rows = [f"- {f['name']}: margin {c['margin']:+.4f}, intervening on {c['share']:.3f} of "
-            f"{c['frames']} training frames (rate:{c['rate']})"
-            for f in spec.filters if (c := f.get("calibration"))]  # fmt: skip
+    rows = [
+        f"- {f['name']}: margin {c['margin']:+.4f}, intervening on {c['share']:.3f} of "
+        f"{c['frames']} training frames (rate:{c['rate']})"
+        for f in spec.filters
+        if (c := f.get("calibration"))
+    ]
     return "\n\nOperating points set by rate:\n\n" + "\n".join(rows) if rows else ""
 
 
@@ -257,8 +322,14 @@ def write_results(spec, rows: list[dict], log) -> Path:
             p = re.sub(
                 r"[^\w\-. :/]", "_", f"{r['split']}.{r['filter']}"
             )  # MLflow's allowed characters
-            mlflow.log_metrics({f"{p}.failure_rate": r.failure_rate, f"{p}.collision_rate": r.collision,
-                                f"{p}.off_road_rate": r.off_road, f"{p}.interventions_per_step": r.interventions_per_step})  # fmt: skip
+            mlflow.log_metrics(
+                {
+                    f"{p}.failure_rate": r.failure_rate,
+                    f"{p}.collision_rate": r.collision,
+                    f"{p}.off_road_rate": r.off_road,
+                    f"{p}.interventions_per_step": r.interventions_per_step,
+                }
+            )
         for f in (
             "closed_loop.csv",
             "closed_loop.md",
@@ -267,8 +338,22 @@ def write_results(spec, rows: list[dict], log) -> Path:
             "closed_loop_tests.csv",
         ):
             mlflow.log_artifact(str(folder / f))
-    log(table[["split", "filter", "episodes", "failure_rate", "failure_ci", "collision", "off_road", "stall",
-               "interventions_per_step", "corner_steps"]].to_string(index=False))  # fmt: skip
+    log(
+        table[
+            [
+                "split",
+                "filter",
+                "episodes",
+                "failure_rate",
+                "failure_ci",
+                "collision",
+                "off_road",
+                "stall",
+                "interventions_per_step",
+                "corner_steps",
+            ]
+        ].to_string(index=False)
+    )
     if len(tests):
         log(tests.to_string(index=False))
     log(f"[closed-loop] table in {folder}/closed_loop.md")

@@ -14,8 +14,23 @@ from lit_safety.filter.policies import ensemble_selector, filter_kinds
 from lit_safety.filter.policy import ENSEMBLE, ORACLES, SpecError, corrections_of, match_target
 
 # a filter's keys; ``replica_of`` is set by ``pools:`` (replicate_pools), not by hand
-FILTER_KEYS = {"name", "aggregation", "members", "solver", "rate", "fallback", "metric", "weights",
-               "consensus", "ensemble", "margin", "pools", "replica_of", "correction", "horizon_s"}  # fmt: skip
+FILTER_KEYS = {
+    "name",
+    "aggregation",
+    "members",
+    "solver",
+    "rate",
+    "fallback",
+    "metric",
+    "weights",
+    "consensus",
+    "ensemble",
+    "margin",
+    "pools",
+    "replica_of",
+    "correction",
+    "horizon_s",
+}
 
 
 @dataclass
@@ -64,27 +79,46 @@ class ClosedLoopSpec:
                 f.setdefault("aggregation", ENSEMBLE)
                 ensemble_selector(f)
                 if f["aggregation"] != ENSEMBLE or "members" in f:
-                    raise SpecError(f"{path}: filter {f.get('name')}: an ensemble filter takes its "
-                                    "members and aggregation from the registered ensemble")  # fmt: skip
+                    raise SpecError(
+                        f"{path}: filter {f.get('name')}: an ensemble filter takes its "
+                        "members and aggregation from the registered ensemble"
+                    )
             margin = f.get("margin", 0.0)
-            require(check_margin(margin), path, f"filter {f.get('name')}: margin",
-                    "a number (rows ask a·u + b >= margin), or rate:q with 0 < q < 1 (the margin "
-                    "that intervenes on a share q of the training frames)", margin)  # fmt: skip
+            require(
+                check_margin(margin),
+                path,
+                f"filter {f.get('name')}: margin",
+                "a number (rows ask a·u + b >= margin), or rate:q with 0 < q < 1 (the margin "
+                "that intervenes on a share q of the training frames)",
+                margin,
+            )
             if margin_rate(margin) is not None and "members" not in f:
-                raise SpecError(f"{path}: filter {f.get('name')}: margin {margin} is read from the "
-                                "members' training frames; it needs members (an ensemble filter "
-                                "takes a number)")  # fmt: skip
+                raise SpecError(
+                    f"{path}: filter {f.get('name')}: margin {margin} is read from the "
+                    "members' training frames; it needs members (an ensemble filter "
+                    "takes a number)"
+                )
             if "correction" in f:  # what an intervention sends
                 allowed = corrections_of(f.get("aggregation", "none"))
-                require(f["correction"] in allowed, path, f"filter {f.get('name')}: correction",
-                        f"one of {list(allowed)}" if allowed
-                        else f"no correction on {f.get('aggregation', 'none')} (it never intervenes "
-                        "or picks its own control)", f["correction"])  # fmt: skip
+                require(
+                    f["correction"] in allowed,
+                    path,
+                    f"filter {f.get('name')}: correction",
+                    f"one of {list(allowed)}"
+                    if allowed
+                    else f"no correction on {f.get('aggregation', 'none')} (it never intervenes "
+                    "or picks its own control)",
+                    f["correction"],
+                )
             if "horizon_s" in f:  # an oracle's own check of u_ref, held this long
                 h = f["horizon_s"]
-                require(f.get("aggregation") in ORACLES and is_number(h) and h > 0, path,
-                        f"filter {f.get('name')}: horizon_s",
-                        f"a positive number of seconds, on an oracle ({', '.join(ORACLES)})", h)  # fmt: skip
+                require(
+                    f.get("aggregation") in ORACLES and is_number(h) and h > 0,
+                    path,
+                    f"filter {f.get('name')}: horizon_s",
+                    f"a positive number of seconds, on an oracle ({', '.join(ORACLES)})",
+                    h,
+                )
             bad = set(f) - FILTER_KEYS
             if bad:
                 raise SpecError(f"{path}: filter {f.get('name')}: unknown key(s) {sorted(bad)}")
@@ -95,23 +129,36 @@ class ClosedLoopSpec:
                 )
             if "pools" in f:
                 pools = f["pools"]
-                require(isinstance(pools, list) and len(pools) >= 2 and all(isinstance(x, str) for x in pools)
-                        and len(set(pools)) == len(pools), path, f"filter {f.get('name')}: pools",
-                        "a list of two or more distinct pool names", pools)  # fmt: skip
+                require(
+                    isinstance(pools, list)
+                    and len(pools) >= 2
+                    and all(isinstance(x, str) for x in pools)
+                    and len(set(pools)) == len(pools),
+                    path,
+                    f"filter {f.get('name')}: pools",
+                    "a list of two or more distinct pool names",
+                    pools,
+                )
                 if "members" not in f or "ensemble" in f:
-                    raise SpecError(f"{path}: filter {f.get('name')}: pools needs members "
-                                    "(each member selector is re-pointed at each pool)")  # fmt: skip
+                    raise SpecError(
+                        f"{path}: filter {f.get('name')}: pools needs members "
+                        "(each member selector is re-pointed at each pool)"
+                    )
                 chosen = [m for m in f["members"] if not isinstance(m, dict) or set(m) != {"model"}]
                 if chosen:
-                    raise SpecError(f"{path}: filter {f.get('name')}: with pools, members name a model "
-                                    f"only (the pool picks the versions), got {chosen}")  # fmt: skip
+                    raise SpecError(
+                        f"{path}: filter {f.get('name')}: with pools, members name a model "
+                        f"only (the pool picks the versions), got {chosen}"
+                    )
             if match_target(f) and match_target(f) not in names:
                 raise SpecError(
                     f"{path}: filter {f['name']}: rate {f['rate']} names no filter of the spec"
                 )
             if match_target(f) and match_target(self.filters[names.index(match_target(f))]):
-                raise SpecError(f"{path}: filter {f['name']}: rate {f['rate']} names a filter whose "
-                                "own rate is matched; match a filter that sets its own rate")  # fmt: skip
+                raise SpecError(
+                    f"{path}: filter {f['name']}: rate {f['rate']} names a filter whose "
+                    "own rate is matched; match a filter that sets its own rate"
+                )
 
 
 def load_spec(path: str) -> ClosedLoopSpec:
@@ -135,12 +182,25 @@ def replicate_pools(filters: list[dict]) -> list[dict]:
         target = match_target(f)
         if f["name"] in replicas:
             base = {k: v for k, v in f.items() if k != "pools"}
-            out += [{**base, "name": f"{f['name']}@{p}", "replica_of": f["name"],
-                     "members": [{**m, "pool": p} for m in f["members"]]}
-                    for p in f["pools"]]  # fmt: skip
+            out += [
+                {
+                    **base,
+                    "name": f"{f['name']}@{p}",
+                    "replica_of": f["name"],
+                    "members": [{**m, "pool": p} for m in f["members"]],
+                }
+                for p in f["pools"]
+            ]
         elif target in replicas:
-            out += [{**f, "name": f"{f['name']}@{p}", "rate": f"match:{target}@{p}", "replica_of": f["name"]}
-                    for p in replicas[target]]  # fmt: skip
+            out += [
+                {
+                    **f,
+                    "name": f"{f['name']}@{p}",
+                    "rate": f"match:{target}@{p}",
+                    "replica_of": f["name"],
+                }
+                for p in replicas[target]
+            ]
         else:
             out.append(f)
     return out

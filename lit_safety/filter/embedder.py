@@ -28,8 +28,10 @@ class OnlineEmbedder:
             backbone = create_backbone(name)
             manifest = EmbeddingStore(Path(data_root) / "embeddings" / name).manifest
             if manifest["weights_hash"] != backbone.weights_hash():
-                raise ValueError(f"{name}: weights {backbone.weights_hash()} differ from those that made the "
-                                 f"training embeddings ({manifest['weights_hash']})")  # fmt: skip
+                raise ValueError(
+                    f"{name}: weights {backbone.weights_hash()} differ from those that made the "
+                    f"training embeddings ({manifest['weights_hash']})"
+                )
             self.backbones[name] = backbone
 
     @classmethod

@@ -56,8 +56,12 @@ def filter_members(f: dict):
     refs = [r for sel in f["members"] for r in resolve(sel, client())]
     if not refs:
         pools = sorted({str(m.get("pool")) for m in f["members"] if "pool" in m})
-        hint = (f" (is pool {', '.join(pools)} made? a replicate pool <sweep>-s<K> comes from "
-                "`lit-safety sweep run FILE --seed K`)" if pools else "")  # fmt: skip
+        hint = (
+            f" (is pool {', '.join(pools)} made? a replicate pool <sweep>-s<K> comes from "
+            "`lit-safety sweep run FILE --seed K`)"
+            if pools
+            else ""
+        )
         raise SpecError(f"filter {f['name']} resolves to no registered members{hint}")
     refs = refs[:1] if f.get("aggregation") == "member" else refs
     check_one_split(f["name"], refs)
@@ -67,9 +71,16 @@ def filter_members(f: dict):
 def last_frames(out: Outputs) -> Outputs:
     """Each segment's last frame: the one whose window the closed loop's members read."""
     t = slice(-1, None)
-    return replace(out, state=out.state[:, :, t], a=out.a[:, :, t], b=out.b[:, :, t],
-                   action=out.action[:, :, t], state_safe=out.state_safe[:, t],
-                   action_safe=out.action_safe[:, t], action_scored=None)  # fmt: skip
+    return replace(
+        out,
+        state=out.state[:, :, t],
+        a=out.a[:, :, t],
+        b=out.b[:, :, t],
+        action=out.action[:, :, t],
+        state_safe=out.state_safe[:, t],
+        action_safe=out.action_safe[:, t],
+        action_scored=None,
+    )
 
 
 def intervention_share(aggregator, out: Outputs, margin: float) -> float:
@@ -118,8 +129,10 @@ def training_outputs(f: dict, data: str, refs, models, modules: dict | None = No
 
     tags = client().get_model_version(refs[0].name, refs[0].version).tags
     if "split" not in tags:
-        raise SpecError(f"filter {f['name']}: margin {f['margin']}: {refs[0].key} records no "
-                        "training split (trained before members kept it); give a number")  # fmt: skip
+        raise SpecError(
+            f"filter {f['name']}: margin {f['margin']}: {refs[0].key} records no "
+            "training split (trained before members kept it); give a number"
+        )
     split = {k: v for k, v in json.loads(tags["split"]).items() if k != "dataset_hash"}
     parts, modules = [], {} if modules is None else modules
     for ref, model in zip(refs, models, strict=True):
@@ -129,8 +142,10 @@ def training_outputs(f: dict, data: str, refs, models, modules: dict | None = No
             modules[key].setup()
         dm = modules[key]
         if ref.split_hash and dm.split_hash != ref.split_hash:
-            raise SpecError(f"filter {f['name']}: margin {f['margin']}: {ref.key} was trained on "
-                            f"another dataset or split than {data} gives")  # fmt: skip
+            raise SpecError(
+                f"filter {f['name']}: margin {f['margin']}: {ref.key} was trained on "
+                f"another dataset or split than {data} gives"
+            )
         parts.append(member_outputs(model, dm.loader("train"), ref.key))
     return last_frames(Outputs.stack(parts))
 
@@ -155,5 +170,8 @@ def set_operating_points(filters: list[dict], data: str, log=print) -> None:
             "frames": out.action.shape[1],
         }
         f["margin"] = margin
-        log(f"[closed-loop] {f['name']}: margin {margin:+.4f} intervenes on {share:.3f} of "
-            f"{out.action.shape[1]} training frames (rate:{q})", flush=True)  # fmt: skip
+        log(
+            f"[closed-loop] {f['name']}: margin {margin:+.4f} intervenes on {share:.3f} of "
+            f"{out.action.shape[1]} training frames (rate:{q})",
+            flush=True,
+        )

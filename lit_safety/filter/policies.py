@@ -164,8 +164,10 @@ def ensemble_selector(f: dict) -> dict:
     """``load_ensemble``'s arguments from a filter's ``ensemble: {model, alias | version}``."""
     sel = f.get("ensemble")
     if not isinstance(sel, dict) or "model" not in sel or not ({"alias", "version"} & set(sel)):
-        raise SpecError(f"filter {f.get('name')}: ensemble must be {{model: ensemble-<spec>, alias: A}} "
-                        f"(or version: N), got {sel!r}")  # fmt: skip
+        raise SpecError(
+            f"filter {f.get('name')}: ensemble must be {{model: ensemble-<spec>, alias: A}} "
+            f"(or version: N), got {sel!r}"
+        )
     return {"name": sel["model"], "alias": sel.get("alias"), "version": sel.get("version")}
 
 
@@ -175,9 +177,13 @@ def qp_settings(f: dict, spec) -> dict:
     (``qp`` unless it names ``brake``; the scene's corrections are the policy's, so the QP's is ``qp``).
     """
     correction = correction_of(f)
-    return {"solver": f.get("solver", "auto"), "fallback": f.get("fallback", spec.fallback),
-            "metric": f.get("metric", spec.metric), "margin": f.get("margin", 0.0),
-            "correction": "qp" if correction in SCENE_CORRECTIONS else correction}  # fmt: skip
+    return {
+        "solver": f.get("solver", "auto"),
+        "fallback": f.get("fallback", spec.fallback),
+        "metric": f.get("metric", spec.metric),
+        "margin": f.get("margin", 0.0),
+        "correction": "qp" if correction in SCENE_CORRECTIONS else correction,
+    }
 
 
 def braking_rate(f: dict, rates: dict[str, dict[str, float]]) -> dict[str, float] | float:
@@ -209,8 +215,12 @@ def build_policies(
         elif kind == "random-brake":
             out[f["name"]] = RandomBrake(braking_rate(f, rates), correction_of(f), f["name"])
         elif kind in RISK_KINDS:
-            out[f["name"]] = RiskBaseline(*fit_risk_baseline(data, kind=kind), pooled_rate(braking_rate(f, rates)),
-                                         correction_of(f), objects=kind == "objects-risk")  # fmt: skip
+            out[f["name"]] = RiskBaseline(
+                *fit_risk_baseline(data, kind=kind),
+                pooled_rate(braking_rate(f, rates)),
+                correction_of(f),
+                objects=kind == "objects-risk",
+            )
         elif kind == "oracle":
             out[f["name"]] = Oracle(f.get("horizon_s"))
         elif kind == "oracle-brake":
@@ -221,8 +231,13 @@ def build_policies(
             models = ensemble.models
         else:
             refs, models = filter_members(f)
-            flt = SafetyFilter(models, BOUNDS, learned_aggregator(f, [r.key for r in refs]),
-                               keys=[r.key for r in refs], **qp_settings(f, spec))  # fmt: skip
+            flt = SafetyFilter(
+                models,
+                BOUNDS,
+                learned_aggregator(f, [r.key for r in refs]),
+                keys=[r.key for r in refs],
+                **qp_settings(f, spec),
+            )
         if kind not in BASELINES:  # a learned filter: a member, an aggregation or an ensemble
             online = OnlineEmbedder(models, data)
             out[f["name"]] = Learned(flt, online, spec.window, correction_of(f))

@@ -103,15 +103,20 @@ def learned_aggregator(f: dict, keys: list[str]):
     kind = ALIASES.get(f["aggregation"], f["aggregation"])
     if kind == "weighted":
         if len(f.get("weights") or []) != len(keys):
-            raise SpecError(f"filter {f['name']}: weighted needs {len(keys)} weights (one per member "
-                            f"{keys}), got {f.get('weights')}")  # fmt: skip
+            raise SpecError(
+                f"filter {f['name']}: weighted needs {len(keys)} weights (one per member "
+                f"{keys}), got {f.get('weights')}"
+            )
         return create_aggregator("weighted", weights=f["weights"])
     if kind == "consensus":
         c = f.get("consensus") or {}
         missing = [k for k in (c.get("m1"), c.get("m2")) if k not in keys]
         if missing:
-            raise SpecError(f"filter {f['name']}: consensus m1 and m2 must be member keys of the "
-                            f"filter ({keys}); not found: {missing}")  # fmt: skip
-        return create_aggregator("consensus", m1=c["m1"], m2=c["m2"], m3=keys,
-                                 unsafe_acc=c.get("unsafe_acc"))  # fmt: skip
+            raise SpecError(
+                f"filter {f['name']}: consensus m1 and m2 must be member keys of the "
+                f"filter ({keys}); not found: {missing}"
+            )
+        return create_aggregator(
+            "consensus", m1=c["m1"], m2=c["m2"], m3=keys, unsafe_acc=c.get("unsafe_acc")
+        )
     return create_aggregator(kind)

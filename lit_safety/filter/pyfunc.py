@@ -46,23 +46,35 @@ class FilterModel(PythonModel):
         self.filter = self.ensemble.safety_filter()
 
     def predict(self, context, model_input, params=None) -> dict:
-        embeddings = {k[len(PREFIX):]: torch.as_tensor(np.asarray(v), dtype=torch.float32)
-                      for k, v in model_input.items() if k.startswith(PREFIX)}  # fmt: skip
-        batch = {"embeddings": embeddings,
-                 "controls": torch.as_tensor(np.asarray(model_input["controls"]), dtype=torch.float32)}  # fmt: skip
+        embeddings = {
+            k[len(PREFIX) :]: torch.as_tensor(np.asarray(v), dtype=torch.float32)
+            for k, v in model_input.items()
+            if k.startswith(PREFIX)
+        }
+        batch = {
+            "embeddings": embeddings,
+            "controls": torch.as_tensor(np.asarray(model_input["controls"]), dtype=torch.float32),
+        }
         r = self.filter(batch, np.asarray(model_input["u_ref"], float))
-        return {"u": r.u, "intervened": r.intervened, "status": np.array(r.status),
-                "B": r.barrier.T.astype(float)}  # fmt: skip
+        return {
+            "u": r.u,
+            "intervened": r.intervened,
+            "status": np.array(r.status),
+            "B": r.barrier.T.astype(float),
+        }
 
 
-def example_input(backbones: dict[str, tuple[int, int]], control_dim: int = 2, window: int = 5,
-                  batch: int = 1) -> dict:  # fmt: skip
+def example_input(
+    backbones: dict[str, tuple[int, int]], control_dim: int = 2, window: int = 5, batch: int = 1
+) -> dict:
     """A small input of the model's shapes, with a fixed seed (the signature and the example).
     One row: MLflow writes the example as JSON, 40-55 ms a row for the demo's two backbones.
     """
     rng = np.random.default_rng(0)
-    out = {f"{PREFIX}{name}": rng.normal(size=(batch, window, c, d)).astype(np.float32)
-           for name, (c, d) in backbones.items()}  # fmt: skip
+    out = {
+        f"{PREFIX}{name}": rng.normal(size=(batch, window, c, d)).astype(np.float32)
+        for name, (c, d) in backbones.items()
+    }
     out["controls"] = rng.normal(size=(batch, window, control_dim)).astype(np.float32) * 0.1
     out["u_ref"] = np.zeros((batch, control_dim))
     return out
@@ -72,14 +84,20 @@ def signature(backbones: dict[str, tuple[int, int]], control_dim: int, members: 
     from mlflow.models.signature import ModelSignature
     from mlflow.types.schema import Schema, TensorSpec
 
-    inputs = [TensorSpec(np.dtype(np.float32), (-1, -1, c, d), f"{PREFIX}{name}")
-              for name, (c, d) in backbones.items()]  # fmt: skip
-    inputs += [TensorSpec(np.dtype(np.float32), (-1, -1, control_dim), "controls"),
-               TensorSpec(np.dtype(np.float64), (-1, control_dim), "u_ref")]  # fmt: skip
-    outputs = [TensorSpec(np.dtype(np.float64), (-1, control_dim), "u"),
-               TensorSpec(np.dtype(bool), (-1,), "intervened"),
-               TensorSpec(np.dtype(str), (-1,), "status"),
-               TensorSpec(np.dtype(np.float64), (-1, members), "B")]  # fmt: skip
+    inputs = [
+        TensorSpec(np.dtype(np.float32), (-1, -1, c, d), f"{PREFIX}{name}")
+        for name, (c, d) in backbones.items()
+    ]
+    inputs += [
+        TensorSpec(np.dtype(np.float32), (-1, -1, control_dim), "controls"),
+        TensorSpec(np.dtype(np.float64), (-1, control_dim), "u_ref"),
+    ]
+    outputs = [
+        TensorSpec(np.dtype(np.float64), (-1, control_dim), "u"),
+        TensorSpec(np.dtype(bool), (-1,), "intervened"),
+        TensorSpec(np.dtype(str), (-1,), "status"),
+        TensorSpec(np.dtype(np.float64), (-1, members), "B"),
+    ]
     return ModelSignature(Schema(inputs), Schema(outputs))
 
 
@@ -90,8 +108,12 @@ def requirements() -> list[str]:
     import mlflow
     import safetensors
 
-    return [f"torch=={torch.__version__.split('+')[0]}", f"mlflow=={mlflow.__version__}",
-            f"safetensors=={safetensors.__version__}", f"numpy=={np.__version__}"]  # fmt: skip
+    return [
+        f"torch=={torch.__version__.split('+')[0]}",
+        f"mlflow=={mlflow.__version__}",
+        f"safetensors=={safetensors.__version__}",
+        f"numpy=={np.__version__}",
+    ]
 
 
 def save_model(path: str | Path, artifacts: dict[str, str], ensemble) -> Path:
@@ -104,11 +126,13 @@ def save_model(path: str | Path, artifacts: dict[str, str], ensemble) -> Path:
     with tempfile.TemporaryDirectory() as tmp:  # MLflow keeps each folder's name: make it the key
         staged = {k: shutil.copytree(v, Path(tmp) / k) for k, v in artifacts.items()}
         mlflow.pyfunc.save_model(
-            str(path), python_model=str(ENTRY), artifacts={k: str(v) for k, v in staged.items()},
+            str(path),
+            python_model=str(ENTRY),
+            artifacts={k: str(v) for k, v in staged.items()},
             signature=signature(ensemble.backbones, control_dim, len(ensemble.models)),
             input_example=example_input(ensemble.backbones, control_dim),
             pip_requirements=requirements(),
-        )  # fmt: skip
+        )
     return Path(path)
 
 

@@ -154,8 +154,13 @@ def _brute(p: Scaled) -> np.ndarray | None:
     m = len(p.v_ref)
     k = len(p.G) - 2 * m
     # g·v + h >= 0 with v = (u - centre) / scale is g·u + (scale h - g·centre) >= 0
-    u = brute_force(p.u(p.v_ref), p.G[:k], p.h[:k] * p.scale - p.G[:k] @ p.centre,
-                    p.centre - p.scale, p.centre + p.scale)  # fmt: skip
+    u = brute_force(
+        p.u(p.v_ref),
+        p.G[:k],
+        p.h[:k] * p.scale - p.G[:k] @ p.centre,
+        p.centre - p.scale,
+        p.centre + p.scale,
+    )
     return None if u is None else (u - p.centre) / p.scale
 
 
@@ -167,8 +172,11 @@ def closed_form(u_ref, a, b, lo, hi, tol: float = TOL):
     nearest to the projection of v_ref onto the line. Returns u [B, 2] and status [B]
     (0 optimal, 1 infeasible). A zero row is feasible iff b >= 0.
     """
-    u_ref, a, b = (np.atleast_2d(u_ref).astype(float), np.atleast_2d(a).astype(float),
-                   np.atleast_1d(b).astype(float))  # fmt: skip
+    u_ref, a, b = (
+        np.atleast_2d(u_ref).astype(float),
+        np.atleast_2d(a).astype(float),
+        np.atleast_1d(b).astype(float),
+    )
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     centre, scale = (lo + hi) / 2, max(float(np.max(hi - lo)) / 2, np.finfo(float).tiny)
     vlo, vhi = (lo - centre) / scale, (hi - centre) / scale
@@ -213,8 +221,10 @@ def _solve_small(u_ref, A, b, lo, hi, fallback_policy: str, t0: float) -> QPResu
     else:
         u, status = [p[3] + p[5] * v[0], p[4] + p[5] * v[1]], "optimal"
     big = 1.0 + max(abs(u[0]), abs(u[1]))
-    active = [abs(ax * u[0] + ay * u[1] + bi) <= 1e-6 * math.hypot(ax, ay) * big
-              for (ax, ay), bi in zip(Al, bl, strict=True)]  # fmt: skip
+    active = [
+        abs(ax * u[0] + ay * u[1] + bi) <= 1e-6 * math.hypot(ax, ay) * big
+        for (ax, ay), bi in zip(Al, bl, strict=True)
+    ]
     return QPResult(np.array(u), status, np.array(active, bool), time.perf_counter() - t0)
 
 
@@ -223,8 +233,11 @@ def solve(u_ref, A, b, lo, hi, solver: str = "auto", fallback_policy: str = "bra
     (KKT-checked) in higher dimensions.
     """
     t0 = time.perf_counter()
-    u_ref, A, b = (np.asarray(u_ref, float), np.atleast_2d(np.asarray(A, float)),
-                   np.atleast_1d(np.asarray(b, float)))  # fmt: skip
+    u_ref, A, b = (
+        np.asarray(u_ref, float),
+        np.atleast_2d(np.asarray(A, float)),
+        np.atleast_1d(np.asarray(b, float)),
+    )
     A = A.reshape(len(b), len(u_ref))
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     if solver == "auto" and len(u_ref) == 2 and len(b) <= SMALL:

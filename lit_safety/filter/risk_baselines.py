@@ -26,8 +26,14 @@ class RiskBaseline(Policy):
     rate). With ``objects``, the learner also reads the live scene's object lines.
     """
 
-    def __init__(self, model, train_risk: np.ndarray, rate: float, correction: str = "brake",
-                 objects: bool = False):  # fmt: skip
+    def __init__(
+        self,
+        model,
+        train_risk: np.ndarray,
+        rate: float,
+        correction: str = "brake",
+        objects: bool = False,
+    ):
         self.model, self.correction, self.objects = model, correction, objects
         self.threshold = float(np.quantile(train_risk, 1 - rate)) if rate > 0 else np.inf
         self.applied: list[np.ndarray] = []

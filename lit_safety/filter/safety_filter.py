@@ -49,9 +49,18 @@ class FilterResult:
 
 
 class SafetyFilter:
-    def __init__(self, members, bounds, aggregation: str | Aggregator = "average",
-                 solver: str = "auto", keys: list[str] | None = None, fallback: str = "brake",
-                 metric: str = "box", margin: float = 0.0, correction: str = "qp"):  # fmt: skip
+    def __init__(
+        self,
+        members,
+        bounds,
+        aggregation: str | Aggregator = "average",
+        solver: str = "auto",
+        keys: list[str] | None = None,
+        fallback: str = "brake",
+        metric: str = "box",
+        margin: float = 0.0,
+        correction: str = "qp",
+    ):
         """``aggregation``: an aggregator (fitted where it learns), or a registry name
         (``member`` and ``average`` are ``uniform``); ``keys``: the members' names, which
         consensus refers to (default "0", "1", ...); ``fallback``: what an infeasible QP returns
@@ -129,13 +138,20 @@ class SafetyFilter:
         n_batch = len(u_ref)
         sel = self.aggregator.select(a, b, u_ref, self.keys)
         every = [np.arange(len(a))] * n_batch
-        if (sel.A is not None and sel.A.ndim == 2 and self.solver in ("auto", "closed-form")
-                and u_ref.shape[1] == 2 and n_batch > BATCHED_FROM):  # fmt: skip
+        if (
+            sel.A is not None
+            and sel.A.ndim == 2
+            and self.solver in ("auto", "closed-form")
+            and u_ref.shape[1] == 2
+            and n_batch > BATCHED_FROM
+        ):
             return self._batched(sel.A, sel.b, u_ref, lo, hi, every)  # one row per sample, exact
         if sel.A is not None:
             one = sel.A.ndim == 2  # one row per sample, else R rows each
-            systems = [(sel.A[i : i + 1], sel.b[i : i + 1]) if one else (sel.A[i], sel.b[i])
-                       for i in range(n_batch)]  # fmt: skip
+            systems = [
+                (sel.A[i : i + 1], sel.b[i : i + 1]) if one else (sel.A[i], sel.b[i])
+                for i in range(n_batch)
+            ]
             rows_of = every
         else:
             rows_of = sel.rows
@@ -149,8 +165,14 @@ class SafetyFilter:
         ]
         u = np.stack([r.u for r in results])
         intervened = np.array([r.status != "unconstrained" for r in results])
-        return FilterResult(u, intervened, [r.status for r in results], [r.active for r in results], rows_of,
-                            np.array([r.seconds for r in results]))  # fmt: skip
+        return FilterResult(
+            u,
+            intervened,
+            [r.status for r in results],
+            [r.active for r in results],
+            rows_of,
+            np.array([r.seconds for r in results]),
+        )
 
     def _batched(self, A, B, u_ref, lo, hi, rows_of) -> FilterResult:
         n_batch = len(u_ref)

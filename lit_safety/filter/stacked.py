@@ -59,8 +59,14 @@ def stack_layers(modules: list[nn.Module]) -> Layers:
     flat = [[m for m in seq.modules() if not isinstance(m, nn.Sequential)] for seq in modules]
     if any(not isinstance(m, nn.Linear | nn.ReLU) for m in flat[0]):
         raise TypeError("only Sequentials of Linear and ReLU layers stack")
-    return [linear(torch.stack([f[i].weight for f in flat]), torch.stack([f[i].bias for f in flat])[:, None])
-            for i, m in enumerate(flat[0]) if isinstance(m, nn.Linear)]  # fmt: skip
+    return [
+        linear(
+            torch.stack([f[i].weight for f in flat]),
+            torch.stack([f[i].bias for f in flat])[:, None],
+        )
+        for i, m in enumerate(flat[0])
+        if isinstance(m, nn.Linear)
+    ]
 
 
 def linear(w: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

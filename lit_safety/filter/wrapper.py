@@ -91,8 +91,15 @@ class SafetyFilterWrapper(gym.ActionWrapper):
     ``status``, ``barrier`` (each member's B) and ``latency_ms`` (backbone, heads, QP).
     """
 
-    def __init__(self, env, ensemble, embedder: Callable, views: Callable, window: int = 5,
-                 action_map: ActionMap | None = None):  # fmt: skip
+    def __init__(
+        self,
+        env,
+        ensemble,
+        embedder: Callable,
+        views: Callable,
+        window: int = 5,
+        action_map: ActionMap | None = None,
+    ):
         """``views``: env -> the camera views the members' backbones embed; ``action_map``:
         between the filter's controls and the env's actions, read from highway-env's
         ``ContinuousAction`` when not given (any other env must give one: ``UnitMismatch``).

@@ -26,8 +26,9 @@ def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (values * mask).sum() / mask.sum().clamp_min(1.0)
 
 
-def hinge(values, safe, eps: float, w_safe: float = 1.0, w_unsafe: float = 1.0,
-          scored=None) -> torch.Tensor:  # fmt: skip
+def hinge(
+    values, safe, eps: float, w_safe: float = 1.0, w_unsafe: float = 1.0, scored=None
+) -> torch.Tensor:
     """w_safe·mean_safe ReLU(eps - v) + w_unsafe·mean_unsafe ReLU(eps + v), over ``scored``.
 
     Each class is averaged on its own, so the rarer unsafe samples (about 1 in 5) weigh as much
@@ -280,8 +281,13 @@ class SafetyTask(L.LightningModule):
                 continue
             unsafe, safe = metric.compute()
             balanced.append((safe + unsafe) / 2)
-            self.log_dict({f"{split}/{kind}_safe_acc": safe, f"{split}/{kind}_unsafe_acc": unsafe,
-                           f"{split}/{kind}_bal_acc": balanced[-1]})  # fmt: skip
+            self.log_dict(
+                {
+                    f"{split}/{kind}_safe_acc": safe,
+                    f"{split}/{kind}_unsafe_acc": unsafe,
+                    f"{split}/{kind}_bal_acc": balanced[-1],
+                }
+            )
             metric.reset()
         if balanced:
             self.log(f"{split}/bal_acc", torch.stack(balanced).mean())
@@ -296,6 +302,8 @@ class SafetyTask(L.LightningModule):
     def configure_optimizers(self):
         # fused: one kernel for every parameter's update (CPU and CUDA), the same arithmetic
         return torch.optim.Adam(
-            self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay,
+            self.parameters(),
+            lr=self.hparams.lr,
+            weight_decay=self.hparams.weight_decay,
             fused=True,
-        )  # fmt: skip
+        )

@@ -88,8 +88,9 @@ class ControlAffineCBF(SafetyTask):
         """
         if step is None or not (x.requires_grad and torch.is_grad_enabled()):
             return self.constraint(x[:, :-1], create_graph)
-        (grad,) = torch.autograd.grad(step.barrier[:, :-1].sum(), x, create_graph=create_graph,
-                                      retain_graph=True)  # fmt: skip
+        (grad,) = torch.autograd.grad(
+            step.barrier[:, :-1].sum(), x, create_graph=create_graph, retain_graph=True
+        )
         # B of one frame depends on that frame's x only
         return self.affine(grad[:, :-1], step.f, step.g, step.barrier[:, :-1])
 

@@ -24,6 +24,22 @@ from lit_safety.sweep.storage import (
     over_budget,
 )
 
-__all__ = ["OVER_BUDGET", "OptunaPruning", "Pair", "SweepError", "SweepSpec", "_delete_version",
-           "counted", "create_study", "end_orphan_runs", "load_spec", "open_storage", "over_budget",
-           "register_pool", "run_pair", "run_sweep", "sample_hparams", "sweep_status"]  # fmt: skip
+__all__ = [
+    "OVER_BUDGET",
+    "OptunaPruning",
+    "Pair",
+    "SweepError",
+    "SweepSpec",
+    "_delete_version",
+    "counted",
+    "create_study",
+    "end_orphan_runs",
+    "load_spec",
+    "open_storage",
+    "over_budget",
+    "register_pool",
+    "run_pair",
+    "run_sweep",
+    "sample_hparams",
+    "sweep_status",
+]

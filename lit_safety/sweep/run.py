@@ -53,8 +53,11 @@ def _parent_run(spec: SweepSpec, study) -> str | None:
     if run_id:
         return run_id
     c = client()
-    run = c.create_run(experiment_id(spec.experiment_name), run_name=study.study_name,
-                       tags={"sweep": spec.name, "optuna.study": study.study_name})  # fmt: skip
+    run = c.create_run(
+        experiment_id(spec.experiment_name),
+        run_name=study.study_name,
+        tags={"sweep": spec.name, "optuna.study": study.study_name},
+    )
     c.log_param(run.info.run_id, "sweep_file", spec.source)
     c.log_dict(run.info.run_id, asdict(spec), "sweep.yaml")  # the resolved spec, defaults and all
     study.set_user_attr("mlflow_parent_run", run.info.run_id)
@@ -85,12 +88,24 @@ def run_pair(spec: SweepSpec, pair: Pair, datamodule, register: bool = True, log
         trial.set_user_attr("seed", seed)
         pruning = [OptunaPruning(trial, spec.objective)] if spec.pruning else []
         cfg = TrainConfig(
-            method=pair.method, backbone=pair.backbone, seed=seed, **spec.data_fields(), max_epochs=spec.max_epochs,
-            hparams=sample_hparams(trial, spec, pair), experiment=spec.experiment_name, register=False,
-            parent_run_id=parent, run_name=f"{pair.label}-t{trial.number}", progress=False,
-            tags={"sweep": spec.name, "optuna.study": study.study_name, "optuna.trial": str(trial.number)},
+            method=pair.method,
+            backbone=pair.backbone,
+            seed=seed,
+            **spec.data_fields(),
+            max_epochs=spec.max_epochs,
+            hparams=sample_hparams(trial, spec, pair),
+            experiment=spec.experiment_name,
+            register=False,
+            parent_run_id=parent,
+            run_name=f"{pair.label}-t{trial.number}",
+            progress=False,
+            tags={
+                "sweep": spec.name,
+                "optuna.study": study.study_name,
+                "optuna.trial": str(trial.number),
+            },
             accelerator=spec.accelerator,
-        )  # fmt: skip
+        )
         try:
             r = train_member(cfg, datamodule=datamodule, callbacks=pruning)
         except optuna.TrialPruned:
@@ -109,9 +124,12 @@ def run_pair(spec: SweepSpec, pair: Pair, datamodule, register: bool = True, log
         left = max(spec.trials - done, 0)
         eta = left * (sum(durations) / max(len(durations), 1))
         best = best_value(study)
-        log(f"[sweep {spec.name}] {pair.label}: {done}/{spec.trials} trials "
+        log(
+            f"[sweep {spec.name}] {pair.label}: {done}/{spec.trials} trials "
             f"(#{trial.number} {trial.state.name.lower()}), best {spec.objective} "
-            f"{'n/a' if best is None else f'{best:.4f}'}, ETA {eta:.0f} s", flush=True)  # fmt: skip
+            f"{'n/a' if best is None else f'{best:.4f}'}, ETA {eta:.0f} s",
+            flush=True,
+        )
 
     left = spec.trials - counted(study)
     if left > 0:
@@ -128,8 +146,11 @@ def run_pair(spec: SweepSpec, pair: Pair, datamodule, register: bool = True, log
         retry(client().set_terminated, parent, "FINISHED")
     if register and counted(study) >= spec.trials:
         pool = register_pool(spec, pair, study)
-        log(f"[sweep {spec.name}] {pair.label}: pool {spec.name} = versions {[v for v, _ in pool]}"
-            f" ({time.time() - started:.0f} s)", flush=True)  # fmt: skip
+        log(
+            f"[sweep {spec.name}] {pair.label}: pool {spec.name} = versions {[v for v, _ in pool]}"
+            f" ({time.time() - started:.0f} s)",
+            flush=True,
+        )
 
 
 def sweep_workers(requested: int, pairs: int) -> int:
@@ -157,8 +178,11 @@ def run_sweep(spec: SweepSpec, register: bool = True, log=print, workers: int = 
         return
     threads = max(1, (os.cpu_count() or 1) // workers)
     shares = [spec.pairs[i::workers] for i in range(workers)]
-    log(f"[sweep {spec.name}] {len(spec.pairs)} pairs in {workers} processes, {threads} torch "
-        f"thread(s) each", flush=True)  # fmt: skip
+    log(
+        f"[sweep {spec.name}] {len(spec.pairs)} pairs in {workers} processes, {threads} torch "
+        f"thread(s) each",
+        flush=True,
+    )
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
         jobs = [pool.submit(_worker, spec, share, register, threads) for share in shares if share]
         for job in jobs:

@@ -144,8 +144,9 @@ def load_spec(path: str | os.PathLike) -> SweepSpec:
     spec.check_data(src)
     require_name(src, "name", spec.name)  # it names the studies, the pool and sweeps/<name>.db
     require_accelerator(src, spec.accelerator)
-    require_positive(src, {"trials": spec.trials, "pool_size": spec.pool_size,
-                           "max_epochs": spec.max_epochs})  # fmt: skip
+    require_positive(
+        src, {"trials": spec.trials, "pool_size": spec.pool_size, "max_epochs": spec.max_epochs}
+    )
     for pair in spec.pairs:
         require_name(src, "pairs.backbone", pair.backbone)
     if spec.trials < spec.pool_size:

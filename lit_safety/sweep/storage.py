@@ -77,8 +77,10 @@ def end_orphan_runs(spec: SweepSpec, study) -> int:
     """
     running = {t.number for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))}
     c = client()
-    runs = c.search_runs([experiment_id(spec.experiment_name)],
-                         filter_string=f"tags.`optuna.study` = '{study.study_name}' and attributes.status = 'RUNNING'")  # fmt: skip
+    runs = c.search_runs(
+        [experiment_id(spec.experiment_name)],
+        filter_string=f"tags.`optuna.study` = '{study.study_name}' and attributes.status = 'RUNNING'",
+    )
     ended = 0
     for run in runs:
         trial = run.data.tags.get("optuna.trial")
@@ -106,9 +108,13 @@ def create_study(spec: SweepSpec, pair: Pair):
         else optuna.pruners.NopPruner()
     )
     return optuna.create_study(
-        study_name=spec.study_name(pair), storage=open_storage(spec.storage_url), direction="maximize",
-        sampler=optuna.samplers.TPESampler(seed=spec.seed), pruner=pruner, load_if_exists=True,
-    )  # fmt: skip
+        study_name=spec.study_name(pair),
+        storage=open_storage(spec.storage_url),
+        direction="maximize",
+        sampler=optuna.samplers.TPESampler(seed=spec.seed),
+        pruner=pruner,
+        load_if_exists=True,
+    )
 
 
 OVER_BUDGET = "over_budget"  # a trial started past the budget by a concurrent worker: not counted
@@ -129,8 +135,11 @@ def over_budget(study, trial, budget: int) -> bool:
     workers: a trial that finds the budget taken by lower numbers ends at once, uncounted.
     """
     states = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING)
-    ahead = [t for t in study.get_trials(deepcopy=False, states=states)
-             if t.number < trial.number and not t.user_attrs.get(OVER_BUDGET)]  # fmt: skip
+    ahead = [
+        t
+        for t in study.get_trials(deepcopy=False, states=states)
+        if t.number < trial.number and not t.user_attrs.get(OVER_BUDGET)
+    ]
     return len(ahead) >= budget
 
 
@@ -148,5 +157,7 @@ def check_objective(spec: SweepSpec) -> None:
             f"val/{k}_{m}" for k in kinds for m in ("safe_acc", "unsafe_acc", "bal_acc")
         }
         if spec.objective not in allowed:
-            raise SweepError(f"{spec.source}: objective {spec.objective!r} is not logged by {pair.method}; "
-                             f"choose one of {sorted(allowed)}")  # fmt: skip
+            raise SweepError(
+                f"{spec.source}: objective {spec.objective!r} is not logged by {pair.method}; "
+                f"choose one of {sorted(allowed)}"
+            )

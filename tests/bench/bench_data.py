@@ -96,17 +96,32 @@ def embed_pipeline(
 
     cores = os.cpu_count() or 1
     tmp = Path(tempfile.mkdtemp())
-    spec = FakeSpec(towns=tuple(f"Town0{i + 1}" for i in range(towns)), frames=frames,
-                    collision_frame=frames // 2, split_of_town={f"Town0{i + 1}": "train" for i in range(towns)})  # fmt: skip
+    spec = FakeSpec(
+        towns=tuple(f"Town0{i + 1}" for i in range(towns)),
+        frames=frames,
+        collision_frame=frames // 2,
+        split_of_town={f"Town0{i + 1}": "train" for i in range(towns)},
+    )
     root = make_fake_deepaccident(tmp / "data", spec, image_size=(1600, 900))
     s = read_scenarios(root)
     vitb = ViTBackbone(vc1_config(), "cls", Preprocess(224, IMAGENET_MEAN, IMAGENET_STD)).freeze()
     vitb.registered_name = "vitb-random"
-    print(f"embed on 1600x900 JPEGs x {len(s.cameras)} cameras ({len(s.frames)} frames; ViT-B "
-          f"{vit_frames}), {cores} cores:")  # fmt: skip
-    small = read_scenarios(make_fake_deepaccident(tmp / "small", FakeSpec(
-        towns=("Town01",), frames=vit_frames, collision_frame=vit_frames // 2,
-        split_of_town={"Town01": "train"}), image_size=(1600, 900)))  # fmt: skip
+    print(
+        f"embed on 1600x900 JPEGs x {len(s.cameras)} cameras ({len(s.frames)} frames; ViT-B "
+        f"{vit_frames}), {cores} cores:"
+    )
+    small = read_scenarios(
+        make_fake_deepaccident(
+            tmp / "small",
+            FakeSpec(
+                towns=("Town01",),
+                frames=vit_frames,
+                collision_frame=vit_frames // 2,
+                split_of_town={"Town01": "train"},
+            ),
+            image_size=(1600, 900),
+        )
+    )
     # decoding dominates a small backbone: loader workers; the forward dominates ViT-B: none,
     # so the forward keeps every core
     for model, data, loaders in ((create_backbone("random-vit"), s, workers), (vitb, small, 0)):
@@ -125,19 +140,23 @@ def embed_pipeline(
         t = time.perf_counter()
         embed(data, model, tmp / "stores", batch_frames=8, workers=loaders, progress=False)
         got = images / (time.perf_counter() - t)
-        print(f"  {model.name:12s} ({model.preprocess.size} px, {loaders} workers): {got:6.1f} img/s; bare forward "
-              f"{forward:6.1f}, decode+preprocess {decode:5.1f} per process, bound {bound:6.1f} "
-              f"img/s: {got / bound:4.0%} of the bound, {got / forward:4.0%} of the forward")  # fmt: skip
+        print(
+            f"  {model.name:12s} ({model.preprocess.size} px, {loaders} workers): {got:6.1f} img/s; bare forward "
+            f"{forward:6.1f}, decode+preprocess {decode:5.1f} per process, bound {bound:6.1f} "
+            f"img/s: {got / bound:4.0%} of the bound, {got / forward:4.0%} of the forward"
+        )
         if loaders:  # the bound takes decoding to scale with the cores: how far it does here
             everything = FrameImages(data, [model.preprocess], 0, len(data.frames))
             t = time.perf_counter()
             for _ in torch.utils.data.DataLoader(everything, batch_size=8, num_workers=loaders):
                 pass
             apart = images / (time.perf_counter() - t)
-            print(f"  {'':12s} decode+preprocess alone in {loaders} workers: {apart:6.1f} img/s "
-                  f"({apart / decode:.2f}x one process, not {cores}x); against that decode the bound is "
-                  f"{1 / (1 / forward + 1 / apart):6.1f} img/s, and embed reaches "
-                  f"{got * (1 / forward + 1 / apart):4.0%} of it")  # fmt: skip
+            print(
+                f"  {'':12s} decode+preprocess alone in {loaders} workers: {apart:6.1f} img/s "
+                f"({apart / decode:.2f}x one process, not {cores}x); against that decode the bound is "
+                f"{1 / (1 / forward + 1 / apart):6.1f} img/s, and embed reaches "
+                f"{got * (1 / forward + 1 / apart):4.0%} of it"
+            )
     second = create_backbone("random-vit")  # another backbone of the same preprocessing
     second.registered_name = "random-vit-2"
     two = [create_backbone("random-vit"), second]
@@ -249,8 +268,16 @@ def store_memory(frames: int = 57_000, cameras: int = 6, dim: int = 768) -> None
             )
         arr.flush()
         del arr
-        (path / MANIFEST).write_text(json.dumps({"format": FORMAT_VERSION, "frames": frames, "embed_dim": dim,
-                                                 "cameras": [f"c{i}" for i in range(cameras)]}))  # fmt: skip
+        (path / MANIFEST).write_text(
+            json.dumps(
+                {
+                    "format": FORMAT_VERSION,
+                    "frames": frames,
+                    "embed_dim": dim,
+                    "cameras": [f"c{i}" for i in range(cameras)],
+                }
+            )
+        )
         gb = frames * cameras * dim * 2 / 1e9
         print(
             f"store memory, {frames} frames x {cameras} x {dim} float16 ({gb:.2f} GB), one epoch per worker:"
@@ -267,10 +294,13 @@ def store_memory(frames: int = 57_000, cameras: int = 6, dim: int = 768) -> None
                 for p in procs:
                     p.join()
                 label = "private copy (before)" if copy else "memory map (now)"
-                print(f"  {label}, {n} worker(s): per worker peak RSS "
-                      f"{max(g['peak_rss'] for g in got):.2f} GB, PSS {max(g['pss'] for g in got):.2f} GB; "
-                      f"PSS of all workers {sum(g['pss'] for g in got):.2f} GB, of which the mapped store "
-                      f"{sum(g['mapped'] for g in got):.2f} GB", flush=True)  # fmt: skip
+                print(
+                    f"  {label}, {n} worker(s): per worker peak RSS "
+                    f"{max(g['peak_rss'] for g in got):.2f} GB, PSS {max(g['pss'] for g in got):.2f} GB; "
+                    f"PSS of all workers {sum(g['pss'] for g in got):.2f} GB, of which the mapped store "
+                    f"{sum(g['mapped'] for g in got):.2f} GB",
+                    flush=True,
+                )
 
 
 def main() -> None:

@@ -37,9 +37,19 @@ def fake_bank(segments: int, t: int = 5, seed: int = 0):
                     else truth + torch.randn(segments, t, generator=g)
                 )
                 a = torch.randn(segments, t, 2, generator=g)
-                parts.append(Outputs([ref.key], torch.tensor([m != "dh"]), state[None], a[None], action[None],
-                                     action[None], safe[:, None].expand(segments, t), safe[:, None].expand(segments, t),
-                                     torch.arange(segments)))  # fmt: skip
+                parts.append(
+                    Outputs(
+                        [ref.key],
+                        torch.tensor([m != "dh"]),
+                        state[None],
+                        a[None],
+                        action[None],
+                        action[None],
+                        safe[:, None].expand(segments, t),
+                        safe[:, None].expand(segments, t),
+                        torch.arange(segments),
+                    )
+                )
     stacked = Outputs.stack(parts)
     pools = {
         f"{m}-{b}": [r for r in refs if r.method == m and r.backbone == b]
@@ -47,8 +57,11 @@ def fake_bank(segments: int, t: int = 5, seed: int = 0):
         for b in BACKBONES
     }
     scenarios = np.arange(segments) // 8  # 8 segments per scenario, as DeepAccident's
-    bank = Bank({"val": stacked, "test": stacked}, {r.key: i for i, r in enumerate(refs)},
-                {"val": scenarios, "test": scenarios})  # fmt: skip
+    bank = Bank(
+        {"val": stacked, "test": stacked},
+        {r.key: i for i, r in enumerate(refs)},
+        {"val": scenarios, "test": scenarios},
+    )
     return bank, pools
 
 
@@ -69,8 +82,14 @@ def main(segments: int = 8000) -> None:
     t = time.perf_counter()
     bank.draw(RESAMPLES)
     draw = time.perf_counter() - t
-    spec = EnsembleSpec(name="bench", data="", pool="p", methods=list(METHODS), backbones=list(BACKBONES),
-                        bootstrap=RESAMPLES)  # fmt: skip
+    spec = EnsembleSpec(
+        name="bench",
+        data="",
+        pool="p",
+        methods=list(METHODS),
+        backbones=list(BACKBONES),
+        bootstrap=RESAMPLES,
+    )
     for label, weights in (
         ("without weighted rows", None),
         ("all rows", {"steps": 300, "lr": 0.05}),

@@ -69,8 +69,10 @@ def main() -> None:
             print(f"  {k:2d} constraints: {line} (cvxpy not installed: the baseline is skipped)")
             continue
         ref = per_call(base, cases[:50], repeat=1)
-        print(f"  {k:2d} constraints: cvxpy (parametrised) {ref * 1e6:.0f} µs; {line}; "
-              f"cvxpy/auto = {ref / times['auto']:.0f}x")  # fmt: skip
+        print(
+            f"  {k:2d} constraints: cvxpy (parametrised) {ref * 1e6:.0f} µs; {line}; "
+            f"cvxpy/auto = {ref / times['auto']:.0f}x"
+        )
     rng = np.random.default_rng(0)
     n = 10_000
     a, b = rng.normal(size=(5, n, 2)), rng.normal(size=(5, n)) * 2
@@ -156,8 +158,12 @@ def step_latency() -> None:
     batch = {"embeddings": {"ae-conv": torch.randn(1, 5, 5, 256)}, "controls": torch.randn(1, 5, 2)}
     u_ref = np.array([[2.0, 0.1]])
     for n in (1, 5, 15):
-        members = [create_method(("idbf", "sablas")[i % 2], backbone="ae-conv", embed_dim=256,
-                                 num_cameras=5).eval() for i in range(n)]  # fmt: skip
+        members = [
+            create_method(
+                ("idbf", "sablas")[i % 2], backbone="ae-conv", embed_dim=256, num_cameras=5
+            ).eval()
+            for i in range(n)
+        ]
         stacked, loop = MemberHeads(members), MemberHeads(members, stack=False)
         with torch.no_grad():
             s50, s99 = percentiles(partial(stacked, batch))

@@ -90,8 +90,10 @@ def main(segments: int = 11_400, cameras: int = 6, dim: int = 768) -> None:
         for _ in range(3):  # interleaved, the quickest of 3 each: the shared machine drifts
             for w, model in models.items():
                 best[w] = min(best[w], raw_epoch(model, dm.train_dataloader()))
-        print(f"  {method:6s} dynamics nets of 256 / 128 hidden units, 1 thread: {best[256]:5.2f} / "
-              f"{best[128]:5.2f} s per plain epoch ({best[256] / best[128]:.2f}x)")  # fmt: skip
+        print(
+            f"  {method:6s} dynamics nets of 256 / 128 hidden units, 1 thread: {best[256]:5.2f} / "
+            f"{best[128]:5.2f} s per plain epoch ({best[256] / best[128]:.2f}x)"
+        )
     torch.set_num_threads(threads)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"  peak resident memory of this process: {peak:.0f} MB")

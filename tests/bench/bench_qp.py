@@ -12,8 +12,14 @@ from lit_safety.filter.qp import solve
 from tests.qp_reference import HI, KINDS, LO, disagreements, instances, reference
 
 N = 100_000
-PATHS = {"auto (Python)": "auto", "exact (numpy)": "exact", "closed-form": "closed-form",
-         "daqp": "daqp", "proxqp": "proxqp", "brute-force": "brute-force"}  # fmt: skip
+PATHS = {
+    "auto (Python)": "auto",
+    "exact (numpy)": "exact",
+    "closed-form": "closed-form",
+    "daqp": "daqp",
+    "proxqp": "proxqp",
+    "brute-force": "brute-force",
+}
 
 
 def check(path: str, n: int, seed: int = 0) -> tuple[int, int, int, float]:
@@ -30,8 +36,12 @@ def check(path: str, n: int, seed: int = 0) -> tuple[int, int, int, float]:
                 r = solve(u[i], A[i], b[i], LO * s[i], HI * s[i], solver=path)
                 if r.status != "infeasible":
                     got[i] = r.u
-            ref = np.concatenate([reference(u[i : i + 1], A[i : i + 1], b[i : i + 1], LO * s[i], HI * s[i])
-                                  for i in range(per)])  # fmt: skip
+            ref = np.concatenate(
+                [
+                    reference(u[i : i + 1], A[i : i + 1], b[i : i + 1], LO * s[i], HI * s[i])
+                    for i in range(per)
+                ]
+            )
             w, v = disagreements(got, ref, s)
             wrong, verdict = wrong + int(w.sum()), verdict + int(v.sum())
             infeasible += int(np.isnan(ref).any(1).sum())
@@ -43,8 +53,10 @@ def main() -> None:
     for name, path in PATHS.items():
         n = N if path != "brute-force" else N // 10  # the test reference itself: ~1 ms a call
         wrong, verdict, infeasible, dt = check(path, n)
-        print(f"  {name:13s} {wrong} wrong answers, {verdict} wrong feasibility verdicts "
-              f"in {n:,} instances ({infeasible:,} infeasible), {dt:.0f} s")  # fmt: skip
+        print(
+            f"  {name:13s} {wrong} wrong answers, {verdict} wrong feasibility verdicts "
+            f"in {n:,} instances ({infeasible:,} infeasible), {dt:.0f} s"
+        )
 
 
 if __name__ == "__main__":

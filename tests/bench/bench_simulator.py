@@ -15,8 +15,12 @@ from pathlib import Path
 
 TYPES = ("highway", "merge", "roundabout", "intersection")
 # (copy near vehicles only, predict once, fast geometry), each mode adding one to the one before
-MODES = {"highway-env as it is": (False, False, False), "+ rules predicted once": (False, True, False),
-         "+ near vehicles copied": (True, True, False), "+ lane geometry and clips": (True, True, True)}  # fmt: skip
+MODES = {
+    "highway-env as it is": (False, False, False),
+    "+ rules predicted once": (False, True, False),
+    "+ near vehicles copied": (True, True, False),
+    "+ lane geometry and clips": (True, True, True),
+}
 ALL = (True, True, True)
 
 
@@ -74,8 +78,10 @@ def main(rounds: int = 3) -> None:
             roll[name].append(_rollouts(mode))
     _set(ALL)
     base = statistics.median(times[next(iter(MODES))])
-    print(f"one 8 s collection episode of each of {', '.join(TYPES)}, and one 2 s counterfactual "
-          f"rollout on highway, CPU time (median of {rounds}, one process, alternating):")  # fmt: skip
+    print(
+        f"one 8 s collection episode of each of {', '.join(TYPES)}, and one 2 s counterfactual "
+        f"rollout on highway, CPU time (median of {rounds}, one process, alternating):"
+    )
     for name in MODES:
         s, r = statistics.median(times[name]), 1000 * statistics.median(roll[name])
         print(f"  {name:26s} episodes {s:5.1f} s ({base / s:.2f}x)  rollout {r:5.1f} ms")

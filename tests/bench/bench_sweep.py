@@ -75,8 +75,15 @@ def trial_breakdown(dm, kinds, epochs: int = 3) -> dict:
         for method, head, latent in [next(iter(kinds)), *kinds]:  # the first: a warm-up
             clocks, totals = {}, {}
             for n in (1, epochs):
-                cfg = TrainConfig(method=method, backbone="synthetic", max_epochs=n, progress=False,
-                                  hparams={"head": head, "latent": latent}, register=False, out=tmp)  # fmt: skip
+                cfg = TrainConfig(
+                    method=method,
+                    backbone="synthetic",
+                    max_epochs=n,
+                    progress=False,
+                    hparams={"head": head, "latent": latent},
+                    register=False,
+                    out=tmp,
+                )
                 clocks[n] = EpochClock()
                 t = time.perf_counter()
                 with warnings.catch_warnings():
@@ -170,20 +177,26 @@ def main(segments: int = 11_400, cameras: int = 6, dim: int = 768) -> None:
     both = {
         k: tuple((a + b) / 2 for a, b in zip(pair[0][k], pair[1][k], strict=True)) for k in grid
     }
-    print(f"one tracked trial at DeepAccident size ({segments * 5} frames x {cameras} x {dim}, "
-          f"batch 48); seconds per epoch (train + val) and fixed per trial (MLflow run, test "
-          f"pass, save), alone with {threads} threads | one of 2 processes at once, 1 thread each:")  # fmt: skip
+    print(
+        f"one tracked trial at DeepAccident size ({segments * 5} frames x {cameras} x {dim}, "
+        f"batch 48); seconds per epoch (train + val) and fixed per trial (MLflow run, test "
+        f"pass, save), alone with {threads} threads | one of 2 processes at once, 1 thread each:"
+    )
     for (method, head, latent), n in grid.items():
         (e1, f1, _), (e2, f2, _) = solo[(method, head, latent)], both[(method, head, latent)]
-        print(f"  {method:6s} {head:6s} latent {latent:2d}: {e1:5.2f} s/epoch {f1:5.2f} s fixed | "
-              f"{e2:5.2f} s/epoch {f2:5.2f} s fixed; {n:g} trials x {max_epochs} epochs")  # fmt: skip
+        print(
+            f"  {method:6s} {head:6s} latent {latent:2d}: {e1:5.2f} s/epoch {f1:5.2f} s fixed | "
+            f"{e2:5.2f} s/epoch {f2:5.2f} s fixed; {n:g} trials x {max_epochs} epochs"
+        )
     one, two = grid_minutes(solo, grid, max_epochs), grid_minutes(both, grid, max_epochs) / 2
     two_median = grid_minutes(both, grid, max_epochs, median=True) / 2
-    print(f"  the paper's grid ({', '.join(PAPER_FILES)}: {sum(grid.values()):g} trials x {max_epochs} "
-          f"epochs; `latent` drawn from each file's choices), extrapolated from 1- and 3-epoch runs "
-          f"of each kind (the quickest epoch): one process "
-          f"({threads} threads) {one:.1f} min; 2 processes x 1 thread (`--workers 2`, the default "
-          f"on 2 cores) {two:.1f} min ({one / two:.2f}x); at the median epoch {two_median:.1f} min")  # fmt: skip
+    print(
+        f"  the paper's grid ({', '.join(PAPER_FILES)}: {sum(grid.values()):g} trials x {max_epochs} "
+        f"epochs; `latent` drawn from each file's choices), extrapolated from 1- and 3-epoch runs "
+        f"of each kind (the quickest epoch): one process "
+        f"({threads} threads) {one:.1f} min; 2 processes x 1 thread (`--workers 2`, the default "
+        f"on 2 cores) {two:.1f} min ({one / two:.2f}x); at the median epoch {two_median:.1f} min"
+    )
     dm = SyntheticDataModule(segments, cameras, dim, batch_size=48)
     dm.setup()
     seq, stk = stacked_speed(dm)
