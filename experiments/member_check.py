@@ -15,9 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from lit_safety.ensembles.build import score_members
-from lit_safety.ensembles.scoring import best_member, labels, member_decisions
+from lit_safety.ensembles.scoring import best_member
 from lit_safety.ensembles.spec import load_spec, resolve_all
 from lit_safety.members import client
+from lit_safety.outputs import labels, member_decisions
 from lit_safety.stats import accuracy_intervals, balanced_accuracy
 
 
@@ -53,7 +54,8 @@ def main(path: str) -> None:
         keys = [r.key for r in vision if r.method == method]
         best = keys[best_member(val.select([bank.index[k] for k in keys]), "action")]
         print(
-            f"{method}: best on val {best} {acc(best):.3f}; mean {np.mean([acc(k) for k in keys]):.3f}"
+            f"{method}: best on val {best} {acc(best):.3f}; mean "
+            f"{np.mean([acc(k) for k in keys]):.3f}"
         )
 
 

@@ -20,8 +20,7 @@ import numpy as np
 import torch
 
 from lit_safety.ensembles.baselines import baseline_outputs, probe_name
-from lit_safety.ensembles.outputs import member_outputs
-from lit_safety.ensembles.scoring import labels, member_decisions
+from lit_safety.outputs import labels, member_decisions, member_outputs
 from lit_safety.stats import Resamples, balanced_accuracy, paired_balanced
 from lit_safety.sweep.spec import load_spec
 from lit_safety.train import TrainConfig, train_member

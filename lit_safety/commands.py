@@ -179,7 +179,8 @@ def run_summary(cfg: SummaryConfig) -> None:
     s = dm.scenarios
     print(
         f"dataset {s.root}: {s.frames.scenario.nunique()} scenarios ({s.accident_scenarios} with "
-        f"a collision), {len(s.frames)} frames, {len(s.cameras)} cameras, control dim {dm.control_dim}"
+        f"a collision), {len(s.frames)} frames, {len(s.cameras)} cameras, control dim "
+        f"{dm.control_dim}"
     )
     print(f"backbones: {dm.embed_dims}")
     with pd.option_context("display.max_rows", 200):
@@ -324,7 +325,8 @@ EXAMPLES = {
     "pretrain-backbone": ["lit-safety pretrain-backbone --data data/highway-demo"],
     "embed": [
         "lit-safety embed --data data/highway-demo --backbone ae-conv random-vit",
-        "lit-safety embed --data /data/DeepAccident --backbone clip --weights ~/weights/clip-vit-b32",
+        "lit-safety embed --data /data/DeepAccident --backbone clip --weights "
+        "~/weights/clip-vit-b32",
     ],
     "data": ["lit-safety data --data data/highway-demo --backbones ae-conv"],
     "train": [

@@ -47,7 +47,9 @@ def require_name(source: str, field: str, name) -> None:
 
 
 def read_mapping(path: str | os.PathLike, allowed: set[str], error: type[Exception]) -> dict:
-    """The YAML mapping in ``path``; ``error`` names the file for anything else or an unknown key."""
+    """The YAML mapping in ``path``; ``error`` names the file for anything
+    else or an unknown key.
+    """
     if not Path(path).is_file():
         raise error(f"{path}: no such file")
     try:

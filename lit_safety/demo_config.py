@@ -48,7 +48,9 @@ class DemoConfig(DataConfig):
     workers: int = 2  # processes for collection, embedding and the closed loop
 
     def check(self, source: str = "demo") -> None:
-        """Counts in range, scenario types known and held-out towns among them, spec files present."""
+        """Counts in range, scenario types known and held-out towns among
+        them, spec files present.
+        """
         self.check_data(source)
         require_positive(
             source,

@@ -103,7 +103,9 @@ def class_accuracies(decision, safe) -> tuple[float, float]:
 
 
 def _confusion(decision: np.ndarray, safe: np.ndarray) -> np.ndarray:
-    """Per sample [S, 4]: correct safe, safe, correct unsafe, unsafe counts over its scored frames."""
+    """Per sample [S, 4]: correct safe, safe, correct unsafe, unsafe counts
+    over its scored frames.
+    """
     d = np.asarray(decision, bool)
     s, m = label_masks(safe)
     d, s, m = d.reshape(len(d), -1), s.reshape(len(s), -1), m.reshape(len(m), -1)

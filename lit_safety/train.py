@@ -23,6 +23,7 @@ from pathlib import Path
 import lightning as L
 
 from lit_safety.data.datamodule import SafetyDataModule
+from lit_safety.help_text import parameter_help
 from lit_safety.members import (
     RegistryUnavailable,
     check_reachable,
@@ -73,7 +74,8 @@ class KeepBest(L.Callback):
 def build_model(cfg: TrainConfig, dm: SafetyDataModule):
     if cfg.backbone not in dm.embed_dims:
         raise KeyError(
-            f"the datamodule has no embeddings of backbone {cfg.backbone!r}; has {sorted(dm.embed_dims)}"
+            f"the datamodule has no embeddings of backbone {cfg.backbone!r}; has "
+            f"{sorted(dm.embed_dims)}"
         )
     hparams = dict(cfg.hparams)
     if "dt" in method_class(cfg.method).hyperparameter_names():
@@ -228,8 +230,6 @@ def hyperparameter_groups() -> list[tuple[str, dict[str, tuple[object, str]]]]:
     [(title, {name: (type, help)})]: the ones every member shares first, then each method
     family's own; the help is the comment on the parameter's line (``help_text``).
     """
-    from lit_safety.help_text import parameter_help
-
     users: dict[type, list[str]] = {}
     for name in method_names():
         for klass in method_class(name).__mro__:

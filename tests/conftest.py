@@ -17,7 +17,7 @@ import torch  # noqa: E402
 torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 from lit_safety.backbones import Backbone, Preprocess  # noqa: E402
-from lit_safety.ensembles.outputs import Outputs  # noqa: E402
+from lit_safety.outputs import Outputs  # noqa: E402
 from tests.fake_deepaccident import FakeSpec, make_fake_deepaccident  # noqa: E402
 
 # shared helpers, imported by the test files as ``from tests.conftest import ...``

@@ -129,7 +129,8 @@ CLOSED_LOOP = [
                 {"name": "m", "aggregation": "majority", "margin": "rate:1.5", "members": []}
             ]
         },
-        "filter m: margin: expected a number (rows ask a·u + b >= margin), or rate:q with 0 < q < 1",
+        "filter m: margin: expected a number (rows ask a·u + b >= margin), or rate:q with 0 < q < "
+        "1",
     ),
     (
         {

@@ -111,7 +111,8 @@ def test_flags_keep_their_dashed_and_word_list_spellings():
 def test_help_does_not_load_every_command():
     code = (
         "import sys; from lit_safety.cli import build_parser; build_parser('data'); "
-        "print(sorted(m for m in ('lightning', 'optuna', 'highway_env', 'lit_safety.demo') if m in sys.modules))"
+        "print(sorted(m for m in ('lightning', 'optuna', 'highway_env', 'lit_safety.demo') if m "
+        "in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"  # only a command that trains pays for Lightning

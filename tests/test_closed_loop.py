@@ -176,8 +176,7 @@ def spec_file(tmp_path, filters) -> str:
 
 def test_every_registry_aggregation_is_a_closed_loop_filter_and_others_are_named(tmp_path):
     from lit_safety.filter.closed_loop import load_spec
-    from lit_safety.filter.policies import filter_kinds
-    from lit_safety.filter.policy import SpecError
+    from lit_safety.filter.policy import SpecError, filter_kinds
 
     assert {"uniform", "weighted", "majority", "consensus", "member", "average"} <= set(
         filter_kinds()
@@ -202,19 +201,28 @@ def test_every_registry_aggregation_is_a_closed_loop_filter_and_others_are_named
     spec = load_spec(
         spec_file(tmp_path, [{"name": "e", "ensemble": {"model": "ensemble-demo", "version": 3}}])
     )
-    assert spec.filters[-1]["aggregation"] == "ensemble"
+    assert spec.filters[-1].aggregation == "ensemble"
+    assert spec.filters[-1].ensemble.selector() == {
+        "name": "ensemble-demo",
+        "alias": None,
+        "version": 3,
+    }
 
 
 def test_weighted_and_consensus_filters_check_their_members():
-    from lit_safety.filter.policy import SpecError, learned_aggregator
+    from lit_safety.filter.filter_spec import FilterSpec
+    from lit_safety.filter.policy import SpecError
+
+    def aggregator(raw: dict, keys: list[str]):
+        return FilterSpec.parse("spec.yaml", raw).aggregator(keys)
 
     keys = ["idbf:1", "idbf:2"]
-    agg = learned_aggregator({"name": "w", "aggregation": "weighted", "weights": [0.3, 0.7]}, keys)
+    agg = aggregator({"name": "w", "aggregation": "weighted", "weights": [0.3, 0.7]}, keys)
     assert agg.filter_weights(2).tolist() == pytest.approx([0.3, 0.7])
     with pytest.raises(SpecError, match="weighted needs 2 weights"):
-        learned_aggregator({"name": "w", "aggregation": "weighted", "weights": [1.0]}, keys)
+        aggregator({"name": "w", "aggregation": "weighted", "weights": [1.0]}, keys)
     with pytest.raises(SpecError, match=r"not found: \['sablas:9'\]"):
-        learned_aggregator(
+        aggregator(
             {
                 "name": "c",
                 "aggregation": "consensus",
@@ -222,7 +230,7 @@ def test_weighted_and_consensus_filters_check_their_members():
             },
             keys,
         )
-    c = learned_aggregator(
+    c = aggregator(
         {"name": "c", "aggregation": "consensus", "consensus": {"m1": "idbf:1", "m2": "idbf:2"}},
         keys,
     )
@@ -482,10 +490,10 @@ def test_pools_replicate_a_filter_and_its_matched_baseline(tmp_path):
     }
     path = tmp_path / "pv.yaml"
     path.write_text(yaml.safe_dump(spec))
-    got = {f["name"]: f for f in load_spec(str(path)).filters}
+    got = {f.name: f for f in load_spec(str(path)).filters}
     assert list(got) == ["none", "f@a", "f@b", "rb@a", "rb@b", "no-accel"]
-    assert got["f@b"]["members"] == [{"model": "dh-x", "pool": "b"}] and "pools" not in got["f@b"]
-    assert got["rb@a"]["rate"] == "match:f@a" and got["rb@b"]["replica_of"] == "rb"
+    assert got["f@b"].members == [{"model": "dh-x", "pool": "b"}] and got["f@b"].pools is None
+    assert got["rb@a"].rate == "match:f@a" and got["rb@b"].replica_of == "rb"
     for bad, match in (
         ({"pools": ["a"]}, "two or more distinct"),
         ({"pools": ["a", "a"]}, "two or more distinct"),
@@ -502,12 +510,13 @@ def test_pools_replicate_a_filter_and_its_matched_baseline(tmp_path):
 def test_a_filter_over_pools_is_tested_pooled_against_each_baseline():
     from lit_safety.filter.closed_loop_report import paired_tests
     from lit_safety.filter.closed_loop_spec import ClosedLoopSpec, replicate_pools
+    from lit_safety.filter.filter_spec import FilterSpec
 
     filters = replicate_pools(
         [
-            {"name": "none", "aggregation": "none"},
-            {"name": "f", "aggregation": "majority", "members": [{}], "pools": ["a", "b"]},
-            {"name": "rb", "aggregation": "random-brake", "rate": "match:f"},
+            FilterSpec(name="none", aggregation="none"),
+            FilterSpec(name="f", aggregation="majority", members=[{}], pools=["a", "b"]),
+            FilterSpec(name="rb", aggregation="random-brake", rate="match:f"),
         ]
     )
     spec = ClosedLoopSpec(filters=filters)
@@ -732,16 +741,17 @@ def test_the_plot_puts_each_matched_baseline_right_after_its_filter():
     from types import SimpleNamespace
 
     from lit_safety.filter.closed_loop_report import plot_order
+    from lit_safety.filter.filter_spec import FilterSpec
 
-    spec = SimpleNamespace(
+    spec = SimpleNamespace(  # unchecked: "lone" matches a filter the spec does not hold
         filters=[
-            {"name": "none"},
-            {"name": "rb:a", "rate": "match:a"},
-            {"name": "a"},
-            {"name": "b"},
-            {"name": "rb:b", "rate": "match:b"},
-            {"name": "cr:a", "rate": "match:a"},
-            {"name": "lone", "rate": "match:gone"},  # its target is not in the spec: kept in place
+            FilterSpec("none"),
+            FilterSpec("rb:a", rate="match:a"),
+            FilterSpec("a"),
+            FilterSpec("b"),
+            FilterSpec("rb:b", rate="match:b"),
+            FilterSpec("cr:a", rate="match:a"),
+            FilterSpec("lone", rate="match:gone"),  # its target is not in the spec: kept in place
         ]
     )
     assert plot_order(spec) == ["none", "a", "rb:a", "cr:a", "b", "rb:b", "lone"]

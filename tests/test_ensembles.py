@@ -2,8 +2,8 @@ import pytest
 import torch
 
 from lit_safety.aggregators import create_aggregator
-from lit_safety.ensembles.metrics import accuracies, eir, relu_loss, zero_one_loss
-from lit_safety.ensembles.outputs import Outputs
+from lit_safety.metrics import accuracies, eir, relu_loss, zero_one_loss
+from lit_safety.outputs import Outputs
 from tests.conftest import outputs
 
 

@@ -160,7 +160,8 @@ def test_unknown_solver_or_aggregation_is_named():
 
 
 def test_learned_weights_filter_with_their_own_weights():
-    # weights (0.75, 0.25) on u0 - 1 >= 0 and u0 - 5 >= 0: 0.75 (u0 - 1) + 0.25 (u0 - 5) >= 0 -> u0 >= 2
+    # weights (0.75, 0.25) on u0 - 1 >= 0 and u0 - 5 >= 0: 0.75 (u0 - 1) + 0.25 (u0 - 5) >= 0 -> u0
+    # >= 2
     f = SafetyFilter([None, None], BOUNDS, create_aggregator("weighted", weights=[0.75, 0.25]))
     a, b = constraints([-1.0, -5.0])
     np.testing.assert_allclose(f.filter(a, b, np.zeros((1, 2))).u, [[2.0, 0.0]])
@@ -170,7 +171,7 @@ def test_learned_weights_filter_with_their_own_weights():
 def test_the_filter_intervenes_exactly_where_the_scoring_calls_u_ref_unsafe(name):
     import torch
 
-    from lit_safety.ensembles.outputs import Outputs
+    from lit_safety.outputs import Outputs
 
     rng = np.random.default_rng(1)
     n, batch = 5, 400

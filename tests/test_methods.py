@@ -316,7 +316,8 @@ def test_feasibility_penalty_by_hand():
         "dh", **DIMS, eps=0.1, feasibility_weight=2.0, control_bounds=[[-5.0, -1.0], [5.0, 1.0]]
     )
     a, b = torch.tensor([[1.0, 0.0], [1.0, 0.0]]), torch.tensor([-10.0, 0.0])
-    # the second state is feasible (best value 5 >= eps): only the first one counts, mean over safe states
+    # the second state is feasible (best value 5 >= eps): only the first one counts, mean over safe
+    # states
     got = model.feasibility_penalty(a, b, torch.tensor([True, True]))
     assert float(got) == pytest.approx(2.0 * 5.1 / 2)
     assert (
@@ -416,8 +417,7 @@ def test_a_member_of_the_demo_recipe_reaches_the_linear_probe(tmp_path):
     from types import SimpleNamespace
 
     from lit_safety.ensembles.baselines import baseline_outputs
-    from lit_safety.ensembles.outputs import member_outputs
-    from lit_safety.ensembles.scoring import labels, member_decisions
+    from lit_safety.outputs import labels, member_decisions, member_outputs
     from lit_safety.stats import balanced_accuracy
 
     dm = SyntheticDataModule(300, cameras=3, dim=16, seed=3, noise=1.0)

@@ -7,13 +7,12 @@ import pytest
 import torch
 
 from lit_safety.aggregators import create_aggregator
-from lit_safety.ensembles.outputs import Outputs
+from lit_safety.filter.filter_spec import check_margin, margin_rate
 from lit_safety.filter.operating_point import (
-    check_margin,
     intervention_share,
     margin_for_rate,
-    margin_rate,
 )
+from lit_safety.outputs import Outputs
 
 
 def outputs(action: np.ndarray) -> Outputs:
@@ -77,6 +76,7 @@ def test_a_closed_loop_filter_at_the_calibrated_margin_intervenes_on_that_share(
     from lit_safety.data.datamodule import SafetyDataModule
     from lit_safety.data.embedding import embed
     from lit_safety.data.scenarios import read_scenarios
+    from lit_safety.filter.filter_spec import FilterSpec
     from lit_safety.filter.operating_point import (
         filter_members,
         set_operating_points,
@@ -101,31 +101,31 @@ def test_a_closed_loop_filter_at_the_calibrated_margin_intervenes_on_that_share(
         )
     )
     client().set_registered_model_alias("dh-random-vit", "op-1", r.version)
-    f = {
-        "name": "f",
-        "aggregation": "majority",
-        "margin": "rate:0.25",
-        "members": [{"model": "dh-random-vit", "pool": "op"}],
-    }
+    f = FilterSpec(
+        name="f",
+        aggregation="majority",
+        margin="rate:0.25",
+        members=[{"model": "dh-random-vit", "pool": "op"}],
+    )
     said = []
     set_operating_points([f], str(root), log=lambda *a, **k: said.append(a[0]))
-    c = f["calibration"]
-    assert isinstance(f["margin"], float) and c["rate"] == 0.25 and c["frames"] > 0
-    assert 0.25 <= c["share"] < 0.25 + 2 / c["frames"] and "training frames (rate:0.25)" in said[0]
+    c = f.calibration
+    assert isinstance(f.margin, float) and c.rate == 0.25 and c.frames > 0
+    assert 0.25 <= c.share < 0.25 + 2 / c.frames and "training frames (rate:0.25)" in said[0]
 
     dm = SafetyDataModule(str(root), backbones=["random-vit"], batch_size=512)
     dm.setup()
     box = ([-10.0, -10.0], [10.0, 10.0])  # the fake controls (vx, town) lie outside highway's box
     flt = SafetyFilter(
-        [load_member("dh-random-vit", version=r.version)[0]], box, "majority", margin=f["margin"]
+        [load_member("dh-random-vit", version=r.version)[0]], box, "majority", margin=f.margin
     )
     flagged = []
     for batch in dm.loader("train"):
         heads = flt.heads(batch)
         flagged.append(flt.filter(heads.a, heads.b, batch["controls"][:, -1].numpy()).intervened)
-    assert np.concatenate(flagged).mean() == pytest.approx(c["share"])
+    assert np.concatenate(flagged).mean() == pytest.approx(c.share)
 
-    refs, models = filter_members({**f, "margin": "rate:0.25"})
+    refs, models = filter_members(replace(f, margin="rate:0.25"))
     elsewhere = [replace(refs[0], split_hash="0123456789abcdef")]  # trained on another split
     with pytest.raises(SpecError, match="another dataset or split"):
         training_outputs(f, str(root), elsewhere, models)

@@ -58,3 +58,31 @@ def test_logistic_dh_loss_by_hand():
     # safe frame 0 (v = 1): softplus(-2); unsafe frame 1 (v = -1): softplus(-2)
     expected = 2 * torch.nn.functional.softplus(torch.tensor(-2.0))
     torch.testing.assert_close(loss, expected)
+
+
+def test_an_aggregator_plugin_drives_the_closed_loop_with_no_other_edit(tmp_path, monkeypatch):
+    """A closed-loop spec names the plugin ``unanimous`` as any other aggregation: the spec is
+    accepted, and its filter's QP takes the plugin's rows (each member's, where one vetoes)."""
+    from types import SimpleNamespace
+
+    import yaml
+
+    import lit_safety.filter.policies as policies
+    from lit_safety.aggregators.unanimity import Unanimity
+    from lit_safety.filter.closed_loop import load_spec
+
+    path = tmp_path / "cl.yaml"
+    members = [{"model": "idbf-x", "pool": "p"}]
+    filters = [{"name": "veto", "aggregation": "unanimous", "members": members}]
+    path.write_text(yaml.safe_dump({"name": "t", "data": str(tmp_path), "filters": filters}))
+    spec = load_spec(str(path))
+    assert [f.name for f in spec.filters] == ["none", "veto"]
+    refs = [SimpleNamespace(key="idbf-x:1"), SimpleNamespace(key="idbf-x:2")]
+    monkeypatch.setattr(policies, "filter_members", lambda f: (refs, [None, None]))
+    monkeypatch.setattr(policies, "OnlineEmbedder", lambda models, data: None)
+    flt = policies.build_policies(spec, spec.filters, {})["veto"].online.flt
+    assert isinstance(flt.aggregator, Unanimity) and flt.keys == ["idbf-x:1", "idbf-x:2"]
+    a = np.zeros((2, 1, 2))
+    a[0, 0], a[1, 0] = [-1.0, 0.0], [0.0, -1.0]  # member 0: u0 <= 1; member 1: u1 <= 0.2
+    b = np.array([[1.0], [0.2]])
+    assert flt.filter(a, b, np.array([[2.0, 0.1]])).constraints[0].tolist() == [0, 1]

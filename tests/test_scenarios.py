@@ -12,7 +12,8 @@ def test_town_is_the_scenario_prefix():
 
 
 def test_rule_on_hand_made_flags():
-    # collision at frame 12 of 20: pre-collision 7..11, collision 12..16, normal 2..6 tiled backwards
+    # collision at frame 12 of 20: pre-collision 7..11, collision 12..16, normal 2..6 tiled
+    # backwards
     flags = np.array([0] * 12 + [1] * 8)
     assert segments_from_flags(flags, 5) == [(2, NORMAL), (7, PRE_COLLISION), (12, COLLISION)]
     # no collision: tiled from the start, a short tail dropped

@@ -21,7 +21,9 @@ CF = Counterfactual()
 
 
 def scene(gap: float, ego_speed: float):
-    """A highway with the ego at ``ego_speed`` and one stopped car ``gap`` metres ahead, no one else."""
+    """A highway with the ego at ``ego_speed`` and one stopped car ``gap`` metres ahead, no one
+    else.
+    """
     env = make_env("highway", 5, 15, 8.0, 1)
     env.reset(seed=0)
     e = env.unwrapped

@@ -152,7 +152,9 @@ def test_control_only_baseline_learns_what_the_controls_say_and_no_more():
 
 
 def test_the_objects_baseline_sees_what_the_controls_cannot():
-    """A label set by the car ahead's gap alone: perfect perception learns it, the controls do not."""
+    """A label set by the car ahead's gap alone: perfect perception learns
+    it, the controls do not.
+    """
     gap = np.random.default_rng(1).uniform(0, 1, 1800)
     dm = fake_datamodule(lambda u, prev, rng: gap > 0.4)
     objects = np.zeros((1800, 41))

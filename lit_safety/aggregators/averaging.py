@@ -11,9 +11,8 @@ import numpy as np
 import torch
 
 from lit_safety.aggregators.base import Aggregator, Decision, Selection, as_rows
-from lit_safety.ensembles.metrics import frames, scored_labels
-from lit_safety.ensembles.outputs import Outputs
-from lit_safety.ensembles.scoring import labels
+from lit_safety.metrics import frames, scored_labels
+from lit_safety.outputs import Outputs, labels
 from lit_safety.registry import AGGREGATORS
 
 MAX_ROWS = 4096  # the most rows one average may give the QP (K^N for N members of K rows)

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from lit_safety.ensembles.outputs import Outputs
+from lit_safety.outputs import Outputs
 
 
 @dataclass

@@ -13,8 +13,7 @@ import torch
 
 from lit_safety.aggregators.base import Aggregator, Decision, Selection, unsafe_votes
 from lit_safety.aggregators.voting import majority
-from lit_safety.ensembles.outputs import Outputs
-from lit_safety.ensembles.scoring import labels
+from lit_safety.outputs import Outputs, labels
 from lit_safety.registry import AGGREGATORS
 from lit_safety.stats import class_accuracies
 

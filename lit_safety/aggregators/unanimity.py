@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from lit_safety.aggregators.base import Aggregator, Decision, Selection
-from lit_safety.ensembles.outputs import Outputs
+from lit_safety.outputs import Outputs
 from lit_safety.registry import AGGREGATORS
 
 

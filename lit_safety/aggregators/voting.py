@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from lit_safety.aggregators.base import Aggregator, Decision, Selection, unsafe_votes
-from lit_safety.ensembles.outputs import Outputs
+from lit_safety.outputs import Outputs
 from lit_safety.registry import AGGREGATORS
 
 
@@ -31,7 +31,9 @@ class MajorityVote(Aggregator):
         return Decision(action=majority(action_votes), state=state, extra=extra)
 
     def select(self, a, b, u_ref, members) -> Selection:
-        """u_ref kept where the majority calls it safe, else the rows of the members that vote unsafe."""
+        """u_ref kept where the majority calls it safe, else the rows of the members that vote
+        unsafe.
+        """
         values = self.values(a, b, u_ref)
         rows = [unsafe_votes(values[:, i]) for i in range(values.shape[1])]
         return Selection(rows=[np.zeros(0, int) if r is None else r for r in rows])

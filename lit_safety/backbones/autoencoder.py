@@ -20,6 +20,7 @@ from torch import nn
 from tqdm import tqdm
 
 from lit_safety.backbones.base import Backbone, MissingWeights, Preprocess, weights_dir
+from lit_safety.data.objects import frames_objects
 from lit_safety.registry import BACKBONES
 
 AE_NAME = "ae-conv"
@@ -55,8 +56,8 @@ class ConvAutoencoder(Backbone):
         if not (path.exists() and config_path.exists()):
             raise MissingWeights(
                 f"{AE_NAME} has no weights at {path} (with {config_path.name}). Pre-train it on "
-                "collected frames with `lit-safety pretrain-backbone --data DATASET_DIR` "
-                "(a few minutes on CPU)."
+                "collected frames with `lit-safety pretrain-backbone --data DATASET_DIR` (a few "
+                "minutes on CPU)."
             )
         cfg = json.loads(config_path.read_text())
         self.encoder = conv_encoder(cfg["latent"])
@@ -186,12 +187,11 @@ def pretrain_on(
         [prep(scenarios.load_image(int(r), c)) for r in rows for c in scenarios.cameras]
     )
     log(
-        f"[pretrain-backbone] {len(images)} images from {len(rows)} frames of {len(used)} scenarios of {scenarios.root}"
+        f"[pretrain-backbone] {len(images)} images from {len(rows)} frames of {len(used)} "
+        f"scenarios of {scenarios.root}"
     )
     targets = None
     if objects_weight:
-        from lit_safety.data.objects import frames_objects
-
         targets = torch.from_numpy(frames_objects(scenarios, rows))
     path = pretrain(
         images,

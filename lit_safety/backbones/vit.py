@@ -161,5 +161,6 @@ class RandomViT(ViTBackbone):
             super().__init__(config, "mean", Preprocess(image_size, (0.5,) * 3, (0.5,) * 3))
         if weights:
             raise ConfigError(
-                f"random-vit: weights: expected none (its weights are seeded and random), got {weights!r}"
+                "random-vit: weights: expected none (its weights are seeded and random), got "
+                f"{weights!r}"
             )

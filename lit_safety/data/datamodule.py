@@ -183,7 +183,8 @@ class SafetyDataModule(L.LightningDataModule):
         train_rows = segments.loc[segments.split == "train", "first"].to_numpy()
         if len(train_rows) == 0 and not hp.score_only:
             raise DataError(
-                f"{hp.data}: the train split has no segments (to score members on it, use score_only)"
+                f"{hp.data}: the train split has no segments (to score members on it, use "
+                "score_only)"
             )
         if len(train_rows):
             window_rows = (train_rows[:, None] + np.arange(hp.window)).ravel()

@@ -121,7 +121,8 @@ def read_revised(path: Path) -> list[RevisedRow]:
         where = f"{path}:{i}"
         if len(parts) != 6:
             raise DataError(
-                f"{where}: expected 6 columns {' '.join(REVISED_COLUMNS)}, got {len(parts)}: {line!r}"
+                f"{where}: expected 6 columns {' '.join(REVISED_COLUMNS)}, got {len(parts)}: "
+                f"{line!r}"
             )
         try:
             start, end, label = int(parts[3]), int(parts[4]), int(parts[5])

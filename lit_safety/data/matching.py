@@ -41,7 +41,9 @@ def control_history(controls: np.ndarray, scenario: np.ndarray, k: int = HISTORY
 
 
 def propensity(x: np.ndarray, unsafe: np.ndarray, fit: np.ndarray, seed: int = 0) -> np.ndarray:
-    """P(unsafe | x): out-of-fold on the ``fit`` rows, from a model fitted on all of them elsewhere."""
+    """P(unsafe | x): out-of-fold on the ``fit`` rows, from a model fitted
+    on all of them elsewhere.
+    """
     from sklearn.ensemble import HistGradientBoostingClassifier
     from sklearn.model_selection import StratifiedKFold
 

@@ -45,7 +45,8 @@ def lines_objects(lines, k: int = 8, source="object lines") -> np.ndarray:
             continue
         if len(parts) < 13:
             raise DataError(
-                f"{source}:{i}: expected 'cls x y z l w h yaw vx vy id n_lidar_pts visible', got {line!r}"
+                f"{source}:{i}: expected 'cls x y z l w h yaw vx vy id n_lidar_pts visible', got "
+                f"{line!r}"
             )
         x, y, vx, vy, oid = (
             float(parts[1]),
@@ -78,7 +79,9 @@ def label_path(scenarios: ScenarioSet, row):
 
 
 def frames_objects(scenarios: ScenarioSet, rows=None, k: int = 8) -> np.ndarray:
-    """[frames, 1 + 5k] float32 object features of ``rows`` (positions in ``frames``; all if None)."""
+    """[frames, 1 + 5k] float32 object features of ``rows`` (positions in
+    ``frames``; all if None).
+    """
     f = scenarios.frames if rows is None else scenarios.frames.iloc[list(rows)]
     return np.stack([frame_objects(label_path(scenarios, r), k) for r in f.itertuples()])
 

@@ -248,7 +248,9 @@ def check_split_lists(root: Path, split_of: dict[str, str], scenarios) -> None:
 def _read_type(
     root: Path, scenario_type: str, cameras: tuple[str, ...], ext: str, images: list
 ) -> pd.DataFrame:
-    """The frames of one scenario type; appends (path, size, mtime_ns) of each image to ``images``."""
+    """The frames of one scenario type; appends (path, size, mtime_ns) of
+    each image to ``images``.
+    """
     ego = root / scenario_type / EGO
     for cam in cameras:
         if not (ego / cam).is_dir():

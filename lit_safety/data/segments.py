@@ -84,7 +84,8 @@ def _read_counterfactual(path: Path, frames: list[int]) -> np.ndarray:
         parts = line.split()
         if len(parts) != 4 or not parts[0].isdigit() or {parts[1], parts[2]} - {"0", "1"}:
             raise DataError(
-                f"{path}:{i}: expected '<frame> <action safe 0|1> <state safe 0|1> <failure>', got {line!r}"
+                f"{path}:{i}: expected '<frame> <action safe 0|1> <state safe 0|1> <failure>', "
+                f"got {line!r}"
             )
         frame, labels = int(parts[0]), (parts[2] == "1", parts[1] == "1")
         if frame in out and out[frame] != labels:

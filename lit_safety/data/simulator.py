@@ -138,7 +138,9 @@ def pursuit_steer(vehicle, point: np.ndarray) -> float:
 
 
 def recovery_control(vehicle, road, headway: float = 1.5) -> np.ndarray:
-    """The fixed recovery policy: follow the closest lane, keep the speed, brake for the car ahead."""
+    """The fixed recovery policy: follow the closest lane, keep the speed,
+    brake for the car ahead.
+    """
     lane = road.network.get_lane(vehicle.lane_index)
     s, _ = lane.local_coordinates(vehicle.position)
     steer = pursuit_steer(vehicle, lane.position(s + look_ahead(vehicle.speed), 0.0))
@@ -175,7 +177,8 @@ class Counterfactual:
         d = asdict(self)
         d["candidates"] = [c if c is None else list(c) for c in self.candidates]
         d["recovery_policy"] = (
-            "pure pursuit on the closest lane, speed kept, IDM braking (headway 1.5 s) for the car ahead"
+            "pure pursuit on the closest lane, speed kept, IDM braking (headway 1.5 s) for the "
+            "car ahead"
         )
         d["failure"] = "the ego collides or leaves the road (vehicle.on_road is False)"
         return d

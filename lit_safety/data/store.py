@@ -108,13 +108,15 @@ class EmbeddingStore:
         if self.dataset_hash != scenarios.content_hash():
             raise DataError(
                 f"{self.path / MANIFEST}: made from dataset hash {self.dataset_hash}, but "
-                f"{scenarios.root} now hashes to {scenarios.content_hash()}; re-run `lit-safety embed`"
+                f"{scenarios.root} now hashes to {scenarios.content_hash()}; re-run `lit-safety "
+                "embed`"
             )
         if self.manifest.get("source") != "objects" and list(self.manifest["cameras"]) != list(
             scenarios.cameras
         ):
             raise DataError(
-                f"{self.path / MANIFEST}: cameras {self.manifest['cameras']}, dataset uses {list(scenarios.cameras)}"
+                f"{self.path / MANIFEST}: cameras {self.manifest['cameras']}, dataset uses "
+                f"{list(scenarios.cameras)}"
             )
 
     def load(self, chunk: int = 8192) -> torch.Tensor:

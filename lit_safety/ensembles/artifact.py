@@ -19,6 +19,8 @@ from pathlib import Path
 
 from lit_safety.aggregators import create_aggregator
 from lit_safety.aggregators.base import Aggregator
+from lit_safety.filter.safety_filter import SafetyFilter
+from lit_safety.members import load_member_dir, read_format_json, save_member
 
 BUNDLE_FORMAT = 1
 BUNDLE_FILE = "ensemble.json"
@@ -70,8 +72,6 @@ class FittedEnsemble:
 
     def safety_filter(self, solver: str = "auto", **overrides):
         """The ``SafetyFilter`` of this ensemble; ``overrides``: metric, fallback or bounds."""
-        from lit_safety.filter.safety_filter import SafetyFilter
-
         bounds = overrides.pop("bounds", self.bounds)
         if bounds is None:
             raise ValueError("the ensemble records no control box: give bounds=[lo, hi]")
@@ -94,8 +94,6 @@ class FittedEnsemble:
 
     def save(self, folder: str | os.PathLike) -> Path:
         """Write the folder atomically: a half-written ensemble never replaces a whole one."""
-        from lit_safety.members import save_member
-
         folder = Path(folder)
         tmp = folder.with_name(folder.name + ".tmp")
         shutil.rmtree(tmp, ignore_errors=True)
@@ -109,8 +107,6 @@ class FittedEnsemble:
 
 def load_bundle(folder: str | os.PathLike) -> FittedEnsemble:
     """A saved ensemble, rebuilt from its JSON and safetensors files."""
-    from lit_safety.members import load_member_dir, read_format_json
-
     folder = Path(folder)
     config = read_format_json(folder / BUNDLE_FILE, "ensemble", BUNDLE_FORMAT)
     models = [load_member_dir(folder / "members" / str(i)) for i in range(len(config["members"]))]

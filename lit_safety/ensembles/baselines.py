@@ -29,7 +29,8 @@ import numpy as np
 import torch
 
 from lit_safety.data.matching import HISTORY, control_history
-from lit_safety.ensembles.outputs import Outputs, cached
+from lit_safety.data.objects import frames_objects, label_path
+from lit_safety.outputs import Outputs, cached
 
 NAME = "control-only"
 PROPRIOCEPTION = "proprioception"
@@ -76,8 +77,6 @@ def available(scenarios) -> list[str]:
     objects where its label files have object lines (DeepAccident's and the embedded
     collection's do; the ego's line holds its speed).
     """
-    from lit_safety.data.objects import label_path
-
     first = next(scenarios.frames.itertuples(), None)
     has_objects = first is not None and label_path(scenarios, first).exists()
     return [NAME, PROPRIOCEPTION, CONTEXT, OBJECTS_NAME] if has_objects else [NAME]
@@ -88,8 +87,6 @@ def object_lines(scenarios) -> np.ndarray:
     (about 0.1 ms a frame). Column 0 is the ego speed / 20.
     """
     if getattr(scenarios, "_object_lines", None) is None:
-        from lit_safety.data.objects import frames_objects
-
         scenarios._object_lines = frames_objects(scenarios).astype(np.float64)
     return scenarios._object_lines
 

@@ -23,11 +23,11 @@ from lit_safety.ensembles.baselines import (
     describe,
     probe_name,
 )
-from lit_safety.ensembles.outputs import Outputs, cached_outputs
 from lit_safety.ensembles.registered import row_alias
-from lit_safety.ensembles.scoring import Bank, ensemble_scores, labels, member_scores
+from lit_safety.ensembles.scoring import Bank, ensemble_scores, member_scores
 from lit_safety.ensembles.spec import EnsembleSpec, MemberRef, SpecError
 from lit_safety.members import load_member, registered_name
+from lit_safety.outputs import Outputs, cached_outputs, labels
 from lit_safety.stats import balanced_accuracy, paired_balanced
 
 
@@ -108,7 +108,8 @@ def check_eval_set(spec: EnsembleSpec, refs: list[MemberRef], data: str) -> None
         ours = EmbeddingStore(store_path(own, backbone, spec.store_root)).manifest
         if theirs["weights_hash"] != ours["weights_hash"]:
             raise DataError(
-                f"{data}: the {backbone} store was embedded with weights {theirs['weights_hash']}, the "
+                f"{data}: the {backbone} store was embedded with weights "
+                f"{theirs['weights_hash']}, the "
                 f"members were trained on {ours['weights_hash']}; re-embed it with the same weights"
             )
 

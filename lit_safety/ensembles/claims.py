@@ -20,7 +20,8 @@ from lit_safety.ensembles.baselines import (
     describe,
 )
 from lit_safety.ensembles.baselines import NAME as CONTROL_ONLY
-from lit_safety.ensembles.scoring import Bank, best_member, labels, member_decisions
+from lit_safety.ensembles.scoring import Bank, best_member
+from lit_safety.outputs import labels, member_decisions
 from lit_safety.stats import NOT_SIGNIFICANT, balanced_accuracy, paired_balanced
 
 FAMILIES = {
@@ -132,7 +133,8 @@ def consensus_claims(cons: list[dict]) -> list[dict]:
             "delta": s["m3_calls"] - n["m3_calls"],
             "ci": None,
             "verdict": verdict,
-            "evidence": f"M3 calls: specialized {s['m3_calls']:.1%} {np.round(s['m3_calls_ci'], 3).tolist()}, "
+            "evidence": f"M3 calls: specialized {s['m3_calls']:.1%} "
+            f"{np.round(s['m3_calls_ci'], 3).tolist()}, "
             f"non-specialized {n['m3_calls']:.1%} {np.round(n['m3_calls_ci'], 3).tolist()}",
             "n_segments": None,
             "n_scenarios": None,
@@ -197,7 +199,10 @@ def vision_candidates(bank: Bank, pools: dict) -> dict[str, tuple[str, str, str]
             label = (
                 f"{'linear' if kind == LINEAR_PROBE else 'gradient-boosting'} probe ({backbone})"
             )
-            text = f"the best member reaches what the {backbone} embeddings hold: best vision member − {label}"
+            text = (
+                f"the best member reaches what the {backbone} embeddings hold: "
+                f"best vision member − {label}"
+            )
             rows[label] = (key, describe(key), text)
     if OBJECTS_NAME in bank.index:
         label = "ground truth (gradient boosting on the objects and controls)"

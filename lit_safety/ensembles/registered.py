@@ -14,8 +14,9 @@ import json
 import tempfile
 from pathlib import Path
 
+from lit_safety.aggregators import create_aggregator
 from lit_safety.ensembles.artifact import FittedEnsemble, load_bundle
-from lit_safety.members import client, create_version, download_version
+from lit_safety.members import client, create_version, download_version, load_member
 
 ENSEMBLE_IN_MODEL = "artifacts/ensemble"  # where an ensemble's MLflow model keeps its folder
 
@@ -38,7 +39,7 @@ def register_ensemble(
     fitted: FittedEnsemble, name: str, alias: str, run_id: str
 ) -> tuple[str, bool]:
     """Register ``fitted`` as a version of ``name`` with ``alias``: (version, whether it is new)."""
-    from lit_safety.filter import pyfunc
+    from lit_safety.filter.pyfunc import log_model
 
     c = client()
     digest = content_hash(fitted)
@@ -49,7 +50,7 @@ def register_ensemble(
     artifact = f"ensembles/{alias}-{digest}"  # a version's files are never overwritten by the next
     with tempfile.TemporaryDirectory() as tmp:
         folder = fitted.save(Path(tmp) / "ensemble")
-        pyfunc.log_model(run_id, artifact, {"ensemble": str(folder)}, fitted)
+        log_model(run_id, artifact, {"ensemble": str(folder)}, fitted)
     tags = {
         "kind": "ensemble",
         "aggregation": fitted.aggregation,
@@ -70,9 +71,6 @@ def ensemble_from_registry(
     ``params``: the aggregator's (``weights=[...]`` for ``weighted``, the roles for ``consensus``,
     whose member keys are ``name:version``).
     """
-    from lit_safety.aggregators import create_aggregator
-    from lit_safety.members import load_member
-
     models, refs = [], []
     for ref in members:
         name, sep, alias = ref.partition("@")

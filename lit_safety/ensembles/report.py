@@ -123,10 +123,10 @@ def mdd_line(t1: list[dict], sizes: dict) -> str:
         return ""
     s = sizes.get("test", {})
     return (
-        f"Minimum detectable difference (paired, α = 0.05, power 0.8) of ensemble − member balanced action "
-        f"accuracy on the IND test split ({s.get('scenarios')} scenarios, {s.get('segments')} segments), "
-        + "; ".join(parts)
-        + "."
+        "Minimum detectable difference (paired, α = 0.05, power 0.8) of ensemble − member "
+        "balanced action "
+        f"accuracy on the IND test split ({s.get('scenarios')} scenarios, {s.get('segments')} "
+        "segments), " + "; ".join(parts) + "."
     )
 
 
@@ -243,7 +243,8 @@ def forest(ens: list[dict], path: Path) -> Path:
         y, [f"{r['aggregation']} {r['methods']} {r['backbones']}" for r in ens], fontsize=7
     )
     ax.set_xlabel(
-        "Δ balanced action accuracy (points), 95 % CI by scenario:\n○ vs mean member, □ vs best member (chosen on val)"
+        "Δ balanced action accuracy (points), 95 % CI by scenario:\n○ vs mean member, □ vs best "
+        "member (chosen on val)"
     )
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -24,7 +24,7 @@ from lit_safety.ensembles.claims import (
 from lit_safety.ensembles.registered import ensemble_name, register_ensemble
 from lit_safety.ensembles.report import write_report
 from lit_safety.ensembles.spec import load_spec, resolve_all
-from lit_safety.members import client, experiment_id
+from lit_safety.members import client, experiment_id, provenance
 
 
 def all_claims(t1, t2, cons, bank, pools) -> tuple[list[dict], list[dict]]:
@@ -63,7 +63,8 @@ def register_all(spec, fitted: dict, bank, run_id: str, log=print) -> dict[str, 
         versions[alias], made = register_ensemble(ensemble, name, alias, run_id)
         new += made
     log(
-        f"[ensembles] registered {len(versions)} ensembles as {name}@<aggregation>-<methods>-<backbones> "
+        f"[ensembles] registered {len(versions)} ensembles as "
+        f"{name}@<aggregation>-<methods>-<backbones> "
         f"({new} new versions, {time.perf_counter() - t0:.1f} s)",
         flush=True,
     )
@@ -91,7 +92,8 @@ def build_ensembles(
         log(f"[ensembles] pool {label}: " + ", ".join(f"v{r.version}" for r in rs))
     for setting, roles in picks.items():
         log(
-            f"[ensembles] consensus {setting}: M1 {[r.key for r in roles['m1']]}, M2 {[r.key for r in roles['m2']]}"
+            f"[ensembles] consensus {setting}: M1 {[r.key for r in roles['m1']]}, M2 "
+            f"{[r.key for r in roles['m2']]}"
         )
     if dry_run:
         log(f"[ensembles] {len(refs)} members resolve; dry run, nothing scored")
@@ -121,11 +123,10 @@ def build_ensembles(
         )
         log(f"[ensembles] score-only set {data}: report in {sub}/", flush=True)
     log(
-        f"[ensembles] member passes {t1_start - t0:.1f} s, {len(t1)} Table 1 rows and the rest {aggregation_s:.2f} s"
+        f"[ensembles] member passes {t1_start - t0:.1f} s, {len(t1)} Table 1 rows and the rest "
+        f"{aggregation_s:.2f} s"
     )
     import mlflow
-
-    from lit_safety.members import provenance
 
     with mlflow.start_run(experiment_id=experiment_id("ensembles"), run_name=spec.name):
         mlflow.log_params(

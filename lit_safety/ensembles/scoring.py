@@ -13,8 +13,8 @@ import numpy as np
 import torch
 
 from lit_safety.aggregators.base import Decision
-from lit_safety.ensembles.metrics import EIR_LAMBDA, eir, frames, relu_loss, zero_one_loss
-from lit_safety.ensembles.outputs import Outputs
+from lit_safety.metrics import EIR_LAMBDA, eir, frames, relu_loss, zero_one_loss
+from lit_safety.outputs import Outputs, labels, member_decisions
 from lit_safety.stats import (
     Resamples,
     accuracy_intervals,
@@ -48,29 +48,6 @@ class Bank:
 
     def draw(self, n: int, seed: int = 0) -> None:
         self.resamples = {s: Resamples.draw(self.scenarios[s], n, seed) for s in self.splits}
-
-
-def labels(out: Outputs, kind: str) -> torch.Tensor:
-    """[S, T'] labels of the scored frames: bool, or int8 with -1 where an action is unscored
-    (not control-matched; ``stats.label_masks`` reads both).
-    """
-    f = frames(kind, out.action.shape[-1])
-    if kind == "state":
-        return out.state_safe[:, f]
-    if out.action_scored is None or bool(out.action_scored.all()):
-        return out.action_safe[:, f]
-    scored = out.action_scored[:, f]
-    return torch.where(
-        scored, out.action_safe[:, f].to(torch.int8), torch.tensor(-1, dtype=torch.int8)
-    )
-
-
-def member_decisions(out: Outputs, kind: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """Decisions [N, S, T'] and the members they belong to (CBF members only for states)."""
-    t = out.action.shape[-1]
-    idx = torch.arange(out.n) if kind == "action" else torch.nonzero(out.is_cbf).flatten()
-    values = out.action if kind == "action" else out.state
-    return values[idx][..., frames(kind, t)] >= 0, idx
 
 
 def member_scores(out: Outputs, bounds=None) -> dict[str, list[float]]:
@@ -141,7 +118,9 @@ def _score(kind: str, dec: Decision, f: slice) -> np.ndarray:
 
 
 def infeasible(a: torch.Tensor, b: torch.Tensor, state_safe: torch.Tensor, bounds) -> float:
-    """Fraction of safe states whose constraint no control of the box satisfies (the QP falls back)."""
+    """Fraction of safe states whose constraint no control of the box
+    satisfies (the QP falls back).
+    """
     lo, hi = (torch.as_tensor(v, dtype=a.dtype) for v in bounds)
     best = b + torch.maximum(a * lo, a * hi).sum(-1)
     return float((best[state_safe] < 0).float().mean()) if state_safe.any() else float("nan")

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from lit_safety.aggregators import AGGREGATORS
 from lit_safety.config import ConfigError, DataConfig, load_config, require_name
 from lit_safety.members import pool_versions, registered_name
 
@@ -63,7 +64,6 @@ class EnsembleSpec(DataConfig):
     def check(self, source: str) -> None:
         self.check_data(source)
         require_name(source, "name", self.name)  # it names reports/<name>/ and ensemble-<name>
-        from lit_safety.aggregators import AGGREGATORS
 
         for name in self.aggregations:
             known = name in AGGREGATORS and AGGREGATORS.get(name).from_pool

@@ -81,7 +81,9 @@ class ActionMap:
 
     @classmethod
     def for_env(cls, env) -> ActionMap:
-        """Read from the env: highway-env's ``ContinuousAction`` with both axes; refused otherwise."""
+        """Read from the env: highway-env's ``ContinuousAction`` with both
+        axes; refused otherwise.
+        """
         space = getattr(env, "action_space", None)
         action_type = getattr(env.unwrapped, "action_type", None)
         name = type(action_type).__name__ if action_type is not None else None

@@ -48,10 +48,11 @@ from lit_safety.data.simulator import (
 )
 from lit_safety.data.views import observe, view_grid
 from lit_safety.filter.closed_loop_report import write_results
-from lit_safety.filter.closed_loop_spec import ClosedLoopSpec, load_spec  # noqa: F401 (read here too)
+from lit_safety.filter.closed_loop_spec import ClosedLoopSpec, load_spec
+from lit_safety.filter.filter_spec import FilterSpec
 from lit_safety.filter.operating_point import set_operating_points
 from lit_safety.filter.policies import build_policies
-from lit_safety.filter.policy import RISK_KINDS, Policy, match_target
+from lit_safety.filter.policy import RISK_KINDS, Policy
 from lit_safety.filter.risk_baselines import risk_baseline_data
 
 
@@ -117,10 +118,10 @@ def run_episode(
 class Setting:
     """What every worker needs to rebuild the same episodes and filters."""
 
-    spec: dict
+    spec: ClosedLoopSpec
     collect: dict
     steps: int
-    filters: list[dict] = field(default_factory=list)
+    filters: list[FilterSpec] = field(default_factory=list)
 
 
 _WORKER: dict = {}
@@ -210,7 +211,7 @@ def evaluate(spec_path: str, log=print) -> Path:
     """Run every filter of a spec on the same seeded episodes; write the tables and tests."""
     spec = load_spec(spec_path)
     data = Path(spec.data)
-    for kind in {f.get("aggregation") for f in spec.filters} & set(RISK_KINDS):
+    for kind in {f.aggregation for f in spec.filters} & set(RISK_KINDS):
         risk_baseline_data(data, kind)  # its labels checked here, not in a worker
     set_operating_points(spec.filters, spec.data, log)  # margin: rate:q, once, before the workers
     collect = replay_settings(json.loads((data / "dataset.json").read_text()), data)
@@ -222,18 +223,18 @@ def evaluate(spec_path: str, log=print) -> Path:
         for stype in types
         for ep in range(spec.episodes)
     ]
-    matched = [f for f in spec.filters if match_target(f)]
+    matched = [f for f in spec.filters if f.match_target]
     first = [f for f in spec.filters if f not in matched]
     workers = spec.workers
     rows = _run(Setting(spec, collect, steps, first), jobs, {}, workers, log)
     if matched:  # the matched baselines need their targets' intervention rates, per split
         rates = {}
         for f in matched:
-            target = [r for r in rows if r["filter"] == match_target(f)]
-            rates[f["name"]] = matched_rates(target)
-            shown = ", ".join(f"{k} {v:.3f}" for k, v in rates[f["name"]].items())
+            target = [r for r in rows if r["filter"] == f.match_target]
+            rates[f.name] = matched_rates(target)
+            shown = ", ".join(f"{k} {v:.3f}" for k, v in rates[f.name].items())
             log(
-                f"[closed-loop] {f['name']}: intervening at {shown} of steps ({f['rate']})",
+                f"[closed-loop] {f.name}: intervening at {shown} of steps ({f.rate})",
                 flush=True,
             )
         rows += _run(Setting(spec, collect, steps, matched), jobs, rates, workers, log)

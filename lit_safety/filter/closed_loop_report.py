@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from lit_safety.filter.policy import BASELINES, ORACLES, match_target
 from lit_safety.members import experiment_id, provenance
 from lit_safety.stats import Resamples, mcnemar_p, paired_mean, sign_flip_p, wilson
 from lit_safety.stats import verdict as interval_verdict
@@ -75,7 +74,12 @@ def summary(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def baseline_names(spec) -> set[str]:
-    return {f["name"] for f in spec.filters if f.get("aggregation", "none") in BASELINES}
+    return {f.name for f in spec.filters if f.is_baseline}
+
+
+def matched_targets(spec) -> dict[str, str]:
+    """Each baseline matched to a filter's rate (``rate: match:F``), by name: its target F."""
+    return {f.name: f.match_target for f in spec.filters if f.match_target}
 
 
 def paired_tests(df: pd.DataFrame, spec, n_boot: int = 2000) -> pd.DataFrame:
@@ -85,12 +89,10 @@ def paired_tests(df: pd.DataFrame, spec, n_boot: int = 2000) -> pd.DataFrame:
     """
     base = baseline_names(spec)
     # a random-braking baseline matched to filter F is compared with F only
-    matched = {f["name"]: match_target(f) for f in spec.filters if match_target(f)}
+    matched = matched_targets(spec)
     targets = set(matched.values())
-    learned = [f["name"] for f in spec.filters if f["name"] not in base or f["name"] in targets]
-    against = [
-        f["name"] for f in spec.filters if f["name"] in base and f.get("aggregation") not in ORACLES
-    ]
+    learned = [f.name for f in spec.filters if f.name not in base or f.name in targets]
+    against = [f.name for f in spec.filters if f.is_baseline and not f.is_oracle]
     wide = df.pivot_table(index="seed", columns="filter", values="failed", aggfunc="first").astype(
         bool
     )
@@ -163,8 +165,8 @@ def pooled_tests(
     """
     families: dict[str, list[str]] = {}
     for f in spec.filters:
-        if "replica_of" in f:
-            families.setdefault(f["replica_of"], []).append(f["name"])
+        if f.replica_of is not None:
+            families.setdefault(f.replica_of, []).append(f.name)
     of = {n: fam for fam, names in families.items() for n in names}  # replica -> its family
     unmatched = [b for b in against if b not in matched]  # a matched one meets its own target only
     rows = []
@@ -202,8 +204,8 @@ def plot_order(spec) -> list[str]:
     """The filters in the spec's order, each matched baseline right after the filter it is
     matched to, so that every comparison the tests make stands side by side.
     """
-    names = [f["name"] for f in spec.filters]
-    matched = {f["name"]: match_target(f) for f in spec.filters if match_target(f)}
+    names = [f.name for f in spec.filters]
+    matched = matched_targets(spec)
     order = []
     for name in names:
         if name in matched and matched[name] in names:
@@ -281,10 +283,10 @@ def plot(table: pd.DataFrame, path: Path, order: list[str] | None = None) -> Non
 def operating_points(spec) -> str:
     """The margins that ``margin: rate:q`` set, and the share of training frames each flags."""
     rows = [
-        f"- {f['name']}: margin {c['margin']:+.4f}, intervening on {c['share']:.3f} of "
-        f"{c['frames']} training frames (rate:{c['rate']})"
+        f"- {f.name}: margin {c.margin:+.4f}, intervening on {c.share:.3f} of "
+        f"{c.frames} training frames (rate:{c.rate})"
         for f in spec.filters
-        if (c := f.get("calibration"))
+        if (c := f.calibration)
     ]
     return "\n\nOperating points set by rate:\n\n" + "\n".join(rows) if rows else ""
 

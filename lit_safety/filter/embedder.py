@@ -1,4 +1,6 @@
-"""Online embedding of the current camera views, with the backbones that made the training stores."""
+"""Online embedding of the current camera views, with the backbones that
+made the training stores.
+"""
 
 from __future__ import annotations
 

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lit_safety.filter.stacked import StackedGroup, group_key
+
 
 @dataclass
 class HeadValues:
@@ -23,7 +25,6 @@ class MemberHeads:
     """Members grouped by shape (``stacked.StackedGroup``); the rest one at a time."""
 
     def __init__(self, members, stack: bool = True):
-        from lit_safety.filter.stacked import StackedGroup, group_key
 
         self.members = list(members)
         groups: dict[tuple, list[int]] = {}

@@ -14,30 +14,12 @@ from dataclasses import replace
 
 import torch
 
-from lit_safety.config import is_number
-from lit_safety.ensembles.outputs import Outputs, member_outputs
+from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.ensembles.spec import resolve
-from lit_safety.filter.policy import SpecError, learned_aggregator
+from lit_safety.filter.filter_spec import Calibration, FilterSpec
+from lit_safety.filter.policy import SpecError
 from lit_safety.members import client, load_member
-
-RATE = "rate:"
-
-
-def margin_rate(margin) -> float | None:
-    """The share in ``margin: rate:q``, or None for a numeric margin (checked by ``check_margin``)."""
-    s = str(margin)
-    return float(s.removeprefix(RATE)) if s.startswith(RATE) else None
-
-
-def check_margin(margin) -> bool:
-    """A margin is a number, or ``rate:q`` with 0 < q < 1."""
-    if is_number(margin):
-        return True
-    try:
-        q = margin_rate(margin)
-    except ValueError:
-        return False
-    return q is not None and 0 < q < 1
+from lit_safety.outputs import Outputs, member_outputs
 
 
 def check_one_split(name: str, refs) -> None:
@@ -51,20 +33,20 @@ def check_one_split(name: str, refs) -> None:
         raise SpecError(f"filter {name}: its members were trained on different splits ({found})")
 
 
-def filter_members(f: dict):
+def filter_members(f: FilterSpec):
     """(refs, models) of a learned filter's ``members``, checked to share one split."""
-    refs = [r for sel in f["members"] for r in resolve(sel, client())]
+    refs = [r for sel in f.members or [] for r in resolve(sel, client())]
     if not refs:
-        pools = sorted({str(m.get("pool")) for m in f["members"] if "pool" in m})
+        pools = sorted({str(m.get("pool")) for m in f.members or [] if "pool" in m})
         hint = (
             f" (is pool {', '.join(pools)} made? a replicate pool <sweep>-s<K> comes from "
             "`lit-safety sweep run FILE --seed K`)"
             if pools
             else ""
         )
-        raise SpecError(f"filter {f['name']} resolves to no registered members{hint}")
-    refs = refs[:1] if f.get("aggregation") == "member" else refs
-    check_one_split(f["name"], refs)
+        raise SpecError(f"filter {f.name} resolves to no registered members{hint}")
+    refs = refs[:1] if f.aggregation == "member" else refs
+    check_one_split(f.name, refs)
     return refs, [load_member(r.name, version=r.version)[0] for r in refs]
 
 
@@ -120,17 +102,17 @@ def margin_for_rate(aggregator, out: Outputs, rate: float) -> tuple[float, float
     return margin, intervention_share(aggregator, out, margin)
 
 
-def training_outputs(f: dict, data: str, refs, models, modules: dict | None = None) -> Outputs:
+def training_outputs(
+    f: FilterSpec, data: str, refs, models, modules: dict | None = None
+) -> Outputs:
     """The members' outputs on the last frames of their own training split in ``data``;
     ``modules`` keeps each (backbone, split) DataModule for the next filter (pool replicas share
     one dataset read).
     """
-    from lit_safety.data.datamodule import SafetyDataModule
-
     tags = client().get_model_version(refs[0].name, refs[0].version).tags
     if "split" not in tags:
         raise SpecError(
-            f"filter {f['name']}: margin {f['margin']}: {refs[0].key} records no "
+            f"filter {f.name}: margin {f.margin}: {refs[0].key} records no "
             "training split (trained before members kept it); give a number"
         )
     split = {k: v for k, v in json.loads(tags["split"]).items() if k != "dataset_hash"}
@@ -143,35 +125,30 @@ def training_outputs(f: dict, data: str, refs, models, modules: dict | None = No
         dm = modules[key]
         if ref.split_hash and dm.split_hash != ref.split_hash:
             raise SpecError(
-                f"filter {f['name']}: margin {f['margin']}: {ref.key} was trained on "
+                f"filter {f.name}: margin {f.margin}: {ref.key} was trained on "
                 f"another dataset or split than {data} gives"
             )
         parts.append(member_outputs(model, dm.loader("train"), ref.key))
     return last_frames(Outputs.stack(parts))
 
 
-def set_operating_points(filters: list[dict], data: str, log=print) -> None:
+def set_operating_points(filters: list[FilterSpec], data: str, log=print) -> None:
     """Each learned filter with ``margin: rate:q`` gets the margin that intervenes on a share q
     of its training frames (in place; ``calibration`` records how it was found).
     """
     modules: dict = {}
     for f in filters:
-        q = margin_rate(f.get("margin", 0.0))
+        q = f.margin_rate
         if q is None:
             continue
         refs, models = filter_members(f)
         out = training_outputs(f, data, refs, models, modules)
         with torch.no_grad():
-            margin, share = margin_for_rate(learned_aggregator(f, [r.key for r in refs]), out, q)
-        f["calibration"] = {
-            "rate": q,
-            "margin": margin,
-            "share": share,
-            "frames": out.action.shape[1],
-        }
-        f["margin"] = margin
+            margin, share = margin_for_rate(f.aggregator([r.key for r in refs]), out, q)
+        f.calibration = Calibration(rate=q, margin=margin, share=share, frames=out.action.shape[1])
+        f.margin = margin
         log(
-            f"[closed-loop] {f['name']}: margin {margin:+.4f} intervenes on {share:.3f} of "
+            f"[closed-loop] {f.name}: margin {margin:+.4f} intervenes on {share:.3f} of "
             f"{out.action.shape[1]} training frames (rate:{q})",
             flush=True,
         )

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 
-from lit_safety.aggregators import aggregator_names
 from lit_safety.data.simulator import (
     BOUNDS,
     Counterfactual,
@@ -20,23 +19,21 @@ from lit_safety.data.simulator import (
     safe_alternative,
 )
 from lit_safety.ensembles.registered import load_ensemble
+from lit_safety.filter.closed_loop_spec import ClosedLoopSpec
 from lit_safety.filter.embedder import OnlineEmbedder
+from lit_safety.filter.filter_spec import FilterSpec
 from lit_safety.filter.operating_point import filter_members
 from lit_safety.filter.policy import (
-    BASELINES,
     ENSEMBLE,
     RISK_KINDS,
     SCENE_CORRECTIONS,
     Policy,
-    SpecError,
     Step,
     brake,
-    correction_of,
     intervene,
-    learned_aggregator,
 )
 from lit_safety.filter.risk_baselines import RiskBaseline, fit_risk_baseline
-from lit_safety.filter.safety_filter import ALIASES, SafetyFilter
+from lit_safety.filter.safety_filter import SafetyFilter
 from lit_safety.filter.wrapper import OnlineFilter
 
 
@@ -155,42 +152,20 @@ class Learned(Policy):
         return Step(u, info["intervened"], info["status"])
 
 
-def filter_kinds() -> list[str]:
-    """Every ``aggregation`` a closed-loop filter may name: the baselines, then the registry's."""
-    return [*BASELINES, ENSEMBLE, *ALIASES, *aggregator_names()]
-
-
-def ensemble_selector(f: dict) -> dict:
-    """``load_ensemble``'s arguments from a filter's ``ensemble: {model, alias | version}``."""
-    sel = f.get("ensemble")
-    if not isinstance(sel, dict) or "model" not in sel or not ({"alias", "version"} & set(sel)):
-        raise SpecError(
-            f"filter {f.get('name')}: ensemble must be {{model: ensemble-<spec>, alias: A}} "
-            f"(or version: N), got {sel!r}"
-        )
-    return {"name": sel["model"], "alias": sel.get("alias"), "version": sel.get("version")}
-
-
-def qp_settings(f: dict, spec) -> dict:
+def qp_settings(f: FilterSpec, spec: ClosedLoopSpec) -> dict:
     """A learned filter's QP: its own solver, fallback and metric, else the spec's; its margin
     (the operating point: rows ask a·u + b >= margin), 0 unless it names one; its correction
-    (``qp`` unless it names ``brake``; the scene's corrections are the policy's, so the QP's is ``qp``).
+    (``qp`` unless it names ``brake``; the scene's corrections are the policy's, so the QP's
+    is ``qp``).
     """
-    correction = correction_of(f)
+    correction = f.chosen_correction
     return {
-        "solver": f.get("solver", "auto"),
-        "fallback": f.get("fallback", spec.fallback),
-        "metric": f.get("metric", spec.metric),
-        "margin": f.get("margin", 0.0),
+        "solver": f.solver,
+        "fallback": f.fallback if f.fallback is not None else spec.fallback,
+        "metric": f.metric if f.metric is not None else spec.metric,
+        "margin": f.margin,
         "correction": "qp" if correction in SCENE_CORRECTIONS else correction,
     }
-
-
-def braking_rate(f: dict, rates: dict[str, dict[str, float]]) -> dict[str, float] | float:
-    """A braking baseline's rate: its matched target's on each split (``rate: match:F``:
-    {"ind": .., "ood": .., "all": ..}), else its own number.
-    """
-    return rates[f["name"]] if f["name"] in rates else float(f.get("rate", 0.1))
 
 
 def pooled_rate(rate: dict[str, float] | float) -> float:
@@ -201,44 +176,41 @@ def pooled_rate(rate: dict[str, float] | float) -> float:
 
 
 def build_policies(
-    spec, filters: list[dict], rates: dict[str, dict[str, float]]
+    spec: ClosedLoopSpec, filters: list[FilterSpec], rates: dict[str, dict[str, float]]
 ) -> dict[str, Policy]:
     """Every filter of ``filters`` by name; ``rates`` gives matched random-braking rates."""
     out: dict[str, Policy] = {}
     data = Path(spec.data)
     for f in filters:
-        kind = f.get("aggregation", "none")
+        kind = f.aggregation
         if kind == "none":
-            out[f["name"]] = Policy()
+            out[f.name] = Policy()
         elif kind == "no-accel":
-            out[f["name"]] = NoAccel()
+            out[f.name] = NoAccel()
         elif kind == "random-brake":
-            out[f["name"]] = RandomBrake(braking_rate(f, rates), correction_of(f), f["name"])
+            out[f.name] = RandomBrake(f.braking_rate(rates), f.chosen_correction, f.name)
         elif kind in RISK_KINDS:
-            out[f["name"]] = RiskBaseline(
+            out[f.name] = RiskBaseline(
                 *fit_risk_baseline(data, kind=kind),
-                pooled_rate(braking_rate(f, rates)),
-                correction_of(f),
+                pooled_rate(f.braking_rate(rates)),
+                f.chosen_correction,
                 objects=kind == "objects-risk",
             )
         elif kind == "oracle":
-            out[f["name"]] = Oracle(f.get("horizon_s"))
+            out[f.name] = Oracle(f.horizon_s)
         elif kind == "oracle-brake":
-            out[f["name"]] = OracleBrake(f.get("horizon_s"), correction_of(f))
+            out[f.name] = OracleBrake(f.horizon_s, f.chosen_correction)
         elif kind == ENSEMBLE:
-            ensemble = load_ensemble(**ensemble_selector(f))[0]
+            ensemble = load_ensemble(**f.ensemble.selector())[0]
             flt = ensemble.safety_filter(**qp_settings(f, spec), bounds=BOUNDS)
             models = ensemble.models
         else:
             refs, models = filter_members(f)
+            keys = [r.key for r in refs]
             flt = SafetyFilter(
-                models,
-                BOUNDS,
-                learned_aggregator(f, [r.key for r in refs]),
-                keys=[r.key for r in refs],
-                **qp_settings(f, spec),
+                models, BOUNDS, f.aggregator(keys), keys=keys, **qp_settings(f, spec)
             )
-        if kind not in BASELINES:  # a learned filter: a member, an aggregation or an ensemble
+        if not f.is_baseline:  # a learned filter: a member, an aggregation or an ensemble
             online = OnlineEmbedder(models, data)
-            out[f["name"]] = Learned(flt, online, spec.window, correction_of(f))
+            out[f.name] = Learned(flt, online, spec.window, f.chosen_correction)
     return out

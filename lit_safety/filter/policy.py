@@ -1,8 +1,8 @@
 """The interface of a closed-loop filter: what a ``Policy`` returns each step, the kinds of
 filter a spec may name, and the errors a spec raises.
 
-Below ``policies`` (the filters themselves), ``operating_point`` and ``risk_baselines``, which
-all build on it: imports run one way.
+Below ``filter_spec`` (a filter of the spec, typed), ``policies`` (the filters themselves),
+``operating_point`` and ``risk_baselines``, which all build on it: imports run one way.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lit_safety.aggregators import create_aggregator
+from lit_safety.aggregators import aggregator_names
 from lit_safety.config import ConfigError
 from lit_safety.data.simulator import BOUNDS, recovery_control
 from lit_safety.filter.safety_filter import ALIASES
@@ -39,16 +39,9 @@ def corrections_of(kind: str) -> tuple[str, ...]:
     return () if kind in BASELINES else LEARNED_CORRECTIONS
 
 
-def correction_of(f: dict) -> str | None:
-    """A filter's correction: its own, else its kind's default (the first it may name)."""
-    allowed = corrections_of(f.get("aggregation", "none"))
-    return f.get("correction", allowed[0] if allowed else None)
-
-
-def match_target(f: dict) -> str | None:
-    """The filter whose intervention rate ``f`` takes (``rate: match:F``), or None."""
-    rate = str(f.get("rate", ""))
-    return rate.removeprefix("match:") if rate.startswith("match:") else None
+def filter_kinds() -> list[str]:
+    """Every ``aggregation`` a closed-loop filter may name: the baselines, then the registry's."""
+    return [*BASELINES, ENSEMBLE, *ALIASES, *aggregator_names()]
 
 
 class SpecError(ConfigError):
@@ -91,32 +84,3 @@ class Policy:
 
     def act(self, env, views, u_ref: np.ndarray, ref_safe: bool) -> Step:
         return Step(u_ref)
-
-
-def learned_aggregator(f: dict, keys: list[str]):
-    """The registry's aggregator for a learned filter of the spec.
-
-    ``weighted`` takes ``weights`` (one per member, for example a fitted ensemble's);
-    ``consensus`` takes ``consensus: {m1: key, m2: key[, unsafe_acc: {key: accuracy}]}`` with
-    member keys ``name:version``, and M3 is the majority of every member of the filter.
-    """
-    kind = ALIASES.get(f["aggregation"], f["aggregation"])
-    if kind == "weighted":
-        if len(f.get("weights") or []) != len(keys):
-            raise SpecError(
-                f"filter {f['name']}: weighted needs {len(keys)} weights (one per member "
-                f"{keys}), got {f.get('weights')}"
-            )
-        return create_aggregator("weighted", weights=f["weights"])
-    if kind == "consensus":
-        c = f.get("consensus") or {}
-        missing = [k for k in (c.get("m1"), c.get("m2")) if k not in keys]
-        if missing:
-            raise SpecError(
-                f"filter {f['name']}: consensus m1 and m2 must be member keys of the "
-                f"filter ({keys}); not found: {missing}"
-            )
-        return create_aggregator(
-            "consensus", m1=c["m1"], m2=c["m2"], m3=keys, unsafe_acc=c.get("unsafe_acc")
-        )
-    return create_aggregator(kind)

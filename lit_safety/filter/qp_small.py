@@ -11,7 +11,9 @@ TOL = 1e-9  # on a unit-norm row, in box-scaled controls
 
 
 def scaled_rows(u_ref, A, b, lo, hi):
-    """``Scaled`` in pure Python for 2-D: (vx, vy, rows, cx, cy, scale), or None for a void zero row."""
+    """``Scaled`` in pure Python for 2-D: (vx, vy, rows, cx, cy, scale), or None for a void zero
+    row.
+    """
     cx, cy = (lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2
     s = max((hi[0] - lo[0]) / 2, (hi[1] - lo[1]) / 2, 2.2250738585072014e-308)
     rows = []

@@ -12,6 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from lit_safety.data.matching import HISTORY, control_history
+from lit_safety.data.objects import lines_objects
+from lit_safety.data.scenarios import read_scenarios
+from lit_safety.data.views import object_lines
 from lit_safety.ensembles.baselines import LEARNER, NAME, OBJECTS_NAME, features, true_proba
 from lit_safety.filter.policy import RISK_KINDS, Policy, SpecError, Step, intervene
 
@@ -61,20 +64,16 @@ class RiskBaseline(Policy):
 
 def scene_objects(env) -> np.ndarray:
     """The object features of the live scene, read through the lines a label file would hold."""
-    from lit_safety.data.objects import lines_objects
-    from lit_safety.data.views import object_lines
-
     e = env.unwrapped
     return lines_objects(object_lines(e.vehicle, e.road)).astype(np.float64)
 
 
 def risk_baseline_data(data: Path, kind: str = "control-risk"):
-    """(features, unsafe, training rows) of a dataset for a learned baseline of ``kind``: u_{t-4..t},
+    """(features, unsafe, training rows) of a dataset for a learned baseline of ``kind``:
+    u_{t-4..t},
     and for ``objects-risk`` every frame's object lines too. A ``SpecError`` where its labels
     cannot fit the learner; the closed loop calls it before any episode.
     """
-    from lit_safety.data.scenarios import read_scenarios
-
     s = read_scenarios(data)
     f = s.frames
     if "action_safe" not in f or f.action_safe.isna().any():

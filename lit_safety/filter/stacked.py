@@ -31,7 +31,9 @@ def _same(model, base: type, names: tuple[str, ...]) -> bool:
 
 
 def kind_of(model) -> str | None:
-    """The method kind ("cbf" or "dh"), or None where stacking would not be the member's own arithmetic."""
+    """The method kind ("cbf" or "dh"), or None where stacking would not be the member's own
+    arithmetic.
+    """
     if model.hparams.get("blind") or type(model.encoder) is not StateEncoder:
         return None
     if not _same(model, SafetyTask, ("encode", "normalised")):

@@ -18,6 +18,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from lit_safety.data.simulator import MOTION_TRAIL
+from lit_safety.data.views import observe, view_grid
 from lit_safety.filter.action_map import ActionMap
 
 
@@ -73,9 +75,6 @@ def highway_views(view_size: int = 64, motion_trail: tuple[float, ...] | None = 
     """The collector's camera views of a highway-env environment (``render_mode="rgb_array"``);
     ``motion_trail`` as the data was collected (``dataset.json``; the collector's default if None).
     """
-    from lit_safety.data.simulator import MOTION_TRAIL
-    from lit_safety.data.views import observe, view_grid
-
     grid = view_grid(view_size)
     trail = MOTION_TRAIL if motion_trail is None else motion_trail
     return lambda env: observe(env.unwrapped, grid, trail)

@@ -66,7 +66,9 @@ class ControlAffineCBF(SafetyTask):
         return b, grad
 
     def constraint(self, x: torch.Tensor, create_graph: bool = False):
-        """(a, b) in the data's control units: u is normalised inside, so a is divided by the scale."""
+        """(a, b) in the data's control units: u is normalised inside, so a
+        is divided by the scale.
+        """
         b_val, grad = self.barrier_and_grad(x, create_graph)
         return self.affine(grad, *self.dynamics(x), b_val)
 

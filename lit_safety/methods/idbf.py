@@ -17,7 +17,8 @@ class IDBF(ControlAffineCBF):
     def __init__(
         self,
         *args,
-        create_graph: bool = True,  # the derivative term trains B (false: the authors' detached bug)
+        # the derivative term trains B (false: the authors' detached bug)
+        create_graph: bool = True,
         **kwargs,
     ):
         super().__init__(*args, **kwargs)

@@ -37,7 +37,9 @@ class Pair:
 
 @dataclass(kw_only=True)
 class SweepSpec(DataConfig):
-    """Pools of members per (method, backbone[, head]) pair, over one data split (``DataConfig``)."""
+    """Pools of members per (method, backbone[, head]) pair, over one data
+    split (``DataConfig``).
+    """
 
     name: str
     pairs: list[Pair]
@@ -78,7 +80,8 @@ def _check_range(src: str, key: str, rule) -> None:
         extra = set(rule) - {"low", "high", "log", "choices", "int"}
         if extra:
             raise SweepError(
-                f"{src}: search.{key} has unknown field(s) {sorted(extra)}; use low/high/log/int or choices"
+                f"{src}: search.{key} has unknown field(s) {sorted(extra)}; use low/high/log/int "
+                "or choices"
             )
         if "choices" in rule:
             if not isinstance(rule["choices"], list) or not rule["choices"]:
@@ -132,7 +135,8 @@ def load_spec(path: str | os.PathLike) -> SweepSpec:
         bad = set(raw.get(section) or {}) - known
         if bad:
             raise SweepError(
-                f"{src}: {section} names unknown hyper-parameter(s) {sorted(bad)}; known: {sorted(known)}"
+                f"{src}: {section} names unknown hyper-parameter(s) {sorted(bad)}; known: "
+                f"{sorted(known)}"
             )
     for key, rule in (raw.get("search") or {}).items():
         _check_range(src, key, rule)

@@ -79,7 +79,9 @@ def end_orphan_runs(spec: SweepSpec, study) -> int:
     c = client()
     runs = c.search_runs(
         [experiment_id(spec.experiment_name)],
-        filter_string=f"tags.`optuna.study` = '{study.study_name}' and attributes.status = 'RUNNING'",
+        filter_string=(
+            f"tags.`optuna.study` = '{study.study_name}' and attributes.status = 'RUNNING'"
+        ),
     )
     ended = 0
     for run in runs:

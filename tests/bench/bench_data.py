@@ -1,4 +1,6 @@
-"""Data-side figures: backbone throughput, image decoding, one DataModule epoch at DeepAccident size."""
+"""Data-side figures: backbone throughput, image decoding, one DataModule epoch at DeepAccident
+size.
+"""
 
 from __future__ import annotations
 
@@ -141,7 +143,8 @@ def embed_pipeline(
         embed(data, model, tmp / "stores", batch_frames=8, workers=loaders, progress=False)
         got = images / (time.perf_counter() - t)
         print(
-            f"  {model.name:12s} ({model.preprocess.size} px, {loaders} workers): {got:6.1f} img/s; bare forward "
+            f"  {model.name:12s} ({model.preprocess.size} px, {loaders} workers): {got:6.1f} "
+            "img/s; bare forward "
             f"{forward:6.1f}, decode+preprocess {decode:5.1f} per process, bound {bound:6.1f} "
             f"img/s: {got / bound:4.0%} of the bound, {got / forward:4.0%} of the forward"
         )
@@ -153,7 +156,8 @@ def embed_pipeline(
             apart = images / (time.perf_counter() - t)
             print(
                 f"  {'':12s} decode+preprocess alone in {loaders} workers: {apart:6.1f} img/s "
-                f"({apart / decode:.2f}x one process, not {cores}x); against that decode the bound is "
+                f"({apart / decode:.2f}x one process, not {cores}x); against that decode the "
+                "bound is "
                 f"{1 / (1 / forward + 1 / apart):6.1f} img/s, and embed reaches "
                 f"{got * (1 / forward + 1 / apart):4.0%} of it"
             )
@@ -168,7 +172,8 @@ def embed_pipeline(
     embed(s, two, tmp / "together", batch_frames=8, workers=workers, progress=False)
     together = time.perf_counter() - t
     print(
-        f"  two 64 px backbones: one pass {together:.2f} s (each image decoded and preprocessed once), "
+        f"  two 64 px backbones: one pass {together:.2f} s (each image decoded and preprocessed "
+        "once), "
         f"a pass each {apart:.2f} s ({apart / together:.2f}x)"
     )
     shutil.rmtree(tmp, ignore_errors=True)
@@ -195,7 +200,8 @@ def datamodule_epoch(
     t = timed(epoch, 2)
     gb = emb.numel() * 2 / 1e9
     print(
-        f"SafetyDataModule epoch at DeepAccident size ({frames} frames x {cameras} cameras x {dim}, "
+        f"SafetyDataModule epoch at DeepAccident size ({frames} frames x {cameras} cameras x "
+        f"{dim}, "
         f"{gb:.2f} GB float16, {len(ds)} segments, batch {batch}): {t:.2f} s"
     )
 
@@ -280,7 +286,8 @@ def store_memory(frames: int = 57_000, cameras: int = 6, dim: int = 768) -> None
         )
         gb = frames * cameras * dim * 2 / 1e9
         print(
-            f"store memory, {frames} frames x {cameras} x {dim} float16 ({gb:.2f} GB), one epoch per worker:"
+            f"store memory, {frames} frames x {cameras} x {dim} float16 ({gb:.2f} GB), one epoch "
+            "per worker:"
         )
         ctx = mp.get_context("spawn")
         for copy in (True, False):
@@ -296,8 +303,10 @@ def store_memory(frames: int = 57_000, cameras: int = 6, dim: int = 768) -> None
                 label = "private copy (before)" if copy else "memory map (now)"
                 print(
                     f"  {label}, {n} worker(s): per worker peak RSS "
-                    f"{max(g['peak_rss'] for g in got):.2f} GB, PSS {max(g['pss'] for g in got):.2f} GB; "
-                    f"PSS of all workers {sum(g['pss'] for g in got):.2f} GB, of which the mapped store "
+                    f"{max(g['peak_rss'] for g in got):.2f} GB, PSS "
+                    f"{max(g['pss'] for g in got):.2f} GB; "
+                    f"PSS of all workers {sum(g['pss'] for g in got):.2f} GB, of which the mapped "
+                    "store "
                     f"{sum(g['mapped'] for g in got):.2f} GB",
                     flush=True,
                 )

@@ -22,7 +22,8 @@ def main() -> None:
         first = run_demo(cfg, log=lambda *a, **k: None)
         second = run_demo(cfg, log=lambda *a, **k: None)
     print(
-        "toy demo (3 scenario types x 4 episodes, 2 methods x 2 backbones, 2 trials each), seconds per stage:"
+        "toy demo (3 scenario types x 4 episodes, 2 methods x 2 backbones, 2 trials each), "
+        "seconds per stage:"
     )
     print(
         "  "
@@ -31,7 +32,8 @@ def main() -> None:
     )
     print(f"  second run (everything current): {sum(second.values()):.1f} s of stage work")
     print(
-        f"  peak resident memory: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB"
+        f"  peak resident memory: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} "
+        "MB"
     )
 
 

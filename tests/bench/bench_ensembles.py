@@ -1,4 +1,6 @@
-"""Ensemble cost at DeepAccident test size: filling the member-output cache, then the Table 1 grid."""
+"""Ensemble cost at DeepAccident test size: filling the member-output
+cache, then the Table 1 grid.
+"""
 
 from __future__ import annotations
 
@@ -9,8 +11,8 @@ import torch
 
 from lit_safety.data.synthetic import SyntheticDataModule
 from lit_safety.ensembles.build import Bank, table1
-from lit_safety.ensembles.outputs import Outputs, member_outputs
 from lit_safety.ensembles.spec import EnsembleSpec, MemberRef
+from lit_safety.outputs import Outputs, member_outputs
 from lit_safety.stats import Resamples, accuracy_intervals
 from lit_safety.train import TrainConfig, build_model
 
@@ -75,7 +77,8 @@ def main(segments: int = 8000) -> None:
     one = time.perf_counter() - t
     n_test = len(dm.splits["test"])
     print(
-        f"member-output cache: {one:.2f} s per member per split ({n_test} segments, 6 x 768, iDBF incl. ∇B); "
+        f"member-output cache: {one:.2f} s per member per split ({n_test} segments, 6 x 768, iDBF "
+        "incl. ∇B); "
         f"30 members x 3 splits ~ {one * 90:.0f} s, once"
     )
     bank, pools = fake_bank(segments)
@@ -100,9 +103,12 @@ def main(segments: int = 8000) -> None:
         rows = table1(spec, pools, bank)
         elapsed = time.perf_counter() - t
         print(
-            f"Table 1 from cached outputs, {segments} segments ({len(bank.resamples['test'].names)} scenarios) x 30 "
-            f"members, {len(rows)} rows ({label}), {RESAMPLES} scenario-level resamples, each ensemble row with "
-            f"its intervals, Δ vs mean and Δ vs best member: {elapsed:.2f} s (+ {draw:.2f} s to draw the counts once)"
+            f"Table 1 from cached outputs, {segments} segments "
+            f"({len(bank.resamples['test'].names)} scenarios) x 30 "
+            f"members, {len(rows)} rows ({label}), {RESAMPLES} scenario-level resamples, each "
+            "ensemble row with "
+            f"its intervals, Δ vs mean and Δ vs best member: {elapsed:.2f} s (+ {draw:.2f} s to "
+            "draw the counts once)"
         )
     # the lever: one counts matrix shared by every row, against a draw per interval (same figures)
     out = bank.splits["test"]
@@ -118,7 +124,8 @@ def main(segments: int = 8000) -> None:
     t_fresh = (time.perf_counter() - t) / 5
     assert a == b
     print(
-        f"one interval, {RESAMPLES} resamples: shared counts {1000 * t_shared:.1f} ms, a fresh draw each "
+        f"one interval, {RESAMPLES} resamples: shared counts {1000 * t_shared:.1f} ms, a fresh "
+        "draw each "
         f"{1000 * t_fresh:.1f} ms ({t_fresh / t_shared:.1f}x)"
     )
 

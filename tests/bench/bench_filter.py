@@ -1,4 +1,5 @@
-"""Filter latency per call (1, 5, 30 constraints) per solver, with cvxpy as the baseline a user would
+"""Filter latency per call (1, 5, 30 constraints) per solver, with cvxpy as the baseline a user
+would
 reach for; batched throughput for 10k states; closed-loop steps per second."""
 
 from __future__ import annotations
@@ -83,7 +84,8 @@ def main() -> None:
         f.filter(a, b, u_ref)
         dt = time.perf_counter() - t
         print(
-            f"  batched, {n} states x 5 members, {agg} ({solver}): {dt:.3f} s = {n / dt:,.0f} states/s"
+            f"  batched, {n} states x 5 members, {agg} ({solver}): {dt:.3f} s = {n / dt:,.0f} "
+            "states/s"
         )
 
     step_latency()
@@ -145,7 +147,8 @@ def step_latency() -> None:
 
     torch.set_num_threads(1)
     print(
-        "per-step latency, 1 thread, p50 / p99 in ms, quietest of 3 passes (window 5, 5 cameras x 256, batch 1):"
+        "per-step latency, 1 thread, p50 / p99 in ms, quietest of 3 passes (window 5, 5 cameras x "
+        "256, batch 1):"
     )
     backbone, note = ae_conv()
     views = [Image.fromarray(np.full((64, 64, 3), 90 + 20 * i, np.uint8)) for i in range(5)]
@@ -168,7 +171,10 @@ def step_latency() -> None:
         with torch.no_grad():
             s50, s99 = percentiles(partial(stacked, batch))
             l50, l99 = percentiles(partial(loop, batch), 100)
-        line = f"  {n:2d} members: heads stacked {s50:.2f} / {s99:.2f}, one at a time {l50:.2f} / {l99:.2f} ({l50 / s50:.1f}x)"
+        line = (
+            f"  {n:2d} members: heads stacked {s50:.2f} / {s99:.2f}, "
+            f"one at a time {l50:.2f} / {l99:.2f} ({l50 / s50:.1f}x)"
+        )
         for agg in ("average", "majority"):
             flt = SafetyFilter(members, (LO, HI), agg)
             h = flt.heads(batch)

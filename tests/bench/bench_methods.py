@@ -73,7 +73,8 @@ def main(segments: int = 11_400, cameras: int = 6, dim: int = 768) -> None:
         lightning_s = min(timer.times)
         raw_s = raw_epoch(model, dm.train_dataloader())
         print(
-            f"  {method:6s} {head:6s}: {lightning_s:5.2f} s/epoch with Lightning, {raw_s:5.2f} s as a plain "
+            f"  {method:6s} {head:6s}: {lightning_s:5.2f} s/epoch with Lightning, {raw_s:5.2f} s "
+            "as a plain "
             f"loop (Lightning/plain = {lightning_s / raw_s:.2f})"
         )
     threads = torch.get_num_threads()

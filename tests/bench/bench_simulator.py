@@ -2,7 +2,8 @@
 counterfactual labels) and one counterfactual rollout, in one process, alternating between
 highway-env as it is (rollouts copying every vehicle of the scene), with intersection rules
 that predict each vehicle once (the code before), with rollouts that copy the near vehicles
-only, and with the faster lane geometry and clips too (``traffic.speed_up``). All must write the same bytes. Timed in process CPU seconds (one
+only, and with the faster lane geometry and clips too (``traffic.speed_up``). All must write
+the same bytes. Timed in process CPU seconds (one
 thread): on this shared machine wall time varied by 40 % between passes of the same work."""
 
 from __future__ import annotations

@@ -191,7 +191,8 @@ def main(segments: int = 11_400, cameras: int = 6, dim: int = 768) -> None:
     one, two = grid_minutes(solo, grid, max_epochs), grid_minutes(both, grid, max_epochs) / 2
     two_median = grid_minutes(both, grid, max_epochs, median=True) / 2
     print(
-        f"  the paper's grid ({', '.join(PAPER_FILES)}: {sum(grid.values()):g} trials x {max_epochs} "
+        f"  the paper's grid ({', '.join(PAPER_FILES)}: {sum(grid.values()):g} trials x "
+        f"{max_epochs} "
         f"epochs; `latent` drawn from each file's choices), extrapolated from 1- and 3-epoch runs "
         f"of each kind (the quickest epoch): one process "
         f"({threads} threads) {one:.1f} min; 2 processes x 1 thread (`--workers 2`, the default "
@@ -201,7 +202,8 @@ def main(segments: int = 11_400, cameras: int = 6, dim: int = 768) -> None:
     dm.setup()
     seq, stk = stacked_speed(dm)
     print(
-        f"  5 DH members for 30 steps: {seq:.2f} s one after another, {stk:.2f} s stacked with torch.func.vmap "
+        f"  5 DH members for 30 steps: {seq:.2f} s one after another, {stk:.2f} s stacked with "
+        "torch.func.vmap "
         f"(stacked/sequential = {stk / seq:.2f})"
     )
 

@@ -1,5 +1,7 @@
 """Member outputs, computed once per (member, split) and then shared by every aggregation.
 
+Below both ``aggregators/`` and ``ensembles/``: each reads these, neither reads the other here.
+
 For each segment and frame a member gives B(x) (NaN for DH), the affine action constraint
 (a, b) and its value a·u + b at the logged control. Scoring follows the authors' rule: states on
 all T frames, actions on the first T-1.
@@ -14,6 +16,8 @@ from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
+
+from lit_safety.metrics import frames
 
 
 @dataclass
@@ -157,3 +161,26 @@ def cached(compute, name: str, context: str, cache_dir: Path | None) -> Outputs:
 def cached_outputs(model, loader, key: str, context: str, cache_dir: Path | None) -> Outputs:
     """``member_outputs`` through the cache, keyed by member, dataset and split."""
     return cached(lambda: member_outputs(model, loader, key), key, context, cache_dir)
+
+
+def labels(out: Outputs, kind: str) -> torch.Tensor:
+    """[S, T'] labels of the scored frames: bool, or int8 with -1 where an action is unscored
+    (not control-matched; ``stats.label_masks`` reads both).
+    """
+    f = frames(kind, out.action.shape[-1])
+    if kind == "state":
+        return out.state_safe[:, f]
+    if out.action_scored is None or bool(out.action_scored.all()):
+        return out.action_safe[:, f]
+    scored = out.action_scored[:, f]
+    return torch.where(
+        scored, out.action_safe[:, f].to(torch.int8), torch.tensor(-1, dtype=torch.int8)
+    )
+
+
+def member_decisions(out: Outputs, kind: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Decisions [N, S, T'] and the members they belong to (CBF members only for states)."""
+    t = out.action.shape[-1]
+    idx = torch.arange(out.n) if kind == "action" else torch.nonzero(out.is_cbf).flatten()
+    values = out.action if kind == "action" else out.state
+    return values[idx][..., frames(kind, t)] >= 0, idx
