@@ -35,6 +35,7 @@ from lit_safety.commands import (
     run_sweep,
 )
 from lit_safety.config import ConfigError, read_mapping
+from lit_safety.errors import UserError
 from lit_safety.help_text import field_help, parameter_help
 from lit_safety.method_flags import method_flag_groups
 
@@ -255,13 +256,8 @@ def normalise_argv(argv: list[str]) -> list[str]:
 
 
 def user_errors() -> tuple[type[Exception], ...]:
-    """The mistakes a user can fix, printed in one line with exit status 2."""
-    # each module is loaded by the runner that raises its error; only a failed command reads this
-    from lit_safety.backbones.base import MissingWeights
-    from lit_safety.data.labels import DataError
-    from lit_safety.members import RegistryUnavailable
-
-    return (DataError, MissingWeights, KeyError, RegistryUnavailable, ConfigError)
+    """The mistakes a user can fix, printed in one line with exit status 2 (``errors``)."""
+    return (UserError,)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -278,8 +274,7 @@ def main(argv: list[str] | None = None) -> None:
     except Exception as e:
         if not isinstance(e, user_errors()) or os.environ.get("LIT_SAFETY_DEBUG"):
             raise  # a bug, or the traceback asked for, for a bug report
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
-        print(f"lit-safety {command}: error: {msg}", file=sys.stderr)
+        print(f"lit-safety {command}: error: {e}", file=sys.stderr)
         print("  (LIT_SAFETY_DEBUG=1 shows the traceback)", file=sys.stderr)
         raise SystemExit(2) from None
 

@@ -15,8 +15,10 @@ from pathlib import Path
 
 import yaml
 
+from lit_safety.errors import UserError
 
-class ConfigError(ValueError):
+
+class ConfigError(UserError, ValueError):
     """A configuration value that cannot work: names the source, the field and what was expected."""
 
 

@@ -19,6 +19,7 @@ from pathlib import Path
 import pandas as pd
 from safetensors.torch import load_file, save_file
 
+from lit_safety.errors import DataError, UserError
 from lit_safety.locks import sqlite_init_lock
 from lit_safety.methods import create_method
 
@@ -28,7 +29,7 @@ MLRUNS = Path("mlruns")
 MEMBER_IN_MODEL = "artifacts/member"  # where an MLflow model of a member keeps its files
 
 
-class RegistryUnavailable(RuntimeError):
+class RegistryUnavailable(UserError, RuntimeError):
     """The MLflow tracking store cannot be reached."""
 
 
@@ -201,7 +202,7 @@ def read_format_json(path: Path, what: str, version: int) -> dict:
         raise FileNotFoundError(f"{path}: not a saved {what} (no {path.name})")
     config = json.loads(path.read_text())
     if config.get("format") != version:
-        raise ValueError(f"{path}: {what} format {config.get('format')}, expected {version}")
+        raise DataError(f"{path}: {what} format {config.get('format')}, expected {version}")
     return config
 
 
@@ -244,7 +245,7 @@ def download_version(name: str, version: str | int | None = None, alias: str | N
     elif version is not None:
         mv = c.get_model_version(name, str(version))
     else:
-        raise ValueError("give a version or an alias")
+        raise UserError("give a version or an alias")
     return Path(mlflow.artifacts.download_artifacts(artifact_uri=mv.source)), mv
 
 

@@ -14,6 +14,8 @@ from collections.abc import Callable
 from importlib.metadata import entry_points
 from typing import Any
 
+from lit_safety.errors import UnknownName
+
 
 class Registry:
     def __init__(self, kind: str, package: str):
@@ -49,7 +51,7 @@ class Registry:
         self.discover()
         if name not in self._entries:
             known = ", ".join(sorted(self._entries)) or "none"
-            raise KeyError(f"unknown {self.kind} {name!r}; known: {known}")
+            raise UnknownName(f"unknown {self.kind} {name!r}; known: {known}")
         return self._entries[name]
 
     def create(self, name: str, **kwargs: Any) -> Any:

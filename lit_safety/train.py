@@ -23,6 +23,7 @@ from pathlib import Path
 import lightning as L
 
 from lit_safety.data.datamodule import SafetyDataModule
+from lit_safety.errors import UnknownName
 from lit_safety.help_text import parameter_help
 from lit_safety.members import (
     RegistryUnavailable,
@@ -73,7 +74,7 @@ class KeepBest(L.Callback):
 
 def build_model(cfg: TrainConfig, dm: SafetyDataModule):
     if cfg.backbone not in dm.embed_dims:
-        raise KeyError(
+        raise UnknownName(
             f"the datamodule has no embeddings of backbone {cfg.backbone!r}; has "
             f"{sorted(dm.embed_dims)}"
         )

@@ -15,6 +15,7 @@ from lit_safety.config import (
     require_name,
     require_positive,
 )
+from lit_safety.errors import UnknownName
 from lit_safety.methods import method_class, method_names
 
 DATA_KEYS = {"backbone", "embed_dim", "num_cameras", "control_dim", "control_scale"}
@@ -45,7 +46,7 @@ class TrainConfig(DataConfig):
         own = {f.name for f in fields(cls)}
         method = raw.get("method", cls.method)
         if method not in method_names():
-            raise KeyError(f"{source}: unknown method {method!r}; known: {method_names()}")
+            raise UnknownName(f"{source}: unknown method {method!r}; known: {method_names()}")
         allowed = method_class(method).hyperparameter_names() - DATA_KEYS
         hparams = dict(raw.get("hparams", {}))
         out = {}
@@ -55,13 +56,13 @@ class TrainConfig(DataConfig):
             elif k in allowed:
                 hparams[k] = v
             elif k != "hparams":
-                raise KeyError(
+                raise UnknownName(
                     f"{source}: unknown key {k!r}; config keys: {sorted(own)}, "
                     f"{method} hyper-parameters: {sorted(allowed)}"
                 )
         bad = sorted(set(hparams) - allowed)
         if bad:
-            raise KeyError(
+            raise UnknownName(
                 f"{source}: unknown hyper-parameter(s) {bad} for {method}; known: {sorted(allowed)}"
             )
         cfg = cls(**out, hparams=hparams)

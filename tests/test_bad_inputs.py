@@ -164,6 +164,47 @@ CLOSED_LOOP = [
         {"filters": [{"name": "m", "aggregation": "random-brake", "horizon_s": 2.0}]},
         "filter m: horizon_s: expected a positive number of seconds, on an oracle",
     ),
+    (
+        {"filters": [{"name": "r", "aggregation": "random-brake", "rate": 1.5}]},
+        "filter r: rate: expected a share of steps in [0, 1], or match:F",
+    ),
+    (
+        {"filters": [{"name": "r", "aggregation": "random-brake", "rate": "often"}]},
+        "filter r: rate: expected a share of steps in [0, 1]",
+    ),
+    (
+        {"filters": [{"name": "m", "aggregation": "average", "members": [], "solver": "gurobi"}]},
+        "filter m: solver: expected one of",
+    ),
+    (
+        {"filters": [{"name": "m", "aggregation": "average", "members": [], "fallback": "swerve"}]},
+        "filter m: fallback: expected one of ('brake', 'keep-steering', 'corner')",
+    ),
+    (
+        {"filters": [{"name": "m", "aggregation": "average", "members": [], "metric": "l1"}]},
+        "filter m: metric: expected one of ('box', 'euclidean', 'longitudinal')",
+    ),
+    ({"metric": "l1"}, "cl.yaml: metric: expected one of"),
+    ({"fallback": "swerve"}, "cl.yaml: fallback: expected one of"),
+    (
+        {"filters": [{"name": "a", "aggregation": "no-accel"}, {"name": "a"}]},
+        "filters: each name once; named twice: ['a']",
+    ),
+    ({"filters": [{"aggregation": "no-accel"}]}, "filters: name: expected a name for each filter"),
+    ({"filters": ["none"]}, "filters: expected a mapping per filter, got 'none'"),
+    ({"filters": {"none": {}}}, "filters: expected a list of filters"),
+    (
+        {"filters": [{"name": "c", "aggregation": "consensus", "members": [], "consensus": [1]}]},
+        "filter c: consensus must be {m1: key, m2: key",
+    ),
+    (
+        {"filters": [{"name": "e", "ensemble": {"model": "e", "alias": "a", "pool": "p"}}]},
+        "filter e: ensemble must be {model: ensemble-<spec>, alias: A}",
+    ),
+    (
+        {"filters": [{"name": "e", "calibration": {"rate": 0.1}}]},
+        "filter e: unknown key(s) ['calibration']",
+    ),
 ]
 
 

@@ -11,9 +11,6 @@ PACKAGE = Path(__file__).resolve().parents[1] / "lit_safety"
 CLI_START = "the CLI parses and prints help without torch, pandas, MLflow or Lightning"
 # (importer, imported): why the import waits for the function that needs it
 DEFERRED = {
-    ("lit_safety.cli", "lit_safety.backbones.base"): CLI_START,
-    ("lit_safety.cli", "lit_safety.data.labels"): CLI_START,
-    ("lit_safety.cli", "lit_safety.members"): CLI_START,
     ("lit_safety.config", "lit_safety.data.scenarios"): CLI_START,
     ("lit_safety.config", "lit_safety.data.datamodule"): CLI_START,
     ("lit_safety.commands", "lit_safety.data.highway"): CLI_START,

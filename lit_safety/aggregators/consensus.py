@@ -13,6 +13,7 @@ import torch
 
 from lit_safety.aggregators.base import Aggregator, Decision, Selection, unsafe_votes
 from lit_safety.aggregators.voting import majority
+from lit_safety.errors import UnknownName
 from lit_safety.outputs import Outputs, labels
 from lit_safety.registry import AGGREGATORS
 from lit_safety.stats import class_accuracies
@@ -34,7 +35,7 @@ class Consensus(Aggregator):
         index = {k: i for i, k in enumerate(members)}
         missing = [k for k in (self.m1, self.m2, *self.m3) if k not in index]
         if missing:
-            raise KeyError(f"consensus members {missing} are not among the members {members}")
+            raise UnknownName(f"consensus members {missing} are not among the members {members}")
         return index
 
     def fit(self, val: Outputs) -> None:

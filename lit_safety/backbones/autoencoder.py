@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from lit_safety.backbones.base import Backbone, MissingWeights, Preprocess, weights_dir
 from lit_safety.data.objects import frames_objects
+from lit_safety.errors import DataError
 from lit_safety.registry import BACKBONES
 
 AE_NAME = "ae-conv"
@@ -179,7 +180,7 @@ def pretrain_on(
         else np.arange(len(frames))
     )
     if len(pool) == 0:
-        raise ValueError(f"{scenarios.root}: no frames in the scenarios to pre-train on")
+        raise DataError(f"{scenarios.root}: no frames in the scenarios to pre-train on")
     rows = rng.choice(pool, size=min(max_frames, len(pool)), replace=False)
     used = sorted(set(frames.scenario.iloc[rows]))
     prep = Preprocess(64, (0.5,) * 3, (0.5,) * 3)

@@ -16,6 +16,8 @@ import torch
 from PIL import Image
 from torch import nn
 
+from lit_safety.errors import UserError
+
 IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
 CLIP_MEAN, CLIP_STD = (0.48145466, 0.4578275, 0.40821073), (0.26862954, 0.26130258, 0.27577711)
 
@@ -26,7 +28,7 @@ def weights_dir() -> Path:
     return Path(os.environ.get("LIT_SAFETY_WEIGHTS", default))
 
 
-class MissingWeights(FileNotFoundError):
+class MissingWeights(UserError, FileNotFoundError):
     """A backbone's weights are not on this machine; the message says how to get them."""
 
 

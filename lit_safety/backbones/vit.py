@@ -19,6 +19,7 @@ from lit_safety.backbones.base import (
     weights_dir,
 )
 from lit_safety.config import ConfigError
+from lit_safety.errors import DataError
 from lit_safety.registry import BACKBONES
 
 if TYPE_CHECKING:  # annotations only: transformers loads when a ViT is built
@@ -129,7 +130,7 @@ class VC1(ViTBackbone):
         try:  # weights_only: loading a checkpoint never runs code from it
             checkpoint = torch.load(path, map_location="cpu", weights_only=True)
         except pickle.UnpicklingError as e:
-            raise ValueError(
+            raise DataError(
                 f"{path}: holds more than tensors, so it is not loaded ({e}). Save only its "
                 "'model' state dict (torch.save({'model': sd}, path)) from a trusted session."
             ) from None
@@ -137,7 +138,7 @@ class VC1(ViTBackbone):
         legacy = "encoder.layer.0.layernorm_before.weight" in self.model.state_dict()
         missing, _ = self.model.load_state_dict(timm_vit_to_hf(state, legacy), strict=False)
         if missing:
-            raise ValueError(f"{path}: converted VC-1 checkpoint lacks {missing[:5]}")
+            raise DataError(f"{path}: converted VC-1 checkpoint lacks {missing[:5]}")
 
 
 @BACKBONES.register("random-vit")

@@ -35,6 +35,7 @@ from lit_safety.data.store import (
     store_path,
     write_json,
 )
+from lit_safety.errors import UserError
 from lit_safety.locks import file_lock
 
 PRECISIONS = {"32": None, "16-mixed": torch.float16, "bf16-mixed": torch.bfloat16}
@@ -68,7 +69,7 @@ def embed(
     """
     i, n = shard
     if not 0 <= i < n:
-        raise ValueError(f"shard {i}/{n}: expected 0 <= i < n")
+        raise UserError(f"shard {i}/{n}: expected 0 <= i < n")
     backbones = list(backbone) if isinstance(backbone, list | tuple) else [backbone]
     dev = torch.device(device)
     part = "" if n == 1 else f".{i}of{n}"
@@ -96,9 +97,7 @@ def resolve_precision(precision: str, device: torch.device, backbone) -> str:
         mixed_ok = getattr(backbone, "mixed_precision", True)
         return "16-mixed" if device.type == "cuda" and mixed_ok else "32"
     if precision not in PRECISIONS:
-        raise ValueError(
-            f"precision {precision!r}: expected auto or one of {', '.join(PRECISIONS)}"
-        )
+        raise UserError(f"precision {precision!r}: expected auto or one of {', '.join(PRECISIONS)}")
     return precision
 
 

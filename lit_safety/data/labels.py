@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from lit_safety.errors import DataError
+
 NORMAL, COLLISION, PRE_COLLISION = 0, 1, 2
 LABEL_NAMES = {NORMAL: "normal", COLLISION: "collision", PRE_COLLISION: "pre-collision"}
 REVISED_COLUMNS = ("type", "agent", "trajectory", "start", "end", "collision")
@@ -33,10 +35,6 @@ COUNTERFACTUAL = (
 def town_of(scenario: str) -> str:
     """DeepAccident names scenarios ``Town04_type001_…``; the town is the prefix."""
     return scenario.split("_", 1)[0]
-
-
-class DataError(ValueError):
-    """Bad input on disk; the message names the file, the field and what was expected."""
 
 
 def read_json_mapping(path) -> dict:

@@ -135,7 +135,7 @@ def strided_segments(
         rows = np.flatnonzero(scenario_of_frame == scenario)
         lo, hi = rows.min(), rows.max() + 1
         if hi - lo != len(rows):
-            raise ValueError(f"scenario {scenario}: its frames are not contiguous")
+            raise DataError(f"scenario {scenario}: its frames are not contiguous")
         town, split = g.town.iloc[0], g.split.iloc[0]
         for first in range(lo, hi - window + 1, stride):
             s, a = state_safe[first : first + window], action_safe[first : first + window - 1]

@@ -20,6 +20,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from lit_safety.errors import UnknownName
+
 # "offscreen" keeps pygame rendering; "dummy" would blank every frame.
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
@@ -47,7 +49,7 @@ def make_env(scenario_type: str, policy_hz: int, sim_hz: int, seconds: float, ve
 
     known = (*IND_TYPES, *OOD_TYPES)
     if scenario_type not in known:
-        raise ValueError(f"unknown scenario type {scenario_type!r}; known: {', '.join(known)}")
+        raise UnknownName(f"unknown scenario type {scenario_type!r}; known: {', '.join(known)}")
     spec = gym.spec(f"{scenario_type}-v0")
     base = gym.envs.registration.load_env_creator(spec.entry_point)
 

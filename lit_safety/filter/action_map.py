@@ -16,8 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lit_safety.errors import UserError
 
-class UnitMismatch(ValueError):
+
+class UnitMismatch(UserError, ValueError):
     """The filter's controls and the environment's actions cannot be matched."""
 
 

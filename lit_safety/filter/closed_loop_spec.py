@@ -10,7 +10,7 @@ from dataclasses import dataclass, field, replace
 
 from lit_safety.config import load_config, require, require_name, require_positive
 from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
-from lit_safety.filter.filter_spec import FilterSpec
+from lit_safety.filter.filter_spec import FilterSpec, check_qp_settings
 from lit_safety.filter.policy import SpecError
 
 
@@ -56,6 +56,7 @@ class ClosedLoopSpec:
             "a fraction in [0, 1]",
             v,
         )
+        check_qp_settings(path, "", self.fallback, self.metric)
         for split, types in self.scenario_types.items():
             bad = [t for t in types if t not in (*IND_TYPES, *OOD_TYPES)]
             if bad:

@@ -12,6 +12,7 @@ from PIL import Image
 
 from lit_safety.backbones import create_backbone
 from lit_safety.data.store import EmbeddingStore
+from lit_safety.errors import DataError
 
 
 class OnlineEmbedder:
@@ -30,7 +31,7 @@ class OnlineEmbedder:
             backbone = create_backbone(name)
             manifest = EmbeddingStore(Path(data_root) / "embeddings" / name).manifest
             if manifest["weights_hash"] != backbone.weights_hash():
-                raise ValueError(
+                raise DataError(
                     f"{name}: weights {backbone.weights_hash()} differ from those that made the "
                     f"training embeddings ({manifest['weights_hash']})"
                 )

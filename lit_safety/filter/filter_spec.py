@@ -19,7 +19,8 @@ from lit_safety.filter.policy import (
     corrections_of,
     filter_kinds,
 )
-from lit_safety.filter.safety_filter import ALIASES
+from lit_safety.filter.qp import FALLBACKS, available_solvers
+from lit_safety.filter.safety_filter import ALIASES, METRICS
 
 RATE = "rate:"  # margin: rate:q, the margin that intervenes on a share q of the training frames
 MATCH = "match:"  # rate: match:F, filter F's own intervention rate
@@ -45,6 +46,17 @@ def check_margin(margin) -> bool:
     return q is not None and 0 < q < 1
 
 
+def check_qp_settings(source: str, where: str, fallback, metric) -> None:
+    """A QP's fallback and metric, where given, are among the filter's (``qp.FALLBACKS``,
+    ``safety_filter.METRICS``); ``where`` prefixes the field (a filter, or none for the spec's).
+    """
+    prefix = f"{where}: " if where else ""
+    if fallback is not None:
+        require(fallback in FALLBACKS, source, f"{prefix}fallback", f"one of {FALLBACKS}", fallback)
+    if metric is not None:
+        require(metric in METRICS, source, f"{prefix}metric", f"one of {METRICS}", metric)
+
+
 @dataclass(frozen=True)
 class EnsembleRef:
     """A registered ensemble: ``{model: ensemble-<spec>, alias: A}`` (or ``version: N``)."""
@@ -54,7 +66,7 @@ class EnsembleRef:
     version: int | str | None = None
 
     @classmethod
-    def parse(cls, name: str, raw) -> EnsembleRef:
+    def parse(cls, source: str, name: str, raw) -> EnsembleRef:
         keys = set(raw) if isinstance(raw, dict) else set()
         if (
             "model" not in keys
@@ -62,7 +74,7 @@ class EnsembleRef:
             or keys - {"model", "alias", "version"}
         ):
             raise SpecError(
-                f"filter {name}: ensemble must be {{model: ensemble-<spec>, alias: A}} "
+                f"{source}: filter {name}: ensemble must be {{model: ensemble-<spec>, alias: A}} "
                 f"(or version: N), got {raw!r}"
             )
         return cls(**raw)
@@ -81,11 +93,11 @@ class Consensus:
     unsafe_acc: dict[str, float] | None = None  # each member's unsafe accuracy, by key
 
     @classmethod
-    def parse(cls, name: str, raw) -> Consensus:
+    def parse(cls, source: str, name: str, raw) -> Consensus:
         allowed = {f.name for f in fields(cls)}
         if not isinstance(raw, dict) or set(raw) - allowed:
             raise SpecError(
-                f"filter {name}: consensus must be {{m1: key, m2: key[, unsafe_acc: "
+                f"{source}: filter {name}: consensus must be {{m1: key, m2: key[, unsafe_acc: "
                 f"{{key: accuracy}}]}}, got {raw!r}"
             )
         return cls(**raw)
@@ -142,14 +154,14 @@ class FilterSpec:
             raise SpecError(f"{source}: filter {name}: unknown key(s) {sorted(unknown)}")
         values = dict(raw)
         if "ensemble" in values:  # a registered ensemble brings its own aggregation
-            values["ensemble"] = EnsembleRef.parse(name, values["ensemble"])
+            values["ensemble"] = EnsembleRef.parse(source, name, values["ensemble"])
             if values.setdefault("aggregation", ENSEMBLE) != ENSEMBLE or "members" in values:
                 raise SpecError(
                     f"{source}: filter {name}: an ensemble filter takes its "
                     "members and aggregation from the registered ensemble"
                 )
         if values.get("consensus") is not None:
-            values["consensus"] = Consensus.parse(name, values["consensus"])
+            values["consensus"] = Consensus.parse(source, name, values["consensus"])
         f = cls(**values)
         f.check(source)
         return f
@@ -205,6 +217,14 @@ class FilterSpec:
                 "a share of steps in [0, 1], or match:F (filter F's own rate)",
                 self.rate,
             )
+        check_qp_settings(source, where, self.fallback, self.metric)
+        require(
+            self.solver in available_solvers(),
+            source,
+            f"{where}: solver",
+            f"one of {available_solvers()}",
+            self.solver,
+        )
         if self.pools is not None:
             self.check_pools(source)
 

@@ -6,6 +6,7 @@ A method is one file in this folder that registers a ``SafetyTask`` subclass wit
 
 from __future__ import annotations
 
+from lit_safety.errors import UnknownName
 from lit_safety.registry import METHODS
 
 __all__ = ["METHODS", "create_method", "method_class", "method_names"]
@@ -21,7 +22,7 @@ def create_method(name: str, **hparams):
     known = cls.hyperparameter_names()
     unknown = sorted(set(hparams) - set(known))
     if unknown:
-        raise KeyError(
+        raise UnknownName(
             f"unknown hyper-parameter(s) {unknown} for method {name!r}; known: {sorted(known)}"
         )
     return cls(**hparams)

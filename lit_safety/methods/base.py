@@ -15,6 +15,7 @@ import torch
 from torch import nn
 from torchmetrics.classification import MulticlassRecall
 
+from lit_safety.errors import UnknownName
 from lit_safety.methods.encoder import StateEncoder
 
 HEADS = {"member": (64, 64), "deeper": (95,) * 5, "wider": (220, 220)}
@@ -185,7 +186,7 @@ class SafetyTask(L.LightningModule):
     def encode(self, batch: dict) -> torch.Tensor:
         name = self.hparams.backbone
         if name not in batch["embeddings"]:
-            raise KeyError(
+            raise UnknownName(
                 f"batch has no embeddings of backbone {name!r}; has {sorted(batch['embeddings'])}"
             )
         emb = batch["embeddings"][name]

@@ -1,0 +1,21 @@
+"""The refusals a user can fix: every one is a ``UserError``.
+
+The command line prints a ``UserError`` in one line, naming the file or the field and what was
+expected, and exits 2; anything else is a bug and keeps its traceback. This module imports
+nothing, so that the CLI can tell the two apart without loading torch, pandas or MLflow.
+"""
+
+
+class UserError(Exception):
+    """A mistake in what the user gave (a file, a value, a name), not in the code."""
+
+
+class UnknownName(UserError, KeyError):
+    """A name no registry, pool or spec knows (a ``KeyError`` too, for callers that catch one)."""
+
+    def __str__(self) -> str:  # a KeyError quotes its message; this one reads as written
+        return str(self.args[0]) if self.args else ""
+
+
+class DataError(UserError, ValueError):
+    """Bad input on disk; the message names the file, the field and what was expected."""
