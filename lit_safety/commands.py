@@ -78,6 +78,9 @@ class SummaryConfig(DataConfig):
     """The data module's summary of a dataset."""
 
     backbones: list[str] = field(default_factory=lambda: ["random-vit"])  # whose stores to read
+    # read every image again and name those changed in place since their digests were cached
+    # (the dataset hash trusts an unchanged size and mtime), and the stores they leave stale
+    verify: bool = False
 
 
 @dataclass
@@ -174,6 +177,8 @@ def run_summary(cfg: SummaryConfig) -> None:
     import pandas as pd
 
     cfg.check_data("data")
+    if cfg.verify:
+        return run_verify(cfg)
     dm = cfg.datamodule(cfg.backbones)
     dm.setup()
     s = dm.scenarios
@@ -185,6 +190,37 @@ def run_summary(cfg: SummaryConfig) -> None:
     print(f"backbones: {dm.embed_dims}")
     with pd.option_context("display.max_rows", 200):
         print(dm.summary())
+
+
+def run_verify(cfg: SummaryConfig) -> None:
+    """``data --verify``: every image's bytes against its cached digest, then every store."""
+    from lit_safety.data.digests import verify_digests
+    from lit_safety.data.labels import DataError
+    from lit_safety.data.store import EmbeddingStore
+
+    s = cfg.scenarios()
+
+    def shown(done: int, total: int) -> None:
+        if done % 5000 == 0 or done == total:
+            print(f"[data] verified {done}/{total} images", flush=True)
+
+    changed = verify_digests(s.root, s.images, shown)
+    stale = []
+    for folder in sorted(
+        (Path(cfg.store_root) if cfg.store_root else s.root / "embeddings").glob("*")
+    ):
+        if (folder / "manifest.json").exists():
+            store = EmbeddingStore(folder, backbone=folder.name)
+            if store.dataset_hash != s.content_hash():
+                stale.append(folder.name)
+    print(f"[data] {s.root}: {len(s.images)} images, dataset hash {s.content_hash()}")
+    if changed:
+        raise DataError(
+            f"{s.root}: {len(changed)} image(s) changed in place since their digests were taken: "
+            f"{', '.join(changed[:10])}{' ...' if len(changed) > 10 else ''}; stale stores: "
+            f"{', '.join(stale) or 'none'} (run `lit-safety embed` again)"
+        )
+    print(f"[data] every image matches its digest; stale stores: {', '.join(stale) or 'none'}")
 
 
 def run_train(cfg: TrainConfig) -> None:  # noqa: F821
@@ -328,7 +364,10 @@ EXAMPLES = {
         "lit-safety embed --data /data/DeepAccident --backbone clip --weights "
         "~/weights/clip-vit-b32",
     ],
-    "data": ["lit-safety data --data data/highway-demo --backbones ae-conv"],
+    "data": [
+        "lit-safety data --data data/highway-demo --backbones ae-conv",
+        "lit-safety data --data data/highway-demo --verify true    # every image's bytes",
+    ],
     "train": [
         "lit-safety train --method idbf --backbone ae-conv --seed 42 --data data/highway-demo",
         "lit-safety train --config member.yaml --seed 3 --lr 0.003",

@@ -10,16 +10,14 @@ from __future__ import annotations
 
 import os
 import re
-from dataclasses import MISSING, dataclass, field, fields
+import types
+import typing
+from dataclasses import MISSING, dataclass, field, fields, is_dataclass
 from pathlib import Path
 
 import yaml
 
-from lit_safety.errors import UserError
-
-
-class ConfigError(UserError, ValueError):
-    """A configuration value that cannot work: names the source, the field and what was expected."""
+from lit_safety.errors import ConfigError, read_text
 
 
 def require(ok: bool, source: str, field: str, expected: str, got) -> None:
@@ -48,6 +46,10 @@ def require_name(source: str, field: str, name) -> None:
     require(ok, source, field, "a name of letters, digits and _ . + - (no path)", name)
 
 
+# libyaml's safe loader where PyYAML was built with it: the same documents, 10x faster to read
+SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def read_mapping(path: str | os.PathLike, allowed: set[str], error: type[Exception]) -> dict:
     """The YAML mapping in ``path``; ``error`` names the file for anything
     else or an unknown key.
@@ -55,7 +57,7 @@ def read_mapping(path: str | os.PathLike, allowed: set[str], error: type[Excepti
     if not Path(path).is_file():
         raise error(f"{path}: no such file")
     try:
-        raw = yaml.safe_load(Path(path).read_text())
+        raw = yaml.load(read_text(path, error), Loader=SAFE_LOADER)
     except yaml.YAMLError as e:
         raise error(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
     if not isinstance(raw, dict):
@@ -64,6 +66,54 @@ def read_mapping(path: str | os.PathLike, allowed: set[str], error: type[Excepti
     if unknown:
         raise error(f"{path}: unknown key(s) {sorted(unknown)}; allowed: {sorted(allowed)}")
     return raw
+
+
+def matches(value, hint) -> bool:
+    """Whether a YAML value has a field's annotated type: str, bool, int, float (an int too),
+    ``list[X]``, ``dict[K, V]``, unions and ``None``; a type this does not know passes.
+    """
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(matches(value, a) for a in args)
+    if hint is type(None):
+        return value is None
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint in (int, float):
+        return is_number(value) and (hint is float or isinstance(value, int))
+    if hint is str:
+        return isinstance(value, str)
+    if origin is list or hint is list:
+        return isinstance(value, list) and all(matches(v, args[0]) for v in value if args)
+    if origin is dict or hint is dict:
+        if not isinstance(value, dict):
+            return False
+        return not args or all(
+            matches(k, args[0]) and matches(v, args[1]) for k, v in value.items()
+        )
+    return True
+
+
+def describe(hint) -> str:
+    """A field's type in a message: ``list[str]``, ``int | None``; a dataclass is a mapping."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " | ".join(map(describe, args))
+    if args:
+        return f"{origin.__name__}[{', '.join(map(describe, args))}]"
+    if hint is type(None):
+        return "null"
+    return "mapping" if is_dataclass(hint) else getattr(hint, "__name__", str(hint))
+
+
+def check_types(source: str, cls: type, raw: dict, error: type[Exception]) -> None:
+    """Each value of ``raw`` has its field's annotated type (``matches``), before ``cls`` is
+    built from it: a retyped value is named, not a ``TypeError`` deep in a job.
+    """
+    hints = typing.get_type_hints(cls)
+    for key, value in raw.items():
+        if key in hints and not matches(value, hints[key]):
+            raise error(f"{source}: {key}: expected {describe(hints[key])}, got {value!r}")
 
 
 def load_config(path: str | os.PathLike, cls: type, error: type[Exception] = ConfigError):
@@ -78,6 +128,7 @@ def load_config(path: str | os.PathLike, cls: type, error: type[Exception] = Con
     missing = required - set(raw)
     if missing:
         raise error(f"{path}: missing key(s) {sorted(missing)}")
+    check_types(str(path), cls, raw, error)
     cfg = cls(**raw, **({"source": str(path)} if "source" in names else {}))
     if hasattr(cfg, "check"):
         cfg.check(str(path))

@@ -10,6 +10,10 @@ class UserError(Exception):
     """A mistake in what the user gave (a file, a value, a name), not in the code."""
 
 
+class ConfigError(UserError, ValueError):
+    """A configuration value that cannot work: names the source, the field and what was expected."""
+
+
 class UnknownName(UserError, KeyError):
     """A name no registry, pool or spec knows (a ``KeyError`` too, for callers that catch one)."""
 
@@ -19,3 +23,11 @@ class UnknownName(UserError, KeyError):
 
 class DataError(UserError, ValueError):
     """Bad input on disk; the message names the file, the field and what was expected."""
+
+
+def read_text(path, error: type[UserError] = DataError) -> str:
+    """A text file's contents; bytes that are not UTF-8 are an ``error`` naming the file."""
+    try:
+        return open(path, encoding="utf-8").read()  # noqa: SIM115 (closed as it is read)
+    except UnicodeDecodeError as e:
+        raise error(f"{path}: not a text file (byte {e.start} is not UTF-8)") from None

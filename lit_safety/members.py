@@ -19,7 +19,7 @@ from pathlib import Path
 import pandas as pd
 from safetensors.torch import load_file, save_file
 
-from lit_safety.errors import DataError, UserError
+from lit_safety.errors import ConfigError, DataError, UserError
 from lit_safety.locks import sqlite_init_lock
 from lit_safety.methods import create_method
 
@@ -245,7 +245,7 @@ def download_version(name: str, version: str | int | None = None, alias: str | N
     elif version is not None:
         mv = c.get_model_version(name, str(version))
     else:
-        raise UserError("give a version or an alias")
+        raise ConfigError("give a version or an alias")
     return Path(mlflow.artifacts.download_artifacts(artifact_uri=mv.source)), mv
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from lit_safety.errors import UserError
+from lit_safety.errors import ConfigError
 from lit_safety.metrics import frames
 
 
@@ -62,7 +62,7 @@ class Outputs:
         first = parts[0]
         for p in parts[1:]:
             if not torch.equal(p.segment, first.segment):
-                raise UserError(
+                raise ConfigError(
                     "members were scored on different segments; use one dataset and split seed"
                 )
         cat = lambda k: torch.cat([getattr(p, k) for p in parts])  # noqa: E731

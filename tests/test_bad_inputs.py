@@ -1,17 +1,46 @@
 """Bad input on the command line: exit 2, one message naming the field and what was expected,
 no traceback, and nothing written. Each case runs before any data is read or any work starts."""
 
+import re
+
 import pytest
 import yaml
 
 from lit_safety.cli import main
 
 
+def checksums(root) -> dict[str, str]:
+    """Every file under ``root`` (but the digest cache a read may refresh) by content."""
+    import hashlib
+    from pathlib import Path
+
+    return {
+        str(p.relative_to(root)): hashlib.blake2b(p.read_bytes(), digest_size=16).hexdigest()
+        for p in sorted(Path(root).rglob("*"))
+        if p.is_file() and p.name != ".image_digests.json"
+    }
+
+
+TEST_FOLDER: list = []  # the running test's tmp_path: every file a case made before it runs
+
+
+@pytest.fixture(autouse=True)
+def _test_folder(tmp_path):
+    TEST_FOLDER[:] = [tmp_path]
+    yield
+    TEST_FOLDER.clear()
+
+
 def run(argv, capsys):
+    """Run the CLI on a bad input: its exit status and stderr. Every file under the test's
+    folder (its dataset, stores, specs) is checksummed before and after: a refusal writes
+    nothing and changes nothing."""
+    before = checksums(TEST_FOLDER[0])
     with pytest.raises(SystemExit) as e:
         main(argv)
     err = capsys.readouterr().err
     assert "Traceback" not in err
+    assert checksums(TEST_FOLDER[0]) == before, f"the refused command changed files: {argv}"
     return e.value.code, err
 
 
@@ -192,7 +221,8 @@ CLOSED_LOOP = [
     ),
     ({"filters": [{"aggregation": "no-accel"}]}, "filters: name: expected a name for each filter"),
     ({"filters": ["none"]}, "filters: expected a mapping per filter, got 'none'"),
-    ({"filters": {"none": {}}}, "filters: expected a list of filters"),
+    ({"filters": {"none": {}}}, "filters: expected list[mapping], got {'none': {}}"),
+    ({"scenario_types": {"ind": None}}, "scenario_types: expected dict[str, list[str]]"),
     (
         {"filters": [{"name": "c", "aggregation": "consensus", "members": [], "consensus": [1]}]},
         "filter c: consensus must be {m1: key, m2: key",
@@ -384,7 +414,30 @@ def _object_array(store, _):
     np.save(store / "embeddings.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
 
 
+def _drop_index(store, _):
+    (store / "frames.parquet").unlink()
+
+
+def _halve_index(store, _):
+    path = store / "frames.parquet"
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def _reorder_index(store, _):
+    import pandas as pd
+
+    index = pd.read_parquet(store / "frames.parquet")
+    index.iloc[::-1].to_parquet(store / "frames.parquet", index=False)
+
+
 STORE_DAMAGE = [
+    (_drop_index, None, "frames.parquet: missing; run `lit-safety embed` again"),
+    (_halve_index, None, "frames.parquet: not a readable frame index"),
+    (
+        _reorder_index,
+        None,
+        "frames.parquet: its 120 rows are not the dataset's 120 frames in order",
+    ),
     (_break_manifest, "{not json", "manifest.json: not valid JSON"),
     (_break_manifest, "[1, 2]", "manifest.json: expected a JSON mapping, got a list"),
     (_break_manifest, '{"format": 1}', "manifest.json: missing key(s)"),
@@ -398,7 +451,58 @@ def test_a_damaged_store_is_named_not_a_traceback(fake_root, capsys, damage, arg
     root = _embedded(fake_root, "tiny")
     damage(root / "embeddings" / "tiny", arg)
     code, err = run(["data", "--data", str(root), "--backbones", "[tiny]"], capsys)
-    assert code == 2 and message in err, err
+    assert code == 2 and message in err, err  # and, as every case, nothing was touched
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("{half", "progress.json: not valid JSON"),
+        ('{"key": {}, "done": "many"}', "progress.json: expected {key: mapping, done: frames"),
+        ("[3]", "progress.json: expected a JSON mapping"),
+    ],
+)
+def test_a_damaged_progress_record_is_named_not_a_silent_restart(
+    fake_root, monkeypatch, text, message
+):
+    from lit_safety.data import embedding
+    from lit_safety.data.embedding import embed
+    from lit_safety.data.labels import DataError
+    from lit_safety.data.scenarios import read_scenarios
+    from tests.conftest import TinyBackbone
+
+    with monkeypatch.context() as m:  # a pass killed before it finished: layout and progress
+        m.setattr(embedding, "_finish", lambda *args: None)
+        root = _embedded(fake_root, "tiny")
+    store = root / "embeddings" / "tiny"
+    assert (store / "layout.json").exists() and not (store / "manifest.json").exists()
+    (store / "progress.json").write_text(text)
+    with pytest.raises(DataError, match=re.escape(message)):
+        embed(read_scenarios(root), TinyBackbone("tiny"), progress=False, workers=0)
+    assert (store / "progress.json").read_text() == text
+
+
+def test_data_verify_finds_an_image_changed_in_place_and_the_stores_it_leaves_stale(
+    fake_root, capsys
+):
+    """One byte of a JPEG changed with its size and mtime kept: the cached digests miss it,
+    ``data --verify`` reads every image again and names it and the store it invalidates."""
+    import os
+
+    root = _embedded(fake_root, "tiny")
+    image = sorted(root.rglob("*.jpg"))[3]
+    stat = image.stat()
+    data = bytearray(image.read_bytes())
+    data[-10] ^= 0xFF
+    image.write_bytes(bytes(data))
+    os.utime(image, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    main(["data", "--data", str(root), "--backbones", "[tiny]"])  # the size/mtime cache misses it
+    code, err = run(["data", "--data", str(root), "--verify", "true"], capsys)
+    rel = str(image.relative_to(root))
+    assert code == 2 and "1 image(s) changed in place" in err and rel in err, err
+    assert "stale stores: tiny" in err
+    code, err = run(["data", "--data", str(root), "--backbones", "[tiny]"], capsys)
+    assert code == 2 and "made from dataset hash" in err  # the store is stale from now on
 
 
 def test_a_store_copied_into_another_backbones_folder_is_refused(fake_root, capsys):

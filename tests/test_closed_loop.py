@@ -344,10 +344,16 @@ def test_a_filter_of_members_from_different_splits_is_refused():
 def test_a_dataset_replays_with_its_own_camera_trail(tmp_path):
     # collected with a trail: replayed with it; collected before the setting existed: with none,
     # so a member sees in closed loop the frames it was trained on
-    new = replay_settings({"settings": {"motion_trail": [0.3, 0.15], "view_size": 32}}, tmp_path)
+    import json
+
+    def replay(settings: dict) -> dict:
+        (tmp_path / "dataset.json").write_text(json.dumps({"settings": settings}))
+        return replay_settings(tmp_path)
+
+    new = replay({"motion_trail": [0.3, 0.15], "view_size": 32})
     assert new["motion_trail"] == [0.3, 0.15] and new["view_size"] == 32
     assert CollectConfig(**new).motion_trail == [0.3, 0.15]
-    old = replay_settings({"settings": {"view_size": 32, "unknown": 1}}, tmp_path)
+    old = replay({"view_size": 32, "unknown": 1})
     assert CollectConfig(**old).motion_trail == []
     assert "unknown" not in old and old["out"] == str(tmp_path)
 

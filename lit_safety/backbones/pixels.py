@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 
 from lit_safety.backbones.base import Backbone, Preprocess
-from lit_safety.errors import UserError
+from lit_safety.errors import ConfigError
 from lit_safety.registry import BACKBONES
 
 
@@ -18,7 +18,7 @@ class Pixels(Backbone):
     def __init__(self, weights: str | None = None, size: int = 8):
         super().__init__()
         if weights is not None:
-            raise UserError(f"pixels has no weights to load (got {weights!r})")
+            raise ConfigError(f"pixels has no weights to load (got {weights!r})")
         self.embed_dim = 3 * size * size
         self.preprocess = Preprocess(size, (0.5, 0.5, 0.5), (0.5, 0.5, 0.5), resample="box")
 

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from lit_safety.config import ConfigError, require, require_positive
+from lit_safety.config import ConfigError, is_number, require, require_positive
+from lit_safety.data.labels import DataError, read_json_mapping
 from lit_safety.data.simulator import (
     IND_TYPES,
     MOTION_TRAIL,
@@ -49,6 +49,7 @@ class CollectConfig:
             {
                 "episodes_per_type": self.episodes_per_type,
                 "policy_hz": self.policy_hz,
+                "sim_hz": self.sim_hz,
                 "workers": self.workers,
                 "view_size": self.view_size,
             },
@@ -97,15 +98,19 @@ class CollectConfig:
         )
         trail = self.motion_trail
         require(
-            all(isinstance(w, int | float) and w >= 0 for w in trail) and sum(trail) < 1,
+            isinstance(trail, list | tuple)
+            and all(is_number(w) and w >= 0 for w in trail)
+            and sum(trail) < 1,
             src,
             "motion_trail",
             "weights >= 0 that sum to less than 1",
             trail,
         )
-        unknown = [t for t in self.scenario_types if t not in (*IND_TYPES, *OOD_TYPES)]
+        types = self.scenario_types
+        require(isinstance(types, list), src, "scenario_types", "a list of names", types)
+        unknown = [t for t in types if t not in (*IND_TYPES, *OOD_TYPES)]
         require(
-            not unknown and bool(self.scenario_types),
+            not unknown and bool(types),
             src,
             "scenario_types",
             f"names among {', '.join((*IND_TYPES, *OOD_TYPES))}",
@@ -136,21 +141,26 @@ class CollectConfig:
         """The settings a collected dataset was made with (its ``dataset.json``): an env made
         from them renders as the members' training data was rendered.
         """
-        path = Path(data) / "dataset.json"
-        try:
-            info = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: no such file (collect the dataset first)") from None
-        except json.JSONDecodeError as e:
-            raise ConfigError(f"{path}: not valid JSON ({e})") from None
-        if not isinstance(info, dict) or not isinstance(info.get("settings"), dict):
-            raise ConfigError(f"{path}: settings: expected a mapping of the collector's settings")
-        return cls(**replay_settings(info, Path(data)))
+        return cls(**replay_settings(data))
 
 
-def replay_settings(info: dict, data: Path) -> dict:
-    """The collector's settings of a dataset (``dataset.json``), to replay its scenarios as seen."""
-    collect = {k: v for k, v in info["settings"].items() if k in CollectConfig.__dataclass_fields__}
+def replay_settings(data) -> dict:
+    """The collector's settings of a collected dataset (its ``dataset.json``), checked as a
+    collection's are, to replay its scenarios as they were seen.
+    """
+    path = Path(data) / "dataset.json"
+    if not path.exists():
+        raise DataError(f"{path}: no such file (collect the dataset first)")
+    settings = read_json_mapping(path).get("settings")
+    if not isinstance(settings, dict):
+        raise DataError(
+            f"{path}: settings: expected a mapping of the collector's settings, got {settings!r}"
+        )
+    collect = {k: v for k, v in settings.items() if k in CollectConfig.__dataclass_fields__}
     collect["out"] = str(data)
     collect.setdefault("motion_trail", [])  # collected before the cameras showed motion
+    try:
+        CollectConfig(**collect).check()
+    except ConfigError as e:
+        raise DataError(f"{path}: settings: {e}") from None
     return collect

@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from lit_safety.data.frame_images import FrameImages, worker_errors
-from lit_safety.data.labels import DataError
+from lit_safety.data.labels import DataError, read_json_mapping
 from lit_safety.data.scenarios import ScenarioSet
 from lit_safety.data.store import (
     ARRAY,
@@ -32,10 +32,11 @@ from lit_safety.data.store import (
     MANIFEST,
     PROGRESS,
     EmbeddingStore,
+    read_progress,
     store_path,
     write_json,
 )
-from lit_safety.errors import UserError
+from lit_safety.errors import ConfigError
 from lit_safety.locks import file_lock
 
 PRECISIONS = {"32": None, "16-mixed": torch.float16, "bf16-mixed": torch.bfloat16}
@@ -69,7 +70,7 @@ def embed(
     """
     i, n = shard
     if not 0 <= i < n:
-        raise UserError(f"shard {i}/{n}: expected 0 <= i < n")
+        raise ConfigError(f"shard {i}/{n}: expected 0 <= i < n")
     backbones = list(backbone) if isinstance(backbone, list | tuple) else [backbone]
     dev = torch.device(device)
     part = "" if n == 1 else f".{i}of{n}"
@@ -97,7 +98,9 @@ def resolve_precision(precision: str, device: torch.device, backbone) -> str:
         mixed_ok = getattr(backbone, "mixed_precision", True)
         return "16-mixed" if device.type == "cuda" and mixed_ok else "32"
     if precision not in PRECISIONS:
-        raise UserError(f"precision {precision!r}: expected auto or one of {', '.join(PRECISIONS)}")
+        raise ConfigError(
+            f"precision {precision!r}: expected auto or one of {', '.join(PRECISIONS)}"
+        )
     return precision
 
 
@@ -166,10 +169,14 @@ def _prepare(scenarios, backbone, out: Path, shard: tuple[int, int], precision: 
     with file_lock(job.layout_lock, what=f"the layout of {out}"):
         _layout(out, key, shape, shard[1])
     job.done = job.start
-    if job.progress_path.exists():
-        prog = json.loads(job.progress_path.read_text())
-        if prog.get("key") == key:
-            job.done = prog["done"]
+    prog = read_progress(job.progress_path)
+    if prog.get("key") == key:
+        if not job.start <= prog["done"] <= job.stop:
+            raise DataError(
+                f"{job.progress_path}: done {prog['done']} lies outside this pass's frames "
+                f"[{job.start}, {job.stop}]; delete it to embed this store from the start"
+            )
+        job.done = prog["done"]
     if job.done == job.start:
         write_json(job.progress_path, {"key": key, "done": job.done})
     return job
@@ -181,7 +188,9 @@ def _layout(out: Path, key: dict, shape: tuple, n: int) -> None:
     """
     layout = {"key": key, "shards": n, "shape": list(shape)}
     path = out / LAYOUT
-    have = json.loads(path.read_text()) if path.exists() and (out / ARRAY).exists() else None
+    have = read_json_mapping(path) if path.exists() and (out / ARRAY).exists() else None
+    if have is not None and not {"key", "shards"} <= set(have):
+        raise DataError(f"{path}: expected {{key, shards, shape}}, got {have!r}; delete {out}")
     if have is not None and have["key"] == key:
         if have["shards"] != n:
             raise DataError(
@@ -273,7 +282,7 @@ def _finish(scenarios, job: _Job, shard: tuple[int, int], device) -> EmbeddingSt
     with file_lock(job.layout_lock, what=f"the layout of {out}"):
         for j in range(shard[1]):  # every shard done: this one completes the store
             path = _progress_path(out, (j, shard[1]))
-            prog = json.loads(path.read_text()) if path.exists() else {}
+            prog = read_progress(path)
             if (
                 prog.get("key") != job.key
                 or prog.get("done") != shard_range(job.frames, (j, shard[1]))[1]

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from lit_safety.errors import DataError
+from lit_safety.errors import DataError, read_text
 
 NORMAL, COLLISION, PRE_COLLISION = 0, 1, 2
 LABEL_NAMES = {NORMAL: "normal", COLLISION: "collision", PRE_COLLISION: "pre-collision"}
@@ -42,11 +42,9 @@ def read_json_mapping(path) -> dict:
     is a ``DataError`` naming the file.
     """
     try:
-        value = json.loads(path.read_text())
+        value = json.loads(read_text(path))
     except json.JSONDecodeError as e:
         raise DataError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
-    except UnicodeDecodeError:
-        raise DataError(f"{path}: not a text file") from None
     if not isinstance(value, dict):
         raise DataError(f"{path}: expected a JSON mapping, got a {type(value).__name__}")
     return value
@@ -112,7 +110,7 @@ def read_revised(path: Path) -> list[RevisedRow]:
     """
     split = path.name.removesuffix("_revised.txt")
     rows = []
-    for i, line in enumerate(path.read_text().splitlines(), start=1):
+    for i, line in enumerate(read_text(path).splitlines(), start=1):
         parts = line.split()
         if not parts or tuple(parts) == REVISED_COLUMNS:
             continue

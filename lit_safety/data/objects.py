@@ -24,13 +24,14 @@ from lit_safety.data.store import (
     store_path,
     write_json,
 )
+from lit_safety.errors import read_text
 
 OBJECTS = "objects"
 
 
 def frame_objects(path, k: int) -> np.ndarray:
     """The features of one label file (its first line is the control)."""
-    return lines_objects(path.read_text().splitlines()[1:], k, path)
+    return lines_objects(read_text(path).splitlines()[1:], k, path)
 
 
 def lines_objects(lines, k: int = 8, source="object lines") -> np.ndarray:
@@ -48,14 +49,15 @@ def lines_objects(lines, k: int = 8, source="object lines") -> np.ndarray:
                 f"{source}:{i}: expected 'cls x y z l w h yaw vx vy id n_lidar_pts visible', got "
                 f"{line!r}"
             )
-        x, y, vx, vy, oid = (
-            float(parts[1]),
-            float(parts[2]),
-            float(parts[8]),
-            float(parts[9]),
-            int(float(parts[10])),
-        )
-        if oid == -100:
+        try:
+            x, y, vx, vy, oid = values = [float(parts[j]) for j in (1, 2, 8, 9, 10)]
+        except ValueError:
+            values = [float("nan")]
+        if not np.isfinite(values).all():
+            raise DataError(
+                f"{source}:{i}: x, y, vx, vy and id must be finite numbers, got {line!r}"
+            )
+        if int(oid) == -100:
             ego_speed = float(np.hypot(vx, vy))
         else:
             others.append((np.hypot(x, y), x / 50, y / 50, vx / 20, vy / 20, 1.0))

@@ -27,6 +27,7 @@ from lit_safety.data.segments import (
     segments_from_revised,
     segments_from_rule,
 )
+from lit_safety.errors import read_text
 
 __all__ = [
     "COUNTERFACTUAL",
@@ -206,7 +207,7 @@ def _read_split_files(root: Path) -> dict[str, str]:
         path = root / f"{split}.txt"
         if not path.exists():
             continue
-        for i, line in enumerate(path.read_text().splitlines(), start=1):
+        for i, line in enumerate(read_text(path).splitlines(), start=1):
             parts = line.split()
             if not parts:
                 continue
@@ -309,8 +310,7 @@ def _image_sizes(folder: Path, ext: str) -> dict[int, tuple[int, int, str]]:
 
 
 def _read_control(path: Path) -> tuple[float, ...]:
-    with open(path) as fh:
-        first = fh.readline()
+    first = read_text(path).partition("\n")[0]
     try:
         values = tuple(float(v) for v in first.split())
     except ValueError:

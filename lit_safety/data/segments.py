@@ -17,6 +17,7 @@ from lit_safety.data.labels import (
     segments_from_flags,
     town_of,
 )
+from lit_safety.errors import read_text
 
 
 def segments_from_revised(files: list[Path], frames: pd.DataFrame, window: int) -> pd.DataFrame:
@@ -48,7 +49,7 @@ def read_collision_flags(path: Path, frames: list[int]) -> np.ndarray:
             f"{path}: no per-frame collision flags; give the authors' *_revised.txt lists instead"
         )
     flags = {}
-    for i, line in enumerate(path.read_text().splitlines(), start=1):
+    for i, line in enumerate(read_text(path).splitlines(), start=1):
         parts = line.split()
         if len(parts) != 2 or not parts[0].isdigit() or parts[1] not in ("0", "1"):
             raise DataError(f"{path}:{i}: expected '<frame> <0|1>', got {line!r}")
@@ -80,7 +81,7 @@ def _read_counterfactual(path: Path, frames: list[int]) -> np.ndarray:
     if not path.exists():
         raise DataError(f"{path}: no counterfactual labels; collect with labels=counterfactual")
     out = {}
-    for i, line in enumerate(path.read_text().splitlines(), start=1):
+    for i, line in enumerate(read_text(path).splitlines(), start=1):
         parts = line.split()
         if len(parts) != 4 or not parts[0].isdigit() or {parts[1], parts[2]} - {"0", "1"}:
             raise DataError(

@@ -36,6 +36,22 @@ def write_json(path: Path, obj: dict) -> None:
     os.replace(tmp, path)
 
 
+def read_progress(path: Path) -> dict:
+    """An embedding pass's progress record (``{"key": {...}, "done": frames}``), or {} where
+    there is none; anything else is a ``DataError`` naming the file (never a silent restart).
+    """
+    if not path.exists():
+        return {}
+    prog = read_json_mapping(path)
+    ok = isinstance(prog.get("key"), dict) and isinstance(prog.get("done"), int)
+    if not ok or prog["done"] < 0:
+        raise DataError(
+            f"{path}: expected {{key: mapping, done: frames >= 0}}, got {prog!r}; delete it to "
+            "embed this store from the start"
+        )
+    return prog
+
+
 def store_path(
     scenarios: ScenarioSet, backbone: str, root: str | os.PathLike | None = None
 ) -> Path:
@@ -117,6 +133,28 @@ class EmbeddingStore:
             raise DataError(
                 f"{self.path / MANIFEST}: cameras {self.manifest['cameras']}, dataset uses "
                 f"{list(scenarios.cameras)}"
+            )
+        self.check_index(scenarios)
+
+    def check_index(self, scenarios: ScenarioSet) -> None:
+        """Row i of the array is frame i of the dataset: the store's frame index says so."""
+        import pandas as pd
+
+        path, cols = self.path / INDEX, ["scenario", "frame"]
+        try:
+            index = pd.read_parquet(path, columns=cols)
+        except FileNotFoundError:
+            raise DataError(f"{path}: missing; run `lit-safety embed` again") from None
+        except Exception as e:  # noqa: BLE001 (pyarrow's errors for a damaged file vary)
+            raise DataError(f"{path}: not a readable frame index ({type(e).__name__})") from None
+        mine = scenarios.frames[cols]
+        same = len(index) == len(mine) and all(
+            (index[c].astype(str).to_numpy() == mine[c].astype(str).to_numpy()).all() for c in cols
+        )
+        if not same:
+            raise DataError(
+                f"{path}: its {len(index)} rows are not the dataset's {len(mine)} frames in "
+                "order; run `lit-safety embed` again"
             )
 
     def load(self, chunk: int = 8192) -> torch.Tensor:

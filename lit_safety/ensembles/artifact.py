@@ -19,7 +19,7 @@ from pathlib import Path
 
 from lit_safety.aggregators import create_aggregator
 from lit_safety.aggregators.base import Aggregator
-from lit_safety.errors import UserError
+from lit_safety.errors import ConfigError
 from lit_safety.filter.safety_filter import SafetyFilter
 from lit_safety.members import load_member_dir, read_format_json, save_member
 
@@ -75,7 +75,7 @@ class FittedEnsemble:
         """The ``SafetyFilter`` of this ensemble; ``overrides``: metric, fallback or bounds."""
         bounds = overrides.pop("bounds", self.bounds)
         if bounds is None:
-            raise UserError("the ensemble records no control box: give bounds=[lo, hi]")
+            raise ConfigError("the ensemble records no control box: give bounds=[lo, hi]")
         settings = {"metric": self.metric, "fallback": self.fallback, **overrides}
         return SafetyFilter(
             self.models, bounds, self.aggregator, solver, keys=self.keys, **settings

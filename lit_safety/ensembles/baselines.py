@@ -30,7 +30,7 @@ import torch
 
 from lit_safety.data.matching import HISTORY, control_history
 from lit_safety.data.objects import frames_objects, label_path
-from lit_safety.errors import UnknownName
+from lit_safety.errors import ConfigError
 from lit_safety.outputs import Outputs, cached
 
 NAME = "control-only"
@@ -193,7 +193,7 @@ def baseline_outputs(
     kind = name.partition(":")[0]
     if name not in BASELINES and kind not in PROBES:
         known = [*BASELINES, *(probe_name(k, "BACKBONE") for k in PROBES)]
-        raise UnknownName(f"unknown baseline {name!r}; expected one of {known}")
+        raise ConfigError(f"unknown baseline {name!r}; expected one of {known}")
     if cache_dir is None:
         return _fit_and_score(dm, splits, history, seed, score_on, name)
     digest = inputs_digest(dm, history, seed, name)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from lit_safety.aggregators import create_aggregator
 from lit_safety.ensembles.artifact import FittedEnsemble, load_bundle
-from lit_safety.errors import UserError
+from lit_safety.errors import ConfigError
 from lit_safety.members import client, create_version, download_version, load_member
 
 ENSEMBLE_IN_MODEL = "artifacts/ensemble"  # where an ensemble's MLflow model keeps its folder
@@ -78,7 +78,7 @@ def ensemble_from_registry(
         if not sep:
             name, sep, version = ref.rpartition(":")
             if not sep or not version.isdigit():
-                raise UserError(f"member {ref!r}: expected name:version or name@alias")
+                raise ConfigError(f"member {ref!r}: expected name:version or name@alias")
         model, mv = load_member(name, alias=alias) if alias else load_member(name, version=version)
         models.append(model)
         refs.append({"name": mv.name, "version": str(mv.version)})

@@ -28,7 +28,6 @@ then the QP.
 
 from __future__ import annotations
 
-import json
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from multiprocessing import get_context
@@ -214,7 +213,7 @@ def evaluate(spec_path: str, log=print) -> Path:
     for kind in {f.aggregation for f in spec.filters} & set(RISK_KINDS):
         risk_baseline_data(data, kind)  # its labels checked here, not in a worker
     set_operating_points(spec.filters, spec.data, log)  # margin: rate:q, once, before the workers
-    collect = replay_settings(json.loads((data / "dataset.json").read_text()), data)
+    collect = replay_settings(data)
     seconds = spec.seconds if spec.seconds is not None else collect.get("seconds", 8)
     steps = int(float(seconds) * collect.get("policy_hz", 5))
     jobs = [

@@ -24,7 +24,7 @@ class ClosedLoopSpec:
     episodes: int = 5  # per scenario type
     seconds: float | None = None  # per episode (default: the dataset's own)
     seed: int = 10_000
-    scenario_types: dict = field(default_factory=dict)  # {ind: [...], ood: [...]}
+    scenario_types: dict[str, list[str]] = field(default_factory=dict)  # {ind: [..], ood: [..]}
     filters: list[FilterSpec] = field(default_factory=list)  # mappings are read into these
     window: int = 5  # frames the members see
     workers: int = 2

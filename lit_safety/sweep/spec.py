@@ -9,6 +9,7 @@ from pathlib import Path
 from lit_safety.config import (
     ConfigError,
     DataConfig,
+    check_types,
     read_mapping,
     require_accelerator,
     require_name,
@@ -98,6 +99,24 @@ def _check_range(src: str, key: str, rule) -> None:
             raise SweepError(f"{src}: search.{key} is log-scaled, so low must be > 0 (got {low})")
 
 
+def listed(src: str, field: str, value) -> list:
+    """A list of the spec, or a ``SweepError`` naming the field."""
+    if not isinstance(value, list):
+        raise SweepError(f"{src}: {field}: expected a list, got {value!r}")
+    return value
+
+
+def read_pair(src: str, raw) -> Pair:
+    """One (method, backbone[, head]) of ``pairs`` or ``grid``, its fields strings."""
+    allowed = {"method", "backbone", "head"}
+    ok = isinstance(raw, dict) and {"method", "backbone"} <= set(raw) <= allowed
+    if not ok or not all(isinstance(v, str) for v in raw.values()):
+        raise SweepError(
+            f"{src}: pairs: expected {{method: name, backbone: name[, head: name]}}, got {raw!r}"
+        )
+    return Pair(**raw)
+
+
 def load_spec(path: str | os.PathLike) -> SweepSpec:
     """Read and check a sweep file: every error is raised here, before any training."""
     src = str(path)
@@ -106,19 +125,21 @@ def load_spec(path: str | os.PathLike) -> SweepSpec:
     )
     if "name" not in raw:
         raise SweepError(f"{src}: 'name' is required (it names the studies and the pool)")
-    pairs = [Pair(**p) for p in raw.get("pairs", [])]
+    pairs = [read_pair(src, p) for p in listed(src, "pairs", raw.get("pairs", []))]
     grid = raw.get("grid")
     if grid:
+        if not isinstance(grid, dict):
+            raise SweepError(f"{src}: grid: expected {{methods: [...], backbones: [...]}}")
         bad = set(grid) - {"methods", "backbones", "heads"}
         if bad:
             raise SweepError(
                 f"{src}: grid has unknown key(s) {sorted(bad)}; use methods, backbones, heads"
             )
         pairs += [
-            Pair(m, b, h)
-            for m in grid["methods"]
-            for b in grid["backbones"]
-            for h in grid.get("heads", ["member"])
+            read_pair(src, {"method": m, "backbone": b, "head": h})
+            for m in listed(src, "grid.methods", grid.get("methods"))
+            for b in listed(src, "grid.backbones", grid.get("backbones"))
+            for h in listed(src, "grid.heads", grid.get("heads", ["member"]))
         ]
     if not pairs:
         raise SweepError(f"{src}: no pairs: give 'pairs' or 'grid'")
@@ -132,6 +153,8 @@ def load_spec(path: str | os.PathLike) -> SweepSpec:
             )
     known = set(hyperparameter_defaults())
     for section in ("search", "fixed"):
+        if not isinstance(raw.get(section) or {}, dict):
+            raise SweepError(f"{src}: {section}: expected a mapping of hyper-parameters")
         bad = set(raw.get(section) or {}) - known
         if bad:
             raise SweepError(
@@ -140,6 +163,7 @@ def load_spec(path: str | os.PathLike) -> SweepSpec:
             )
     for key, rule in (raw.get("search") or {}).items():
         _check_range(src, key, rule)
+    check_types(src, SweepSpec, {k: v for k, v in raw.items() if k != "pairs"}, SweepError)
     spec = SweepSpec(
         pairs=pairs,
         source=src,
