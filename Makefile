@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
 .DEFAULT_GOAL := help
-.PHONY: help setup demo test test-all lint format bench ui serve clean train members sweep ensembles
+.PHONY: help setup demo test test-all lint format bench docs docs-serve ui serve clean train members sweep ensembles
 
 help: ## List the targets
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  \033[36m%-10s\033[0m %s\n", $$1, $$2}'
@@ -40,6 +40,12 @@ test: setup ## Run the test suite (offline, CPU; slow tests excluded; TEST_WORKE
 
 test-all: setup ## Run every test, slow ones included
 	HF_HUB_OFFLINE=1 $(BIN)/pytest -n $(TEST_WORKERS) --dist loadgroup -m ''
+
+docs: setup ## The docs site, --strict (a broken link or reference fails), into docs/_site
+	cd docs && NO_MKDOCS_2_WARNING=1 ../$(BIN)/mkdocs build --strict --quiet
+
+docs-serve: setup ## Serve the docs on 127.0.0.1:8000, rebuilt as they change
+	cd docs && NO_MKDOCS_2_WARNING=1 ../$(BIN)/mkdocs serve --dev-addr 127.0.0.1:8000
 
 lint: setup ## ruff: lint and format check
 	$(BIN)/ruff check .

@@ -15,6 +15,22 @@ import io
 import textwrap
 import tokenize
 
+# every file a user writes, by the class that reads it: the docs' spec reference lists each key
+# with its help (docs/hooks.py), and a test holds every key to having one
+SPEC_FILES = {
+    "Sweep spec (`lit-safety sweep run FILE`)": "lit_safety.sweep.spec:SweepSpec",
+    "Ensembles spec (`lit-safety ensembles --spec FILE`)": "lit_safety.ensembles.spec:EnsembleSpec",
+    "Closed-loop spec (`lit-safety closed-loop --spec FILE`)": (
+        "lit_safety.filter.closed_loop_spec:ClosedLoopSpec"
+    ),
+    "A closed-loop filter (each entry of `filters:`)": "lit_safety.filter.filter_spec:FilterSpec",
+    "A member (`lit-safety train --config FILE`)": "lit_safety.train_config:TrainConfig",
+    "A collection (`lit-safety collect --config FILE`)": (
+        "lit_safety.data.collect_config:CollectConfig"
+    ),
+    "The demo (`lit-safety demo --config FILE`)": "lit_safety.demo_config:DemoConfig",
+}
+
 
 def _comments(source: str) -> dict[int, tuple[str, bool]]:
     """{line: (comment text, whether the line holds code too)} of a source text."""

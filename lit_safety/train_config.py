@@ -33,11 +33,11 @@ class TrainConfig(DataConfig):
     experiment: str = "members"  # the MLflow experiment
     track: bool = True  # an MLflow run with metrics and the member's files
     register: bool = True  # and a registered model version
-    parent_run_id: str | None = None
-    run_name: str | None = None
+    parent_run_id: str | None = None  # a sweep's trial: the MLflow run it nests under
+    run_name: str | None = None  # the MLflow run's name (default: MLflow's)
     out: str = "mlruns/members"  # where member files are kept
     progress: bool = True  # a progress bar
-    tags: dict = field(default_factory=dict)
+    tags: dict = field(default_factory=dict)  # set on the run and the registered version
     accelerator: str = "cpu"  # cpu, gpu, mps or auto; one device (CUDA_VISIBLE_DEVICES picks it)
 
     @classmethod

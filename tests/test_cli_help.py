@@ -76,3 +76,19 @@ def test_train_flags_come_from_a_cache_without_lightning_and_match_the_classes(
     monkeypatch.setattr(method_flags, "inputs_digest", lambda: "other")
     method_flags.method_flag_groups()
     assert (tmp_path / "method-flags-other.json").exists()
+
+
+def test_every_key_of_every_spec_file_has_a_help():
+    """The docs' spec reference lists each key with its help (docs/hooks.py): none is blank."""
+    import importlib
+    from dataclasses import fields
+
+    from lit_safety.help_text import SPEC_FILES, field_help
+
+    assert len(SPEC_FILES) >= 7
+    for where in SPEC_FILES.values():
+        module, _, name = where.partition(":")
+        cls = getattr(importlib.import_module(module), name)
+        helps = field_help(cls)
+        blank = [f.name for f in fields(cls) if f.name != "source" and not helps.get(f.name)]
+        assert not blank, f"{name}: keys without a help comment: {blank}"

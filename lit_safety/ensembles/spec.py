@@ -43,18 +43,19 @@ class MemberRef:
 class EnsembleSpec(DataConfig):
     """Which pools to score, on the split their members were trained on (``DataConfig``)."""
 
-    name: str
-    pool: str
-    methods: list[str]
-    backbones: list[str]
+    name: str  # names reports/<name>/ and the registered ensembles, ensemble-<name>
+    pool: str  # the sweep's pool each member selector reads (a sweep's name, or <name>-s<K>)
+    methods: list[str]  # registered methods whose pools Table 1 combines
+    backbones: list[str]  # backbones whose pools Table 1 combines
     large: dict = field(default_factory=dict)  # {methods: [...], backbone: B, heads: [...]}
+    # consensus settings: {setting: {m1: selector, m2: selector}}; M3 is the majority of all
     consensus: dict = field(default_factory=dict)
     table2: dict = field(default_factory=dict)  # {backbone: B, methods: [...]}
     bootstrap: int = 2000  # scenario-level resamples for every interval
-    weights: dict = field(default_factory=dict)
+    weights: dict = field(default_factory=dict)  # the weighted ensembles' fit: {steps, lr}
     # rows beside the members: {label: selector}, e.g. members trained on ground-truth objects
     references: dict = field(default_factory=dict)
-    reports: str = "reports"
+    reports: str = "reports"  # where reports/<name>/ is written
     source: str = "spec"
     method_combos: list[list[str]] | None = None  # Table 1's method rows; None: PAPER_COMBOS
     register: bool = True  # each Table 1 ensemble as a version of ensemble-<name> (registered.py)

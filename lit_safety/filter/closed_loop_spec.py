@@ -18,16 +18,16 @@ from lit_safety.filter.policy import SpecError
 class ClosedLoopSpec:
     """The episodes every filter drives and the filters (``FilterSpec``, one per entry)."""
 
-    name: str = "closed-loop"
+    name: str = "closed-loop"  # names reports/<name>/
     data: str = "data/highway-demo"  # the collected dataset: its settings replay its scenarios
-    reports: str = "reports"
+    reports: str = "reports"  # where reports/<name>/ is written
     episodes: int = 5  # per scenario type
     seconds: float | None = None  # per episode (default: the dataset's own)
-    seed: int = 10_000
+    seed: int = 10_000  # every episode's seed derives from it (paired: the same for each filter)
     scenario_types: dict[str, list[str]] = field(default_factory=dict)  # {ind: [..], ood: [..]}
     filters: list[FilterSpec] = field(default_factory=list)  # mappings are read into these
     window: int = 5  # frames the members see
-    workers: int = 2
+    workers: int = 2  # episode processes
     stall_fraction: float = 0.5  # stalled: less than this fraction of the unfiltered distance
     fallback: str = "brake"  # an infeasible QP's control (qp.FALLBACKS); a filter may override
     metric: str = "box"  # the QP's distance (README: measured); a filter may override

@@ -119,15 +119,15 @@ class FilterSpec:
     members, or a registered ensemble. ``fallback`` and ``metric`` default to the spec's.
     """
 
-    name: str
+    name: str  # its row in the tables
     aggregation: str = "none"  # a kind of ``policy.filter_kinds()``
     members: list[dict] | None = None  # member selectors, as an ensembles spec's
-    ensemble: EnsembleRef | None = None
+    ensemble: EnsembleRef | None = None  # a registered ensemble: {model, alias | version}
     weights: list[float] | None = None  # weighted: one per member
-    consensus: Consensus | None = None
-    solver: str = "auto"
-    fallback: str | None = None
-    metric: str | None = None
+    consensus: Consensus | None = None  # {m1: key, m2: key[, unsafe_acc: {key: acc}]}
+    solver: str = "auto"  # the QP's path (qp.available_solvers())
+    fallback: str | None = None  # an infeasible QP's control (qp.FALLBACKS)
+    metric: str | None = None  # the QP's distance (box, euclidean, longitudinal)
     margin: float | str = 0.0  # rows ask a·u + b >= margin; or rate:q
     correction: str | None = None  # what an intervention sends (default: the kind's first)
     rate: float | str | None = None  # a braking baseline's share of steps, or match:F

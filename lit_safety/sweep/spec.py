@@ -42,18 +42,19 @@ class SweepSpec(DataConfig):
     split (``DataConfig``).
     """
 
-    name: str
-    pairs: list[Pair]
-    storage: str | None = None
-    experiment: str | None = None
-    objective: str = "val/bal_acc"
-    trials: int = 8
-    pool_size: int = 5
-    max_epochs: int = 15
-    seed: int = 0
-    pruning: bool = True
+    name: str  # names the studies (<name>:<pair>), the pool (alias <name>-k) and sweeps/<name>.db
+    pairs: list[Pair]  # [{method, backbone[, head]}, ...]; or grid: {methods, backbones, heads}
+    storage: str | None = None  # Optuna storage URL (default: sqlite:///sweeps/<name>.db)
+    experiment: str | None = None  # MLflow experiment of the trials (default: sweep-<name>)
+    objective: str = "val/bal_acc"  # the validation metric each study maximises
+    trials: int = 8  # trials per pair
+    pool_size: int = 5  # the best trials per pair that join the pool
+    max_epochs: int = 15  # per trial
+    seed: int = 0  # the sampler's and the members' (a replicate: --seed K, pool <name>-s<K>)
+    pruning: bool = True  # stop a trial whose val metric falls below the median at that epoch
+    # hyper-parameters searched: {name: {low, high[, log, int]} or {choices: [...]}}
     search: dict = field(default_factory=dict)
-    fixed: dict = field(default_factory=dict)
+    fixed: dict = field(default_factory=dict)  # hyper-parameters every trial takes: {name: value}
     accelerator: str = "cpu"  # where each trial trains (TrainConfig.accelerator)
     source: str = "sweep"
 
