@@ -11,6 +11,16 @@ STAMP := $(VENV)/.installed
 help: ## List the targets
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  \033[36m%-10s\033[0m %s\n", $$1, $$2}'
 
+# a moved or copied checkout: the venv's scripts name the old folder's python, so the venv is
+# made again here; the tracking store is pointed at this folder by `lit-safety members relocate`
+MADE_IN := $(shell cat $(VENV)/.location 2>/dev/null)
+ifneq ($(MADE_IN),)
+ifneq ($(MADE_IN),$(CURDIR))
+$(warning this checkout was set up in $(MADE_IN): making .venv again here; then run `$(BIN)/lit-safety members relocate` if mlruns/ came along)
+$(shell rm -rf $(VENV))
+endif
+endif
+
 # torch comes first, by pip, from the wheel on disk (pip's constraints keep a multi-GB CUDA build
 # out). The rest goes in by uv, held to that torch and compiled to bytecode as pip does (else each
 # fresh clone's first tests compile it: make test took 3.5 min, not 2.7); pip if uv fails.
@@ -22,6 +32,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/uv pip install --quiet --native-tls --compile-bytecode --python $(BIN)/python \
 		--constraint $(VENV)/torch-pin.txt \
 		-e '.[dev]' || $(BIN)/pip install --quiet -e '.[dev]'
+	echo "$(CURDIR)" > $(VENV)/.location
 	touch $(STAMP)
 
 setup: $(STAMP) ## Make .venv: pinned torch first (TORCH_VERSION=2.13.0 by default), then the project

@@ -173,6 +173,23 @@ def run_embed(cfg: EmbedConfig) -> None:
         )
 
 
+def run_relocate() -> None:
+    """Point a moved or copied checkout's local tracking store (``mlruns/mlflow.db``) at the
+    folder it now sits in: every stored artifact path is rewritten from the old folder.
+    """
+    from lit_safety.members import _local_db, relocate_store
+
+    db = _local_db()
+    if db is None or not db.exists():
+        print("[members] the tracking store is not a local SQLite file: nothing to relocate")
+        return
+    old, changed = relocate_store(db)
+    if not changed:
+        print(f"[members] {db}: already names this folder")
+        return
+    print(f"[members] {db}: {changed} stored paths moved from {old} to {db.parent.resolve()}")
+
+
 def run_summary(cfg: SummaryConfig) -> None:
     import pandas as pd
 
@@ -335,7 +352,11 @@ COMMANDS = {
         run_summary,
     ),
     "train": ("train one member, log it to MLflow and register it", TRAIN, run_train),
-    "members": ("registered members", None, {"list": run_members}),
+    "members": (
+        "registered members",
+        None,
+        {"list": run_members, "relocate": run_relocate},
+    ),
     "sweep": (
         "Optuna sweeps that grow pools",
         None,
@@ -374,6 +395,7 @@ EXAMPLES = {
         "lit-safety train --print_config    # the resolved config, as YAML",
     ],
     "members list": ["lit-safety members list", "lit-safety members list --ensembles true"],
+    "members relocate": ["lit-safety members relocate    # after moving or copying the checkout"],
     "sweep run": [
         "lit-safety sweep run sweeps/demo.yaml",
         "lit-safety sweep run sweeps/demo.yaml --seed 1    # a replicate, pool demo-s1",

@@ -9,6 +9,7 @@ points elsewhere (a tracking server, for several machines).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
@@ -40,6 +41,76 @@ def tracking_uri() -> str:
 _READY: set[str] = set()
 
 
+def _local_db() -> Path | None:
+    """The SQLite file of the tracking store, where it is one."""
+    uri = tracking_uri()
+    return Path(uri.removeprefix("sqlite:///")) if uri.startswith("sqlite:///") else None
+
+
+def stored_root(db: Path) -> Path | None:
+    """The folder a SQLite store's artifacts were laid out in when it was made (the parent of
+    the ``artifacts`` folder its experiments name), or None where none says.
+    """
+    import sqlite3
+    from urllib.parse import unquote, urlparse
+
+    with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as con:
+        try:
+            rows = con.execute("SELECT artifact_location FROM experiments").fetchall()
+        except sqlite3.OperationalError:  # no schema yet
+            return None
+    for (loc,) in rows:
+        path = Path(unquote(urlparse(loc).path)) if loc and loc.startswith("file:") else None
+        if path is not None and path.name == "artifacts":
+            return path.parent
+    return None
+
+
+def check_not_moved(db: Path) -> None:
+    """A store copied or moved with its checkout still names the old folder for every artifact:
+    runs would be read from, and written to, the old checkout. Refused, with the fix.
+    """
+    old = stored_root(db)
+    if old is not None and old.resolve() != db.parent.resolve():
+        raise RegistryUnavailable(
+            f"{db}: this tracking store was made in {old}, and its runs' artifacts are named "
+            f"there; this checkout keeps it in {db.parent}. Run `lit-safety members relocate` "
+            "to point it at this folder (or set MLFLOW_TRACKING_URI to the old store)"
+        )
+
+
+def relocate_store(db: Path) -> tuple[Path | None, int]:
+    """Every path of a moved SQLite store pointed at its new folder: (the old folder, how many
+    values changed). Each text column of each table is rewritten in one transaction.
+    """
+    import sqlite3
+
+    old = stored_root(db)
+    new = db.parent.resolve()
+    if old is None or old.resolve() == new:
+        return old, 0
+    pairs = [(Path(old).as_uri(), new.as_uri()), (str(old), str(new))]
+    changed = 0
+    with sqlite_init_lock(f"sqlite:///{db}"), contextlib.closing(sqlite3.connect(db)) as con:
+        with con:
+            tables = [
+                r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")
+            ]
+            for table in tables:
+                columns = con.execute(f'PRAGMA table_info("{table}")').fetchall()
+                for col in (
+                    c[1] for c in columns if "CHAR" in c[2].upper() or "TEXT" in c[2].upper()
+                ):
+                    for before, after in pairs:
+                        cur = con.execute(
+                            f'UPDATE "{table}" SET "{col}" = replace("{col}", ?, ?) '
+                            f'WHERE instr("{col}", ?) > 0',
+                            (before, after, before),
+                        )
+                        changed += cur.rowcount
+    return old, changed
+
+
 def client():
     import mlflow
     from mlflow import MlflowClient
@@ -50,6 +121,9 @@ def client():
         return MlflowClient(uri)
     # a progress bar per downloaded member floods the logs of the ensembles and the closed loop
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    db = _local_db()
+    if db is not None and db.exists():
+        check_not_moved(db)
     with sqlite_init_lock(uri), _bounded_retries():
         c = MlflowClient(uri)
         try:

@@ -136,3 +136,53 @@ def test_mlflow_telemetry_is_off_unless_the_user_turns_it_on(setting, client):
         [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
     )
     assert out.stdout.strip() == str(client)
+
+
+def test_a_moved_checkouts_tracking_store_is_named_then_relocated(
+    tmp_path, monkeypatch, migrated_mlflow_db, capsys
+):
+    """A copied checkout's mlruns/ names the old folder for every artifact: a command refuses
+    it (exit 2, naming both folders) until ``members relocate`` rewrites the stored paths."""
+    import shutil
+
+    from lit_safety import members
+    from tests.conftest import private_tracking_store
+
+    old = tmp_path / "old" / "mlruns"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", private_tracking_store(old, migrated_mlflow_db))
+    exp = members.experiment_id("members")
+    run = members.client().create_run(exp)
+    new = tmp_path / "new" / "mlruns"
+    shutil.copytree(old, new)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{new / 'mlflow.db'}")
+    members._READY.clear()
+    with pytest.raises(SystemExit) as e:
+        main(["members", "list"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and f"made in {old}" in err and "members relocate" in err, err
+    main(["members", "relocate"])
+    assert f"moved from {old} to {new}" in capsys.readouterr().out
+    members._READY.clear()
+    c = members.client()  # accepted now, and every path names the new folder
+    assert c.get_experiment(exp).artifact_location == (new / "artifacts").as_uri()
+    assert c.get_run(run.info.run_id).info.artifact_uri.startswith((new / "artifacts").as_uri())
+    main(["members", "relocate"])
+    assert "already names this folder" in capsys.readouterr().out
+
+
+def test_make_remakes_the_venv_of_a_moved_checkout(tmp_path):
+    """The venv's scripts name the folder they were made in: after a move, make says so and
+    makes the venv again (here only its parse runs: ``make help``)."""
+    import shutil
+    from pathlib import Path
+
+    shutil.copy(Path(__file__).resolve().parents[1] / "Makefile", tmp_path / "Makefile")
+    (tmp_path / ".venv").mkdir()
+    (tmp_path / ".venv" / ".location").write_text("/where/it/was\n")
+    out = subprocess.run(["make", "help"], cwd=tmp_path, capture_output=True, text=True)
+    assert out.returncode == 0 and "set up in /where/it/was" in out.stderr, out.stderr
+    assert "members relocate" in out.stderr and not (tmp_path / ".venv").exists()
+    (tmp_path / ".venv").mkdir()
+    (tmp_path / ".venv" / ".location").write_text(f"{tmp_path}\n")  # not moved: kept
+    out = subprocess.run(["make", "help"], cwd=tmp_path, capture_output=True, text=True)
+    assert "set up in" not in out.stderr and (tmp_path / ".venv").exists()
