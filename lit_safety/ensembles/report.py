@@ -229,13 +229,15 @@ def forest(ens: list[dict], path: Path) -> Path:
             if not c:
                 continue
             colour = colours(ens)[r["aggregation"]]
+            significant = c["ci"][0] > 0 or c["ci"][1] < 0
             ax.errorbar(
                 100 * c["delta"],
                 yi + offset,
                 xerr=[[100 * (c["delta"] - c["ci"][0])], [100 * (c["ci"][1] - c["delta"])]],
                 fmt=marker,
                 color=colour,
-                ms=4,
+                markerfacecolor=colour if significant else "white",
+                ms=4.5 if significant else 4,
                 capsize=2,
             )
     ax.axvline(0, color="k", lw=0.8)
@@ -244,8 +246,9 @@ def forest(ens: list[dict], path: Path) -> Path:
     )
     ax.set_xlabel(
         "Δ balanced action accuracy (points), 95 % CI by scenario:\n○ vs mean member, □ vs best "
-        "member (chosen on val)"
+        "member (chosen on val)\nfilled: the interval excludes 0; hollow: not significant"
     )
+    ax.set_title(colour_legend(ens), fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
