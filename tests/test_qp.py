@@ -202,3 +202,26 @@ def test_one_dimensional_problems_match_the_interval_answer():
                 assert r.status == "infeasible", path
             else:
                 np.testing.assert_allclose(r.u, np.clip(u_ref, lo_, hi_), atol=1e-7)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_the_one_row_scalar_path_agrees_with_the_general_small_path(kind, monkeypatch):
+    """One row in 2-D takes ``qp_small.one_row`` (scalars, no arrays); it gives the answer and the
+    verdict of the enumeration path on every instance (the reference test above: the truth)."""
+    import time
+
+    from lit_safety.filter import qp
+
+    taken = []
+    real = qp._solve_one_row
+    monkeypatch.setattr(qp, "_solve_one_row", lambda *a: taken.append(1) or real(*a))
+    rng = np.random.default_rng(100 + KINDS.index(kind))
+    u, A, b, s = instances(1000, 1, kind, rng)
+    for i in range(len(u)):
+        lo, hi = LO * s[i], HI * s[i]
+        fast = solve(u[i], A[i], b[i], lo, hi)
+        slow = qp._solve_small(u[i], A[i], b[i], lo, hi, "brake", time.perf_counter())
+        assert fast.status == slow.status, (i, fast, slow)
+        np.testing.assert_allclose(fast.u, slow.u, rtol=1e-7, atol=1e-9 * s[i])
+        assert fast.active.tolist() == slow.active.tolist()
+    assert len(taken) == len(u)

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lit_safety.filter.qp_check import kkt_ok, polish, project_2d
-from lit_safety.filter.qp_small import TOL, project_rows, scaled_rows
+from lit_safety.filter.qp_small import TOL, one_row, project_rows, scaled_rows
 
 EXACT = ("exact", "closed-form", "brute-force")
 FALLBACKS = ("brake", "keep-steering", "corner")
@@ -228,11 +228,37 @@ def _solve_small(u_ref, A, b, lo, hi, fallback_policy: str, t0: float) -> QPResu
     return QPResult(np.array(u), status, np.array(active, bool), time.perf_counter() - t0)
 
 
+def _solve_one_row(u_ref, A, b, lo, hi, fallback_policy: str, t0: float) -> QPResult:
+    """One row in 2-D (the averaging aggregations' case, every closed-loop step): scalars only,
+    no array round-trips (``qp_small.one_row``).
+    """
+    (ux, uy), ((ax, ay),), (bi,) = u_ref.tolist(), A.tolist(), b.tolist()
+    x, y, status = one_row(ux, uy, ax, ay, bi, lo.tolist(), hi.tolist())
+    if status == "infeasible":
+        u = fallback(A, u_ref, lo, hi, fallback_policy)
+        x, y = u.tolist()
+    big = 1.0 + max(abs(x), abs(y))
+    active = abs(ax * x + ay * y + bi) <= 1e-6 * math.hypot(ax, ay) * big
+    return QPResult(np.array((x, y)), status, np.array((active,)), time.perf_counter() - t0)
+
+
 def solve(u_ref, A, b, lo, hi, solver: str = "auto", fallback_policy: str = "brake") -> QPResult:
     """One QP with k >= 0 constraints (rows of A, b). ``auto``: the exact projection in 2-D, daqp
     (KKT-checked) in higher dimensions.
     """
     t0 = time.perf_counter()
+    if (
+        solver == "auto"
+        and type(A) is np.ndarray
+        and A.shape == (1, 2)
+        and type(u_ref) is np.ndarray
+        and u_ref.shape == (2,)
+        and type(b) is np.ndarray
+        and b.shape == (1,)
+        and type(lo) is np.ndarray
+        and type(hi) is np.ndarray
+    ):
+        return _solve_one_row(u_ref, A, b, lo, hi, fallback_policy, t0)
     u_ref, A, b = (
         np.asarray(u_ref, float),
         np.atleast_2d(np.asarray(A, float)),

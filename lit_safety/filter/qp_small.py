@@ -64,3 +64,54 @@ def project_rows(vx, vy, rows, tol=TOL):
             if c < best_c and feasible(x, y):
                 best, best_c = (x, y), c
     return best
+
+
+def _axis(p, d, low, high, tol):
+    """The range of t for which p + t d lies in [low, high]; None where no t does."""
+    if -1e-12 <= d <= 1e-12:
+        return (-math.inf, math.inf) if low - tol <= p <= high + tol else None
+    t1, t2 = (low - p) / d, (high - p) / d
+    return (t1, t2) if t1 <= t2 else (t2, t1)
+
+
+def one_row(ux, uy, ax, ay, b, lo, hi, tol=TOL):
+    """One halfspace a·u + b >= 0 and the box, in 2-D, exactly, in scalars: ``closed_form`` for
+    one sample. In the scaled form, the box projection of v_ref is the answer if it satisfies the
+    halfspace; otherwise the halfspace is active and the answer is the point of the segment
+    (line ∩ box) nearest the projection of v_ref onto the line. Returns (x, y, status), status
+    "unconstrained", "optimal" or "infeasible" (then x, y are None).
+    """
+    lox, loy, hix, hiy = lo[0], lo[1], hi[0], hi[1]
+    cx, cy = (lox + hix) / 2, (loy + hiy) / 2
+    s = (hix - lox) / 2 if hix - lox >= hiy - loy else (hiy - loy) / 2
+    if s <= 0.0:
+        s = 2.2250738585072014e-308
+    lx, ly, hx, hy = (lox - cx) / s, (loy - cy) / s, (hix - cx) / s, (hiy - cy) / s
+    vx, vy = (ux - cx) / s, (uy - cy) / s
+    qx = lx if vx < lx else hx if vx > hx else vx  # the box projection of v_ref
+    qy = ly if vy < ly else hy if vy > hy else vy
+    inside = qx == vx and qy == vy
+    n = math.hypot(ax, ay)
+    if n == 0.0:
+        if b < 0:
+            return None, None, "infeasible"
+        return (ux, uy, "unconstrained") if inside else (cx + s * qx, cy + s * qy, "optimal")
+    gx, gy, h = ax / n, ay / n, (ax * cx + ay * cy + b) / s / n
+    r = gx * vx + gy * vy + h
+    if inside and r >= -tol:
+        return ux, uy, "unconstrained"
+    if gx * qx + gy * qy + h >= -tol:
+        return cx + s * qx, cy + s * qy, "optimal"
+    px, py = vx - r * gx, vy - r * gy  # the projection onto g·v + h = 0, along d = (-gy, gx)
+    ex, ey = _axis(px, -gy, lx, hx, tol), _axis(py, gx, ly, hy, tol)
+    if ex is None or ey is None:
+        return None, None, "infeasible"
+    lo_t = ex[0] if ex[0] > ey[0] else ey[0]
+    hi_t = ex[1] if ex[1] < ey[1] else ey[1]
+    if lo_t > hi_t + tol:
+        return None, None, "infeasible"
+    t = 0.0 if lo_t <= 0.0 <= hi_t else lo_t if lo_t > 0.0 else max(lo_t, hi_t)
+    x, y = px - t * gy, py + t * gx
+    x = lx if x < lx else hx if x > hx else x
+    y = ly if y < ly else hy if y > hy else y
+    return cx + s * x, cy + s * y, "optimal"
