@@ -215,7 +215,7 @@ def test_two_workers_share_one_sqlite_study(sweep_data, fresh_tracking, tmp_path
     """Two sweep processes on one SQLite study (the default storage), where no PostgreSQL runs;
     one sqlite file written by two processes is also what the whole-pairs test does. The MLflow
     store does not exist yet: both processes make its schema at once."""
-    path = write_spec(tmp_path, sweep_data, trials=6, pairs=[{"method": "dh", "backbone": "tiny"}])
+    path = write_spec(tmp_path, sweep_data, trials=4, pairs=[{"method": "dh", "backbone": "tiny"}])
     two_workers(path, fresh_tracking, "t:dh-tiny")
 
 
@@ -376,15 +376,16 @@ def test_a_schema_race_on_a_server_database_is_retried(monkeypatch):
         storage.open_storage("sqlite:////tmp/x.db")
 
 
+@pytest.mark.slow  # 23 s: two spawned sweep processes, 10 s of imports each; `make test-all`
 @SPAWNS
 def test_sweep_processes_take_whole_pairs(sweep_data, tracking, tmp_path):
-    spec = load_spec(write_spec(tmp_path, sweep_data))
+    spec = load_spec(write_spec(tmp_path, sweep_data, trials=2))
     run_sweep(spec, log=lambda *a, **k: None, workers=2)
     workers = {}
     for pair in spec.pairs:
         study = optuna.load_study(study_name=spec.study_name(pair), storage=spec.storage_url)
         states = [t.state for t in study.trials]
-        assert states.count(TrialState.COMPLETE) == 3  # the budget, in that pair's one process
+        assert states.count(TrialState.COMPLETE) == 2  # the budget, in that pair's one process
         workers[pair.label] = {t.user_attrs["worker"] for t in study.trials}
         assert len(workers[pair.label]) == 1  # its trials ran one after another: reproducible
         assert set(client().get_registered_model(pair.label).aliases) == {"t-1", "t-2"}
