@@ -187,4 +187,3 @@ def quick_learner(monkeypatch):
 
     monkeypatch.setitem(baselines.LEARNER, "max_iter", 40)
     monkeypatch.setitem(baselines.LEARNER, "class_weight", None)
-
