@@ -173,13 +173,7 @@ def test_tiny_demo_covers_every_stage_and_a_rerun_does_nothing(tmp_path, trackin
     assert all(v == 0 for v in second.values())
     run_notebook(tmp_path / "reports" / "demo", tracking)
     run_wrapper_snippet(tmp_path / "hw", capsys)
-    # changing the closed-loop settings reruns that stage and the report only
-    loop = yaml.safe_load((tmp_path / "loop.yaml").read_text())
-    loop["episodes"] = 2
-    (tmp_path / "loop.yaml").write_text(yaml.safe_dump(loop))
-    third = run_demo(cfg, **QUIET)
-    assert [s for s, v in third.items() if v > 0] == ["closed-loop", "report"]
-    # what each other change reruns: test_each_changed_input_reruns_its_stage_and_what_follows
+    # what each changed input reruns: test_each_changed_input_reruns_its_stage_and_what_follows
 
 
 def test_each_changed_input_reruns_its_stage_and_what_follows(tmp_path, monkeypatch):
