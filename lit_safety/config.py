@@ -136,7 +136,7 @@ def load_config(path: str | os.PathLike, cls: type, error: type[Exception] = Con
 
 
 LABELS = ("auto", "revised", "counterfactual", "rule")
-# Lightning's names; a member trains on one device (a sweep: one process per GPU, README)
+# Lightning's names; a member trains on one device (a sweep: one process per GPU, docs)
 ACCELERATORS = ("cpu", "gpu", "cuda", "mps", "auto")
 
 
@@ -183,7 +183,7 @@ class DataConfig(DatasetConfig):
     batch_size: int = 48  # segments per training step
     # per-frame labels: train and score actions on the control-matched frames only, where the
     # controls alone do not foretell the label (what vision adds). ``false``: every frame, for a
-    # filter that should use what the controls tell too (README: "A filter that only brakes")
+    # filter that should use what the controls tell too (docs: "A filter that only brakes")
     match_controls: bool = True
     # per-frame labels: training windows start every this many frames of each training
     # scenario (1: every frame, five times the windows of a tiling); none: the dataset's tiling.

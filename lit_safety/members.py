@@ -219,7 +219,7 @@ def provenance() -> dict[str, str]:
     """What a member's numbers depend on besides its seed and config: the code, torch, the
     CPU's vector kernels and torch's thread count. The same seed gives the same member on one
     machine with the same threads; other kernels (AVX2 against AVX-512) or another thread count
-    round differently, and training drifts (README: "Determinism"), so two runs that disagree
+    round differently, and training drifts (docs: "Determinism"), so two runs that disagree
     can be told apart by these tags.
     """
     import torch

@@ -114,7 +114,7 @@ def write_demo_report(cfg, seconds: dict, out: Path) -> Path:
         "replication on 1,200 episodes, `experiments/specs/closed-loop-replicate-low-rate.yaml` "
         "(braking only where the members are confident), and over four trainings of that recipe, "
         "each at the margin that flags 0.10 of its training frames, "
-        '`experiments/specs/closed-loop-confirm-rate-pools.yaml` (README: "Where the evidence '
+        '`experiments/specs/closed-loop-confirm-rate-pools.yaml` (docs: "Where the evidence '
         'stands").',
         "",
         _section(folder, "closed_loop.md"),

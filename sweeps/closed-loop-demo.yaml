@@ -9,7 +9,7 @@ seed: 10000
 workers: 2
 stall_fraction: 0.5     # an episode stalls if it travels less than half the unfiltered car's distance
 fallback: brake         # an infeasible QP brakes with the reference steering (qp.FALLBACKS)
-metric: longitudinal    # the QP corrects the acceleration; the steering stays the driver's (README: measured)
+metric: longitudinal    # the QP corrects the acceleration; the steering stays the driver's (docs: measured)
 scenario_types:
   ind: [highway, merge]
   ood: [two-way]

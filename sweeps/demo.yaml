@@ -12,7 +12,7 @@ seed: 0
 pruning: false          # five trials is too few for the median to mean much
 fixed:
   # each camera's projection: 64 units, not the platform's 16. On this data, 16 lost 3-4.5
-  # points of test action accuracy and 9 of state accuracy (README: measured)
+  # points of test action accuracy and 9 of state accuracy (docs: measured)
   camera_hidden: 64
   # the platform's recipe, not the paper's (experiments/member_recipe.md): the cameras side by
   # side instead of their attention-weighted sum, each embedding dimension standardised on the
@@ -24,7 +24,7 @@ fixed:
   state_hidden: 128
   # the hinges are already averaged per class, so 1 is the balanced weight. Searched over
   # 0.5-1.5, 10 of 50 members collapsed to one answer (Table 1's one-class count); in a DH
-  # random-vit sweep the two that did had 0.52 and 1.29. Fixed at 1: 1 of 50 (README)
+  # random-vit sweep the two that did had 0.52 and 1.29. Fixed at 1: 1 of 50 (docs)
   unsafe_weight: 1.0
 pairs:
   - {method: idbf, backbone: ae-conv}
@@ -33,7 +33,7 @@ pairs:
   - {method: idbf, backbone: random-vit}
   - {method: sablas, backbone: random-vit}
   - {method: dh, backbone: random-vit}
-  # two hyperplanes: a polytope of controls, which can bound the steering's size (README)
+  # two hyperplanes: a polytope of controls, which can bound the steering's size (docs)
   - {method: dh-polytope, backbone: ae-conv}
   - {method: dh-polytope, backbone: random-vit}
   - {method: idbf, backbone: ae-conv, head: deeper}
@@ -42,7 +42,7 @@ pairs:
   - {method: sablas, backbone: ae-conv, head: wider}
 search:
   # measured on this data (single iDBF random-vit members, val action accuracy, 2 seeds): 54 at
-  # 5e-3, 58-60 at 3e-3, 58-61 at 1e-3 and 2e-3, 58-59 at 5e-4 (README)
+  # 5e-3, 58-60 at 3e-3, 58-61 at 1e-3 and 2e-3, 58-59 at 5e-4 (docs)
   lr: {low: 7.0e-4, high: 2.5e-3, log: true}
   weight_decay: {low: 1.0e-5, high: 1.0e-3, log: true}
   eps: {low: 0.05, high: 0.2}

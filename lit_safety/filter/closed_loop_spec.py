@@ -30,7 +30,7 @@ class ClosedLoopSpec:
     workers: int = 2  # episode processes
     stall_fraction: float = 0.5  # stalled: less than this fraction of the unfiltered distance
     fallback: str = "brake"  # an infeasible QP's control (qp.FALLBACKS); a filter may override
-    metric: str = "box"  # the QP's distance (README: measured); a filter may override
+    metric: str = "box"  # the QP's distance (docs: measured); a filter may override
     source: str = "spec"
 
     def __post_init__(self) -> None:

@@ -2,7 +2,7 @@
 
 ``margin: rate:q`` is the margin at which the filter calls the logged control unsafe on a share
 q of its members' training frames. A margin means different things in different trainings: at
--0.2, one pool of the every-frame recipe intervened at half the rate of three others (README:
+-0.2, one pool of the every-frame recipe intervened at half the rate of three others (docs:
 "Is it the recipe, or one training?"). A rate carries over, and it is read from the training
 split the members record, never from the episodes the closed loop then drives.
 """

@@ -17,7 +17,7 @@ The paths:
 
 An infeasible problem never raises: it returns the fallback policy's control, with status
 ``infeasible``. The policies (``FALLBACKS``):
-- ``brake`` (the default, chosen by the closed loop; see the README): full braking, the reference
+- ``brake`` (the default, chosen by the closed loop; see the docs): full braking, the reference
   steering kept, so the car stays on its road;
 - ``keep-steering``: the reference steering kept, the acceleration at the bound that best
   satisfies the constraints (Σ_i a_i0);

@@ -33,7 +33,7 @@ class ControlAffineCBF(SafetyTask):
         alpha: float = 0.5,  # the linear class-K function's slope: gamma(B) = alpha B
         dt: float = 0.1,  # the dynamics' time step (the data's frame period)
         # f and g are most of a CBF member's arithmetic: at DeepAccident size 128 units train
-        # a step 1.2x faster than 256, with the same accuracy on the demo (README: "Members")
+        # a step 1.2x faster than 256, with the same accuracy on the demo (docs: "Members")
         dynamics_hidden: int = 128,  # f's and g's hidden width
         dynamics_weight: float = 1.0,  # the dynamics loss's weight
         derivative_weight: float = 1.0,  # the derivative hinge's weight
