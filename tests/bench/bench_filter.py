@@ -135,6 +135,24 @@ def ae_conv():
         return backbone, " (random weights: no pre-trained ae-conv on this machine)"
 
 
+def recipe(method: str) -> dict:
+    """The shipped recipe's member shape (``sweeps/demo.yaml``'s ``fixed``, latent the largest of
+    its search choices), as the method takes it: the members the demo's closed loop drives."""
+    import yaml
+
+    from lit_safety.methods import method_class
+
+    sweep = yaml.safe_load(
+        (Path(__file__).resolve().parents[2] / "sweeps" / "demo.yaml").read_text()
+    )
+    hparams = dict(sweep.get("fixed") or {})
+    latent = (sweep.get("search") or {}).get("latent", {}).get("choices")
+    if latent:
+        hparams["latent"] = max(latent)
+    allowed = method_class(method).hyperparameter_names()
+    return {k: v for k, v in hparams.items() if k in allowed}
+
+
 def step_latency() -> None:
     """One closed-loop step per component, for 1, 5 and 15 members (iDBF and SABLAS, the demo's
     shapes: 5 cameras x 256, a window of 5): the backbone on 5 views, the heads stacked against
@@ -142,7 +160,6 @@ def step_latency() -> None:
     import torch
     from PIL import Image
 
-    from lit_safety.filter.heads import MemberHeads
     from lit_safety.methods import create_method
 
     torch.set_num_threads(1)
@@ -160,28 +177,44 @@ def step_latency() -> None:
     torch.manual_seed(0)
     batch = {"embeddings": {"ae-conv": torch.randn(1, 5, 5, 256)}, "controls": torch.randn(1, 5, 2)}
     u_ref = np.array([[2.0, 0.1]])
-    for n in (1, 5, 15):
-        members = [
-            create_method(
-                ("idbf", "sablas")[i % 2], backbone="ae-conv", embed_dim=256, num_cameras=5
-            ).eval()
-            for i in range(n)
-        ]
-        stacked, loop = MemberHeads(members), MemberHeads(members, stack=False)
-        with torch.no_grad():
-            s50, s99 = percentiles(partial(stacked, batch))
-            l50, l99 = percentiles(partial(loop, batch), 100)
-        line = (
-            f"  {n:2d} members: heads stacked {s50:.2f} / {s99:.2f}, "
-            f"one at a time {l50:.2f} / {l99:.2f} ({l50 / s50:.1f}x)"
-        )
-        for agg in ("average", "majority"):
-            flt = SafetyFilter(members, (LO, HI), agg)
-            h = flt.heads(batch)
-            q50, q99 = percentiles(partial(flt.filter, h.a, h.b, u_ref))
-            both50, both99 = percentiles(partial(one_step, flt, batch, u_ref))
-            line += f"; QP {agg} {q50:.3f} / {q99:.3f}, heads + QP {both50:.2f} / {both99:.2f}"
-        print(line, flush=True)
+    shapes = (("create_method's defaults", lambda m: {}), ("the shipped recipe", recipe))
+    for label, hparams in shapes:
+        print(f"  members of {label}: {recipe('idbf') if hparams is recipe else 'defaults'}")
+        for n in (1, 5, 15):
+            members = [
+                create_method(
+                    m := ("idbf", "sablas")[i % 2],
+                    backbone="ae-conv",
+                    embed_dim=256,
+                    num_cameras=5,
+                    **hparams(m),
+                ).eval()
+                for i in range(n)
+            ]
+            heads_and_qp(members, batch, u_ref, n)
+
+
+def heads_and_qp(members, batch, u_ref, n: int) -> None:
+    """One line: the heads stacked and one at a time, the QP, and both, per aggregation."""
+    import torch
+
+    from lit_safety.filter.heads import MemberHeads
+
+    stacked, loop = MemberHeads(members), MemberHeads(members, stack=False)
+    with torch.no_grad():
+        s50, s99 = percentiles(partial(stacked, batch))
+        l50, l99 = percentiles(partial(loop, batch), 100)
+    line = (
+        f"  {n:2d} members: heads stacked {s50:.2f} / {s99:.2f}, "
+        f"one at a time {l50:.2f} / {l99:.2f} ({l50 / s50:.1f}x)"
+    )
+    for agg in ("average", "majority"):
+        flt = SafetyFilter(members, (LO, HI), agg)
+        h = flt.heads(batch)
+        q50, q99 = percentiles(partial(flt.filter, h.a, h.b, u_ref))
+        both50, both99 = percentiles(partial(one_step, flt, batch, u_ref))
+        line += f"; QP {agg} {q50:.3f} / {q99:.3f}, heads + QP {both50:.2f} / {both99:.2f}"
+    print(line, flush=True)
 
 
 if __name__ == "__main__":
