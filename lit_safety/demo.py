@@ -17,24 +17,15 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from lit_safety.backbones import create_backbone
-from lit_safety.backbones.autoencoder import default_path, pretrain_on
+from lit_safety.backbones.autoencoder import default_path
 from lit_safety.data.collect_config import CollectConfig
-from lit_safety.data.embedding import embed
-from lit_safety.data.highway import collect
-from lit_safety.data.objects import OBJECTS, build_object_store
 from lit_safety.data.scenarios import read_scenarios
 from lit_safety.demo_config import DemoConfig
-from lit_safety.ensembles.run import build_ensembles
-from lit_safety.filter.closed_loop import evaluate
-from lit_safety.members import client, registered_name
-from lit_safety.report import write_demo_report
 from lit_safety.stages import Stamps, file_digest, fingerprint
-from lit_safety.sweep import load_spec, open_storage, run_sweep
-from lit_safety.train import TrainConfig, train_member
 
-# Only the stages that are not current run, so a second demo does no work at all. The CLI
-# imports this module only when ``lit-safety demo`` runs (``commands.run_demo``).
+# Each stage imports its libraries (Lightning, Optuna, the simulator) inside its function: the
+# demo runs only the stages that are not current, and a second demo does no work at all (a
+# no-op rerun in 5 s, not the 16 s of importing every stage's libraries; tests/test_layers.py)
 
 STAGES = (
     "collect",
@@ -156,6 +147,7 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
 
 
 def _collect(kw: dict, plan: list) -> None:
+    from lit_safety.data.highway import CollectConfig, collect
 
     for types, episodes in plan:
         if types and episodes:
@@ -176,6 +168,8 @@ def _set_aside(data: Path, settings: dict, log) -> None:
 
 def _pretrain(cfg: DemoConfig, weights: Path) -> None:
     """ae-conv learns from training scenarios only: no val, test or OOD image shapes it."""
+    from lit_safety.backbones.autoencoder import pretrain_on
+
     s = read_scenarios(cfg.data)
     train = s.frames.scenario[
         (s.frames.split == "train") & ~s.frames.town.isin(cfg.ood_towns)
@@ -191,6 +185,8 @@ def _pretrain(cfg: DemoConfig, weights: Path) -> None:
 
 
 def _embed(cfg: DemoConfig) -> None:
+    from lit_safety.backbones import create_backbone
+    from lit_safety.data.embedding import embed
 
     s = read_scenarios(cfg.data)
     embed(s, [create_backbone(name) for name in cfg.backbones], workers=cfg.workers)
@@ -223,12 +219,15 @@ def _stores_current(cfg: DemoConfig) -> bool:
 
 
 def _sweep(cfg: DemoConfig) -> None:
+    from lit_safety.sweep import load_spec, run_sweep
 
     run_sweep(load_spec(cfg.sweep), workers=cfg.workers)
 
 
 def _forget_studies(cfg: DemoConfig, log) -> None:
     import optuna
+
+    from lit_safety.sweep import load_spec, open_storage
 
     spec = load_spec(cfg.sweep)
     storage = open_storage(spec.storage_url)
@@ -244,6 +243,11 @@ def _reference(cfg: DemoConfig, out: Path) -> None:
     registered (alias ``reference``) so that the ensembles spec scores them beside the members.
     The control-only baseline is fitted by the ensembles stage itself, on the same splits.
     """
+    from lit_safety.data.objects import OBJECTS, build_object_store
+    from lit_safety.members import client, registered_name
+    from lit_safety.sweep.spec import load_spec
+    from lit_safety.train import TrainConfig, train_member
+
     build_object_store(read_scenarios(cfg.data))
     # the members' architecture, from the demo sweep, so that only the perception differs
     hparams = {"lr": 3e-3}
@@ -272,15 +276,18 @@ def _reference(cfg: DemoConfig, out: Path) -> None:
 
 
 def _ensembles(cfg: DemoConfig) -> None:
+    from lit_safety.ensembles.run import build_ensembles
 
     build_ensembles(cfg.ensembles)
 
 
 def _closed_loop(cfg: DemoConfig) -> None:
+    from lit_safety.filter.closed_loop import evaluate
 
     evaluate(cfg.closed_loop)
 
 
 def _report(cfg: DemoConfig, seconds: dict, out: Path) -> None:
+    from lit_safety.report import write_demo_report
 
     write_demo_report(cfg, seconds, out)

@@ -9,6 +9,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "lit_safety"
 
 CLI_START = "the CLI parses and prints help without torch, pandas, MLflow or Lightning"
+DEMO_STAGE = "a demo stage's libraries load only where it runs: a no-op rerun in 5 s, not 16 s"
 # (importer, imported): why the import waits for the function that needs it
 DEFERRED = {
     ("lit_safety.config", "lit_safety.data.scenarios"): CLI_START,
@@ -26,6 +27,23 @@ DEFERRED = {
     ("lit_safety.commands", "lit_safety.ensembles.run"): CLI_START,
     ("lit_safety.commands", "lit_safety.filter.closed_loop"): CLI_START,
     ("lit_safety.commands", "lit_safety.demo"): CLI_START,
+    **{
+        ("lit_safety.demo", module): DEMO_STAGE
+        for module in (
+            "lit_safety.data.highway",
+            "lit_safety.backbones.autoencoder",
+            "lit_safety.backbones",
+            "lit_safety.data.embedding",
+            "lit_safety.sweep",
+            "lit_safety.data.objects",
+            "lit_safety.members",
+            "lit_safety.sweep.spec",
+            "lit_safety.train",
+            "lit_safety.ensembles.run",
+            "lit_safety.filter.closed_loop",
+            "lit_safety.report",
+        )
+    },
     ("lit_safety.method_flags", "lit_safety.train"): (
         "train --help lists the method flags from a cache; Lightning loads on a cache miss only"
     ),
