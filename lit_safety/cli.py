@@ -28,7 +28,6 @@ from jsonargparse import ArgumentParser, DefaultHelpFormatter
 from lit_safety.commands import (
     COLLECT,
     COMMANDS,
-    EXAMPLES,
     TRAIN,
     TRAIN_ONLY,
     SweepRunConfig,
@@ -36,7 +35,7 @@ from lit_safety.commands import (
 )
 from lit_safety.config import ConfigError, read_mapping
 from lit_safety.errors import UserError
-from lit_safety.help_text import field_help, parameter_help
+from lit_safety.help_text import EXAMPLES, field_help, parameter_help
 from lit_safety.method_flags import method_flag_groups
 
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")

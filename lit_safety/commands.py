@@ -18,6 +18,7 @@ from lit_safety.config import (
     require_accelerator,
     require_positive,
 )
+from lit_safety.errors import DataError
 
 
 @dataclass(kw_only=True)
@@ -177,9 +178,9 @@ def run_relocate() -> None:
     """Point a moved or copied checkout's local tracking store (``mlruns/mlflow.db``) at the
     folder it now sits in: every stored artifact path is rewritten from the old folder.
     """
-    from lit_safety.members import _local_db, relocate_store
+    from lit_safety.members import local_store, relocate_store
 
-    db = _local_db()
+    db = local_store()
     if db is None or not db.exists():
         print("[members] the tracking store is not a local SQLite file: nothing to relocate")
         return
@@ -212,8 +213,7 @@ def run_summary(cfg: SummaryConfig) -> None:
 def run_verify(cfg: SummaryConfig) -> None:
     """``data --verify``: every image's bytes against its cached digest, then every store."""
     from lit_safety.data.digests import verify_digests
-    from lit_safety.data.labels import DataError
-    from lit_safety.data.store import EmbeddingStore
+    from lit_safety.data.store import stale_stores
 
     s = cfg.scenarios()
 
@@ -222,14 +222,7 @@ def run_verify(cfg: SummaryConfig) -> None:
             print(f"[data] verified {done}/{total} images", flush=True)
 
     changed = verify_digests(s.root, s.images, shown)
-    stale = []
-    for folder in sorted(
-        (Path(cfg.store_root) if cfg.store_root else s.root / "embeddings").glob("*")
-    ):
-        if (folder / "manifest.json").exists():
-            store = EmbeddingStore(folder, backbone=folder.name)
-            if store.dataset_hash != s.content_hash():
-                stale.append(folder.name)
+    stale = stale_stores(s, cfg.store_root)
     print(f"[data] {s.root}: {len(s.images)} images, dataset hash {s.content_hash()}")
     if changed:
         raise DataError(
@@ -376,36 +369,3 @@ COMMANDS = {
     "backbones": ("list the registered backbones", None, run_backbones),
 }
 TRAIN_ONLY = {"hparams", "tags", "parent_run_id", "run_name", "track"}  # set by sweeps, not users
-# each command's examples, printed below its flags (the first of each in ``lit-safety --help``)
-EXAMPLES = {
-    "collect": ["lit-safety collect --out data/highway-demo --episodes-per-type 20"],
-    "pretrain-backbone": ["lit-safety pretrain-backbone --data data/highway-demo"],
-    "embed": [
-        "lit-safety embed --data data/highway-demo --backbone ae-conv random-vit",
-        "lit-safety embed --data /data/DeepAccident --backbone clip --weights "
-        "~/weights/clip-vit-b32",
-    ],
-    "data": [
-        "lit-safety data --data data/highway-demo --backbones ae-conv",
-        "lit-safety data --data data/highway-demo --verify true    # every image's bytes",
-    ],
-    "train": [
-        "lit-safety train --method idbf --backbone ae-conv --seed 42 --data data/highway-demo",
-        "lit-safety train --config member.yaml --seed 3 --lr 0.003",
-        "lit-safety train --print_config    # the resolved config, as YAML",
-    ],
-    "members list": ["lit-safety members list", "lit-safety members list --ensembles true"],
-    "members relocate": ["lit-safety members relocate    # after moving or copying the checkout"],
-    "sweep run": [
-        "lit-safety sweep run sweeps/demo.yaml",
-        "lit-safety sweep run sweeps/demo.yaml --seed 1    # a replicate, pool demo-s1",
-    ],
-    "sweep status": ["lit-safety sweep status sweeps/demo.yaml"],
-    "ensembles": [
-        "lit-safety ensembles --spec sweeps/ensembles-demo.yaml",
-        "lit-safety ensembles --spec sweeps/ensembles-demo.yaml --eval-data data/other-set",
-    ],
-    "closed-loop": ["lit-safety closed-loop --spec sweeps/closed-loop-demo.yaml"],
-    "demo": ["lit-safety demo"],
-    "backbones": ["lit-safety backbones"],
-}

@@ -2,8 +2,10 @@
 
 The command line prints a ``UserError`` in one line, naming the file or the field and what was
 expected, and exits 2; anything else is a bug and keeps its traceback. This module imports
-nothing, so that the CLI can tell the two apart without loading torch, pandas or MLflow.
+nothing heavy, so that the CLI can tell the two apart without loading torch, pandas or MLflow.
 """
+
+from pathlib import Path
 
 
 class UserError(Exception):
@@ -28,6 +30,6 @@ class DataError(UserError, ValueError):
 def read_text(path, error: type[UserError] = DataError) -> str:
     """A text file's contents; bytes that are not UTF-8 are an ``error`` naming the file."""
     try:
-        return open(path, encoding="utf-8").read()  # noqa: SIM115 (closed as it is read)
+        return Path(path).read_text(encoding="utf-8")
     except UnicodeDecodeError as e:
         raise error(f"{path}: not a text file (byte {e.start} is not UTF-8)") from None

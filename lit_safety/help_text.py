@@ -3,7 +3,8 @@
 The config dataclasses and the methods' ``__init__`` document each setting with a comment on
 its line (or a comment block just above it): that comment is the one source of the help text,
 so ``--help`` cannot drift from the code. A trailing comment continued on the comment lines
-right below it is read whole.
+right below it is read whole. Beside it, the text that is not in a field: each command's
+examples (``EXAMPLES``) and the spec files the docs' reference lists (``SPEC_FILES``).
 """
 
 from __future__ import annotations
@@ -29,6 +30,41 @@ SPEC_FILES = {
         "lit_safety.data.collect_config:CollectConfig"
     ),
     "The demo (`lit-safety demo --config FILE`)": "lit_safety.demo_config:DemoConfig",
+}
+
+
+# each command's examples, printed below its flags (the first of each in ``lit-safety --help``)
+EXAMPLES = {
+    "collect": ["lit-safety collect --out data/highway-demo --episodes-per-type 20"],
+    "pretrain-backbone": ["lit-safety pretrain-backbone --data data/highway-demo"],
+    "embed": [
+        "lit-safety embed --data data/highway-demo --backbone ae-conv random-vit",
+        "lit-safety embed --data /data/DeepAccident --backbone clip --weights "
+        "~/weights/clip-vit-b32",
+    ],
+    "data": [
+        "lit-safety data --data data/highway-demo --backbones ae-conv",
+        "lit-safety data --data data/highway-demo --verify true    # every image's bytes",
+    ],
+    "train": [
+        "lit-safety train --method idbf --backbone ae-conv --seed 42 --data data/highway-demo",
+        "lit-safety train --config member.yaml --seed 3 --lr 0.003",
+        "lit-safety train --print_config    # the resolved config, as YAML",
+    ],
+    "members list": ["lit-safety members list", "lit-safety members list --ensembles true"],
+    "members relocate": ["lit-safety members relocate    # after moving or copying the checkout"],
+    "sweep run": [
+        "lit-safety sweep run sweeps/demo.yaml",
+        "lit-safety sweep run sweeps/demo.yaml --seed 1    # a replicate, pool demo-s1",
+    ],
+    "sweep status": ["lit-safety sweep status sweeps/demo.yaml"],
+    "ensembles": [
+        "lit-safety ensembles --spec sweeps/ensembles-demo.yaml",
+        "lit-safety ensembles --spec sweeps/ensembles-demo.yaml --eval-data data/other-set",
+    ],
+    "closed-loop": ["lit-safety closed-loop --spec sweeps/closed-loop-demo.yaml"],
+    "demo": ["lit-safety demo"],
+    "backbones": ["lit-safety backbones"],
 }
 
 

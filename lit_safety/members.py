@@ -41,7 +41,7 @@ def tracking_uri() -> str:
 _READY: set[str] = set()
 
 
-def _local_db() -> Path | None:
+def local_store() -> Path | None:
     """The SQLite file of the tracking store, where it is one."""
     uri = tracking_uri()
     return Path(uri.removeprefix("sqlite:///")) if uri.startswith("sqlite:///") else None
@@ -121,7 +121,7 @@ def client():
         return MlflowClient(uri)
     # a progress bar per downloaded member floods the logs of the ensembles and the closed loop
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
-    db = _local_db()
+    db = local_store()
     if db is not None and db.exists():
         check_not_moved(db)
     with sqlite_init_lock(uri), _bounded_retries():

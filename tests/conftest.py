@@ -121,6 +121,18 @@ def outputs(action, state=None, is_cbf=None, safe=None):
     )
 
 
+def checksums(root, skip: tuple[str, ...] = ()) -> dict[str, str]:
+    """Every file under ``root`` (but those named in ``skip``) by content: what a refusal must
+    leave as it was."""
+    import hashlib
+
+    return {
+        str(p.relative_to(root)): hashlib.blake2b(p.read_bytes(), digest_size=16).hexdigest()
+        for p in sorted(Path(root).rglob("*"))
+        if p.is_file() and p.name not in skip
+    }
+
+
 @pytest.fixture(autouse=True)
 def _weights_in_tmp(tmp_path_factory, monkeypatch):
     """Backbone weights and the CLI's flag cache never land in the user's cache during tests."""

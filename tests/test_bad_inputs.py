@@ -7,18 +7,12 @@ import pytest
 import yaml
 
 from lit_safety.cli import main
+from tests.conftest import checksums as folder_checksums
 
 
 def checksums(root) -> dict[str, str]:
-    """Every file under ``root`` (but the digest cache a read may refresh) by content."""
-    import hashlib
-    from pathlib import Path
-
-    return {
-        str(p.relative_to(root)): hashlib.blake2b(p.read_bytes(), digest_size=16).hexdigest()
-        for p in sorted(Path(root).rglob("*"))
-        if p.is_file() and p.name != ".image_digests.json"
-    }
+    """The test's files, but the digest cache a read may refresh."""
+    return folder_checksums(root, skip=(".image_digests.json",))
 
 
 TEST_FOLDER: list = []  # the running test's tmp_path: every file a case made before it runs

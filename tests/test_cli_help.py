@@ -1,7 +1,8 @@
 """Every flag of every command has a help text, and each command's examples are printed."""
 
 from lit_safety.cli import build_parser
-from lit_safety.commands import COMMANDS, EXAMPLES
+from lit_safety.commands import COMMANDS
+from lit_safety.help_text import EXAMPLES
 
 SKIP = {"help", "print_config", "config"}
 

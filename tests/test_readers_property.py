@@ -11,7 +11,6 @@ shipped specs. 200 examples per reader, derandomized so that CI runs the same on
 
 from __future__ import annotations
 
-import hashlib
 import os
 import re
 import shutil
@@ -22,6 +21,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from lit_safety.errors import UserError
+from tests.conftest import checksums
 
 REPO = Path(__file__).resolve().parents[1]
 FUZZ = os.environ.get("LIT_SAFETY_FUZZ")  # N: N fresh random examples a reader, not the 200 fixed
@@ -59,14 +59,6 @@ def damaged(draw, text: str) -> bytes:
     raw = text.encode()
     at = draw(st.integers(0, len(raw)))
     return raw[:at] + draw(st.binary(min_size=1, max_size=8)) + raw[at:]
-
-
-def checksums(folder: Path) -> dict[str, str]:
-    return {
-        str(p.relative_to(folder)): hashlib.blake2b(p.read_bytes(), digest_size=8).hexdigest()
-        for p in sorted(folder.rglob("*"))
-        if p.is_file()
-    }
 
 
 def read_or_refuse(read, path: Path, content: bytes, names: str | None = None) -> None:

@@ -15,6 +15,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import torch
 
 from lit_safety.data.labels import DataError, read_json_mapping
@@ -138,8 +139,6 @@ class EmbeddingStore:
 
     def check_index(self, scenarios: ScenarioSet) -> None:
         """Row i of the array is frame i of the dataset: the store's frame index says so."""
-        import pandas as pd
-
         path, cols = self.path / INDEX, ["scenario", "frame"]
         try:
             index = pd.read_parquet(path, columns=cols)
@@ -173,6 +172,19 @@ class EmbeddingStore:
                 bad = start + int((~torch.isfinite(block)).flatten(1).any(1).nonzero()[0])
                 raise DataError(f"{self.path / ARRAY}: frame row {bad} holds NaN or Inf embeddings")
         return out
+
+
+def stale_stores(scenarios: ScenarioSet, root: str | os.PathLike | None = None) -> list[str]:
+    """The finished stores under ``root`` (default: DATA/embeddings) made from another dataset
+    hash than ``scenarios`` has now: each needs ``lit-safety embed`` again.
+    """
+    folder = Path(root) if root else scenarios.root / "embeddings"
+    return [
+        path.name
+        for path in sorted(folder.glob("*"))
+        if (path / MANIFEST).exists()
+        and EmbeddingStore(path, backbone=path.name).dataset_hash != scenarios.content_hash()
+    ]
 
 
 @torch.no_grad()

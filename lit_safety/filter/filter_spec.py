@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields
 
 from lit_safety.aggregators import create_aggregator
-from lit_safety.config import is_number, require
+from lit_safety.config import check_types, is_number, require
 from lit_safety.filter.policy import (
     BASELINES,
     ENSEMBLE,
@@ -149,9 +149,10 @@ class FilterSpec:
             "a name for each filter",
             name,
         )
-        unknown = set(raw) - (USER_KEYS)
+        unknown = set(raw) - USER_KEYS
         if unknown:
             raise SpecError(f"{source}: filter {name}: unknown key(s) {sorted(unknown)}")
+        check_types(f"{source}: filter {name}", cls, raw, SpecError)
         values = dict(raw)
         if "ensemble" in values:  # a registered ensemble brings its own aggregation
             values["ensemble"] = EnsembleRef.parse(source, name, values["ensemble"])

@@ -220,11 +220,7 @@ def _solve_small(u_ref, A, b, lo, hi, fallback_policy: str, t0: float) -> QPResu
         u, status = fallback(A, u_ref, lo, hi, fallback_policy).tolist(), "infeasible"
     else:
         u, status = [p[3] + p[5] * v[0], p[4] + p[5] * v[1]], "optimal"
-    big = 1.0 + max(abs(u[0]), abs(u[1]))
-    active = [
-        abs(ax * u[0] + ay * u[1] + bi) <= 1e-6 * math.hypot(ax, ay) * big
-        for (ax, ay), bi in zip(Al, bl, strict=True)
-    ]
+    active = scalar_active_rows(Al, bl, u[0], u[1])
     return QPResult(np.array(u), status, np.array(active, bool), time.perf_counter() - t0)
 
 
@@ -237,6 +233,8 @@ def _solve_one_row(u_ref, A, b, lo, hi, fallback_policy: str, t0: float) -> QPRe
     if status == "infeasible":
         u = fallback(A, u_ref, lo, hi, fallback_policy)
         x, y = u.tolist()
+    # the one row of ``scalar_active_rows``, written out: this is every closed-loop step's path,
+    # and the general call (a list, zip and a loop) costs a quarter of it
     big = 1.0 + max(abs(x), abs(y))
     active = abs(ax * x + ay * y + bi) <= 1e-6 * math.hypot(ax, ay) * big
     return QPResult(np.array((x, y)), status, np.array((active,)), time.perf_counter() - t0)
@@ -291,6 +289,15 @@ def solve(u_ref, A, b, lo, hi, solver: str = "auto", fallback_policy: str = "bra
             u = fallback(A, u_ref, lo, hi, fallback_policy)
     active = active_rows(A, b, u)
     return QPResult(np.asarray(u, float), status, active, time.perf_counter() - t0)
+
+
+def scalar_active_rows(A, b, x: float, y: float, tol: float = 1e-6) -> list[bool]:
+    """``active_rows`` in pure Python, for the 2-D scalar paths."""
+    big = 1.0 + max(abs(x), abs(y))
+    return [
+        abs(ax * x + ay * y + bi) <= tol * math.hypot(ax, ay) * big
+        for (ax, ay), bi in zip(A, b, strict=True)
+    ]
 
 
 def active_rows(A, b, u, tol: float = 1e-6) -> np.ndarray:
