@@ -31,6 +31,7 @@ import torch
 from lit_safety.data.matching import HISTORY, control_history
 from lit_safety.data.objects import frames_objects, label_path
 from lit_safety.errors import ConfigError
+from lit_safety.gradient_boosting import fit
 from lit_safety.outputs import Outputs, cached
 
 NAME = "control-only"
@@ -243,7 +244,7 @@ def _fit_and_score(dm, splits, history: int, seed: int, score_on, name: str) -> 
         if len(np.unique(y)) < 2:
             models[kind] = None  # one class only: predict it
             continue
-        models[kind] = _learner(name, seed).fit(X[r], y)
+        models[kind] = fit(_learner(name, seed), X[r], y)
     out = {}
     target = score_on or dm
     for split in splits:

@@ -17,6 +17,7 @@ from lit_safety.data.scenarios import read_scenarios
 from lit_safety.data.views import object_lines
 from lit_safety.ensembles.baselines import LEARNER, NAME, OBJECTS_NAME, features, true_proba
 from lit_safety.filter.policy import RISK_KINDS, Policy, SpecError, Step, intervene
+from lit_safety.gradient_boosting import fit
 
 # a closed-loop kind -> the report baseline whose learner and features it uses
 BASELINE_OF = dict(zip(RISK_KINDS, (NAME, OBJECTS_NAME), strict=True))
@@ -91,5 +92,5 @@ def fit_risk_baseline(data: Path, seed: int = 0, kind: str = "control-risk"):
 
     x, unsafe, train = risk_baseline_data(data, kind)
     model = HistGradientBoostingClassifier(**LEARNER, random_state=seed)
-    model.fit(x[train], unsafe[train])
+    fit(model, x[train], unsafe[train])
     return model, true_proba(model, x[train])
