@@ -13,6 +13,7 @@ stopped.
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -189,7 +190,11 @@ def _embed(cfg: DemoConfig) -> None:
     from lit_safety.data.embedding import embed
 
     s = read_scenarios(cfg.data)
-    embed(s, [create_backbone(name) for name in cfg.backbones], workers=cfg.workers)
+    # on 2 cores the forward's two threads already fill the machine: decoding in loader
+    # processes beside them made a tenth of the demo's frames 20 % slower (36 s against 30 s,
+    # byte-identical stores; AMD EPYC Zen 3, 2026-12-22), so the images decode in-process there
+    loaders = 0 if (os.cpu_count() or 1) <= 2 else cfg.workers
+    embed(s, [create_backbone(name) for name in cfg.backbones], workers=loaders)
 
 
 def weights_current(cfg: DemoConfig, weights: Path) -> bool:

@@ -66,6 +66,7 @@ class Resamples:
     names: np.ndarray  # cluster names, in the columns' order
     # resampled balanced accuracies of named deciders (members), computed once per split
     cache: dict = field(default_factory=dict)
+    _counts32: np.ndarray | None = field(default=None, repr=False)
 
     @classmethod
     def draw(cls, clusters, n: int = 2000, seed: int = 0) -> Resamples:
@@ -81,8 +82,19 @@ class Resamples:
         return np.stack([np.bincount(self.ids, v, n) for v in values.T], 1)
 
     def totals(self, values: np.ndarray) -> np.ndarray:
-        """Resampled totals [n, k] of per-sample values [samples, k]."""
-        return self.counts @ self.per_cluster(values)
+        """Resampled totals [n, k] of per-sample values [samples, k].
+
+        Counts of frames are integers, and so is every partial sum of counts times them: below
+        2^24 float32 holds each exactly, so the product is float64's to the bit at half the
+        memory that it reads.
+        """
+        per = self.per_cluster(values)
+        bound = float(np.abs(per).max(initial=0)) * len(self.names)
+        if bound < 2**24 and np.array_equal(per, np.round(per)):
+            if self._counts32 is None:
+                self._counts32 = self.counts.astype(np.float32)
+            return (self._counts32 @ per.astype(np.float32)).astype(np.float64)
+        return self.counts @ per
 
 
 def label_masks(safe) -> tuple[np.ndarray, np.ndarray]:
@@ -109,9 +121,11 @@ def _confusion(decision: np.ndarray, safe: np.ndarray) -> np.ndarray:
     d = np.asarray(decision, bool)
     s, m = label_masks(safe)
     d, s, m = d.reshape(len(d), -1), s.reshape(len(s), -1), m.reshape(len(m), -1)
-    u = ~s & m
-    s = s & m
-    return np.stack([(d & s).sum(1), s.sum(1), (~d & u).sum(1), u.sum(1)], 1).astype(float)
+    # each frame's (decision, label, scored) as a code 0..7, counted per sample by one bincount
+    code = d.astype(np.int64) + 2 * s + 4 * m + 8 * np.arange(len(d))[:, None]
+    n = np.bincount(code.ravel(), minlength=8 * len(d)).reshape(len(d), 8)
+    # scored (4+): safe called safe 7, safe 6 and 7; unsafe called unsafe 4, unsafe 4 and 5
+    return np.stack([n[:, 7], n[:, 6] + n[:, 7], n[:, 4], n[:, 4] + n[:, 5]], 1).astype(float)
 
 
 def _balanced(tot: np.ndarray) -> np.ndarray:
@@ -130,9 +144,30 @@ def interval(draws: np.ndarray, level: float = 0.95) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
+@dataclass
+class Drawn:
+    """One decider's confusion counts resampled once ([n, 4]), for every interval and paired Δ
+    of its row: a row's 2000 resamples cost one matrix product, not one per figure.
+    """
+
+    point: float  # balanced accuracy on the samples as they are
+    totals: np.ndarray  # [n, 4] resampled confusion counts (stats._confusion's columns)
+
+    @property
+    def draws(self) -> np.ndarray:
+        return _balanced(self.totals)
+
+
+def drawn(r: Resamples, decision, safe) -> Drawn:
+    c = _confusion(decision, safe)
+    return Drawn(float(_balanced(c.sum(0))), r.totals(c))
+
+
 def accuracy_intervals(r: Resamples, decision, safe) -> dict[str, tuple[float, float]]:
-    """Clustered 95 % intervals of safe, unsafe and balanced accuracy."""
-    tot = r.totals(_confusion(decision, safe))
+    """Clustered 95 % intervals of safe, unsafe and balanced accuracy (``decision``: decisions,
+    or their ``Drawn``).
+    """
+    tot = decision.totals if isinstance(decision, Drawn) else r.totals(_confusion(decision, safe))
     return {
         "safe": interval(tot[:, 0] / np.maximum(tot[:, 1], 1)),
         "unsafe": interval(tot[:, 2] / np.maximum(tot[:, 3], 1)),
@@ -172,7 +207,11 @@ class Comparison:
 
 
 def balanced_draws(r: Resamples, decision, safe, key=None) -> tuple[float, np.ndarray]:
-    """Balanced accuracy and its resampled values; cached under ``key`` (a member's name)."""
+    """Balanced accuracy and its resampled values; cached under ``key`` (a member's name).
+    ``decision`` may be a ``Drawn``, resampled already.
+    """
+    if isinstance(decision, Drawn):
+        return decision.point, decision.draws
     if key is not None and key in r.cache:
         return r.cache[key]
     c = _confusion(decision, safe)
@@ -209,33 +248,36 @@ def auc(score, safe) -> float:
     n_pos, n_neg = int(y.sum()), int((~y).sum())
     if n_pos == 0 or n_neg == 0:
         return float("nan")
-    order = np.argsort(s, kind="mergesort")
-    ranks = np.empty(len(s))
-    sorted_s = s[order]
-    # average ranks over ties
-    _, start, counts = np.unique(sorted_s, return_index=True, return_counts=True)
-    avg = start + (counts + 1) / 2
-    ranks[order] = np.repeat(avg, counts)
+    # average ranks over ties, from one sort
+    _, tie_group, counts = np.unique(s, return_inverse=True, return_counts=True)
+    ranks = (np.cumsum(counts) - (counts - 1) / 2)[tie_group]
     return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
 def paired_against_mean(
-    r: Resamples, decision, member_decisions, safe, member_keys=None
+    r: Resamples, decision, safe, members: list[tuple[float, np.ndarray]]
 ) -> Comparison:
-    """Balanced accuracy of an ensemble minus the mean of its members', resampled by cluster."""
+    """Balanced accuracy of an ensemble minus the mean of its members', resampled by cluster
+    (``members``: each member's ``balanced_draws``).
+    """
     pe, de = balanced_draws(r, decision, safe)
-    keys = member_keys if member_keys is not None else [None] * len(member_decisions)
-    members = [balanced_draws(r, m, safe, k) for m, k in zip(member_decisions, keys, strict=True)]
     draws = de - np.mean([d for _, d in members], 0)
     delta = pe - float(np.mean([p for p, _ in members]))
-    return Comparison(delta, interval(draws), float(draws.std()), len(safe), len(r.names))
+    n = len(r.ids)
+    return Comparison(delta, interval(draws), float(draws.std()), n, len(r.names))
 
 
-def paired_eir(r: Resamples, decision, member_decisions, safe) -> Comparison:
-    """The 0-1 loss EIR, (mean member error - ensemble error) / mean member error, resampled."""
+def sample_errors(decision, safe) -> np.ndarray:
+    """[S]: wrong decisions on each sample's scored frames."""
     s, m = (x.reshape(len(safe), -1) for x in label_masks(safe))
-    err = lambda d: ((np.asarray(d, bool).reshape(len(s), -1) != s) & m).sum(1)  # noqa: E731
-    v = np.stack([err(decision), np.mean([err(m) for m in member_decisions], 0)], 1)
+    return ((np.asarray(decision, bool).reshape(len(s), -1) != s) & m).sum(1)
+
+
+def paired_eir(r: Resamples, decision, member_errors: list[np.ndarray], safe) -> Comparison:
+    """The 0-1 loss EIR, (mean member error - ensemble error) / mean member error, resampled
+    (``member_errors``: each member's ``sample_errors``).
+    """
+    v = np.stack([sample_errors(decision, safe), np.mean(member_errors, 0)], 1)
     tot = r.totals(v)
     draws = (tot[:, 1] - tot[:, 0]) / np.maximum(tot[:, 1], 1e-12)
     total = v.sum(0)

@@ -2,6 +2,7 @@ import pytest
 import torch
 
 from lit_safety.aggregators import create_aggregator
+from lit_safety.aggregators.averaging import softmax_adam
 from lit_safety.metrics import accuracies, eir, relu_loss, zero_one_loss
 from lit_safety.outputs import Outputs
 from tests.conftest import outputs
@@ -58,6 +59,53 @@ def test_learned_weights_stay_on_the_simplex_and_favour_the_right_member():
     w = agg.learned
     assert torch.all(w >= 0) and w.sum().item() == pytest.approx(1.0, abs=1e-6)
     assert w.argmax() == 0 and w[0] > 0.5 and w[1] < 0.15
+
+
+def autograd_fit(values, safe, scored, steps=300, lr=0.05):
+    """The weighted fit as autograd and torch.optim.Adam do it: the reference for fit_all."""
+    lam = max(1.0, float(safe.sum() / (scored - safe).sum().clamp_min(1)))
+    scale = values.abs().mean().clamp_min(1e-6)
+    logits = torch.zeros(len(values), dtype=values.dtype, requires_grad=True)
+    opt = torch.optim.Adam([logits], lr=lr)
+    for _ in range(steps):
+        v = (logits.softmax(0) @ values) / scale
+        loss = ((torch.relu(-v) * safe + lam * torch.relu(v) * (1 - safe)) * scored).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return logits.detach().softmax(0)
+
+
+def test_pools_fitted_together_get_each_pools_own_weights():
+    g = torch.Generator().manual_seed(3)
+    safe = torch.rand(400, 3, generator=g) > 0.3
+    sign = torch.where(safe, 1.0, -1.0)
+    bank = outputs(
+        torch.stack([sign * k + 2.0 * torch.randn(400, 3, generator=g) for k in (1, 0.5, 0, -1)]),
+        safe=safe,
+    )
+    pools = [[0, 1, 2, 3], [1, 3], [0, 2], [2]]
+    singles, together = [], []
+    for idx in pools:
+        agg = create_aggregator("weighted")
+        agg.fit(bank.select(idx))
+        singles.append(agg)
+    together = [create_aggregator("weighted") for _ in pools]
+    type(together[0]).fit_all(together, [bank.select(idx) for idx in pools])
+    flat = safe[:, :-1].flatten().double()
+    for idx, one, batched in zip(pools, singles, together, strict=True):
+        values = bank.action[idx][..., :-1].flatten(1).double()
+        expected = autograd_fit(values, flat, torch.ones_like(flat))
+        # the written-out gradient is autograd's: equal to rounding in float64
+        lam = torch.tensor([max(1.0, float(flat.sum() / (1 - flat).sum()))], dtype=torch.float64)
+        pool = torch.ones(1, len(idx), dtype=torch.bool)
+        exact = softmax_adam(values, pool, flat, lam, values.abs().mean()[None], 300, 0.05)
+        torch.testing.assert_close(exact[0], expected, atol=1e-10, rtol=0)
+        # in float32 Adam's normalised steps amplify rounding, as they do for autograd's fit
+        for agg in (one, batched):
+            torch.testing.assert_close(agg.learned, expected.float(), atol=1e-3, rtol=0)
+    assert singles[0].learned.argmax() == 0 and singles[0].learned[3] < 0.05  # the anti-member
+    assert torch.equal(singles[3].learned, torch.ones(1))
 
 
 def test_weighted_needs_the_validation_split_first():

@@ -84,3 +84,42 @@ def test_a_relu_at_exactly_zero_takes_autograds_derivative(window):
     }
     got, want = MemberHeads([m])(batch), MemberHeads([m], stack=False)(batch)
     np.testing.assert_allclose(got.a, want.a, rtol=1e-4, atol=1e-6)
+
+
+def test_a_sliding_window_encodes_each_frame_once_to_the_same_bits(monkeypatch):
+    from lit_safety.filter.safety_filter import SafetyFilter
+    from lit_safety.filter.stacked import StackedGroup
+    from lit_safety.filter.wrapper import OnlineFilter
+
+    models = [m for m in mixed_members() if m.hparams.backbone == "a"]
+    g = torch.Generator().manual_seed(5)
+    frames = [{"a": 2 * torch.randn(3, 12, generator=g)} for _ in range(12)]
+    u_refs = 2 * torch.randn(12, 2, generator=g).numpy()
+    bounds, window = ([-3.0, -0.5], [3.0, 0.5]), 4
+    flt = lambda: SafetyFilter(models, bounds, "majority", margin=-1.0)  # noqa: E731
+    online = OnlineFilter(flt(), frames.__getitem__, window)
+    plain = flt()  # given no frame keys: every frame of each window encoded
+    calls = []
+    real = StackedGroup.frame_features
+    monkeypatch.setattr(
+        StackedGroup, "frame_features", lambda self, e: calls.append(1) or real(self, e)
+    )
+    intervened = []
+    for step, u_ref in enumerate(u_refs):
+        past = [*online.controls, u_ref][-min(step + 1, window) :]
+        u, info = online(step, u_ref)
+        batch = {
+            "embeddings": {
+                "a": torch.stack([f["a"] for f in frames[step + 1 - len(past) : step + 1]])[None]
+            },
+            "controls": torch.tensor(np.array(past), dtype=torch.float32)[None],
+        }
+        h = plain.heads(batch)
+        r = plain.filter(h.a, h.b, u_ref[None])
+        assert np.array_equal(u, r.u[0]) and info["intervened"] == bool(r.intervened[0])
+        assert np.array_equal(info["barrier"], h.barrier[:, 0], equal_nan=True)
+        intervened.append(info["intervened"])
+    groups = len(online.flt._heads.groups)
+    assert groups >= 5 and len(set(intervened)) == 2  # some steps intervene, others do not
+    # the plain heads encode every frame of each window; the online ones each frame once
+    assert len(calls) == groups * (12 + sum(min(s + 1, window) for s in range(12)))

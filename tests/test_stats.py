@@ -12,11 +12,13 @@ from lit_safety.stats import (
     accuracy_intervals,
     auc,
     balanced_accuracy,
+    balanced_draws,
     mcnemar_p,
     paired_against_mean,
     paired_balanced,
     paired_eir,
     paired_mean,
+    sample_errors,
     sign_flip_p,
     wilson,
 )
@@ -88,10 +90,11 @@ def test_against_mean_member_and_eir():
     good, bad = safe.copy(), safe.copy()
     bad[:, 1] = True  # calls every unsafe frame safe: balanced accuracy 0.5
     r = Resamples.draw(scen, 500, seed=0)
-    c = paired_against_mean(r, good, np.stack([good, bad]), safe)
+    members = [balanced_draws(r, m, safe) for m in (good, bad)]
+    c = paired_against_mean(r, good, safe, members)
     assert c.delta == pytest.approx(1.0 - 0.75)
     # 0-1 EIR: members err on 0 and 1/2 of frames (mean 1/4); the ensemble on none -> EIR 1
-    e = paired_eir(r, good, np.stack([good, bad]), safe)
+    e = paired_eir(r, good, [sample_errors(m, safe) for m in (good, bad)], safe)
     assert e.delta == pytest.approx(1.0) and e.verdict == "holds"
 
 

@@ -6,6 +6,7 @@ States are averaged over the CBF members only (DH has no barrier).
 from __future__ import annotations
 
 import itertools
+import math
 
 import numpy as np
 import torch
@@ -20,6 +21,42 @@ MAX_ROWS = 4096  # the most rows one average may give the QP (K^N for N members 
 
 def weighted(values: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     return torch.einsum("n,n...->...", w, values)
+
+
+def softmax_adam(
+    values: torch.Tensor,
+    pools: torch.Tensor,
+    safe: torch.Tensor,
+    lam: torch.Tensor,
+    scale: torch.Tensor,
+    steps: int,
+    lr: float,
+    count: int | None = None,
+) -> torch.Tensor:
+    """Weights [P, N] = softmax(logits) over each pool's members (``pools`` [P, N] bool), fitted
+    by Adam (torch's defaults) on L = Σ (ReLU(-v)·safe + λ·ReLU(v)·(1 - safe)) / ``count``
+    (default: the frames given), v = Σ w_i values_i / scale. The gradient is written out, not
+    traced: in float64 the weights are autograd's and ``torch.optim.Adam``'s to 1e-10
+    (tests/test_ensembles.py).
+    """
+    beta1, beta2, eps = 0.9, 0.999, 1e-8
+    logits = torch.where(pools, 0.0, float("-inf")).to(values.dtype)
+    m, v2 = torch.zeros_like(logits), torch.zeros_like(logits)
+    count = values.shape[1] if count is None else count
+    penalty = lam[:, None] * (1 - safe) / count  # dL/dv where v > 0, an unsafe frame called safe
+    reward = safe / count  # -dL/dv where v < 0, a safe frame called unsafe
+    scale = scale[:, None]
+    for step in range(1, steps + 1):
+        w = logits.softmax(1)
+        v = (w @ values) / scale
+        dv = torch.where(v > 0, penalty, 0.0) - torch.where(v < 0, reward, 0.0)
+        dw = (dv @ values.T) / scale
+        grad = w * (dw - (w * dw).sum(1, keepdim=True))
+        m.lerp_(grad, 1 - beta1)
+        v2.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+        denom = (v2.sqrt() / math.sqrt(1 - beta2**step)).add_(eps)
+        logits = logits - (lr / (1 - beta1**step)) * m / denom
+    return logits.softmax(1)
 
 
 @AGGREGATORS.register("uniform")
@@ -93,21 +130,52 @@ class WeightedAverage(UniformAverage):
         self.learned = None if weights is None else torch.as_tensor(weights, dtype=torch.float32)
 
     def fit(self, val: Outputs) -> None:
-        t = val.action.shape[-1]
-        values = val.action[..., frames("action", t)].flatten(1)
-        safe, scored = scored_labels(labels(val, "action"), torch.float32)
-        lam = self.lam or max(1.0, float(safe.sum() / (scored - safe).sum().clamp_min(1)))
-        scale = values.abs().mean().clamp_min(1e-6)  # so that lr means the same for every pool
-        logits = torch.zeros(val.n, requires_grad=True)
-        opt = torch.optim.Adam([logits], lr=self.lr)
-        for _ in range(self.steps):
-            v = weighted(values, logits.softmax(0)) / scale
-            loss = ((torch.relu(-v) * safe + lam * torch.relu(v) * (1 - safe)) * scored).mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        self.learned = logits.detach().softmax(0)
-        self.lam_used = lam
+        WeightedAverage.fit_all([self], [val])
+
+    @staticmethod
+    def fit_all(aggregators: list[WeightedAverage], vals: list[Outputs]) -> None:
+        """Fit several weighted averages on one split at once (Table 1 has one a row).
+
+        Each pool's loss depends on its own logits only, and Adam updates each logit from its
+        own gradient, so one Adam over every pool's logits is each pool's own fit. The pools'
+        members are one matrix [members, frames], each pool a row of weights over it (0 off
+        the pool), so a step is two matrix products for every pool together.
+        """
+        if not aggregators:
+            return
+        first = vals[0]
+        names = list(dict.fromkeys(m for v in vals for m in v.members))
+        column = {m: i for i, m in enumerate(names)}
+        t = first.action.shape[-1]
+        values = torch.empty(len(names), first.action[0][..., frames("action", t)].numel())
+        for v in vals:
+            if v.action_safe is not first.action_safe and not torch.equal(
+                v.action_safe, first.action_safe
+            ):
+                raise ValueError("fit_all: every pool must be scored on the same split")
+            rows = [column[m] for m in v.members]
+            values[rows] = v.action[..., frames("action", t)].flatten(1)
+        safe, scored = scored_labels(labels(first, "action"), torch.float32)
+        default_lam = max(1.0, float(safe.sum() / (scored - safe).sum().clamp_min(1)))
+        groups: dict[tuple, list[int]] = {}
+        for i, agg in enumerate(aggregators):
+            groups.setdefault((agg.steps, agg.lr), []).append(i)
+        for (steps, lr), members in groups.items():
+            pools = torch.zeros(len(members), len(names), dtype=torch.bool)
+            for row, i in enumerate(members):
+                pools[row, [column[m] for m in vals[i].members]] = True
+            lam = torch.tensor([aggregators[i].lam or default_lam for i in members])
+            # per pool, so that lr means the same for every pool
+            scale = torch.stack([values[p].abs().mean().clamp_min(1e-6) for p in pools])
+            # unscored frames add 0 to the loss and its gradient; the mean still counts them
+            keep = scored.bool()
+            weights = softmax_adam(
+                values[:, keep], pools, safe[keep], lam, scale, steps, lr, count=len(scored)
+            )
+            for row, i in enumerate(members):
+                order = [column[m] for m in vals[i].members]
+                aggregators[i].learned = weights[row, order]
+                aggregators[i].lam_used = float(lam[row])
 
     def filter_weights(self, n: int) -> np.ndarray:
         return self.weights(None).numpy().astype(float)

@@ -11,6 +11,7 @@ import itertools
 import numpy as np
 
 from lit_safety.aggregators import aggregator_title, create_aggregator
+from lit_safety.aggregators.averaging import WeightedAverage
 from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.data.labels import DataError
 from lit_safety.data.objects import OBJECTS
@@ -173,6 +174,22 @@ def aggregator(name: str, spec: EnsembleSpec, bank: Bank, refs: list[MemberRef],
     return agg
 
 
+def fit_aggregators(spec: EnsembleSpec, cells: list[tuple[str, Outputs]]) -> list:
+    """An aggregator per (rule, validation outputs), fitted on validation only; the weighted
+    averages all together (``WeightedAverage.fit_all``), as one fit costs what all of them do.
+    """
+    made = [
+        create_aggregator(name, **(spec.weights if name == "weighted" else {})) for name, _ in cells
+    ]
+    weighted = [i for i, agg in enumerate(made) if isinstance(agg, WeightedAverage)]
+    if weighted:
+        WeightedAverage.fit_all([made[i] for i in weighted], [cells[i][1] for i in weighted])
+    for i, (agg, (_, val)) in enumerate(zip(made, cells, strict=True)):
+        if i not in weighted:
+            agg.fit(val)
+    return made
+
+
 def table1(
     spec: EnsembleSpec,
     pools: dict[str, list[MemberRef]],
@@ -190,37 +207,52 @@ def table1(
     )
     rs = bank.resamples.get(split)
     decisions = {}  # (aggregation, methods, backbones) -> test action decisions, for paired claims
-    for agg_name in spec.aggregations:
+    grid = [
+        (agg_name, methods, backbones)
+        for agg_name in spec.aggregations
+        for methods in spec.combos()
+        for backbones in backbone_combos
+    ]
+    chosen = {
+        cell: [r for m in cell[1] for b in cell[2] for r in pools[registered_name(m, b)]]
+        for cell in grid
+    }
+    picked: dict[tuple, tuple[Outputs, Outputs]] = {}  # each member set once, for every rule
+    for refs in chosen.values():
+        keys = tuple(r.key for r in refs)
+        if keys not in picked:
+            picked[keys] = bank.pick(split, refs), bank.pick("val", refs)
+    aggregators = fit_aggregators(
+        spec, [(cell[0], picked[tuple(r.key for r in chosen[cell])][1]) for cell in grid]
+    )
+    for (agg_name, methods, backbones), agg in zip(grid, aggregators, strict=True):
         label = aggregator_title(agg_name)
-        for methods in spec.combos():
-            for backbones in backbone_combos:
-                refs = [r for m in methods for b in backbones for r in pools[registered_name(m, b)]]
-                test_out, val_out = bank.pick(split, refs), bank.pick("val", refs)
-                agg = aggregator(agg_name, spec, bank, refs, val_out)
-                scores = ensemble_scores(agg, test_out, rs, val_out, bank.bounds)
-                key = (agg_name, "-".join(m.upper() for m in methods), "+".join(backbones))
-                decisions[key] = agg.decide(test_out).action[:, :-1].numpy()
-                scores["val_action_bal"] = balanced_accuracy(
-                    agg.decide(val_out).action[:, :-1].numpy(), labels(val_out, "action").numpy()
-                )
-                if fitted is not None:
-                    summary = {
-                        "val_action_bal": scores["val_action_bal"],
-                        f"{split}_action_bal": scores["action_bal"],
-                    }
-                    fitted[row_alias(agg_name, methods, backbones)] = (refs, agg, summary)
-                rows.append(
-                    {
-                        "group": label,
-                        "aggregation": agg_name,
-                        "methods": "-".join(m.upper() for m in methods),
-                        "backbones": "+".join(backbones),
-                        "backbone_set": list(backbones),
-                        "members": len(refs),
-                        **scores,
-                        **({"weights": agg.learned.tolist()} if agg_name == "weighted" else {}),
-                    }
-                )
+        refs = chosen[(agg_name, methods, backbones)]
+        test_out, val_out = picked[tuple(r.key for r in refs)]
+        scores = ensemble_scores(agg, test_out, rs, val_out, bank.bounds)
+        key = (agg_name, "-".join(m.upper() for m in methods), "+".join(backbones))
+        decisions[key] = agg.decide(test_out).action[:, :-1].numpy()
+        scores["val_action_bal"] = balanced_accuracy(
+            agg.decide(val_out).action[:, :-1].numpy(), labels(val_out, "action").numpy()
+        )
+        if fitted is not None:
+            summary = {
+                "val_action_bal": scores["val_action_bal"],
+                f"{split}_action_bal": scores["action_bal"],
+            }
+            fitted[row_alias(agg_name, methods, backbones)] = (refs, agg, summary)
+        rows.append(
+            {
+                "group": label,
+                "aggregation": agg_name,
+                "methods": "-".join(m.upper() for m in methods),
+                "backbones": "+".join(backbones),
+                "backbone_set": list(backbones),
+                "members": len(refs),
+                **scores,
+                **({"weights": agg.learned.tolist()} if agg_name == "weighted" else {}),
+            }
+        )
     if rs is not None:  # multi-backbone rows, paired with every single-backbone row of their kind
         safe = labels(bank.splits[split], "action").numpy()
         for row in rows:

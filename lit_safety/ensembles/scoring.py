@@ -20,11 +20,14 @@ from lit_safety.stats import (
     accuracy_intervals,
     auc,
     balanced_accuracy,
+    balanced_draws,
     class_accuracies,
+    drawn,
     label_masks,
     paired_against_mean,
     paired_balanced,
     paired_eir,
+    sample_errors,
 )
 
 KINDS = ("action", "state")
@@ -94,6 +97,40 @@ def one_class(decisions: np.ndarray, safe=None) -> bool:
 _VAL_SCORES: dict = {}  # (id of the split's labels, member, kind) -> validation balanced accuracy
 
 
+@dataclass
+class MemberTerms:
+    """What every row holding a member reads of it, per split and kind, computed once."""
+
+    relu_loss: torch.Tensor  # its ReLU loss (the averaging EIR's member term)
+    zero_one_loss: torch.Tensor  # its 0-1 loss (the voting EIR's)
+    errors: np.ndarray  # [S] wrong scored frames per segment (the paired 0-1 EIR's)
+    draws: tuple[float, np.ndarray] | None  # balanced accuracy and its resamples
+
+
+def member_indices(out: Outputs, kind: str) -> list[int]:
+    """The members scored for ``kind``: all for actions, the CBF members for states."""
+    return list(range(out.n)) if kind == "action" else torch.nonzero(out.is_cbf).flatten().tolist()
+
+
+def member_terms(out: Outputs, i: int, kind: str, r: Resamples | None) -> MemberTerms:
+    """Member ``i``'s terms, kept in the split's resamples' cache where there are resamples."""
+    key = ("terms", out.members[i], kind)
+    if r is not None and key in r.cache:
+        return r.cache[key]
+    f = frames(kind, out.action.shape[-1])
+    value = (out.action if kind == "action" else out.state)[i][..., f]
+    decision, safe = value >= 0, labels(out, kind)
+    terms = MemberTerms(
+        relu_loss(value[None], safe, EIR_LAMBDA)[0],
+        zero_one_loss(decision[None], safe)[0],
+        sample_errors(decision.numpy(), safe.numpy()),
+        None if r is None else balanced_draws(r, decision.numpy(), safe.numpy()),
+    )
+    if r is not None:
+        r.cache[key] = terms
+    return terms
+
+
 def best_member(val: Outputs, kind: str) -> int:
     """The member with the best validation balanced accuracy (never chosen on test)."""
     dec, idx = member_decisions(val, kind)
@@ -150,32 +187,35 @@ def ensemble_scores(
             (s_acc + u_acc) / 2,
         )
         row[f"{kind}_auc"] = auc(_score(kind, d, f), safe)
-        members, idx = member_decisions(out, kind)
+        idx = member_indices(out, kind)
+        terms = [member_terms(out, i, kind, r) for i in idx]
         if agg.kind == "average":  # a convex loss: Jensen makes this EIR >= 0 by construction
-            values = (out.action if kind == "action" else out.state)[idx][..., f]
             ens_value = (d.action_value if kind == "action" else d.state_value)[:, f]
             row[f"{kind}_eir"] = eir(
-                relu_loss(values, labels(out, kind), EIR_LAMBDA),
+                torch.stack([t.relu_loss for t in terms]),
                 relu_loss(ens_value, labels(out, kind), EIR_LAMBDA),
             )
         else:
             row[f"{kind}_eir"] = eir(
-                zero_one_loss(members, labels(out, kind)),
+                torch.stack([t.zero_one_loss for t in terms]),
                 zero_one_loss(decision[:, f], labels(out, kind)),
             )
         if r is None:
             continue
-        ci = accuracy_intervals(r, dec, safe)
+        own = drawn(r, dec, safe)
+        ci = accuracy_intervals(r, own, safe)
         row[f"{kind}_ci"] = [list(ci["safe"]), list(ci["unsafe"])]
         row[f"{kind}_bal_ci"] = list(ci["balanced"])
-        keys = [(out.members[i], kind) for i in idx.tolist()]
-        row[f"{kind}_vs_mean"] = paired_against_mean(r, dec, members.numpy(), safe, keys).as_dict()
+        row[f"{kind}_vs_mean"] = paired_against_mean(
+            r, own, safe, [t.draws for t in terms]
+        ).as_dict()
         if agg.kind != "average":
-            row[f"{kind}_eir_test"] = paired_eir(r, dec, members.numpy(), safe).as_dict()
+            errors = [t.errors for t in terms]
+            row[f"{kind}_eir_test"] = paired_eir(r, dec, errors, safe).as_dict()
         if val is not None and len(idx):
             best = best_member(val, kind)
             best_dec = ((out.action if kind == "action" else out.state)[best][:, f] >= 0).numpy()
-            c = paired_balanced(r, dec, best_dec, safe, (None, (out.members[best], kind)))
+            c = paired_balanced(r, own, best_dec, safe, (None, (out.members[best], kind)))
             row[f"{kind}_vs_best"] = {**c.as_dict(), "best": out.members[best]}
     if bounds is not None and d.a is not None:
         row["infeasible"] = infeasible(d.a, d.b, out.state_safe, bounds)

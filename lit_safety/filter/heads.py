@@ -38,16 +38,20 @@ class MemberHeads:
         self.groups = [
             (idx, StackedGroup([self.members[i] for i in idx])) for idx in groups.values()
         ]
+        # per group, the features of the frames in the window (``StackedGroup.encode``)
+        self.frames: list[dict] = [{} for _ in self.groups]
 
     def __call__(self, batch: dict) -> HeadValues:
         """K is the most rows any member gives; one with fewer repeats its last row (the same
-        constraint).
+        constraint). ``batch["frame_ids"]``, where given (a key per window position, unique
+        to its frame: ``OnlineFilter`` gives them), lets the stacked members encode each frame
+        once while it stays in the window.
         """
         n, size = len(self.members), len(batch["controls"])
         barrier = np.full((n, size), np.nan, np.float32)
         parts = []  # (member indices, a [.., B, K_i, m], b [.., B, K_i])
-        for idx, group in self.groups:
-            ga, gb, gbar = group(batch)
+        for (idx, group), frames in zip(self.groups, self.frames, strict=True):
+            ga, gb, gbar = group(batch, frames)
             parts.append((idx, ga.numpy(), gb.numpy()))
             barrier[idx] = gbar.numpy()
         for i in self.single:

@@ -130,24 +130,33 @@ class StackedGroup:
         else:
             self.hyperplane = stack_layers([m.hyperplane for m in models])
 
-    def encode(self, emb: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
-        """Embeddings [B, T, C, D], controls [B, T, m] -> the last frame's state [G, B, latent]."""
-        b, t, c, d = emb.shape
+    def frame_features(self, emb: torch.Tensor) -> torch.Tensor:
+        """One frame's embeddings [B, C, D] -> its part of the state layer [G, B, H]: the
+        cameras' projections, their fusion h*, and h*'s product with the first state layer.
+        Nothing here reads another frame, so a window's frames can be computed once each.
+        """
+        b, c, d = emb.shape
         g = self.g
         if self.input_norm == "standard":
-            z = (emb.reshape(1, b * t, c, d) - self.input_mean[:, None]) * self.input_rstd[:, None]
-            n = z.reshape(g, b * t * c, d)
+            z = (emb.reshape(1, b, c, d) - self.input_mean[:, None]) * self.input_rstd[:, None]
+            n = z.reshape(g, b * c, d)
         else:
-            n = F.layer_norm(emb, (d,), eps=self.eps).reshape(1, b * t * c, d).expand(g, -1, -1)
-        r = run_mlp([self.camera1], n)[0].view(g, b * t, c, -1) + self.position
-        r = torch.relu(run_mlp([self.camera2], torch.relu(r).view(g, b * t * c, -1))[0])
+            n = F.layer_norm(emb, (d,), eps=self.eps).reshape(1, b * c, d).expand(g, -1, -1)
+        r = run_mlp([self.camera1], n)[0].view(g, b, c, -1) + self.position
+        r = torch.relu(run_mlp([self.camera2], torch.relu(r).view(g, b * c, -1))[0])
         if self.fusion == "concat":
-            h = r.view(g, b * t, -1)
+            h = r.view(g, b, -1)
         else:
-            weights = run_mlp([self.score], r)[0].view(g, b * t, c).softmax(-1)
-            h = (weights.unsqueeze(-1) * r.view(g, b * t, c, -1)).sum(2)
-        hp = run_mlp([self.state_h], h)[0].view(g, b, t, -1)
-        # u_{t-1}'s term for every step at once (u_{-1} = 0): only x_{t-1}'s is left in the loop
+            weights = run_mlp([self.score], r)[0].view(g, b, c).softmax(-1)
+            h = (weights.unsqueeze(-1) * r.view(g, b, c, -1)).sum(2)
+        return run_mlp([self.state_h], h)[0]
+
+    def recur(self, hp: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+        """The frames' state-layer parts [G, B, T, H] (a copy: added to in place) and controls
+        [B, T, m] -> the last frame's state [G, B, latent], from x_{-1} = 0 and u_{-1} = 0.
+        """
+        g, b, t, _ = hp.shape
+        # u_{t-1}'s term for every step at once: only x_{t-1}'s is left in the loop
         u = controls[:, :-1].reshape(1, -1, controls.shape[-1]) / self.scale[:, None]
         if t > 1:
             hp[:, :, 1:] += torch.bmm(u, self.wu_t).view(g, b, t - 1, -1)
@@ -157,9 +166,34 @@ class StackedGroup:
             x = torch.bmm(torch.relu(torch.baddbmm(hp[:, :, i], x, wx)), ws2).add_(bs2)
         return x
 
+    def encode(
+        self, emb: torch.Tensor, controls: torch.Tensor, frame_ids=None, frames=None
+    ) -> torch.Tensor:
+        """Embeddings [B, T, C, D], controls [B, T, m] -> the last frame's state [G, B, latent].
+
+        With ``frame_ids`` (a key per window position) and ``frames`` (a dict the caller keeps
+        across steps), each frame's features are computed once and reused while the frame is in
+        the window: a step of a sliding window computes one frame, not T, to the same bits.
+        """
+        t = emb.shape[1]
+        if frame_ids is None or frames is None:
+            parts = [self.frame_features(emb[:, i]) for i in range(t)]
+        else:
+            for i, key in enumerate(frame_ids):
+                if key not in frames:
+                    frames[key] = self.frame_features(emb[:, i])
+            for stale in set(frames) - set(frame_ids):
+                del frames[stale]
+            parts = [frames[key] for key in frame_ids]
+        return self.recur(torch.stack(parts, 2), controls)
+
     @torch.inference_mode()
-    def __call__(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        x = self.encode(batch["embeddings"][self.backbone], batch["controls"])
+    def __call__(
+        self, batch: dict, frames: dict | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``frames``: this group's cache of frame features, read with ``batch["frame_ids"]``."""
+        emb = batch["embeddings"][self.backbone]
+        x = self.encode(emb, batch["controls"], batch.get("frame_ids"), frames)
         scale = self.scale[:, None]
         if self.kind == "dh":
             out, _ = run_mlp(self.hyperplane, x)

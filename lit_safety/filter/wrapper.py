@@ -10,6 +10,7 @@ learned filters through the same object.
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections import deque
 from collections.abc import Callable
@@ -21,6 +22,9 @@ import torch
 from lit_safety.data.simulator import MOTION_TRAIL
 from lit_safety.data.views import observe, view_grid
 from lit_safety.filter.action_map import ActionMap
+
+# a key per frame seen, unique in the process: filters that share heads never share a key
+FRAME_IDS = itertools.count()
 
 
 class OnlineFilter:
@@ -37,17 +41,19 @@ class OnlineFilter:
     def reset(self) -> None:
         self.history: deque = deque(maxlen=self.window)
         self.controls: deque = deque(maxlen=self.window)
+        self.frame_ids: deque = deque(maxlen=self.window)  # keys of the heads' frame cache
         self.timing = np.zeros(3)  # seconds in the backbone, the heads and the QP, summed
 
     def __call__(self, views, u_ref) -> tuple[np.ndarray, dict]:
         u_ref = np.asarray(u_ref, float)
         t0 = time.perf_counter()
         self.history.append(self.embedder(views))
+        self.frame_ids.append(next(FRAME_IDS))
         t1 = time.perf_counter()
         past = [*self.controls, u_ref][-len(self.history) :]  # the last entry is not read
         embeddings = {k: torch.stack([h[k] for h in self.history])[None] for k in self.history[0]}
         controls = torch.tensor(np.array(past), dtype=torch.float32)[None]
-        batch = {"embeddings": embeddings, "controls": controls}
+        batch = {"embeddings": embeddings, "controls": controls, "frame_ids": list(self.frame_ids)}
         h = self.flt.heads(batch)
         t2 = time.perf_counter()
         r = self.flt.filter(h.a, h.b, u_ref[None])

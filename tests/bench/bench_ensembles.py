@@ -85,6 +85,7 @@ def main(segments: int = 8000) -> None:
     t = time.perf_counter()
     bank.draw(RESAMPLES)
     draw = time.perf_counter() - t
+    fresh = bank.resamples
     spec = EnsembleSpec(
         name="bench",
         data="",
@@ -99,6 +100,8 @@ def main(segments: int = 8000) -> None:
     ):
         spec.aggregations = ["majority", "uniform", *(["weighted"] if weights else [])]
         spec.weights = weights or {}
+        for r in fresh.values():  # each run from cold: no member's terms cached by the one before
+            r.cache.clear()
         t = time.perf_counter()
         rows = table1(spec, pools, bank)
         elapsed = time.perf_counter() - t

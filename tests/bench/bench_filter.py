@@ -4,6 +4,8 @@ reach for; batched throughput for 10k states; closed-loop steps per second."""
 
 from __future__ import annotations
 
+import collections
+import itertools
 import time
 from functools import partial
 from pathlib import Path
@@ -113,6 +115,18 @@ def one_step(flt, batch, u_ref):
     return flt.filter(h.a, h.b, u_ref)
 
 
+def sliding_step(flt, batch, u_ref):
+    """A step as ``OnlineFilter`` takes it: one new frame in the window, the rest cached."""
+    keys = itertools.count()
+    window = collections.deque([next(keys) for _ in range(5)], maxlen=5)
+
+    def step():
+        window.append(next(keys))
+        return one_step(flt, {**batch, "frame_ids": list(window)}, u_ref)
+
+    return step
+
+
 def ae_conv():
     """The pre-trained ae-conv, or where none is (a fresh machine) the same encoder with random
     weights: latency does not depend on what the weights are."""
@@ -213,7 +227,11 @@ def heads_and_qp(members, batch, u_ref, n: int) -> None:
         h = flt.heads(batch)
         q50, q99 = percentiles(partial(flt.filter, h.a, h.b, u_ref))
         both50, both99 = percentiles(partial(one_step, flt, batch, u_ref))
-        line += f"; QP {agg} {q50:.3f} / {q99:.3f}, heads + QP {both50:.2f} / {both99:.2f}"
+        slide50, slide99 = percentiles(sliding_step(flt, batch, u_ref))
+        line += (
+            f"; QP {agg} {q50:.3f} / {q99:.3f}, heads + QP {both50:.2f} / {both99:.2f}, "
+            f"sliding (one new frame a step) {slide50:.2f} / {slide99:.2f}"
+        )
     print(line, flush=True)
 
 
