@@ -229,9 +229,11 @@ def table1(
         label = aggregator_title(agg_name)
         refs = chosen[(agg_name, methods, backbones)]
         test_out, val_out = picked[tuple(r.key for r in refs)]
-        scores = ensemble_scores(agg, test_out, rs, val_out, bank.bounds)
+        decided, own = agg.decide(test_out), {}
+        scores = ensemble_scores(agg, test_out, rs, val_out, bank.bounds, decided, own)
         key = (agg_name, "-".join(m.upper() for m in methods), "+".join(backbones))
-        decisions[key] = agg.decide(test_out).action[:, :-1].numpy()
+        # each row's resampled counts, where it has them: its paired Δs below reuse them
+        decisions[key] = own.get("action", decided.action[:, :-1].numpy())
         scores["val_action_bal"] = balanced_accuracy(
             agg.decide(val_out).action[:, :-1].numpy(), labels(val_out, "action").numpy()
         )

@@ -7,6 +7,7 @@ product. States are scored on all T frames of a segment, actions on the first T-
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -94,9 +95,6 @@ def one_class(decisions: np.ndarray, safe=None) -> bool:
     return max(share, 1.0 - share) >= ONE_CLASS_SHARE
 
 
-_VAL_SCORES: dict = {}  # (id of the split's labels, member, kind) -> validation balanced accuracy
-
-
 @dataclass
 class MemberTerms:
     """What every row holding a member reads of it, per split and kind, computed once."""
@@ -131,17 +129,31 @@ def member_terms(out: Outputs, i: int, kind: str, r: Resamples | None) -> Member
     return terms
 
 
+# per split, each member's validation balanced accuracy by (member, kind), under the id of the
+# split's label tensor with a weak reference to it: a freed split's id, reused, is not mistaken
+# for it
+_VAL_SCORES: dict[int, tuple[weakref.ref, dict]] = {}
+
+
+def _val_scores(labels_tensor: torch.Tensor) -> dict:
+    entry = _VAL_SCORES.get(id(labels_tensor))
+    if entry is None or entry[0]() is not labels_tensor:
+        entry = _VAL_SCORES[id(labels_tensor)] = (weakref.ref(labels_tensor), {})
+    return entry[1]
+
+
 def best_member(val: Outputs, kind: str) -> int:
     """The member with the best validation balanced accuracy (never chosen on test)."""
-    dec, idx = member_decisions(val, kind)
-    safe = labels(val, kind).numpy()
+    known = _val_scores(val.action_safe)
+    f, idx = frames(kind, val.action.shape[-1]), member_indices(val, kind)
     scores = []
-    for d, i in zip(dec, idx.tolist(), strict=True):
-        key = (id(val.action_safe), val.members[i], kind)
-        if key not in _VAL_SCORES:
-            _VAL_SCORES[key] = balanced_accuracy(d.numpy(), safe)
-        scores.append(_VAL_SCORES[key])
-    return int(idx[int(np.argmax(scores))])
+    for i in idx:
+        key = (val.members[i], kind)
+        if key not in known:
+            d = (val.action if kind == "action" else val.state)[i][..., f] >= 0
+            known[key] = balanced_accuracy(d.numpy(), labels(val, kind).numpy())
+        scores.append(known[key])
+    return idx[int(np.argmax(scores))]
 
 
 def _score(kind: str, dec: Decision, f: slice) -> np.ndarray:
@@ -164,14 +176,22 @@ def infeasible(a: torch.Tensor, b: torch.Tensor, state_safe: torch.Tensor, bound
 
 
 def ensemble_scores(
-    agg, out: Outputs, r: Resamples | None, val: Outputs | None = None, bounds=None
+    agg,
+    out: Outputs,
+    r: Resamples | None,
+    val: Outputs | None = None,
+    bounds=None,
+    decision: Decision | None = None,
+    drawn_out: dict | None = None,
 ) -> dict:
     """Accuracies, clustered intervals, AUC, EIR and paired Δs of one ensemble on one split.
 
     ``val``: the same members on the validation split, to pick the best member against which
     the ensemble is compared (Δ vs best); Δ vs mean compares with the members' mean.
+    ``decision``: ``agg.decide(out)``, where the caller has it; ``drawn_out`` collects the
+    ensemble's resampled counts per kind (``stats.Drawn``), for the caller's own paired Δs.
     """
-    d = agg.decide(out)
+    d = agg.decide(out) if decision is None else decision
     t = out.action.shape[-1]
     row: dict = {}
     for kind in KINDS:
@@ -203,6 +223,8 @@ def ensemble_scores(
         if r is None:
             continue
         own = drawn(r, dec, safe)
+        if drawn_out is not None:
+            drawn_out[kind] = own
         ci = accuracy_intervals(r, own, safe)
         row[f"{kind}_ci"] = [list(ci["safe"]), list(ci["unsafe"])]
         row[f"{kind}_bal_ci"] = list(ci["balanced"])

@@ -12,6 +12,7 @@ import torch
 from PIL import Image
 
 from lit_safety.backbones import Preprocess
+from tests.bench.record import record
 
 
 def timed(fn, repeat=3):
@@ -142,6 +143,9 @@ def embed_pipeline(
         t = time.perf_counter()
         embed(data, model, tmp / "stores", batch_frames=8, workers=loaders, progress=False)
         got = images / (time.perf_counter() - t)
+        settings = f"{model.preprocess.size} px, 1600x900 JPEGs, {loaders} loader workers"
+        record(f"embed {model.name}", got, "img/s", "bound", bound, settings)
+        record(f"embed {model.name}", got, "img/s", "bare forward", forward, settings)
         print(
             f"  {model.name:12s} ({model.preprocess.size} px, {loaders} workers): {got:6.1f} "
             "img/s; bare forward "

@@ -10,6 +10,8 @@ import resource
 import tempfile
 from pathlib import Path
 
+from tests.bench.record import record
+
 
 def main() -> None:
     from lit_safety.demo import run_demo
@@ -35,6 +37,49 @@ def main() -> None:
         f"  peak resident memory: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} "
         "MB"
     )
+    for stage, seconds in first.items():
+        record(f"toy demo stage {stage}", seconds, "s", settings="tests.test_demo.tiny_demo")
+    record("toy demo, second run", sum(second.values()), "s", "first run", sum(first.values()))
+    full_demo()
+
+
+def full_demo(data: Path = Path("data/highway-demo")) -> None:
+    """The last ``make demo``'s stage times (its ``.stages.json``), per episode or per frame,
+    where this checkout has run one: ``make bench`` does not run the 20-minute demo itself."""
+    import json
+
+    stages = data.with_name(data.name + ".stages.json")
+    if not stages.exists():
+        print(f"  no {stages}: run make demo for the full demo's stage times")
+        return
+    from lit_safety.data.scenarios import read_scenarios
+
+    s = read_scenarios(data)
+    episodes, frames = len(s.frames.groupby(["scenario_type", "scenario"])), len(s.frames)
+    loop = _closed_loop_episodes()
+    per = {"collect": (episodes, "episode"), "embed": (frames, "frame")}
+    if loop:
+        per["closed-loop"] = (loop, "filter-episode")
+    line = []
+    for stage, entry in json.loads(stages.read_text()).items():
+        seconds = float(entry["seconds"])
+        record(f"demo stage {stage}", seconds, "s", settings=f"{data}, as last run")
+        if stage in per:
+            n, unit = per[stage]
+            record(f"demo stage {stage}, per {unit}", 1e3 * seconds / n, "ms", settings=str(data))
+        line.append(f"{stage} {seconds:.0f} s")
+    print(f"  the last make demo here ({episodes} episodes, {frames} frames): " + ", ".join(line))
+
+
+def _closed_loop_episodes() -> int:
+    """Filter-episodes the demo's closed loop ran (its episodes file), 0 where it has not."""
+    import csv
+
+    path = Path("reports/demo/closed_loop_episodes.csv")
+    if not path.exists():
+        return 0
+    with path.open() as f:
+        return sum(1 for _ in csv.DictReader(f))
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ from lit_safety.ensembles.spec import EnsembleSpec, MemberRef
 from lit_safety.outputs import Outputs, member_outputs
 from lit_safety.stats import Resamples, accuracy_intervals
 from lit_safety.train import TrainConfig, build_model
+from tests.bench.record import record
 
 RESAMPLES = 2000
 
@@ -75,6 +76,7 @@ def main(segments: int = 8000) -> None:
     t = time.perf_counter()
     member_outputs(model, loader, "m:1")
     one = time.perf_counter() - t
+    record("member-output cache, one member, one split", one, "s", settings="iDBF, 6 x 768")
     n_test = len(dm.splits["test"])
     print(
         f"member-output cache: {one:.2f} s per member per split ({n_test} segments, 6 x 768, iDBF "
@@ -105,6 +107,8 @@ def main(segments: int = 8000) -> None:
         t = time.perf_counter()
         rows = table1(spec, pools, bank)
         elapsed = time.perf_counter() - t
+        settings = f"{segments} segments, 1000 scenarios, 30 members, {RESAMPLES} resamples"
+        record(f"Table 1, {len(rows)} rows", elapsed, "s", "target", 1.0, settings)
         print(
             f"Table 1 from cached outputs, {segments} segments "
             f"({len(bank.resamples['test'].names)} scenarios) x 30 "

@@ -14,8 +14,12 @@ import numpy as np
 
 from lit_safety.filter.qp import solve
 from lit_safety.filter.safety_filter import SafetyFilter
+from tests.bench.record import record
 
 LO, HI = np.array([-5.0, -0.8]), np.array([5.0, 0.8])
+
+
+TARGET_US = {1: 5.0, 30: 20.0}  # issue 38: one QP and 30 rows through qp.solve, batch 1
 
 
 def instances(n: int, k: int, seed: int = 0):
@@ -39,6 +43,23 @@ def per_call(fn, cases, repeat: int = 3) -> float:
             fn(*case)
         times.append((time.perf_counter() - t) / len(cases))
     return float(np.median(times))
+
+
+def daqp_direct():
+    """daqp called directly, as a user would: min ½u'(2I)u - 2u_ref'u s.t. the box (as simple
+    bounds) and -b <= A u, with no KKT check and no fallback."""
+    try:
+        import daqp
+    except ImportError:
+        return None
+    H = np.ascontiguousarray(2 * np.eye(2))
+
+    def run(ur, Ai, bi):
+        upper = np.concatenate([HI, np.full(len(bi), 1e30)])
+        lower = np.concatenate([LO, -bi])
+        return daqp.solve(H, -2 * ur, np.ascontiguousarray(Ai), upper, lower)[0]
+
+    return run
 
 
 def cvxpy_solver(k: int):
@@ -66,12 +87,24 @@ def main() -> None:
         times = {
             p: per_call(lambda u, A, b, p=p: solve(u, A, b, LO, HI, solver=p), cases) for p in paths
         }
-        base = cvxpy_solver(k)
         line = ", ".join(f"{p} {t * 1e6:.1f} µs" for p, t in times.items())
+        settings = f"{k} rows, 2-D, box, feasible, 1 thread"
+        auto = times["auto"] * 1e6
+        direct = daqp_direct()
+        anchors = {"target": TARGET_US.get(k)}
+        if direct is not None:
+            anchors["daqp called directly"] = per_call(direct, cases) * 1e6
+            line += f"; daqp called directly {anchors['daqp called directly']:.1f} µs"
+        base = cvxpy_solver(k)
+        if base is not None:
+            anchors["cvxpy parametrised"] = per_call(base, cases[:50], repeat=1) * 1e6
+        for anchor, value in anchors.items():
+            if value is not None:
+                record("qp.solve auto, one QP", auto, "µs", anchor, value, settings)
         if base is None:
             print(f"  {k:2d} constraints: {line} (cvxpy not installed: the baseline is skipped)")
             continue
-        ref = per_call(base, cases[:50], repeat=1)
+        ref = anchors["cvxpy parametrised"] / 1e6
         print(
             f"  {k:2d} constraints: cvxpy (parametrised) {ref * 1e6:.0f} µs; {line}; "
             f"cvxpy/auto = {ref / times['auto']:.0f}x"
@@ -205,10 +238,10 @@ def step_latency() -> None:
                 ).eval()
                 for i in range(n)
             ]
-            heads_and_qp(members, batch, u_ref, n)
+            heads_and_qp(members, batch, u_ref, n, label)
 
 
-def heads_and_qp(members, batch, u_ref, n: int) -> None:
+def heads_and_qp(members, batch, u_ref, n: int, shape: str = "") -> None:
     """One line: the heads stacked and one at a time, the QP, and both, per aggregation."""
     import torch
 
@@ -228,6 +261,14 @@ def heads_and_qp(members, batch, u_ref, n: int) -> None:
         q50, q99 = percentiles(partial(flt.filter, h.a, h.b, u_ref))
         both50, both99 = percentiles(partial(one_step, flt, batch, u_ref))
         slide50, slide99 = percentiles(sliding_step(flt, batch, u_ref))
+        settings = f"{n} members of {shape}, {agg}, batch 1, window 5, 1 thread"
+        record("heads + QP p99, one new frame a step", slide99, "ms", "target", 1.0, settings)
+        record(
+            "heads + QP p99, one new frame a step", slide99, "ms", "every frame", both99, settings
+        )
+        record(
+            "heads + QP p50, one new frame a step", slide50, "ms", "every frame", both50, settings
+        )
         line += (
             f"; QP {agg} {q50:.3f} / {q99:.3f}, heads + QP {both50:.2f} / {both99:.2f}, "
             f"sliding (one new frame a step) {slide50:.2f} / {slide99:.2f}"

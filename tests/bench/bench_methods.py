@@ -11,6 +11,7 @@ import torch
 
 from lit_safety.data.synthetic import SyntheticDataModule
 from lit_safety.train import TrainConfig, build_model
+from tests.bench.record import record
 
 
 class EpochTimer(L.Callback):
@@ -34,6 +35,14 @@ def raw_epoch(model, loader) -> float:
         loss.backward()
         opt.step()
     return time.perf_counter() - t
+
+
+def naive_epoch(model, dataset) -> float:
+    """The loop a user writes first: a segment per ``__getitem__``, batches by the default
+    collate, the same model, loss and optimiser. The platform's loader takes a batch of
+    indices and gathers it in one op."""
+    loader = torch.utils.data.DataLoader(dataset, batch_size=48, shuffle=True)
+    return raw_epoch(model, loader)
 
 
 def main(segments: int = 11_400, cameras: int = 6, dim: int = 768) -> None:
@@ -72,11 +81,15 @@ def main(segments: int = 11_400, cameras: int = 6, dim: int = 768) -> None:
             trainer.fit(model, datamodule=dm)
         lightning_s = min(timer.times)
         raw_s = raw_epoch(model, dm.train_dataloader())
+        naive_s = naive_epoch(model, dm.splits["train"])
         print(
             f"  {method:6s} {head:6s}: {lightning_s:5.2f} s/epoch with Lightning, {raw_s:5.2f} s "
-            "as a plain "
-            f"loop (Lightning/plain = {lightning_s / raw_s:.2f})"
+            f"as a plain loop (Lightning/plain = {lightning_s / raw_s:.2f}), {naive_s:5.2f} s as "
+            f"a naive loop, a segment per item (Lightning/naive = {lightning_s / naive_s:.2f})"
         )
+        settings = f"{method} {head}, {n_train} segments, {cameras} x {dim}, batch 48"
+        record("member epoch with Lightning", lightning_s, "s", "naive loop", naive_s, settings)
+        record("member epoch with Lightning", lightning_s, "s", "plain loop", raw_s, settings)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # a sweep worker's policy
     for method in ("idbf", "sablas"):

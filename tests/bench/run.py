@@ -14,6 +14,7 @@ from tests.bench import (  # noqa: E402
     bench_qp,
     bench_simulator,
     bench_sweep,
+    record,
 )
 
 SUITES = {
@@ -32,7 +33,9 @@ def main() -> None:
     chosen = sys.argv[1:] or list(SUITES)
     for name in chosen:
         print(f"== {name} ==", flush=True)
+        record.begin(name)
         SUITES[name]()
+    record.save()
 
 
 if __name__ == "__main__":
