@@ -234,6 +234,19 @@ def _mapped_pss(name: str) -> float:
     return total / 1e6
 
 
+def _result(out, procs) -> dict:
+    """A worker's figures; an error naming the worker that died, rather than a wait forever."""
+    import queue
+
+    while True:
+        try:
+            return out.get(timeout=5)
+        except queue.Empty:
+            dead = [p for p in procs if p.exitcode not in (None, 0)]
+            if dead:
+                raise RuntimeError(f"store worker exited with {dead[0].exitcode}") from None
+
+
 def _store_worker(path: str, copy: bool, epochs: int, barrier, out) -> None:
     """One sweep worker's view of a store: load it, then ``epochs`` of shuffled batches of 48."""
     from lit_safety.data.store import ARRAY, EmbeddingStore
@@ -282,6 +295,9 @@ def store_memory(frames: int = 57_000, cameras: int = 6, dim: int = 768) -> None
             json.dumps(
                 {
                     "format": FORMAT_VERSION,
+                    "backbone": "synthetic",
+                    "dataset_hash": "synthetic",
+                    "weights_hash": "synthetic",
                     "frames": frames,
                     "embed_dim": dim,
                     "cameras": [f"c{i}" for i in range(cameras)],
@@ -301,7 +317,7 @@ def store_memory(frames: int = 57_000, cameras: int = 6, dim: int = 768) -> None
                 procs = [ctx.Process(target=_store_worker, args=args) for _ in range(n)]
                 for p in procs:
                     p.start()
-                got = [out.get() for _ in procs]
+                got = [_result(out, procs) for _ in procs]
                 for p in procs:
                     p.join()
                 label = "private copy (before)" if copy else "memory map (now)"

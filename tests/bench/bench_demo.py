@@ -61,9 +61,12 @@ def full_demo(data: Path = Path("data/highway-demo")) -> None:
     if loop:
         per["closed-loop"] = (loop, "filter-episode")
     line = []
+    import datetime
+
+    day = datetime.date.fromtimestamp(stages.stat().st_mtime).isoformat()
     for stage, entry in json.loads(stages.read_text()).items():
         seconds = float(entry["seconds"])
-        record(f"demo stage {stage}", seconds, "s", settings=f"{data}, as last run")
+        record(f"demo stage {stage}", seconds, "s", settings=f"{data}, last run {day}")
         if stage in per:
             n, unit = per[stage]
             record(f"demo stage {stage}, per {unit}", 1e3 * seconds / n, "ms", settings=str(data))

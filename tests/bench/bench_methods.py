@@ -37,12 +37,27 @@ def raw_epoch(model, loader) -> float:
     return time.perf_counter() - t
 
 
-def naive_epoch(model, dataset) -> float:
-    """The loop a user writes first: a segment per ``__getitem__``, batches by the default
-    collate, the same model, loss and optimiser. The platform's loader takes a batch of
-    indices and gathers it in one op."""
-    loader = torch.utils.data.DataLoader(dataset, batch_size=48, shuffle=True)
-    return raw_epoch(model, loader)
+class OneSegment(torch.utils.data.Dataset):
+    """The data as a first loop reads it: one segment per ``__getitem__``, batched by the
+    default collate. The platform's loader takes a batch of indices and gathers it in one op."""
+
+    def __init__(self, windows):
+        self.windows = windows
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def __getitem__(self, i: int) -> dict:
+        batch = self.windows[[i]]
+        return {
+            k: {name: t[0] for name, t in v.items()} if isinstance(v, dict) else v[0]
+            for k, v in batch.items()
+        }
+
+
+def naive_epoch(model, windows) -> float:
+    """The same model, loss and optimiser over ``OneSegment`` batches of 48."""
+    return raw_epoch(model, torch.utils.data.DataLoader(OneSegment(windows), 48, shuffle=True))
 
 
 def main(segments: int = 11_400, cameras: int = 6, dim: int = 768) -> None:

@@ -9,6 +9,7 @@ import time
 import numpy as np
 
 from lit_safety.filter.qp import solve
+from tests.bench.record import record
 from tests.qp_reference import HI, KINDS, LO, disagreements, instances, reference
 
 N = 100_000
@@ -53,6 +54,9 @@ def main() -> None:
     for name, path in PATHS.items():
         n = N if path != "brute-force" else N // 10  # the test reference itself: ~1 ms a call
         wrong, verdict, infeasible, dt = check(path, n)
+        settings = f"{n} instances, {infeasible} infeasible, against tests/qp_reference.py"
+        record(f"QP {name}: wrong answers", wrong, "instances", settings=settings)
+        record(f"QP {name}: wrong feasibility verdicts", verdict, "instances", settings=settings)
         print(
             f"  {name:13s} {wrong} wrong answers, {verdict} wrong feasibility verdicts "
             f"in {n:,} instances ({infeasible:,} infeasible), {dt:.0f} s"

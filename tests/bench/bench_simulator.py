@@ -14,6 +14,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from tests.bench.record import record
+
 TYPES = ("highway", "merge", "roundabout", "intersection")
 # (copy near vehicles only, predict once, fast geometry), each mode adding one to the one before
 MODES = {
@@ -86,6 +88,9 @@ def main(rounds: int = 3) -> None:
     for name in MODES:
         s, r = statistics.median(times[name]), 1000 * statistics.median(roll[name])
         print(f"  {name:26s} episodes {s:5.1f} s ({base / s:.2f}x)  rollout {r:5.1f} ms")
+        settings = f"CPU time, one 8 s episode of each of {', '.join(TYPES)}; median of {rounds}"
+        anchor = next(iter(MODES))
+        record(f"simulator episodes, {name}", s, "s", anchor, base, settings)
     print(f"  every mode wrote the same bytes: {len(digests) == 1}")
 
 

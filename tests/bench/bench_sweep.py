@@ -15,6 +15,7 @@ from torch.func import functional_call, stack_module_state, vmap
 from lit_safety.data.synthetic import SyntheticDataModule
 from lit_safety.methods.base import hinge
 from lit_safety.train import TrainConfig, build_model, train_member
+from tests.bench.record import record
 
 PAPER_FILES = ("sweeps/paper.yaml", "sweeps/paper-large.yaml", "sweeps/paper-ood.yaml")
 
@@ -198,6 +199,8 @@ def main(segments: int = 11_400, cameras: int = 6, dim: int = 768) -> None:
         f"({threads} threads) {one:.1f} min; 2 processes x 1 thread (`--workers 2`, the default "
         f"on 2 cores) {two:.1f} min ({one / two:.2f}x); at the median epoch {two_median:.1f} min"
     )
+    settings = f"{sum(grid.values()):g} trials x {max_epochs} epochs, DeepAccident size"
+    record("the paper's sweep grid, 2 workers", two, "min", "one process", one, settings)
     dm = SyntheticDataModule(segments, cameras, dim, batch_size=48)
     dm.setup()
     seq, stk = stacked_speed(dm)

@@ -2,6 +2,7 @@
 
 import os
 import sys
+import traceback
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -31,11 +32,18 @@ SUITES = {
 
 def main() -> None:
     chosen = sys.argv[1:] or list(SUITES)
+    failed = []
     for name in chosen:
         print(f"== {name} ==", flush=True)
         record.begin(name)
-        SUITES[name]()
+        try:
+            SUITES[name]()
+        except Exception:  # one suite's failure loses neither the others nor their figures
+            traceback.print_exc()
+            failed.append(name)
     record.save()
+    if failed:
+        sys.exit(f"make bench: {', '.join(failed)} failed (traceback above)")
 
 
 if __name__ == "__main__":
