@@ -248,3 +248,16 @@ def test_the_probes_read_what_the_embeddings_hold(quick_learner):
         name = baselines.probe_name(kind, "synthetic")
         assert balanced(baseline_outputs(dm, ["test"], name=name)["test"]) > 0.9, name
     assert "principal components" in baselines.describe("linear-probe:synthetic")
+
+
+def test_resampled_totals_are_float64s_to_the_bit_on_either_path():
+    rng = np.random.default_rng(4)
+    clusters = rng.integers(0, 300, 2400)
+    r = Resamples.draw(clusters, 500, seed=1)
+    counts = rng.integers(0, 9, (2400, 4)).astype(float)  # frame counts: the float32 path
+    exact = r.counts @ r.per_cluster(counts)
+    assert np.array_equal(r.totals(counts), exact) and r._counts32 is not None
+    shares = counts / 7  # not integers: float64 throughout
+    assert np.array_equal(r.totals(shares), r.counts @ r.per_cluster(shares))
+    big = counts * 2**20  # integers, but their sums pass 2^24: float64 again
+    assert np.array_equal(r.totals(big), r.counts @ r.per_cluster(big))
