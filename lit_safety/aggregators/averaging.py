@@ -134,7 +134,7 @@ class WeightedAverage(UniformAverage):
 
     @staticmethod
     def fit_all(aggregators: list[WeightedAverage], vals: list[Outputs]) -> None:
-        """Fit several weighted averages on one split at once (Table 1 has one a row).
+        """Fit several weighted averages on one split at once (Table 1 fits one per weighted row).
 
         Each pool's loss depends on its own logits only, and Adam updates each logit from its
         own gradient, so one Adam over every pool's logits is each pool's own fit. The pools'
@@ -160,11 +160,11 @@ class WeightedAverage(UniformAverage):
         groups: dict[tuple, list[int]] = {}
         for i, agg in enumerate(aggregators):
             groups.setdefault((agg.steps, agg.lr), []).append(i)
-        for (steps, lr), members in groups.items():
-            pools = torch.zeros(len(members), len(names), dtype=torch.bool)
-            for row, i in enumerate(members):
+        for (steps, lr), batch in groups.items():
+            pools = torch.zeros(len(batch), len(names), dtype=torch.bool)
+            for row, i in enumerate(batch):
                 pools[row, [column[m] for m in vals[i].members]] = True
-            lam = torch.tensor([aggregators[i].lam or default_lam for i in members])
+            lam = torch.tensor([aggregators[i].lam or default_lam for i in batch])
             # per pool, so that lr means the same for every pool
             scale = torch.stack([values[p].abs().mean().clamp_min(1e-6) for p in pools])
             # unscored frames add 0 to the loss and its gradient; the mean still counts them
@@ -172,7 +172,7 @@ class WeightedAverage(UniformAverage):
             weights = softmax_adam(
                 values[:, keep], pools, safe[keep], lam, scale, steps, lr, count=len(scored)
             )
-            for row, i in enumerate(members):
+            for row, i in enumerate(batch):
                 order = [column[m] for m in vals[i].members]
                 aggregators[i].learned = weights[row, order]
                 aggregators[i].lam_used = float(lam[row])

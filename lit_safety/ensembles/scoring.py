@@ -122,7 +122,8 @@ def member_terms(out: Outputs, i: int, kind: str, r: Resamples | None) -> Member
         relu_loss(value[None], safe, EIR_LAMBDA)[0],
         zero_one_loss(decision[None], safe)[0],
         sample_errors(decision.numpy(), safe.numpy()),
-        None if r is None else balanced_draws(r, decision.numpy(), safe.numpy()),
+        # under the key that the best member's paired Δ reads too
+        None if r is None else balanced_draws(r, decision.numpy(), safe.numpy(), key[1:]),
     )
     if r is not None:
         r.cache[key] = terms
