@@ -228,25 +228,33 @@ def provenance() -> dict[str, str]:
 
 
 @functools.cache
+def cpu_info() -> dict[str, str]:
+    """The first processor's fields of /proc/cpuinfo ("model name", "cpu family", "model", …);
+    empty where there is none.
+    """
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return {}
+    info: dict[str, str] = {}
+    for line in lines:
+        key, _, value = line.partition(":")
+        info.setdefault(key.strip(), value.strip())
+    return info
+
+
+@functools.cache
 def _machine() -> dict[str, str]:
     """The parts of ``provenance`` fixed for a process: asked once (git runs a subprocess)."""
     import platform
 
     import torch
 
-    try:
-        cpuinfo = Path("/proc/cpuinfo").read_text().splitlines()
-    except OSError:
-        cpuinfo = []
-    model = next(
-        (line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith("model name")),
-        platform.processor() or platform.machine(),
-    )
     return {
         "git_commit": git_commit(),
         "torch_version": torch.__version__,
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-        "cpu_model": model,
+        "cpu_model": cpu_info().get("model name", platform.processor() or platform.machine()),
     }
 
 

@@ -179,9 +179,14 @@ def labels(out: Outputs, kind: str) -> torch.Tensor:
     )
 
 
+def member_indices(out: Outputs, kind: str) -> list[int]:
+    """The members scored for ``kind``: all for actions, the CBF members for states."""
+    return list(range(out.n)) if kind == "action" else torch.nonzero(out.is_cbf).flatten().tolist()
+
+
 def member_decisions(out: Outputs, kind: str) -> tuple[torch.Tensor, torch.Tensor]:
     """Decisions [N, S, T'] and the members they belong to (CBF members only for states)."""
     t = out.action.shape[-1]
-    idx = torch.arange(out.n) if kind == "action" else torch.nonzero(out.is_cbf).flatten()
+    idx = torch.tensor(member_indices(out, kind), dtype=torch.long)
     values = out.action if kind == "action" else out.state
     return values[idx][..., frames(kind, t)] >= 0, idx

@@ -168,12 +168,6 @@ def mean_std(values: list[float]) -> tuple[float, float]:
     return float(v.mean()), float(v.std()) if len(v) > 1 else 0.0
 
 
-def aggregator(name: str, spec: EnsembleSpec, bank: Bank, refs: list[MemberRef], val=None):
-    agg = create_aggregator(name, **(spec.weights if name == "weighted" else {}))
-    agg.fit(bank.pick("val", refs) if val is None else val)  # learned weights see validation only
-    return agg
-
-
 def fit_aggregators(spec: EnsembleSpec, cells: list[tuple[str, Outputs]]) -> list:
     """An aggregator per (rule, validation outputs), fitted on validation only; the weighted
     averages all together (``WeightedAverage.fit_all``), as one fit costs what all of them do.
@@ -181,7 +175,7 @@ def fit_aggregators(spec: EnsembleSpec, cells: list[tuple[str, Outputs]]) -> lis
     made = [
         create_aggregator(name, **(spec.weights if name == "weighted" else {})) for name, _ in cells
     ]
-    weighted = [i for i, agg in enumerate(made) if isinstance(agg, WeightedAverage)]
+    weighted = {i for i, agg in enumerate(made) if isinstance(agg, WeightedAverage)}
     if weighted:
         WeightedAverage.fit_all([made[i] for i in weighted], [cells[i][1] for i in weighted])
     for i, (agg, (_, val)) in enumerate(zip(made, cells, strict=True)):
@@ -218,17 +212,17 @@ def table1(
         for cell in grid
     }
     picked: dict[tuple, tuple[Outputs, Outputs]] = {}  # each member set once, for every rule
-    for refs in chosen.values():
+    outputs = {}  # cell -> (test outputs, val outputs)
+    for cell, refs in chosen.items():
         keys = tuple(r.key for r in refs)
         if keys not in picked:
             picked[keys] = bank.pick(split, refs), bank.pick("val", refs)
-    aggregators = fit_aggregators(
-        spec, [(cell[0], picked[tuple(r.key for r in chosen[cell])][1]) for cell in grid]
-    )
+        outputs[cell] = picked[keys]
+    aggregators = fit_aggregators(spec, [(cell[0], outputs[cell][1]) for cell in grid])
     for (agg_name, methods, backbones), agg in zip(grid, aggregators, strict=True):
         label = aggregator_title(agg_name)
         refs = chosen[(agg_name, methods, backbones)]
-        test_out, val_out = picked[tuple(r.key for r in refs)]
+        test_out, val_out = outputs[(agg_name, methods, backbones)]
         decided, own = agg.decide(test_out), {}
         scores = ensemble_scores(agg, test_out, rs, val_out, bank.bounds, decided, own)
         key = (agg_name, "-".join(m.upper() for m in methods), "+".join(backbones))
@@ -315,7 +309,7 @@ def table2(spec: EnsembleSpec, pools, bank: Bank) -> list[dict]:
             row = {"method": method.upper(), "test_set": name, "backbone": backbone}
             for agg_name in ("majority", "uniform"):
                 s = ensemble_scores(
-                    aggregator(agg_name, spec, bank, refs),
+                    fit_aggregators(spec, [(agg_name, bank.pick("val", refs))])[0],
                     bank.pick(split, refs),
                     bank.resamples[split],
                 )

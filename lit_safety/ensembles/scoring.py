@@ -15,7 +15,7 @@ import torch
 
 from lit_safety.aggregators.base import Decision
 from lit_safety.metrics import EIR_LAMBDA, eir, frames, relu_loss, zero_one_loss
-from lit_safety.outputs import Outputs, labels, member_decisions
+from lit_safety.outputs import Outputs, labels, member_decisions, member_indices
 from lit_safety.stats import (
     Resamples,
     accuracy_intervals,
@@ -103,11 +103,6 @@ class MemberTerms:
     zero_one_loss: torch.Tensor  # its 0-1 loss (the voting EIR's)
     errors: np.ndarray  # [S] wrong scored frames per segment (the paired 0-1 EIR's)
     draws: tuple[float, np.ndarray] | None  # balanced accuracy and its resamples
-
-
-def member_indices(out: Outputs, kind: str) -> list[int]:
-    """The members scored for ``kind``: all for actions, the CBF members for states."""
-    return list(range(out.n)) if kind == "action" else torch.nonzero(out.is_cbf).flatten().tolist()
 
 
 def member_terms(out: Outputs, i: int, kind: str, r: Resamples | None) -> MemberTerms:

@@ -5,6 +5,9 @@ runs in a minute so that ``make bench`` can show where a demo's time goes withou
 
 from __future__ import annotations
 
+import csv
+import datetime
+import json
 import os
 import resource
 import tempfile
@@ -46,8 +49,6 @@ def main() -> None:
 def full_demo(data: Path = Path("data/highway-demo")) -> None:
     """The last ``make demo``'s stage times (its ``.stages.json``), per episode or per frame,
     where this checkout has run one: ``make bench`` does not run the 20-minute demo itself."""
-    import json
-
     stages = data.with_name(data.name + ".stages.json")
     if not stages.exists():
         print(f"  no {stages}: run make demo for the full demo's stage times")
@@ -61,8 +62,6 @@ def full_demo(data: Path = Path("data/highway-demo")) -> None:
     if loop:
         per["closed-loop"] = (loop, "filter-episode")
     line = []
-    import datetime
-
     day = datetime.date.fromtimestamp(stages.stat().st_mtime).isoformat()
     for stage, entry in json.loads(stages.read_text()).items():
         seconds = float(entry["seconds"])
@@ -76,8 +75,6 @@ def full_demo(data: Path = Path("data/highway-demo")) -> None:
 
 def _closed_loop_episodes() -> int:
     """Filter-episodes the demo's closed loop ran (its episodes file), 0 where it has not."""
-    import csv
-
     path = Path("reports/demo/closed_loop_episodes.csv")
     if not path.exists():
         return 0

@@ -13,7 +13,6 @@ import datetime
 import functools
 import io
 import os
-import platform
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parents[2] / "experiments" / "results" / "bench.csv"
@@ -42,33 +41,25 @@ _suite = [""]
 
 @functools.cache
 def machine() -> dict[str, str]:
-    """The machine kind: /proc/cpuinfo's model name, family and model (which tell Zen 1 from
-    Zen 3 where the name says only "AMD EPYC"), torch's CPU kernels and the cores."""
-    import torch
-
-    from lit_safety.members import git_commit
-
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-    except OSError:
-        lines = []
-    info: dict[str, str] = {}
-    for line in lines:
-        key, _, value = line.partition(":")
-        info.setdefault(key.strip(), value.strip())
+    """The machine kind: the members' own provenance (commit, torch, its CPU kernels, the model
+    name), and /proc/cpuinfo's family and model, which tell Zen 1 from Zen 3 where the name says
+    only "AMD EPYC"."""
     import subprocess
+
+    from lit_safety.members import cpu_info, provenance
 
     dirty = subprocess.run(
         ["git", "diff", "--quiet", "HEAD", "--", "lit_safety", "tests"], capture_output=True
     ).returncode
+    known = provenance()
     return {
-        "git_commit": (git_commit() or "") + ("+changes" if dirty else ""),
-        "cpu_model": info.get("model name", platform.processor() or platform.machine()),
-        "cpu_family": info.get("cpu family", ""),
-        "cpu_model_number": info.get("model", ""),
-        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "git_commit": known["git_commit"] + ("+changes" if dirty else ""),
+        "cpu_model": known["cpu_model"],
+        "cpu_family": cpu_info().get("cpu family", ""),
+        "cpu_model_number": cpu_info().get("model", ""),
+        "cpu_capability": known["cpu_capability"],
         "cores": str(os.cpu_count() or ""),
-        "torch": torch.__version__,
+        "torch": known["torch_version"],
     }
 
 
