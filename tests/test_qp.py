@@ -123,9 +123,9 @@ def solved(path, u, A, b, s):
 @pytest.mark.parametrize("kind", KINDS)
 @pytest.mark.parametrize("path", ["auto", "exact", "daqp", "proxqp", "closed-form"])
 def test_every_path_is_exact_over_scales_and_degenerate_cases(kind, path):
-    # "auto" runs in pure Python up to qp.SMALL rows, "exact" is the vectorised projection
+    # "auto" is the pure-Python active-set path in 2-D, "exact" the vectorised enumeration
     rng = np.random.default_rng(KINDS.index(kind))
-    for k in (1,) if path == "closed-form" else (1, 2, 4, 12):
+    for k in (1,) if path == "closed-form" else (1, 2, 4, 12, *((30,) if path == "auto" else ())):
         u, A, b, s = instances(150, k, kind, rng)
         ref = np.concatenate(
             [
@@ -135,6 +135,40 @@ def test_every_path_is_exact_over_scales_and_degenerate_cases(kind, path):
         )
         wrong, verdict = disagreements(solved(path, u, A, b, s), ref, s)
         assert (wrong.sum(), verdict.sum()) == (0, 0), (kind, k)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_the_active_set_path_never_needs_the_enumeration(kind, monkeypatch):
+    """``project_active`` answers from its own steps: the enumeration it falls back to after
+    4 n steps is never reached on the reference's instances, up to 40 rows (the answers are
+    checked against the reference above)."""
+    from lit_safety.filter import qp_small
+
+    def unreachable(*args):
+        raise AssertionError("project_active fell back to the enumeration")
+
+    monkeypatch.setattr(qp_small, "project_rows", unreachable)
+    rng = np.random.default_rng(200 + KINDS.index(kind))
+    for k in (3, 10, 40):
+        u, A, b, s = instances(200, k, kind, rng)
+        for i in range(len(u)):
+            solve(u[i], A[i], b[i], LO * s[i], HI * s[i])
+
+
+def test_the_active_set_path_on_a_hand_computed_polygon():
+    # from u_ref = (2, 2) on the box ±1: u0 <= 0.5 and u1 <= 0.25 bind, u0 + u1 >= -3 does not;
+    # the answer is their vertex (0.5, 0.25); each added row is the most violated one
+    from lit_safety.filter.qp_small import project_active
+
+    rows = [(-1.0, 0.0, 0.5), (0.0, -1.0, 0.25), (2**-0.5, 2**-0.5, 3 * 2**-0.5)]
+    rows += [(1.0, 0.0, 1.0), (0.0, 1.0, 1.0), (-1.0, 0.0, 1.0), (0.0, -1.0, 1.0)]
+    answer, values = project_active(2.0, 2.0, rows)
+    assert answer == pytest.approx((0.5, 0.25), abs=1e-15)
+    # each row's value at the answer: the two binding rows at 0, the rest their slack
+    assert values == pytest.approx([0, 0, 3.75 * 2**-0.5, 1.5, 1.25, 0.5, 0.75], abs=1e-15)
+    assert project_active(0.0, 0.0, rows)[0] == "unconstrained"
+    # u0 <= 0.5 and u0 >= 0.75 together admit no point
+    assert project_active(2.0, 0.0, [(-1.0, 0.0, 0.5), (1.0, 0.0, -0.75)]) == (None, None)
 
 
 def test_reference_agrees_with_hand_computed_cases():

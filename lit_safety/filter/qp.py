@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lit_safety.filter.qp_check import kkt_ok, polish, project_2d
-from lit_safety.filter.qp_small import TOL, one_row, project_rows, scaled_rows
+from lit_safety.filter.qp_small import TOL, one_row, project_active, scaled_rows
 
 EXACT = ("exact", "closed-form", "brute-force")
 FALLBACKS = ("brake", "keep-steering", "corner")
@@ -206,21 +206,25 @@ def closed_form(u_ref, a, b, lo, hi, tol: float = TOL):
     return np.where((status == 1)[:, None], np.where(a > 0, hi, lo), u), status
 
 
-SMALL = 8  # up to this many rows, ``auto`` in 2-D runs in pure Python (numpy's per-call cost is
-# larger than the work); beyond, the vectorised ``project_2d``
-
-
 def _solve_small(u_ref, A, b, lo, hi, fallback_policy: str, t0: float) -> QPResult:
+    """2-D, any number of rows, in pure Python (``qp_small.project_active``): numpy's per-call
+    cost is larger than the work.
+    """
     ul, Al, bl = u_ref.tolist(), A.tolist(), b.tolist()
     p = scaled_rows(ul, Al, bl, lo.tolist(), hi.tolist())
-    v = None if p is None else project_rows(*p[:3])
+    v, r = (None, None) if p is None else project_active(*p[:3])
     if v == "unconstrained":
         u, status = ul, "unconstrained"
     elif v is None:
         u, status = fallback(A, u_ref, lo, hi, fallback_policy).tolist(), "infeasible"
     else:
         u, status = [p[3] + p[5] * v[0], p[4] + p[5] * v[1]], "optimal"
-    active = scalar_active_rows(Al, bl, u[0], u[1])
+    if r is not None and len(p[2]) == len(bl) + 4:
+        # a·u + b = |a| s (g·v + h): ``active_rows``' test on the values of the last scan
+        bound = 1e-6 * (1.0 + max(abs(u[0]), abs(u[1]))) / p[5]
+        active = [abs(ri) <= bound for ri in r[: len(bl)]]
+    else:  # a zero row, the fallback or the enumeration: the rows themselves
+        active = scalar_active_rows(Al, bl, u[0], u[1])
     return QPResult(np.array(u), status, np.array(active, bool), time.perf_counter() - t0)
 
 
@@ -264,7 +268,7 @@ def solve(u_ref, A, b, lo, hi, solver: str = "auto", fallback_policy: str = "bra
     )
     A = A.reshape(len(b), len(u_ref))
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    if solver == "auto" and len(u_ref) == 2 and len(b) <= SMALL:
+    if solver == "auto" and len(u_ref) == 2:
         return _solve_small(u_ref, A, b, lo, hi, fallback_policy, t0)
     if solver == "auto":
         solver = "exact" if len(u_ref) == 2 else "daqp"

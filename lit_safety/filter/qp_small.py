@@ -12,18 +12,19 @@ TOL = 1e-9  # on a unit-norm row, in box-scaled controls
 
 def scaled_rows(u_ref, A, b, lo, hi):
     """``Scaled`` in pure Python for 2-D: (vx, vy, rows, cx, cy, scale), or None for a void zero
-    row.
+    row. A zero row that holds (b >= 0) is left out of ``rows``.
     """
     cx, cy = (lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2
     s = max((hi[0] - lo[0]) / 2, (hi[1] - lo[1]) / 2, 2.2250738585072014e-308)
-    rows = []
-    for (ax, ay), bi in zip(A, b, strict=True):
-        n = math.hypot(ax, ay)
-        if n == 0.0:
-            if bi < 0:
-                return None
-            continue
-        rows.append((ax / n, ay / n, (ax * cx + ay * cy + bi) / s / n))
+    hypot = math.hypot
+    rows = [
+        (ax / n, ay / n, (ax * cx + ay * cy + bi) / s / n)
+        for (ax, ay), bi in zip(A, b, strict=True)
+        if (n := hypot(ax, ay)) != 0.0
+    ]
+    if len(rows) < len(b):  # a zero row: void where it asks b >= 0 of a negative b
+        if any(ax == ay == 0.0 and bi < 0 for (ax, ay), bi in zip(A, b, strict=True)):
+            return None
     rows += [
         (1.0, 0.0, (cx - lo[0]) / s),
         (0.0, 1.0, (cy - lo[1]) / s),
@@ -115,3 +116,81 @@ def one_row(ux, uy, ax, ay, b, lo, hi, tol=TOL):
     x = lx if x < lx else hx if x > hx else x
     y = ly if y < ly else hy if y > hy else y
     return cx + s * x, cy + s * y, "optimal"
+
+
+def _relaxed(vx, vy, rows, tol):
+    """The exact projection onto the few rows ``rows`` alone (the candidates of ``project_rows``,
+    checked against these rows only): (x, y), or None where they admit no point.
+    """
+    best, best_c = None, math.inf
+    for i, (gx, gy, h) in enumerate(rows):
+        r = gx * vx + gy * vy + h
+        cands = [(vx - r * gx, vy - r * gy)] if r < -tol else []
+        for gxj, gyj, hj in rows[i + 1 :]:
+            det = gx * gyj - gy * gxj
+            if not -1e-12 <= det <= 1e-12:
+                cands.append(((-h * gyj + gy * hj) / det, (-gx * hj + h * gxj) / det))
+        for x, y in cands:
+            c = (x - vx) ** 2 + (y - vy) ** 2
+            if c < best_c and _holds(rows, x, y, tol):
+                best, best_c = (x, y), c
+    return best
+
+
+def _holds(rows, x, y, tol):
+    for gx, gy, h in rows:
+        if gx * x + gy * y + h < -tol:
+            return False
+    return True
+
+
+def _added(vx, vy, active, row, tol):
+    """The optimum of the rows ``active`` and ``row`` when ``row`` is violated at the optimum of
+    ``active`` alone: ``row`` then holds with equality (were it slack, that optimum would be the
+    old one, which violates it), so the candidates are its projection and its vertices with
+    each active row. None where none holds; ``_relaxed`` then decides on all of them.
+    """
+    gx, gy, h = row
+    r = gx * vx + gy * vy + h
+    best, best_c = None, math.inf
+    if r < -tol:
+        x, y = vx - r * gx, vy - r * gy
+        if _holds(active, x, y, tol):
+            best, best_c = (x, y), r * r
+    for gxj, gyj, hj in active:
+        det = gx * gyj - gy * gxj
+        if -1e-12 <= det <= 1e-12:
+            continue
+        x, y = (-h * gyj + gy * hj) / det, (-gx * hj + h * gxj) / det
+        c = (x - vx) ** 2 + (y - vy) ** 2
+        if c < best_c and _holds(active, x, y, tol):
+            best, best_c = (x, y), c
+    return best
+
+
+def project_active(vx, vy, rows, tol=TOL):
+    """``project_rows`` by adding constraints: O(rows) a step, not O(rows²) candidates. Returns
+    the answer and each row's value there (None after the enumeration or with no answer).
+
+    Keep the rows active at the optimum of a relaxation; add the row most violated there; re-solve
+    on those few rows exactly (``_added``). The active rows carry all the positive multipliers,
+    so each relaxation's optimum is the last one's with one more row, and its cost grows strictly:
+    no set of rows repeats, and the first optimum feasible for every row is the answer. A
+    relaxation with no point proves the whole problem infeasible. Past ``4 n`` steps (only
+    tolerance games could get there) the enumeration decides.
+    """
+    x, y, active = vx, vy, []
+    for _ in range(4 * len(rows) + 4):
+        r = [gx * x + gy * y + h for gx, gy, h in rows]
+        worst = min(r)
+        if worst >= -tol:
+            return ((x, y) if active else "unconstrained"), r
+        row = rows[r.index(worst)]
+        point = _added(vx, vy, active, row, tol)
+        if point is None:
+            point = _relaxed(vx, vy, [*active, row], tol)
+            if point is None:
+                return None, None
+        x, y = point
+        active = [q for q in (*active, row) if q[0] * x + q[1] * y + q[2] <= tol]
+    return project_rows(vx, vy, rows, tol), None

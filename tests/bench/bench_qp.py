@@ -1,6 +1,6 @@
 """Exactness of every QP path against ``tests/qp_reference.py``: 100,000 random instances per path
-(2-6 rows, box scales 1e-6..1e6, degenerate vertices, duplicate, weak, near-cancelling and
-parallel rows), and the wrong answers and verdicts each path gives."""
+(1-6 rows, and 12 and 30 on the 2-D paths; box scales 1e-6..1e6, degenerate vertices, duplicate,
+weak, near-cancelling and parallel rows), and the wrong answers and verdicts each path gives."""
 
 from __future__ import annotations
 
@@ -26,6 +26,8 @@ PATHS = {
 def check(path: str, n: int, seed: int = 0) -> tuple[int, int, int, float]:
     rng = np.random.default_rng(seed)
     ks = (1,) if path == "closed-form" else (1, 2, 3, 4, 5, 6)
+    if path in ("auto", "exact"):  # the 2-D paths of any row count: the filter's 30-member case
+        ks += (12, 30)
     per = n // (len(KINDS) * len(ks))
     wrong = verdict = infeasible = 0
     t = time.perf_counter()
