@@ -53,6 +53,8 @@ PREFIXES = {
     "eps": "eps",
     "dh": "dynamics_hidden",
     "uw": "unsafe_weight",
+    "do": "dropout",
+    "ema": "ema",
 }
 
 
@@ -130,7 +132,7 @@ def main() -> None:
                 if every:  # the action loss on every training frame; scores stay on matched ones
                     modules[key].splits["train"].action_scored[:] = True
             vdm = modules[key]
-            accs, decs = [], []
+            accs, decs, val_accs = [], [], []
             t0 = time.perf_counter()
             for seed in map(int, args.seeds.split(",")):
                 cfg = TrainConfig(
@@ -152,6 +154,8 @@ def main() -> None:
                 dec, s, _ = decisions(model, vdm)
                 assert np.array_equal(s, safe)
                 accs.append(balanced_accuracy(dec, safe))
+                val_dec, val_safe, _ = decisions(model, vdm, "val")
+                val_accs.append(balanced_accuracy(val_dec, val_safe))
                 decs.append(dec)
             results[(method, variant)] = decs
             row = {
@@ -161,6 +165,8 @@ def main() -> None:
                 "overrides": overrides,
                 "test_bal": float(np.mean(accs)),
                 "per_seed": accs,
+                "val_bal": float(np.mean(val_accs)),
+                "val_per_seed": val_accs,
                 "seconds_per_member": (time.perf_counter() - t0) / len(accs),
             }
             base = results.get((method, args.baseline))

@@ -445,3 +445,54 @@ def test_a_member_of_the_demo_recipe_reaches_the_linear_probe(tmp_path):
     probe = balanced_accuracy(member_decisions(probe_out, "action")[0][0].numpy(), safe)
     assert 0.6 < probe < 0.97, probe  # the noise leaves room either way
     assert member >= probe - 0.03, (member, probe)
+
+
+def test_dropout_drops_fused_features_in_training_only():
+    """``dropout`` zeroes fused camera features while training (the survivors scaled by
+    1/(1-p)); in eval, the members' scoring and the filter's, the states are the plain ones."""
+    torch.manual_seed(0)
+    kwargs = dict(embed_dim=8, num_cameras=3, control_dim=2, camera_hidden=5, fusion="concat")
+    plain, dropped = StateEncoder(**kwargs), StateEncoder(**kwargs, dropout=0.5)
+    dropped.load_state_dict(plain.state_dict())
+    emb, u = torch.randn(4, 2, 3, 8), torch.randn(4, 2, 2)
+    dropped.eval()
+    torch.testing.assert_close(dropped(emb, u), plain(emb, u), rtol=0, atol=0)
+    dropped.train()
+    torch.manual_seed(1)
+    states = dropped(emb, u)
+    assert not torch.allclose(states, plain(emb, u))
+    # the same draw by hand: F.dropout's mask on h*, then the plain recurrence
+    torch.manual_seed(1)
+    h, _ = plain.fuse(emb)
+    mask = torch.nn.functional.dropout(torch.ones_like(h), 0.5, True)
+    assert set(mask.unique().tolist()) == {0.0, 2.0}
+    x = torch.zeros(4, plain.latent)
+    for t, prev in ((0, torch.zeros(4, 2)), (1, u[:, 0])):
+        x = plain.state(torch.cat([(h * mask)[:, t], x, prev], -1))
+    torch.testing.assert_close(states[:, -1], x)
+    with pytest.raises(ValueError, match="dropout must be in"):
+        StateEncoder(**kwargs, dropout=1.0)
+
+
+def test_ema_validates_and_keeps_the_moving_average_of_the_weights():
+    """``ema`` = d: after each step the average moves to w_avg + (1 - d)(w - w_avg), from the
+    first step's weights; validation (and so ``KeepBest``) sees the average, training resumes
+    on the trained weights."""
+    model = create_method("dh", **DIMS, ema=0.75)
+    params = list(model.parameters())
+    first = [p.detach().clone() for p in params]
+    model.on_train_batch_end(None, None, 0)  # the average starts at the first step's weights
+    with torch.no_grad():
+        for p in params:
+            p.add_(1.0)
+    model.on_train_batch_end(None, None, 1)
+    trained = [p.detach().clone() for p in params]
+    model.on_validation_epoch_start()
+    for p, w0 in zip(params, first, strict=True):
+        torch.testing.assert_close(p.detach(), w0 + 0.25)  # 0.75 w0 + 0.25 (w0 + 1)
+    model.on_train_epoch_start()
+    for p, w in zip(params, trained, strict=True):
+        torch.testing.assert_close(p.detach(), w, rtol=0, atol=0)
+    plain = create_method("dh", **DIMS)
+    plain.on_train_batch_end(None, None, 0)
+    assert getattr(plain, "_average", None) is None  # off by default: nothing kept

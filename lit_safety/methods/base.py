@@ -79,6 +79,8 @@ class SafetyTask(L.LightningModule):
         state_hidden: int = 64,  # the recurrent state MLP's hidden width
         fusion: str = "attention",  # attention (the paper's weighted sum) or concat
         input_norm: str = "layer",  # layer (LayerNorm per embedding) or standard (per dimension)
+        dropout: float = 0.0,  # dropout on the fused camera features while training
+        ema: float = 0.0,  # > 0: validate and keep an exponential moving average of the weights
         head: str = "member",  # the head's size: member (64, 64), deeper (95 x 5), wider (220, 220)
         hidden: list[int] | None = None,  # the head's hidden widths, in place of head's
         lr: float = 1e-3,  # Adam's learning rate
@@ -111,6 +113,7 @@ class SafetyTask(L.LightningModule):
             state_hidden,
             fusion,
             input_norm,
+            dropout,
         )
         scale = torch.tensor(control_scale or [1.0] * control_dim, dtype=torch.float32)
         self.register_buffer("control_scale", scale)
@@ -237,6 +240,33 @@ class SafetyTask(L.LightningModule):
 
     def on_train_epoch_start(self) -> None:
         self._train_sums, self._train_count = {}, 0
+        self._swap_average(False)
+
+    def on_train_batch_end(self, outputs, batch, batch_idx: int) -> None:
+        decay = self.hparams.ema
+        if not decay:
+            return
+        params = [p.detach() for p in self.parameters()]
+        if getattr(self, "_average", None) is None:
+            self._average = [p.clone() for p in params]
+        else:
+            torch._foreach_lerp_(self._average, params, 1.0 - decay)
+
+    def on_validation_epoch_start(self) -> None:
+        self._swap_average(True)
+
+    @torch.no_grad()
+    def _swap_average(self, averaged: bool) -> None:
+        """Put the moving average in the parameters (validation, and the weights ``KeepBest``
+        keeps), or the trained weights back (training).
+        """
+        if getattr(self, "_average", None) is None or getattr(self, "_averaged", False) == averaged:
+            return
+        params = list(self.parameters())
+        if averaged:
+            self._trained = [p.detach().clone() for p in params]
+        torch._foreach_copy_(params, self._average if averaged else self._trained)
+        self._averaged = averaged
 
     def on_train_epoch_end(self) -> None:
         if self._train_count:

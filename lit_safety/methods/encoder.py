@@ -44,8 +44,12 @@ class StateEncoder(nn.Module):
         state_hidden: int = 64,
         fusion: str = "attention",
         input_norm: str = "layer",
+        dropout: float = 0.0,
     ):
         super().__init__()
+        if not 0.0 <= dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {dropout!r}")
+        self.dropout = dropout
         if fusion not in FUSIONS:
             raise ValueError(f"fusion must be one of {FUSIONS}, got {fusion!r}")
         if input_norm not in INPUT_NORMS:
@@ -117,6 +121,7 @@ class StateEncoder(nn.Module):
     ) -> torch.Tensor:
         """Embeddings [B, T, M, D], controls [B, T, m] (normalised) -> states [B, T, latent]."""
         h, _ = self.fuse(embeddings, stats)
+        h = F.dropout(h, self.dropout, self.training)
         b, t = h.shape[:2]
         x = h.new_zeros(b, self.latent)
         u = controls.new_zeros(b, controls.shape[-1])
