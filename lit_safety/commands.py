@@ -82,6 +82,9 @@ class SummaryConfig(DataConfig):
     # read every image again and name those changed in place since their digests were cached
     # (the dataset hash trusts an unchanged size and mtime), and the stores they leave stale
     verify: bool = False
+    # print the share of unsafe actions by failure kind and by control bin: the lateral
+    # acceleration the steering asks at the ego's speed, and the acceleration
+    label_mix: bool = False
 
 
 @dataclass
@@ -197,6 +200,8 @@ def run_summary(cfg: SummaryConfig) -> None:
     cfg.check_data("data")
     if cfg.verify:
         return run_verify(cfg)
+    if cfg.label_mix:
+        return run_label_mix(cfg)
     dm = cfg.datamodule(cfg.backbones)
     dm.setup()
     s = dm.scenarios
@@ -208,6 +213,21 @@ def run_summary(cfg: SummaryConfig) -> None:
     print(f"backbones: {dm.embed_dims}")
     with pd.option_context("display.max_rows", 200):
         print(dm.summary())
+
+
+def run_label_mix(cfg: SummaryConfig) -> None:
+    """``data --label_mix``: what the unsafe actions run into, by control bin."""
+    import pandas as pd
+
+    from lit_safety.data.label_mix import dataset_label_mix
+    from lit_safety.data.objects import frames_objects
+
+    s = cfg.scenarios()
+    speed = frames_objects(s, k=0)[:, 0] * 20.0  # the ego line's speed, m/s
+    table = dataset_label_mix(s, speed)
+    print(f"[data] {s.root}: {len(s.frames)} frames, the label mix of their recorded controls")
+    with pd.option_context("display.max_rows", 50, "display.width", 200):
+        print(table.to_string(index=False))
 
 
 def run_verify(cfg: SummaryConfig) -> None:

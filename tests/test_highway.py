@@ -100,3 +100,94 @@ def test_changed_settings_are_refused(tmp_path):
     cfg.view_size = 32
     with pytest.raises(ValueError, match="other settings"):
         collect(cfg, progress=False)
+
+
+def test_bicycle_lateral_acceleration_and_its_steering_limit_by_hand():
+    from lit_safety.data.simulator import lateral_acceleration, steering_limit
+
+    # v = 10 m/s, 8 m/s², L = 5 m: sin β = 8·5 / (2·100) = 0.2, tan β = 0.2 / √0.96, and
+    # δ = atan(2 tan β) = atan(0.408248...) = 0.387597 rad
+    delta = steering_limit(10.0, 8.0)
+    assert delta == pytest.approx(np.arctan(0.4 / np.sqrt(0.96)), abs=1e-12)
+    assert delta == pytest.approx(0.387597, abs=1e-6)
+    assert lateral_acceleration(10.0, delta) == pytest.approx(8.0, abs=1e-12)
+    assert lateral_acceleration(10.0, -delta) == pytest.approx(8.0, abs=1e-12)  # |v ψ̇|
+    # small angles: v² tan(δ) / L
+    assert lateral_acceleration(20.0, 1e-4) == pytest.approx(400 * 1e-4 / 5, rel=1e-6)
+    assert steering_limit(1.0, 8.0) == pytest.approx(np.pi / 2)  # 8·5/2 > 1: nothing reaches it
+    assert steering_limit(0.0, 8.0) == pytest.approx(np.pi / 2)
+
+
+def _lateral_of_collection(tmp_path, limit):
+    from lit_safety.data.objects import frames_objects
+    from lit_safety.data.simulator import lateral_acceleration
+
+    cfg = CollectConfig(
+        out=str(tmp_path / f"hw-{limit}"),
+        scenario_types=["roundabout", "highway"],
+        episodes_per_type=2,
+        seconds=4.0,
+        view_size=16,
+        workers=1,
+        labels="rule",
+        max_lateral_accel=limit,
+    )
+    collect(cfg, progress=False)
+    s = read_scenarios(cfg.out)
+    speed = frames_objects(s, k=0)[:, 0] * 20.0
+    return lateral_acceleration(speed, s.frames.u1.to_numpy()), cfg
+
+
+def test_a_tyre_limited_driver_never_steers_past_its_limit(tmp_path):
+    """The same episodes (same seeds): without a limit the aggressive, exploring driver asks
+    more than 4 m/s² somewhere; with ``max_lateral_accel: 4`` never (to the label files'
+    5 decimals)."""
+    free, _ = _lateral_of_collection(tmp_path, None)
+    limited, cfg = _lateral_of_collection(tmp_path, 4.0)
+    assert free.max() > 6.0
+    assert limited.max() <= 4.0 + 1e-2
+    assert cfg.settings()["max_lateral_accel"] == 4.0
+    assert "max_lateral_accel" not in CollectConfig(out="x").settings()  # old datasets' hash
+    from lit_safety.data.collect_config import replay_settings
+
+    assert replay_settings(cfg.out)["max_lateral_accel"] == 4.0
+    with pytest.raises(Exception, match="max_lateral_accel"):
+        CollectConfig(out=str(tmp_path / "bad"), max_lateral_accel=0.0).check()
+
+
+def test_label_mix_by_hand():
+    from lit_safety.data.label_mix import label_mix
+
+    # 4 frames: safe, unsafe by collision, unsafe off the road, unsafe by collision
+    table = label_mix(
+        action_safe=[True, False, False, False],
+        failure=["", "collision", "off_road", "collision"],
+        acceleration=[-4.0, 1.0, 1.0, 3.0],
+        lateral=[1.0, 2.0, 9.0, 20.0],
+    )
+    everything = table.iloc[0]
+    assert (everything.frames, everything["unsafe actions %"]) == (4, 75.0)
+    assert (everything["collision %"], everything["off_road %"]) == (50.0, 25.0)
+    by_bin = table.set_index(["group", "bin"])
+    low = by_bin.loc[("lateral acceleration asked [m/s²]", "[0, 4]")]
+    assert (low.frames, low["unsafe actions %"], low["collision %"]) == (2, 50.0, 50.0)
+    high = by_bin.loc[("lateral acceleration asked [m/s²]", "(16, inf]")]
+    assert (high.frames, high["unsafe actions %"]) == (1, 100.0)
+    middle = by_bin.loc[("acceleration [m/s²]", "(0, 2]")]
+    assert (middle.frames, middle["collision %"], middle["off_road %"]) == (2, 50.0, 50.0)
+    empty = by_bin.loc[("lateral acceleration asked [m/s²]", "(4, 8]")]
+    assert empty.frames == 0 and np.isnan(empty["unsafe actions %"])
+
+
+def test_a_tyre_limited_driver_slows_for_a_curve_by_hand():
+    """Where the road's steering asks 32 m/s² at 20 m/s, a driver held to 8 m/s² aims at the
+    speed where it asks 8: 20·√(8/32) = 10 m/s, reached in a second (-10 m/s²)."""
+    from types import SimpleNamespace
+
+    from lit_safety.data.simulator import steering_limit
+
+    style = driver_mod.DriverStyle(False, 1.0, 1.5, 5.0, 0, 0.0, 0.0)
+    driver = driver_mod.ReferenceDriver(style, np.random.default_rng(0), 0.2, max_lateral_accel=8.0)
+    car = SimpleNamespace(speed=20.0, LENGTH=5.0)
+    assert driver._curve_speed(car, steering_limit(20.0, 32.0)) == pytest.approx(-10.0, abs=1e-9)
+    assert driver._curve_speed(car, steering_limit(20.0, 7.9)) == np.inf

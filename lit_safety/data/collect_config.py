@@ -33,6 +33,9 @@ class CollectConfig:
     vehicles: int = 20  # other vehicles (highway, two-way, exit)
     aggressive_fraction: float = 0.8  # episodes whose driver is aggressive (crashes more)
     explore_rate: float = 0.2  # per step: hold a random control for a few steps, any scene
+    # [m/s²] the driver steers no harder than this lateral acceleration at its speed, exploration
+    # included (8: a real tyre's limit, about 0.8 g); null: up to highway-env's steering range
+    max_lateral_accel: float | None = None
     labels: str = "counterfactual"  # or "rule": the paper's pre-collision rule on the flags only
     seed: int = 0  # every episode's seed derives from it
     workers: int = 2  # collecting processes
@@ -89,6 +92,14 @@ class CollectConfig:
             require(
                 isinstance(v, int | float) and 0 <= v <= 1, src, field_, "a fraction in [0, 1]", v
             )
+        limit = self.max_lateral_accel
+        require(
+            limit is None or (is_number(limit) and limit > 0),
+            src,
+            "max_lateral_accel",
+            "a lateral acceleration > 0 in m/s², or null for none",
+            limit,
+        )
         require(
             self.labels in ("counterfactual", "rule"),
             src,
@@ -129,6 +140,8 @@ class CollectConfig:
             "val_episodes",
         ):
             d.pop(k)
+        if self.max_lateral_accel is None:  # datasets collected before it keep their settings
+            d.pop("max_lateral_accel")
         if self.labels == "counterfactual":
             d["counterfactual"] = Counterfactual().describe()
         return d

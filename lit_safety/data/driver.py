@@ -19,7 +19,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lit_safety.data.simulator import look_ahead, pursuit_steer
+from lit_safety.data.simulator import (
+    lateral_acceleration,
+    look_ahead,
+    pursuit_steer,
+    steering_limit,
+)
 
 A_MAX, B_COMFORT, S0 = 3.0, 4.0, 2.0  # IDM parameters [m/s², m/s², m]
 STEER_MAX = np.pi / 4
@@ -70,8 +75,18 @@ class DriverStyle:
 class ReferenceDriver:
     """Computes u = (acceleration [m/s²], steering [rad]) for the ego vehicle each policy step."""
 
-    def __init__(self, style: DriverStyle, rng: np.random.Generator, dt: float):
+    def __init__(
+        self,
+        style: DriverStyle,
+        rng: np.random.Generator,
+        dt: float,
+        max_lateral_accel: float | None = None,
+    ):
+        """``max_lateral_accel`` [m/s²]: steer no harder than this at the current speed,
+        exploration included (``simulator.steering_limit``); None: up to highway-env's range.
+        """
         self.style, self.rng, self.dt = style, rng, dt
+        self.max_lateral_accel = max_lateral_accel
         self.target = None
         self.next_index = None
         self.seen: deque = deque(maxlen=style.delay_steps + 1)
@@ -99,9 +114,26 @@ class ReferenceDriver:
             acc = self.last[0]
         elif self.rng.random() < self.style.distraction_rate:
             self.distracted = int(self.rng.integers(8, 16))  # 1.6-3 s at 5 Hz
+        limit = STEER_MAX
+        if self.max_lateral_accel is not None:
+            acc = min(acc, self._curve_speed(vehicle, steer))
+            limit = min(
+                limit, steering_limit(vehicle.speed, self.max_lateral_accel, vehicle.LENGTH)
+            )
         acc, steer = self._exploration(acc, steer)
-        self.last = np.array([np.clip(acc, *ACC_RANGE), np.clip(steer, -STEER_MAX, STEER_MAX)])
+        self.last = np.array([np.clip(acc, *ACC_RANGE), np.clip(steer, -limit, limit)])
         return self.last.copy()
+
+    def _curve_speed(self, vehicle, steer: float) -> float:
+        """The acceleration that brings the speed, within a second, to where the road's steering
+        ``steer`` asks no more than ``max_lateral_accel`` (it grows as v²): a driver slows for a
+        curve rather than leave the road at its tyres' limit.
+        """
+        asked = float(lateral_acceleration(vehicle.speed, steer, vehicle.LENGTH))
+        if asked <= self.max_lateral_accel:
+            return np.inf
+        target = vehicle.speed * np.sqrt(self.max_lateral_accel / asked)
+        return (target - vehicle.speed) / 1.0
 
     def _exploration(self, acc: float, steer: float) -> tuple[float, float]:
         """Scene-independent exploration: a random acceleration and steering offset, held."""

@@ -54,7 +54,10 @@ def run_episode(cfg: CollectConfig, scenario_type: str, episode: int, staging: P
     env = cfg.env(scenario_type)
     env.reset(seed=seed)
     driver = ReferenceDriver(
-        DriverStyle.sample(rng, cfg.aggressive_fraction, cfg.explore_rate), rng, 1 / cfg.policy_hz
+        DriverStyle.sample(rng, cfg.aggressive_fraction, cfg.explore_rate),
+        rng,
+        1 / cfg.policy_hz,
+        cfg.max_lateral_accel,
     )
     cf = Counterfactual() if cfg.labels == "counterfactual" else None
     grid = view_grid(cfg.view_size)

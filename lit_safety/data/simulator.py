@@ -15,6 +15,7 @@ observation) and steps the road without computing observations: one 2 s highway 
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import asdict, dataclass
 
@@ -34,6 +35,28 @@ RENDER_PX, PX_PER_M = 256, 3.0
 FAILURES = ("collision", "off_road")
 # the cameras' default: the renders 0.2 s and 0.4 s before (at 5 Hz) blended in, fainter with age
 MOTION_TRAIL = (0.3, 0.15)
+
+
+WHEELBASE = 5.0  # [m] highway-env's Vehicle.LENGTH: its bicycle model's length
+TYRE_LIMIT = 8.0  # [m/s²] about 0.8 g, what a real tyre gives
+
+
+def lateral_acceleration(speed, steering, length: float = WHEELBASE):
+    """|v ψ̇| [m/s²] of highway-env's kinematic bicycle at speed v [m/s] and steering δ [rad]:
+    it turns at ψ̇ = v sin β / (L/2), β = arctan(tan(δ) / 2), and carries out any δ.
+    """
+    beta = np.arctan(np.tan(np.asarray(steering, float)) / 2)
+    return np.abs(2 * np.asarray(speed, float) ** 2 * np.sin(beta) / length)
+
+
+def steering_limit(speed: float, limit: float, length: float = WHEELBASE) -> float:
+    """The largest |δ| [rad] whose lateral acceleration at ``speed`` is at most ``limit``
+    (π/2 where none reaches it): ``lateral_acceleration`` inverted.
+    """
+    reach = limit * length / (2 * speed * speed) if speed > 0 else math.inf
+    if reach >= 1.0:
+        return math.pi / 2
+    return math.atan(2 * math.tan(math.asin(reach)))
 
 
 def make_env(scenario_type: str, policy_hz: int, sim_hz: int, seconds: float, vehicles: int):

@@ -153,7 +153,7 @@ def _episode_job(job: tuple) -> list[dict]:
         env = cfg.env(stype)
         env.reset(seed=seed)
         style = DriverStyle.sample(rng, cfg.aggressive_fraction, cfg.explore_rate)
-        driver = ReferenceDriver(style, rng, 1 / cfg.policy_hz)
+        driver = ReferenceDriver(style, rng, 1 / cfg.policy_hz, cfg.max_lateral_accel)
         policy.reset(seed, split=split, steps=setting.steps)
         stats = run_episode(env, driver, policy, setting.steps, cf, grid, cfg.motion_trail)
         env.close()
