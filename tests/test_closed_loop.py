@@ -761,3 +761,49 @@ def test_the_plot_puts_each_matched_baseline_right_after_its_filter():
         ]
     )
     assert plot_order(spec) == ["none", "a", "rb:a", "cr:a", "b", "rb:b", "lone"]
+
+
+def test_filters_that_applied_the_same_controls_share_u_refs_rollouts(monkeypatch):
+    """The simulation is deterministic in its seed and the controls applied, so u_ref's rollout
+    is run once per distinct history: a filter that brakes once from step 3 runs its own from
+    step 4 on, and both episodes are what they are with no sharing."""
+    import numpy as np
+
+    from lit_safety.data.collect_config import CollectConfig
+    from lit_safety.data.driver import DriverStyle, ReferenceDriver
+    from lit_safety.data.simulator import Counterfactual
+    from lit_safety.data.views import view_grid
+    from lit_safety.filter import closed_loop
+    from lit_safety.filter.policy import Policy, brake
+
+    class BrakeOnce(Policy):
+        def reset(self, seed, split=None, steps=None):
+            self.t = 0
+
+        def act(self, env, views, u_ref, ref_safe):
+            self.t += 1
+            return brake(u_ref) if self.t == 3 else super().act(env, views, u_ref, ref_safe)
+
+    calls = []
+    real = closed_loop.rollout
+    monkeypatch.setattr(closed_loop, "rollout", lambda *a: calls.append(1) or real(*a))
+    cfg, cf, grid = CollectConfig(out="x", vehicles=10), Counterfactual(), view_grid(16)
+
+    def episode(policy, shared):
+        rng = np.random.default_rng(5)
+        env = cfg.env("highway")
+        env.reset(seed=5)
+        driver = ReferenceDriver(DriverStyle.sample(rng, 0.8, 0.2), rng, 0.2)
+        policy.reset(5)
+        stats = closed_loop.run_episode(env, driver, policy, 8, cf, grid, rollouts=shared)
+        env.close()
+        return {k: v for k, v in stats.items() if not k.endswith("_ms")}
+
+    alone = [episode(Policy(), None), episode(BrakeOnce(), None)]
+    assert len(calls) == alone[0]["steps"] + alone[1]["steps"]
+    calls.clear()
+    shared: dict = {}
+    together = [episode(Policy(), shared), episode(BrakeOnce(), shared)]
+    assert together == alone
+    assert alone[1]["interventions"] == 1 and alone[1]["steps"] == 8
+    assert len(calls) == alone[0]["steps"] + (8 - 3)  # steps 1-3 read the first filter's

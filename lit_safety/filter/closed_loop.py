@@ -28,6 +28,7 @@ then the QP.
 
 from __future__ import annotations
 
+import hashlib
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from multiprocessing import get_context
@@ -61,9 +62,24 @@ def at_corner(u: np.ndarray, tol: float = 1e-6) -> bool:
 
 
 def run_episode(
-    env, driver, policy: Policy, steps: int, cf: Counterfactual, grid, trail=()
+    env,
+    driver,
+    policy: Policy,
+    steps: int,
+    cf: Counterfactual,
+    grid,
+    trail=(),
+    rollouts: dict | None = None,
 ) -> dict:
-    """One episode of ``policy`` in front of ``driver``; ends at a collision."""
+    """One episode of ``policy`` in front of ``driver``; ends at a collision.
+
+    ``rollouts``: the verdicts on u_ref of the episode's other filters, by the controls applied
+    so far. The simulation is deterministic in its seed and those controls, so a filter that has
+    applied the same ones stands in the same scene, and u_ref's 2 s rollout (most of a step's
+    cost) is read, not run again: every filter starts alike, and many act alike for a while.
+    """
+    rollouts = {} if rollouts is None else rollouts
+    applied = hashlib.blake2b(digest_size=16)  # the controls applied so far
     c = {
         "interventions": 0,
         "false_interventions": 0,
@@ -80,8 +96,12 @@ def run_episode(
         ego = env.unwrapped.vehicle
         views = observe(env, grid, trail) if policy.needs_views else None
         u_ref = driver.act(ego, env.unwrapped.road)
-        ref_safe = rollout(env, u_ref, cf) is None
+        key = (applied.digest(), np.asarray(u_ref, float).tobytes())
+        if key not in rollouts:
+            rollouts[key] = rollout(env, u_ref, cf) is None
+        ref_safe = rollouts[key]
         step = policy.act(env, views, u_ref, ref_safe)
+        applied.update(np.asarray(step.u, float).tobytes())
         c["interventions"] += step.intervened
         c["false_interventions"] += step.intervened and ref_safe
         c["ref_safe_steps"] += ref_safe
@@ -148,6 +168,7 @@ def _episode_job(job: tuple) -> list[dict]:
     setting: Setting = _WORKER["setting"]
     cfg = CollectConfig(**setting.collect)
     grid, cf, rows = view_grid(cfg.view_size), Counterfactual(), []
+    rollouts: dict = {}  # u_ref's verdicts, shared by the episode's filters (``run_episode``)
     for name, policy in _WORKER["policies"].items():
         rng = np.random.default_rng(seed)
         env = cfg.env(stype)
@@ -155,7 +176,9 @@ def _episode_job(job: tuple) -> list[dict]:
         style = DriverStyle.sample(rng, cfg.aggressive_fraction, cfg.explore_rate)
         driver = ReferenceDriver(style, rng, 1 / cfg.policy_hz, cfg.max_lateral_accel)
         policy.reset(seed, split=split, steps=setting.steps)
-        stats = run_episode(env, driver, policy, setting.steps, cf, grid, cfg.motion_trail)
+        stats = run_episode(
+            env, driver, policy, setting.steps, cf, grid, cfg.motion_trail, rollouts
+        )
         env.close()
         rows.append(
             {

@@ -7,6 +7,7 @@ what separates it from the oracles is the learning (the labels, the learner), no
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -69,13 +70,21 @@ def scene_objects(env) -> np.ndarray:
     return lines_objects(object_lines(e.vehicle, e.road)).astype(np.float64)
 
 
+@functools.lru_cache(maxsize=2)
+def _scenarios(data: str):
+    """A dataset's index, read once per process: each learned baseline of a closed loop, and the
+    parent's check of their labels, read the same one (3 s for the demo's 15k frames).
+    """
+    return read_scenarios(data)
+
+
 def risk_baseline_data(data: Path, kind: str = "control-risk"):
     """(features, unsafe, training rows) of a dataset for a learned baseline of ``kind``:
     u_{t-4..t},
     and for ``objects-risk`` every frame's object lines too. A ``SpecError`` where its labels
     cannot fit the learner; the closed loop calls it before any episode.
     """
-    s = read_scenarios(data)
+    s = _scenarios(str(data))
     f = s.frames
     if "action_safe" not in f or f.action_safe.isna().any():
         raise SpecError(f"{data}: {kind} needs per-frame action labels (counterfactual)")

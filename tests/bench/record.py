@@ -64,7 +64,11 @@ def machine() -> dict[str, str]:
 
 
 def begin(suite: str) -> None:
+    """A suite starts: the machine and the tree are read now (``machine`` is cached), as the code
+    the figures come from is the code imported when the run began, whatever is edited after.
+    """
     _suite[0] = suite
+    machine()
 
 
 def record(
