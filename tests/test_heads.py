@@ -72,6 +72,26 @@ def test_stacked_heads_match_each_members_encode_and_constraint():
     np.testing.assert_allclose(want.barrier[0], models[0].barrier(x).detach().numpy(), rtol=1e-6)
 
 
+@pytest.mark.parametrize("pool", [[0, 1, 2], [4, 5], [9]])
+def test_a_pool_of_one_stack_gives_each_members_values(pool):
+    # the recipe's pools stack whole: their arrays are returned as they come, with no assembly
+    models = [m.double() for i, m in enumerate(mixed_members()) if i in pool]
+    torch.manual_seed(3)
+    batch = {
+        "embeddings": {"a": torch.randn(4, 4, 3, 12, dtype=torch.float64)},
+        "controls": torch.randn(4, 4, 2, dtype=torch.float64),
+    }
+    heads = MemberHeads(models)
+    assert len(heads.groups) == 1 and not heads.single
+    got, want = heads(batch), MemberHeads(models, stack=False)(batch)
+    assert got.a.shape == want.a.shape and got.b.shape == want.b.shape
+    assert got.a.dtype == got.b.dtype == got.barrier.dtype == np.float32  # as the assembly's
+    np.testing.assert_allclose(got.a, want.a, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(got.b, want.b, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(got.barrier, want.barrier, rtol=1e-6, atol=1e-7)
+    assert np.isnan(got.barrier).all() == (pool != [0, 1, 2])
+
+
 @pytest.mark.parametrize("window", [1, 5])
 def test_a_relu_at_exactly_zero_takes_autograds_derivative(window):
     torch.manual_seed(1)

@@ -48,6 +48,15 @@ class MemberHeads:
         once while it stays in the window.
         """
         n, size = len(self.members), len(batch["controls"])
+        if not self.single and len(self.groups) == 1 and self.groups[0][0] == list(range(n)):
+            # every member in one stack, in order (the recipe's pools): its arrays are the answer
+            ga, gb, gbar = self.groups[0][1](batch, self.frames[0])
+            f32 = np.float32  # as the assembly below gives them
+            return HeadValues(
+                ga.numpy().astype(f32, copy=False),
+                gb.numpy().astype(f32, copy=False),
+                gbar.numpy().astype(f32, copy=False),
+            )
         barrier = np.full((n, size), np.nan, np.float32)
         parts = []  # (member indices, a [.., B, K_i, m], b [.., B, K_i])
         for (idx, group), frames in zip(self.groups, self.frames, strict=True):
