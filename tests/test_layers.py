@@ -15,6 +15,8 @@ DEFERRED = {
     ("lit_safety.config", "lit_safety.data.scenarios"): CLI_START,
     ("lit_safety.config", "lit_safety.data.datamodule"): CLI_START,
     ("lit_safety.commands", "lit_safety.data.highway"): CLI_START,
+    ("lit_safety.commands", "lit_safety.data.label_mix"): CLI_START,
+    ("lit_safety.commands", "lit_safety.data.objects"): CLI_START,
     ("lit_safety.commands", "lit_safety.backbones.autoencoder"): CLI_START,
     ("lit_safety.commands", "lit_safety.backbones"): CLI_START,
     ("lit_safety.commands", "lit_safety.data.embedding"): CLI_START,
