@@ -743,6 +743,29 @@ def test_matched_random_braking_hits_its_rate_exactly_on_each_split_with_its_own
     assert sum(braked(policies.RandomBrake(0.25, name="r"), 0, "ind")) == 10
 
 
+def test_matched_random_braking_shares_a_fractional_rate_exactly_among_a_types_episodes():
+    from lit_safety.filter import policies
+
+    env, u_ref = _Scene(), np.array([1.0, 0.1])
+
+    def count(policy, seed, **kw):
+        policy.reset(seed, split="ind", steps=40, **kw)
+        return sum(policy.act(env, None, u_ref, True).intervened for _ in range(40))
+
+    # 0.087 of 40 steps is 3.48 an episode: rounding each episode gave 3 (a rate of 0.075)
+    a = policies.RandomBrake({"ind": 0.087}, name="random-brake:a")
+    for stype in ("highway", "merge"):
+        counts = [count(a, 500 + i, episode=(stype, i)) for i in range(200)]
+        assert set(counts) == {3, 4}
+        assert abs(sum(counts) - 0.087 * 40 * 200) <= 1  # 696 steps of 8,000: 0.087 exactly
+    assert abs(np.mean(counts[:50]) - 3.48) <= 0.02 + 1 / 50
+    # hand-computed: q = 2.5 and phase 0.3 give floor(2.8) - floor(0.3) = 2, then 5 - 2 = 3
+    assert [policies.braking_count(2.5, i, 0.3) for i in range(4)] == [2, 3, 2, 3]
+    # an episode alone is floor(q) or ceil(q) at random, unbiased over seeds
+    alone = [count(a, seed) for seed in range(400)]
+    assert set(alone) == {3, 4} and abs(np.mean(alone) - 3.48) < 0.08
+
+
 def test_the_plot_puts_each_matched_baseline_right_after_its_filter():
     from types import SimpleNamespace
 
@@ -777,7 +800,7 @@ def test_filters_that_applied_the_same_controls_share_u_refs_rollouts(monkeypatc
     from lit_safety.filter.policy import Policy, brake
 
     class BrakeOnce(Policy):
-        def reset(self, seed, split=None, steps=None):
+        def start(self):
             self.t = 0
 
         def act(self, env, views, u_ref, ref_safe):

@@ -175,7 +175,7 @@ def _episode_job(job: tuple) -> list[dict]:
         env.reset(seed=seed)
         style = DriverStyle.sample(rng, cfg.aggressive_fraction, cfg.explore_rate)
         driver = ReferenceDriver(style, rng, 1 / cfg.policy_hz, cfg.max_lateral_accel)
-        policy.reset(seed, split=split, steps=setting.steps)
+        policy.reset(seed, split=split, steps=setting.steps, episode=(stype, ep))
         stats = run_episode(
             env, driver, policy, setting.steps, cf, grid, cfg.motion_trail, rollouts
         )

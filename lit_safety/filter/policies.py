@@ -42,15 +42,25 @@ class NoAccel(Policy):
         return Step(np.array([min(u_ref[0], 0.0), u_ref[1]]), u_ref[0] > 0)
 
 
+def braking_count(q: float, index: int, phase: float) -> int:
+    """Episode ``index``'s share of q braking steps an episode: floor(q (i + 1) + φ) −
+    floor(q i + φ). Over episodes 0..N−1 they sum to floor(q N + φ), within one step of q N,
+    and each is floor(q) or ceil(q).
+    """
+    return int(np.floor(q * (index + 1) + phase) - np.floor(q * index + phase))
+
+
 class RandomBrake(Policy):
     """No perception: an intervention (``correction``) at a random fraction ``rate`` of steps.
 
     ``rate``: one number, or one per split (``{"ind": .., "ood": ..}``, a matched filter's own
-    rate on each). Each episode intervenes at exactly round(rate × planned steps) of its steps,
-    drawn without replacement from a stream of this baseline's own (its ``name`` and the
-    episode's seed): a Bernoulli draw per step let the realised rate drift from the target by
-    up to a point of failures, the size of the effects under test, and baselines that shared
-    one stream drifted together.
+    rate on each). Its steps are drawn without replacement from a stream of this baseline's own
+    (its ``name`` and the episode's seed): a Bernoulli draw per step let the realised rate drift
+    from the target by up to a point of failures, the size of the effects under test, and
+    baselines that shared one stream drifted together. How many: the episodes of a scenario
+    type share q = rate × planned steps between them exactly, floor(q) or ceil(q) each
+    (``braking_count``). Rounding each episode's q on its own put the rate on a grid of
+    1 / planned steps: 0.087 of 40 steps became 3, a rate of 0.075.
     """
 
     def __init__(self, rate: float | dict[str, float], correction: str = "brake", name: str = ""):
@@ -61,12 +71,21 @@ class RandomBrake(Policy):
             return float(self.rate.get(split, self.rate.get("all", 0.0)))
         return float(self.rate)
 
-    def reset(self, seed: int, split: str | None = None, steps: int | None = None) -> None:
-        super().reset(seed, split, steps)
-        self.rng = np.random.default_rng([seed, zlib.crc32(self.name.encode())])
+    def start(self) -> None:
+        split, steps, episode = self.split, self.steps, self.episode
+        self.rng = np.random.default_rng([self.seed, zlib.crc32(self.name.encode())])
         self.t, rate = 0, self.rate_for(split)
         planned = steps if steps is not None else 0
-        count = min(planned, int(round(rate * planned)))
+        q = round(rate * planned, 9)  # 0.15 x 40 is 6, not 6.000000000000001
+        if episode is None:  # alone: unbiased, floor(q) or ceil(q) at random
+            phase = self.rng.random()
+            count = braking_count(q, 0, phase)
+        else:  # one phase for the scenario type's episodes, so that their counts sum to its q
+            stype, index = episode
+            key = zlib.crc32(f"{self.name}/{split}/{stype}".encode())
+            phase = np.random.default_rng(key).random()
+            count = braking_count(q, index, phase)
+        count = min(planned, count)
         self.braking_steps = set(self.rng.choice(planned, count, replace=False).tolist())
         self.per_step = None if steps is not None else rate  # no plan: a draw per step
 
@@ -139,8 +158,7 @@ class Learned(Policy):
     def timing(self) -> np.ndarray:
         return self.online.timing
 
-    def reset(self, seed: int, split: str | None = None, steps: int | None = None) -> None:
-        super().reset(seed, split, steps)
+    def start(self) -> None:
         self.online.reset()
 
     def act(self, env, views, u_ref, ref_safe):

@@ -78,9 +78,23 @@ class Policy:
 
     needs_views = False
 
-    def reset(self, seed: int, split: str | None = None, steps: int | None = None) -> None:
-        """Before an episode: its seed, its split (``ind``, ``ood``) and its planned steps."""
+    def reset(
+        self,
+        seed: int,
+        split: str | None = None,
+        steps: int | None = None,
+        episode: tuple[str, int] | None = None,
+    ) -> None:
+        """Before an episode: its seed, its split (``ind``, ``ood``), its planned steps and
+        where it stands in the run (its scenario type and its index among that type's episodes).
+        A policy with state of its own sets it up in ``start``, which reads these.
+        """
+        self.seed, self.split, self.steps, self.episode = seed, split, steps, episode
         self.rng = np.random.default_rng(seed + 7)
+        self.start()
+
+    def start(self) -> None:
+        """Per-episode state, set up after ``reset`` has stored the episode's facts."""
 
     def act(self, env, views, u_ref: np.ndarray, ref_safe: bool) -> Step:
         return Step(u_ref)

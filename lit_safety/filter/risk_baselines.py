@@ -43,8 +43,7 @@ class RiskBaseline(Policy):
         self.threshold = float(np.quantile(train_risk, 1 - rate)) if rate > 0 else np.inf
         self.applied: list[np.ndarray] = []
 
-    def reset(self, seed: int, split: str | None = None, steps: int | None = None) -> None:
-        super().reset(seed, split, steps)
+    def start(self) -> None:
         self.applied = []
 
     def risk(self, u_ref: np.ndarray, env=None) -> float:
