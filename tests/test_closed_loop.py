@@ -538,6 +538,9 @@ def test_a_filter_over_pools_is_tested_pooled_against_each_baseline():
     pooled = t.loc[("f (2 pools)", "rb")]
     assert pooled.failure_diff == pytest.approx(-0.375) and pooled.fewer_failures == "holds"
     assert pooled.sign_flip_p < 0.001 and pooled.progress_diff_m == pytest.approx(0.5)
+    # its power from the observed spread: sd of (−1 ×10, −0.5 ×10, 0 ×20) is 0.4146, so the
+    # SE is 0.4146 / √40 = 0.0656 and the MDD (1.96 + 0.84) × 0.0656 = 0.184 (bootstrap SE)
+    assert pooled.mdd == pytest.approx(0.184, rel=0.15)
     assert t.loc[("f (2 pools)", "none")].failure_diff == pytest.approx(-0.5)
     # each pool is still tested on its own, against its own matched baseline only
     assert t.loc[("f@a", "rb@a")].failure_diff == pytest.approx(-0.25)

@@ -190,6 +190,7 @@ def pooled_tests(
                     "episodes": c.n_samples,
                     "failure_diff": c.delta,
                     "ci": f"[{c.ci[0]:+.3f}, {c.ci[1]:+.3f}]",
+                    "mdd": c.mdd,
                     "sign_flip_p": p,
                     "fewer_failures": failure_verdict(c.ci, p),
                     "progress_diff_m": m.delta,
