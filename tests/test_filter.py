@@ -38,6 +38,25 @@ def test_majority_uses_the_constraints_of_the_members_that_voted_unsafe():
     assert not r.intervened[0] and r.constraints[0].tolist() == []
 
 
+def test_a_vote_that_calls_u_ref_safe_keeps_it_as_the_empty_qp_would():
+    # no rows: u_ref where it is in the box (the kept path, no solve), the box's projection
+    # where it is not (the solve); both as ``solve`` with zero rows answers them
+    f = SafetyFilter([None] * 3, BOUNDS, "majority", metric="euclidean")
+    a, b = np.zeros((3, 1, 2)), np.array([[1.0], [2.0], [-2.5]])  # 2 of 3 call any u_ref safe
+    lo, hi = (np.asarray(x, float) for x in BOUNDS)
+    rng = np.random.default_rng(0)
+    for u_ref in rng.uniform(2 * lo, 2 * hi, (200, 2)):
+        r = f.filter(a, b, u_ref[None])
+        want = solve(u_ref, np.zeros((0, 2)), np.zeros(0), lo, hi)
+        assert r.status == [want.status] and r.active[0].shape == (0,)
+        np.testing.assert_array_equal(r.u[0], want.u)
+        inside = bool((lo <= u_ref).all() and (u_ref <= hi).all())
+        assert r.intervened[0] == (not inside)
+        if inside:
+            assert r.seconds[0] == 0.0  # no solve was run
+            np.testing.assert_array_equal(r.u[0], u_ref)
+
+
 def steering_bands(*half_widths):
     """Members of two rows each, |u1| <= w: -u1 + w >= 0 and u1 + w >= 0 (a [N, 1, 2, 2])."""
     a = np.array([[[[0.0, -1.0], [0.0, 1.0]]]] * len(half_widths))

@@ -16,7 +16,14 @@ import torch
 from lit_safety.aggregators import create_aggregator
 from lit_safety.aggregators.base import Aggregator, as_rows
 from lit_safety.filter.heads import HeadValues, MemberHeads
-from lit_safety.filter.qp import FALLBACKS, available_solvers, closed_form, fallback, solve
+from lit_safety.filter.qp import (
+    FALLBACKS,
+    QPResult,
+    available_solvers,
+    closed_form,
+    fallback,
+    solve,
+)
 
 ALIASES = {
     "member": "uniform",
@@ -35,6 +42,13 @@ METRICS = ("box", "euclidean", "longitudinal")
 # lowest first control). The QP's control sits on a boundary learned from the logged controls,
 # which may stop short of what avoids the crash; a braking correction keeps the aim and acts fully
 CORRECTIONS = ("qp", "brake")
+
+
+def kept(u_ref: np.ndarray) -> QPResult:
+    """A QP with no rows and u_ref in the box (a vote that calls u_ref safe): u_ref, as
+    ``solve`` answers it, without the solve (half a majority step's QP time).
+    """
+    return QPResult(u_ref.copy(), "unconstrained", np.zeros(0, bool), 0.0)
 
 
 @dataclass
@@ -160,7 +174,9 @@ class SafetyFilter:
         # "closed-form" applies where it fits (one halfspace in 2-D); qp.solve's "auto" does that
         solver = "auto" if self.solver == "closed-form" else self.solver
         results = [
-            solve(u_ref[i], Ai, bi, lo, hi, solver, self.fallback)
+            kept(u_ref[i])
+            if len(bi) == 0 and (lo <= u_ref[i]).all() and (u_ref[i] <= hi).all()
+            else solve(u_ref[i], Ai, bi, lo, hi, solver, self.fallback)
             for i, (Ai, bi) in enumerate(systems)
         ]
         u = np.stack([r.u for r in results])
