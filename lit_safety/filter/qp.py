@@ -94,12 +94,15 @@ def fallback(A: np.ndarray, u_ref: np.ndarray, lo, hi, policy: str = "brake") ->
     if policy not in FALLBACKS:
         raise ValueError(f"fallback must be one of {FALLBACKS}, got {policy!r}")
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    u = np.clip(np.asarray(u_ref, float), lo, hi)  # a new array
+    if policy == "brake":  # every infeasible closed-loop step: the rows play no part
+        u[..., 0] = lo[0]
+        return u
     norms = np.linalg.norm(A, axis=-1, keepdims=True)
     pull = (np.asarray(A, float) / np.where(norms > 0, norms, 1.0)).sum(-2)  # where rows pull u
     if policy == "corner":
-        return np.where(pull > 0, hi, lo) + 0 * np.asarray(u_ref, float)
-    u = np.clip(np.asarray(u_ref, float), lo, hi).copy()
-    u[..., 0] = lo[0] if policy == "brake" else np.where(pull[..., 0] > 0, hi[0], lo[0])
+        return np.where(pull > 0, hi, lo) + 0 * u
+    u[..., 0] = np.where(pull[..., 0] > 0, hi[0], lo[0])
     return u
 
 
