@@ -84,6 +84,18 @@ def test_infeasible_problem_returns_the_documented_fallback():
         solve(u_ref, A, b, LO, HI, fallback_policy="swerve")
 
 
+def test_the_2d_paths_fall_back_as_documented_for_any_row_count():
+    # u0 >= 10 (outside the box) twice over; the reference steers past the box's 0.8
+    A, b = np.array([[1.0, -0.5], [1.0, 0.5]]), np.array([-10.0, -10.0])
+    u_ref = np.array([1.0, 1.5])
+    expected = {"brake": [LO[0], HI[1]], "keep-steering": [HI[0], HI[1]], "corner": [HI[0], LO[1]]}
+    for policy, want in expected.items():
+        for solver in ("auto", "exact"):
+            r = solve(u_ref, A, b, LO, HI, solver=solver, fallback_policy=policy)
+            assert r.status == "infeasible"
+            np.testing.assert_array_equal(r.u, want)
+
+
 def test_hand_computed_projection():
     # u_ref = (0, 0), constraint u0 + u1 - 1 >= 0: projection (0.5, 0.5), inside the box
     r = solve(

@@ -213,11 +213,13 @@ def _solve_small(u_ref, A, b, lo, hi, fallback_policy: str, t0: float) -> QPResu
     """2-D, any number of rows, in pure Python (``qp_small.project_active``): numpy's per-call
     cost is larger than the work.
     """
-    ul, Al, bl = u_ref.tolist(), A.tolist(), b.tolist()
-    p = scaled_rows(ul, Al, bl, lo.tolist(), hi.tolist())
+    ul, Al, bl, lol, hil = u_ref.tolist(), A.tolist(), b.tolist(), lo.tolist(), hi.tolist()
+    p = scaled_rows(ul, Al, bl, lol, hil)
     v, r = (None, None) if p is None else project_active(*p[:3])
     if v == "unconstrained":
         u, status = ul, "unconstrained"
+    elif v is None and fallback_policy == "brake":  # ``fallback``'s, in scalars
+        u, status = [lol[0], min(max(ul[1], lol[1]), hil[1])], "infeasible"
     elif v is None:
         u, status = fallback(A, u_ref, lo, hi, fallback_policy).tolist(), "infeasible"
     else:
