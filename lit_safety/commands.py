@@ -220,11 +220,10 @@ def run_label_mix(cfg: SummaryConfig) -> None:
     import pandas as pd
 
     from lit_safety.data.label_mix import dataset_label_mix
-    from lit_safety.data.objects import frames_objects
+    from lit_safety.data.objects import ego_speed, frames_objects
 
     s = cfg.scenarios()
-    speed = frames_objects(s, k=0)[:, 0] * 20.0  # the ego line's speed, m/s
-    table = dataset_label_mix(s, speed)
+    table = dataset_label_mix(s, ego_speed(frames_objects(s, k=0)))
     print(f"[data] {s.root}: {len(s.frames)} frames, the label mix of their recorded controls")
     with pd.option_context("display.max_rows", 50, "display.width", 200):
         print(table.to_string(index=False))

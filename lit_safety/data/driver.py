@@ -28,6 +28,7 @@ from lit_safety.data.simulator import (
 
 A_MAX, B_COMFORT, S0 = 3.0, 4.0, 2.0  # IDM parameters [m/s², m/s², m]
 STEER_MAX = np.pi / 4
+CURVE_SECONDS = 1.0  # [s] within which the tyre-limited driver slows to a curve's speed
 ACC_RANGE = (-5.0, 5.0)
 
 
@@ -133,7 +134,7 @@ class ReferenceDriver:
         if asked <= self.max_lateral_accel:
             return np.inf
         target = vehicle.speed * np.sqrt(self.max_lateral_accel / asked)
-        return (target - vehicle.speed) / 1.0
+        return (target - vehicle.speed) / CURVE_SECONDS
 
     def _exploration(self, acc: float, steer: float) -> tuple[float, float]:
         """Scene-independent exploration: a random acceleration and steering offset, held."""

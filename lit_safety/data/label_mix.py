@@ -15,8 +15,9 @@ import numpy as np
 import pandas as pd
 
 from lit_safety.data.labels import COUNTERFACTUAL, EGO
+from lit_safety.data.segments import read_counterfactual_lines
 from lit_safety.data.simulator import TYRE_LIMIT, lateral_acceleration
-from lit_safety.errors import DataError, read_text
+from lit_safety.errors import DataError
 
 LATERAL_BINS = (0.0, 4.0, TYRE_LIMIT, 16.0, math.inf)  # [m/s²]
 ACCELERATION_BINS = (-math.inf, -3.0, 0.0, 2.0, math.inf)  # [m/s²]
@@ -28,19 +29,8 @@ def failures(root, frames: pd.DataFrame) -> np.ndarray:
     """
     out = np.full(len(frames), "", dtype=object)
     for (stype, scenario), g in frames.groupby(["scenario_type", "scenario"], sort=False):
-        path = root / stype / EGO / COUNTERFACTUAL / f"{scenario}.txt"
-        if not path.exists():
-            raise DataError(f"{path}: no counterfactual labels; collect with labels=counterfactual")
-        why = {}
-        for i, line in enumerate(read_text(path).splitlines(), start=1):
-            parts = line.split()
-            if len(parts) != 4 or not parts[0].isdigit():
-                raise DataError(
-                    f"{path}:{i}: expected '<frame> <action safe 0|1> <state safe 0|1> "
-                    f"<failure>', got {line!r}"
-                )
-            why[int(parts[0])] = "" if parts[3] == "-" else parts[3]
-        out[g.index.to_numpy()] = [why.get(f, "") for f in g.frame]
+        lines = read_counterfactual_lines(root / stype / EGO / COUNTERFACTUAL / f"{scenario}.txt")
+        out[g.index.to_numpy()] = [lines[f][2] if f in lines else "" for f in g.frame]
     return out
 
 

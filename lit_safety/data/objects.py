@@ -27,6 +27,12 @@ from lit_safety.data.store import (
 from lit_safety.errors import read_text
 
 OBJECTS = "objects"
+SPEED_SCALE = 20.0  # [m/s]: the object features hold speeds divided by it
+
+
+def ego_speed(features: np.ndarray) -> np.ndarray:
+    """[frames] the ego's speed in m/s, from object features [frames, 1 + 5k] (column 0)."""
+    return features[:, 0] * SPEED_SCALE
 
 
 def frame_objects(path, k: int) -> np.ndarray:
@@ -60,12 +66,12 @@ def lines_objects(lines, k: int = 8, source="object lines") -> np.ndarray:
         if int(oid) == -100:
             ego_speed = float(np.hypot(vx, vy))
         else:
-            others.append((np.hypot(x, y), x / 50, y / 50, vx / 20, vy / 20, 1.0))
+            others.append((np.hypot(x, y), x / 50, y / 50, vx / SPEED_SCALE, vy / SPEED_SCALE, 1.0))
     others.sort()
     feats = np.zeros((k, 5), np.float32)
     for j, o in enumerate(others[:k]):
         feats[j] = o[1:]
-    return np.concatenate([[ego_speed / 20], feats.ravel()]).astype(np.float32)
+    return np.concatenate([[ego_speed / SPEED_SCALE], feats.ravel()]).astype(np.float32)
 
 
 def label_path(scenarios: ScenarioSet, row):

@@ -76,8 +76,10 @@ def segments_from_rule(root: Path, frames: pd.DataFrame, window: int) -> pd.Data
     return pd.DataFrame(out, columns=["scenario", "town", "split", "first", "label"])
 
 
-def _read_counterfactual(path: Path, frames: list[int]) -> np.ndarray:
-    """[frames, 2] (state safe, action safe) from a collector's counterfactual label file."""
+def read_counterfactual_lines(path: Path) -> dict[int, tuple[bool, bool, str]]:
+    """A collector's counterfactual label file: frame -> (state safe, action safe, failure),
+    the failure "" where the action is safe (the file's "-").
+    """
     if not path.exists():
         raise DataError(f"{path}: no counterfactual labels; collect with labels=counterfactual")
     out = {}
@@ -88,14 +90,21 @@ def _read_counterfactual(path: Path, frames: list[int]) -> np.ndarray:
                 f"{path}:{i}: expected '<frame> <action safe 0|1> <state safe 0|1> <failure>', "
                 f"got {line!r}"
             )
-        frame, labels = int(parts[0]), (parts[2] == "1", parts[1] == "1")
-        if frame in out and out[frame] != labels:
+        frame = int(parts[0])
+        labels = (parts[2] == "1", parts[1] == "1", "" if parts[3] == "-" else parts[3])
+        if frame in out and out[frame][:2] != labels[:2]:
             raise DataError(f"{path}:{i}: frame {frame} is labelled again, differently")
         out[frame] = labels
+    return out
+
+
+def _read_counterfactual(path: Path, frames: list[int]) -> np.ndarray:
+    """[frames, 2] (state safe, action safe) from a collector's counterfactual label file."""
+    out = read_counterfactual_lines(path)
     missing = [f for f in frames if f not in out]
     if missing:
         raise DataError(f"{path}: no counterfactual label for frames {missing[:5]}")
-    return np.array([out[f] for f in frames], dtype=bool)
+    return np.array([out[f][:2] for f in frames], dtype=bool)
 
 
 def segments_from_counterfactual(root: Path, frames: pd.DataFrame, window: int) -> pd.DataFrame:

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from lit_safety.data.matching import HISTORY, control_history
-from lit_safety.data.objects import frames_objects, label_path
+from lit_safety.data.objects import ego_speed, frames_objects, label_path
 from lit_safety.errors import ConfigError
 from lit_safety.gradient_boosting import fit
 from lit_safety.outputs import Outputs, cached
@@ -86,7 +86,7 @@ def available(scenarios) -> list[str]:
 
 def object_lines(scenarios) -> np.ndarray:
     """Every frame's object features (``objects.frames_objects``), parsed once per ScenarioSet
-    (about 0.1 ms a frame). Column 0 is the ego speed / 20.
+    (about 0.1 ms a frame). Column 0 is the ego speed (``objects.ego_speed``).
     """
     if getattr(scenarios, "_object_lines", None) is None:
         scenarios._object_lines = frames_objects(scenarios).astype(np.float64)
@@ -95,7 +95,7 @@ def object_lines(scenarios) -> np.ndarray:
 
 def speed_history(scenarios, history: int = HISTORY) -> np.ndarray:
     """[frames, history] the ego's speed (m/s) at t, t-1, ... of the same scenario (0 before)."""
-    speed = object_lines(scenarios)[:, :1] * 20.0
+    speed = ego_speed(object_lines(scenarios))[:, None]
     lagged = control_history(speed, scenarios.frames.scenario.to_numpy(), history)
     return lagged[:, :history]  # the presence flags are the controls' own
 

@@ -175,7 +175,7 @@ def fit_aggregators(spec: EnsembleSpec, cells: list[tuple[str, Outputs]]) -> lis
     made = [
         create_aggregator(name, **(spec.weights if name == "weighted" else {})) for name, _ in cells
     ]
-    weighted = {i for i, agg in enumerate(made) if isinstance(agg, WeightedAverage)}
+    weighted = [i for i, agg in enumerate(made) if isinstance(agg, WeightedAverage)]
     if weighted:
         WeightedAverage.fit_all([made[i] for i in weighted], [cells[i][1] for i in weighted])
     for i, (agg, (_, val)) in enumerate(zip(made, cells, strict=True)):

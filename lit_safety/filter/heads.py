@@ -40,6 +40,12 @@ class MemberHeads:
         ]
         # per group, the features of the frames in the window (``StackedGroup.encode``)
         self.frames: list[dict] = [{} for _ in self.groups]
+        # every member in one stack, in order (the recipe's pools): its arrays are the answer
+        self.one_stack = (
+            not self.single
+            and len(self.groups) == 1
+            and self.groups[0][0] == list(range(len(self.members)))
+        )
 
     def __call__(self, batch: dict) -> HeadValues:
         """K is the most rows any member gives; one with fewer repeats its last row (the same
@@ -48,8 +54,7 @@ class MemberHeads:
         once while it stays in the window.
         """
         n, size = len(self.members), len(batch["controls"])
-        if not self.single and len(self.groups) == 1 and self.groups[0][0] == list(range(n)):
-            # every member in one stack, in order (the recipe's pools): its arrays are the answer
+        if self.one_stack:
             ga, gb, gbar = self.groups[0][1](batch, self.frames[0])
             f32 = np.float32  # as the assembly below gives them
             return HeadValues(

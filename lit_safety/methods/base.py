@@ -117,6 +117,9 @@ class SafetyTask(L.LightningModule):
         )
         scale = torch.tensor(control_scale or [1.0] * control_dim, dtype=torch.float32)
         self.register_buffer("control_scale", scale)
+        # ``ema``: the moving average of the weights, and whether it is in the parameters now
+        self._average: list[torch.Tensor] | None = None
+        self._averaged = False
         self.configure_models()
         self.metrics = nn.ModuleDict(
             {
@@ -247,7 +250,7 @@ class SafetyTask(L.LightningModule):
         if not decay:
             return
         params = [p.detach() for p in self.parameters()]
-        if getattr(self, "_average", None) is None:
+        if self._average is None:
             self._average = [p.clone() for p in params]
         else:
             torch._foreach_lerp_(self._average, params, 1.0 - decay)
@@ -260,7 +263,7 @@ class SafetyTask(L.LightningModule):
         """Put the moving average in the parameters (validation, and the weights ``KeepBest``
         keeps), or the trained weights back (training).
         """
-        if getattr(self, "_average", None) is None or getattr(self, "_averaged", False) == averaged:
+        if self._average is None or self._averaged == averaged:
             return
         params = list(self.parameters())
         if averaged:
