@@ -220,3 +220,39 @@ def test_one_class_counts_the_scored_frames_only():
     decisions = np.array([True] * 90 + [False] * 10)
     assert one_class(decisions, labels)
     assert not one_class(decisions)  # over every frame it looks mixed (90 % safe)
+
+
+def test_the_vision_table_gives_the_mean_member_and_each_methods_best_on_val():
+    from lit_safety.ensembles.claims import member_summary_rows
+    from lit_safety.ensembles.scoring import Bank
+    from lit_safety.ensembles.spec import MemberRef
+
+    # 100 segments of 2 frames, half unsafe; actions scored on the first frame, states on both.
+    # idbf:1 is right everywhere, idbf:2 calls all safe, dh:1 misses 20 of the 50 safe
+    # segments (0.6 safe, 1.0 unsafe: 0.8), dh:2 calls all unsafe
+    safe = torch.tensor([[True, True]] * 50 + [[False, False]] * 50)
+    sign = torch.where(safe, 1.0, -1.0)
+    dh1 = sign.clone()
+    dh1[:20] = -1.0
+    values = torch.stack([sign, torch.ones(100, 2), dh1, -torch.ones(100, 2)])
+    out = outputs(values, state=values, is_cbf=[True, True, False, False], safe=safe)
+    refs = [
+        MemberRef(f"{m}-x", str(i), m, "x", "member", "", "")
+        for m in ("idbf", "dh")
+        for i in (1, 2)
+    ]
+    bank = Bank({"val": out, "test": out}, {r.key: i for i, r in enumerate(refs)})
+    pools = {
+        "idbf-x": refs[:2],
+        "dh-x": refs[2:],
+        "reference:idbf-objects": [MemberRef("ref", "1", "idbf", "objects", "member", "", "")],
+    }
+    mean, *best = member_summary_rows(bank, pools)
+    assert mean["model"] == "mean of the 4 vision members"  # the reference pool is not vision
+    assert mean["action_bal"] == pytest.approx((1.0 + 0.5 + 0.8 + 0.5) / 4)
+    assert mean["state_bal"] == pytest.approx((1.0 + 0.5) / 2)  # CBF members only
+    assert [(r["model"], r["member"]) for r in best] == [
+        ("best idbf member (chosen on val)", "idbf-x:1"),
+        ("best dh member (chosen on val)", "dh-x:1"),
+    ]
+    assert best[1]["action_bal"] == pytest.approx(0.8) and "state_bal" not in best[1]

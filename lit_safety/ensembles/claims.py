@@ -145,6 +145,23 @@ def consensus_claims(cons: list[dict]) -> list[dict]:
 VISION = "best vision member (chosen on val)"
 
 
+def vision_members(pools: dict) -> list:
+    """The vision members of the pools: every pool's member heads, no reference pool."""
+    return [
+        ref
+        for label, refs in pools.items()
+        if not label.startswith("reference:")
+        for ref in refs
+        if ref.head == "member"
+    ]
+
+
+def best_of(bank: Bank, keys: list[str]) -> str:
+    """The key among ``keys`` with the best validation balanced action accuracy."""
+    val = bank.splits["val"]
+    return keys[best_member(val.select([bank.index[k] for k in keys]), "action")]
+
+
 def vision_candidates(bank: Bank, pools: dict) -> dict[str, tuple[str, str, str]]:
     """{row label: (bank key, what it reads, its claim against the best member)}.
 
@@ -152,19 +169,7 @@ def vision_candidates(bank: Bank, pools: dict) -> dict[str, tuple[str, str, str]
     member minus the baseline, "reach" rows too (the member should be level with a probe), and
     "perfect perception" rows are the baseline minus the member.
     """
-    vision_keys = [
-        ref.key
-        for label, refs in pools.items()
-        if not label.startswith("reference:")
-        for ref in refs
-        if ref.head == "member"
-    ]
-    val = bank.splits["val"]
-
-    def best_of(keys):
-        return keys[best_member(val.select([bank.index[k] for k in keys]), "action")]
-
-    best = best_of(vision_keys)
+    best = best_of(bank, [ref.key for ref in vision_members(pools)])
     rows = {
         VISION: (
             best,
@@ -215,10 +220,50 @@ def vision_candidates(bank: Bank, pools: dict) -> dict[str, tuple[str, str, str]
         if label.startswith("reference:"):
             name = f"{label[10:]} (best on val)"
             rows[name] = (
-                best_of([x.key for x in refs]),
+                best_of(bank, [x.key for x in refs]),
                 "the label files' objects and u (a member)",
                 f"perfect perception beats vision: {name} − best vision member",
             )
+    return rows
+
+
+def member_summary_rows(bank: Bank, pools: dict, split: str = "test") -> list[dict]:
+    """The vision members as a whole beside the best one: their mean, and each method's best
+    member chosen on val, on the same frames (rows of the table; no claim rests on them).
+    """
+    refs = vision_members(pools)
+    test = bank.splits[split]
+    out = test.select([bank.index[r.key] for r in refs])
+    scores = {}
+    for kind in ("action", "state"):
+        dec, idx = member_decisions(out, kind)
+        safe = labels(out, kind).numpy()
+        scores[kind] = {
+            refs[i].key: balanced_accuracy(d, safe)
+            for i, d in zip(idx.tolist(), dec.numpy(), strict=True)
+        }
+    states = list(scores["state"].values())
+    rows = [
+        {
+            "model": f"mean of the {len(refs)} vision members",
+            "member": f"{len(refs)} members",
+            "inputs": "each member's embeddings and u",
+            "action_bal": float(np.mean(list(scores["action"].values()))),
+            **({"state_bal": float(np.mean(states))} if states else {}),
+        }
+    ]
+    methods = list(dict.fromkeys(r.method for r in refs))
+    for method in methods if len(methods) > 1 else []:
+        best = best_of(bank, [r.key for r in refs if r.method == method])
+        row = {
+            "model": f"best {method} member (chosen on val)",
+            "member": best,
+            "inputs": "its embeddings and u",
+            "action_bal": scores["action"][best],
+        }
+        if best in scores["state"]:
+            row["state_bal"] = scores["state"][best]
+        rows.append(row)
     return rows
 
 
@@ -249,6 +294,7 @@ def vision_rows(bank: Bank, pools: dict, split: str = "test") -> tuple[list[dict
             s_dec, _ = member_decisions(one, "state")
             row["state_bal"] = balanced_accuracy(s_dec[0].numpy(), labels(one, "state").numpy())
         rows.append(row)
+    rows[1:1] = member_summary_rows(bank, pools, split)
     claims = []
     for label, (_, _, text) in candidates.items():
         if label == VISION:
