@@ -66,6 +66,8 @@ def parse_variant(variant: str) -> tuple[dict, int]:
             overrides.update(TOKENS[token])
         elif token in DATA_TOKENS:
             overrides.update(DATA_TOKENS[token])
+        elif token.startswith("fr") and token[2:].replace(".", "", 1).isdigit():
+            overrides["train_fraction"] = float(token[2:])
         elif token[0] == "e" and token[1:].isdigit():
             epochs = int(token[1:])
         else:
@@ -79,6 +81,27 @@ def parse_variant(variant: str) -> tuple[dict, int]:
                 int(value) if value.is_integer() and prefix in ("sh", "ch", "l", "dh") else value
             )
     return overrides, epochs
+
+
+def train_subset(dm, fraction: float, seed: int):
+    """A copy of ``dm`` whose training split keeps a seeded share of its scenarios; val, test
+    and the control-matched frames stay as they are, so the scores pair with the full split's.
+    """
+    import copy
+
+    train = dm.splits["train"]
+    names = np.unique(train.scenario_names)
+    rng = np.random.default_rng(seed)
+    chosen = rng.choice(names, max(1, round(fraction * len(names))), replace=False)
+    keep = torch.from_numpy(np.isin(train.scenario_names, chosen))
+    part = copy.copy(train)
+    for attr in ("rows", "label", "state_safe", "action_safe", "action_scored", "ids"):
+        setattr(part, attr, getattr(train, attr)[keep])
+    part.segments = train.segments[keep.numpy()]
+    part.towns, part.scenario_names = train.towns[keep.numpy()], train.scenario_names[keep.numpy()]
+    sub = copy.copy(dm)
+    sub.splits = {**dm.splits, "train": part}
+    return sub
 
 
 def decisions(model, dm, split="test"):
@@ -120,13 +143,18 @@ def main() -> None:
             data = {
                 k: overrides.pop(k)
                 for k in list(overrides)
-                if k in ("train_stride", "train_actions")
+                if k in ("train_stride", "train_actions", "train_fraction")
             }
             key = json.dumps(data, sort_keys=True)
             if key not in modules:
                 every = data.get("train_actions") == "all"
                 modules[key] = spec.datamodule(
-                    [args.backbone], **{k: v for k, v in data.items() if k != "train_actions"}
+                    [args.backbone],
+                    **{
+                        k: v
+                        for k, v in data.items()
+                        if k not in ("train_actions", "train_fraction")
+                    },
                 )
                 modules[key].setup()
                 if every:  # the action loss on every training frame; scores stay on matched ones
@@ -147,10 +175,19 @@ def main() -> None:
                     out="/tmp/member_recipe",
                     **{
                         **spec.data_fields(),
-                        **{k: v for k, v in data.items() if k != "train_actions"},
+                        **{
+                            k: v
+                            for k, v in data.items()
+                            if k not in ("train_actions", "train_fraction")
+                        },
                     },
                 )
-                model = train_member(cfg, vdm).model.eval()
+                sdm = (
+                    vdm
+                    if "train_fraction" not in data
+                    else train_subset(vdm, data["train_fraction"], seed)
+                )
+                model = train_member(cfg, sdm).model.eval()
                 dec, s, _ = decisions(model, vdm)
                 assert np.array_equal(s, safe)
                 accs.append(balanced_accuracy(dec, safe))
