@@ -191,3 +191,33 @@ def test_a_tyre_limited_driver_slows_for_a_curve_by_hand():
     car = SimpleNamespace(speed=20.0, LENGTH=5.0)
     assert driver._curve_speed(car, steering_limit(20.0, 32.0)) == pytest.approx(-10.0, abs=1e-9)
     assert driver._curve_speed(car, steering_limit(20.0, 7.9)) == np.inf
+
+
+def test_growing_the_training_episodes_keeps_every_val_and_test_scenario(tmp_path):
+    from lit_safety.data.highway import split_of, write_split_files
+
+    splits = [split_of(e, 10, train=5, val=2) for e in range(10)]
+    assert splits == ["test"] * 3 + ["val"] * 2 + ["train"] * 5
+    grown = [split_of(e, 13, train=8, val=2) for e in range(13)]
+    assert grown[:5] == splits[:5] and grown[5:] == ["train"] * 8
+    # fewer episodes than train + val: train first, then val, test gets none
+    assert [split_of(e, 6, train=5, val=2) for e in range(6)] == ["val"] + ["train"] * 5
+    assert {split_of(e, 3, train=5, val=2) for e in range(3)} == {"train"}
+
+    def lists(types, train):
+        for stype, total in types.items():
+            for e in range(total):
+                meta = tmp_path / f"{stype}_normal" / "meta" / f"{stype}_ep{e:05d}.txt"
+                meta.parent.mkdir(parents=True, exist_ok=True)
+                meta.write_text("clear noon -1 -1 10\n")
+        counts = write_split_files(tmp_path, train=train, val=2)
+        return counts, {
+            s: set((tmp_path / f"{s}.txt").read_text().split("\n")) for s in ("val", "test")
+        }
+
+    # each type by its own episodes: a type of 3 is all train, one of 10 splits 3 / 2 / 5
+    counts, before = lists({"merge": 10, "two-way": 3}, train=5)
+    assert counts == {"train": 8, "val": 2, "test": 3}
+    assert "merge_normal merge_ep00000" in before["test"]
+    counts, after = lists({"merge": 13}, train=8)  # grown by 3 training episodes
+    assert counts == {"train": 8 + 3, "val": 2, "test": 3} and after == before

@@ -39,10 +39,11 @@ class CollectConfig:
     labels: str = "counterfactual"  # or "rule": the paper's pre-collision rule on the flags only
     seed: int = 0  # every episode's seed derives from it
     workers: int = 2  # collecting processes
-    # each type's first train_episodes episodes are train, the next val_episodes val, the rest
-    # test; written as train.txt / val.txt / test.txt (OOD types are held out by the reader)
+    # of each type's episodes, the last train_episodes are train, the val_episodes before them
+    # val, and the first ones (the rest) test: more training episodes leave val and test as they
+    # were. Written as train.txt / val.txt / test.txt (OOD types are held out by the reader)
     train_episodes: int = 24
-    val_episodes: int = 8  # the next ones of each type are val
+    val_episodes: int = 8  # each type's val episodes, just before its train ones
 
     def check(self) -> None:
         """Every value in range and every scenario type known, before anything is written."""

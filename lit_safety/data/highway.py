@@ -124,12 +124,35 @@ def _publish(staging: Path, out: Path) -> None:
     shutil.rmtree(staging, ignore_errors=True)
 
 
+def split_of(episode: int, total: int, train: int, val: int) -> str:
+    """The split of episode ``episode`` of a type collected ``total`` times: the test episodes
+    first, then ``val``, then ``train`` (as many of each as there are, in that order of need:
+    train, val, then test gets the rest).
+
+    Test first: a collection grown by k training episodes (``episodes_per_type`` and
+    ``train_episodes`` both + k) adds k training scenes and keeps every val and test scenario,
+    so the members of two training sizes are scored on the same frames.
+    """
+    n_train = min(train, total)
+    n_val = min(val, total - n_train)
+    n_test = total - n_train - n_val
+    return "test" if episode < n_test else "val" if episode < n_test + n_val else "train"
+
+
 def write_split_files(out: Path, train: int, val: int) -> dict[str, int]:
-    """List every finished scenario in train.txt, val.txt or test.txt by its episode number."""
+    """List every finished scenario in train.txt, val.txt or test.txt by its episode number
+    (``split_of``, over each scenario type's episodes).
+    """
     lists: dict[str, list[str]] = {"train": [], "val": [], "test": []}
-    for meta in sorted(out.glob("*/meta/*.txt")):
-        episode = int(meta.stem.rsplit("_ep", 1)[1])
-        split = "train" if episode < train else "val" if episode < train + val else "test"
+    metas = sorted(out.glob("*/meta/*.txt"))
+    episodes: dict[str, list[int]] = {}
+    for meta in metas:
+        scenario_type, episode = meta.stem.rsplit("_ep", 1)
+        episodes.setdefault(scenario_type, []).append(int(episode))
+    for meta in metas:
+        scenario_type, episode = meta.stem.rsplit("_ep", 1)
+        total = max(episodes[scenario_type]) + 1
+        split = split_of(int(episode), total, train, val)
         lists[split].append(f"{meta.parent.parent.name} {meta.stem}\n")
     for split, lines in lists.items():
         tmp = out / f"{split}.txt.tmp"
