@@ -17,8 +17,10 @@ class DemoConfig(DataConfig):
 
     # per IND scenario type. Test and OOD episodes cost collection and embedding, not training.
     # 24 train episodes left the state accuracy 7 points short; with 8 val episodes, picking the
-    # best of 50 members on val chose one 4.5 points below the best pool on test (docs)
-    train_episodes: int = 48
+    # best of 50 members on val chose one 4.5 points below the best pool on test (docs). 72, not
+    # 48: the members gain about 3 points of test action accuracy per doubling of the training
+    # scenes (experiments/data_limit.md)
+    train_episodes: int = 72
     val_episodes: int = 16  # per IND scenario type
     test_episodes: int = 40  # per IND scenario type
     ood_episodes: int = 20  # per OOD scenario type
