@@ -3,8 +3,9 @@
 - ``reference/cli.md``: every command's ``--help``, as the CLI prints it;
 - ``reference/specs.md``: every key of each spec and config file, with its type, default and
   help, read from the config dataclasses (the help is the comment on the field's line);
-- ``evidence/experiments.md`` and ``evidence/member-recipe.md``: the research index and the
-  members' recipe from ``experiments/``, where they live beside their specs.
+- ``evidence/experiments.md``, ``evidence/member-recipe.md`` and ``evidence/data-limit.md``: the
+  research index, the members' recipe and what limits the members, from ``experiments/``,
+  where they live beside their specs.
 """
 
 from __future__ import annotations
@@ -102,6 +103,7 @@ def specs_page() -> str:
 # links of the experiments' pages to what the site holds; any other file is named, not linked
 SITE_PAGES = {
     "member_recipe.md": "member-recipe.md",
+    "data_limit.md": "data-limit.md",
     "../docs/pages/guide/closed-loop.md": "../guide/closed-loop.md",
 }
 
@@ -127,6 +129,7 @@ def on_files(files, config):
         "reference/specs.md": specs_page(),
         "evidence/experiments.md": from_experiments("README.md"),
         "evidence/member-recipe.md": from_experiments("member_recipe.md"),
+        "evidence/data-limit.md": from_experiments("data_limit.md"),
     }
     for path, content in pages.items():
         files.append(File.generated(config, path, content=content))

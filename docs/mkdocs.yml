@@ -54,3 +54,4 @@ nav:
       - What the evidence says: evidence/index.md
       - Experiments: evidence/experiments.md
       - The members' recipe: evidence/member-recipe.md
+      - What limits the members: evidence/data-limit.md
