@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 
 Z95, Z_POWER80 = 1.959964, 0.841621
 HOLDS, FAILS, NOT_SIGNIFICANT = "holds", "fails", "not significant"
@@ -92,8 +93,12 @@ class Resamples:
         bound = float(np.abs(per).max(initial=0)) * len(self.names)
         if bound < 2**24 and np.array_equal(per, np.round(per)):
             if self._counts32 is None:
-                self._counts32 = self.counts.astype(np.float32)
-            return (self._counts32 @ per.astype(np.float32)).astype(np.float64)
+                self._counts32 = torch.from_numpy(self.counts.astype(np.float32))
+            # torch's product, not numpy's: the two libraries' thread pools, taking turns on
+            # the same cores, each wait out the other's spinning threads (Table 1 ran 1.4x
+            # slower that way on 2 cores)
+            product = self._counts32 @ torch.from_numpy(per.astype(np.float32))
+            return product.numpy().astype(np.float64)
         return self.counts @ per
 
 
@@ -277,7 +282,9 @@ def paired_eir(r: Resamples, decision, member_errors: list[np.ndarray], safe) ->
     """The 0-1 loss EIR, (mean member error - ensemble error) / mean member error, resampled
     (``member_errors``: each member's ``sample_errors``).
     """
-    v = np.stack([sample_errors(decision, safe), np.mean(member_errors, 0)], 1)
+    # the members' summed errors, not their mean: integers, so the totals take the exact
+    # float32 path; the ratio is the same
+    v = np.stack([sample_errors(decision, safe) * len(member_errors), np.sum(member_errors, 0)], 1)
     tot = r.totals(v)
     draws = (tot[:, 1] - tot[:, 0]) / np.maximum(tot[:, 1], 1e-12)
     total = v.sum(0)
