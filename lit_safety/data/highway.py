@@ -131,7 +131,8 @@ def split_of(episode: int, total: int, train: int, val: int) -> str:
 
     Test first: a collection grown by k training episodes (``episodes_per_type`` and
     ``train_episodes`` both + k) adds k training scenes and keeps every val and test scenario,
-    so the members of two training sizes are scored on the same frames.
+    so the members of two training sizes are scored on the same scenarios (the control-matched
+    frames among them are drawn again: their propensity model is fitted on train).
     """
     n_train = min(train, total)
     n_val = min(val, total - n_train)
