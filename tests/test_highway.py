@@ -221,3 +221,24 @@ def test_growing_the_training_episodes_keeps_every_val_and_test_scenario(tmp_pat
     assert "merge_normal merge_ep00000" in before["test"]
     counts, after = lists({"merge": 13}, train=8)  # grown by 3 training episodes
     assert counts == {"train": 8 + 3, "val": 2, "test": 3} and after == before
+
+
+def test_a_collection_grown_by_training_episodes_collects_only_those(tmp_path):
+    cfg = CollectConfig(
+        out=str(tmp_path / "hw"),
+        scenario_types=["merge"],
+        episodes_per_type=3,
+        train_episodes=1,
+        val_episodes=1,
+        seconds=0.6,
+        view_size=16,
+        workers=1,
+    )
+    collect(cfg, progress=False)
+    lists = {s: (tmp_path / "hw" / f"{s}.txt").read_text() for s in ("train", "val", "test")}
+    assert "merge_ep00000" in lists["test"] and "merge_ep00001" in lists["val"]
+    cfg.episodes_per_type, cfg.train_episodes = 4, 2
+    assert collect(cfg, progress=False)["new_episodes"] == 1
+    grown = {s: (tmp_path / "hw" / f"{s}.txt").read_text() for s in ("train", "val", "test")}
+    assert grown["val"] == lists["val"] and grown["test"] == lists["test"]
+    assert len(grown["train"].splitlines()) == 2 and "merge_ep00003" in grown["train"]
