@@ -8,6 +8,21 @@ from lit_safety.data.scenarios import read_collision_flags, read_scenarios
 from lit_safety.data.simulator import IND_TYPES, OOD_TYPES
 
 
+def small_collection(out, **settings) -> CollectConfig:
+    """A collection small enough for a test: one merge episode of 1 s at 16 px, one process."""
+    return CollectConfig(
+        out=str(out),
+        **{
+            "scenario_types": ["merge"],
+            "episodes_per_type": 1,
+            "seconds": 1.0,
+            "view_size": 16,
+            "workers": 1,
+            **settings,
+        },
+    )
+
+
 def test_view_grid_geometry():
     g = view_grid(5)
     front, back = g[0], g[1]
@@ -69,14 +84,7 @@ def test_forced_collision_is_labelled_by_the_rule(tmp_path, monkeypatch):
 
 
 def test_interrupted_collection_redoes_the_half_written_scenario(tmp_path, monkeypatch):
-    cfg = CollectConfig(
-        out=str(tmp_path / "hw"),
-        scenario_types=["merge"],
-        episodes_per_type=2,
-        seconds=1.0,
-        view_size=16,
-        workers=1,
-    )
+    cfg = small_collection(tmp_path / "hw", episodes_per_type=2)
     collect(cfg, progress=False)
     s = read_scenarios(cfg.out)
     # simulate a kill between moving the frames and the meta file of episode 1
@@ -88,14 +96,7 @@ def test_interrupted_collection_redoes_the_half_written_scenario(tmp_path, monke
 
 
 def test_changed_settings_are_refused(tmp_path):
-    cfg = CollectConfig(
-        out=str(tmp_path / "hw"),
-        scenario_types=["merge"],
-        episodes_per_type=1,
-        seconds=1.0,
-        view_size=16,
-        workers=1,
-    )
+    cfg = small_collection(tmp_path / "hw")
     collect(cfg, progress=False)
     cfg.view_size = 32
     with pytest.raises(ValueError, match="other settings"):
@@ -224,15 +225,8 @@ def test_growing_the_training_episodes_keeps_every_val_and_test_scenario(tmp_pat
 
 
 def test_a_collection_grown_by_training_episodes_collects_only_those(tmp_path):
-    cfg = CollectConfig(
-        out=str(tmp_path / "hw"),
-        scenario_types=["merge"],
-        episodes_per_type=3,
-        train_episodes=1,
-        val_episodes=1,
-        seconds=0.6,
-        view_size=16,
-        workers=1,
+    cfg = small_collection(
+        tmp_path / "hw", episodes_per_type=3, train_episodes=1, val_episodes=1, seconds=0.6
     )
     collect(cfg, progress=False)
     lists = {s: (tmp_path / "hw" / f"{s}.txt").read_text() for s in ("train", "val", "test")}
