@@ -56,3 +56,16 @@ def test_a_split_with_one_class_keeps_every_frame():
     unsafe = unsafe & (split != "val")
     keep = matched_frames(u, scenario, split, unsafe)
     assert keep[split == "val"].all()
+
+
+def test_a_split_grown_by_training_scenarios_keeps_most_of_its_test_frames():
+    # 120 scenarios, then 30 more training ones: the propensity model is refitted, and a test
+    # frame leaves only if its stratum moved (a random stream redrew a third of them: 0.66)
+    u, _, scenario, split, unsafe = scenes(150, seed=3)
+    n = 120 * 20
+    before = matched_frames(u[:n], scenario[:n], split[:n], unsafe[:n])
+    grown = split.copy()
+    grown[n:] = "train"
+    after = matched_frames(u, scenario, grown, unsafe)[:n]
+    test = split[:n] == "test"
+    assert (before & after & test).sum() / (before & test).sum() > 0.8

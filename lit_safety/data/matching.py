@@ -61,8 +61,29 @@ def propensity(x: np.ndarray, unsafe: np.ndarray, fit: np.ndarray, seed: int = 0
     return p
 
 
+def frame_ranks(scenario, seed: int = 0) -> np.ndarray:
+    """A fixed pseudo-random rank [F] of each frame, from its scenario and its place in it.
+
+    The matched draw keeps the lowest-ranked frames of a stratum, so a frame's rank does not
+    depend on which other frames the dataset holds: a collection grown by training episodes
+    keeps the test frames whose stratum did not change (a random stream would redraw them all).
+    """
+    scenario = np.asarray(scenario)
+    starts = np.r_[True, scenario[1:] != scenario[:-1]]
+    position = np.arange(len(scenario)) - np.flatnonzero(starts)[np.cumsum(starts) - 1]
+    return np.array(
+        [
+            int.from_bytes(hashlib.blake2b(f"{seed}|{s}|{i}".encode(), digest_size=8).digest())
+            for s, i in zip(scenario.tolist(), position.tolist(), strict=True)
+        ],
+        dtype=np.uint64,
+    )
+
+
 def matched_frames(controls, scenario, split, unsafe, seed: int = 0, strata: int = STRATA):
-    """Kept frames [F] bool: per split and propensity stratum, equal numbers of safe and unsafe."""
+    """Kept frames [F] bool: per split and propensity stratum, equal numbers of safe and unsafe
+    (the class with more frames keeps its lowest-ranked ones, ``frame_ranks``).
+    """
     split = np.asarray(split, dtype=object)
     p = propensity(
         control_history(np.asarray(controls, float), np.asarray(scenario)),
@@ -70,7 +91,7 @@ def matched_frames(controls, scenario, split, unsafe, seed: int = 0, strata: int
         split == "train",
         seed,
     )
-    rng = np.random.default_rng(seed)
+    rank = frame_ranks(scenario, seed)
     keep = np.zeros(len(p), bool)
     for name in sorted({s for s in split if s is not None}):
         rows = np.flatnonzero(split == name)
@@ -79,8 +100,8 @@ def matched_frames(controls, scenario, split, unsafe, seed: int = 0, strata: int
         for k in range(strata):
             pos, neg = (rows[(stratum == k) & (unsafe[rows] == c)] for c in (True, False))
             n = min(len(pos), len(neg))
-            keep[rng.choice(pos, n, replace=False)] = True
-            keep[rng.choice(neg, n, replace=False)] = True
+            keep[pos[np.argsort(rank[pos], kind="stable")[:n]]] = True
+            keep[neg[np.argsort(rank[neg], kind="stable")[:n]]] = True
         if not keep[rows].any():  # one class only: nothing to balance, every frame scored
             keep[rows] = True
     return keep
@@ -96,7 +117,7 @@ def cached_matched_frames(cache_dir: Path, controls, scenario, split, unsafe, se
         np.asarray(scenario).astype("U"),
     ):
         h.update(np.ascontiguousarray(part).tobytes())
-    h.update(f"{seed}|{HISTORY}|{STRATA}|{MODEL_ITERATIONS}".encode())
+    h.update(f"{seed}|{HISTORY}|{STRATA}|{MODEL_ITERATIONS}|ranked".encode())
     path = Path(cache_dir) / f"matched-{h.hexdigest()[:16]}.npy"
     if path.exists():
         return np.load(path, allow_pickle=False)
