@@ -126,8 +126,8 @@ def _publish(staging: Path, out: Path) -> None:
 
 def split_of(episode: int, total: int, train: int, val: int) -> str:
     """The split of episode ``episode`` of a type collected ``total`` times: the test episodes
-    first, then ``val``, then ``train`` (as many of each as there are, in that order of need:
-    train, val, then test gets the rest).
+    first, then ``val`` val episodes, then ``train`` train episodes. Train is filled first, then
+    val, and test gets the rest: a type collected fewer times than ``train`` is all train.
 
     Test first: a collection grown by k training episodes (``episodes_per_type`` and
     ``train_episodes`` both + k) adds k training scenes and keeps every val and test scenario,

@@ -26,11 +26,17 @@ STRATA = 10
 MODEL_ITERATIONS = 200  # boosting rounds of the propensity model
 
 
+def scenario_positions(scenario) -> np.ndarray:
+    """[frames] each frame's place in its scenario (0 at its first frame; frames in order)."""
+    scenario = np.asarray(scenario)
+    starts = np.r_[True, scenario[1:] != scenario[:-1]]
+    return np.arange(len(scenario)) - np.flatnonzero(starts)[np.cumsum(starts) - 1]
+
+
 def control_history(controls: np.ndarray, scenario: np.ndarray, k: int = HISTORY) -> np.ndarray:
     """[frames, k·m + k] past controls of the same scenario, newest first, with presence flags."""
     n = len(controls)
-    starts = np.r_[True, scenario[1:] != scenario[:-1]]
-    position = np.arange(n) - np.flatnonzero(starts)[np.cumsum(starts) - 1]
+    position = scenario_positions(scenario)
     cols, flags = [], []
     for lag in range(k):
         rows = np.clip(np.arange(n) - lag, 0, None)
@@ -64,13 +70,13 @@ def propensity(x: np.ndarray, unsafe: np.ndarray, fit: np.ndarray, seed: int = 0
 def frame_ranks(scenario, seed: int = 0) -> np.ndarray:
     """A fixed pseudo-random rank [F] of each frame, from its scenario and its place in it.
 
-    The matched draw keeps the lowest-ranked frames of a stratum, so a frame's rank does not
+    The matched draw keeps the lowest-ranked frames of a stratum, and a frame's rank does not
     depend on which other frames the dataset holds: a collection grown by training episodes
-    keeps the test frames whose stratum did not change (a random stream would redraw them all).
+    keeps the test frames whose stratum did not change (a random stream's draw shifts with every
+    frame that joins or leaves a stratum).
     """
     scenario = np.asarray(scenario)
-    starts = np.r_[True, scenario[1:] != scenario[:-1]]
-    position = np.arange(len(scenario)) - np.flatnonzero(starts)[np.cumsum(starts) - 1]
+    position = scenario_positions(scenario)
     return np.array(
         [
             int.from_bytes(hashlib.blake2b(f"{seed}|{s}|{i}".encode(), digest_size=8).digest())
