@@ -32,21 +32,16 @@ from torch import nn
 
 from lit_safety.ensembles.baselines import (
     LEARNER,
+    LINEAR,
     PROBE_COMPONENTS,
     ProbeFeatures,
     baseline_outputs,
     probe_name,
+    training_frames,
 )
 from lit_safety.outputs import labels, member_decisions
 from lit_safety.stats import Resamples, accuracy_intervals, balanced_accuracy, paired_balanced
 from lit_safety.sweep.spec import load_spec
-
-
-def action_frames(ds) -> tuple[np.ndarray, np.ndarray]:
-    """The frame rows and labels where the members' action loss looks (the scored frames)."""
-    rows = ds.rows.numpy()[:, :-1].ravel()
-    keep = ds.action_scored[:, :-1].numpy().ravel()
-    return rows[keep], ds.action_safe[:, :-1].numpy().ravel()[keep]
 
 
 def scored_decisions(ds, verdict: np.ndarray) -> np.ndarray:
@@ -118,7 +113,7 @@ def logistic(X, y, seed: int, C: float = 0.1):
 
     model = make_pipeline(
         StandardScaler(),
-        LogisticRegression(C=C, max_iter=3000, class_weight="balanced", random_state=seed),
+        LogisticRegression(**{**LINEAR, "C": C, "max_iter": 3000}, random_state=seed),
     )
     return model.fit(X, y)
 
@@ -135,8 +130,8 @@ class Design:
         X = ProbeFeatures(dm, backbone, PROBE_COMPONENTS["linear-probe"])(dm)
         self.x, self.u = X[:, :-2], X[:, -2:]
         self.x_gbm = ProbeFeatures(dm, backbone, PROBE_COMPONENTS["gbm-probe"])(dm)[:, :-2]
-        self.train = action_frames(dm.splits["train"])
-        rows_val, y_val = action_frames(dm.splits["val"])
+        self.train = training_frames(dm.splits["train"], "action")
+        rows_val, y_val = training_frames(dm.splits["val"], "action")
         mean, std = self.x[self.train[0]].mean(0), self.x[self.train[0]].std(0) + 1e-6
         self.xs = torch.tensor((self.x - mean) / std, dtype=torch.float32)
         self.us = torch.tensor(self.u, dtype=torch.float32)

@@ -145,15 +145,12 @@ def write_split_files(out: Path, train: int, val: int) -> dict[str, int]:
     (``split_of``, over each scenario type's episodes).
     """
     lists: dict[str, list[str]] = {"train": [], "val": [], "test": []}
-    metas = sorted(out.glob("*/meta/*.txt"))
-    episodes: dict[str, list[int]] = {}
-    for meta in metas:
-        scenario_type, episode = meta.stem.rsplit("_ep", 1)
-        episodes.setdefault(scenario_type, []).append(int(episode))
-    for meta in metas:
-        scenario_type, episode = meta.stem.rsplit("_ep", 1)
-        total = max(episodes[scenario_type]) + 1
-        split = split_of(int(episode), total, train, val)
+    metas = [(m, *m.stem.rsplit("_ep", 1)) for m in sorted(out.glob("*/meta/*.txt"))]
+    totals: dict[str, int] = {}  # episodes of each scenario type: its last one's number + 1
+    for _, scenario_type, episode in metas:
+        totals[scenario_type] = max(totals.get(scenario_type, 0), int(episode) + 1)
+    for meta, scenario_type, episode in metas:
+        split = split_of(int(episode), totals[scenario_type], train, val)
         lists[split].append(f"{meta.parent.parent.name} {meta.stem}\n")
     for split, lines in lists.items():
         tmp = out / f"{split}.txt.tmp"

@@ -229,18 +229,22 @@ def _learner(name: str, seed: int):
     return HistGradientBoostingClassifier(**LEARNER, random_state=seed)
 
 
+def training_frames(ds, kind: str) -> tuple[np.ndarray, np.ndarray]:
+    """(frame rows, labels) a learner fits ``kind`` on: where the members' loss looks, every
+    frame for states, the control-matched frames of the first T-1 for actions.
+    """
+    if kind == "state":
+        return ds.rows.numpy().ravel(), ds.state_safe.numpy().ravel()
+    keep = ds.action_scored[:, :-1].numpy().ravel()
+    return ds.rows.numpy()[:, :-1].ravel()[keep], ds.action_safe[:, :-1].numpy().ravel()[keep]
+
+
 def _fit_and_score(dm, splits, history: int, seed: int, score_on, name: str) -> dict[str, Outputs]:
     X, X_target = _design(dm, score_on, name, history)
     train = dm.splits["train"]
-    rows = train.rows.numpy()
     models = {}
-    for kind, safe in (("action", train.action_safe), ("state", train.state_safe)):
-        r, y = (rows[:, :-1], safe[:, :-1]) if kind == "action" else (rows, safe)
-        if kind == "action":  # only where the members' action loss looks: the scored frames
-            keep = train.action_scored[:, :-1].numpy().ravel()
-            r, y = r.ravel()[keep], y.numpy().ravel()[keep]
-        else:
-            r, y = r.ravel(), y.numpy().ravel()
+    for kind in ("action", "state"):
+        r, y = training_frames(train, kind)
         if len(np.unique(y)) < 2:
             models[kind] = None  # one class only: predict it
             continue

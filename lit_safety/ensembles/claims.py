@@ -20,8 +20,8 @@ from lit_safety.ensembles.baselines import (
     describe,
 )
 from lit_safety.ensembles.baselines import NAME as CONTROL_ONLY
-from lit_safety.ensembles.scoring import Bank, best_member
-from lit_safety.outputs import labels, member_decisions
+from lit_safety.ensembles.scoring import Bank, best_member, member_scores
+from lit_safety.outputs import labels, member_decisions, member_indices
 from lit_safety.stats import NOT_SIGNIFICANT, balanced_accuracy, paired_balanced
 
 FAMILIES = {
@@ -232,16 +232,18 @@ def member_summary_rows(bank: Bank, pools: dict, split: str = "test") -> list[di
     member chosen on val, on the same frames (rows of the table; no claim rests on them).
     """
     refs = vision_members(pools)
-    test = bank.splits[split]
-    out = test.select([bank.index[r.key] for r in refs])
-    scores = {}
-    for kind in ("action", "state"):
-        dec, idx = member_decisions(out, kind)
-        safe = labels(out, kind).numpy()
-        scores[kind] = {
-            refs[i].key: balanced_accuracy(d, safe)
-            for i, d in zip(idx.tolist(), dec.numpy(), strict=True)
-        }
+    out = bank.splits[split].select([bank.index[r.key] for r in refs])
+    per_member = member_scores(out)  # each kind's lists follow member_indices
+    scores = {
+        kind: dict(
+            zip(
+                (refs[i].key for i in member_indices(out, kind)),
+                per_member.get(f"{kind}_bal", []),
+                strict=True,
+            )
+        )
+        for kind in ("action", "state")
+    }
     states = list(scores["state"].values())
     rows = [
         {
