@@ -93,14 +93,8 @@ def train_subset(dm, fraction: float, seed: int):
     names = np.unique(train.scenario_names)
     rng = np.random.default_rng(seed)
     chosen = rng.choice(names, max(1, round(fraction * len(names))), replace=False)
-    keep = torch.from_numpy(np.isin(train.scenario_names, chosen))
-    part = copy.copy(train)
-    for attr in ("rows", "label", "state_safe", "action_safe", "action_scored", "ids"):
-        setattr(part, attr, getattr(train, attr)[keep])
-    part.segments = train.segments[keep.numpy()]
-    part.towns, part.scenario_names = train.towns[keep.numpy()], train.scenario_names[keep.numpy()]
     sub = copy.copy(dm)
-    sub.splits = {**dm.splits, "train": part}
+    sub.splits = {**dm.splits, "train": train.subset(np.isin(train.scenario_names, chosen))}
     return sub
 
 

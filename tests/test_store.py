@@ -331,3 +331,24 @@ def test_large_jpegs_decode_at_the_draft_scale(tmp_path):
     assert img.size == (400, 225) and img.mode == "RGB"
     assert One().load_image(0, "Camera_Front").size == (1600, 900)
     assert p(img).shape == (3, 224, 224)
+
+
+def test_a_subset_of_windows_keeps_the_chosen_segments_whole():
+    import numpy as np
+    import pandas as pd
+    import torch
+
+    from lit_safety.data.windows import SegmentWindows
+
+    segments = pd.DataFrame(
+        {"first": [0, 5, 10], "label": [0, 1, 2], "town": ["a", "b", "a"], "scenario": list("xyz")}
+    )
+    windows = SegmentWindows(
+        {"e": torch.arange(15.0)[:, None, None]}, torch.zeros(15, 2), segments, 5
+    )
+    part = windows.subset(np.array([True, False, True]))
+    assert len(part) == 2 and len(windows) == 3
+    assert part.scenario_names.tolist() == ["x", "z"] and part.label.tolist() == [0, 2]
+    batch = part[torch.arange(2)]
+    assert batch["embeddings"]["e"][:, :, 0, 0].tolist() == [[0, 1, 2, 3, 4], [10, 11, 12, 13, 14]]
+    assert batch["scenario"] == ["x", "z"]

@@ -50,6 +50,21 @@ class SegmentWindows(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.segments)
 
+    def subset(self, keep: np.ndarray) -> SegmentWindows:
+        """The same windows for the segments where ``keep`` [S] bool is True (the same store)."""
+        import copy
+
+        part = copy.copy(self)
+        mask = torch.as_tensor(np.asarray(keep, bool))
+        for attr in ("rows", "label", "state_safe", "action_safe", "action_scored", "ids"):
+            setattr(part, attr, getattr(self, attr)[mask])
+        part.segments = self.segments[mask.numpy()]
+        part.towns, part.scenario_names = (
+            self.towns[mask.numpy()],
+            self.scenario_names[mask.numpy()],
+        )
+        return part
+
     def __getitem__(self, idx) -> dict:
         idx = torch.as_tensor(idx, dtype=torch.long)
         rows = self.rows[idx]
