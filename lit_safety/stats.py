@@ -67,7 +67,7 @@ class Resamples:
     names: np.ndarray  # cluster names, in the columns' order
     # resampled balanced accuracies of named deciders (members), computed once per split
     cache: dict = field(default_factory=dict)
-    _counts32: np.ndarray | None = field(default=None, repr=False)
+    _counts32_t: torch.Tensor | None = field(default=None, repr=False)  # [clusters, n]
 
     @classmethod
     def draw(cls, clusters, n: int = 2000, seed: int = 0) -> Resamples:
@@ -92,13 +92,14 @@ class Resamples:
         per = self.per_cluster(values)
         bound = float(np.abs(per).max(initial=0)) * len(self.names)
         if bound < 2**24 and np.array_equal(per, np.round(per)):
-            if self._counts32 is None:
-                self._counts32 = torch.from_numpy(self.counts.astype(np.float32))
+            if self._counts32_t is None:
+                self._counts32_t = torch.from_numpy(self.counts.T.astype(np.float32))
             # torch's product, not numpy's: the two libraries' thread pools, taking turns on
             # the same cores, each wait out the other's spinning threads (Table 1 ran 1.4x
-            # slower that way on 2 cores)
-            product = self._counts32 @ torch.from_numpy(per.astype(np.float32))
-            return product.numpy().astype(np.float64)
+            # slower that way on 2 cores). As per.T @ counts.T: for a few columns that layout
+            # runs 2.5x faster than counts @ per, and exact integers make it the same product
+            product = torch.from_numpy(per.T.astype(np.float32)) @ self._counts32_t
+            return product.T.numpy().astype(np.float64)
         return self.counts @ per
 
 
@@ -111,8 +112,10 @@ def label_masks(safe) -> tuple[np.ndarray, np.ndarray]:
 
 
 def class_accuracies(decision, safe) -> tuple[float, float]:
-    """(safe accuracy, unsafe accuracy) over the scored frames; NaN for an empty class."""
-    tot = _confusion(decision, safe).sum(0)
+    """(safe accuracy, unsafe accuracy) over the scored frames; NaN for an empty class
+    (``decision``: decisions, or their ``Drawn``).
+    """
+    tot = decision.sums if isinstance(decision, Drawn) else _confusion(decision, safe).sum(0)
     return (
         tot[0] / tot[1] if tot[1] else float("nan"),
         tot[2] / tot[3] if tot[3] else float("nan"),
@@ -157,6 +160,7 @@ class Drawn:
 
     point: float  # balanced accuracy on the samples as they are
     totals: np.ndarray  # [n, 4] resampled confusion counts (stats._confusion's columns)
+    sums: np.ndarray  # [4] the same counts on the samples as they are
 
     @property
     def draws(self) -> np.ndarray:
@@ -165,7 +169,7 @@ class Drawn:
 
 def drawn(r: Resamples, decision, safe) -> Drawn:
     c = _confusion(decision, safe)
-    return Drawn(float(_balanced(c.sum(0))), r.totals(c))
+    return Drawn(float(_balanced(c.sum(0))), r.totals(c), c.sum(0))
 
 
 def accuracy_intervals(r: Resamples, decision, safe) -> dict[str, tuple[float, float]]:
@@ -224,6 +228,22 @@ def balanced_draws(r: Resamples, decision, safe, key=None) -> tuple[float, np.nd
     if key is not None:
         r.cache[key] = out
     return out
+
+
+def balanced_draws_many(
+    r: Resamples, decisions: np.ndarray, safe, keys: list
+) -> list[tuple[float, np.ndarray]]:
+    """``balanced_draws`` of several deciders ([D, samples, ...]) on the same samples, cached
+    under ``keys``: their resampled counts are one matrix product, not one per decider.
+    """
+    todo = [i for i, k in enumerate(keys) if k not in r.cache]
+    if todo:
+        counts = np.concatenate([_confusion(decisions[i], safe) for i in todo], 1)  # [S, 4D]
+        totals = r.totals(counts).reshape(len(r.counts), len(todo), 4)
+        for j, i in enumerate(todo):
+            point = float(_balanced(counts[:, 4 * j : 4 * j + 4].sum(0)))
+            r.cache[keys[i]] = point, _balanced(totals[:, j])
+    return [r.cache[k] for k in keys]
 
 
 def paired_balanced(r: Resamples, decision_a, decision_b, safe, keys=(None, None)) -> Comparison:

@@ -13,6 +13,7 @@ from lit_safety.stats import (
     auc,
     balanced_accuracy,
     balanced_draws,
+    balanced_draws_many,
     mcnemar_p,
     paired_against_mean,
     paired_balanced,
@@ -256,8 +257,22 @@ def test_resampled_totals_are_float64s_to_the_bit_on_either_path():
     r = Resamples.draw(clusters, 500, seed=1)
     counts = rng.integers(0, 9, (2400, 4)).astype(float)  # frame counts: the float32 path
     exact = r.counts @ r.per_cluster(counts)
-    assert np.array_equal(r.totals(counts), exact) and r._counts32 is not None
+    assert np.array_equal(r.totals(counts), exact) and r._counts32_t is not None
     shares = counts / 7  # not integers: float64 throughout
     assert np.array_equal(r.totals(shares), r.counts @ r.per_cluster(shares))
     big = counts * 2**20  # integers, but their sums pass 2^24: float64 again
     assert np.array_equal(r.totals(big), r.counts @ r.per_cluster(big))
+
+
+def test_deciders_resampled_together_get_each_ones_own_draws():
+    rng = np.random.default_rng(5)
+    clusters = rng.integers(0, 40, 600)
+    safe = rng.random((600, 4)) > 0.3
+    decisions = rng.random((3, 600, 4)) > 0.4
+    decisions[1] = safe  # a perfect decider: 1.0 on every resample
+    together = balanced_draws_many(Resamples.draw(clusters, 300, 2), decisions, safe, "abc")
+    alone = Resamples.draw(clusters, 300, 2)
+    for (point, draws), d in zip(together, decisions, strict=True):
+        expected_point, expected_draws = balanced_draws(alone, d, safe)
+        assert point == expected_point and np.array_equal(draws, expected_draws)
+    assert together[1][0] == 1.0 and np.all(together[1][1] == 1.0)

@@ -21,7 +21,7 @@ from lit_safety.stats import (
     accuracy_intervals,
     auc,
     balanced_accuracy,
-    balanced_draws,
+    balanced_draws_many,
     class_accuracies,
     drawn,
     label_masks,
@@ -105,24 +105,33 @@ class MemberTerms:
     draws: tuple[float, np.ndarray] | None  # balanced accuracy and its resamples
 
 
-def member_terms(out: Outputs, i: int, kind: str, r: Resamples | None) -> MemberTerms:
-    """Member ``i``'s terms, kept in the split's resamples' cache where there are resamples."""
-    key = ("terms", out.members[i], kind)
-    if r is not None and key in r.cache:
-        return r.cache[key]
-    f = frames(kind, out.action.shape[-1])
-    value = (out.action if kind == "action" else out.state)[i][..., f]
-    decision, safe = value >= 0, labels(out, kind)
-    terms = MemberTerms(
-        relu_loss(value[None], safe, EIR_LAMBDA)[0],
-        zero_one_loss(decision[None], safe)[0],
-        sample_errors(decision.numpy(), safe.numpy()),
-        # under the key that the best member's paired Δ reads too
-        None if r is None else balanced_draws(r, decision.numpy(), safe.numpy(), key[1:]),
-    )
-    if r is not None:
-        r.cache[key] = terms
-    return terms
+def member_terms(out: Outputs, idx: list[int], kind: str, r: Resamples | None) -> list[MemberTerms]:
+    """Members ``idx``'s terms, kept in the split's resamples' cache where there are resamples;
+    those not yet cached are computed together (one resampling product for all of them).
+    """
+    keys = [("terms", out.members[i], kind) for i in idx]
+    todo = [i for i, key in zip(idx, keys, strict=True) if r is None or key not in r.cache]
+    if todo:
+        f = frames(kind, out.action.shape[-1])
+        values = (out.action if kind == "action" else out.state)[todo][..., f]
+        decisions, safe = values >= 0, labels(out, kind)
+        relu, zero_one = relu_loss(values, safe, EIR_LAMBDA), zero_one_loss(decisions, safe)
+        decided, scored = decisions.numpy(), safe.numpy()
+        # under the keys that the best member's paired Δ reads too
+        draws = (
+            [None] * len(todo)
+            if r is None
+            else balanced_draws_many(r, decided, scored, [(out.members[i], kind) for i in todo])
+        )
+        made = {
+            i: MemberTerms(relu[j], zero_one[j], sample_errors(decided[j], scored), draws[j])
+            for j, i in enumerate(todo)
+        }
+        if r is None:
+            return [made[i] for i in idx]
+        for i in todo:
+            r.cache[("terms", out.members[i], kind)] = made[i]
+    return [r.cache[key] for key in keys]
 
 
 # per split, each member's validation balanced accuracy by (member, kind), under the id of the
@@ -196,7 +205,8 @@ def ensemble_scores(
             continue
         f = frames(kind, t)
         dec, safe = decision[:, f].numpy(), labels(out, kind).numpy()
-        s_acc, u_acc = class_accuracies(dec, safe)
+        own = None if r is None else drawn(r, dec, safe)  # its confusion counts, once
+        s_acc, u_acc = class_accuracies(dec if own is None else own, safe)
         row[f"{kind}_safe"], row[f"{kind}_unsafe"], row[f"{kind}_bal"] = (
             s_acc,
             u_acc,
@@ -204,7 +214,7 @@ def ensemble_scores(
         )
         row[f"{kind}_auc"] = auc(_score(kind, d, f), safe)
         idx = member_indices(out, kind)
-        terms = [member_terms(out, i, kind, r) for i in idx]
+        terms = member_terms(out, idx, kind, r)
         if agg.kind == "average":  # a convex loss: Jensen makes this EIR >= 0 by construction
             ens_value = (d.action_value if kind == "action" else d.state_value)[:, f]
             row[f"{kind}_eir"] = eir(
@@ -216,9 +226,8 @@ def ensemble_scores(
                 torch.stack([t.zero_one_loss for t in terms]),
                 zero_one_loss(decision[:, f], labels(out, kind)),
             )
-        if r is None:
+        if own is None:
             continue
-        own = drawn(r, dec, safe)
         if drawn_out is not None:
             drawn_out[kind] = own
         ci = accuracy_intervals(r, own, safe)
