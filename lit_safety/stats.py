@@ -269,7 +269,11 @@ def paired_mean(r: Resamples, a, b) -> Comparison:
 def auc(score, safe) -> float:
     """ROC AUC of a score for the safe class (Mann-Whitney, ties count half)."""
     y, m = (x.ravel() for x in label_masks(safe))
-    s, y = np.asarray(score, float).ravel()[m], y[m]
+    s = np.asarray(score)
+    # ranks in the score's own float type: widening is exact and keeps the order, and numpy's
+    # unique sorts float32 2.4x faster than float64 (Table 1 takes ~130 AUCs of 32k frames)
+    s = (s if np.issubdtype(s.dtype, np.floating) else s.astype(float)).ravel()[m]
+    y = y[m]
     n_pos, n_neg = int(y.sum()), int((~y).sum())
     if n_pos == 0 or n_neg == 0:
         return float("nan")

@@ -102,11 +102,14 @@ def main(segments: int = 8000) -> None:
     ):
         spec.aggregations = ["majority", "uniform", *(["weighted"] if weights else [])]
         spec.weights = weights or {}
-        for r in fresh.values():  # each run from cold: no member's terms cached by the one before
-            r.cache.clear()
-        t = time.perf_counter()
-        rows = table1(spec, pools, bank)
-        elapsed = time.perf_counter() - t
+        runs = []
+        for _ in range(3):  # the median of 3, as this shared machine's speed drifts
+            for r in fresh.values():  # each run from cold: no member's terms cached before
+                r.cache.clear()
+            t = time.perf_counter()
+            rows = table1(spec, pools, bank)
+            runs.append(time.perf_counter() - t)
+        elapsed = float(np.median(runs))
         settings = f"{segments} segments, 1000 scenarios, 30 members, {RESAMPLES} resamples"
         record(f"Table 1, {len(rows)} rows", elapsed, "s", "target", 1.0, settings)
         print(
@@ -115,7 +118,7 @@ def main(segments: int = 8000) -> None:
             f"members, {len(rows)} rows ({label}), {RESAMPLES} scenario-level resamples, each "
             "ensemble row with "
             f"its intervals, Δ vs mean and Δ vs best member: {elapsed:.2f} s (+ {draw:.2f} s to "
-            "draw the counts once)"
+            f"draw the counts once); median of 3 runs ({', '.join(f'{x:.2f}' for x in runs)} s)"
         )
     # the lever: one counts matrix shared by every row, against a draw per interval (same figures)
     out = bank.splits["test"]
