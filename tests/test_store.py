@@ -352,3 +352,40 @@ def test_a_subset_of_windows_keeps_the_chosen_segments_whole():
     batch = part[torch.arange(2)]
     assert batch["embeddings"]["e"][:, :, 0, 0].tolist() == [[0, 1, 2, 3, 4], [10, 11, 12, 13, 14]]
     assert batch["scenario"] == ["x", "z"]
+
+
+def test_a_store_keeps_the_weights_that_made_it_for_the_filter(fake_root, tmp_path, monkeypatch):
+    """ae-conv's weights live in one folder that every clone shares: another dataset's
+    pre-training replaces them. The store keeps its own copy, and the filter's online embedder
+    reads that copy, so it embeds as the store did."""
+    from types import SimpleNamespace
+
+    from lit_safety.backbones import create_backbone
+    from lit_safety.backbones.autoencoder import default_path, pretrain
+    from lit_safety.backbones.base import KEPT_WEIGHTS
+    from lit_safety.filter.embedder import OnlineEmbedder
+
+    monkeypatch.setenv("LIT_SAFETY_WEIGHTS", str(tmp_path / "shared"))  # this test's own
+    root, _ = fake_root
+    s = read_scenarios(root)
+    images = torch.rand(8, 3, 64, 64) * 2 - 1
+    pretrain(images, default_path(), latent=8, epochs=1, batch_size=8, seed=0, progress=False)
+    made = create_backbone("ae-conv")
+    store = run(s, made, root / "embeddings")  # where the filter looks for the dataset's stores
+    assert (store.path / KEPT_WEIGHTS).exists()
+    # another dataset's pre-training lands in the shared file
+    pretrain(images, default_path(), latent=8, epochs=1, batch_size=8, seed=1, progress=False)
+    assert create_backbone("ae-conv").weights_hash() != made.weights_hash()
+    members = [SimpleNamespace(hparams=SimpleNamespace(backbone="ae-conv"))]
+    online = OnlineEmbedder(members, root).backbones["ae-conv"]
+    assert online.weights_hash() == made.weights_hash() == store.manifest["weights_hash"]
+    with torch.no_grad():
+        frame = online(online.preprocess(s.load_image(3, s.cameras[1]))[None])[0].numpy()
+    np.testing.assert_allclose(store.array[3, 1], frame, atol=2e-3)  # float16 store
+    # without the copy, the embedder refuses the replaced weights and says what to do
+    (store.path / KEPT_WEIGHTS).unlink()
+    with pytest.raises(DataError, match="pre-train ae-conv again"):
+        OnlineEmbedder(members, root)
+    # a current store made before stores kept them gets its copy from a rerun that embeds nothing
+    run(s, made, root / "embeddings")
+    assert OnlineEmbedder(members, root).backbones["ae-conv"].weights_hash() == made.weights_hash()

@@ -19,7 +19,13 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from tqdm import tqdm
 
-from lit_safety.backbones.base import Backbone, MissingWeights, Preprocess, weights_dir
+from lit_safety.backbones.base import (
+    KEPT_WEIGHTS,
+    Backbone,
+    MissingWeights,
+    Preprocess,
+    weights_dir,
+)
 from lit_safety.data.objects import frames_objects
 from lit_safety.errors import DataError
 from lit_safety.registry import BACKBONES
@@ -48,6 +54,20 @@ def default_path() -> Path:
     return weights_dir() / f"{AE_NAME}.safetensors"
 
 
+def write_weights(out: Path, state: dict[str, torch.Tensor], config: dict) -> Path:
+    """The encoder's state dict as safetensors and its config as JSON beside it, each written
+    atomically, the weights last: a reader that finds them finds their config.
+    """
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".tmp")
+    save_file({k: v.contiguous() for k, v in state.items()}, str(tmp))
+    tmp_cfg = out.with_suffix(".json.tmp")
+    tmp_cfg.write_text(json.dumps(config, indent=2))
+    os.replace(tmp_cfg, out.with_suffix(".json"))
+    os.replace(tmp, out)
+    return out
+
+
 @BACKBONES.register(AE_NAME)
 class ConvAutoencoder(Backbone):
     def __init__(self, weights: str | None = None):
@@ -61,6 +81,7 @@ class ConvAutoencoder(Backbone):
                 "minutes on CPU)."
             )
         cfg = json.loads(config_path.read_text())
+        self.config = cfg
         self.encoder = conv_encoder(cfg["latent"])
         self.encoder.load_state_dict(load_file(path, device="cpu"))
         self.embed_dim = cfg["latent"]
@@ -68,6 +89,11 @@ class ConvAutoencoder(Backbone):
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         return self.encoder(pixels)
+
+    def keep_weights(self, folder: Path) -> None:
+        # a store's folder is made afresh when its weights change, so a copy there is this one
+        if not (Path(folder) / KEPT_WEIGHTS).exists():
+            write_weights(Path(folder) / KEPT_WEIGHTS, self.encoder.state_dict(), self.config)
 
 
 def pretrain(
@@ -131,9 +157,6 @@ def pretrain(
             bar.update()
             bar.set_postfix(mse=f"{loss.item():.4f}")
     bar.close()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp")
-    save_file({k: v.contiguous() for k, v in enc.state_dict().items()}, str(tmp))
     cfg = {
         "latent": latent,
         "image_size": 64,
@@ -146,11 +169,7 @@ def pretrain(
     }
     if head is not None:
         cfg["final_objects_mse"] = obj_sum / frames
-    tmp_cfg = out.with_suffix(".json.tmp")
-    tmp_cfg.write_text(json.dumps(cfg, indent=2))
-    os.replace(tmp_cfg, out.with_suffix(".json"))
-    os.replace(tmp, out)
-    return out
+    return write_weights(out, enc.state_dict(), cfg)
 
 
 def pretrain_on(

@@ -18,6 +18,7 @@ from torch import nn
 
 from lit_safety.errors import UserError
 
+KEPT_WEIGHTS = "weights.safetensors"  # a store's own copy of what made it (``keep_weights``)
 IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
 CLIP_MEAN, CLIP_STD = (0.48145466, 0.4578275, 0.40821073), (0.26862954, 0.26130258, 0.27577711)
 
@@ -84,6 +85,13 @@ class Backbone(nn.Module):
         for p in self.parameters():
             p.requires_grad_(False)
         return self
+
+    def keep_weights(self, folder: Path) -> None:
+        """Write these weights into ``folder`` (a store this backbone made, as ``KEPT_WEIGHTS``)
+        where they are a local file that another pre-training can replace (``ae-conv``'s, in a
+        folder that every clone shares): the store then carries what made it. Published weights
+        (CLIP, VC-1) are the same everywhere and are not copied. A copy already there is kept.
+        """
 
     def weights_hash(self) -> str:
         h = hashlib.sha256()

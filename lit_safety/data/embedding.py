@@ -151,6 +151,7 @@ def _prepare(scenarios, backbone, out: Path, shard: tuple[int, int], precision: 
         have = json.loads((out / MANIFEST).read_text())
         changed = [k for k in keyed if have.get(k) != key.get(k)]
         if not changed:
+            backbone.keep_weights(out)  # a store made before stores kept them gets its copy
             return EmbeddingStore(out)
         print(f"[embed] {out}: inputs changed ({', '.join(changed)}); embedding again")
     shape = (len(scenarios.frames), len(scenarios.cameras), backbone.embed_dim)
@@ -295,6 +296,7 @@ def _finish(scenarios, job: _Job, shard: tuple[int, int], device) -> EmbeddingSt
         index = scenarios.frames.drop(columns=["split"])
         index.to_parquet(out / (INDEX + ".tmp"), index=False)
         os.replace(out / (INDEX + ".tmp"), out / INDEX)
+        job.backbone.keep_weights(out)  # before the manifest: a complete store has them
         write_json(
             out / MANIFEST, {**job.want, "seconds": round(job.seconds, 2), "device": str(device)}
         )

@@ -11,6 +11,7 @@ import torch
 from PIL import Image
 
 from lit_safety.backbones import create_backbone
+from lit_safety.backbones.base import KEPT_WEIGHTS
 from lit_safety.data.store import EmbeddingStore
 from lit_safety.errors import DataError
 
@@ -28,12 +29,18 @@ class OnlineEmbedder:
             name = m.hparams.backbone
             if name in self.backbones:
                 continue
-            backbone = create_backbone(name)
-            manifest = EmbeddingStore(Path(data_root) / "embeddings" / name).manifest
-            if manifest["weights_hash"] != backbone.weights_hash():
+            store = EmbeddingStore(Path(data_root) / "embeddings" / name)
+            # the store's own copy where it keeps one: the shared weights file may since hold
+            # another dataset's pre-training
+            kept = store.path / KEPT_WEIGHTS
+            backbone = create_backbone(name, weights=str(kept) if kept.exists() else None)
+            made = store.manifest["weights_hash"]
+            if made != backbone.weights_hash():
                 raise DataError(
                     f"{name}: weights {backbone.weights_hash()} differ from those that made the "
-                    f"training embeddings ({manifest['weights_hash']})"
+                    f"training embeddings in {store.path} ({made}), and the store keeps no copy "
+                    f"of its own ({kept.name}): pre-train {name} again on that dataset "
+                    "(`make demo`, or `lit-safety pretrain-backbone`) and embed it again"
                 )
             self.backbones[name] = backbone
 
