@@ -389,3 +389,8 @@ def test_a_store_keeps_the_weights_that_made_it_for_the_filter(fake_root, tmp_pa
     # a current store made before stores kept them gets its copy from a rerun that embeds nothing
     run(s, made, root / "embeddings")
     assert OnlineEmbedder(members, root).backbones["ae-conv"].weights_hash() == made.weights_hash()
+    # a copy that did not make the store is refused as well
+    (store.path / KEPT_WEIGHTS).unlink()
+    create_backbone("ae-conv").keep_weights(store.path)  # the replaced shared weights
+    with pytest.raises(DataError, match="its copy does not match"):
+        OnlineEmbedder(members, root)

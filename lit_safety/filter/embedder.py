@@ -36,11 +36,12 @@ class OnlineEmbedder:
             backbone = create_backbone(name, weights=str(kept) if kept.exists() else None)
             made = store.manifest["weights_hash"]
             if made != backbone.weights_hash():
+                copy = "its copy does not match" if kept.exists() else "it keeps no copy"
                 raise DataError(
                     f"{name}: weights {backbone.weights_hash()} differ from those that made the "
-                    f"training embeddings in {store.path} ({made}), and the store keeps no copy "
-                    f"of its own ({kept.name}): pre-train {name} again on that dataset "
-                    "(`make demo`, or `lit-safety pretrain-backbone`) and embed it again"
+                    f"training embeddings in {store.path} ({made}), and {copy} ({kept.name}): "
+                    f"pre-train {name} again on that dataset (`make demo`, or `lit-safety "
+                    "pretrain-backbone`) and embed it again"
                 )
             self.backbones[name] = backbone
 
