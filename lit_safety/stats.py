@@ -158,18 +158,29 @@ class Drawn:
     of its row: a row's 2000 resamples cost one matrix product, not one per figure.
     """
 
-    point: float  # balanced accuracy on the samples as they are
     totals: np.ndarray  # [n, 4] resampled confusion counts (stats._confusion's columns)
     sums: np.ndarray  # [4] the same counts on the samples as they are
+
+    @property
+    def point(self) -> float:
+        """Balanced accuracy on the samples as they are."""
+        return float(_balanced(self.sums))
 
     @property
     def draws(self) -> np.ndarray:
         return _balanced(self.totals)
 
 
+def drawn_together(r: Resamples, counts: list[np.ndarray]) -> list[Drawn]:
+    """Several deciders' confusion counts ([S, 4] each, on the same samples) resampled by one
+    matrix product: exact integers, so each is what its own product would give.
+    """
+    totals = r.totals(np.concatenate(counts, 1)).reshape(len(r.counts), len(counts), 4)
+    return [Drawn(totals[:, j], c.sum(0)) for j, c in enumerate(counts)]
+
+
 def drawn(r: Resamples, decision, safe) -> Drawn:
-    c = _confusion(decision, safe)
-    return Drawn(float(_balanced(c.sum(0))), r.totals(c), c.sum(0))
+    return drawn_together(r, [_confusion(decision, safe)])[0]
 
 
 def accuracy_intervals(r: Resamples, decision, safe) -> dict[str, tuple[float, float]]:
@@ -223,26 +234,23 @@ def balanced_draws(r: Resamples, decision, safe, key=None) -> tuple[float, np.nd
         return decision.point, decision.draws
     if key is not None and key in r.cache:
         return r.cache[key]
-    c = _confusion(decision, safe)
-    out = float(_balanced(c.sum(0))), _balanced(r.totals(c))
+    d = drawn(r, decision, safe)
     if key is not None:
-        r.cache[key] = out
-    return out
+        r.cache[key] = d.point, d.draws
+    return d.point, d.draws
 
 
 def balanced_draws_many(
     r: Resamples, decisions: np.ndarray, safe, keys: list
 ) -> list[tuple[float, np.ndarray]]:
     """``balanced_draws`` of several deciders ([D, samples, ...]) on the same samples, cached
-    under ``keys``: their resampled counts are one matrix product, not one per decider.
+    under ``keys``: those not cached yet are resampled together (``drawn_together``).
     """
     todo = [i for i, k in enumerate(keys) if k not in r.cache]
     if todo:
-        counts = np.concatenate([_confusion(decisions[i], safe) for i in todo], 1)  # [S, 4D]
-        totals = r.totals(counts).reshape(len(r.counts), len(todo), 4)
-        for j, i in enumerate(todo):
-            point = float(_balanced(counts[:, 4 * j : 4 * j + 4].sum(0)))
-            r.cache[keys[i]] = point, _balanced(totals[:, j])
+        made = drawn_together(r, [_confusion(decisions[i], safe) for i in todo])
+        for i, d in zip(todo, made, strict=True):
+            r.cache[keys[i]] = d.point, d.draws
     return [r.cache[k] for k in keys]
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pandas as pd
 import torch
@@ -52,8 +54,6 @@ class SegmentWindows(torch.utils.data.Dataset):
 
     def subset(self, keep: np.ndarray) -> SegmentWindows:
         """The same windows for the segments where ``keep`` [S] bool is True (the same store)."""
-        import copy
-
         part = copy.copy(self)
         mask = torch.as_tensor(np.asarray(keep, bool))
         for attr in ("rows", "label", "state_safe", "action_safe", "action_scored", "ids"):
