@@ -147,9 +147,25 @@ def balanced_accuracy(decision, safe) -> float:
 
 
 def interval(draws: np.ndarray, level: float = 0.95) -> tuple[float, float]:
+    """The central ``level`` interval of the draws: ``np.quantile``'s linear method to the bit,
+    by one partition (a table asks for ~460 of them; ``np.quantile`` costs 0.15 ms a call).
+    """
     q = (1 - level) / 2
-    lo, hi = np.quantile(draws, [q, 1 - q])
-    return float(lo), float(hi)
+    draws = np.asarray(draws)
+    if draws.dtype != np.float64 or draws.ndim != 1 or len(draws) < 2 or np.isnan(draws).any():
+        lo, hi = np.quantile(draws, [q, 1 - q])
+        return float(lo), float(hi)
+    at = [(len(draws) - 1) * p for p in (q, 1 - q)]  # numpy's virtual indexes
+    below = [min(math.floor(x), len(draws) - 2) for x in at]
+    part = np.partition(draws, sorted({k for b in below for k in (b, b + 1)}))
+    return tuple(
+        _lerp(float(part[b]), float(part[b + 1]), x - b) for b, x in zip(below, at, strict=True)
+    )
+
+
+def _lerp(a: float, b: float, t: float) -> float:
+    """Linear interpolation between neighbours from whichever end is nearer, as numpy does."""
+    return b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t
 
 
 @dataclass
@@ -170,6 +186,18 @@ class Drawn:
     def draws(self) -> np.ndarray:
         return _balanced(self.totals)
 
+    @property
+    def wrong(self) -> np.ndarray:
+        """[n] resampled wrong decisions on the scored frames (the 0-1 EIR's counts)."""
+        return _wrong(self.totals)
+
+
+def _wrong(tot: np.ndarray) -> np.ndarray:
+    """Wrong decisions from confusion counts: the safe not called safe, and the unsafe not
+    called unsafe.
+    """
+    return tot[..., 1] - tot[..., 0] + tot[..., 3] - tot[..., 2]
+
 
 def drawn_together(r: Resamples, counts: list[np.ndarray]) -> list[Drawn]:
     """Several deciders' confusion counts ([S, 4] each, on the same samples) resampled by one
@@ -179,8 +207,15 @@ def drawn_together(r: Resamples, counts: list[np.ndarray]) -> list[Drawn]:
     return [Drawn(totals[:, j], c.sum(0)) for j, c in enumerate(counts)]
 
 
+def drawn_each(r: Resamples, decisions, safe) -> list[Drawn]:
+    """Each decider's ``Drawn`` (``decisions``: [D, samples, ...] on the same samples), from one
+    matrix product: a whole table's rows cost what one row does.
+    """
+    return drawn_together(r, [_confusion(d, safe) for d in decisions])
+
+
 def drawn(r: Resamples, decision, safe) -> Drawn:
-    return drawn_together(r, [_confusion(decision, safe)])[0]
+    return drawn_each(r, [decision], safe)[0]
 
 
 def accuracy_intervals(r: Resamples, decision, safe) -> dict[str, tuple[float, float]]:
@@ -233,24 +268,23 @@ def balanced_draws(r: Resamples, decision, safe, key=None) -> tuple[float, np.nd
     if isinstance(decision, Drawn):
         return decision.point, decision.draws
     if key is not None and key in r.cache:
-        return r.cache[key]
-    d = drawn(r, decision, safe)
-    if key is not None:
-        r.cache[key] = d.point, d.draws
+        d = r.cache[key]
+    else:
+        d = drawn(r, decision, safe)
+        if key is not None:
+            r.cache[key] = d
     return d.point, d.draws
 
 
-def balanced_draws_many(
-    r: Resamples, decisions: np.ndarray, safe, keys: list
-) -> list[tuple[float, np.ndarray]]:
-    """``balanced_draws`` of several deciders ([D, samples, ...]) on the same samples, cached
-    under ``keys``: those not cached yet are resampled together (``drawn_together``).
+def drawn_many(r: Resamples, decisions: np.ndarray, safe, keys: list) -> list[Drawn]:
+    """``Drawn`` of several deciders ([D, samples, ...]) on the same samples, cached under
+    ``keys`` (where ``balanced_draws`` reads them): those not cached yet are resampled together.
     """
     todo = [i for i, k in enumerate(keys) if k not in r.cache]
     if todo:
-        made = drawn_together(r, [_confusion(decisions[i], safe) for i in todo])
+        made = drawn_each(r, [decisions[i] for i in todo], safe)
         for i, d in zip(todo, made, strict=True):
-            r.cache[keys[i]] = d.point, d.draws
+            r.cache[keys[i]] = d
     return [r.cache[k] for k in keys]
 
 
@@ -278,47 +312,44 @@ def auc(score, safe) -> float:
     """ROC AUC of a score for the safe class (Mann-Whitney, ties count half)."""
     y, m = (x.ravel() for x in label_masks(safe))
     s = np.asarray(score)
-    # ranks in the score's own float type: widening is exact and keeps the order, and numpy's
-    # unique sorts float32 2.4x faster than float64 (Table 1 takes ~130 AUCs of 32k frames)
+    # Mann-Whitney's count from two sorts and one search: the smaller class's scores located in
+    # the larger's sorted ones (1.5x faster than ranking all frames with np.unique; float32
+    # scores sort in their own type, as widening keeps the order)
     s = (s if np.issubdtype(s.dtype, np.floating) else s.astype(float)).ravel()[m]
     y = y[m]
     n_pos, n_neg = int(y.sum()), int((~y).sum())
     if n_pos == 0 or n_neg == 0:
         return float("nan")
-    # average ranks over ties, from one sort
-    _, tie_group, counts = np.unique(s, return_inverse=True, return_counts=True)
-    ranks = (np.cumsum(counts) - (counts - 1) / 2)[tie_group]
-    return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+    pos, neg = np.sort(s[y]), np.sort(s[~y])
+    if n_neg <= n_pos:  # per negative: the positives above it, and half those tied with it
+        below, upto = (np.searchsorted(pos, neg, side) for side in ("left", "right"))
+        wins = float(n_pos * n_neg - upto.sum()) + 0.5 * float((upto - below).sum())
+    else:  # per positive: the negatives below it, and half those tied with it
+        below, upto = (np.searchsorted(neg, pos, side) for side in ("left", "right"))
+        wins = float(below.sum()) + 0.5 * float((upto - below).sum())
+    return wins / (n_pos * n_neg)
 
 
-def paired_against_mean(
-    r: Resamples, decision, safe, members: list[tuple[float, np.ndarray]]
-) -> Comparison:
+def paired_against_mean(r: Resamples, decision, safe, members: list[Drawn]) -> Comparison:
     """Balanced accuracy of an ensemble minus the mean of its members', resampled by cluster
-    (``members``: each member's ``balanced_draws``).
+    (``members``: each member's ``Drawn``).
     """
     pe, de = balanced_draws(r, decision, safe)
-    draws = de - np.mean([d for _, d in members], 0)
-    delta = pe - float(np.mean([p for p, _ in members]))
+    draws = de - np.mean([m.draws for m in members], 0)
+    delta = pe - float(np.mean([m.point for m in members]))
     n = len(r.ids)
     return Comparison(delta, interval(draws), float(draws.std()), n, len(r.names))
 
 
-def sample_errors(decision, safe) -> np.ndarray:
-    """[S]: wrong decisions on each sample's scored frames."""
-    s, m = (x.reshape(len(safe), -1) for x in label_masks(safe))
-    return ((np.asarray(decision, bool).reshape(len(s), -1) != s) & m).sum(1)
-
-
-def paired_eir(r: Resamples, decision, member_errors: list[np.ndarray], safe) -> Comparison:
+def paired_eir(r: Resamples, decision, members: list, safe) -> Comparison:
     """The 0-1 loss EIR, (mean member error - ensemble error) / mean member error, resampled
-    (``member_errors``: each member's ``sample_errors``).
+    (``decision`` and each of ``members``: decisions, or their ``Drawn``). The wrong counts are
+    read off the resampled confusion counts, which the row's other figures share.
     """
-    # the members' summed errors, not their mean: integers, so the totals take the exact
-    # float32 path; the ratio is the same
-    v = np.stack([sample_errors(decision, safe) * len(member_errors), np.sum(member_errors, 0)], 1)
-    tot = r.totals(v)
-    draws = (tot[:, 1] - tot[:, 0]) / np.maximum(tot[:, 1], 1e-12)
-    total = v.sum(0)
-    delta = float((total[1] - total[0]) / total[1]) if total[1] > 0 else 0.0
-    return Comparison(delta, interval(draws), float(draws.std()), len(v), len(r.names))
+    own, *theirs = (d if isinstance(d, Drawn) else drawn(r, d, safe) for d in (decision, *members))
+    # the members' summed errors, not their mean: exact integers; the ratio is the same
+    ensemble, total = len(theirs) * own.wrong, np.sum([m.wrong for m in theirs], 0)
+    draws = (total - ensemble) / np.maximum(total, 1e-12)
+    point = (len(theirs) * _wrong(own.sums), float(np.sum([_wrong(m.sums) for m in theirs])))
+    delta = float((point[1] - point[0]) / point[1]) if point[1] > 0 else 0.0
+    return Comparison(delta, interval(draws), float(draws.std()), len(safe), len(r.names))

@@ -193,7 +193,7 @@ def test_members_that_collapsed_to_one_answer_are_counted():
     )
 
     class OneSplit:
-        bounds = None
+        bounds, resamples = None, {}
 
         def pick(self, split, refs):
             return out

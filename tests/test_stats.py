@@ -13,13 +13,14 @@ from lit_safety.stats import (
     auc,
     balanced_accuracy,
     balanced_draws,
-    balanced_draws_many,
+    drawn,
+    drawn_many,
+    interval,
     mcnemar_p,
     paired_against_mean,
     paired_balanced,
     paired_eir,
     paired_mean,
-    sample_errors,
     sign_flip_p,
     wilson,
 )
@@ -40,6 +41,29 @@ def test_auc_by_hand():
     # pairs (safe, unsafe): (0.35 > 0.1), (0.35 < 0.4), (0.8 > 0.1), (0.8 > 0.4): 3 of 4
     assert auc([0.1, 0.4, 0.35, 0.8], [False, False, True, True]) == pytest.approx(0.75)
     assert auc([1, 1, 1, 1], [False, True, False, True]) == pytest.approx(0.5)  # ties count half
+
+
+@pytest.mark.parametrize("unsafe_share", [0.2, 0.8])  # either class the smaller one
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_auc_is_the_share_of_pairs_ordered_right_with_ties_half(unsafe_share, dtype):
+    rng = np.random.default_rng(7)
+    safe = rng.random(700) > unsafe_share
+    score = np.round(rng.normal(safe * 0.8, 1.0), 1).astype(dtype)  # rounded: many ties
+    pos, neg = score[safe][:, None], score[~safe][None, :]
+    by_pairs = ((pos > neg).sum() + 0.5 * (pos == neg).sum()) / (pos.size * neg.size)
+    assert auc(score, safe) == by_pairs
+    scored = np.where(safe, 1, 0).astype(np.int8)
+    scored[::3] = -1  # frames left out of the score are left out of the pairs
+    keep = scored >= 0
+    assert auc(score, scored) == auc(score[keep], safe[keep])
+
+
+@pytest.mark.parametrize("n", [2, 3, 40, 1999, 2000])
+@pytest.mark.parametrize("level", [0.5, 0.9, 0.95, 0.99])
+def test_intervals_are_numpys_linear_quantiles_to_the_bit(n, level):
+    draws = np.round(np.random.default_rng(n).normal(size=n), 2)  # with ties
+    q = (1 - level) / 2
+    assert interval(draws, level) == tuple(np.quantile(draws, [q, 1 - q]))
 
 
 def test_resamples_draw_whole_clusters():
@@ -91,12 +115,16 @@ def test_against_mean_member_and_eir():
     good, bad = safe.copy(), safe.copy()
     bad[:, 1] = True  # calls every unsafe frame safe: balanced accuracy 0.5
     r = Resamples.draw(scen, 500, seed=0)
-    members = [balanced_draws(r, m, safe) for m in (good, bad)]
+    members = [drawn(r, m, safe) for m in (good, bad)]
     c = paired_against_mean(r, good, safe, members)
     assert c.delta == pytest.approx(1.0 - 0.75)
     # 0-1 EIR: members err on 0 and 1/2 of frames (mean 1/4); the ensemble on none -> EIR 1
-    e = paired_eir(r, good, [sample_errors(m, safe) for m in (good, bad)], safe)
+    e = paired_eir(r, good, members, safe)
     assert e.delta == pytest.approx(1.0) and e.verdict == "holds"
+    assert paired_eir(r, good, [good, bad], safe) == e  # decisions or their Drawn: the same
+    # an ensemble as wrong as the bad member: 1/2 against the mean 1/4, EIR (1/4 - 1/2) / (1/4)
+    worse = paired_eir(r, bad, [good, bad], safe)
+    assert worse.delta == pytest.approx(-1.0) and worse.verdict == "fails"
 
 
 def test_the_sign_flip_test_is_mcnemars_on_one_pair_of_filters():
@@ -270,9 +298,9 @@ def test_deciders_resampled_together_get_each_ones_own_draws():
     safe = rng.random((600, 4)) > 0.3
     decisions = rng.random((3, 600, 4)) > 0.4
     decisions[1] = safe  # a perfect decider: 1.0 on every resample
-    together = balanced_draws_many(Resamples.draw(clusters, 300, 2), decisions, safe, "abc")
+    together = drawn_many(Resamples.draw(clusters, 300, 2), decisions, safe, "abc")
     alone = Resamples.draw(clusters, 300, 2)
-    for (point, draws), d in zip(together, decisions, strict=True):
+    for made, d in zip(together, decisions, strict=True):
         expected_point, expected_draws = balanced_draws(alone, d, safe)
-        assert point == expected_point and np.array_equal(draws, expected_draws)
-    assert together[1][0] == 1.0 and np.all(together[1][1] == 1.0)
+        assert made.point == expected_point and np.array_equal(made.draws, expected_draws)
+    assert together[1].point == 1.0 and np.all(together[1].draws == 1.0)

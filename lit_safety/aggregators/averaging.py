@@ -40,26 +40,29 @@ def softmax_adam(
     (tests/test_ensembles.py).
 
     dL/dv is λ/count on an unsafe frame with v > 0, -1/count on a safe frame with v < 0 and 0
-    elsewhere, so the frames are split by label once and each step is a sign test and two
-    matrix products per label, with no per-frame select (2.6x faster for Table 1's 15 pools).
+    elsewhere. So the frames are laid out once, unsafe ones then safe ones negated: a frame
+    adds to the gradient where its laid-out value is > 0, and each step is one product, one
+    sign test and one product per label, with no per-frame select (2.6x faster on Table 1's
+    15 pools; one sign test for both labels, 1.2x more).
     """
     beta1, beta2, eps = 0.9, 0.999, 1e-8
     logits = torch.where(pools, 0.0, float("-inf")).to(values.dtype)
     m, v2 = torch.zeros_like(logits), torch.zeros_like(logits)
     count = values.shape[1] if count is None else count
     is_safe = safe.bool()
-    safe_values, unsafe_values = values[:, is_safe], values[:, ~is_safe]
-    safe_frames, unsafe_frames = safe_values.T.contiguous(), unsafe_values.T.contiguous()
+    laid_out = torch.cat([values[:, ~is_safe], -values[:, is_safe]], 1)
+    frames_first = laid_out.T.contiguous()
+    unsafe = int((~is_safe).sum())
     # the sign of v is that of w @ values (scale > 0); scale enters dL/dw once per pool
     penalty = (lam / (count * scale))[:, None]  # an unsafe frame called safe
-    reward = (1.0 / (count * scale))[:, None]  # a safe frame called unsafe
-    called_safe = values.new_empty(len(pools), unsafe_values.shape[1])
-    called_unsafe = values.new_empty(len(pools), safe_values.shape[1])
+    reward = (1.0 / (count * scale))[:, None]  # a safe frame called unsafe (negated above)
+    wrong = values.new_empty(len(pools), laid_out.shape[1])
     for step in range(1, steps + 1):
         w = logits.softmax(1)
-        torch.gt(w @ unsafe_values, 0, out=called_safe)
-        torch.lt(w @ safe_values, 0, out=called_unsafe)
-        dw = penalty * (called_safe @ unsafe_frames) - reward * (called_unsafe @ safe_frames)
+        torch.gt(w @ laid_out, 0, out=wrong)
+        dw = penalty * (wrong[:, :unsafe] @ frames_first[:unsafe]) + reward * (
+            wrong[:, unsafe:] @ frames_first[unsafe:]
+        )
         grad = w * (dw - (w * dw).sum(1, keepdim=True))
         m.lerp_(grad, 1 - beta1)
         v2.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)

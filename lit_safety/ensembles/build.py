@@ -25,7 +25,7 @@ from lit_safety.ensembles.baselines import (
     probe_name,
 )
 from lit_safety.ensembles.registered import row_alias
-from lit_safety.ensembles.scoring import Bank, ensemble_scores, member_scores
+from lit_safety.ensembles.scoring import Bank, drawn_decisions, ensemble_scores, member_scores
 from lit_safety.ensembles.spec import EnsembleSpec, MemberRef, SpecError
 from lit_safety.members import load_member, registered_name
 from lit_safety.outputs import Outputs, cached_outputs, labels
@@ -219,15 +219,16 @@ def table1(
             picked[keys] = bank.pick(split, refs), bank.pick("val", refs)
         outputs[cell] = picked[keys]
     aggregators = fit_aggregators(spec, [(cell[0], outputs[cell][1]) for cell in grid])
-    for (agg_name, methods, backbones), agg in zip(grid, aggregators, strict=True):
+    decided = [agg.decide(outputs[cell][0]) for cell, agg in zip(grid, aggregators, strict=True)]
+    # every row's resampled counts from one product per kind; its paired Δs below reuse them
+    resampled = [{}] * len(grid) if rs is None else drawn_decisions(rs, decided, bank.splits[split])
+    for i, ((agg_name, methods, backbones), agg) in enumerate(zip(grid, aggregators, strict=True)):
         label = aggregator_title(agg_name)
         refs = chosen[(agg_name, methods, backbones)]
         test_out, val_out = outputs[(agg_name, methods, backbones)]
-        decided, own = agg.decide(test_out), {}
-        scores = ensemble_scores(agg, test_out, rs, val_out, bank.bounds, decided, own)
+        scores = ensemble_scores(agg, test_out, rs, val_out, bank.bounds, decided[i], resampled[i])
         key = (agg_name, "-".join(m.upper() for m in methods), "+".join(backbones))
-        # each row's resampled counts, where it has them: its paired Δs below reuse them
-        decisions[key] = own.get("action", decided.action[:, :-1].numpy())
+        decisions[key] = resampled[i].get("action", decided[i].action[:, :-1].numpy())
         scores["val_action_bal"] = balanced_accuracy(
             agg.decide(val_out).action[:, :-1].numpy(), labels(val_out, "action").numpy()
         )
@@ -273,7 +274,7 @@ def table1(
 
 def member_row(refs: list[MemberRef], bank: Bank, split: str) -> dict:
     """Mean ± std over a pool's members, as the paper's member and large-model rows."""
-    s = member_scores(bank.pick(split, refs), bank.bounds)
+    s = member_scores(bank.pick(split, refs), bank.bounds, bank.resamples.get(split))
     head = refs[0].head
     group = "Member models" if head == "member" else f"Large single models ({head})"
     row = {

@@ -17,18 +17,19 @@ from lit_safety.aggregators.base import Decision
 from lit_safety.metrics import EIR_LAMBDA, eir, frames, relu_loss, zero_one_loss
 from lit_safety.outputs import Outputs, labels, member_decisions, member_indices
 from lit_safety.stats import (
+    Drawn,
     Resamples,
     accuracy_intervals,
     auc,
     balanced_accuracy,
-    balanced_draws_many,
     class_accuracies,
     drawn,
+    drawn_each,
+    drawn_many,
     label_masks,
     paired_against_mean,
     paired_balanced,
     paired_eir,
-    sample_errors,
 )
 
 KINDS = ("action", "state")
@@ -54,9 +55,10 @@ class Bank:
         self.resamples = {s: Resamples.draw(self.scenarios[s], n, seed) for s in self.splits}
 
 
-def member_scores(out: Outputs, bounds=None) -> dict[str, list[float]]:
+def member_scores(out: Outputs, bounds=None, r: Resamples | None = None) -> dict[str, list[float]]:
     """Per member: safe and unsafe accuracy, balanced accuracy and AUC, for actions and states,
     and the fraction of safe states with an infeasible constraint (where ``bounds`` are known).
+    ``r``: the split's resamples, whose cache may hold the members' confusion counts already.
     """
     rows: dict[str, list[float]] = {}
     if bounds is not None:
@@ -69,8 +71,13 @@ def member_scores(out: Outputs, bounds=None) -> dict[str, list[float]]:
         values = (out.action if kind == "action" else out.state)[idx][
             ..., frames(kind, out.action.shape[-1])
         ]
-        for d, v in zip(dec.numpy(), values.numpy(), strict=True):
-            s, u = class_accuracies(d, safe)
+        counts = (
+            dec.numpy()
+            if r is None
+            else drawn_many(r, dec.numpy(), safe, [(out.members[i], kind) for i in idx])
+        )
+        for d, c, v in zip(dec.numpy(), counts, values.numpy(), strict=True):
+            s, u = class_accuracies(c, safe)
             for key, val in (
                 ("safe", s),
                 ("unsafe", u),
@@ -101,8 +108,7 @@ class MemberTerms:
 
     relu_loss: torch.Tensor  # its ReLU loss (the averaging EIR's member term)
     zero_one_loss: torch.Tensor  # its 0-1 loss (the voting EIR's)
-    errors: np.ndarray  # [S] wrong scored frames per segment (the paired 0-1 EIR's)
-    draws: tuple[float, np.ndarray] | None  # balanced accuracy and its resamples
+    drawn: Drawn | None  # its resampled confusion counts (Δ vs mean, the paired 0-1 EIR)
 
 
 def member_terms(out: Outputs, idx: list[int], kind: str, r: Resamples | None) -> list[MemberTerms]:
@@ -116,22 +122,37 @@ def member_terms(out: Outputs, idx: list[int], kind: str, r: Resamples | None) -
         values = (out.action if kind == "action" else out.state)[todo][..., f]
         decisions, safe = values >= 0, labels(out, kind)
         relu, zero_one = relu_loss(values, safe, EIR_LAMBDA), zero_one_loss(decisions, safe)
-        decided, scored = decisions.numpy(), safe.numpy()
         # under the keys that the best member's paired Δ reads too
         draws = (
             [None] * len(todo)
             if r is None
-            else balanced_draws_many(r, decided, scored, [(out.members[i], kind) for i in todo])
+            else drawn_many(
+                r, decisions.numpy(), safe.numpy(), [(out.members[i], kind) for i in todo]
+            )
         )
-        made = {
-            i: MemberTerms(relu[j], zero_one[j], sample_errors(decided[j], scored), draws[j])
-            for j, i in enumerate(todo)
-        }
+        made = {i: MemberTerms(relu[j], zero_one[j], draws[j]) for j, i in enumerate(todo)}
         if r is None:
             return [made[i] for i in idx]
         for i in todo:
             r.cache[("terms", out.members[i], kind)] = made[i]
     return [r.cache[key] for key in keys]
+
+
+def drawn_decisions(r: Resamples, decisions: list[Decision], out: Outputs) -> list[dict]:
+    """Every ensemble's resampled confusion counts per kind ({kind: ``stats.Drawn``}), all rows
+    of a table from one product per kind (``out``: any of their outputs, for the labels).
+    """
+    made: list[dict] = [{} for _ in decisions]
+    t = out.action.shape[-1]
+    for kind in KINDS:
+        rows = [i for i, d in enumerate(decisions) if getattr(d, kind) is not None]
+        f = frames(kind, t)
+        each = drawn_each(
+            r, [getattr(decisions[i], kind)[:, f].numpy() for i in rows], labels(out, kind).numpy()
+        )
+        for i, d in zip(rows, each, strict=True):
+            made[i][kind] = d
+    return made
 
 
 # per split, each member's validation balanced accuracy by (member, kind), under the id of the
@@ -187,14 +208,14 @@ def ensemble_scores(
     val: Outputs | None = None,
     bounds=None,
     decision: Decision | None = None,
-    drawn_out: dict | None = None,
+    resampled: dict[str, Drawn] | None = None,
 ) -> dict:
     """Accuracies, clustered intervals, AUC, EIR and paired Δs of one ensemble on one split.
 
     ``val``: the same members on the validation split, to pick the best member against which
     the ensemble is compared (Δ vs best); Δ vs mean compares with the members' mean.
-    ``decision``: ``agg.decide(out)``, where the caller has it; ``drawn_out`` collects the
-    ensemble's resampled counts per kind (``stats.Drawn``), for the caller's own paired Δs.
+    ``decision``: ``agg.decide(out)``, where the caller has it; ``resampled``: its resampled
+    counts per kind (``drawn_decisions``), where the caller drew them with other rows'.
     """
     d = agg.decide(out) if decision is None else decision
     t = out.action.shape[-1]
@@ -205,7 +226,9 @@ def ensemble_scores(
             continue
         f = frames(kind, t)
         dec, safe = decision[:, f].numpy(), labels(out, kind).numpy()
-        own = None if r is None else drawn(r, dec, safe)  # its confusion counts, once
+        own = None  # its confusion counts, resampled once
+        if r is not None:
+            own = resampled[kind] if resampled and kind in resampled else drawn(r, dec, safe)
         s_acc, u_acc = class_accuracies(dec if own is None else own, safe)
         row[f"{kind}_safe"], row[f"{kind}_unsafe"], row[f"{kind}_bal"] = (
             s_acc,
@@ -228,17 +251,13 @@ def ensemble_scores(
             )
         if own is None:
             continue
-        if drawn_out is not None:
-            drawn_out[kind] = own
         ci = accuracy_intervals(r, own, safe)
         row[f"{kind}_ci"] = [list(ci["safe"]), list(ci["unsafe"])]
         row[f"{kind}_bal_ci"] = list(ci["balanced"])
-        row[f"{kind}_vs_mean"] = paired_against_mean(
-            r, own, safe, [t.draws for t in terms]
-        ).as_dict()
+        theirs = [t.drawn for t in terms]
+        row[f"{kind}_vs_mean"] = paired_against_mean(r, own, safe, theirs).as_dict()
         if agg.kind != "average":
-            errors = [t.errors for t in terms]
-            row[f"{kind}_eir_test"] = paired_eir(r, dec, errors, safe).as_dict()
+            row[f"{kind}_eir_test"] = paired_eir(r, own, theirs, safe).as_dict()
         if val is not None and len(idx):
             best = best_member(val, kind)
             best_dec = ((out.action if kind == "action" else out.state)[best][:, f] >= 0).numpy()
