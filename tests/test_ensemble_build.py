@@ -27,7 +27,8 @@ pytestmark = [
 
 @pytest.fixture(scope="module")
 def registry(tmp_path_factory, migrated_mlflow_db):
-    """Pools of two members for every (method, backbone) and two large ones, in a private store."""
+    """Pools of two members for every (method, backbone) and a large one each for iDBF and SABLAS,
+    in a private store."""
     tmp = tmp_path_factory.mktemp("ens")
     mp = pytest.MonkeyPatch()
     mp.setenv("MLFLOW_TRACKING_URI", private_tracking_store(tmp / "mlruns", migrated_mlflow_db))
@@ -54,7 +55,12 @@ def registry(tmp_path_factory, migrated_mlflow_db):
     }
     (tmp / "sweep.yaml").write_text(yaml.safe_dump(sweep))
     run_sweep(load_spec(tmp / "sweep.yaml"), **QUIET)
-    sweep |= {"grid": {"methods": ["idbf", "sablas"], "backbones": ["tiny"], "heads": ["deeper"]}}
+    # the large single models: one each, as the paper's rows are
+    sweep |= {
+        "trials": 1,
+        "pool_size": 1,
+        "grid": {"methods": ["idbf", "sablas"], "backbones": ["tiny"], "heads": ["deeper"]},
+    }
     (tmp / "large.yaml").write_text(yaml.safe_dump(sweep))
     run_sweep(load_spec(tmp / "large.yaml"), **QUIET)
     yield tmp, root
