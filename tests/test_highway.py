@@ -156,6 +156,58 @@ def test_a_tyre_limited_driver_never_steers_past_its_limit(tmp_path):
         CollectConfig(out=str(tmp_path / "bad"), max_lateral_accel=0.0).check()
 
 
+def test_a_close_follower_rear_ends_an_ego_that_brakes_hard_but_not_one_that_brakes_gently(
+    monkeypatch,
+):
+    """An ego at 25 m/s alone on the highway, a follower 3 m behind (reaction 1.2 s): holding
+    -5 m/s² for the counterfactual's second gets it hit from behind; -2 m/s² and keeping the
+    speed do not. Without the follower, -5 m/s² is safe: the follower made braking a decision.
+    Followers come from their own stream: the scene ahead is the one without them."""
+    import lit_safety.data.followers as followers
+    from lit_safety.data.simulator import Counterfactual, rollout
+
+    monkeypatch.setattr(followers, "GAP_M", (3.0, 3.0))
+    cf, outcomes = Counterfactual(), {}
+    for n in (0, 1):
+        env = CollectConfig(out="unused", vehicles=0, followers=n).start("highway", 0)
+        e = env.unwrapped
+        behind = [v for v in e.road.vehicles if v is not e.vehicle]
+        assert len(behind) == n and all(isinstance(v, followers.Follower) for v in behind)
+        if n:
+            lane = e.road.network.get_lane(e.vehicle.lane_index)
+            gap = lane.local_coordinates(e.vehicle.position)[0]
+            gap -= lane.local_coordinates(behind[0].position)[0] + behind[0].LENGTH
+            assert gap == pytest.approx(3.0) and behind[0].speed == e.vehicle.speed
+        outcomes[n] = {u: rollout(env, u, cf) for u in ((-5.0, 0.0), (-2.0, 0.0), (0.0, 0.0))}
+        env.close()
+    assert outcomes[0] == {(-5.0, 0.0): None, (-2.0, 0.0): None, (0.0, 0.0): None}
+    assert outcomes[1] == {(-5.0, 0.0): "collision", (-2.0, 0.0): None, (0.0, 0.0): None}
+
+
+def test_a_follower_carries_out_each_acceleration_its_reaction_time_late():
+    import lit_safety.data.followers as followers
+
+    env = CollectConfig(out="unused", vehicles=0, followers=1).start("highway", 0)
+    e = env.unwrapped
+    f = next(v for v in e.road.vehicles if isinstance(v, followers.Follower))
+    delay = round(followers.Follower.REACTION_S * e.config["simulation_frequency"])
+    decided, applied = [], []
+    for _ in range(delay + 5):
+        f.act()
+        applied.append(f.action["acceleration"])
+        decided.append(f.pending[-1])
+    env.close()
+    assert applied[:delay] == [0.0] * delay  # its speed held until it reacts
+    assert applied[delay:] == decided[:5]  # then what it decided, a reaction time late
+    assert CollectConfig(out="x").settings().get("followers") is None  # old datasets' hash
+    made = CollectConfig(out="x", followers=2).settings()
+    assert (
+        made["followers"] == 2 and made["follower"]["reaction_s"] == followers.Follower.REACTION_S
+    )
+    with pytest.raises(Exception, match="followers"):
+        CollectConfig(out="x", followers=-1).check()
+
+
 def test_label_mix_by_hand():
     from lit_safety.data.label_mix import label_mix
 

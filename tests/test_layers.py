@@ -57,6 +57,10 @@ DEFERRED = {
     ("lit_safety.data.simulator", "lit_safety.data.traffic"): (
         "highway-env loads once an env is made; the scenario types and bounds are read without it"
     ),
+    ("lit_safety.data.collect_config", "lit_safety.data.followers"): (
+        "highway-env loads once followers are placed or described; a collect's parse and checks "
+        "run without it"
+    ),
 }
 
 

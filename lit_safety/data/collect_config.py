@@ -15,6 +15,8 @@ from lit_safety.data.simulator import (
     make_env,
 )
 
+FOLLOWER_STREAM = 1  # the followers' random stream of an episode's seed
+
 
 @dataclass
 class CollectConfig:
@@ -36,6 +38,9 @@ class CollectConfig:
     # [m/s²] the driver steers no harder than this lateral acceleration at its speed, exploration
     # included (8: a real tyre's limit, about 0.8 g); null: up to highway-env's steering range
     max_lateral_accel: float | None = None
+    # cars placed behind the ego at each reset that follow close and react late (``followers``):
+    # braking hard without cause gets the ego rear-ended. 0: highway-env's traffic alone
+    followers: int = 0
     labels: str = "counterfactual"  # or "rule": the paper's pre-collision rule on the flags only
     seed: int = 0  # every episode's seed derives from it
     workers: int = 2  # collecting processes
@@ -72,6 +77,7 @@ class CollectConfig:
             src,
             {
                 "vehicles": self.vehicles,
+                "followers": self.followers,
                 "after_crash_frames": self.after_crash_frames,
                 "train_episodes": self.train_episodes,
                 "val_episodes": self.val_episodes,
@@ -143,12 +149,32 @@ class CollectConfig:
             d.pop(k)
         if self.max_lateral_accel is None:  # datasets collected before it keep their settings
             d.pop("max_lateral_accel")
+        if not self.followers:  # the same
+            d.pop("followers")
+        else:
+            from lit_safety.data.followers import Follower
+
+            d["follower"] = Follower.describe()
         if self.labels == "counterfactual":
             d["counterfactual"] = Counterfactual().describe()
         return d
 
     def env(self, scenario_type: str):
         return make_env(scenario_type, self.policy_hz, self.sim_hz, self.seconds, self.vehicles)
+
+    def start(self, scenario_type: str, seed: int):
+        """An environment of ``scenario_type`` reset with ``seed``, its followers placed (from
+        their own stream of ``seed``: the driver's draws are those of a dataset without them).
+        """
+        env = self.env(scenario_type)
+        env.reset(seed=seed)
+        if self.followers:
+            import numpy as np
+
+            from lit_safety.data.followers import place_followers
+
+            place_followers(env, self.followers, np.random.default_rng([seed, FOLLOWER_STREAM]))
+        return env
 
     @classmethod
     def of_dataset(cls, data) -> CollectConfig:

@@ -51,8 +51,7 @@ def run_episode(cfg: CollectConfig, scenario_type: str, episode: int, staging: P
     torch.set_num_threads(1)
     seed = episode_seed(cfg, scenario_type, episode)
     rng = np.random.default_rng(seed)
-    env = cfg.env(scenario_type)
-    env.reset(seed=seed)
+    env = cfg.start(scenario_type, seed)
     driver = ReferenceDriver(
         DriverStyle.sample(rng, cfg.aggressive_fraction, cfg.explore_rate),
         rng,

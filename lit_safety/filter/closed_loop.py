@@ -171,8 +171,7 @@ def _episode_job(job: tuple) -> list[dict]:
     rollouts: dict = {}  # u_ref's verdicts, shared by the episode's filters (``run_episode``)
     for name, policy in _WORKER["policies"].items():
         rng = np.random.default_rng(seed)
-        env = cfg.env(stype)
-        env.reset(seed=seed)
+        env = cfg.start(stype, seed)
         style = DriverStyle.sample(rng, cfg.aggressive_fraction, cfg.explore_rate)
         driver = ReferenceDriver(style, rng, 1 / cfg.policy_hz, cfg.max_lateral_accel)
         policy.reset(seed, split=split, steps=setting.steps, episode=(stype, ep))
