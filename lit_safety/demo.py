@@ -20,7 +20,7 @@ from pathlib import Path
 
 from lit_safety.backbones.autoencoder import default_path
 from lit_safety.data.collect_config import CollectConfig
-from lit_safety.data.scenarios import read_scenarios
+from lit_safety.data.scenarios import read_scenarios, shared_reads
 from lit_safety.demo_config import DemoConfig
 from lit_safety.stages import Stamps, file_digest, fingerprint
 
@@ -43,7 +43,7 @@ STAGES = (
 def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
     """Run every stage that is not current; returns the seconds each stage took (0 if skipped).
 
-    One function (72 lines) on purpose: the stages in order, each a few lines, read as the study.
+    One function on purpose: the stages in order, each a few lines, read as the study.
     """
     data = Path(cfg.data)
     stamps = Stamps(data.parent / f"{data.name}.stages.json")
@@ -90,58 +90,61 @@ def run_demo(cfg: DemoConfig, log=print) -> dict[str, float]:
         lambda: (data / "dataset.json").exists(),
         lambda: _set_aside(data, settings, log),
     )
-    weights = default_path()
-    stage(
-        "pretrain",
-        [cfg.pretrain_frames, cfg.pretrain_epochs, cfg.pretrain_objects_weight, str(weights)],
-        lambda: _pretrain(cfg, weights),
-        lambda: weights_current(cfg, weights),
-    )
-    stage(
-        "embed",
-        [cfg.backbones, file_digest(weights)],
-        lambda: _embed(cfg),
-        lambda: _stores_current(cfg),
-    )
-    # a sweep that finished on other inputs starts its studies afresh; an unfinished one resumes
-    # "control-matched": the action labels are trained and scored on control-matched frames;
-    # the processes (each with its share of torch threads) change the floating-point sums
-    stage(
-        "sweep",
-        [file_digest(cfg.sweep), "control-matched", f"processes={cfg.workers}"],
-        lambda: _sweep(cfg),
-        restart=lambda: _forget_studies(cfg, log),
-    )
-    reference = Path(cfg.reports) / "demo" / "reference.json"
-    # "v4": the ground-truth members' camera projection is as wide as the demo sweep's members'
-    stage(
-        "reference",
-        ["v4", cfg.reference_epochs],
-        lambda: _reference(cfg, reference),
-        reference.exists,
-    )
-    # "registered": the stage also registers every fitted ensemble (the closed loop names one);
-    # "objects-gbm": the report scores the perfect-perception learner beside the control-only one
-    stage(
-        "ensembles",
-        [file_digest(cfg.ensembles), "registered", "objects-gbm"],
-        lambda: _ensembles(cfg),
-        lambda: (Path(cfg.reports) / "demo" / "table1.md").exists(),
-    )
-    stage(
-        "closed-loop",
-        file_digest(cfg.closed_loop),
-        lambda: _closed_loop(cfg),
-        lambda: (Path(cfg.reports) / "demo" / "closed_loop.md").exists(),
-    )
-    report = Path(cfg.reports) / "demo" / "index.md"
-    inputs = [report.parent / f for f in ("reference.json", "results.json", "closed_loop.csv")]
-    stage(
-        "report",
-        [asdict(cfg), file_digest(*inputs)],
-        lambda: _report(cfg, stamps.last_seconds(), report),
-        report.exists,
-    )
+    # from here on no stage writes the dataset's files: each reads them once
+    with shared_reads():
+        weights = default_path()
+        stage(
+            "pretrain",
+            [cfg.pretrain_frames, cfg.pretrain_epochs, cfg.pretrain_objects_weight, str(weights)],
+            lambda: _pretrain(cfg, weights),
+            lambda: weights_current(cfg, weights),
+        )
+        stage(
+            "embed",
+            [cfg.backbones, file_digest(weights)],
+            lambda: _embed(cfg),
+            lambda: _stores_current(cfg),
+        )
+        # a sweep that finished on other inputs starts its studies afresh; an unfinished one resumes
+        # "control-matched": the action labels are trained and scored on control-matched frames;
+        # the processes (each with its share of torch threads) change the floating-point sums
+        stage(
+            "sweep",
+            [file_digest(cfg.sweep), "control-matched", f"processes={cfg.workers}"],
+            lambda: _sweep(cfg),
+            restart=lambda: _forget_studies(cfg, log),
+        )
+        reference = Path(cfg.reports) / "demo" / "reference.json"
+        # "v4": the ground-truth members' camera projection is as wide as the demo sweep's members'
+        stage(
+            "reference",
+            ["v4", cfg.reference_epochs],
+            lambda: _reference(cfg, reference),
+            reference.exists,
+        )
+        # "registered": the stage also registers every fitted ensemble (the closed loop names
+        # one); "objects-gbm": the report scores the perfect-perception learner beside the
+        # control-only one
+        stage(
+            "ensembles",
+            [file_digest(cfg.ensembles), "registered", "objects-gbm"],
+            lambda: _ensembles(cfg),
+            lambda: (Path(cfg.reports) / "demo" / "table1.md").exists(),
+        )
+        stage(
+            "closed-loop",
+            file_digest(cfg.closed_loop),
+            lambda: _closed_loop(cfg),
+            lambda: (Path(cfg.reports) / "demo" / "closed_loop.md").exists(),
+        )
+        report = Path(cfg.reports) / "demo" / "index.md"
+        inputs = [report.parent / f for f in ("reference.json", "results.json", "closed_loop.csv")]
+        stage(
+            "report",
+            [asdict(cfg), file_digest(*inputs)],
+            lambda: _report(cfg, stamps.last_seconds(), report),
+            report.exists,
+        )
     log(f"[demo] report: {report.resolve()}")
     log("[demo] compare the runs in the MLflow UI: `make ui`, then open http://127.0.0.1:5000")
     return seconds

@@ -224,3 +224,19 @@ def test_a_scenario_missing_from_the_split_lists_is_an_error_not_a_redraw(fake_r
     (root / "train.txt").write_text("\n".join(lines[1:]) + "\n")
     with pytest.raises(DataError, match=f"in no split list .*{dropped}"):
         read_scenarios(root)
+
+
+def test_reads_inside_shared_reads_are_one_read_and_outside_each_reads_afresh(fake_root):
+    from lit_safety.data.scenarios import shared_reads
+
+    root, _ = fake_root
+    with shared_reads():
+        first = read_scenarios(root)
+        assert read_scenarios(str(root / ".")) is first  # the same dataset, however named
+        other = read_scenarios(root, cameras=["Camera_Front"])
+        assert other is not first and other.cameras == ("Camera_Front",)
+        with shared_reads():  # nested: still the outer scope's reads
+            assert read_scenarios(root) is first
+        assert read_scenarios(root) is first
+    again = read_scenarios(root)  # the scope is over: a fresh read sees the files as they are
+    assert again is not first and again.frames.equals(first.frames)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -145,6 +146,29 @@ class ScenarioSet:
         return self._content_hash
 
 
+# datasets read inside ``shared_reads``, by (root, cameras, labels, window); None outside it
+_SHARED: dict | None = None
+
+
+@contextmanager
+def shared_reads():
+    """Within it, a dataset read again with the same arguments is the ``ScenarioSet`` already
+    read, not its 19k label files and 94k images indexed again (2.2 s on the demo's data): for a
+    job that reads one dataset through several datamodules and writes none of it (the ensembles
+    build reads it once per backbone). The set is shared, so its own caches (its content hash,
+    its object lines) are computed once too.
+    """
+    global _SHARED
+    outer = _SHARED
+    if outer is None:
+        _SHARED = {}
+    try:
+        yield
+    finally:
+        if outer is None:
+            _SHARED = None
+
+
 def read_scenarios(
     root: str | os.PathLike,
     cameras: tuple[str, ...] | list[str] | None = None,
@@ -158,9 +182,17 @@ def read_scenarios(
     and ``labels.segments_from_flags``) or ``auto`` (the lists when present, else the
     counterfactual labels when present, else the rule).
     """
+    if _SHARED is None:
+        return _read_scenarios(Path(root), cameras, labels, window)
+    key = (str(Path(root).resolve()), None if cameras is None else tuple(cameras), labels, window)
+    if key not in _SHARED:
+        _SHARED[key] = _read_scenarios(Path(root), cameras, labels, window)
+    return _SHARED[key]
+
+
+def _read_scenarios(root: Path, cameras, labels: str, window: int) -> ScenarioSet:
     if labels not in LABEL_SOURCES:
         raise DataError(f"labels must be one of {', '.join(LABEL_SOURCES)}, got {labels!r}")
-    root = Path(root)
     if not root.is_dir():
         raise DataError(f"{root}: dataset folder does not exist")
     info_path = root / DATASET_INFO

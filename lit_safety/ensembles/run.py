@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from lit_safety.data.scenarios import shared_reads
 from lit_safety.ensembles.artifact import FittedEnsemble
 from lit_safety.ensembles.build import (
     check_eval_set,
@@ -76,8 +77,14 @@ def build_ensembles(
 ) -> Path | None:
     """Build and score every ensemble of a spec; ``eval_data``: score-only datasets, one report
     section (folder ``eval-<name>``) each, with fitting kept on the pools' own validation split.
-    One function (70 lines): the build's steps in order, under the one MLflow run they log to.
+    Each dataset is read once, however many backbones' datamodules read it (``shared_reads``).
     """
+    with shared_reads():
+        return _build_ensembles(path, dry_run, log, eval_data)
+
+
+def _build_ensembles(path: str, dry_run: bool, log, eval_data) -> Path | None:
+    """One function (70 lines): the build's steps in order, under the one MLflow run they log to."""
     spec = load_spec(path)
     c = client()
     pools, picks = resolve_all(spec, c)
