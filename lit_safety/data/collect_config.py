@@ -38,7 +38,7 @@ class CollectConfig:
     # [m/s²] the driver steers no harder than this lateral acceleration at its speed, exploration
     # included (8: a real tyre's limit, about 0.8 g); null: up to highway-env's steering range
     max_lateral_accel: float | None = None
-    # cars placed behind the ego at each reset that follow close and react late (``followers``):
+    # cars placed behind the ego at each reset that follow close and react late (data/followers.py):
     # braking hard without cause gets the ego rear-ended. 0: highway-env's traffic alone
     followers: int = 0
     labels: str = "counterfactual"  # or "rule": the paper's pre-collision rule on the flags only
