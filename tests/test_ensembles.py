@@ -256,3 +256,30 @@ def test_the_vision_table_gives_the_mean_member_and_each_methods_best_on_val():
         ("best dh member (chosen on val)", "dh-x:1"),
     ]
     assert best[1]["action_bal"] == pytest.approx(0.8) and "state_bal" not in best[1]
+
+
+def test_a_tables_rows_are_resampled_together_as_each_alone():
+    """``drawn_decisions``: one product per kind for every row gives each row the counts its own
+    resampling would; DH-only rows have no state counts, and a table of them alone is drawn."""
+    import numpy as np
+
+    from lit_safety.ensembles.scoring import drawn_decisions
+    from lit_safety.stats import Resamples, drawn
+
+    g = torch.Generator().manual_seed(3)
+    safe = torch.rand(40, 3, generator=g) > 0.3
+    values = torch.randn(3, 40, 3, generator=g) + torch.where(safe, 1.0, -1.0)
+    cbf = outputs(values, state=values, safe=safe)
+    dh = outputs(values, is_cbf=[False] * 3, safe=safe)
+    r = Resamples.draw(np.arange(40) // 4, 200, seed=1)
+    rows = [
+        create_aggregator(name).decide(o) for name in ("majority", "uniform") for o in (cbf, dh)
+    ]
+    made = drawn_decisions(r, rows, cbf)
+    for d, m in zip(rows, made, strict=True):
+        alone = drawn(r, d.action[:, :-1].numpy(), safe[:, :-1].numpy())
+        assert np.array_equal(m["action"].totals, alone.totals)
+        assert ("state" in m) == (d.state is not None)
+    assert set(made[0]) == {"action", "state"} and set(made[1]) == {"action"}
+    dh_only = drawn_decisions(r, [rows[1], rows[3]], dh)
+    assert [set(m) for m in dh_only] == [{"action"}, {"action"}]
