@@ -184,7 +184,9 @@ def test_a_close_follower_rear_ends_an_ego_that_brakes_hard_but_not_one_that_bra
     assert outcomes[1] == {(-5.0, 0.0): "collision", (-2.0, 0.0): None, (0.0, 0.0): None}
 
 
-def test_a_follower_carries_out_each_acceleration_its_reaction_time_late():
+def test_a_follower_carries_out_each_acceleration_its_reaction_time_late(tmp_path):
+    import json
+
     import lit_safety.data.followers as followers
 
     env = CollectConfig(out="unused", vehicles=0, followers=1).start("highway", 0)
@@ -204,6 +206,8 @@ def test_a_follower_carries_out_each_acceleration_its_reaction_time_late():
     assert (
         made["followers"] == 2 and made["follower"]["reaction_s"] == followers.Follower.REACTION_S
     )
+    (tmp_path / "dataset.json").write_text(json.dumps({"settings": made}))
+    assert CollectConfig.of_dataset(tmp_path).followers == 2  # the closed loop replays them
     with pytest.raises(Exception, match="followers"):
         CollectConfig(out="x", followers=-1).check()
 
