@@ -3,8 +3,10 @@
 highway-env's IDM vehicles keep a 1.5 s gap and react at once, so on the embedded default an ego
 that brakes is almost never hit from behind (issue: vision-based in effect, item 4). A
 ``Follower`` keeps a shorter gap and carries out each acceleration it decides a reaction time
-later, as a human driver does: an ego that brakes hard for no reason is rear-ended, one that
-brakes gently is not. ``collect --followers N`` places N of them behind the ego at each reset.
+later, as a human driver does: while it is close, an ego that brakes hard for no reason is
+rear-ended and one that brakes gently is not. ``collect --followers N`` places N of them behind
+the ego at each reset; each drops back to its own gap within a few seconds
+(experiments/followers.md).
 
 Imported only once an environment is made, since importing highway-env costs about a second.
 """
