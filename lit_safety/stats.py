@@ -201,8 +201,10 @@ def _wrong(tot: np.ndarray) -> np.ndarray:
 
 def drawn_together(r: Resamples, counts: list[np.ndarray]) -> list[Drawn]:
     """Several deciders' confusion counts ([S, 4] each, on the same samples) resampled by one
-    matrix product: exact integers, so each is what its own product would give.
+    matrix product: exact integers, so each is what its own product would give. None: none.
     """
+    if not counts:
+        return []
     totals = r.totals(np.concatenate(counts, 1)).reshape(len(r.counts), len(counts), 4)
     return [Drawn(totals[:, j], c.sum(0)) for j, c in enumerate(counts)]
 
@@ -346,7 +348,9 @@ def paired_eir(r: Resamples, decision, members: list, safe) -> Comparison:
     (``decision`` and each of ``members``: decisions, or their ``Drawn``). The wrong counts are
     read off the resampled confusion counts, which the row's other figures share.
     """
-    own, *theirs = (d if isinstance(d, Drawn) else drawn(r, d, safe) for d in (decision, *members))
+    given = (decision, *members)  # those not drawn yet are drawn together, in one product
+    made = iter(drawn_each(r, [d for d in given if not isinstance(d, Drawn)], safe))
+    own, *theirs = (d if isinstance(d, Drawn) else next(made) for d in given)
     # the members' summed errors, not their mean: exact integers; the ratio is the same
     ensemble, total = len(theirs) * own.wrong, np.sum([m.wrong for m in theirs], 0)
     draws = (total - ensemble) / np.maximum(total, 1e-12)

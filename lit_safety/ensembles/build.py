@@ -221,7 +221,9 @@ def table1(
     aggregators = fit_aggregators(spec, [(cell[0], outputs[cell][1]) for cell in grid])
     decided = [agg.decide(outputs[cell][0]) for cell, agg in zip(grid, aggregators, strict=True)]
     # every row's resampled counts from one product per kind; its paired Δs below reuse them
-    resampled = [{}] * len(grid) if rs is None else drawn_decisions(rs, decided, bank.splits[split])
+    resampled = (
+        [{} for _ in grid] if rs is None else drawn_decisions(rs, decided, bank.splits[split])
+    )
     for i, ((agg_name, methods, backbones), agg) in enumerate(zip(grid, aggregators, strict=True)):
         label = aggregator_title(agg_name)
         refs = chosen[(agg_name, methods, backbones)]

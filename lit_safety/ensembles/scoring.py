@@ -145,9 +145,8 @@ def drawn_decisions(r: Resamples, decisions: list[Decision], out: Outputs) -> li
     made: list[dict] = [{} for _ in decisions]
     t = out.action.shape[-1]
     for kind in KINDS:
+        # the rows that decide this kind (DH members alone decide no states)
         rows = [i for i, d in enumerate(decisions) if getattr(d, kind) is not None]
-        if not rows:  # no row decides this kind (DH members alone have no states)
-            continue
         f = frames(kind, t)
         each = drawn_each(
             r, [getattr(decisions[i], kind)[:, f].numpy() for i in rows], labels(out, kind).numpy()
