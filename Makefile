@@ -24,7 +24,7 @@ endif
 # torch comes first, by pip, from the wheel on disk (pip's constraints keep a multi-GB CUDA build
 # out). The rest goes in by uv, held to that torch and compiled to bytecode as pip does (else each
 # fresh clone's first tests compile it: make test took 3.5 min, not 2.7); pip if uv fails.
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml lit_safety/filter/_qp2d.c
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip uv
 	$(BIN)/pip install --quiet torch==$(TORCH_VERSION)

@@ -154,7 +154,7 @@ def test_the_active_set_path_never_needs_the_enumeration(kind, monkeypatch):
     """``project_active`` answers from its own steps: the enumeration it falls back to after
     4 n steps is never reached on the reference's instances, up to 40 rows (the answers are
     checked against the reference above)."""
-    from lit_safety.filter import qp_small
+    from lit_safety.filter import qp, qp_small
 
     def unreachable(*args):
         raise AssertionError("project_active fell back to the enumeration")
@@ -164,7 +164,7 @@ def test_the_active_set_path_never_needs_the_enumeration(kind, monkeypatch):
     for k in (3, 10, 40):
         u, A, b, s = instances(200, k, kind, rng)
         for i in range(len(u)):
-            solve(u[i], A[i], b[i], LO * s[i], HI * s[i])
+            qp._solve_small_python(u[i], A[i], b[i], LO * s[i], HI * s[i], "brake", 0.0)
 
 
 def test_the_active_set_path_on_a_hand_computed_polygon():
@@ -271,3 +271,97 @@ def test_the_one_row_scalar_path_agrees_with_the_general_small_path(kind, monkey
         np.testing.assert_allclose(fast.u, slow.u, rtol=1e-7, atol=1e-9 * s[i])
         assert fast.active.tolist() == slow.active.tolist()
     assert len(taken) == len(u)
+
+
+def test_the_compiled_qp_is_built_by_the_install():
+    from lit_safety.filter import qp
+
+    assert qp._qp2d is not None, "lit_safety/filter/_qp2d.c was not built: `make setup` with gcc"
+
+
+def compiled_and_python(u, A, b, lo, hi, policy="brake"):
+    from lit_safety.filter import qp
+
+    if qp._qp2d is None:
+        pytest.skip("the compiled QP is not built (see the test above)")
+    return (
+        qp._solve_small(u, A, b, lo, hi, policy, 0.0),
+        qp._solve_small_python(u, A, b, lo, hi, policy, 0.0),
+    )
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_the_compiled_qp_is_the_python_path_to_the_bit(kind):
+    """Every answer, status and active row of ``_qp2d.solve_2d`` is the pure-Python path's, bit
+    for bit, over scales, degenerate cases, infeasible problems and up to 70 rows."""
+    rng = np.random.default_rng(300 + KINDS.index(kind))
+    statuses = set()
+    for k in (1, 2, 3, 6, 12, 30, 70):
+        u, A, b, s = instances(120, k, kind, rng)
+        for i in range(len(u)):
+            fast, slow = compiled_and_python(u[i], A[i], b[i], LO * s[i], HI * s[i])
+            assert fast.status == slow.status, (k, i)
+            assert fast.u.tobytes() == slow.u.tobytes(), (k, i, fast.u, slow.u)
+            assert fast.active.tolist() == slow.active.tolist(), (k, i)
+            statuses.add(fast.status)
+    assert statuses == {"optimal", "unconstrained", "infeasible"}
+
+
+def test_the_compiled_qp_on_zero_rows_strides_policies_and_non_finite_input():
+    from lit_safety.filter import qp
+
+    lo, hi = LO.copy(), HI.copy()
+    u = np.array([3.0, 0.5])
+    A = np.array([[1.0, 0.0], [0.0, 0.0], [-1.0, -1.0]])
+    for b in ([-4.0, 1.0, 10.0], [-4.0, -1.0, 10.0]):  # a zero row that holds; one that is void
+        fast, slow = compiled_and_python(u, A, np.array(b), lo, hi)
+        assert (fast.status, fast.u.tolist(), fast.active.tolist()) == (
+            slow.status,
+            slow.u.tolist(),
+            slow.active.tolist(),
+        )
+    assert fast.status == "infeasible" and fast.u.tolist() == [-5.0, 0.5]  # braked, steering kept
+    # strided views (a column of a wider array, a transposed A) read as their values
+    wide = np.zeros((3, 4))
+    wide[:, 1] = [4.0, 0.0, -2.0]
+    A_t = np.ascontiguousarray(A.T).T
+    fast, slow = compiled_and_python(u, A_t, wide[:, 1], lo, hi)
+    assert fast.u.tobytes() == slow.u.tobytes() and fast.status == slow.status == "optimal"
+    # another fallback policy, a NaN and an empty set of rows go to the Python path or agree
+    for policy in ("keep-steering", "corner"):
+        fast, slow = compiled_and_python(u, A, np.array([-4.0, -1.0, 10.0]), lo, hi, policy)
+        assert fast.u.tolist() == slow.u.tolist() and fast.status == "infeasible"
+    code = qp._qp2d.solve_2d(
+        np.array([np.nan, 0.0]), A, np.zeros(3), lo, hi, np.empty(2), np.empty(3, bool)
+    )
+    assert code == -1
+    r = solve(np.array([np.nan, 0.0]), A, np.ones(3), lo, hi)
+    assert (
+        r.status
+        == qp._solve_small_python(
+            np.array([np.nan, 0.0]), A, np.ones(3), lo, hi, "brake", 0.0
+        ).status
+    )
+    fast, slow = compiled_and_python(u, np.zeros((0, 2)), np.zeros(0), lo, hi)
+    assert (fast.status, fast.u.tolist()) == (slow.status, slow.u.tolist())
+    assert (fast.status, fast.u.tolist()) == ("unconstrained", [3.0, 0.5])
+
+
+def test_the_compiled_norm_is_math_hypot():
+    """libm's hypot differs from Python's in about 1 last bit of 1,300; the module's own is
+    Python's, over 300 decades, subnormals and the special values."""
+    import math
+
+    from lit_safety.filter import qp
+
+    if qp._qp2d is None:
+        pytest.skip("the compiled QP is not built")
+    rng = np.random.default_rng(7)
+    x = rng.standard_normal(100_000) * 10.0 ** rng.integers(-310, 300, 100_000)
+    with np.errstate(over="ignore"):  # a product past 1e308 is a pair of an infinity
+        y = x * 10.0 ** rng.uniform(-20, 20, 100_000)
+    pairs = list(zip(x.tolist(), y.tolist(), strict=True))
+    pairs += [(0.0, 0.0), (5e-324, 0.0), (1e-310, 3e-310), (1.7e308, 1.7e308), (-3.0, 4.0)]
+    assert [qp._qp2d.hypot(a, c) for a, c in pairs] == [math.hypot(a, c) for a, c in pairs]
+    assert qp._qp2d.hypot(math.inf, math.nan) == math.inf
+    assert math.isnan(qp._qp2d.hypot(math.nan, 1.0))

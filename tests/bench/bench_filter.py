@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lit_safety.filter import qp
 from lit_safety.filter.qp import solve
 from lit_safety.filter.safety_filter import SafetyFilter
 from tests.bench.record import record
@@ -87,11 +88,19 @@ def main() -> None:
         times = {
             p: per_call(lambda u, A, b, p=p: solve(u, A, b, LO, HI, solver=p), cases) for p in paths
         }
+        if k > 1 and qp._qp2d is not None:  # the compiled path against the Python one it mirrors
+            compiled, qp._qp2d = qp._qp2d, None
+            try:
+                times["auto, pure Python"] = per_call(lambda u, A, b: solve(u, A, b, LO, HI), cases)
+            finally:
+                qp._qp2d = compiled
         line = ", ".join(f"{p} {t * 1e6:.1f} µs" for p, t in times.items())
         settings = f"{k} rows, 2-D, box, feasible, 1 thread"
         auto = times["auto"] * 1e6
         direct = daqp_direct()
         anchors = {"target": TARGET_US.get(k)}
+        if "auto, pure Python" in times:
+            anchors["the pure-Python path"] = times["auto, pure Python"] * 1e6
         if direct is not None:
             anchors["daqp called directly"] = per_call(direct, cases) * 1e6
             line += f"; daqp called directly {anchors['daqp called directly']:.1f} µs"
