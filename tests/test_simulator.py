@@ -228,6 +228,7 @@ def test_the_faster_traffic_is_the_librarys_traffic(monkeypatch, scenario_type):
     def drive(fast: bool):
         monkeypatch.setattr(traffic, "FAST_GEOMETRY", fast)
         monkeypatch.setattr(traffic, "PREDICT_ONCE", fast)
+        monkeypatch.setattr(traffic, "BOUNDED_LANES", fast)
         env = make_env(scenario_type, 5, 15, 8.0, 10)
         env.reset(seed=3)
         assert (behavior.np is np) is not fast
@@ -238,3 +239,91 @@ def test_the_faster_traffic_is_the_librarys_traffic(monkeypatch, scenario_type):
         return out
 
     assert drive(True) == drive(False)
+
+
+@pytest.mark.parametrize("scenario_type", ["merge", "roundabout", "intersection", "exit"])
+def test_the_bounded_closest_lane_is_the_librarys_and_measures_fewer_lanes(
+    scenario_type, monkeypatch
+):
+    # straight, sine and circular lanes: the same index as highway-env's lookup over every lane,
+    # ties and far points included, from fewer distance measurements (bounds on every network,
+    # merge's 9 lanes too)
+    from highway_env.road.lane import AbstractLane
+    from highway_env.road.road import RoadNetwork
+
+    from lit_safety.data import closest_lane
+    from lit_safety.data.closest_lane import BoundedRoadNetwork
+
+    monkeypatch.setattr(closest_lane, "MIN_LANES", 2)
+
+    env = make_env(scenario_type, 5, 15, 8.0, 10)
+    env.reset(seed=1)
+    net = env.unwrapped.road.network
+    assert type(net) is BoundedRoadNetwork
+    lanes = [lane for to in net.graph.values() for ls in to.values() for lane in ls]
+    rng = np.random.default_rng(5)
+    on_lanes = [
+        lanes[i].position(rng.uniform(-5, 60), rng.uniform(-3, 3)) for i in range(len(lanes))
+    ]
+    points = [*rng.uniform(-150, 250, (400, 2)), *on_lanes]
+    headings = [None, *rng.uniform(-4, 4, len(points) - 1)]
+    measured = [0]
+    real = AbstractLane.distance_with_heading
+
+    def counted(self, position, heading, heading_weight=1.0):
+        measured[0] += 1
+        return real(self, position, heading, heading_weight)
+
+    AbstractLane.distance_with_heading = counted
+    try:
+        for p, h in zip(points, headings, strict=True):
+            assert net.get_closest_lane_index(p, h) == RoadNetwork.get_closest_lane_index(net, p, h)
+        bounded = measured[0] - len(points) * len(lanes)
+    finally:
+        AbstractLane.distance_with_heading = real
+    env.close()
+    assert bounded < 0.5 * len(points) * len(lanes), (bounded, len(points) * len(lanes))
+
+
+def test_a_lane_bound_is_the_distance_to_its_box_less_a_sine_amplitude():
+    from highway_env.road.lane import CircularLane, SineLane, StraightLane
+
+    from lit_safety.data.closest_lane import LaneBounds, _box
+
+    # by hand: a straight lane (0, 0)-(10, 0) and the point (15, 3): box distance hypot(5, 3),
+    # below its weighted distance |r| + (s - length) = 3 + 5
+
+    lane = StraightLane(np.array([0.0, 0.0]), np.array([10.0, 0.0]))
+    assert _box(lane) == (5.0, 0.0, 5.0, 0.0, 0.0)
+    assert np.hypot(5, 3) < lane.distance(np.array([15.0, 3.0])) == 8.0
+    sine = SineLane(np.array([0.0, 0.0]), np.array([0.0, 20.0]), -2.5, 0.3, 0.0)
+    assert _box(sine) == (0.0, 10.0, 0.0, 10.0, 2.5)
+    arc = CircularLane(np.array([1.0, 2.0]), 4.0, 0.0, np.pi / 2)
+    assert _box(arc) == (1.0, 2.0, 4.0, 4.0, 0.0)
+    assert _box(object())[2:4] == (np.inf, np.inf)  # another kind: never skipped
+
+    # the three lanes and one of another kind; from (15, 3): hypot(5, 3); 15 from the sine's axis
+    # less its amplitude; 14 - 4 from the circle's box; 0
+    class Network:
+        graph = {"a": {"b": [lane, sine]}, "b": {"c": [arc, object()]}}
+
+    bounds = LaneBounds(Network())
+    gap = np.maximum(np.abs(np.array([15.0, 3.0]) - bounds.centre) - bounds.half, 0.0)
+    np.testing.assert_allclose(
+        np.hypot(*gap.T) - bounds.amplitude, [np.hypot(5, 3), 15 - 2.5, 10, 0]
+    )
+
+
+def test_only_networks_of_many_lanes_bound_their_lookup():
+    from highway_env.road.road import RoadNetwork
+
+    from lit_safety.data.closest_lane import MIN_LANES, BoundedRoadNetwork
+
+    for scenario_type, bounded in (("highway", False), ("merge", False), ("roundabout", True)):
+        env = make_env(scenario_type, 5, 15, 8.0, 10)
+        env.reset(seed=0)
+        net = env.unwrapped.road.network
+        lanes = sum(len(ls) for to in net.graph.values() for ls in to.values())
+        assert (lanes >= MIN_LANES) is bounded
+        assert type(net) is (BoundedRoadNetwork if bounded else RoadNetwork)
+        env.close()

@@ -13,6 +13,9 @@ import types
 import numpy as np
 from highway_env.road.lane import StraightLane
 from highway_env.road.regulation import RegulatedRoad
+from highway_env.road.road import RoadNetwork
+
+from lit_safety.data.closest_lane import BoundedRoadNetwork
 
 
 def sandbox(env, radius: float):
@@ -120,6 +123,7 @@ def scalar_clip(a, a_min, a_max, *args, **kwargs):
 COPY_NEAR_ONLY = True  # a rollout's scene copy: the vehicles within its radius only
 PREDICT_ONCE = True  # intersection rules
 FAST_GEOMETRY = True  # straight lanes in Python floats, scalar clips
+BOUNDED_LANES = True  # the closest-lane lookup measures only the lanes that can be closest
 
 
 def _numpy_for_vehicles(fast: bool) -> None:
@@ -137,11 +141,14 @@ def _numpy_for_vehicles(fast: bool) -> None:
 
 def speed_up(road) -> None:
     """The same traffic at a fraction of highway-env's cost, once a road is built: straight lanes in
-    Python floats, scalar clips, and intersection rules that predict each vehicle once.
+    Python floats, scalar clips, intersection rules that predict each vehicle once, and a
+    closest-lane lookup that measures only the lanes that can be closest.
     """
     _numpy_for_vehicles(FAST_GEOMETRY)
     if PREDICT_ONCE and type(road) is RegulatedRoad:
         road.__class__ = PredictOnceRoad
+    if BOUNDED_LANES and type(road.network) is RoadNetwork:
+        BoundedRoadNetwork.adopt(road.network)
     if not FAST_GEOMETRY:
         return
     for to_dict in road.network.graph.values():

@@ -2,8 +2,8 @@
 counterfactual labels) and one counterfactual rollout, in one process, alternating between
 highway-env as it is (rollouts copying every vehicle of the scene), with intersection rules
 that predict each vehicle once (the code before), with rollouts that copy the near vehicles
-only, and with the faster lane geometry and clips too (``traffic.speed_up``). All must write
-the same bytes. Timed in process CPU seconds (one
+only, with the faster lane geometry and clips, and with the bounded closest-lane lookup too
+(``traffic.speed_up``). All must write the same bytes. Timed in process CPU seconds (one
 thread): on this shared machine wall time varied by 40 % between passes of the same work."""
 
 from __future__ import annotations
@@ -17,20 +17,27 @@ from pathlib import Path
 from tests.bench.record import record
 
 TYPES = ("highway", "merge", "roundabout", "intersection")
-# (copy near vehicles only, predict once, fast geometry), each mode adding one to the one before
+# (copy near vehicles only, predict once, fast geometry, bounded closest lanes), each mode adding
+# one to the one before
 MODES = {
-    "highway-env as it is": (False, False, False),
-    "+ rules predicted once": (False, True, False),
-    "+ near vehicles copied": (True, True, False),
-    "+ lane geometry and clips": (True, True, True),
+    "highway-env as it is": (False, False, False, False),
+    "+ rules predicted once": (False, True, False, False),
+    "+ near vehicles copied": (True, True, False, False),
+    "+ lane geometry and clips": (True, True, True, False),
+    "+ closest lanes bounded": (True, True, True, True),
 }
-ALL = (True, True, True)
+ALL = (True, True, True, True)
 
 
-def _set(mode: tuple[bool, bool, bool]) -> None:
+def _set(mode: tuple[bool, bool, bool, bool]) -> None:
     import lit_safety.data.traffic as traffic
 
-    traffic.COPY_NEAR_ONLY, traffic.PREDICT_ONCE, traffic.FAST_GEOMETRY = mode
+    (
+        traffic.COPY_NEAR_ONLY,
+        traffic.PREDICT_ONCE,
+        traffic.FAST_GEOMETRY,
+        traffic.BOUNDED_LANES,
+    ) = mode
 
 
 def _episodes(mode) -> tuple[float, str]:
