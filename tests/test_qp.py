@@ -365,3 +365,42 @@ def test_the_compiled_norm_is_math_hypot():
     assert [qp._qp2d.hypot(a, c) for a, c in pairs] == [math.hypot(a, c) for a, c in pairs]
     assert qp._qp2d.hypot(math.inf, math.nan) == math.inf
     assert math.isnan(qp._qp2d.hypot(math.nan, 1.0))
+
+
+def test_the_1d_path_is_the_enumeration_over_scales_and_degenerate_rows():
+    """``auto`` in 1-D (``qp_small.interval``, the closed loop's longitudinal metric) against
+    ``brute_force``: box scales 1e-6..1e6, duplicate rows at other scales, zero rows that hold
+    or are void, rows that meet at the answer, and infeasible intervals."""
+    rng = np.random.default_rng(11)
+    kinds = set()
+    for i in range(3000):
+        s = 10.0 ** rng.uniform(-6, 6)
+        k = int(rng.integers(0, 6))
+        A = rng.normal(size=(k, 1)) * 10.0 ** rng.uniform(-3, 3, (k, 1))
+        point = rng.uniform(-1.3, 1.3) * 5 * s  # the rows pass near it
+        b = -A[:, 0] * point + rng.normal(size=k) * np.abs(A[:, 0]) * s
+        if k >= 2 and i % 3 == 0:  # a duplicate row at another scale
+            A[1], b[1] = A[0] * 7.5, b[0] * 7.5
+        if k >= 2 and i % 5 == 0:  # two rows that meet where the first binds
+            A[1], b[1] = -A[0], -b[0]
+        if k >= 1 and i % 11 == 0:  # a zero row: void where its offset is negative
+            A[-1], b[-1] = 0.0, rng.choice([-1.0, 1.0])
+        u_ref = np.array([rng.uniform(-1.5, 1.5) * 5 * s])
+        lo, hi = np.array([-5.0 * s]), np.array([5.0 * s])
+        got, want = solve(u_ref, A, b, lo, hi), brute_force(u_ref, A, b, lo, hi)
+        kinds.add(got.status)
+        if want is None:
+            assert got.status == "infeasible", i
+            assert got.u.tolist() == [-5.0 * s]  # braking: the fallback of 1-D
+        else:
+            assert got.status in ("optimal", "unconstrained"), i
+            np.testing.assert_allclose(got.u, want, rtol=0, atol=1e-9 * s)
+            assert (got.status == "unconstrained") == (got.u.tolist() == u_ref.tolist())
+        np.testing.assert_array_equal(got.active, qp_active(A, b, got.u))
+    assert kinds == {"optimal", "unconstrained", "infeasible"}
+
+
+def qp_active(A, b, u):
+    from lit_safety.filter.qp import active_rows
+
+    return active_rows(A, b, u)

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lit_safety.filter.qp_check import kkt_ok, polish, project_2d
-from lit_safety.filter.qp_small import TOL, one_row, project_active, scaled_rows
+from lit_safety.filter.qp_small import TOL, interval, one_row, project_active, scaled_rows
 
 try:  # the 2-D path compiled at install (``_qp2d.c``); without a C compiler, the same in Python
     from lit_safety.filter import _qp2d
@@ -270,9 +270,22 @@ def _solve_one_row(u_ref, A, b, lo, hi, fallback_policy: str, t0: float) -> QPRe
     return QPResult(np.array((x, y)), status, np.array((active,)), time.perf_counter() - t0)
 
 
+def _solve_interval(u_ref, A, b, lo, hi, fallback_policy: str, t0: float) -> QPResult:
+    """1-D, any number of rows, in scalars (``qp_small.interval``): every step of a closed-loop
+    filter with the ``longitudinal`` metric, where daqp through qpsolvers cost 0.3-0.5 ms.
+    """
+    (u,), Al, bl = u_ref.tolist(), A.tolist(), b.tolist()
+    x, status = interval(u, Al, bl, float(lo[0]), float(hi[0]))
+    if status == "infeasible":
+        (x,) = fallback(A, u_ref, lo, hi, fallback_policy).tolist()
+    big = 1.0 + abs(x)
+    active = [abs(ai * x + bi) <= 1e-6 * abs(ai) * big for (ai,), bi in zip(Al, bl, strict=True)]
+    return QPResult(np.array([x]), status, np.array(active, bool), time.perf_counter() - t0)
+
+
 def solve(u_ref, A, b, lo, hi, solver: str = "auto", fallback_policy: str = "brake") -> QPResult:
-    """One QP with k >= 0 constraints (rows of A, b). ``auto``: the exact projection in 2-D, daqp
-    (KKT-checked) in higher dimensions.
+    """One QP with k >= 0 constraints (rows of A, b). ``auto``: the exact projection in 1-D and
+    2-D, daqp (KKT-checked) in higher dimensions.
     """
     t0 = time.perf_counter()
     if (
@@ -296,6 +309,8 @@ def solve(u_ref, A, b, lo, hi, solver: str = "auto", fallback_policy: str = "bra
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     if solver == "auto" and len(u_ref) == 2:
         return _solve_small(u_ref, A, b, lo, hi, fallback_policy, t0)
+    if solver == "auto" and len(u_ref) == 1:
+        return _solve_interval(u_ref, A, b, lo, hi, fallback_policy, t0)
     if solver == "auto":
         solver = "exact" if len(u_ref) == 2 else "daqp"
     if solver == "closed-form" and A.shape != (1, 2):

@@ -1,5 +1,5 @@
-"""The exact 2-D safety QP in pure Python, for a few rows: numpy's per-call cost is larger than the
-work there. The same scale-free form and candidate enumeration as ``qp.Scaled`` and
+"""The exact 1-D and 2-D safety QPs in pure Python, for a few rows: numpy's per-call cost is larger
+than the work there. The same scale-free form and candidate enumeration as ``qp.Scaled`` and
 ``qp_check.project_2d`` (see their docstrings for why the candidates suffice).
 """
 
@@ -194,3 +194,33 @@ def project_active(vx, vy, rows, tol=TOL):
         x, y = point
         active = [q for q in (*active, row) if q[0] * x + q[1] * y + q[2] <= tol]
     return project_rows(vx, vy, rows, tol), None
+
+
+def interval(u_ref: float, A, b, lo: float, hi: float, tol=TOL):
+    """The 1-D QP (the closed loop's ``longitudinal`` metric) in scalars: (u, status).
+
+    In the scaled form each unit row g v + h >= 0 (g = ±1) bounds v from one side, the box
+    included. As in 2-D, the answer is v_ref if it is feasible, else the closest feasible point
+    where a violated row holds with equality (its projection, v_ref - r g); a zero row is void
+    where b < 0. Status "unconstrained", "optimal" or "infeasible" (then u is None).
+    """
+    c, s = (lo + hi) / 2, max((hi - lo) / 2, 2.2250738585072014e-308)
+    rows = [(1.0, (c - lo) / s), (-1.0, (hi - c) / s)]
+    for (ai,), bi in zip(A, b, strict=True):
+        if ai != 0.0:
+            rows.append((1.0 if ai > 0 else -1.0, (ai * c + bi) / s / abs(ai)))
+        elif bi < 0:
+            return None, "infeasible"
+    v = (u_ref - c) / s
+    best, best_c = None, math.inf
+    for g, h in rows:
+        r = g * v + h
+        if r < -tol and r * r < best_c:
+            x = v - r * g
+            if all(gj * x + hj >= -tol for gj, hj in rows):
+                best, best_c = x, r * r
+    if best is None:
+        if all(g * v + h >= -tol for g, h in rows):
+            return u_ref, "unconstrained"
+        return None, "infeasible"
+    return c + s * best, "optimal"
