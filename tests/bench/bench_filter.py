@@ -118,6 +118,7 @@ def main() -> None:
             f"  {k:2d} constraints: cvxpy (parametrised) {ref * 1e6:.0f} µs; {line}; "
             f"cvxpy/auto = {ref / times['auto']:.0f}x"
         )
+    one_d(LO[:1], HI[:1])
     rng = np.random.default_rng(0)
     n = 10_000
     a, b = rng.normal(size=(5, n, 2)), rng.normal(size=(5, n)) * 2
@@ -133,6 +134,19 @@ def main() -> None:
         )
 
     step_latency()
+
+
+def one_d(lo: np.ndarray, hi: np.ndarray) -> None:
+    """The 1-D QP of the closed loop's longitudinal metric: ``auto`` against the daqp path."""
+    for k in (1, 5):
+        cases = [(u[:1], A[:, :1], b) for u, A, b in instances(300, k, 100 + k)]
+        auto, daqp = (
+            per_call(lambda u, A, b, p=p: solve(u, A, b, lo, hi, solver=p), cases)
+            for p in ("auto", "daqp")
+        )
+        settings = f"{k} rows, 1-D (the longitudinal metric), box, 1 thread"
+        record("qp.solve auto, one 1-D QP", auto * 1e6, "µs", "daqp path", daqp * 1e6, settings)
+        print(f"  {k:2d} constraints, 1-D: auto {auto * 1e6:.1f} µs, daqp {daqp * 1e6:.1f} µs")
 
 
 def percentiles(fn, n: int = 400, passes: int = 3) -> tuple[float, float]:
