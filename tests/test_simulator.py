@@ -229,6 +229,7 @@ def test_the_faster_traffic_is_the_librarys_traffic(monkeypatch, scenario_type):
         monkeypatch.setattr(traffic, "FAST_GEOMETRY", fast)
         monkeypatch.setattr(traffic, "PREDICT_ONCE", fast)
         monkeypatch.setattr(traffic, "BOUNDED_LANES", fast)
+        monkeypatch.setattr(traffic, "SHARED_ROAD_PREDICTION", fast)
         env = make_env(scenario_type, 5, 15, 8.0, 10)
         env.reset(seed=3)
         assert (behavior.np is np) is not fast
@@ -327,3 +328,29 @@ def test_only_networks_of_many_lanes_bound_their_lookup():
         assert (lanes >= MIN_LANES) is bounded
         assert type(net) is (BoundedRoadNetwork if bounded else RoadNetwork)
         env.close()
+
+
+def test_the_egos_prediction_sharing_the_road_is_the_librarys():
+    # the ego's predicted trajectory at an intersection, from a copy that shares the road: the
+    # library's positions and headings to the bit, for both prediction types, and the road and
+    # its vehicles are left as they were
+    from lit_safety.data.traffic import predict_sharing_the_road
+
+    env = make_env("intersection", 5, 15, 8.0, 10)
+    env.reset(seed=0)
+    for _ in range(8):
+        advance(env, np.array([0.5, 0.05]))
+    ego, road = env.unwrapped.vehicle, env.unwrapped.road
+    times = np.arange(0.25, 3, 0.25)
+    before = [(*v.position, v.heading, v.speed, v.lane_index) for v in road.vehicles]
+    for kind in ("zero_steering", "constant_steering"):
+        ego.prediction_type = kind
+        ours, library = (
+            predict_sharing_the_road(ego, times),
+            ego.predict_trajectory_constant_speed(times),
+        )
+        assert [p.tolist() for p in ours[0]] == [p.tolist() for p in library[0]]
+        assert ours[1] == library[1] and len(ours[1]) == len(times)
+    assert [(*v.position, v.heading, v.speed, v.lane_index) for v in road.vehicles] == before
+    assert ego.road is road and sum(v is ego for v in road.vehicles) == 1
+    env.close()

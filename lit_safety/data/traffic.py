@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import copy
 import types
+from functools import partial
 
 import numpy as np
 from highway_env.road.lane import StraightLane
 from highway_env.road.regulation import RegulatedRoad
 from highway_env.road.road import RoadNetwork
+from highway_env.vehicle.kinematics import Vehicle
 
 from lit_safety.data.closest_lane import BoundedRoadNetwork
 
@@ -124,6 +126,7 @@ COPY_NEAR_ONLY = True  # a rollout's scene copy: the vehicles within its radius 
 PREDICT_ONCE = True  # intersection rules
 FAST_GEOMETRY = True  # straight lanes in Python floats, scalar clips
 BOUNDED_LANES = True  # the closest-lane lookup measures only the lanes that can be closest
+SHARED_ROAD_PREDICTION = True  # the ego's predicted trajectory copies the ego, not its road
 
 
 def _numpy_for_vehicles(fast: bool) -> None:
@@ -200,7 +203,32 @@ class PredictOnceRoad(RegulatedRoad):
     def _predicted(self, vehicle, times) -> _Prediction:
         cache = _PREDICTIONS[id(self)]
         if id(vehicle) not in cache:
-            cache[id(vehicle)] = _Prediction(
-                vehicle, vehicle.predict_trajectory_constant_speed(times)
-            )
+            predict = vehicle.predict_trajectory_constant_speed
+            if SHARED_ROAD_PREDICTION and type(vehicle).predict_trajectory_constant_speed is (
+                Vehicle.predict_trajectory_constant_speed
+            ):
+                predict = partial(predict_sharing_the_road, vehicle)
+            cache[id(vehicle)] = _Prediction(vehicle, predict(times))
         return cache[id(vehicle)]
+
+
+def predict_sharing_the_road(vehicle, times) -> tuple[list[np.ndarray], list[float]]:
+    """``Vehicle.predict_trajectory_constant_speed`` (the ego's, a plain kinematic vehicle), whose
+    copy of the vehicle shares its road instead of deep-copying it, every vehicle and lane with it
+    (5 ms a prediction at an intersection). Stepping the copy only reads the road: its closest
+    lane. The same positions and headings, to the bit (tests/test_simulator.py).
+    """
+    if vehicle.prediction_type == "zero_steering":
+        action = {"acceleration": 0.0, "steering": 0.0}
+    elif vehicle.prediction_type == "constant_steering":
+        action = {"acceleration": 0.0, "steering": vehicle.action["steering"]}
+    else:
+        raise ValueError("Unknown predition type")
+    copied = copy.deepcopy(vehicle, {id(vehicle.road): vehicle.road})
+    copied.act(action)
+    positions, headings = [], []
+    for dt in np.diff(np.concatenate(([0.0], times))):
+        copied.step(dt)
+        positions.append(copied.position.copy())
+        headings.append(copied.heading)
+    return positions, headings

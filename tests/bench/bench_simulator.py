@@ -2,9 +2,10 @@
 counterfactual labels) and one counterfactual rollout, in one process, alternating between
 highway-env as it is (rollouts copying every vehicle of the scene), with intersection rules
 that predict each vehicle once (the code before), with rollouts that copy the near vehicles
-only, with the faster lane geometry and clips, and with the bounded closest-lane lookup too
-(``traffic.speed_up``). All must write the same bytes. Timed in process CPU seconds (one
-thread): on this shared machine wall time varied by 40 % between passes of the same work."""
+only, with the faster lane geometry and clips, with the bounded closest-lane lookup, and with
+the ego's predictions sharing its road too (``traffic.speed_up``). All must write the same
+bytes. Timed in process CPU seconds (one thread): on this shared machine wall time varied by
+40 % between passes of the same work."""
 
 from __future__ import annotations
 
@@ -17,19 +18,20 @@ from pathlib import Path
 from tests.bench.record import record
 
 TYPES = ("highway", "merge", "roundabout", "intersection")
-# (copy near vehicles only, predict once, fast geometry, bounded closest lanes), each mode adding
-# one to the one before
+# (copy near vehicles only, predict once, fast geometry, bounded closest lanes, the ego's
+# prediction sharing its road), each mode adding one to the one before
 MODES = {
-    "highway-env as it is": (False, False, False, False),
-    "+ rules predicted once": (False, True, False, False),
-    "+ near vehicles copied": (True, True, False, False),
-    "+ lane geometry and clips": (True, True, True, False),
-    "+ closest lanes bounded": (True, True, True, True),
+    "highway-env as it is": (False, False, False, False, False),
+    "+ rules predicted once": (False, True, False, False, False),
+    "+ near vehicles copied": (True, True, False, False, False),
+    "+ lane geometry and clips": (True, True, True, False, False),
+    "+ closest lanes bounded": (True, True, True, True, False),
+    "+ ego prediction, road shared": (True, True, True, True, True),
 }
-ALL = (True, True, True, True)
+ALL = (True, True, True, True, True)
 
 
-def _set(mode: tuple[bool, bool, bool, bool]) -> None:
+def _set(mode: tuple[bool, ...]) -> None:
     import lit_safety.data.traffic as traffic
 
     (
@@ -37,6 +39,7 @@ def _set(mode: tuple[bool, bool, bool, bool]) -> None:
         traffic.PREDICT_ONCE,
         traffic.FAST_GEOMETRY,
         traffic.BOUNDED_LANES,
+        traffic.SHARED_ROAD_PREDICTION,
     ) = mode
 
 
@@ -94,7 +97,7 @@ def main(rounds: int = 3) -> None:
     )
     for name in MODES:
         s, r = statistics.median(times[name]), 1000 * statistics.median(roll[name])
-        print(f"  {name:26s} episodes {s:5.1f} s ({base / s:.2f}x)  rollout {r:5.1f} ms")
+        print(f"  {name:30s} episodes {s:5.1f} s ({base / s:.2f}x)  rollout {r:5.1f} ms")
         settings = f"CPU time, one 8 s episode of each of {', '.join(TYPES)}; median of {rounds}"
         anchor = next(iter(MODES))
         record(f"simulator episodes, {name}", s, "s", anchor, base, settings)
