@@ -230,6 +230,7 @@ def test_the_faster_traffic_is_the_librarys_traffic(monkeypatch, scenario_type):
         monkeypatch.setattr(traffic, "PREDICT_ONCE", fast)
         monkeypatch.setattr(traffic, "BOUNDED_LANES", fast)
         monkeypatch.setattr(traffic, "SHARED_ROAD_PREDICTION", fast)
+        monkeypatch.setattr(traffic, "NEAR_COLLISIONS", fast)
         env = make_env(scenario_type, 5, 15, 8.0, 10)
         env.reset(seed=3)
         assert (behavior.np is np) is not fast
@@ -354,3 +355,39 @@ def test_the_egos_prediction_sharing_the_road_is_the_librarys():
     assert [(*v.position, v.heading, v.speed, v.lane_index) for v in road.vehicles] == before
     assert ego.road is road and sum(v is ego for v in road.vehicles) == 1
     env.close()
+
+
+def test_the_near_collision_check_crashes_the_cars_the_library_crashes(monkeypatch):
+    # a dense highway driven into the cars ahead: the same crashes, impacts and positions with
+    # far pairs skipped as with every pair checked, and far pairs were skipped
+    from highway_env.vehicle.objects import RoadObject
+
+    import lit_safety.data.traffic as traffic
+
+    checked = []
+    real = RoadObject.handle_collisions
+    monkeypatch.setattr(
+        RoadObject, "handle_collisions", lambda s, o, dt=0: checked.append(1) or real(s, o, dt)
+    )
+
+    def drive(near: bool):
+        monkeypatch.setattr(traffic, "NEAR_COLLISIONS", near)
+        env = make_env("highway", 5, 15, 8.0, 20)
+        env.reset(seed=2)
+        e = env.unwrapped
+        assert (type(e.road).__name__ == "NearCollisionsRoad") is near
+        lane = e.road.network.get_lane(e.vehicle.lane_index)
+        s = lane.local_coordinates(e.vehicle.position)[0] + 25.0  # a stopped car 25 m ahead
+        e.road.vehicles.append(Vehicle(e.road, lane.position(s, 0.0), lane.heading_at(s), 0.0))
+        checked.clear()
+        for _ in range(30):
+            advance(env, np.array([5.0, 0.03]))
+        vehicles = env.unwrapped.road.vehicles
+        out = [(*v.position, v.speed, v.crashed, *np.asarray(v.impact).ravel()) for v in vehicles]
+        env.close()
+        return out, len(checked)
+
+    (near, checks_near), (every, checks_every) = drive(True), drive(False)
+    assert near == every
+    assert any(row[3] for row in every)  # the ego crashed into someone
+    assert checks_near < 0.2 * checks_every

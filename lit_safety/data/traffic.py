@@ -14,8 +14,9 @@ from functools import partial
 import numpy as np
 from highway_env.road.lane import StraightLane
 from highway_env.road.regulation import RegulatedRoad
-from highway_env.road.road import RoadNetwork
+from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import RoadObject
 
 from lit_safety.data.closest_lane import BoundedRoadNetwork
 
@@ -127,6 +128,7 @@ PREDICT_ONCE = True  # intersection rules
 FAST_GEOMETRY = True  # straight lanes in Python floats, scalar clips
 BOUNDED_LANES = True  # the closest-lane lookup measures only the lanes that can be closest
 SHARED_ROAD_PREDICTION = True  # the ego's predicted trajectory copies the ego, not its road
+NEAR_COLLISIONS = True  # the collision check skips the pairs its own pre-check calls far
 
 
 def _numpy_for_vehicles(fast: bool) -> None:
@@ -144,14 +146,17 @@ def _numpy_for_vehicles(fast: bool) -> None:
 
 def speed_up(road) -> None:
     """The same traffic at a fraction of highway-env's cost, once a road is built: straight lanes in
-    Python floats, scalar clips, intersection rules that predict each vehicle once, and a
-    closest-lane lookup that measures only the lanes that can be closest.
+    Python floats, scalar clips, intersection rules that predict each vehicle once, a
+    closest-lane lookup that measures only the lanes that can be closest, and a collision check
+    that skips far pairs.
     """
     _numpy_for_vehicles(FAST_GEOMETRY)
     if PREDICT_ONCE and type(road) is RegulatedRoad:
         road.__class__ = PredictOnceRoad
     if BOUNDED_LANES and type(road.network) is RoadNetwork:
         BoundedRoadNetwork.adopt(road.network)
+    if NEAR_COLLISIONS and type(road) in NEAR_COLLISIONS_OF:
+        road.__class__ = NEAR_COLLISIONS_OF[type(road)]
     if not FAST_GEOMETRY:
         return
     for to_dict in road.network.graph.values():
@@ -232,3 +237,58 @@ def predict_sharing_the_road(vehicle, times) -> tuple[list[np.ndarray], list[flo
         positions.append(copied.position.copy())
         headings.append(copied.heading)
     return positions, headings
+
+
+class NearCollisions(Road):
+    """``Road.step`` whose pairwise collision check skips the pairs that the library's own
+    spherical pre-check (``RoadObject._is_colliding``) would call far.
+
+    That pre-check compares ``np.linalg.norm`` of the offset with (d_1 + d_2) / 2 + v_1 dt for
+    every pair at every simulation step (20 vehicles: 190 pairs, 1.5 µs each). Here the squared
+    offset in Python floats is compared with that reach, squared and widened by 1e-9: a pair
+    that passes is far by the library's norm too, whatever its last bits, and a far pair has no
+    effect in ``handle_collisions``. Positions and speeds do not change while collisions are
+    checked, so they are read once. Vehicles of a kind that checks collisions its own way are
+    always checked.
+    """
+
+    def step(self, dt: float) -> None:
+        for vehicle in self.vehicles:
+            vehicle.step(dt)
+        vehicles = self.vehicles
+        xy = [v.position.tolist() for v in vehicles]
+        for i, vehicle in enumerate(vehicles):
+            plain = type(vehicle).handle_collisions is RoadObject.handle_collisions and (
+                type(vehicle)._is_colliding is RoadObject._is_colliding
+            )
+            (x, y), moved = xy[i], vehicle.speed * dt
+            for j in range(i + 1, len(vehicles)):
+                other = vehicles[j]
+                if plain:
+                    reach = (vehicle.diagonal + other.diagonal) / 2 + moved
+                    dx, dy = xy[j][0] - x, xy[j][1] - y
+                    if reach < 0 or dx * dx + dy * dy > reach * reach * (1 + 1e-9):
+                        continue
+                vehicle.handle_collisions(other, dt)
+            for other in self.objects:
+                vehicle.handle_collisions(other, dt)
+
+
+class NearCollisionsRoad(NearCollisions):
+    pass
+
+
+class RegulatedNearCollisionsRoad(RegulatedRoad, NearCollisions):
+    pass
+
+
+class PredictOnceNearCollisionsRoad(PredictOnceRoad, NearCollisions):
+    pass
+
+
+# the road classes that ``speed_up`` gives the near-collision check, by the class they replace
+NEAR_COLLISIONS_OF = {
+    Road: NearCollisionsRoad,
+    RegulatedRoad: RegulatedNearCollisionsRoad,
+    PredictOnceRoad: PredictOnceNearCollisionsRoad,
+}

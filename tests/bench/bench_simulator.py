@@ -3,7 +3,8 @@ counterfactual labels) and one counterfactual rollout, in one process, alternati
 highway-env as it is (rollouts copying every vehicle of the scene), with intersection rules
 that predict each vehicle once (the code before), with rollouts that copy the near vehicles
 only, with the faster lane geometry and clips, with the bounded closest-lane lookup, and with
-the ego's predictions sharing its road too (``traffic.speed_up``). All must write the same
+the ego's predictions sharing its road, and with far pairs skipped by the collision check too
+(``traffic.speed_up``). All must write the same
 bytes. Timed in process CPU seconds (one thread): on this shared machine wall time varied by
 40 % between passes of the same work."""
 
@@ -19,16 +20,17 @@ from tests.bench.record import record
 
 TYPES = ("highway", "merge", "roundabout", "intersection")
 # (copy near vehicles only, predict once, fast geometry, bounded closest lanes, the ego's
-# prediction sharing its road), each mode adding one to the one before
+# prediction sharing its road, far pairs skipped by the collision check), each mode adding one
 MODES = {
-    "highway-env as it is": (False, False, False, False, False),
-    "+ rules predicted once": (False, True, False, False, False),
-    "+ near vehicles copied": (True, True, False, False, False),
-    "+ lane geometry and clips": (True, True, True, False, False),
-    "+ closest lanes bounded": (True, True, True, True, False),
-    "+ ego prediction, road shared": (True, True, True, True, True),
+    "highway-env as it is": (False, False, False, False, False, False),
+    "+ rules predicted once": (False, True, False, False, False, False),
+    "+ near vehicles copied": (True, True, False, False, False, False),
+    "+ lane geometry and clips": (True, True, True, False, False, False),
+    "+ closest lanes bounded": (True, True, True, True, False, False),
+    "+ ego prediction, road shared": (True, True, True, True, True, False),
+    "+ near collisions only": (True, True, True, True, True, True),
 }
-ALL = (True, True, True, True, True)
+ALL = (True, True, True, True, True, True)
 
 
 def _set(mode: tuple[bool, ...]) -> None:
@@ -40,6 +42,7 @@ def _set(mode: tuple[bool, ...]) -> None:
         traffic.FAST_GEOMETRY,
         traffic.BOUNDED_LANES,
         traffic.SHARED_ROAD_PREDICTION,
+        traffic.NEAR_COLLISIONS,
     ) = mode
 
 
