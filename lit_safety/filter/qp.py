@@ -218,15 +218,16 @@ _COMPILED_STATUS = ("optimal", "unconstrained", "infeasible")
 
 
 def _solve_small(u_ref, A, b, lo, hi, fallback_policy: str, t0: float) -> QPResult:
-    """2-D, any number of rows: compiled where ``_qp2d`` was built (to the bit the Python path's
-    answer; 10x faster at 30 rows), else in pure Python. The compiled path leaves a non-finite
-    input, an overflow and a fallback other than braking to the Python one.
+    """2-D, any number of rows: compiled where ``_qp2d`` was built (the Python path's answer to
+    the bit, 6-7x faster at 30 rows), else in pure Python. The compiled path leaves a non-finite
+    input or an overflow (code -1) and a fallback other than braking to the Python one.
     """
     if _qp2d is not None:
         u, active = np.empty(2), np.empty(len(b), bool)
         code = _qp2d.solve_2d(u_ref, A, b, lo, hi, u, active)
-        if code >= 0 and (code != 2 or fallback_policy == "brake"):
-            return QPResult(u, _COMPILED_STATUS[code], active, time.perf_counter() - t0)
+        status = _COMPILED_STATUS[code] if code >= 0 else None
+        if status is not None and (status != "infeasible" or fallback_policy == "brake"):
+            return QPResult(u, status, active, time.perf_counter() - t0)
     return _solve_small_python(u_ref, A, b, lo, hi, fallback_policy, t0)
 
 
