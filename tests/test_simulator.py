@@ -155,7 +155,7 @@ def test_intersection_rules_predicted_once_give_the_librarys_traffic():
 def test_fast_straight_lanes_are_the_librarys_geometry_up_to_rounding():
     from fractions import Fraction
 
-    from highway_env.road.lane import StraightLane
+    from highway_env.road.lane import AbstractLane, StraightLane
 
     from lit_safety.data.traffic import FastStraightLane
 
@@ -185,6 +185,11 @@ def test_fast_straight_lanes_are_the_librarys_geometry_up_to_rounding():
             assert ours.distance_with_heading(p, None) == pytest.approx(
                 library.distance_with_heading(p, None), abs=1e-12
             )
+            # in Python floats, the library's formula on these coordinates to the bit
+            for h in (heading, np.float64(heading), heading + 7 * np.pi, -np.pi, 0.0):
+                assert ours.distance_with_heading(p, h) == AbstractLane.distance_with_heading(
+                    ours, p, h
+                )
             assert (
                 ours.position(s, r).tolist() == library.position(s, r).tolist()
             )  # no dot: the same bits

@@ -8,6 +8,7 @@ highway-env costs about a second.
 from __future__ import annotations
 
 import copy
+import math
 import types
 from functools import partial
 
@@ -99,6 +100,18 @@ class FastStraightLane(StraightLane):
         sx, sy, dx, dy = self._xy
         lon, lat = float(longitudinal), float(lateral)
         return np.array([sx + lon * dx + lat * -dy, sy + lon * dy + lat * dx])
+
+    def distance_with_heading(self, position, heading, heading_weight: float = 1.0):
+        """``AbstractLane.distance_with_heading`` in Python floats: the same operations on the
+        same values (numpy's and Python's ``%`` agree, the sign of a zero aside, which the
+        ``- pi`` after it erases), to the bit, without four calls and a numpy scalar per lane.
+        """
+        if heading is None:
+            return self.distance(position)
+        s, r = self.local_coordinates(position)
+        turn = float(heading) - float(self.heading)
+        angle = abs((turn + math.pi) % (2 * math.pi) - math.pi)  # highway_env.utils.wrap_to_pi
+        return abs(r) + max(s - self.length, 0) + max(0 - s, 0) + heading_weight * angle
 
 
 _F64, _NUMBERS = np.float64, (float, int, np.float64)
