@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from lit_safety.filter.qp import brute_force, closed_form, solve
+from lit_safety.filter.qp import active_rows, brute_force, closed_form, solve
 
 LO, HI = np.array([-5.0, -0.8]), np.array([5.0, 0.8])
 
@@ -396,11 +396,5 @@ def test_the_1d_path_is_the_enumeration_over_scales_and_degenerate_rows():
             assert got.status in ("optimal", "unconstrained"), i
             np.testing.assert_allclose(got.u, want, rtol=0, atol=1e-9 * s)
             assert (got.status == "unconstrained") == (got.u.tolist() == u_ref.tolist())
-        np.testing.assert_array_equal(got.active, qp_active(A, b, got.u))
+        np.testing.assert_array_equal(got.active, active_rows(A, b, got.u))
     assert kinds == {"optimal", "unconstrained", "infeasible"}
-
-
-def qp_active(A, b, u):
-    from lit_safety.filter.qp import active_rows
-
-    return active_rows(A, b, u)

@@ -380,7 +380,7 @@ def test_the_near_collision_check_crashes_the_cars_the_library_crashes(monkeypat
         env = make_env("highway", 5, 15, 8.0, 20)
         env.reset(seed=2)
         e = env.unwrapped
-        assert (type(e.road).__name__ == "NearCollisionsRoad") is near
+        assert (type(e.road).__name__ == "NearCollisions") is near
         lane = e.road.network.get_lane(e.vehicle.lane_index)
         s = lane.local_coordinates(e.vehicle.position)[0] + 25.0  # a stopped car 25 m ahead
         e.road.vehicles.append(Vehicle(e.road, lane.position(s, 0.0), lane.heading_at(s), 0.0))

@@ -42,14 +42,16 @@ class LaneBounds:
         self.centre, self.half, self.amplitude = box[:, 0:2], box[:, 2:4], box[:, 4]
 
     def closest(self, position, heading) -> tuple | None:
-        """The library's answer, or None where a NaN distance leaves it to the library."""
+        """The library's answer, or None where a distance that is not finite (a position or
+        heading that is not) leaves it to the library.
+        """
         gap = np.abs(np.asarray(position, float) - self.centre)
         gap -= self.half
         np.maximum(gap, 0.0, out=gap)  # per axis, how far outside the box
         bound = np.sqrt(np.einsum("ij,ij->i", gap, gap)) - self.amplitude
         first = int(bound.argmin())
         best = self.lanes[first].distance_with_heading(position, heading)
-        if best != best:
+        if not math.isfinite(best):
             return None
         near = np.flatnonzero(bound <= best + SLACK * (1.0 + abs(best))).tolist()
         if len(near) == 1:
@@ -96,8 +98,5 @@ class BoundedRoadNetwork(RoadNetwork):
         bounds = _BOUNDS.get(self)
         if bounds is None:
             bounds = _BOUNDS[self] = LaneBounds(self)
-        if np.isfinite(position).all():
-            index = bounds.closest(position, heading)
-            if index is not None:
-                return index
-        return super().get_closest_lane_index(position, heading)
+        index = bounds.closest(position, heading)  # None: a position or heading not finite
+        return super().get_closest_lane_index(position, heading) if index is None else index

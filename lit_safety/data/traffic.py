@@ -10,7 +10,6 @@ from __future__ import annotations
 import copy
 import math
 import types
-from functools import partial
 
 import numpy as np
 from highway_env.road.lane import StraightLane
@@ -221,12 +220,14 @@ class PredictOnceRoad(RegulatedRoad):
     def _predicted(self, vehicle, times) -> _Prediction:
         cache = _PREDICTIONS[id(self)]
         if id(vehicle) not in cache:
-            predict = vehicle.predict_trajectory_constant_speed
-            if SHARED_ROAD_PREDICTION and type(vehicle).predict_trajectory_constant_speed is (
+            plain = type(vehicle).predict_trajectory_constant_speed is (
                 Vehicle.predict_trajectory_constant_speed
-            ):
-                predict = partial(predict_sharing_the_road, vehicle)
-            cache[id(vehicle)] = _Prediction(vehicle, predict(times))
+            )
+            if SHARED_ROAD_PREDICTION and plain:
+                trajectory = predict_sharing_the_road(vehicle, times)
+            else:
+                trajectory = vehicle.predict_trajectory_constant_speed(times)
+            cache[id(vehicle)] = _Prediction(vehicle, trajectory)
         return cache[id(vehicle)]
 
 
@@ -287,10 +288,6 @@ class NearCollisions(Road):
                 vehicle.handle_collisions(other, dt)
 
 
-class NearCollisionsRoad(NearCollisions):
-    pass
-
-
 class RegulatedNearCollisionsRoad(RegulatedRoad, NearCollisions):
     pass
 
@@ -301,7 +298,7 @@ class PredictOnceNearCollisionsRoad(PredictOnceRoad, NearCollisions):
 
 # the road classes that ``speed_up`` gives the near-collision check, by the class they replace
 NEAR_COLLISIONS_OF = {
-    Road: NearCollisionsRoad,
+    Road: NearCollisions,
     RegulatedRoad: RegulatedNearCollisionsRoad,
     PredictOnceRoad: PredictOnceNearCollisionsRoad,
 }

@@ -246,7 +246,7 @@ static int solve(const double *u, const double *A, const double *b, int k, const
     double cx = (lo[0] + hi[0]) / 2, cy = (lo[1] + hi[1]) / 2;
     double s = (hi[0] - lo[0]) / 2;
     if ((hi[1] - lo[1]) / 2 > s) s = (hi[1] - lo[1]) / 2;
-    if (2.2250738585072014e-308 > s) s = 2.2250738585072014e-308;
+    if (DBL_MIN > s) s = DBL_MIN; /* qp_small.TINY */
     int n = 0, void_row = 0;
     for (int i = 0; i < k; i++) {
         double ax = A[2 * i], ay = A[2 * i + 1], nrm = norm(ax, ay);

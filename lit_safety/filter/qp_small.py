@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 
 TOL = 1e-9  # on a unit-norm row, in box-scaled controls
+TINY = 2.2250738585072014e-308  # the smallest normal float: the scale of a box of zero size
 
 
 def scaled_rows(u_ref, A, b, lo, hi):
@@ -15,7 +16,7 @@ def scaled_rows(u_ref, A, b, lo, hi):
     row. A zero row that holds (b >= 0) is left out of ``rows``.
     """
     cx, cy = (lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2
-    s = max((hi[0] - lo[0]) / 2, (hi[1] - lo[1]) / 2, 2.2250738585072014e-308)
+    s = max((hi[0] - lo[0]) / 2, (hi[1] - lo[1]) / 2, TINY)
     hypot = math.hypot
     rows = [
         (ax / n, ay / n, (ax * cx + ay * cy + bi) / s / n)
@@ -86,7 +87,7 @@ def one_row(ux, uy, ax, ay, b, lo, hi, tol=TOL):
     cx, cy = (lox + hix) / 2, (loy + hiy) / 2
     s = (hix - lox) / 2 if hix - lox >= hiy - loy else (hiy - loy) / 2
     if s <= 0.0:
-        s = 2.2250738585072014e-308
+        s = TINY
     lx, ly, hx, hy = (lox - cx) / s, (loy - cy) / s, (hix - cx) / s, (hiy - cy) / s
     vx, vy = (ux - cx) / s, (uy - cy) / s
     qx = lx if vx < lx else hx if vx > hx else vx  # the box projection of v_ref
@@ -204,7 +205,7 @@ def interval(u_ref: float, A, b, lo: float, hi: float, tol=TOL):
     where a violated row holds with equality (its projection, v_ref - r g); a zero row is void
     where b < 0. Status "unconstrained", "optimal" or "infeasible" (then u is None).
     """
-    c, s = (lo + hi) / 2, max((hi - lo) / 2, 2.2250738585072014e-308)
+    c, s = (lo + hi) / 2, max((hi - lo) / 2, TINY)
     rows = [(1.0, (c - lo) / s), (-1.0, (hi - c) / s)]
     for (ai,), bi in zip(A, b, strict=True):
         if ai != 0.0:
@@ -212,15 +213,13 @@ def interval(u_ref: float, A, b, lo: float, hi: float, tol=TOL):
         elif bi < 0:
             return None, "infeasible"
     v = (u_ref - c) / s
+    violated = [(g, r) for g, h in rows if (r := g * v + h) < -tol]
+    if not violated:
+        return u_ref, "unconstrained"
     best, best_c = None, math.inf
-    for g, h in rows:
-        r = g * v + h
-        if r < -tol and r * r < best_c:
+    for g, r in violated:
+        if r * r < best_c:
             x = v - r * g
             if all(gj * x + hj >= -tol for gj, hj in rows):
                 best, best_c = x, r * r
-    if best is None:
-        if all(g * v + h >= -tol for g, h in rows):
-            return u_ref, "unconstrained"
-        return None, "infeasible"
-    return c + s * best, "optimal"
+    return (None, "infeasible") if best is None else (c + s * best, "optimal")
