@@ -17,7 +17,6 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
-from tqdm import tqdm
 
 from lit_safety.backbones.base import (
     KEPT_WEIGHTS,
@@ -28,6 +27,7 @@ from lit_safety.backbones.base import (
 )
 from lit_safety.data.objects import frames_objects
 from lit_safety.errors import DataError
+from lit_safety.progress import progress_bar
 from lit_safety.registry import BACKBONES
 
 AE_NAME = "ae-conv"
@@ -137,7 +137,7 @@ def pretrain(
     steps = epochs * int(np.ceil(frames / per_batch))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=steps)
     gen = torch.Generator().manual_seed(seed)
-    bar = tqdm(total=steps, desc=f"pretrain {AE_NAME}", disable=not progress)
+    bar = progress_bar(total=steps, desc=f"pretrain {AE_NAME}", disable=not progress)
     t0, loss, obj_sum = time.time(), torch.tensor(0.0), 0.0
     for _ in range(epochs):
         obj_sum = 0.0  # the last epoch's mean objects error is recorded: one batch is noisy
@@ -155,7 +155,7 @@ def pretrain(
             opt.step()
             sched.step()
             bar.update()
-            bar.set_postfix(mse=f"{loss.item():.4f}")
+            bar.set_postfix(mse=f"{loss.item():.4f}", refresh=False)
     bar.close()
     cfg = {
         "latent": latent,

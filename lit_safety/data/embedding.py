@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
-from tqdm import tqdm
 
 from lit_safety.data.frame_images import FrameImages, worker_errors
 from lit_safety.data.labels import DataError, read_json_mapping
@@ -38,6 +37,7 @@ from lit_safety.data.store import (
 )
 from lit_safety.errors import ConfigError
 from lit_safety.locks import file_lock
+from lit_safety.progress import progress_bar
 
 PRECISIONS = {"32": None, "16-mixed": torch.float16, "bf16-mixed": torch.bfloat16}
 
@@ -234,7 +234,7 @@ def _advance(
     models = [j.backbone.to(device) for j in jobs]
     label = "embed " + "+".join(j.backbone.name for j in jobs)
     label += f" {shard[0]}/{shard[1]}" if shard[1] > 1 else ""
-    bar = tqdm(
+    bar = progress_bar(
         total=stop - jobs[0].start,
         initial=done - jobs[0].start,
         desc=label,
@@ -254,7 +254,7 @@ def _advance(
                 write_json(job.progress_path, {"key": job.key, "done": done})
             images += b * len(scenarios.cameras)
             bar.update(b)
-            bar.set_postfix(img_s=f"{images / max(time.time() - t0, 1e-9):.0f}")
+            bar.set_postfix(img_s=f"{images / max(time.time() - t0, 1e-9):.0f}", refresh=False)
     bar.close()
     for job in jobs:
         job.seconds = time.time() - t0

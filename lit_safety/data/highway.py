@@ -16,7 +16,6 @@ from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from lit_safety.data.collect_config import CollectConfig
 from lit_safety.data.driver import DriverStyle, ReferenceDriver
@@ -30,6 +29,7 @@ from lit_safety.data.simulator import (
 )
 from lit_safety.data.views import CAMERAS, object_lines, observe, view_grid
 from lit_safety.locks import file_lock
+from lit_safety.progress import progress_bar
 
 
 def episode_seed(cfg: CollectConfig, scenario_type: str, episode: int) -> int:
@@ -230,7 +230,7 @@ def _collect(cfg: CollectConfig, out: Path, progress: bool) -> dict:
         if not _is_done(out, t, scenario_name(t, e))
     ]
     total = len(cfg.scenario_types) * cfg.episodes_per_type
-    bar = tqdm(
+    bar = progress_bar(
         total=total, initial=total - len(todo), desc="collect", unit="ep", disable=not progress
     )
     results = []
