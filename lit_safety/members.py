@@ -18,7 +18,6 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pandas as pd
-from safetensors.torch import load_file, save_file
 
 from lit_safety.errors import ConfigError, DataError, UserError
 from lit_safety.locks import sqlite_init_lock
@@ -262,6 +261,8 @@ def save_member(model, folder: str | os.PathLike, split: dict | None = None) -> 
     """Write ``model.safetensors`` and ``config.json`` atomically into ``folder``; ``split``: the
     fingerprint of the split it was trained on (``SafetyDataModule.split_fingerprint``).
     """
+    from safetensors.torch import save_file  # torch: only where a member is written
+
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     config = {
@@ -290,6 +291,8 @@ def read_format_json(path: Path, what: str, version: int) -> dict:
 
 def load_member_dir(folder: str | os.PathLike):
     """A saved member; ``folder`` holds its files, or is the MLflow model they travel in."""
+    from safetensors.torch import load_file  # torch: only where a member is read
+
     folder = Path(folder)
     if (folder / MEMBER_IN_MODEL / CONFIG_FILE).exists():
         folder = folder / MEMBER_IN_MODEL
@@ -343,13 +346,14 @@ def list_members(name: str | None = None, kind: str = "member") -> pd.DataFrame:
     """Registered versions as a table: members, or (``kind="ensemble"``) fitted ensembles."""
     c = client()
     query = f"name = '{name}'" if name else ""
-    rows = []
+    rows, models = [], {}
     for mv in c.search_model_versions(query):
         t = mv.tags
         if (t.get("kind") == "ensemble") != (kind == "ensemble"):
             continue
-        rm = c.get_registered_model(mv.name)
-        aliases = [a for a, v in rm.aliases.items() if str(v) == str(mv.version)]
+        if mv.name not in models:  # one query per registered model, not one per version
+            models[mv.name] = c.get_registered_model(mv.name)
+        aliases = [a for a, v in models[mv.name].aliases.items() if str(v) == str(mv.version)]
         if kind == "ensemble":
             rows.append(
                 {

@@ -216,6 +216,14 @@ def hyperparameters() -> dict[str, inspect.Parameter]:
     return out
 
 
+def method_hyperparameter_names() -> dict[str, frozenset[str]]:
+    """Each registered method's hyper-parameter names, the data's keys left out."""
+    return {
+        name: frozenset(method_class(name).hyperparameter_names() - DATA_KEYS)
+        for name in method_names()
+    }
+
+
 def hyperparameter_types() -> dict[str, object]:
     """Every method hyper-parameter with its annotated type, for the CLI's flags."""
     return {k: p.annotation for k, p in hyperparameters().items()}

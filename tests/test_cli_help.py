@@ -1,8 +1,14 @@
 """Every flag of every command has a help text, and each command's examples are printed."""
 
+from pathlib import Path
+
+import pytest
+
 from lit_safety.cli import build_parser
 from lit_safety.commands import COMMANDS
 from lit_safety.help_text import EXAMPLES
+
+ROOT = Path(__file__).resolve().parents[1]
 
 SKIP = {"help", "print_config", "config"}
 
@@ -70,13 +76,53 @@ def test_train_flags_come_from_a_cache_without_lightning_and_match_the_classes(
     subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=60)
     # a cache that names a type it cannot spell is not trusted: the classes are read again
     raw = json.loads(cached.read_text())
-    raw[0][1]["lr"][0] = "__import__('os')"
+    raw["groups"][0][1]["lr"][0] = "__import__('os')"
     cached.write_text(json.dumps(raw))
     assert method_flags.method_flag_groups() == first
     # another input (a method file changed) is another cache file
     monkeypatch.setattr(method_flags, "inputs_digest", lambda: "other")
     method_flags.method_flag_groups()
     assert (tmp_path / "method-flags-other.json").exists()
+
+
+def test_a_sweep_file_is_checked_from_the_cache_and_a_stale_cache_refuses_nothing(
+    tmp_path, monkeypatch
+):
+    """`sweep status` reads the methods' names from the cache (no Lightning); a name that a
+    stale cache lacks is looked up in the classes before the file is refused.
+    """
+    import json
+    import subprocess
+    import sys
+
+    from lit_safety import method_flags
+    from lit_safety.sweep import SweepError, load_spec
+    from lit_safety.train import method_hyperparameter_names
+
+    monkeypatch.setenv("LIT_SAFETY_CACHE", str(tmp_path))
+    assert method_flags.method_hyperparameters() == method_hyperparameter_names()
+    assert "lr" in method_flags.method_hyperparameters()["idbf"]
+    assert "backbone" not in method_flags.method_hyperparameters()["idbf"]  # the data's key
+    code = (
+        "import sys; from lit_safety.sweep import load_spec, sweep_status; "
+        f"load_spec({str(ROOT / 'sweeps' / 'demo.yaml')!r}); "
+        "assert 'lightning' not in sys.modules and 'torch' not in sys.modules, sys.modules"
+    )
+    env = {**__import__("os").environ, "LIT_SAFETY_CACHE": str(tmp_path)}
+    subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=60)
+    # a cache from before a method gained `latent` and before `dh` existed: the file still loads
+    (cached,) = tmp_path.glob("method-flags-*.json")
+    raw = json.loads(cached.read_text())
+    raw["methods"] = {"idbf": ["lr"]}
+    cached.write_text(json.dumps(raw))
+    assert load_spec(ROOT / "sweeps" / "demo.yaml").search["latent"] == {"choices": [16, 32]}
+    spec = tmp_path / "bad.yaml"
+    spec.write_text("name: bad\npairs: [{method: idbf, backbone: b}]\nsearch: {lrr: 0.1}\n")
+    with pytest.raises(SweepError, match=r"unknown hyper-parameter\(s\) \['lrr'\]; known: .*'lr'"):
+        load_spec(spec)
+    spec.write_text("name: bad\npairs: [{method: idbff, backbone: b}]\n")
+    with pytest.raises(SweepError, match=r"unknown method 'idbff'; known: \[.*'dh'.*'idbf'"):
+        load_spec(spec)
 
 
 def test_every_key_of_every_spec_file_has_a_help():

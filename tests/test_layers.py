@@ -48,6 +48,10 @@ DEFERRED = {
     ("lit_safety.method_flags", "lit_safety.train"): (
         "train --help lists the method flags from a cache; Lightning loads on a cache miss only"
     ),
+    ("lit_safety.sweep", "lit_safety.sweep.run"): (
+        "the trial loop's Lightning and torch load with its first use: `sweep status` and a "
+        "spec's checks run without them"
+    ),
     ("lit_safety.train", "lit_safety.filter.pyfunc"): (
         "mlflow.pyfunc loads only where a member is logged to MLflow, not in every trial import"
     ),

@@ -17,8 +17,8 @@ from torchmetrics.classification import MulticlassRecall
 
 from lit_safety.errors import UnknownName
 from lit_safety.methods.encoder import StateEncoder
+from lit_safety.methods.heads import HEADS
 
-HEADS = {"member": (64, 64), "deeper": (95,) * 5, "wider": (220, 220)}
 SPLITS = ("val", "test", "ood_test")
 
 

@@ -10,10 +10,12 @@ hyper-parameters, as an MLflow run nested under the study's parent run. When a s
 trials, the best ``pool_size`` become the pool: registered versions tagged ``pool=<name>`` with
 aliases ``<name>-1`` … ``<name>-k``. Re-running resumes: finished trials are kept, a trial
 killed mid-way is marked FAIL and not counted, and registration is idempotent.
+
+The trial loop (``run_sweep``, ``run_pair``, ``OptunaPruning``) loads with its first use: it
+imports Lightning and torch, which ``sweep status`` and a spec's checks do without.
 """
 
 from lit_safety.sweep.pools import _delete_version, register_pool, sweep_status
-from lit_safety.sweep.run import OptunaPruning, run_pair, run_sweep
 from lit_safety.sweep.spec import Pair, SweepError, SweepSpec, load_spec, sample_hparams
 from lit_safety.sweep.storage import (
     OVER_BUDGET,
@@ -43,3 +45,13 @@ __all__ = [
     "sample_hparams",
     "sweep_status",
 ]
+
+TRIAL_LOOP = ("OptunaPruning", "run_pair", "run_sweep")
+
+
+def __getattr__(name: str):
+    if name in TRIAL_LOOP:
+        import lit_safety.sweep.run as trial_loop
+
+        return getattr(trial_loop, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -16,9 +16,10 @@ from lit_safety.config import (
     require_positive,
 )
 from lit_safety.members import registered_name
-from lit_safety.methods import method_class, method_names
-from lit_safety.methods.base import HEADS
-from lit_safety.train import DATA_KEYS, hyperparameter_defaults
+from lit_safety.method_flags import method_hyperparameters
+from lit_safety.methods import method_class
+from lit_safety.methods.heads import HEADS
+from lit_safety.train_config import DATA_KEYS
 
 
 class SweepError(ConfigError):
@@ -145,23 +146,7 @@ def load_spec(path: str | os.PathLike) -> SweepSpec:
     if not pairs:
         raise SweepError(f"{src}: no pairs: give 'pairs' or 'grid'")
 
-    for p in pairs:
-        if p.method not in method_names():
-            raise SweepError(f"{src}: unknown method {p.method!r}; known: {method_names()}")
-        if p.head not in HEADS:
-            raise SweepError(
-                f"{src}: unknown head {p.head!r} for {p.label}; known: {sorted(HEADS)}"
-            )
-    known = set(hyperparameter_defaults())
-    for section in ("search", "fixed"):
-        if not isinstance(raw.get(section) or {}, dict):
-            raise SweepError(f"{src}: {section}: expected a mapping of hyper-parameters")
-        bad = set(raw.get(section) or {}) - known
-        if bad:
-            raise SweepError(
-                f"{src}: {section} names unknown hyper-parameter(s) {sorted(bad)}; known: "
-                f"{sorted(known)}"
-            )
+    _check_methods(src, pairs, raw)
     for key, rule in (raw.get("search") or {}).items():
         _check_range(src, key, rule)
     check_types(src, SweepSpec, {k: v for k, v in raw.items() if k != "pairs"}, SweepError)
@@ -183,6 +168,41 @@ def load_spec(path: str | os.PathLike) -> SweepSpec:
             f"{src}: trials ({spec.trials}) must be at least pool_size ({spec.pool_size})"
         )
     return spec
+
+
+def _check_methods(src: str, pairs: list[Pair], raw: dict) -> None:
+    """Every pair's method and head registered, and every searched or fixed name a method's
+    hyper-parameter. Checked against the cached names (``method_flags``: no Lightning), and a
+    name missing there is looked up in the classes before it is refused.
+    """
+    for read_classes in (False, True):
+        methods = method_hyperparameters(read_classes)
+        known = set().union(*methods.values())
+        unknown_method = next((p for p in pairs if p.method not in methods), None)
+        bad = {
+            section: set(raw.get(section) or {}) - known
+            for section in ("search", "fixed")
+            if isinstance(raw.get(section) or {}, dict)
+        }
+        if unknown_method is None and not any(bad.values()):
+            break
+    if unknown_method is not None:
+        raise SweepError(
+            f"{src}: unknown method {unknown_method.method!r}; known: {sorted(methods)}"
+        )
+    for p in pairs:
+        if p.head not in HEADS:
+            raise SweepError(
+                f"{src}: unknown head {p.head!r} for {p.label}; known: {sorted(HEADS)}"
+            )
+    for section in ("search", "fixed"):
+        if not isinstance(raw.get(section) or {}, dict):
+            raise SweepError(f"{src}: {section}: expected a mapping of hyper-parameters")
+        if bad[section]:
+            raise SweepError(
+                f"{src}: {section} names unknown hyper-parameter(s) {sorted(bad[section])}; "
+                f"known: {sorted(known)}"
+            )
 
 
 def sample_hparams(trial, spec: SweepSpec, pair: Pair) -> dict:
