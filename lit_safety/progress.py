@@ -26,7 +26,10 @@ def progress_bar(**kwargs) -> tqdm:
     stream = kwargs.get("file") or sys.stderr
     if not is_interactive(stream):
         kwargs["file"] = LogLines(stream)
-        kwargs.setdefault("mininterval", float(os.environ.get("TQDM_MININTERVAL", LOG_INTERVAL)))
+        interval = float(os.environ.get("TQDM_MININTERVAL", LOG_INTERVAL))
+        kwargs.setdefault("mininterval", interval)
+        # tqdm's monitor otherwise redraws a bar left alone for 10 s (its maxinterval)
+        kwargs.setdefault("maxinterval", max(interval, 10.0))
     return tqdm(**kwargs)
 
 

@@ -36,7 +36,7 @@ from lit_safety.members import (
     tracking_uri,
 )
 from lit_safety.methods import create_method, method_class, method_names
-from lit_safety.train_config import DATA_KEYS, TrainConfig
+from lit_safety.train_config import DATA_KEYS, TrainConfig, hyperparameter_names
 
 os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
 for _name in ("lightning.pytorch.utilities.rank_zero", "lightning.pytorch.accelerators.cuda"):
@@ -218,10 +218,7 @@ def hyperparameters() -> dict[str, inspect.Parameter]:
 
 def method_hyperparameter_names() -> dict[str, frozenset[str]]:
     """Each registered method's hyper-parameter names, the data's keys left out."""
-    return {
-        name: frozenset(method_class(name).hyperparameter_names() - DATA_KEYS)
-        for name in method_names()
-    }
+    return {name: frozenset(hyperparameter_names(name)) for name in method_names()}
 
 
 def hyperparameter_types() -> dict[str, object]:

@@ -21,6 +21,11 @@ from lit_safety.methods import method_class, method_names
 DATA_KEYS = {"backbone", "embed_dim", "num_cameras", "control_dim", "control_scale"}
 
 
+def hyperparameter_names(method: str) -> set[str]:
+    """A method's hyper-parameters: its keywords but the data's (read from its class)."""
+    return method_class(method).hyperparameter_names() - DATA_KEYS
+
+
 @dataclass(kw_only=True)
 class TrainConfig(DataConfig):
     """One member: its method and backbone, its seed and epochs, and the data (``DataConfig``)."""
@@ -47,7 +52,7 @@ class TrainConfig(DataConfig):
         method = raw.get("method", cls.method)
         if method not in method_names():
             raise UnknownName(f"{source}: unknown method {method!r}; known: {method_names()}")
-        allowed = method_class(method).hyperparameter_names() - DATA_KEYS
+        allowed = hyperparameter_names(method)
         hparams = dict(raw.get("hparams", {}))
         out = {}
         for k, v in raw.items():

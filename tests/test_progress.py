@@ -37,6 +37,7 @@ def test_a_bar_in_a_log_writes_its_first_and_last_state_as_lines():
     assert lines[0].startswith("embed:   0%")
     assert "60/60" in lines[-1] and "img_s=900" in lines[-1]
     assert text.endswith("\n") and all(line == line.rstrip() for line in lines)
+    assert bar.maxinterval >= bar.mininterval == 30  # tqdm's monitor would draw every 10 s
 
 
 def test_a_bar_on_a_terminal_redraws_in_place():

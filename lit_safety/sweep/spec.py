@@ -17,9 +17,8 @@ from lit_safety.config import (
 )
 from lit_safety.members import registered_name
 from lit_safety.method_flags import method_hyperparameters
-from lit_safety.methods import method_class
 from lit_safety.methods.heads import HEADS
-from lit_safety.train_config import DATA_KEYS
+from lit_safety.train_config import hyperparameter_names
 
 
 class SweepError(ConfigError):
@@ -172,42 +171,41 @@ def load_spec(path: str | os.PathLike) -> SweepSpec:
 
 def _check_methods(src: str, pairs: list[Pair], raw: dict) -> None:
     """Every pair's method and head registered, and every searched or fixed name a method's
-    hyper-parameter. Checked against the cached names (``method_flags``: no Lightning), and a
-    name missing there is looked up in the classes before it is refused.
+    hyper-parameter. Checked against the cached names (``method_flags``: no Lightning); where
+    the cache lacks one, against the classes, before anything is refused.
     """
-    for read_classes in (False, True):
-        methods = method_hyperparameters(read_classes)
+    named = {}
+    for section in ("search", "fixed"):
+        if not isinstance(raw.get(section) or {}, dict):
+            raise SweepError(f"{src}: {section}: expected a mapping of hyper-parameters")
+        named[section] = set(raw.get(section) or {})
+
+    def all_known(methods: dict[str, frozenset[str]]) -> bool:
         known = set().union(*methods.values())
-        unknown_method = next((p for p in pairs if p.method not in methods), None)
-        bad = {
-            section: set(raw.get(section) or {}) - known
-            for section in ("search", "fixed")
-            if isinstance(raw.get(section) or {}, dict)
-        }
-        if unknown_method is None and not any(bad.values()):
-            break
-    if unknown_method is not None:
-        raise SweepError(
-            f"{src}: unknown method {unknown_method.method!r}; known: {sorted(methods)}"
-        )
+        return all(p.method in methods for p in pairs) and all(n <= known for n in named.values())
+
+    methods = method_hyperparameters()
+    if not all_known(methods):
+        methods = method_hyperparameters(read_classes=True)
     for p in pairs:
+        if p.method not in methods:
+            raise SweepError(f"{src}: unknown method {p.method!r}; known: {sorted(methods)}")
         if p.head not in HEADS:
             raise SweepError(
                 f"{src}: unknown head {p.head!r} for {p.label}; known: {sorted(HEADS)}"
             )
-    for section in ("search", "fixed"):
-        if not isinstance(raw.get(section) or {}, dict):
-            raise SweepError(f"{src}: {section}: expected a mapping of hyper-parameters")
-        if bad[section]:
+    known = set().union(*methods.values())
+    for section, names in named.items():
+        if names - known:
             raise SweepError(
-                f"{src}: {section} names unknown hyper-parameter(s) {sorted(bad[section])}; "
+                f"{src}: {section} names unknown hyper-parameter(s) {sorted(names - known)}; "
                 f"known: {sorted(known)}"
             )
 
 
 def sample_hparams(trial, spec: SweepSpec, pair: Pair) -> dict:
     """Sample the search space; names a method does not take are left out for it."""
-    allowed = method_class(pair.method).hyperparameter_names() - DATA_KEYS
+    allowed = hyperparameter_names(pair.method)
     out = {k: v for k, v in spec.fixed.items() if k in allowed}
     out["head"] = pair.head
     for key, rule in sorted(spec.search.items()):
