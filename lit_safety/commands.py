@@ -202,17 +202,28 @@ def run_summary(cfg: SummaryConfig) -> None:
         return run_verify(cfg)
     if cfg.label_mix:
         return run_label_mix(cfg)
-    dm = cfg.datamodule(cfg.backbones)
-    dm.setup()
-    s = dm.scenarios
+    # the splits and the stores' shapes, without Lightning and without reading an embedding
+    from lit_safety.data.labels import segment_counts
+    from lit_safety.data.splits import check_splits, open_stores, split_segments
+
+    s = cfg.scenarios()
+    stores = open_stores(s, cfg.backbones, cfg.store_root)
+    segments = split_segments(
+        s,
+        ood_towns=cfg.ood_towns,
+        val_fraction=cfg.val_fraction,
+        test_fraction=cfg.test_fraction,
+        split_seed=cfg.split_seed,
+    )
+    check_splits(segments, cfg.data, False, cfg.val_fraction)
     print(
         f"dataset {s.root}: {s.frames.scenario.nunique()} scenarios ({s.accident_scenarios} with "
         f"a collision), {len(s.frames)} frames, {len(s.cameras)} cameras, control dim "
-        f"{dm.control_dim}"
+        f"{s.controls().shape[1]}"
     )
-    print(f"backbones: {dm.embed_dims}")
+    print(f"backbones: { {b: int(store.array.shape[-1]) for b, store in stores.items()} }")
     with pd.option_context("display.max_rows", 200):
-        print(dm.summary())
+        print(segment_counts(segments))
 
 
 def run_label_mix(cfg: SummaryConfig) -> None:

@@ -55,6 +55,27 @@ def test_train_then_list_members(fake_root, tracking, tmp_path, capsys):
     assert "dataset" in out and str(root) in out  # which data each member was trained on
 
 
+def test_data_counts_the_datamodules_splits_without_lightning(fake_root, tmp_path, capsys):
+    """`lit-safety data` prints the splits that training uses, without importing Lightning or
+    reading an embedding into memory."""
+    from lit_safety.data.datamodule import SafetyDataModule
+
+    root, _ = fake_root
+    embed(read_scenarios(root), TinyBackbone(), progress=False, workers=0)
+    main(["data", "--data", str(root), "--backbones", "[tiny]"])
+    out = capsys.readouterr().out
+    dm = SafetyDataModule(str(root), backbones=["tiny"])
+    dm.setup()
+    assert dm.summary().to_string() in out and "train" in out and "test" in out
+    assert f"backbones: {dm.embed_dims}" in out
+    code = (
+        "import sys; from lit_safety.cli import main; "
+        f"main(['data', '--data', {str(root)!r}, '--backbones', '[tiny]']); "
+        "assert 'lightning' not in sys.modules, 'lightning imported'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120, capture_output=True)
+
+
 def test_yaml_config_with_an_unknown_key_fails_clearly(tmp_path, capsys):
     cfg = tmp_path / "member.yaml"
     cfg.write_text("method: sablas\nlr: 0.01\nlearning_rate: 0.1\n")

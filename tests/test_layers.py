@@ -22,6 +22,8 @@ DEFERRED = {
     ("lit_safety.commands", "lit_safety.data.embedding"): CLI_START,
     ("lit_safety.commands", "lit_safety.data.digests"): CLI_START,
     ("lit_safety.commands", "lit_safety.data.store"): CLI_START,
+    ("lit_safety.commands", "lit_safety.data.labels"): CLI_START,
+    ("lit_safety.commands", "lit_safety.data.splits"): CLI_START,
     ("lit_safety.commands", "lit_safety.members"): CLI_START,
     ("lit_safety.commands", "lit_safety.train"): CLI_START,
     ("lit_safety.commands", "lit_safety.sweep"): CLI_START,

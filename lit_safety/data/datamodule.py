@@ -24,33 +24,11 @@ from lit_safety.data.labels import DataError, segment_counts
 from lit_safety.data.matching import cached_matched_frames
 from lit_safety.data.scenarios import ScenarioSet, read_scenarios
 from lit_safety.data.segments import strided_segments
-from lit_safety.data.store import EmbeddingStore, layer_norm_stats, store_path
+from lit_safety.data.splits import check_splits, open_stores, split_segments
+from lit_safety.data.store import layer_norm_stats
 from lit_safety.data.windows import SegmentWindows
 
 EVAL_SPLITS = ("val", "test", "ood_test")
-
-
-def assign_splits(
-    segments: pd.DataFrame, val: float, test: float, seed: int, ood_towns: tuple[str, ...]
-) -> pd.Series:
-    """Split by scenario: OOD towns go to ``ood_test``; the rest is stratified by accident."""
-    per_scenario = segments.groupby("scenario").agg(
-        town=("town", "first"), accident=("label", "max")
-    )
-    rng = np.random.default_rng(seed)
-    split: dict[str, str] = {}
-    for (is_ood, _), group in per_scenario.groupby(
-        [per_scenario.town.isin(ood_towns), per_scenario.accident > 0]
-    ):
-        names = group.index.to_numpy().copy()
-        if is_ood:
-            split.update(dict.fromkeys(names, "ood_test"))
-            continue
-        rng.shuffle(names)
-        n_val, n_test = int(round(val * len(names))), int(round(test * len(names)))
-        for i, name in enumerate(names):
-            split[name] = "val" if i < n_val else "test" if i < n_val + n_test else "train"
-    return segments.scenario.map(split)
 
 
 SCORING_BATCH = 256  # segments per batch where nothing is learned (val, test)
@@ -107,37 +85,16 @@ class SafetyDataModule(L.LightningDataModule):
             return
         hp = self.hparams
         scenarios = read_scenarios(hp.data, hp.cameras, hp.labels, hp.window)
-        stores = {
-            b: EmbeddingStore(store_path(scenarios, b, hp.store_root), backbone=b)
-            for b in self.backbones
-        }
-        if len({s.dataset_hash for s in stores.values()}) > 1:
-            found = "; ".join(
-                f"{s.path} has dataset hash {s.dataset_hash}" for s in stores.values()
-            )
-            raise DataError(f"embedding stores come from different datasets: {found}")
-        for s in stores.values():
-            s.check_matches(scenarios)
-        segments = scenarios.segments.copy()
-        unknown = sorted(set(hp.ood_towns) - set(segments.town))
-        if unknown:  # a typo would silently drop the OOD split
-            raise DataError(
-                f"{hp.data}: ood_towns {unknown} are not towns of this dataset; "
-                f"its towns: {sorted(set(segments.town))}"
-            )
-        use_files = hp.split == "files" or (hp.split == "auto" and segments.split.notna().all())
-        if hp.score_only:
-            segments["split"], use_files = "test", True
-        if use_files and segments.split.isna().any():
-            raise DataError(
-                f"{scenarios.root}: split='files' but some scenarios are in no split list"
-            )
-        if not use_files:
-            segments["split"] = assign_splits(
-                segments, hp.val_fraction, hp.test_fraction, hp.split_seed, tuple(hp.ood_towns)
-            )
-        elif hp.ood_towns:
-            segments.loc[segments.town.isin(hp.ood_towns), "split"] = "ood_test"
+        stores = open_stores(scenarios, self.backbones, hp.store_root)
+        segments = split_segments(
+            scenarios,
+            split=hp.split,
+            score_only=hp.score_only,
+            ood_towns=hp.ood_towns,
+            val_fraction=hp.val_fraction,
+            test_fraction=hp.test_fraction,
+            split_seed=hp.split_seed,
+        )
         self.scenarios = scenarios
         self.dt = float(scenarios.info.get("dt", 0.1))
         frame_labels = scenarios.frame_labels
@@ -180,12 +137,8 @@ class SafetyDataModule(L.LightningDataModule):
         self.camera_counts = {b: int(e.shape[1]) for b, e in embeddings.items()}
         self.num_cameras = next(iter(self.camera_counts.values()))
         self.control_dim = controls.shape[1]
+        check_splits(segments, hp.data, hp.score_only, hp.val_fraction)
         train_rows = segments.loc[segments.split == "train", "first"].to_numpy()
-        if len(train_rows) == 0 and not hp.score_only:
-            raise DataError(
-                f"{hp.data}: the train split has no segments (to score members on it, use "
-                "score_only)"
-            )
         if len(train_rows):
             window_rows = (train_rows[:, None] + np.arange(hp.window)).ravel()
             self.control_scale = controls[window_rows].std(0).clamp_min(1e-3)
@@ -207,10 +160,6 @@ class SafetyDataModule(L.LightningDataModule):
                 self.splits[name] = SegmentWindows(
                     embeddings, controls, part, hp.window, frame_labels, stats
                 )
-        if "val" not in self.splits and not hp.score_only:
-            raise DataError(
-                f"{hp.data}: the val split has no segments (val_fraction={hp.val_fraction})"
-            )
         self.test_split_names = [s for s in ("test", "ood_test") if s in self.splits]
 
     def summary(self) -> pd.DataFrame:

@@ -19,8 +19,9 @@ import numpy as np
 import pandas as pd
 import torch
 
-from lit_safety.data.datamodule import SafetyDataModule, assign_splits
+from lit_safety.data.datamodule import SafetyDataModule
 from lit_safety.data.labels import COLLISION, NORMAL, PRE_COLLISION
+from lit_safety.data.splits import assign_splits
 
 
 def synthetic_windows(
