@@ -215,13 +215,14 @@ def run_summary(cfg: SummaryConfig) -> None:
         test_fraction=cfg.test_fraction,
         split_seed=cfg.split_seed,
     )
-    check_splits(segments, cfg.data, False, cfg.val_fraction)
+    check_splits(segments, cfg.data, score_only=False, val_fraction=cfg.val_fraction)
+    widths = {b: int(store.array.shape[-1]) for b, store in stores.items()}
     print(
         f"dataset {s.root}: {s.frames.scenario.nunique()} scenarios ({s.accident_scenarios} with "
         f"a collision), {len(s.frames)} frames, {len(s.cameras)} cameras, control dim "
         f"{s.controls().shape[1]}"
     )
-    print(f"backbones: { {b: int(store.array.shape[-1]) for b, store in stores.items()} }")
+    print(f"backbones: {widths}")
     with pd.option_context("display.max_rows", 200):
         print(segment_counts(segments))
 

@@ -137,7 +137,7 @@ class SafetyDataModule(L.LightningDataModule):
         self.camera_counts = {b: int(e.shape[1]) for b, e in embeddings.items()}
         self.num_cameras = next(iter(self.camera_counts.values()))
         self.control_dim = controls.shape[1]
-        check_splits(segments, hp.data, hp.score_only, hp.val_fraction)
+        check_splits(segments, hp.data, score_only=hp.score_only, val_fraction=hp.val_fraction)
         train_rows = segments.loc[segments.split == "train", "first"].to_numpy()
         if len(train_rows):
             window_rows = (train_rows[:, None] + np.arange(hp.window)).ravel()

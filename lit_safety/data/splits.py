@@ -72,7 +72,7 @@ def split_segments(
     return segments
 
 
-def check_splits(segments: pd.DataFrame, data, score_only: bool, val_fraction: float) -> None:
+def check_splits(segments: pd.DataFrame, data, *, score_only: bool, val_fraction: float) -> None:
     """A job that trains needs a train and a val split (a score-only set needs neither)."""
     if score_only:
         return
