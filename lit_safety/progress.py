@@ -17,12 +17,17 @@ from tqdm import tqdm
 LOG_INTERVAL = 30.0  # seconds between a bar's lines in a log
 
 
-def progress_bar(**kwargs) -> tqdm:
-    """A ``tqdm`` bar (same arguments) that writes lines, not redraws, where no one watches.
-
-    Pass ``refresh=False`` to its ``set_postfix``: a postfix set with a refresh redraws at once,
-    whatever the interval.
+class Bar(tqdm):
+    """A tqdm bar whose postfix waits for the next draw: tqdm's own ``set_postfix`` redraws at
+    once, which in a log would write a line for every postfix, whatever the interval.
     """
+
+    def set_postfix(self, ordered_dict=None, refresh=False, **kwargs):
+        super().set_postfix(ordered_dict, refresh, **kwargs)
+
+
+def progress_bar(**kwargs) -> Bar:
+    """A ``tqdm`` bar (same arguments) that writes lines, not redraws, where no one watches."""
     stream = kwargs.get("file") or sys.stderr
     if not is_interactive(stream):
         kwargs["file"] = LogLines(stream)
@@ -30,7 +35,7 @@ def progress_bar(**kwargs) -> tqdm:
         kwargs.setdefault("mininterval", interval)
         # tqdm's monitor otherwise redraws a bar left alone for 10 s (its maxinterval)
         kwargs.setdefault("maxinterval", max(interval, 10.0))
-    return tqdm(**kwargs)
+    return Bar(**kwargs)
 
 
 def is_interactive(stream) -> bool:

@@ -206,29 +206,9 @@ def member_tags(cfg: TrainConfig, model, dm: SafetyDataModule, metrics: dict) ->
     }
 
 
-def hyperparameters() -> dict[str, inspect.Parameter]:
-    """Every method hyper-parameter (a keyword with a default, not set by the data), by name."""
-    out: dict[str, inspect.Parameter] = {}
-    for name in method_names():
-        for p in method_class(name).init_parameters():
-            if p.default is not p.empty and p.name not in DATA_KEYS:
-                out.setdefault(p.name, p)
-    return out
-
-
 def method_hyperparameter_names() -> dict[str, frozenset[str]]:
     """Each registered method's hyper-parameter names, the data's keys left out."""
     return {name: frozenset(hyperparameter_names(name)) for name in method_names()}
-
-
-def hyperparameter_types() -> dict[str, object]:
-    """Every method hyper-parameter with its annotated type, for the CLI's flags."""
-    return {k: p.annotation for k, p in hyperparameters().items()}
-
-
-def hyperparameter_defaults() -> dict[str, object]:
-    """Every method hyper-parameter with its default."""
-    return {k: p.default for k, p in hyperparameters().items()}
 
 
 def hyperparameter_groups() -> list[tuple[str, dict[str, tuple[object, str]]]]:

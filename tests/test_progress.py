@@ -28,7 +28,7 @@ def test_a_bar_in_a_log_writes_its_first_and_last_state_as_lines():
     for _ in range(60):  # 0.3 s: tqdm's own 0.1-s interval would draw 3 times more
         time.sleep(0.005)
         bar.update()
-        bar.set_postfix(img_s="900", refresh=False)
+        bar.set_postfix(img_s="900")
     bar.close()
     text = out.getvalue()
     assert "\r" not in text

@@ -155,7 +155,7 @@ def pretrain(
             opt.step()
             sched.step()
             bar.update()
-            bar.set_postfix(mse=f"{loss.item():.4f}", refresh=False)
+            bar.set_postfix(mse=f"{loss.item():.4f}")
     bar.close()
     cfg = {
         "latent": latent,

@@ -254,7 +254,7 @@ def _advance(
                 write_json(job.progress_path, {"key": job.key, "done": done})
             images += b * len(scenarios.cameras)
             bar.update(b)
-            bar.set_postfix(img_s=f"{images / max(time.time() - t0, 1e-9):.0f}", refresh=False)
+            bar.set_postfix(img_s=f"{images / max(time.time() - t0, 1e-9):.0f}")
     bar.close()
     for job in jobs:
         job.seconds = time.time() - t0
