@@ -1,4 +1,7 @@
 import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pandas as pd
@@ -99,14 +102,20 @@ def ensemble_spec(tmp, root, **over):
 def test_build_writes_every_table_from_the_registry(registry, monkeypatch):
     tmp, root = registry
     monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp / 'mlruns' / 'mlflow.db'}")
-    lines = []
-    assert (
-        build_ensembles(
-            str(ensemble_spec(tmp, root)), dry_run=True, log=lambda *a, **k: lines.append(a[0])
-        )
-        is None
+    # the dry run, as a user runs it: it lists the pools from the registry and scores nothing,
+    # with neither Lightning nor the build's modules loaded (8 s where the build's imports took 12)
+    code = (
+        "import sys; from lit_safety.cli import main; "
+        f"main(['ensembles', '--spec', {str(ensemble_spec(tmp, root))!r}, '--dry-run']); "
+        "assert 'lightning' not in sys.modules and 'lit_safety.ensembles.run' not in sys.modules"
     )
-    assert any("pool idbf-tiny: v1, v2" in line for line in lines)
+    env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp / 'mlruns' / 'mlflow.db'}"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    assert "pool idbf-tiny: v1, v2" in out.stdout and "dry run, nothing scored" in out.stdout
+    assert not (tmp / "reports" / "e").exists()
     folder = build_ensembles(str(ensemble_spec(tmp, root)), **QUIET)
     for stem in ("table1", "table2", "consensus"):
         for ext in ("csv", "md", "tex"):

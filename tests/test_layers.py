@@ -28,6 +28,7 @@ DEFERRED = {
     ("lit_safety.commands", "lit_safety.train"): CLI_START,
     ("lit_safety.commands", "lit_safety.sweep"): CLI_START,
     ("lit_safety.commands", "lit_safety.ensembles.run"): CLI_START,
+    ("lit_safety.commands", "lit_safety.ensembles.spec"): CLI_START,
     ("lit_safety.commands", "lit_safety.filter.closed_loop"): CLI_START,
     ("lit_safety.commands", "lit_safety.demo"): CLI_START,
     **{

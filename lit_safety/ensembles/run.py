@@ -24,8 +24,9 @@ from lit_safety.ensembles.claims import (
 )
 from lit_safety.ensembles.registered import ensemble_name, register_ensemble
 from lit_safety.ensembles.report import write_report
-from lit_safety.ensembles.spec import load_spec, resolve_all
-from lit_safety.members import client, experiment_id, provenance
+from lit_safety.ensembles.spec import dry_run as dry_run_spec
+from lit_safety.ensembles.spec import listed_members, load_spec
+from lit_safety.members import experiment_id, provenance
 
 
 def all_claims(t1, t2, cons, bank, pools) -> tuple[list[dict], list[dict]]:
@@ -85,26 +86,10 @@ def build_ensembles(
 
 def _build_ensembles(path: str, dry_run: bool, log, eval_data) -> Path | None:
     """One function (70 lines): the build's steps in order, under the one MLflow run they log to."""
-    spec = load_spec(path)
-    c = client()
-    pools, picks = resolve_all(spec, c)
-    refs = list(
-        dict.fromkeys(
-            r
-            for rs in [*pools.values(), *[x for p in picks.values() for x in p.values()]]
-            for r in rs
-        )
-    )
-    for label, rs in pools.items():
-        log(f"[ensembles] pool {label}: " + ", ".join(f"v{r.version}" for r in rs))
-    for setting, roles in picks.items():
-        log(
-            f"[ensembles] consensus {setting}: M1 {[r.key for r in roles['m1']]}, M2 "
-            f"{[r.key for r in roles['m2']]}"
-        )
     if dry_run:
-        log(f"[ensembles] {len(refs)} members resolve; dry run, nothing scored")
-        return None
+        return dry_run_spec(path, log)
+    spec = load_spec(path)
+    pools, picks, refs = listed_members(spec, log)
     for data in eval_data:
         check_eval_set(spec, refs, data)
     folder = Path(spec.reports) / spec.name

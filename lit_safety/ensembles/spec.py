@@ -12,7 +12,7 @@ from pathlib import Path
 
 from lit_safety.aggregators import AGGREGATORS
 from lit_safety.config import ConfigError, DataConfig, load_config, require_name
-from lit_safety.members import pool_versions, registered_name
+from lit_safety.members import client, pool_versions, registered_name
 
 # Table 1's rows: each method alone, all three, and the two CBFs (those the spec's methods allow)
 PAPER_AGGREGATIONS = ("majority", "uniform", "weighted")
@@ -172,3 +172,26 @@ def resolve_all(spec: EnsembleSpec, client) -> tuple[dict[str, list[MemberRef]],
     if missing:
         raise SpecError(f"{spec.source}: the registry has no members for: " + "; ".join(missing))
     return pools, picks
+
+
+def listed_members(spec: EnsembleSpec, log=print):
+    """``resolve_all``, each pool and consensus pick logged, and the members they hold (each once,
+    in order): what a build scores, and all that a dry run needs (no torch, no Lightning).
+    """
+    pools, picks = resolve_all(spec, client())
+    every = [*pools.values(), *[refs for roles in picks.values() for refs in roles.values()]]
+    members = list(dict.fromkeys(r for refs in every for r in refs))
+    for label, refs in pools.items():
+        log(f"[ensembles] pool {label}: " + ", ".join(f"v{r.version}" for r in refs))
+    for setting, roles in picks.items():
+        log(
+            f"[ensembles] consensus {setting}: M1 {[r.key for r in roles['m1']]}, M2 "
+            f"{[r.key for r in roles['m2']]}"
+        )
+    return pools, picks, members
+
+
+def dry_run(path: str | Path, log=print) -> None:
+    """``lit-safety ensembles --dry-run``: the members a spec resolves to, with nothing scored."""
+    _, _, members = listed_members(load_spec(path), log)
+    log(f"[ensembles] {len(members)} members resolve; dry run, nothing scored")
