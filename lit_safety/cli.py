@@ -260,7 +260,6 @@ def user_errors() -> tuple[type[Exception], ...]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    warnings.filterwarnings("ignore", message=".*treespec.*")  # Lightning's own deprecation notice
     warnings.filterwarnings("ignore", message=".*heartbeat_interval.*")  # Optuna: experimental flag
     argv = sys.argv[1:] if argv is None else list(argv)
     command = argv[0] if argv else "lit-safety"

@@ -140,6 +140,9 @@ def train_member(
         warnings.filterwarnings("ignore", ".*does not have many workers.*")
         warnings.filterwarnings("ignore", ".*isn't set as a rank zero only.*")
         warnings.filterwarnings("ignore", ".*overridden `transfer_batch_to_device`.*")  # on purpose
+        # torch 2.13 deprecates building a LeafSpec, which Lightning 2.6 does for every loader:
+        # ignored here, not in the CLI, so the sweep's processes and library users are spared it
+        warnings.filterwarnings("ignore", r".*isinstance\(treespec, LeafSpec\).*", FutureWarning)
         trainer = L.Trainer(
             max_epochs=cfg.max_epochs,
             deterministic=True,

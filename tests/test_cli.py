@@ -1,6 +1,8 @@
+import logging
 import os
 import subprocess
 import sys
+import warnings
 
 import pytest
 
@@ -25,10 +27,32 @@ def test_console_script_runs():
 
 
 def test_train_then_list_members(fake_root, tracking, tmp_path, capsys):
+    """A member is trained, registered and listed; its training prints no library noise (a
+    sweep's log had two lines of it per member: MLflow's note on each saved model, and torch's
+    deprecation of a class that Lightning builds for every data loader)."""
     root, _ = fake_root
     embed(read_scenarios(root), TinyBackbone(), progress=False, workers=0)
     main(["data", "--data", str(root), "--backbones", "[tiny]"])
     assert "Town02" in capsys.readouterr().out
+    notes = []
+    handler = logging.Handler()
+    handler.emit = notes.append
+    logging.getLogger("mlflow.pyfunc").addHandler(handler)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")  # each warning, however often it was shown before
+        train(root, tmp_path)
+    logging.getLogger("mlflow.pyfunc").removeHandler(handler)
+    noise = ("LeafSpec", "Validating input example")
+    shown = [str(w.message) for w in caught] + [r.getMessage() for r in notes]
+    assert not [m for m in shown if any(n in m for n in noise)], shown
+    assert "registered as dh-tiny version 1" in capsys.readouterr().out
+    main(["members", "list"])
+    out = capsys.readouterr().out
+    assert "dh-tiny" in out and "tiny" in out
+    assert "dataset" in out and str(root) in out  # which data each member was trained on
+
+
+def train(root, tmp_path):
     main(
         [
             "train",
@@ -48,11 +72,6 @@ def test_train_then_list_members(fake_root, tracking, tmp_path, capsys):
             str(tmp_path / "m"),
         ]
     )
-    assert "registered as dh-tiny version 1" in capsys.readouterr().out
-    main(["members", "list"])
-    out = capsys.readouterr().out
-    assert "dh-tiny" in out and "tiny" in out
-    assert "dataset" in out and str(root) in out  # which data each member was trained on
 
 
 def test_data_counts_the_datamodules_splits_without_lightning(fake_root, tmp_path, capsys):

@@ -16,6 +16,7 @@ the last frame; NaN for a member without one).
 
 from __future__ import annotations
 
+import logging
 import shutil
 import tempfile
 from pathlib import Path
@@ -29,6 +30,10 @@ from lit_safety.members import client, load_member_dir
 
 PREFIX = "embeddings/"
 ENTRY = Path(__file__).with_name("pyfunc_entry.py")
+# "Validating input example against model signature" at every save: 116 lines of the demo's log.
+# (MLflow's advice to add type hints to ``predict`` stays: it sets its own filter around it, once
+# a process, and the signature is given whole anyway.)
+logging.getLogger("mlflow.pyfunc").setLevel(logging.WARNING)
 
 
 def load_artifact(artifacts: dict):
