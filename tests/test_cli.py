@@ -40,7 +40,7 @@ def test_train_then_list_members(fake_root, tracking, tmp_path, capsys):
     logging.getLogger("mlflow.pyfunc").addHandler(handler)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")  # each warning, however often it was shown before
-        train(root, tmp_path)
+        train_tiny_dh(root, tmp_path)
     logging.getLogger("mlflow.pyfunc").removeHandler(handler)
     noise = ("LeafSpec", "Validating input example")
     shown = [str(w.message) for w in caught] + [r.getMessage() for r in notes]
@@ -52,7 +52,7 @@ def test_train_then_list_members(fake_root, tracking, tmp_path, capsys):
     assert "dataset" in out and str(root) in out  # which data each member was trained on
 
 
-def train(root, tmp_path):
+def train_tiny_dh(root, tmp_path):
     main(
         [
             "train",

@@ -12,7 +12,8 @@ from pathlib import Path
 
 from lit_safety.aggregators import AGGREGATORS
 from lit_safety.config import ConfigError, DataConfig, load_config, require_name
-from lit_safety.members import client, pool_versions, registered_name
+from lit_safety.members import client as registry_client
+from lit_safety.members import pool_versions, registered_name
 
 # Table 1's rows: each method alone, all three, and the two CBFs (those the spec's methods allow)
 PAPER_AGGREGATIONS = ("majority", "uniform", "weighted")
@@ -178,7 +179,7 @@ def listed_members(spec: EnsembleSpec, log=print):
     """``resolve_all``, each pool and consensus pick logged, and the members they hold (each once,
     in order): what a build scores, and all that a dry run needs (no torch, no Lightning).
     """
-    pools, picks = resolve_all(spec, client())
+    pools, picks = resolve_all(spec, registry_client())
     every = [*pools.values(), *[refs for roles in picks.values() for refs in roles.values()]]
     members = list(dict.fromkeys(r for refs in every for r in refs))
     for label, refs in pools.items():
