@@ -273,6 +273,34 @@ def test_an_unreachable_tracking_server_fails_fast(monkeypatch, capsys):
     assert "MLFLOW_HTTP_REQUEST_MAX_RETRIES" not in os.environ  # later requests keep MLflow's
 
 
+def test_the_first_contact_retries_twice_soon_and_later_requests_keep_mlflows_settings(
+    monkeypatch,
+):
+    """What the first request to a tracking server runs under: 2 retries, 2 s apart at most, of
+    10 s each; a value the user set stays; afterwards MLflow's own settings are back."""
+    import os
+
+    from mlflow import MlflowClient
+
+    from lit_safety import members
+
+    names = [f"MLFLOW_HTTP_REQUEST_{k}" for k in ("MAX_RETRIES", "TIMEOUT", "BACKOFF_FACTOR")]
+    names.append("MLFLOW_HTTP_REQUEST_BACKOFF_JITTER")
+    seen = {}
+
+    def first_request(self, *args, **kwargs):
+        seen.update({k: os.environ.get(k) for k in names})
+        raise ConnectionError("refused")
+
+    monkeypatch.setattr(MlflowClient, "search_experiments", first_request)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:9")
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_TIMEOUT", "3")  # the user's own
+    with pytest.raises(members.RegistryUnavailable, match="cannot be reached"):
+        members.client()
+    assert seen == dict(zip(names, ["2", "3", "1", "0"], strict=True))
+    assert [k for k in names if k in os.environ] == ["MLFLOW_HTTP_REQUEST_TIMEOUT"]
+
+
 @pytest.mark.parametrize(
     "command",
     [
