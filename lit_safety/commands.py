@@ -327,13 +327,13 @@ def run_sweep_status(
 
 
 def run_ensembles(cfg: EnsemblesConfig) -> None:
-    if cfg.dry_run:  # the registry only: answers without loading torch or Lightning
+    if cfg.dry_run:  # the registry only: answers without loading Lightning or the build
         from lit_safety.ensembles.spec import dry_run
 
         return dry_run(cfg.spec)
     from lit_safety.ensembles.run import build_ensembles
 
-    build_ensembles(cfg.spec, dry_run=cfg.dry_run, eval_data=cfg.eval_data)
+    build_ensembles(cfg.spec, eval_data=cfg.eval_data)
 
 
 def run_closed_loop(

@@ -24,7 +24,6 @@ from lit_safety.ensembles.claims import (
 )
 from lit_safety.ensembles.registered import ensemble_name, register_ensemble
 from lit_safety.ensembles.report import write_report
-from lit_safety.ensembles.spec import dry_run as dry_run_spec
 from lit_safety.ensembles.spec import listed_members, load_spec
 from lit_safety.members import experiment_id, provenance
 
@@ -73,21 +72,18 @@ def register_all(spec, fitted: dict, bank, run_id: str, log=print) -> dict[str, 
     return versions
 
 
-def build_ensembles(
-    path: str, dry_run: bool = False, log=print, eval_data: list[str] = ()
-) -> Path | None:
+def build_ensembles(path: str, log=print, eval_data: list[str] = ()) -> Path:
     """Build and score every ensemble of a spec; ``eval_data``: score-only datasets, one report
     section (folder ``eval-<name>``) each, with fitting kept on the pools' own validation split.
     Each dataset is read once, however many backbones' datamodules read it (``shared_reads``).
+    A dry run, which only lists the members, is ``ensembles.spec.dry_run``.
     """
     with shared_reads():
-        return _build_ensembles(path, dry_run, log, eval_data)
+        return _build_ensembles(path, log, eval_data)
 
 
-def _build_ensembles(path: str, dry_run: bool, log, eval_data) -> Path | None:
+def _build_ensembles(path: str, log, eval_data) -> Path:
     """One function (70 lines): the build's steps in order, under the one MLflow run they log to."""
-    if dry_run:
-        return dry_run_spec(path, log)
     spec = load_spec(path)
     pools, picks, refs = listed_members(spec, log)
     for data in eval_data:

@@ -177,7 +177,7 @@ def resolve_all(spec: EnsembleSpec, client) -> tuple[dict[str, list[MemberRef]],
 
 def listed_members(spec: EnsembleSpec, log=print):
     """``resolve_all``, each pool and consensus pick logged, and the members they hold (each once,
-    in order): what a build scores, and all that a dry run needs (no torch, no Lightning).
+    in order): what a build scores, and all that a dry run needs (no Lightning).
     """
     pools, picks = resolve_all(spec, registry_client())
     every = [*pools.values(), *[refs for roles in picks.values() for refs in roles.values()]]
