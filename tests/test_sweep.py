@@ -117,11 +117,32 @@ def test_tiny_sweep_registers_exactly_the_pools(sweep_data, tracking, tmp_path, 
         ({"pairs": [{"method": "cbf", "backbone": "tiny"}]}, "unknown method"),
         ({"search": {"momentum": {"low": 0.1, "high": 0.9}}}, "unknown hyper-parameter"),
         ({"trials": 1}, "at least pool_size"),
+        ({"fixed_by_method": {"dh": 0.97}}, "expected {method: {hyper-parameter: value}}"),
+        ({"fixed_by_method": {"sablas": {"ema": 0.9}}}, "no pair trains 'sablas'"),
+        ({"fixed_by_method": {"dh": {"dynamics_weight": 2}}}, "that dh does not take"),
     ],
 )
 def test_bad_sweep_files_fail_before_training(sweep_data, tmp_path, change, message):
     with pytest.raises(SweepError, match=message):
         load_spec(write_spec(tmp_path, sweep_data, **change))
+
+
+def test_a_method_s_own_fixed_settings_override_the_shared_ones(sweep_data, tmp_path):
+    from lit_safety.sweep.spec import sample_hparams
+
+    spec = load_spec(
+        write_spec(
+            tmp_path,
+            sweep_data,
+            fixed={"ema": 0.5, "latent": 8},
+            fixed_by_method={"dh": {"ema": 0.97, "gamma_neg": 5.0}},
+        )
+    )
+    trial = optuna.trial.FixedTrial({"lr": 1e-3, "gamma_neg": 3.0})
+    dh, idbf = (sample_hparams(trial, spec, pair) for pair in spec.pairs)
+    # dh's own entry wins over the shared fixed value and over the search
+    assert (dh["ema"], dh["gamma_neg"], dh["latent"], dh["lr"]) == (0.97, 5.0, 8, 1e-3)
+    assert (idbf["ema"], idbf["latent"], idbf["lr"]) == (0.5, 8, 1e-3)
 
 
 def test_objective_a_method_does_not_log_fails_before_training(sweep_data, tracking, tmp_path):

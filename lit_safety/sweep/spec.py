@@ -55,6 +55,10 @@ class SweepSpec(DataConfig):
     # hyper-parameters searched: {name: {low, high[, log, int]} or {choices: [...]}}
     search: dict = field(default_factory=dict)
     fixed: dict = field(default_factory=dict)  # hyper-parameters every trial takes: {name: value}
+    # one method's own fixed settings, over ``fixed`` and ``search``: {method: {name: value}}.
+    # A setting that helps one family and hurts another (EMA: the hyperplanes gain, the CBFs
+    # lose) is fixed per method
+    fixed_by_method: dict = field(default_factory=dict)
     accelerator: str = "cpu"  # where each trial trains (TrainConfig.accelerator)
     source: str = "sweep"
 
@@ -179,10 +183,20 @@ def _check_methods(src: str, pairs: list[Pair], raw: dict) -> None:
         if not isinstance(raw.get(section) or {}, dict):
             raise SweepError(f"{src}: {section}: expected a mapping of hyper-parameters")
         named[section] = set(raw.get(section) or {})
+    by_method = raw.get("fixed_by_method") or {}
+    if not isinstance(by_method, dict) or not all(isinstance(v, dict) for v in by_method.values()):
+        raise SweepError(
+            f"{src}: fixed_by_method: expected {{method: {{hyper-parameter: value}}}}, "
+            f"got {by_method!r}"
+        )
 
     def all_known(methods: dict[str, frozenset[str]]) -> bool:
         known = set().union(*methods.values())
-        return all(p.method in methods for p in pairs) and all(n <= known for n in named.values())
+        return (
+            all(p.method in methods for p in pairs)
+            and all(n <= known for n in named.values())
+            and all(m in methods and set(v) <= methods[m] for m, v in by_method.items())
+        )
 
     methods = method_hyperparameters()
     if not all_known(methods):
@@ -201,15 +215,31 @@ def _check_methods(src: str, pairs: list[Pair], raw: dict) -> None:
                 f"{src}: {section} names unknown hyper-parameter(s) {sorted(names - known)}; "
                 f"known: {sorted(known)}"
             )
+    swept = {p.method for p in pairs}
+    for method, values in by_method.items():
+        if method not in swept:
+            raise SweepError(
+                f"{src}: fixed_by_method.{method}: no pair trains {method!r}; "
+                f"the pairs' methods: {sorted(swept)}"
+            )
+        if set(values) - methods[method]:
+            raise SweepError(
+                f"{src}: fixed_by_method.{method} names hyper-parameter(s) "
+                f"{sorted(set(values) - methods[method])} that {method} does not take; "
+                f"it takes: {sorted(methods[method])}"
+            )
 
 
 def sample_hparams(trial, spec: SweepSpec, pair: Pair) -> dict:
-    """Sample the search space; names a method does not take are left out for it."""
+    """Sample the search space; names a method does not take are left out for it, and so are
+    names its ``fixed_by_method`` entry fixes.
+    """
     allowed = hyperparameter_names(pair.method)
-    out = {k: v for k, v in spec.fixed.items() if k in allowed}
+    own = spec.fixed_by_method.get(pair.method, {})
+    out = {k: v for k, v in spec.fixed.items() if k in allowed} | own
     out["head"] = pair.head
     for key, rule in sorted(spec.search.items()):
-        if key not in allowed:
+        if key not in allowed or key in own:
             continue
         if not isinstance(rule, dict):
             out[key] = rule
