@@ -55,6 +55,10 @@ PREFIXES = {
     "uw": "unsafe_weight",
     "do": "dropout",
     "ema": "ema",
+    "dyn": "dynamics_weight",
+    "dw": "derivative_weight",
+    "ed": "eps_deriv",
+    "alpha": "alpha",
 }
 
 
