@@ -412,21 +412,24 @@ def test_standard_input_norm_is_invariant_to_each_dimensions_scale_and_shift():
 
 def test_a_member_of_the_demo_recipe_reaches_the_linear_probe(tmp_path):
     """Synthetic windows whose answer lies in the embeddings (a distance along one direction)
-    and, in a band, in the control: a DH member of the demo's recipe (concat, standard,
-    state_hidden 128) scores at least the linear probe of the same embeddings, less 3 points."""
+    and, in a band, in the control: a DH member of the demo's recipe (``sweeps/demo.yaml``'s
+    fixed settings and DH's own: concat, standard, state_hidden 128, the moving average)
+    scores at least the linear probe of the same embeddings, less 3 points."""
+    from pathlib import Path
     from types import SimpleNamespace
 
     from lit_safety.ensembles.baselines import baseline_outputs
     from lit_safety.outputs import labels, member_decisions, member_outputs
     from lit_safety.stats import balanced_accuracy
+    from lit_safety.sweep.spec import load_spec
 
-    dm = SyntheticDataModule(300, cameras=3, dim=16, seed=3, noise=1.0)
-    recipe = {
-        "fusion": "concat",
-        "input_norm": "standard",
-        "state_hidden": 128,
-        "camera_hidden": 64,
-    }
+    # batches of 24: enough steps for the moving average (a horizon of 33 steps at 0.97) to
+    # forget the first epochs, as it does in the demo's 400 (at 48, 5 steps an epoch, the
+    # average still held the early weights and scored 0.69 against the probe's 0.94)
+    dm = SyntheticDataModule(300, cameras=3, dim=16, seed=3, noise=1.0, batch_size=24)
+    demo = load_spec(Path(__file__).parent.parent / "sweeps" / "demo.yaml")
+    recipe = {**demo.fixed, **demo.fixed_by_method.get("dh", {})}
+    assert {"fusion": "concat", "input_norm": "standard", "ema": 0.97}.items() <= recipe.items()
     cfg = TrainConfig(
         method="dh",
         backbone="synthetic",

@@ -80,7 +80,10 @@ class SafetyTask(L.LightningModule):
         fusion: str = "attention",  # attention (the paper's weighted sum) or concat
         input_norm: str = "layer",  # layer (LayerNorm per embedding) or standard (per dimension)
         dropout: float = 0.0,  # dropout on the fused camera features while training
-        ema: float = 0.0,  # > 0: validate and keep an exponential moving average of the weights
+        # > 0: validate and keep an exponential moving average of the weights, updated every
+        # step: it remembers about 1/(1 - ema) steps (33 at 0.97), so a training needs many
+        # times that many steps, or the average still holds the first epochs' weights
+        ema: float = 0.0,
         head: str = "member",  # the head's size: member (64, 64), deeper (95 x 5), wider (220, 220)
         hidden: list[int] | None = None,  # the head's hidden widths, in place of head's
         lr: float = 1e-3,  # Adam's learning rate
