@@ -27,9 +27,10 @@ fixed:
   # random-vit sweep the two that did had 0.52 and 1.29. Fixed at 1: 1 of 50 (docs)
   unsafe_weight: 1.0
 fixed_by_method:
-  # validate and keep a moving average of the weights: over three trainings of this sweep, every
-  # hyperplane pool gained (dh-polytope +0.6 to +2.2 points of IND test action accuracy, DH -0.2
-  # to +1.7), where single iDBF and SABLAS members lost about a point (experiments/member_recipe.md)
+  # validate and keep a moving average of the weights: over three trainings of this sweep, 11
+  # of the 12 hyperplane pools gained (dh-polytope +0.6 to +2.2 points of IND test action
+  # accuracy, DH -0.2 to +1.7), where single iDBF and SABLAS members lost about a point
+  # (experiments/member_recipe.md)
   dh: {ema: 0.97}
   dh-polytope: {ema: 0.97}
 pairs:

@@ -25,3 +25,6 @@ search:
   # (attention, layer) on DeepAccident
   fusion: {choices: [attention, concat]}
   input_norm: {choices: [layer, standard]}
+  # the platform's moving average of the weights (sweeps/demo.yaml fixes it for DH only): on
+  # the embedded default it helped DH and cost the CBFs a point, so here the search chooses
+  ema: {choices: [0.0, 0.97]}
